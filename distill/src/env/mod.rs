@@ -1,0 +1,15 @@
+//! The navigation environment: R2R-format datasets (annotations, Matterport connectivity
+//! graphs, panorama features), the tokenizer, shortest paths, and synthetic houses.
+
+pub mod dataset;
+pub mod error;
+pub mod features;
+pub mod graph;
+pub mod synth;
+pub mod tokenizer;
+
+pub use dataset::{Dataset, DatasetStats, Episode, PathRecord, SplitStats};
+pub use error::EnvError;
+pub use features::FeatureStore;
+pub use graph::{NavGraph, Neighbour, Viewpoint};
+pub use tokenizer::Vocab;
