@@ -383,9 +383,11 @@ mod tests {
         ];
         let mut g = NavGraph::from_entries("line", &entries).unwrap();
         // Make the direct edge artificially long to force the detour.
-        for nb in g.adjacency[0].iter_mut().chain(g.adjacency[2].iter_mut()) {
-            if nb.node == 2 || nb.node == 0 {
-                nb.length = 10.0;
+        for (from, row) in g.adjacency.iter_mut().enumerate() {
+            for nb in row.iter_mut() {
+                if from + nb.node == 2 && from != 1 {
+                    nb.length = 10.0;
+                }
             }
         }
         let (dist, next) = all_pairs_shortest_paths(&g.adjacency);

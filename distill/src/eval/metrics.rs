@@ -1,0 +1,648 @@
+//! R2R's navigation metrics, per episode and averaged over a split.
+//!
+//! With `d` the shortest-path distance on the navigation graph, `P = p₀ … pₙ` the agent's
+//! trajectory (consecutive repeats removed), `R = r₀ … rₘ` the reference path, `g = rₘ`:
+//!
+//! | metric | definition | upstream |
+//! |---|---|---|
+//! | NE  | `d(pₙ, g)` | `eval.py`: `nav_errors` |
+//! | SR  | `NE < 3` | `eval.py`: `error_margin = 3.0`, strict `<` |
+//! | OSR | `minᵢ d(pᵢ, g) < 3` | `eval.py`: `_get_nearest`, `oracle_errors` |
+//! | TL  | `Σᵢ d(pᵢ, pᵢ₊₁)` | `eval.py`: `trajectory_lengths` |
+//! | SPL | `SR · d(r₀, g) / max(TL, d(r₀, g), 0.01)` | `eval.py`: `sp / max(length, sp)`; DUET adds the 0.01 floor |
+//! | nDTW | `exp(−DTW(P, R) / (3·|R|))`, DTW cost `d(pᵢ, rⱼ)` | DUET `cal_dtw` |
+//! | sDTW | `SR · nDTW` | DUET `cal_dtw(…, success)` |
+//!
+//! Where the two upstream evaluators differ:
+//! - SPL's shortest length: `eval.py` takes `d(start, goal)`, DUET the length of the reference
+//!   path. On R2R they agree (reference paths are shortest paths); we take `d(start, goal)`, as
+//!   `eval.py` and the SPL paper do. The 0.01 floor only matters when start = goal, where
+//!   `eval.py` would divide 0 by 0; with it such an episode scores SPL 0, as in DUET.
+//! - Repeated viewpoints: a submission in R2R's format repeats a viewpoint whenever the agent
+//!   only turns or tilts. NE, OSR and TL are unchanged by repeats (`d(p, p) = 0`); DTW is not,
+//!   and DUET scores paths of viewpoints, which never repeat — so repeats count once.
+//! - `eval.py` scores exactly three instructions per path (`range(3)`); we score every
+//!   instruction the annotations hold (R2R's train split has a few paths with four).
+
+use std::collections::{BTreeMap, HashMap};
+use std::sync::Arc;
+
+use serde::{Deserialize, Serialize};
+
+use super::submission::TrajectoryRecord;
+use super::{EvalError, Reference};
+use crate::env::NavGraph;
+
+/// The success radius in metres: an episode succeeds when it stops closer than this to the goal.
+pub const ERROR_MARGIN: f64 = 3.0;
+
+/// DUET's floor on SPL's denominator, so an episode whose start is its goal does not divide 0 by 0.
+const SPL_FLOOR: f64 = 0.01;
+
+/// How many missing instr_ids an error lists.
+const MISSING_LISTED: usize = 5;
+
+/// All metrics of one trajectory against one reference path.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+pub struct PathScore {
+    /// Navigation error: distance from the final viewpoint to the goal, metres.
+    pub ne: f64,
+    /// `ne < 3`.
+    pub success: bool,
+    /// Distance to the goal from the trajectory's closest viewpoint, metres.
+    pub oracle_error: f64,
+    /// `oracle_error < 3`.
+    pub oracle_success: bool,
+    /// Trajectory length, metres.
+    pub tl: f64,
+    /// Shortest-path distance from the start to the goal, metres.
+    pub shortest: f64,
+    pub spl: f64,
+    /// Dynamic-time-warping distance to the reference path (unnormalised), metres.
+    pub dtw: f64,
+    pub ndtw: f64,
+    pub sdtw: f64,
+    /// Moves between viewpoints (repeats removed).
+    pub steps: usize,
+}
+
+/// The score of one episode.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct EpisodeScore {
+    pub instr_id: String,
+    #[serde(flatten)]
+    pub score: PathScore,
+}
+
+/// Means over episodes; rates (SR, OSR, SPL, nDTW, sDTW) are fractions in [0, 1].
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+pub struct Summary {
+    pub episodes: usize,
+    pub ne: f64,
+    pub sr: f64,
+    pub osr: f64,
+    pub spl: f64,
+    pub tl: f64,
+    pub ndtw: f64,
+    pub sdtw: f64,
+}
+
+impl Summary {
+    /// Means of the scores, in their order; `None` when there are none.
+    pub fn of<'a>(scores: impl IntoIterator<Item = &'a PathScore>) -> Option<Summary> {
+        let mut s = Summary {
+            episodes: 0,
+            ne: 0.0,
+            sr: 0.0,
+            osr: 0.0,
+            spl: 0.0,
+            tl: 0.0,
+            ndtw: 0.0,
+            sdtw: 0.0,
+        };
+        for p in scores {
+            s.episodes += 1;
+            s.ne += p.ne;
+            s.sr += f64::from(u8::from(p.success));
+            s.osr += f64::from(u8::from(p.oracle_success));
+            s.spl += p.spl;
+            s.tl += p.tl;
+            s.ndtw += p.ndtw;
+            s.sdtw += p.sdtw;
+        }
+        if s.episodes == 0 {
+            return None;
+        }
+        let n = s.episodes as f64;
+        for v in [
+            &mut s.ne,
+            &mut s.sr,
+            &mut s.osr,
+            &mut s.spl,
+            &mut s.tl,
+            &mut s.ndtw,
+            &mut s.sdtw,
+        ] {
+            *v /= n;
+        }
+        Some(s)
+    }
+}
+
+/// Per-episode scores (in annotation order) and their means.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct Evaluation {
+    pub summary: Summary,
+    pub episodes: Vec<EpisodeScore>,
+}
+
+/// Which episodes must have a trajectory.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Coverage {
+    /// Every episode of the references, as R2R's `eval.py` demands; a missing one is an error.
+    All,
+    /// Only the episodes the submission holds (e.g. scoring a subset during training).
+    Submitted,
+}
+
+/// Scores trajectories (node indices of `graph`) against a reference path.
+///
+/// `trajectory` may repeat a viewpoint consecutively (the agent turned in place); repeats count
+/// once. It is not checked here — [`evaluate`] checks that it starts at the reference's start
+/// and only moves between adjacent viewpoints.
+///
+/// # Panics
+/// If `reference` or `trajectory` is empty.
+pub fn score_path(graph: &NavGraph, reference: &[usize], trajectory: &[usize]) -> PathScore {
+    assert!(!reference.is_empty(), "empty reference path");
+    assert!(!trajectory.is_empty(), "empty trajectory");
+    let mut path: Vec<usize> = trajectory.to_vec();
+    path.dedup();
+    let start = reference[0];
+    let goal = *reference.last().expect("non-empty");
+
+    let ne = graph.distance(*path.last().expect("non-empty"), goal);
+    let success = ne < ERROR_MARGIN;
+    let oracle_error = path
+        .iter()
+        .map(|&p| graph.distance(p, goal))
+        .fold(f64::INFINITY, f64::min);
+    let oracle_success = oracle_error < ERROR_MARGIN;
+    let tl: f64 = path.windows(2).map(|w| graph.distance(w[0], w[1])).sum();
+    let shortest = graph.distance(start, goal);
+    let spl = if success {
+        shortest / tl.max(shortest).max(SPL_FLOOR)
+    } else {
+        0.0
+    };
+    let dtw = dtw(graph, &path, reference);
+    let ndtw = (-dtw / (ERROR_MARGIN * reference.len() as f64)).exp();
+    let sdtw = if success { ndtw } else { 0.0 };
+    PathScore {
+        ne,
+        success,
+        oracle_error,
+        oracle_success,
+        tl,
+        shortest,
+        spl,
+        dtw,
+        ndtw,
+        sdtw,
+        steps: path.len() - 1,
+    }
+}
+
+/// Dynamic time warping between two viewpoint sequences with shortest-path distance as the
+/// cost of matching `pᵢ` with `rⱼ`: the cheapest monotone alignment that matches both ends.
+fn dtw(graph: &NavGraph, prediction: &[usize], reference: &[usize]) -> f64 {
+    let m = reference.len();
+    // Row i of the (|P|+1) × (|R|+1) table, two rows at a time.
+    let mut prev = vec![f64::INFINITY; m + 1];
+    prev[0] = 0.0;
+    let mut row = vec![f64::INFINITY; m + 1];
+    for &p in prediction {
+        row[0] = f64::INFINITY;
+        for j in 1..=m {
+            let best = prev[j].min(row[j - 1]).min(prev[j - 1]);
+            row[j] = graph.distance(p, reference[j - 1]) + best;
+        }
+        std::mem::swap(&mut prev, &mut row);
+    }
+    prev[m]
+}
+
+/// Checks a submitted trajectory against its episode and turns it into node indices.
+fn trajectory_nodes(
+    graph: &NavGraph,
+    reference: &Reference,
+    record: &TrajectoryRecord,
+) -> Result<Vec<usize>, EvalError> {
+    let id = || reference.instr_id.clone();
+    let first = record
+        .trajectory
+        .first()
+        .ok_or_else(|| EvalError::EmptyTrajectory { instr_id: id() })?;
+    if first.viewpoint != reference.start() {
+        return Err(EvalError::WrongStart {
+            instr_id: id(),
+            expected: reference.start().to_string(),
+            found: first.viewpoint.clone(),
+        });
+    }
+    let mut nodes: Vec<usize> = Vec::with_capacity(record.trajectory.len());
+    for (step, pose) in record.trajectory.iter().enumerate() {
+        let node = graph
+            .node(&pose.viewpoint)
+            .ok_or_else(|| EvalError::UnknownViewpoint {
+                instr_id: id(),
+                scan: reference.scan.clone(),
+                step,
+                viewpoint: pose.viewpoint.clone(),
+            })?;
+        if let Some(&last) = nodes.last() {
+            if last != node && !graph.are_adjacent(last, node) {
+                return Err(EvalError::NonAdjacent {
+                    instr_id: id(),
+                    scan: reference.scan.clone(),
+                    step,
+                    from: graph.viewpoint(last).id.clone(),
+                    to: pose.viewpoint.clone(),
+                });
+            }
+        }
+        nodes.push(node);
+    }
+    Ok(nodes)
+}
+
+/// The reference path as node indices, and a check that its goal is reachable.
+fn reference_nodes(graph: &NavGraph, reference: &Reference) -> Result<Vec<usize>, EvalError> {
+    let nodes = reference
+        .path
+        .iter()
+        .map(|vp| {
+            graph.node(vp).ok_or_else(|| EvalError::BadReference {
+                instr_id: reference.instr_id.clone(),
+                scan: reference.scan.clone(),
+                viewpoint: vp.clone(),
+            })
+        })
+        .collect::<Result<Vec<usize>, EvalError>>()?;
+    if nodes.is_empty() {
+        return Err(EvalError::EmptyReference {
+            instr_id: reference.instr_id.clone(),
+        });
+    }
+    let (start, goal) = (nodes[0], nodes[nodes.len() - 1]);
+    if !graph.distance(start, goal).is_finite() {
+        return Err(EvalError::Unreachable {
+            instr_id: reference.instr_id.clone(),
+            scan: reference.scan.clone(),
+            from: reference.start().to_string(),
+            goal: reference.goal().to_string(),
+        });
+    }
+    Ok(nodes)
+}
+
+/// Scores a submission against the references, as R2R's evaluation does.
+///
+/// Errors (each naming the instr_id): a trajectory for an episode the references lack, two
+/// trajectories for one episode, an empty trajectory, one that does not start at the episode's
+/// start, names a viewpoint the scan's graph lacks or jumps between viewpoints that are not
+/// adjacent; with [`Coverage::All`], an episode without a trajectory.
+pub fn evaluate(
+    references: &[Reference],
+    graphs: &BTreeMap<String, Arc<NavGraph>>,
+    trajectories: &[TrajectoryRecord],
+    coverage: Coverage,
+) -> Result<Evaluation, EvalError> {
+    let index: HashMap<&str, usize> = references
+        .iter()
+        .enumerate()
+        .map(|(i, r)| (r.instr_id.as_str(), i))
+        .collect();
+    let mut assigned: Vec<Option<&TrajectoryRecord>> = vec![None; references.len()];
+    for record in trajectories {
+        let &i = index
+            .get(record.instr_id.as_str())
+            .ok_or_else(|| EvalError::UnknownInstrId {
+                instr_id: record.instr_id.clone(),
+            })?;
+        if assigned[i].replace(record).is_some() {
+            return Err(EvalError::DuplicateTrajectory {
+                instr_id: record.instr_id.clone(),
+            });
+        }
+    }
+    if coverage == Coverage::All {
+        let missing: Vec<&str> = references
+            .iter()
+            .zip(&assigned)
+            .filter(|(_, a)| a.is_none())
+            .map(|(r, _)| r.instr_id.as_str())
+            .collect();
+        if !missing.is_empty() {
+            return Err(EvalError::MissingTrajectories {
+                missing: missing.len(),
+                total: references.len(),
+                first: missing
+                    .iter()
+                    .take(MISSING_LISTED)
+                    .map(|s| s.to_string())
+                    .collect(),
+            });
+        }
+    }
+
+    let mut episodes = Vec::with_capacity(trajectories.len());
+    for (reference, record) in references.iter().zip(&assigned) {
+        let Some(record) = record else { continue };
+        let graph = graphs
+            .get(&reference.scan)
+            .ok_or_else(|| EvalError::UnknownScan {
+                instr_id: reference.instr_id.clone(),
+                scan: reference.scan.clone(),
+            })?;
+        let ref_nodes = reference_nodes(graph, reference)?;
+        let nodes = trajectory_nodes(graph, reference, record)?;
+        episodes.push(EpisodeScore {
+            instr_id: reference.instr_id.clone(),
+            score: score_path(graph, &ref_nodes, &nodes),
+        });
+    }
+    let summary =
+        Summary::of(episodes.iter().map(|e| &e.score)).ok_or(EvalError::NothingToEvaluate)?;
+    Ok(Evaluation { summary, episodes })
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::env::graph::ConnectivityEntry;
+    use crate::eval::submission::Pose;
+
+    fn entry(id: &str, pos: [f64; 3], open: &[bool]) -> ConnectivityEntry {
+        let mut pose = vec![0.0; 16];
+        pose[3] = pos[0];
+        pose[7] = pos[1];
+        pose[11] = pos[2];
+        ConnectivityEntry {
+            image_id: id.into(),
+            pose,
+            included: true,
+            unobstructed: open.to_vec(),
+            visible: vec![],
+            height: None,
+        }
+    }
+
+    /// A corridor with a side room, all on the floor (z = 0):
+    ///
+    /// ```text
+    ///   e (4,3)
+    ///   |
+    ///   a (0,0) — b (4,0) — c (8,0) — d (12,0)
+    /// ```
+    /// a–e is 5 m (diagonal): e hangs off a, not off b. Edges: a–b 4, b–c 4, c–d 4, a–e 5.
+    /// Shortest distances: d(a,b)=4, d(a,c)=8, d(a,d)=12, d(e,a)=5, d(e,b)=9, d(e,c)=13,
+    /// d(e,d)=17, d(b,d)=8, d(c,d)=4.
+    fn corridor() -> NavGraph {
+        let t = true;
+        let f = false;
+        let entries = vec![
+            entry("a", [0.0, 0.0, 0.0], &[f, t, f, f, t]),
+            entry("b", [4.0, 0.0, 0.0], &[t, f, t, f, f]),
+            entry("c", [8.0, 0.0, 0.0], &[f, t, f, t, f]),
+            entry("d", [12.0, 0.0, 0.0], &[f, f, t, f, f]),
+            entry("e", [0.0, 5.0, 0.0], &[t, f, f, f, f]),
+        ];
+        NavGraph::from_entries("corridor", &entries).unwrap()
+    }
+
+    fn nodes(g: &NavGraph, ids: &str) -> Vec<usize> {
+        ids.chars()
+            .map(|c| g.node(&c.to_string()).unwrap())
+            .collect()
+    }
+
+    fn close(a: f64, b: f64) {
+        assert!((a - b).abs() < 1e-12, "{a} != {b}");
+    }
+
+    #[test]
+    fn perfect_trajectory() {
+        let g = corridor();
+        // Reference a→b→c→d (12 m), agent follows it exactly.
+        let s = score_path(&g, &nodes(&g, "abcd"), &nodes(&g, "abcd"));
+        close(s.ne, 0.0);
+        assert!(s.success && s.oracle_success);
+        close(s.oracle_error, 0.0);
+        close(s.tl, 12.0);
+        close(s.shortest, 12.0);
+        close(s.spl, 1.0);
+        close(s.dtw, 0.0);
+        close(s.ndtw, 1.0);
+        close(s.sdtw, 1.0);
+        assert_eq!(s.steps, 3);
+    }
+
+    #[test]
+    fn repeated_viewpoints_count_once() {
+        let g = corridor();
+        // The agent turns in place at a and c: a a b c c c d.
+        let s = score_path(&g, &nodes(&g, "abcd"), &nodes(&g, "aabcccd"));
+        close(s.tl, 12.0);
+        close(s.spl, 1.0);
+        close(s.dtw, 0.0);
+        close(s.ndtw, 1.0);
+        assert_eq!(s.steps, 3);
+    }
+
+    #[test]
+    fn stopping_at_start() {
+        let g = corridor();
+        // Reference a→b→c→d; agent stays at a.
+        // NE = 12, fail; oracle error = 12; TL = 0; SPL = 0.
+        // DTW: P = [a], R = [a,b,c,d]: a must match every r: 0 + 4 + 8 + 12 = 24.
+        // nDTW = exp(−24 / (3·4)) = exp(−2).
+        let s = score_path(&g, &nodes(&g, "abcd"), &nodes(&g, "a"));
+        close(s.ne, 12.0);
+        assert!(!s.success && !s.oracle_success);
+        close(s.tl, 0.0);
+        close(s.spl, 0.0);
+        close(s.dtw, 24.0);
+        close(s.ndtw, (-2.0f64).exp());
+        close(s.sdtw, 0.0);
+        assert_eq!(s.steps, 0);
+    }
+
+    #[test]
+    fn detour_then_success() {
+        let g = corridor();
+        // Reference a→b→c→d; agent a→e→a→b→c→d: TL = 5 + 5 + 12 = 22, NE = 0.
+        // SPL = 12 / 22. DTW: P = [a,e,a,b,c,d], R = [a,b,c,d]; best alignment matches
+        // a–a, e–a (5), a–a, then b,c,d diagonally: DTW = 5. nDTW = exp(−5/12).
+        let s = score_path(&g, &nodes(&g, "abcd"), &nodes(&g, "aeabcd"));
+        close(s.ne, 0.0);
+        assert!(s.success);
+        close(s.tl, 22.0);
+        close(s.spl, 12.0 / 22.0);
+        close(s.dtw, 5.0);
+        close(s.ndtw, (-5.0f64 / 12.0).exp());
+        close(s.sdtw, (-5.0f64 / 12.0).exp());
+        assert_eq!(s.steps, 5);
+    }
+
+    #[test]
+    fn oracle_success_but_failure() {
+        let g = corridor();
+        // Reference a→b→c (goal c, 8 m); agent a→b→c→d→c→b→a→e: passes the goal, stops at e.
+        // NE = d(e,c) = 13 → fail; oracle error 0 → oracle success; TL = 4+4+4+4+4+4+5 = 29.
+        // SPL = 0, sDTW = 0.
+        // DTW with R = [a,b,c]: P = a b c d c b a e. Rows (cost of P_i against a,b,c; cumulative):
+        //   a: [0, 4, 8]        → [0, 4, 12]
+        //   b: [4, 0, 4]        → [4, 0, 4]
+        //   c: [8, 4, 0]        → [12, 4, 0]
+        //   d: [12, 8, 4]       → [24, 12, 4]
+        //   c: [8, 4, 0]        → [32, 16, 4]
+        //   b: [4, 0, 4]        → [36, 16, 8]
+        //   a: [0, 4, 8]        → [36, 20, 16]
+        //   e: [5, 9, 13]       → [41, 29, 29]
+        // DTW = 29, nDTW = exp(−29/9).
+        let s = score_path(&g, &nodes(&g, "abc"), &nodes(&g, "abcdcbae"));
+        close(s.ne, 13.0);
+        assert!(!s.success);
+        close(s.oracle_error, 0.0);
+        assert!(s.oracle_success);
+        close(s.tl, 29.0);
+        close(s.spl, 0.0);
+        close(s.dtw, 29.0);
+        close(s.ndtw, (-29.0f64 / 9.0).exp());
+        close(s.sdtw, 0.0);
+    }
+
+    #[test]
+    fn success_within_three_metres_and_boundary() {
+        let g = corridor();
+        // Reference a→b (goal b, 4 m). Stopping at a: NE = 4 → fail.
+        let s = score_path(&g, &nodes(&g, "ab"), &nodes(&g, "a"));
+        assert!(!s.success);
+        // A graph where the agent stops exactly 3 m away: SR needs NE < 3, strictly.
+        let t = true;
+        let f = false;
+        let entries = vec![
+            entry("x", [0.0, 0.0, 0.0], &[f, t, f]),
+            entry("y", [3.0, 0.0, 0.0], &[t, f, t]),
+            entry("z", [3.0, 2.0, 0.0], &[f, t, f]),
+        ];
+        let h = NavGraph::from_entries("h", &entries).unwrap();
+        let ids = |s: &str| nodes(&h, s);
+        // Reference x→y; agent stays at x: NE = 3 exactly → fail; oracle also 3 → fail.
+        let s = score_path(&h, &ids("xy"), &ids("x"));
+        close(s.ne, 3.0);
+        assert!(!s.success && !s.oracle_success);
+        // Reference x→y→z (5 m); agent x→y, stops 2 m short: success, TL 3 < 5, so
+        // SPL = 5 / max(3, 5) = 1. DTW: P=[x,y], R=[x,y,z]: 0 + 0 + d(y,z)=2 → 2;
+        // nDTW = exp(−2/9).
+        let s = score_path(&h, &ids("xyz"), &ids("xy"));
+        close(s.ne, 2.0);
+        assert!(s.success);
+        close(s.tl, 3.0);
+        close(s.spl, 1.0);
+        close(s.dtw, 2.0);
+        close(s.ndtw, (-2.0f64 / 9.0).exp());
+        close(s.sdtw, s.ndtw);
+    }
+
+    #[test]
+    fn start_equal_to_goal_uses_spl_floor() {
+        let g = corridor();
+        // Reference [a]; agent stays: success, TL = 0 = d: SPL = 0 / max(0, 0, 0.01) = 0.
+        let s = score_path(&g, &nodes(&g, "a"), &nodes(&g, "a"));
+        assert!(s.success);
+        close(s.spl, 0.0);
+        close(s.ndtw, 1.0);
+    }
+
+    fn reference(id: &str, path: &str) -> Reference {
+        Reference {
+            instr_id: id.into(),
+            scan: "corridor".into(),
+            path: path.chars().map(|c| c.to_string()).collect(),
+            heading: 0.0,
+        }
+    }
+
+    fn record(id: &str, path: &str) -> TrajectoryRecord {
+        TrajectoryRecord {
+            instr_id: id.into(),
+            trajectory: path
+                .chars()
+                .map(|c| Pose {
+                    viewpoint: c.to_string(),
+                    heading: 0.0,
+                    elevation: 0.0,
+                })
+                .collect(),
+        }
+    }
+
+    fn graphs() -> BTreeMap<String, Arc<NavGraph>> {
+        BTreeMap::from([("corridor".to_string(), Arc::new(corridor()))])
+    }
+
+    #[test]
+    fn summary_averages_in_annotation_order() {
+        let refs = [
+            reference("1_0", "abcd"),
+            reference("1_1", "abcd"),
+            reference("2_0", "abc"),
+        ];
+        // Submission order differs from annotation order.
+        let subs = [
+            record("2_0", "abcdcbae"),
+            record("1_1", "a"),
+            record("1_0", "aabcccd"),
+        ];
+        let ev = evaluate(&refs, &graphs(), &subs, Coverage::All).unwrap();
+        let ids: Vec<&str> = ev.episodes.iter().map(|e| e.instr_id.as_str()).collect();
+        assert_eq!(ids, ["1_0", "1_1", "2_0"]);
+        let s = ev.summary;
+        assert_eq!(s.episodes, 3);
+        close(s.ne, (0.0 + 12.0 + 13.0) / 3.0);
+        close(s.sr, 1.0 / 3.0);
+        close(s.osr, 2.0 / 3.0);
+        close(s.spl, 1.0 / 3.0);
+        close(s.tl, (12.0 + 0.0 + 29.0) / 3.0);
+        close(
+            s.ndtw,
+            (1.0 + (-2.0f64).exp() + (-29.0f64 / 9.0).exp()) / 3.0,
+        );
+        close(s.sdtw, 1.0 / 3.0);
+    }
+
+    #[test]
+    fn errors_name_the_instr_id() {
+        let refs = [reference("1_0", "abcd"), reference("1_1", "abcd")];
+        let g = graphs();
+        let err = |subs: &[TrajectoryRecord], cov| {
+            evaluate(&refs, &g, subs, cov).unwrap_err().to_string()
+        };
+        let e = err(&[record("1_0", "abd"), record("1_1", "a")], Coverage::All);
+        assert!(
+            e.contains("instr_id 1_0") && e.contains("from b to d"),
+            "{e}"
+        );
+        let mut unknown = record("1_1", "ab");
+        unknown.trajectory[1].viewpoint = "zz".into();
+        let e = err(&[record("1_0", "a"), unknown], Coverage::All);
+        assert!(e.contains("instr_id 1_1") && e.contains("zz"), "{e}");
+        let e = err(&[record("1_0", "a")], Coverage::All);
+        assert!(e.contains("1 of 2") && e.contains("1_1"), "{e}");
+        let e = err(&[record("1_0", "ba")], Coverage::Submitted);
+        assert!(
+            e.contains("instr_id 1_0") && e.contains("starts at b"),
+            "{e}"
+        );
+        let e = err(&[record("9_0", "a")], Coverage::Submitted);
+        assert!(e.contains("instr_id 9_0"), "{e}");
+        let e = err(
+            &[record("1_0", "a"), record("1_0", "a")],
+            Coverage::Submitted,
+        );
+        assert!(
+            e.contains("instr_id 1_0") && e.contains("more than one"),
+            "{e}"
+        );
+        let e = err(&[record("1_0", "")], Coverage::Submitted);
+        assert!(e.contains("instr_id 1_0") && e.contains("empty"), "{e}");
+        let e = err(&[], Coverage::Submitted);
+        assert!(e.contains("nothing to evaluate"), "{e}");
+        // A subset is fine when only submitted episodes are scored.
+        let ev = evaluate(&refs, &g, &[record("1_1", "ab")], Coverage::Submitted).unwrap();
+        assert_eq!(ev.summary.episodes, 1);
+        close(ev.summary.ne, 8.0);
+    }
+}
