@@ -1,0 +1,4 @@
+pub mod env;
+pub mod eval;
+pub mod model;
+pub mod train;

@@ -1,0 +1,572 @@
+//! Agent configuration: every size and rate of the model, the paper's presets (Table 3) and tiny
+//! CPU presets, validation that names the offending field, and an analytic parameter count.
+//!
+//! Two types, as candle-transformers separates a checkpoint's wire config from its runtime
+//! config: [`AgentSpec`] is what a chain spec writes (a preset name and/or any field, all
+//! optional), [`AgentConfig`] is the resolved value with every field filled in — the one stored
+//! in checkpoint metadata and passed to [`crate::model::Agent::new`].
+
+use serde::{Deserialize, Serialize};
+
+/// Why a configuration is unusable. Always names the field, so a wrong chain spec points the
+/// user at the line to fix.
+#[derive(Debug, Clone, PartialEq, Eq, thiserror::Error)]
+pub enum ConfigError {
+    #[error("agent config field `{field}`: {reason}")]
+    Invalid { field: &'static str, reason: String },
+    #[error("agent config field `preset`: unknown preset {0:?} (known: {known})", known = PRESETS.join(", "))]
+    UnknownPreset(String),
+    #[error("agent config field `{0}` is required when no preset is given")]
+    Missing(&'static str),
+}
+
+impl ConfigError {
+    /// The field the error is about (`"preset"` for an unknown preset).
+    pub fn field(&self) -> &'static str {
+        match self {
+            ConfigError::Invalid { field, .. } | ConfigError::Missing(field) => field,
+            ConfigError::UnknownPreset(_) => "preset",
+        }
+    }
+}
+
+fn invalid(field: &'static str, reason: impl Into<String>) -> ConfigError {
+    ConfigError::Invalid {
+        field,
+        reason: reason.into(),
+    }
+}
+
+/// Feed-forward non-linearity. Both have cheap backward passes on CPU; tanh-GELU is deliberately
+/// absent (its backward is slow in candle, see DESIGN.md "candle on CPU").
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize, Default)]
+#[serde(rename_all = "lowercase")]
+pub enum Activation {
+    /// Exact (erf) GELU, as BERT/RoBERTa, DUET and GOAT use.
+    #[default]
+    Gelu,
+    Relu,
+}
+
+/// Every preset name [`AgentConfig::preset`] knows.
+pub const PRESETS: [&str; 8] = [
+    "paper-l", "paper-b", "paper-m", "paper-s", "tiny-l", "tiny-b", "tiny-m", "tiny-s",
+];
+
+/// The resolved agent configuration.
+///
+/// The text encoder is RoBERTa-shaped (Sec. 3.2, "Textual Interpretation Ability"), the
+/// panorama and cross-modal encoders are DUET/GOAT's; see [`crate::model`] for the architecture.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct AgentConfig {
+    /// Instruction vocabulary (RoBERTa: 50265). Set from the dataset for tiny presets.
+    pub vocab_size: usize,
+    /// Width 𝓗 of every module (Table 3).
+    pub hidden: usize,
+    /// Attention heads of every module; the paper uses hidden / 64.
+    pub heads: usize,
+    /// Feed-forward width (4 × hidden in every preset).
+    pub intermediate: usize,
+    /// ℓ_L: text (language) encoder layers.
+    pub text_layers: usize,
+    /// ℓ_P: panorama encoder layers.
+    pub pano_layers: usize,
+    /// ℓ_X: layers of each cross-modal encoder (local and global each have this many).
+    pub cross_layers: usize,
+    /// Width of the precomputed view features (CLIP ViT-B/16: 768). Set from the dataset.
+    pub feat_dim: usize,
+    /// Width of the per-view angle features; 4 = (sin θ, cos θ, sin φ, cos φ) as in Sec. 3.1.
+    pub angle_dim: usize,
+    /// Longest instruction (size of the text position table).
+    pub max_text_len: usize,
+    /// Size of the global map's step-embedding table; later steps share the last row.
+    pub max_steps: usize,
+    /// Dropout on hidden states (embeddings, attention and FFN outputs).
+    pub dropout: f32,
+    /// Dropout on attention probabilities.
+    #[serde(default)]
+    pub attn_dropout: f32,
+    pub layer_norm_eps: f64,
+    /// Standard deviation of the normal initialisation of weights (BERT's initializer_range).
+    #[serde(default = "default_init_std")]
+    pub init_std: f64,
+    #[serde(default)]
+    pub activation: Activation,
+}
+
+fn default_init_std() -> f64 {
+    0.02
+}
+
+impl AgentConfig {
+    /// A paper preset (`paper-l|b|m|s`, Table 3: 6 text / 2 panorama / 3 cross-modal layers,
+    /// hidden 768/384/256/128, heads hidden/64, FFN 4×, RoBERTa vocabulary, CLIP features) or a
+    /// tiny CPU preset (`tiny-l|b|m|s`: hidden 64/48/32/16, 2/1/1 layers, heads hidden/16).
+    /// Tiny presets carry placeholder `vocab_size` and `feat_dim`: set them from the dataset with
+    /// [`Self::with_vocab`] and [`Self::with_feat_dim`].
+    pub fn preset(name: &str) -> Option<Self> {
+        let paper = |hidden: usize| AgentConfig {
+            vocab_size: 50265,
+            hidden,
+            heads: hidden / 64,
+            intermediate: 4 * hidden,
+            text_layers: 6,
+            pano_layers: 2,
+            cross_layers: 3,
+            feat_dim: 768,
+            angle_dim: 4,
+            max_text_len: 512,
+            max_steps: 100,
+            dropout: 0.1,
+            attn_dropout: 0.1,
+            layer_norm_eps: 1e-12,
+            init_std: 0.02,
+            activation: Activation::Gelu,
+        };
+        let tiny = |hidden: usize| AgentConfig {
+            vocab_size: 1024,
+            hidden,
+            heads: hidden / 16,
+            intermediate: 4 * hidden,
+            text_layers: 2,
+            pano_layers: 1,
+            cross_layers: 1,
+            feat_dim: 64,
+            angle_dim: 4,
+            max_text_len: 128,
+            max_steps: 32,
+            dropout: 0.1,
+            attn_dropout: 0.0,
+            layer_norm_eps: 1e-12,
+            init_std: 0.02,
+            activation: Activation::Gelu,
+        };
+        Some(match name {
+            "paper-l" => paper(768),
+            "paper-b" => paper(384),
+            "paper-m" => paper(256),
+            "paper-s" => paper(128),
+            "tiny-l" => tiny(64),
+            "tiny-b" => tiny(48),
+            "tiny-m" => tiny(32),
+            "tiny-s" => tiny(16),
+            _ => return None,
+        })
+    }
+
+    pub fn with_vocab(mut self, vocab_size: usize) -> Self {
+        self.vocab_size = vocab_size;
+        self
+    }
+
+    pub fn with_feat_dim(mut self, feat_dim: usize) -> Self {
+        self.feat_dim = feat_dim;
+        self
+    }
+
+    pub fn head_dim(&self) -> usize {
+        self.hidden / self.heads
+    }
+
+    /// Checks every field; the error names the first bad one.
+    pub fn validate(&self) -> Result<(), ConfigError> {
+        let positive = [
+            ("vocab_size", self.vocab_size),
+            ("hidden", self.hidden),
+            ("heads", self.heads),
+            ("intermediate", self.intermediate),
+            ("text_layers", self.text_layers),
+            ("pano_layers", self.pano_layers),
+            ("cross_layers", self.cross_layers),
+            ("feat_dim", self.feat_dim),
+            ("angle_dim", self.angle_dim),
+            ("max_text_len", self.max_text_len),
+            ("max_steps", self.max_steps),
+        ];
+        for (field, v) in positive {
+            if v == 0 {
+                return Err(invalid(field, "must be at least 1"));
+            }
+        }
+        if self.head_dim() * self.heads != self.hidden {
+            return Err(invalid(
+                "heads",
+                format!(
+                    "hidden ({}) is not divisible by heads ({})",
+                    self.hidden, self.heads
+                ),
+            ));
+        }
+        if self.vocab_size > u32::MAX as usize {
+            return Err(invalid("vocab_size", "token ids are u32"));
+        }
+        for (field, p) in [
+            ("dropout", self.dropout),
+            ("attn_dropout", self.attn_dropout),
+        ] {
+            if !(0.0..1.0).contains(&p) {
+                return Err(invalid(field, format!("{p} is not in [0, 1)")));
+            }
+        }
+        if !(self.layer_norm_eps.is_finite() && self.layer_norm_eps > 0.0) {
+            return Err(invalid("layer_norm_eps", "must be a positive number"));
+        }
+        if !(self.init_std.is_finite() && self.init_std > 0.0) {
+            return Err(invalid("init_std", "must be a positive number"));
+        }
+        Ok(())
+    }
+
+    /// Trainable parameters per module, counted from the architecture (equal, variable by
+    /// variable, to what [`crate::model::Agent::new`] creates; a test checks it).
+    pub fn param_breakdown(&self) -> ModuleCounts {
+        let (h, i, a) = (
+            self.hidden as u64,
+            self.intermediate as u64,
+            self.angle_dim as u64,
+        );
+        let ln = 2 * h;
+        let lin = |inp: u64, out: u64| inp * out + out;
+        // Attention block: query+bias, key without bias (softmax-invariant), value+bias,
+        // output dense+bias, LayerNorm.
+        let attn = lin(h, h) + h * h + lin(h, h) + lin(h, h) + ln;
+        let ffn = lin(h, i) + lin(i, h) + ln;
+        let self_layer = attn + ffn;
+        let cross_layer = 2 * attn + ffn;
+        // Prediction head H(·) of Sec. 3.2: dense, ReLU, LayerNorm, dense → 1.
+        let head = lin(h, h) + ln;
+        let text = (self.vocab_size as u64) * h
+            + (self.max_text_len as u64) * h
+            + ln
+            + self.text_layers as u64 * self_layer;
+        let visual = lin(self.feat_dim as u64, h)
+            + ln
+            + lin(a, h)
+            + ln
+            + ln
+            + h // GAA pooling score (no bias: softmax-invariant)
+            + self.pano_layers as u64 * self_layer;
+        let local = lin(h, h)          // φ_l
+            + lin(a, h)                // φ_lp
+            + 4 * h                    // token types
+            + ln
+            + self.cross_layers as u64 * cross_layer
+            + head
+            + lin(h, 1); // local head output keeps its bias: far nodes get no local logit
+        let global = lin(h, h)                    // φ_g
+            + (self.max_steps as u64) * h         // step embeddings
+            + 4 * h                               // token types
+            + ln
+            + self.heads as u64                   // distance bias, one slope per head
+            + self.cross_layers as u64 * cross_layer
+            + head
+            + h; // global head output: no bias (it shifts every candidate equally)
+        let decision = lin(2 * h, 2 * h) + 2 * ln + lin(2 * h, 1);
+        ModuleCounts {
+            text,
+            visual,
+            local,
+            global,
+            decision,
+        }
+    }
+
+    /// Total trainable parameters.
+    pub fn param_count(&self) -> u64 {
+        self.param_breakdown().total()
+    }
+}
+
+/// A count (parameters or FLOPs) per meta-ability module.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize, Deserialize)]
+pub struct ModuleCounts {
+    pub text: u64,
+    pub visual: u64,
+    pub local: u64,
+    pub global: u64,
+    pub decision: u64,
+}
+
+impl ModuleCounts {
+    pub fn total(&self) -> u64 {
+        self.text + self.visual + self.local + self.global + self.decision
+    }
+}
+
+/// The wire form of an agent configuration: a preset and/or explicit fields (all optional), as a
+/// chain spec writes it. Explicit fields override the preset's.
+#[derive(Debug, Clone, Default, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct AgentSpec {
+    pub preset: Option<String>,
+    pub vocab_size: Option<usize>,
+    pub hidden: Option<usize>,
+    pub heads: Option<usize>,
+    pub intermediate: Option<usize>,
+    pub text_layers: Option<usize>,
+    pub pano_layers: Option<usize>,
+    pub cross_layers: Option<usize>,
+    pub feat_dim: Option<usize>,
+    pub angle_dim: Option<usize>,
+    pub max_text_len: Option<usize>,
+    pub max_steps: Option<usize>,
+    pub dropout: Option<f32>,
+    pub attn_dropout: Option<f32>,
+    pub layer_norm_eps: Option<f64>,
+    pub init_std: Option<f64>,
+    pub activation: Option<Activation>,
+}
+
+impl AgentSpec {
+    /// Resolves the preset, applies the explicit fields and validates. Without a preset every
+    /// size field must be given (rates default to the paper's: dropout 0.1, eps 1e-12, std 0.02).
+    /// N.B. `heads` is never derived: overriding `hidden` keeps the preset's heads, and
+    /// validation reports `heads` if they no longer divide it. `intermediate` follows the
+    /// paper's 4 × hidden when `hidden` is overridden and it is not.
+    pub fn into_config(self) -> Result<AgentConfig, ConfigError> {
+        let base = match &self.preset {
+            Some(name) => Some(
+                AgentConfig::preset(name)
+                    .ok_or_else(|| ConfigError::UnknownPreset(name.clone()))?,
+            ),
+            None => None,
+        };
+        macro_rules! pick {
+            ($field:ident) => {
+                match (self.$field, &base) {
+                    (Some(v), _) => v,
+                    (None, Some(b)) => b.$field,
+                    (None, None) => return Err(ConfigError::Missing(stringify!($field))),
+                }
+            };
+            ($field:ident, $default:expr) => {
+                match (self.$field, &base) {
+                    (Some(v), _) => v,
+                    (None, Some(b)) => b.$field,
+                    (None, None) => $default,
+                }
+            };
+        }
+        let hidden = pick!(hidden);
+        let cfg = AgentConfig {
+            vocab_size: pick!(vocab_size),
+            hidden,
+            heads: pick!(heads),
+            // The paper's rule (FFN 4×) when the width is overridden without an explicit FFN.
+            intermediate: match (self.intermediate, self.hidden, &base) {
+                (Some(v), _, _) => v,
+                (None, None, Some(b)) => b.intermediate,
+                _ => 4 * hidden,
+            },
+            text_layers: pick!(text_layers),
+            pano_layers: pick!(pano_layers),
+            cross_layers: pick!(cross_layers),
+            feat_dim: pick!(feat_dim),
+            angle_dim: pick!(angle_dim, 4),
+            max_text_len: pick!(max_text_len, 512),
+            max_steps: pick!(max_steps, 100),
+            dropout: pick!(dropout, 0.1),
+            attn_dropout: pick!(attn_dropout, 0.1),
+            layer_norm_eps: pick!(layer_norm_eps, 1e-12),
+            init_std: pick!(init_std, default_init_std()),
+            activation: pick!(activation, Activation::Gelu),
+        };
+        cfg.validate()?;
+        Ok(cfg)
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// Table 3 of the paper: parameters (M) of MAGIC-L/B/M/S.
+    const PAPER_L: f64 = 190.96;
+    const PAPER_RATIOS: [(&str, f64); 3] =
+        [("paper-b", 0.303), ("paper-m", 0.158), ("paper-s", 0.058)];
+
+    #[test]
+    fn presets_are_valid_and_follow_table_3() {
+        for name in PRESETS {
+            let cfg = AgentConfig::preset(name).unwrap();
+            cfg.validate().unwrap_or_else(|e| panic!("{name}: {e}"));
+            assert_eq!(cfg.intermediate, 4 * cfg.hidden, "{name}");
+        }
+        for (name, hidden) in [
+            ("paper-l", 768),
+            ("paper-b", 384),
+            ("paper-m", 256),
+            ("paper-s", 128),
+        ] {
+            let cfg = AgentConfig::preset(name).unwrap();
+            assert_eq!(
+                (
+                    cfg.text_layers,
+                    cfg.pano_layers,
+                    cfg.cross_layers,
+                    cfg.hidden,
+                    cfg.heads
+                ),
+                (6, 2, 3, hidden, hidden / 64),
+                "{name}"
+            );
+            assert_eq!((cfg.vocab_size, cfg.feat_dim), (50265, 768));
+        }
+        assert!(AgentConfig::preset("paper-xl").is_none());
+    }
+
+    #[test]
+    fn paper_parameter_counts_match_table_3() {
+        let l = AgentConfig::preset("paper-l").unwrap().param_count() as f64 / 1e6;
+        assert!(
+            (l - PAPER_L).abs() / PAPER_L <= 0.20,
+            "paper-l has {l:.2} M parameters, the paper {PAPER_L} M"
+        );
+        for (name, paper_ratio) in PAPER_RATIOS {
+            let m = AgentConfig::preset(name).unwrap().param_count() as f64 / 1e6;
+            let ratio = m / l;
+            assert!(
+                (ratio - paper_ratio).abs() <= 0.03,
+                "{name}: {m:.2} M, {ratio:.3} of L (paper {paper_ratio})"
+            );
+        }
+    }
+
+    #[test]
+    fn validation_names_the_field() {
+        let base = AgentConfig::preset("tiny-l").unwrap();
+        let cases: Vec<(&str, AgentConfig)> = vec![
+            (
+                "heads",
+                AgentConfig {
+                    heads: 5,
+                    ..base.clone()
+                },
+            ),
+            (
+                "heads",
+                AgentConfig {
+                    heads: 0,
+                    ..base.clone()
+                },
+            ),
+            (
+                "text_layers",
+                AgentConfig {
+                    text_layers: 0,
+                    ..base.clone()
+                },
+            ),
+            (
+                "pano_layers",
+                AgentConfig {
+                    pano_layers: 0,
+                    ..base.clone()
+                },
+            ),
+            (
+                "cross_layers",
+                AgentConfig {
+                    cross_layers: 0,
+                    ..base.clone()
+                },
+            ),
+            (
+                "hidden",
+                AgentConfig {
+                    hidden: 0,
+                    ..base.clone()
+                },
+            ),
+            ("vocab_size", base.clone().with_vocab(0)),
+            ("feat_dim", base.clone().with_feat_dim(0)),
+            (
+                "dropout",
+                AgentConfig {
+                    dropout: 1.0,
+                    ..base.clone()
+                },
+            ),
+            (
+                "attn_dropout",
+                AgentConfig {
+                    attn_dropout: -0.1,
+                    ..base.clone()
+                },
+            ),
+            (
+                "layer_norm_eps",
+                AgentConfig {
+                    layer_norm_eps: 0.0,
+                    ..base.clone()
+                },
+            ),
+            (
+                "init_std",
+                AgentConfig {
+                    init_std: f64::NAN,
+                    ..base.clone()
+                },
+            ),
+        ];
+        for (field, cfg) in cases {
+            let err = cfg.validate().unwrap_err();
+            assert_eq!(err.field(), field, "{err}");
+            assert!(err.to_string().contains(field), "{err}");
+        }
+        let err = AgentConfig { heads: 5, ..base }.validate().unwrap_err();
+        assert!(err.to_string().contains("not divisible"), "{err}");
+    }
+
+    #[test]
+    fn spec_resolves_presets_and_overrides() {
+        let spec: AgentSpec =
+            serde_json::from_str(r#"{"preset": "tiny-m", "vocab_size": 321, "feat_dim": 12}"#)
+                .unwrap();
+        let cfg = spec.into_config().unwrap();
+        assert_eq!(
+            cfg,
+            AgentConfig::preset("tiny-m")
+                .unwrap()
+                .with_vocab(321)
+                .with_feat_dim(12)
+        );
+
+        let err = AgentSpec {
+            preset: Some("huge".into()),
+            ..Default::default()
+        }
+        .into_config()
+        .unwrap_err();
+        assert_eq!(err.field(), "preset");
+        assert!(err.to_string().contains("tiny-s"), "{err}");
+
+        let err = AgentSpec {
+            hidden: Some(32),
+            ..Default::default()
+        }
+        .into_config()
+        .unwrap_err();
+        assert_eq!(err, ConfigError::Missing("vocab_size"));
+
+        let err = AgentSpec {
+            preset: Some("tiny-l".into()),
+            heads: Some(3),
+            ..Default::default()
+        }
+        .into_config()
+        .unwrap_err();
+        assert_eq!(err.field(), "heads");
+
+        let bad: Result<AgentSpec, _> = serde_json::from_str(r#"{"hiden": 3}"#);
+        assert!(bad.unwrap_err().to_string().contains("hiden"));
+    }
+
+    #[test]
+    fn config_round_trips_through_json() {
+        let cfg = AgentConfig::preset("paper-m").unwrap();
+        let json = serde_json::to_string(&cfg).unwrap();
+        assert_eq!(serde_json::from_str::<AgentConfig>(&json).unwrap(), cfg);
+    }
+}

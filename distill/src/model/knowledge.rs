@@ -1,0 +1,144 @@
+//! Meta-knowledge: what each meta-ability module exposes per step for distillation (Sec. 4.1).
+//!
+//! MAKD compares, per ability, the last layer's attention probabilities (heads truncated to
+//! min(H_s, H_t)) and its features (after a student→teacher projection), and for the decision
+//! ability the logits over valid candidates. Teacher and student observe the same tokens, so
+//! sequence lengths agree; only `heads` and `hidden` differ.
+
+use candle::Tensor;
+
+/// The five meta-abilities of Sec. 3.2.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, PartialOrd, Ord)]
+pub enum Ability {
+    Text,
+    Visual,
+    Local,
+    Global,
+    Decision,
+}
+
+impl Ability {
+    pub const ALL: [Ability; 5] = [
+        Ability::Text,
+        Ability::Visual,
+        Ability::Local,
+        Ability::Global,
+        Ability::Decision,
+    ];
+
+    pub fn name(self) -> &'static str {
+        match self {
+            Ability::Text => "text",
+            Ability::Visual => "visual",
+            Ability::Local => "local",
+            Ability::Global => "global",
+            Ability::Decision => "decision",
+        }
+    }
+
+    pub fn from_name(name: &str) -> Option<Self> {
+        Self::ALL.into_iter().find(|a| a.name() == name)
+    }
+}
+
+/// The last layer of an encoder module.
+#[derive(Debug, Clone)]
+pub struct AbilityKnowledge {
+    /// Output states `[B, T, hidden]`.
+    pub hidden: Tensor,
+    /// Self-attention probabilities of the last layer `[B, heads, T, T]` (before dropout).
+    pub attn: Tensor,
+    /// Cross-attention to the instruction of the last layer `[B, heads, T, L]`; only for the
+    /// cross-modal modules (local, global).
+    pub cross_attn: Option<Tensor>,
+    /// Which of the `T` tokens are real, `[B, T]` u8 (1 = real, 0 = padding). Losses should
+    /// ignore padded rows.
+    pub mask: Tensor,
+}
+
+impl AbilityKnowledge {
+    pub fn detach(&self) -> Self {
+        Self {
+            hidden: self.hidden.detach(),
+            attn: self.attn.detach(),
+            cross_attn: self.cross_attn.as_ref().map(Tensor::detach),
+            mask: self.mask.clone(),
+        }
+    }
+}
+
+/// The behavioural decision.
+#[derive(Debug, Clone)]
+pub struct DecisionKnowledge {
+    /// Fused logits `[B, N+1]`: index 0 = stop, k = node k−1; invalid candidates hold
+    /// [`crate::model::MASKED_LOGIT`].
+    pub logits: Tensor,
+    /// Valid candidates `[B, N+1]` u8 (stop is always valid).
+    pub mask: Tensor,
+    /// The fusion weight w of the global logits `[B, 1]` (local gets 1 − w).
+    pub fuse_weight: Tensor,
+}
+
+impl DecisionKnowledge {
+    pub fn detach(&self) -> Self {
+        Self {
+            logits: self.logits.detach(),
+            mask: self.mask.clone(),
+            fuse_weight: self.fuse_weight.detach(),
+        }
+    }
+}
+
+/// Everything one step exposes for MAKD, one entry per meta-ability.
+#[derive(Debug, Clone)]
+pub struct MetaKnowledge {
+    /// Text encoder (the episode's encoding, repeated every step): `T = L` tokens.
+    pub text: AbilityKnowledge,
+    /// Panorama encoder: `T = V` views.
+    pub visual: AbilityKnowledge,
+    /// Local cross-modal encoder: `T = 2 + V` tokens ([STOP], [MEM], views).
+    pub local: AbilityKnowledge,
+    /// Global cross-modal encoder: `T = 2 + N` tokens ([STOP], [MEM], nodes).
+    pub global: AbilityKnowledge,
+    pub decision: DecisionKnowledge,
+}
+
+impl MetaKnowledge {
+    /// The encoder knowledge of `ability`; `None` for [`Ability::Decision`] (see
+    /// [`Self::decision`]).
+    pub fn encoder(&self, ability: Ability) -> Option<&AbilityKnowledge> {
+        match ability {
+            Ability::Text => Some(&self.text),
+            Ability::Visual => Some(&self.visual),
+            Ability::Local => Some(&self.local),
+            Ability::Global => Some(&self.global),
+            Ability::Decision => None,
+        }
+    }
+
+    /// A copy cut from the autograd graph, as teacher outputs must be.
+    pub fn detach(&self) -> Self {
+        Self {
+            text: self.text.detach(),
+            visual: self.visual.detach(),
+            local: self.local.detach(),
+            global: self.global.detach(),
+            decision: self.decision.detach(),
+        }
+    }
+
+    /// Every tensor that can carry gradient, for tests and diagnostics.
+    pub fn tensors(&self) -> Vec<Tensor> {
+        let mut out = Vec::new();
+        for k in [&self.text, &self.visual, &self.local, &self.global] {
+            out.push(k.hidden.clone());
+            out.push(k.attn.clone());
+            if let Some(c) = &k.cross_attn {
+                out.push(c.clone());
+            }
+        }
+        out.push(self.decision.logits.clone());
+        out.push(self.decision.fuse_weight.clone());
+        out
+    }
+}

@@ -1,0 +1,395 @@
+//! Building blocks with a backward pass on CPU and seeded randomness.
+//!
+//! N.B. candle 0.11's fused `LayerNorm::forward`, `ops::layer_norm` and `ops::softmax_last_dim`
+//! have no backward (gradients silently stop), and its CPU dropout draws from an unseedable RNG.
+//! Everything here is composed of differentiable primitives (`ops::layer_norm_slow`,
+//! `ops::softmax`) and draws dropout masks from the caller's RNG.
+
+use candle::{DType, Module, Result, Tensor, D};
+use candle_nn::{Init, Linear, VarBuilder};
+use rand::{Rng, RngCore};
+
+use super::config::{Activation, AgentConfig};
+
+/// Additive attention bias of a masked key. Finite, so a row whose keys are all masked (an
+/// instruction replaced by padding) yields a uniform distribution instead of NaN, and large
+/// enough that `exp` underflows to exactly 0 for a masked key next to a valid one.
+pub(crate) const MASK_BIAS: f64 = -1e9;
+
+// Variables are created as zeros (cheap, deterministic); `init::init_varmap` then overwrites
+// every one of them from a seeded RNG. Loading a checkpoint ignores the hint.
+const ZERO: Init = Init::Const(0.0);
+
+pub(crate) fn linear(inp: usize, out: usize, bias: bool, vb: VarBuilder) -> Result<Linear> {
+    let w = vb.get_with_hints((out, inp), "weight", ZERO)?;
+    let b = if bias {
+        Some(vb.get_with_hints(out, "bias", ZERO)?)
+    } else {
+        None
+    };
+    Ok(Linear::new(w, b))
+}
+
+/// Dropout with a mask drawn from `rng` (inverted: kept values are scaled by 1/(1−p)).
+/// Identity, consuming no randomness, when `!train` or `p == 0`.
+pub(crate) fn dropout(x: &Tensor, p: f32, train: bool, rng: &mut dyn RngCore) -> Result<Tensor> {
+    if !train || p <= 0.0 {
+        return Ok(x.clone());
+    }
+    let keep = 1.0 - p;
+    let scale = 1.0 / keep;
+    let mask: Vec<f32> = (0..x.elem_count())
+        .map(|_| if rng.gen::<f32>() < keep { scale } else { 0.0 })
+        .collect();
+    let mask = Tensor::from_vec(mask, x.shape(), x.device())?.to_dtype(x.dtype())?;
+    x.mul(&mask)
+}
+
+/// LayerNorm as a composition of differentiable ops. Variables `weight`, `bias` (BERT names).
+#[derive(Debug, Clone)]
+pub(crate) struct LayerNorm {
+    weight: Tensor,
+    bias: Tensor,
+    eps: f32,
+}
+
+impl LayerNorm {
+    pub(crate) fn new(dim: usize, eps: f64, vb: VarBuilder) -> Result<Self> {
+        Ok(Self {
+            weight: vb.get_with_hints(dim, "weight", Init::Const(1.0))?,
+            bias: vb.get_with_hints(dim, "bias", ZERO)?,
+            eps: eps as f32,
+        })
+    }
+}
+
+impl Module for LayerNorm {
+    fn forward(&self, x: &Tensor) -> Result<Tensor> {
+        candle_nn::ops::layer_norm_slow(x, &self.weight, &self.bias, self.eps)
+    }
+}
+
+/// A lookup table `[n, dim]` (variable `weight`).
+#[derive(Debug, Clone)]
+pub(crate) struct Embedding {
+    weight: Tensor,
+}
+
+impl Embedding {
+    pub(crate) fn new(n: usize, dim: usize, vb: VarBuilder) -> Result<Self> {
+        Ok(Self {
+            weight: vb.get_with_hints((n, dim), "weight", ZERO)?,
+        })
+    }
+
+    /// Rows for integer ids of any shape `[..]` → `[.., dim]`.
+    pub(crate) fn forward(&self, ids: &Tensor) -> Result<Tensor> {
+        let mut dims = ids.dims().to_vec();
+        dims.push(self.weight.dim(1)?);
+        self.weight
+            .index_select(&ids.flatten_all()?.contiguous()?, 0)?
+            .reshape(dims)
+    }
+
+    /// One row as `[1, 1, dim]`, for special tokens.
+    pub(crate) fn row(&self, id: usize) -> Result<Tensor> {
+        self.weight.narrow(0, id, 1)?.unsqueeze(0)
+    }
+
+    pub(crate) fn rows(&self) -> usize {
+        self.weight.dim(0).unwrap_or(0)
+    }
+}
+
+/// Additive attention bias `[B, 1, 1, T]` from a key mask `[B, T]` (nonzero = attend).
+pub(crate) fn key_bias(mask: &Tensor) -> Result<Tensor> {
+    let m = mask.to_dtype(DType::F32)?;
+    ((m - 1.0)? * -MASK_BIAS)?.unsqueeze(1)?.unsqueeze(1)
+}
+
+/// Multi-head attention with residual and LayerNorm (BERT's `BertAttention`, post-LN), the
+/// queries from `x`, keys and values from `kv` (self-attention when `kv` is `x`).
+///
+/// The key projection has no bias: it adds q·b to every key's score alike, which softmax
+/// cancels, so it could never learn. Variables: `self.{query,key,value}`, `output.dense`,
+/// `output.LayerNorm`.
+#[derive(Debug, Clone)]
+pub(crate) struct Attention {
+    query: Linear,
+    key: Linear,
+    value: Linear,
+    out: Linear,
+    norm: LayerNorm,
+    heads: usize,
+    head_dim: usize,
+    attn_dropout: f32,
+    dropout: f32,
+}
+
+impl Attention {
+    pub(crate) fn new(vb: VarBuilder, cfg: &AgentConfig) -> Result<Self> {
+        let h = cfg.hidden;
+        let s = vb.pp("self");
+        Ok(Self {
+            query: linear(h, h, true, s.pp("query"))?,
+            key: linear(h, h, false, s.pp("key"))?,
+            value: linear(h, h, true, s.pp("value"))?,
+            out: linear(h, h, true, vb.pp("output").pp("dense"))?,
+            norm: LayerNorm::new(h, cfg.layer_norm_eps, vb.pp("output").pp("LayerNorm"))?,
+            heads: cfg.heads,
+            head_dim: cfg.head_dim(),
+            attn_dropout: cfg.attn_dropout,
+            dropout: cfg.dropout,
+        })
+    }
+
+    fn split(&self, x: &Tensor) -> Result<Tensor> {
+        let (b, t, _) = x.dims3()?;
+        x.reshape((b, t, self.heads, self.head_dim))?
+            .transpose(1, 2)?
+            .contiguous()
+    }
+
+    /// `x [B,T,H]`, `kv [B,S,H]`, `bias` broadcastable to `[B,heads,T,S]` (key mask and, for
+    /// the global map, the distance bias). Returns the new states `[B,T,H]` and the attention
+    /// probabilities `[B,heads,T,S]` (before dropout).
+    pub(crate) fn forward(
+        &self,
+        x: &Tensor,
+        kv: &Tensor,
+        bias: &Tensor,
+        train: bool,
+        rng: &mut dyn RngCore,
+    ) -> Result<(Tensor, Tensor)> {
+        let (b, t, h) = x.dims3()?;
+        let q = self.split(&self.query.forward(x)?)?;
+        let k = self.split(&self.key.forward(kv)?)?;
+        let v = self.split(&self.value.forward(kv)?)?;
+        let scores = (q.matmul(&k.t()?)? / (self.head_dim as f64).sqrt())?.broadcast_add(bias)?;
+        let probs = candle_nn::ops::softmax(&scores, D::Minus1)?;
+        let ctx = dropout(&probs, self.attn_dropout, train, rng)?
+            .matmul(&v)?
+            .transpose(1, 2)?
+            .contiguous()?
+            .reshape((b, t, h))?;
+        let out = dropout(&self.out.forward(&ctx)?, self.dropout, train, rng)?;
+        Ok((self.norm.forward(&(out + x)?)?, probs))
+    }
+}
+
+/// Position-wise feed-forward with residual and LayerNorm. Variables `intermediate.dense`,
+/// `output.dense`, `output.LayerNorm`.
+#[derive(Debug, Clone)]
+pub(crate) struct FeedForward {
+    up: Linear,
+    down: Linear,
+    norm: LayerNorm,
+    activation: Activation,
+    dropout: f32,
+}
+
+impl FeedForward {
+    pub(crate) fn new(vb: VarBuilder, cfg: &AgentConfig) -> Result<Self> {
+        Ok(Self {
+            up: linear(
+                cfg.hidden,
+                cfg.intermediate,
+                true,
+                vb.pp("intermediate").pp("dense"),
+            )?,
+            down: linear(
+                cfg.intermediate,
+                cfg.hidden,
+                true,
+                vb.pp("output").pp("dense"),
+            )?,
+            norm: LayerNorm::new(
+                cfg.hidden,
+                cfg.layer_norm_eps,
+                vb.pp("output").pp("LayerNorm"),
+            )?,
+            activation: cfg.activation,
+            dropout: cfg.dropout,
+        })
+    }
+
+    pub(crate) fn forward(&self, x: &Tensor, train: bool, rng: &mut dyn RngCore) -> Result<Tensor> {
+        let u = self.up.forward(x)?;
+        let u = match self.activation {
+            Activation::Gelu => u.gelu_erf()?,
+            Activation::Relu => u.relu()?,
+        };
+        let out = dropout(&self.down.forward(&u)?, self.dropout, train, rng)?;
+        self.norm.forward(&(out + x)?)
+    }
+}
+
+/// A transformer encoder layer (BERT's `BertLayer`): self-attention, then feed-forward.
+#[derive(Debug, Clone)]
+pub(crate) struct SelfLayer {
+    attention: Attention,
+    ffn: FeedForward,
+}
+
+impl SelfLayer {
+    pub(crate) fn new(vb: VarBuilder, cfg: &AgentConfig) -> Result<Self> {
+        Ok(Self {
+            attention: Attention::new(vb.pp("attention"), cfg)?,
+            ffn: FeedForward::new(vb, cfg)?,
+        })
+    }
+
+    pub(crate) fn forward(
+        &self,
+        x: &Tensor,
+        bias: &Tensor,
+        train: bool,
+        rng: &mut dyn RngCore,
+    ) -> Result<(Tensor, Tensor)> {
+        let (x, probs) = self.attention.forward(x, x, bias, train, rng)?;
+        Ok((self.ffn.forward(&x, train, rng)?, probs))
+    }
+}
+
+/// A cross-modal layer as DUET's `GraphLXRTXLayer`: cross-attention to the instruction
+/// (Sec. 3.2, χ_co-attn: visual tokens as Q, F_I as K and V), then self-attention among the
+/// visual tokens (with the graph's distance bias in the global encoder), then feed-forward.
+/// Variables `cross_attention.*`, `attention.*`, `intermediate.dense`, `output.*`.
+#[derive(Debug, Clone)]
+pub(crate) struct CrossLayer {
+    cross: Attention,
+    attention: Attention,
+    ffn: FeedForward,
+}
+
+/// The outputs of a cross-modal layer: states and both attention maps.
+pub(crate) struct CrossOut {
+    pub hidden: Tensor,
+    pub self_attn: Tensor,
+    pub cross_attn: Tensor,
+}
+
+impl CrossLayer {
+    pub(crate) fn new(vb: VarBuilder, cfg: &AgentConfig) -> Result<Self> {
+        Ok(Self {
+            cross: Attention::new(vb.pp("cross_attention"), cfg)?,
+            attention: Attention::new(vb.pp("attention"), cfg)?,
+            ffn: FeedForward::new(vb, cfg)?,
+        })
+    }
+
+    #[allow(clippy::too_many_arguments)]
+    pub(crate) fn forward(
+        &self,
+        x: &Tensor,
+        text: &Tensor,
+        text_bias: &Tensor,
+        self_bias: &Tensor,
+        train: bool,
+        rng: &mut dyn RngCore,
+    ) -> Result<CrossOut> {
+        let (x, cross_attn) = self.cross.forward(x, text, text_bias, train, rng)?;
+        let (x, self_attn) = self.attention.forward(&x, &x, self_bias, train, rng)?;
+        Ok(CrossOut {
+            hidden: self.ffn.forward(&x, train, rng)?,
+            self_attn,
+            cross_attn,
+        })
+    }
+}
+
+/// The prediction head H(·) of Sec. 3.2: dense → ReLU → LayerNorm → dense to one logit.
+/// Variables `dense`, `LayerNorm`, `out`.
+#[derive(Debug, Clone)]
+pub(crate) struct PredictionHead {
+    dense: Linear,
+    norm: LayerNorm,
+    out: Linear,
+}
+
+impl PredictionHead {
+    /// `out_bias`: whether the final logit has a bias. Leave it off where every candidate would
+    /// get the same shift (softmax cancels it, so it would never learn).
+    pub(crate) fn new(dim: usize, out_bias: bool, eps: f64, vb: VarBuilder) -> Result<Self> {
+        Ok(Self {
+            dense: linear(dim, dim, true, vb.pp("dense"))?,
+            norm: LayerNorm::new(dim, eps, vb.pp("LayerNorm"))?,
+            out: linear(dim, 1, out_bias, vb.pp("out"))?,
+        })
+    }
+
+    /// `[.., dim]` → `[..]`.
+    pub(crate) fn forward(&self, x: &Tensor) -> Result<Tensor> {
+        let y = self.norm.forward(&self.dense.forward(x)?.relu()?)?;
+        self.out.forward(&y)?.squeeze(D::Minus1)
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use candle::Device;
+    use rand::SeedableRng;
+    use rand_chacha::ChaCha8Rng;
+
+    #[test]
+    fn dropout_is_seeded_and_inverted() {
+        let x = Tensor::ones((4, 256), DType::F32, &Device::Cpu).unwrap();
+        let draw = |seed| {
+            let mut rng = ChaCha8Rng::seed_from_u64(seed);
+            dropout(&x, 0.25, true, &mut rng)
+                .unwrap()
+                .flatten_all()
+                .unwrap()
+                .to_vec1::<f32>()
+                .unwrap()
+        };
+        assert_eq!(draw(3), draw(3));
+        assert_ne!(draw(3), draw(4));
+        let d = draw(3);
+        assert!(d.iter().all(|&v| v == 0.0 || (v - 4.0 / 3.0).abs() < 1e-6));
+        let kept = d.iter().filter(|&&v| v > 0.0).count() as f64 / d.len() as f64;
+        assert!((kept - 0.75).abs() < 0.06, "kept {kept}");
+        let mut rng = ChaCha8Rng::seed_from_u64(0);
+        let same = dropout(&x, 0.25, false, &mut rng).unwrap();
+        assert_eq!(same.sum_all().unwrap().to_scalar::<f32>().unwrap(), 1024.0);
+    }
+
+    #[test]
+    fn fully_masked_attention_rows_stay_finite() {
+        let cfg = AgentConfig::preset("tiny-m").unwrap();
+        let varmap = candle_nn::VarMap::new();
+        let vb = VarBuilder::from_varmap(&varmap, DType::F32, &Device::Cpu);
+        let attn = Attention::new(vb, &cfg).unwrap();
+        super::super::init::init_varmap(&varmap, &cfg, 1).unwrap();
+        let x = Tensor::randn(0f32, 1.0, (2, 3, cfg.hidden), &Device::Cpu).unwrap();
+        let mask = Tensor::new(&[[0u8, 0, 0], [1, 0, 1]], &Device::Cpu).unwrap();
+        let mut rng = ChaCha8Rng::seed_from_u64(0);
+        let (y, probs) = attn
+            .forward(&x, &x, &key_bias(&mask).unwrap(), false, &mut rng)
+            .unwrap();
+        let y = y.flatten_all().unwrap().to_vec1::<f32>().unwrap();
+        assert!(y.iter().all(|v| v.is_finite()));
+        // Second example: key 1 is masked next to valid keys, so its probability is exactly 0.
+        let masked = probs.narrow(0, 1, 1).unwrap().narrow(3, 1, 1).unwrap();
+        assert_eq!(
+            masked
+                .abs()
+                .unwrap()
+                .sum_all()
+                .unwrap()
+                .to_scalar::<f32>()
+                .unwrap(),
+            0.0
+        );
+        // First example: all keys masked, uniform rows.
+        let row = probs
+            .narrow(0, 0, 1)
+            .unwrap()
+            .flatten_all()
+            .unwrap()
+            .to_vec1::<f32>()
+            .unwrap();
+        assert!(row.iter().all(|&v| (v - 1.0 / 3.0).abs() < 1e-3), "{row:?}");
+    }
+}
