@@ -1,0 +1,280 @@
+//! Checkpoints as safetensors files.
+//!
+//! A *model* checkpoint holds the agent's variables under their VarBuilder names and, in the
+//! safetensors metadata, the `AgentConfig` (and the vocabulary when the dataset has one), so
+//! Python's `safetensors.safe_open(..).metadata()` and icod alike can rebuild the model without
+//! a side file. A *resume* checkpoint adds what continuing the same run needs: optimizer
+//! moments (`optim.m.*`, `optim.v.*`), the step, the RNG state and the data cursor.
+
+use std::collections::{BTreeMap, HashMap};
+use std::path::Path;
+
+use candle::{DType, Device, Tensor};
+use candle_nn::VarMap;
+use serde::{Deserialize, Serialize};
+
+use crate::model::{Agent, AgentConfig};
+
+/// What can go wrong reading or writing a checkpoint; each names the file.
+#[derive(Debug, thiserror::Error)]
+pub enum CheckpointError {
+    #[error("{path}: {message}")]
+    Invalid { path: String, message: String },
+    #[error("{path}: {source}")]
+    Candle {
+        path: String,
+        #[source]
+        source: candle::Error,
+    },
+}
+
+fn invalid(path: &Path, message: impl Into<String>) -> CheckpointError {
+    CheckpointError::Invalid {
+        path: path.display().to_string(),
+        message: message.into(),
+    }
+}
+
+fn candle_err(path: &Path) -> impl Fn(candle::Error) -> CheckpointError + '_ {
+    move |source| CheckpointError::Candle {
+        path: path.display().to_string(),
+        source,
+    }
+}
+
+pub const META_FORMAT: &str = "icod.format";
+pub const META_CONFIG: &str = "icod.agent_config";
+pub const META_VOCAB: &str = "icod.vocab";
+pub const META_RESUME: &str = "icod.resume";
+const FORMAT_MODEL: &str = "icod-model-1";
+const FORMAT_RESUME: &str = "icod-resume-1";
+
+/// Everything a resumed run needs besides the weights and moments.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct ResumeState {
+    /// Optimizer steps taken (= iterations done).
+    pub step: usize,
+    /// The run's RNG: seed, stream and word position of ChaCha8.
+    pub rng_seed: [u8; 32],
+    pub rng_stream: u64,
+    pub rng_word_pos: u128,
+    /// Data cursor: epoch and position in that epoch's permutation.
+    pub epoch: u64,
+    pub cursor: usize,
+    /// Best validation score so far (SR + SPL on val_unseen) and its step.
+    pub best_score: Option<f64>,
+    pub best_step: Option<usize>,
+    /// Stage-specific state as JSON (e.g. learned weighting parameters live in tensors; this
+    /// is for small scalars).
+    #[serde(default)]
+    pub extra: BTreeMap<String, f64>,
+}
+
+fn sorted_vars(varmap: &VarMap) -> Vec<(String, Tensor)> {
+    let data = varmap.data().lock().expect("varmap lock");
+    let mut vars: Vec<(String, Tensor)> = data
+        .iter()
+        .map(|(k, v)| (k.clone(), v.as_tensor().clone()))
+        .collect();
+    vars.sort_by(|a, b| a.0.cmp(&b.0));
+    vars
+}
+
+/// Writes named f32 tensors with metadata.
+pub fn write_tensors(
+    path: &Path,
+    tensors: &[(String, Tensor)],
+    metadata: HashMap<String, String>,
+) -> Result<(), CheckpointError> {
+    let mut bytes: Vec<(String, Vec<usize>, Vec<u8>)> = Vec::with_capacity(tensors.len());
+    for (name, t) in tensors {
+        let flat: Vec<f32> = t
+            .to_dtype(DType::F32)
+            .and_then(|t| t.flatten_all())
+            .and_then(|t| t.to_vec1())
+            .map_err(candle_err(path))?;
+        let raw: Vec<u8> = flat.iter().flat_map(|v| v.to_le_bytes()).collect();
+        bytes.push((name.clone(), t.dims().to_vec(), raw));
+    }
+    let views = bytes
+        .iter()
+        .map(|(name, shape, raw)| {
+            safetensors::tensor::TensorView::new(safetensors::Dtype::F32, shape.clone(), raw)
+                .map(|v| (name.clone(), v))
+                .map_err(|e| invalid(path, e.to_string()))
+        })
+        .collect::<Result<Vec<_>, _>>()?;
+    if let Some(dir) = path.parent() {
+        std::fs::create_dir_all(dir).map_err(|e| invalid(path, e.to_string()))?;
+    }
+    // Write to a temporary name and rename, so a crash never leaves half a checkpoint.
+    let tmp = path.with_extension("safetensors.partial");
+    safetensors::serialize_to_file(views, Some(metadata), &tmp)
+        .map_err(|e| invalid(path, e.to_string()))?;
+    std::fs::rename(&tmp, path).map_err(|e| invalid(path, e.to_string()))
+}
+
+/// Tensors by name and the string metadata of a safetensors file.
+pub type TensorsAndMetadata = (HashMap<String, Tensor>, HashMap<String, String>);
+
+/// Reads all tensors and the metadata of a safetensors file.
+pub fn read_tensors(path: &Path) -> Result<TensorsAndMetadata, CheckpointError> {
+    let bytes = std::fs::read(path).map_err(|e| invalid(path, e.to_string()))?;
+    let (_, meta) = safetensors::SafeTensors::read_metadata(&bytes)
+        .map_err(|e| invalid(path, format!("not a safetensors file: {e}")))?;
+    let metadata = meta.metadata().clone().unwrap_or_default();
+    let tensors =
+        candle::safetensors::load_buffer(&bytes, &Device::Cpu).map_err(candle_err(path))?;
+    Ok((tensors, metadata))
+}
+
+/// Saves a model checkpoint.
+pub fn save_model(
+    path: &Path,
+    varmap: &VarMap,
+    cfg: &AgentConfig,
+    vocab_json: Option<&str>,
+) -> Result<(), CheckpointError> {
+    let mut meta = HashMap::new();
+    meta.insert(META_FORMAT.to_string(), FORMAT_MODEL.to_string());
+    meta.insert(
+        META_CONFIG.to_string(),
+        serde_json::to_string(cfg).expect("config serialises"),
+    );
+    if let Some(v) = vocab_json {
+        meta.insert(META_VOCAB.to_string(), v.to_string());
+    }
+    write_tensors(path, &sorted_vars(varmap), meta)
+}
+
+/// A model loaded from a checkpoint.
+pub struct LoadedModel {
+    pub agent: Agent,
+    pub varmap: VarMap,
+    pub config: AgentConfig,
+    pub vocab_json: Option<String>,
+}
+
+/// Copies tensors named `{prefix}{var}` into the variables of `varmap`, checking that every
+/// variable is present with its shape.
+pub fn assign_vars(
+    path: &Path,
+    varmap: &VarMap,
+    tensors: &HashMap<String, Tensor>,
+    prefix: &str,
+) -> Result<(), CheckpointError> {
+    let data = varmap.data().lock().expect("varmap lock");
+    for (name, var) in data.iter() {
+        let key = format!("{prefix}{name}");
+        let t = tensors
+            .get(&key)
+            .ok_or_else(|| invalid(path, format!("missing tensor {key}")))?;
+        if t.dims() != var.dims() {
+            return Err(invalid(
+                path,
+                format!(
+                    "tensor {key} has shape {:?}, the model {:?}",
+                    t.dims(),
+                    var.dims()
+                ),
+            ));
+        }
+        var.set(t).map_err(candle_err(path))?;
+    }
+    Ok(())
+}
+
+/// Loads a model checkpoint (or the model part of a resume checkpoint).
+pub fn load_model(path: &Path) -> Result<LoadedModel, CheckpointError> {
+    let (tensors, meta) = read_tensors(path)?;
+    let config_json = meta.get(META_CONFIG).ok_or_else(|| {
+        invalid(
+            path,
+            format!("no {META_CONFIG} in the metadata: not an icod checkpoint"),
+        )
+    })?;
+    let config: AgentConfig = serde_json::from_str(config_json)
+        .map_err(|e| invalid(path, format!("{META_CONFIG}: {e}")))?;
+    let (agent, varmap) = Agent::build(&config, 0, &Device::Cpu).map_err(candle_err(path))?;
+    let prefix = if meta.get(META_FORMAT).map(String::as_str) == Some(FORMAT_RESUME) {
+        "model."
+    } else {
+        ""
+    };
+    assign_vars(path, &varmap, &tensors, prefix)?;
+    Ok(LoadedModel {
+        agent,
+        varmap,
+        config,
+        vocab_json: meta.get(META_VOCAB).cloned(),
+    })
+}
+
+/// Saves a resume checkpoint: weights, optimizer moments and [`ResumeState`].
+pub fn save_resume(
+    path: &Path,
+    varmap: &VarMap,
+    cfg: &AgentConfig,
+    optimizer_state: Vec<(String, Tensor)>,
+    state: &ResumeState,
+) -> Result<(), CheckpointError> {
+    let mut tensors: Vec<(String, Tensor)> = sorted_vars(varmap)
+        .into_iter()
+        .map(|(k, t)| (format!("model.{k}"), t))
+        .collect();
+    tensors.extend(
+        optimizer_state
+            .into_iter()
+            .map(|(k, t)| (format!("optim.{k}"), t)),
+    );
+    let mut meta = HashMap::new();
+    meta.insert(META_FORMAT.to_string(), FORMAT_RESUME.to_string());
+    meta.insert(
+        META_CONFIG.to_string(),
+        serde_json::to_string(cfg).expect("config serialises"),
+    );
+    meta.insert(
+        META_RESUME.to_string(),
+        serde_json::to_string(state).expect("state serialises"),
+    );
+    write_tensors(path, &tensors, meta)
+}
+
+/// A resume checkpoint read back.
+pub struct Resume {
+    pub tensors: HashMap<String, Tensor>,
+    pub state: ResumeState,
+    pub config: AgentConfig,
+}
+
+impl Resume {
+    /// The optimizer moments with the `optim.` prefix removed.
+    pub fn optimizer_state(&self) -> HashMap<String, Tensor> {
+        self.tensors
+            .iter()
+            .filter_map(|(k, t)| k.strip_prefix("optim.").map(|k| (k.to_string(), t.clone())))
+            .collect()
+    }
+}
+
+pub fn load_resume(path: &Path) -> Result<Resume, CheckpointError> {
+    let (tensors, meta) = read_tensors(path)?;
+    if meta.get(META_FORMAT).map(String::as_str) != Some(FORMAT_RESUME) {
+        return Err(invalid(path, "not an icod resume checkpoint"));
+    }
+    let state: ResumeState = serde_json::from_str(
+        meta.get(META_RESUME)
+            .ok_or_else(|| invalid(path, format!("no {META_RESUME} in the metadata")))?,
+    )
+    .map_err(|e| invalid(path, format!("{META_RESUME}: {e}")))?;
+    let config: AgentConfig = serde_json::from_str(
+        meta.get(META_CONFIG)
+            .ok_or_else(|| invalid(path, format!("no {META_CONFIG} in the metadata")))?,
+    )
+    .map_err(|e| invalid(path, format!("{META_CONFIG}: {e}")))?;
+    Ok(Resume {
+        tensors,
+        state,
+        config,
+    })
+}

@@ -1,0 +1,9 @@
+//! Training: rollouts with graph memory, the optimizer, checkpoints and the stage runners.
+
+pub mod checkpoint;
+pub mod optim;
+pub mod reporter;
+pub mod rollout;
+pub mod s1;
+
+pub use reporter::{CheckpointKind, MemoryReporter, MetricPoint, Reporter};

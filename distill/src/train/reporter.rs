@@ -1,0 +1,104 @@
+//! How a stage runner talks to whoever runs it. The runner knows nothing of HTTP: the worker's
+//! reporter sends metrics and checkpoints to the server, the local runner's writes them to disk,
+//! the tests' keeps them in memory.
+
+use std::path::{Path, PathBuf};
+
+/// Which checkpoint of a stage a file is.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, serde::Serialize, serde::Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum CheckpointKind {
+    /// Weights, optimizer moments, step, RNG and data cursor: continues the same run.
+    Resume,
+    /// The best model so far by SR + SPL on val_unseen.
+    Best,
+    /// The model at the end of the stage.
+    Last,
+}
+
+impl CheckpointKind {
+    pub fn as_str(self) -> &'static str {
+        match self {
+            CheckpointKind::Resume => "resume",
+            CheckpointKind::Best => "best",
+            CheckpointKind::Last => "last",
+        }
+    }
+}
+
+/// One scalar measurement at an iteration.
+#[derive(Debug, Clone, PartialEq, serde::Serialize, serde::Deserialize)]
+pub struct MetricPoint {
+    pub iteration: usize,
+    pub key: String,
+    pub value: f64,
+}
+
+/// The runner's side of a stage.
+pub trait Reporter {
+    /// A batch of measurements (losses, λ, γ, validation metrics).
+    fn metrics(&mut self, points: &[MetricPoint]) -> anyhow::Result<()>;
+    /// A checkpoint file the runner has written; the reporter may copy or upload it.
+    fn checkpoint(
+        &mut self,
+        model: &str,
+        kind: CheckpointKind,
+        iteration: usize,
+        file: &Path,
+    ) -> anyhow::Result<()>;
+    /// Iterations done of total, for progress bars.
+    fn progress(&mut self, _done: usize, _total: usize) {}
+    /// Whether to stop now (cancelled, lease lost). Checked every iteration.
+    fn should_stop(&mut self) -> bool {
+        false
+    }
+}
+
+/// Keeps everything in memory: for tests and for callers that read the results afterwards.
+#[derive(Debug, Default)]
+pub struct MemoryReporter {
+    pub points: Vec<MetricPoint>,
+    pub checkpoints: Vec<(String, CheckpointKind, usize, PathBuf)>,
+    /// Stop once this many iterations are done (simulates a cancel or a crash).
+    pub stop_after: Option<usize>,
+    /// Iterations done, as last reported through `progress`.
+    pub done: usize,
+}
+
+impl MemoryReporter {
+    /// The series of one key, as (iteration, value).
+    pub fn series(&self, key: &str) -> Vec<(usize, f64)> {
+        self.points
+            .iter()
+            .filter(|p| p.key == key)
+            .map(|p| (p.iteration, p.value))
+            .collect()
+    }
+}
+
+impl Reporter for MemoryReporter {
+    fn metrics(&mut self, points: &[MetricPoint]) -> anyhow::Result<()> {
+        self.points.extend_from_slice(points);
+        Ok(())
+    }
+
+    fn checkpoint(
+        &mut self,
+        model: &str,
+        kind: CheckpointKind,
+        iteration: usize,
+        file: &Path,
+    ) -> anyhow::Result<()> {
+        self.checkpoints
+            .push((model.to_string(), kind, iteration, file.to_path_buf()));
+        Ok(())
+    }
+
+    fn progress(&mut self, done: usize, _total: usize) {
+        self.done = done;
+    }
+
+    fn should_stop(&mut self) -> bool {
+        self.stop_after.is_some_and(|n| self.done >= n)
+    }
+}

@@ -1,0 +1,576 @@
+//! Batched navigation rollouts with graph memory (DUET-style topological map).
+//!
+//! One rollout walks a batch of episodes for up to `max_action_len` decisions. Each decision
+//! encodes the current panorama, updates the map (the current node becomes visited and takes
+//! the pooled panorama; each neighbour seen becomes or stays a frontier node holding the running
+//! mean of the view embeddings that saw it), and asks the agent for logits over stop and the
+//! frontier nodes. Choosing a frontier node that is not adjacent moves the agent along the
+//! shortest path through the visited part of the map, every viewpoint of which enters the
+//! trajectory, as DUET does.
+//!
+//! Several agents can walk *the same* trajectory: the `leader` chooses the actions, the others
+//! observe the same panoramas and the same map, but keep their own node embeddings and [MEM].
+//! This is how a frozen teacher runs "on the student's own trajectory" in S2/S4 (Sec. 4.4).
+//!
+//! Episodes end on stop, after `max_action_len` decisions, or when no unvisited node is left.
+
+use std::collections::HashMap;
+use std::f64::consts::PI;
+
+use candle::{DType, Device, Result, Tensor};
+use rand::Rng;
+use rand_chacha::ChaCha8Rng;
+
+use crate::env::graph::{direction, NavGraph, HEADINGS, VIEWS};
+use crate::env::{Dataset, Episode};
+use crate::eval::{Pose, TrajectoryRecord};
+use crate::model::{Agent, GraphInput, PanoInput, StepOutput, TextEncoding};
+
+/// R2R's default episode length in decisions.
+pub const MAX_ACTION_LEN: usize = 15;
+
+/// How the leader's actions are chosen.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Policy {
+    /// Take the expert action (teacher forcing).
+    Expert,
+    /// Sample from the leader's softmax.
+    Sample,
+    /// Take the leader's most likely action (evaluation).
+    Greedy,
+}
+
+/// Options of one rollout.
+#[derive(Debug, Clone, Copy)]
+pub struct RolloutOptions {
+    pub policy: Policy,
+    pub max_action_len: usize,
+    /// Forward in training mode (dropout on).
+    pub train: bool,
+    /// Replace every instruction by padding (the `--no-instructions` probe).
+    pub no_instructions: bool,
+}
+
+/// One decision of the batch, handed to the caller to compute losses.
+pub struct StepRecord<'a> {
+    /// Step number, from 0.
+    pub t: usize,
+    /// Indices (into the rollout's episodes) of the episodes still running, in batch order.
+    pub active: &'a [usize],
+    /// Each agent's output for the active episodes, `logits [A, N+1]`.
+    pub outputs: &'a [StepOutput],
+    /// The expert action of each active episode as a logit index `[A]` u32 (0 = stop).
+    pub targets: &'a Tensor,
+    /// Each agent's text encoding of the active episodes (teachers read it for KD).
+    pub texts: &'a [TextEncoding],
+}
+
+/// Per-episode map: node order is first-seen, shared by every agent.
+struct EpisodeMap<'g> {
+    graph: &'g NavGraph,
+    goal: usize,
+    at: usize,
+    heading: f64,
+    nodes: Vec<usize>,
+    slot: HashMap<usize, usize>,
+    visited: Vec<bool>,
+    last_step: Vec<u32>,
+    trajectory: Vec<Pose>,
+    done: bool,
+}
+
+/// One agent's embeddings of one episode's nodes.
+struct AgentMemory {
+    /// Per node slot: the pooled panorama once visited, else (sum of views, count).
+    visited_embed: Vec<Option<Tensor>>,
+    seen_sum: Vec<Option<Tensor>>,
+    seen_count: Vec<f64>,
+    mem: Tensor,
+}
+
+impl<'g> EpisodeMap<'g> {
+    fn slot_of(&mut self, node: usize) -> usize {
+        if let Some(&s) = self.slot.get(&node) {
+            return s;
+        }
+        let s = self.nodes.len();
+        self.nodes.push(node);
+        self.slot.insert(node, s);
+        self.visited.push(false);
+        self.last_step.push(0);
+        s
+    }
+
+    fn selectable(&self) -> impl Iterator<Item = usize> + '_ {
+        (0..self.nodes.len()).filter(|&s| !self.visited[s])
+    }
+
+    /// The expert action as a slot (`None` = stop): the next hop towards the goal when it is
+    /// selectable, otherwise the frontier node minimising d(here, n) + d(n, goal).
+    fn expert(&self) -> Option<usize> {
+        if self.at == self.goal {
+            return None;
+        }
+        if let Some(hop) = self.graph.next_hop(self.at, self.goal) {
+            if let Some(&s) = self.slot.get(&hop) {
+                if !self.visited[s] {
+                    return Some(s);
+                }
+            }
+        }
+        self.selectable().min_by(|&a, &b| {
+            let cost = |s: usize| {
+                let n = self.nodes[s];
+                self.graph.distance(self.at, n) + self.graph.distance(n, self.goal)
+            };
+            cost(a).total_cmp(&cost(b)).then(a.cmp(&b))
+        })
+    }
+
+    /// Moves to `target` through visited nodes (Dijkstra on the visited subgraph), appending
+    /// every viewpoint passed to the trajectory.
+    fn travel_to(&mut self, target: usize) {
+        let route = self.route_through_visited(target);
+        for next in route {
+            let (a, b) = (self.graph.viewpoint(self.at), self.graph.viewpoint(next));
+            let (heading, elevation) = direction(a.position, b.position);
+            self.heading = heading;
+            self.at = next;
+            self.trajectory.push(Pose::new(
+                self.graph.viewpoint(next).id.clone(),
+                heading,
+                elevation,
+            ));
+        }
+    }
+
+    fn route_through_visited(&self, target: usize) -> Vec<usize> {
+        if self.graph.are_adjacent(self.at, target) {
+            return vec![target];
+        }
+        // Dijkstra over visited nodes; the last hop may leave them to reach the frontier target.
+        let n = self.nodes.len();
+        let mut dist = vec![f64::INFINITY; n];
+        let mut prev = vec![usize::MAX; n];
+        let mut done = vec![false; n];
+        let start = self.slot[&self.at];
+        let goal = self.slot[&target];
+        dist[start] = 0.0;
+        while let Some(u) = (0..n)
+            .filter(|&s| !done[s] && dist[s].is_finite())
+            .min_by(|&a, &b| dist[a].total_cmp(&dist[b]))
+        {
+            done[u] = true;
+            if u == goal {
+                break;
+            }
+            if !self.visited[u] {
+                continue; // frontier nodes are not passed through
+            }
+            for nb in self.graph.neighbours(self.nodes[u]) {
+                if let Some(&v) = self.slot.get(&nb.node) {
+                    let d = dist[u] + nb.length;
+                    if d < dist[v] {
+                        dist[v] = d;
+                        prev[v] = u;
+                    }
+                }
+            }
+        }
+        let mut route = Vec::new();
+        let mut s = goal;
+        while s != start && s != usize::MAX {
+            route.push(self.nodes[s]);
+            s = prev[s];
+        }
+        route.reverse();
+        route
+    }
+}
+
+/// Angle features of the 36 views relative to the agent's heading: (sin, cos) of the relative
+/// heading and of the elevation.
+fn view_angles(heading: f64) -> [[f32; 4]; VIEWS] {
+    let mut out = [[0f32; 4]; VIEWS];
+    for (i, row) in out.iter_mut().enumerate() {
+        let h = (i % HEADINGS) as f64 * 2.0 * PI / HEADINGS as f64 - heading;
+        let e = ((i / HEADINGS) as f64 - 1.0) * PI / 6.0;
+        *row = [
+            h.sin() as f32,
+            h.cos() as f32,
+            e.sin() as f32,
+            e.cos() as f32,
+        ];
+    }
+    out
+}
+
+/// Token ids and mask `[B, L]` of a batch, padded with 0.
+fn text_batch(
+    episodes: &[&Episode],
+    no_instructions: bool,
+    max_len: usize,
+    dev: &Device,
+) -> Result<(Tensor, Tensor)> {
+    let len = episodes
+        .iter()
+        .map(|e| e.tokens.len().min(max_len))
+        .max()
+        .unwrap_or(1)
+        .max(1);
+    let mut ids = vec![0u32; episodes.len() * len];
+    let mut mask = vec![0u8; episodes.len() * len];
+    if !no_instructions {
+        for (b, e) in episodes.iter().enumerate() {
+            for (j, &t) in e.tokens.iter().take(len).enumerate() {
+                ids[b * len + j] = t;
+                mask[b * len + j] = 1;
+            }
+        }
+    }
+    Ok((
+        Tensor::from_vec(ids, (episodes.len(), len), dev)?,
+        Tensor::from_vec(mask, (episodes.len(), len), dev)?,
+    ))
+}
+
+fn select_rows(t: &Tensor, rows: &Tensor) -> Result<Tensor> {
+    t.index_select(rows, 0)
+}
+
+/// Walks `episodes` with `agents` (the `leader` acts), calling `on_step` after each decision.
+/// Returns each episode's trajectory in R2R submission form.
+pub fn rollout(
+    agents: &[&Agent],
+    leader: usize,
+    dataset: &Dataset,
+    episodes: &[&Episode],
+    opts: RolloutOptions,
+    rng: &mut ChaCha8Rng,
+    mut on_step: impl FnMut(&StepRecord) -> Result<()>,
+) -> Result<Vec<TrajectoryRecord>> {
+    let dev = Device::Cpu;
+    let features = dataset.features().ok_or_else(|| {
+        candle::Error::Msg(format!(
+            "{}: the dataset has no features",
+            dataset.root().display()
+        ))
+    })?;
+    let feat_dim = features.dim();
+    let bsz = episodes.len();
+
+    // Maps and per-agent memories.
+    let mut maps = Vec::with_capacity(bsz);
+    for e in episodes {
+        let graph = dataset
+            .graph(&e.scan)
+            .ok_or_else(|| candle::Error::Msg(format!("no graph for scan {}", e.scan)))?;
+        let start = graph.node(e.start()).expect("validated at load");
+        let goal = graph.node(e.goal()).expect("validated at load");
+        maps.push(EpisodeMap {
+            graph,
+            goal,
+            at: start,
+            heading: e.heading,
+            nodes: vec![],
+            slot: HashMap::new(),
+            visited: vec![],
+            last_step: vec![],
+            trajectory: vec![Pose::new(e.start().to_string(), e.heading, 0.0)],
+            done: false,
+        });
+    }
+    let mut texts_all = Vec::with_capacity(agents.len());
+    let mut memories: Vec<Vec<AgentMemory>> = Vec::with_capacity(agents.len());
+    for agent in agents {
+        let (ids, mask) = text_batch(
+            episodes,
+            opts.no_instructions,
+            agent.config().max_text_len,
+            &dev,
+        )?;
+        texts_all.push(agent.encode_text(&ids, &mask, opts.train, rng)?);
+        let mem0 = agent.initial_mem(1, &dev)?.squeeze(0)?;
+        memories.push(
+            (0..bsz)
+                .map(|_| AgentMemory {
+                    visited_embed: vec![],
+                    seen_sum: vec![],
+                    seen_count: vec![],
+                    mem: mem0.clone(),
+                })
+                .collect(),
+        );
+    }
+
+    for t in 0..opts.max_action_len {
+        let active: Vec<usize> = (0..bsz).filter(|&b| !maps[b].done).collect();
+        if active.is_empty() {
+            break;
+        }
+        let a = active.len();
+        let rows = Tensor::from_vec(
+            active.iter().map(|&b| b as u32).collect::<Vec<_>>(),
+            a,
+            &dev,
+        )?;
+
+        // Observations of the active episodes.
+        let mut feats = Vec::with_capacity(a * VIEWS * feat_dim);
+        let mut angles: Vec<f32> = Vec::with_capacity(a * VIEWS * 4);
+        for &b in &active {
+            let m = &maps[b];
+            let vp = &m.graph.viewpoint(m.at).id;
+            feats.extend_from_slice(
+                features
+                    .get(&episodes[b].scan, vp)
+                    .map_err(candle::Error::wrap)?,
+            );
+            angles.extend(view_angles(m.heading).iter().flatten());
+        }
+        let pano_in = PanoInput {
+            feats: Tensor::from_vec(feats, (a, VIEWS, feat_dim), &dev)?,
+            angles: Tensor::from_vec(angles, (a, VIEWS, 4), &dev)?,
+            mask: Tensor::ones((a, VIEWS), DType::U8, &dev)?,
+        };
+        // Register the current node and its neighbours in the shared maps.
+        let mut views_of: Vec<Vec<(usize, usize)>> = Vec::with_capacity(a); // (view, slot)
+        for &b in &active {
+            let m = &mut maps[b];
+            let here = m.slot_of(m.at);
+            m.visited[here] = true;
+            m.last_step[here] = t as u32;
+            let mut seen = Vec::new();
+            let neighbours: Vec<(usize, usize)> = m
+                .graph
+                .neighbours(m.at)
+                .iter()
+                .map(|nb| (nb.node, nb.view_index))
+                .collect();
+            for (node, view) in neighbours {
+                let s = m.slot_of(node);
+                if !m.visited[s] {
+                    m.last_step[s] = t as u32;
+                }
+                seen.push((view, s));
+            }
+            views_of.push(seen);
+        }
+        let n_max = active
+            .iter()
+            .map(|&b| maps[b].nodes.len())
+            .max()
+            .unwrap_or(1);
+
+        let mut outputs = Vec::with_capacity(agents.len());
+        let mut texts = Vec::with_capacity(agents.len());
+        for (k, agent) in agents.iter().enumerate() {
+            let pano = agent.encode_panorama(&pano_in, opts.train, rng)?;
+            let hidden = agent.config().hidden;
+            let zeros = Tensor::zeros(hidden, DType::F32, &dev)?;
+            let mut node_rows = Vec::with_capacity(a);
+            let mut mems = Vec::with_capacity(a);
+            for (i, &b) in active.iter().enumerate() {
+                let m = &maps[b];
+                let mem = &mut memories[k][b];
+                mem.visited_embed.resize(m.nodes.len(), None);
+                mem.seen_sum.resize(m.nodes.len(), None);
+                mem.seen_count.resize(m.nodes.len(), 0.0);
+                let here = m.slot[&m.at];
+                let embeds_i = pano.embeds.get(i)?;
+                mem.visited_embed[here] = Some(pano.pooled.get(i)?);
+                for &(view, s) in &views_of[i] {
+                    if m.visited[s] {
+                        continue;
+                    }
+                    let v = embeds_i.get(view)?;
+                    mem.seen_sum[s] = Some(match mem.seen_sum[s].take() {
+                        Some(sum) => (sum + v)?,
+                        None => v,
+                    });
+                    mem.seen_count[s] += 1.0;
+                }
+                let mut row = Vec::with_capacity(n_max);
+                for s in 0..n_max {
+                    let e = if s >= m.nodes.len() {
+                        zeros.clone()
+                    } else if let Some(e) = &mem.visited_embed[s] {
+                        e.clone()
+                    } else {
+                        match &mem.seen_sum[s] {
+                            Some(sum) => (sum / mem.seen_count[s])?,
+                            None => zeros.clone(),
+                        }
+                    };
+                    row.push(e);
+                }
+                node_rows.push(Tensor::stack(&row, 0)?);
+                mems.push(mem.mem.clone());
+            }
+            let graph_in = graph_input(
+                &maps,
+                &active,
+                &views_of,
+                n_max,
+                t,
+                agent.config().max_steps,
+                &dev,
+            )?
+            .with(Tensor::stack(&node_rows, 0)?, Tensor::stack(&mems, 0)?);
+            let text = if a == bsz {
+                texts_all[k].clone()
+            } else {
+                TextEncoding {
+                    hidden: select_rows(&texts_all[k].hidden, &rows)?,
+                    attn: select_rows(&texts_all[k].attn, &rows)?,
+                    mask: select_rows(&texts_all[k].mask, &rows)?,
+                }
+            };
+            let out = agent.step(&text, &pano, &graph_in, opts.train, rng)?;
+            for (i, &b) in active.iter().enumerate() {
+                memories[k][b].mem = out.new_mem.get(i)?;
+            }
+            outputs.push(out);
+            texts.push(text);
+        }
+
+        // Expert targets and the leader's actions.
+        let experts: Vec<u32> = active
+            .iter()
+            .map(|&b| maps[b].expert().map_or(0, |s| s as u32 + 1))
+            .collect();
+        let targets = Tensor::from_vec(experts.clone(), a, &dev)?;
+        on_step(&StepRecord {
+            t,
+            active: &active,
+            outputs: &outputs,
+            targets: &targets,
+            texts: &texts,
+        })?;
+        let logits: Vec<Vec<f32>> = outputs[leader].logits.to_vec2()?;
+        for (i, &b) in active.iter().enumerate() {
+            let action = match opts.policy {
+                Policy::Expert => experts[i] as usize,
+                Policy::Greedy => argmax(&logits[i]),
+                Policy::Sample => sample(&logits[i], rng),
+            };
+            let m = &mut maps[b];
+            if action == 0 {
+                m.done = true;
+                continue;
+            }
+            let target = m.nodes[action - 1];
+            m.travel_to(target);
+            if t + 1 == opts.max_action_len {
+                m.done = true;
+            }
+        }
+        // An episode whose map has no unvisited node left ends where it is.
+        for &b in &active {
+            if maps[b].selectable().next().is_none() {
+                maps[b].done = true;
+            }
+        }
+    }
+    Ok(episodes
+        .iter()
+        .zip(maps)
+        .map(|(e, m)| TrajectoryRecord {
+            instr_id: e.instr_id.clone(),
+            trajectory: m.trajectory,
+        })
+        .collect())
+}
+
+/// The map part of the step input; node embeddings and [MEM] are added per agent.
+struct MapInput {
+    view_to_node: Tensor,
+    node_mask: Tensor,
+    node_visited: Tensor,
+    node_steps: Tensor,
+    node_dist: Tensor,
+}
+
+impl MapInput {
+    fn with(self, node_embeds: Tensor, mem: Tensor) -> GraphInput {
+        GraphInput {
+            view_to_node: self.view_to_node,
+            node_embeds,
+            node_mask: self.node_mask,
+            node_visited: self.node_visited,
+            node_steps: self.node_steps,
+            node_dist: self.node_dist,
+            mem,
+        }
+    }
+}
+
+fn graph_input(
+    maps: &[EpisodeMap],
+    active: &[usize],
+    views_of: &[Vec<(usize, usize)>],
+    n_max: usize,
+    t: usize,
+    max_steps: usize,
+    dev: &Device,
+) -> Result<MapInput> {
+    let a = active.len();
+    let mut view_to_node = vec![-1i64; a * VIEWS];
+    let mut node_mask = vec![0u8; a * n_max];
+    let mut node_visited = vec![0u8; a * n_max];
+    let mut node_steps = vec![0u32; a * n_max];
+    let mut node_dist = vec![0f32; a * n_max];
+    let cap = max_steps.saturating_sub(1) as u32;
+    for (i, &b) in active.iter().enumerate() {
+        let m = &maps[b];
+        for &(view, s) in &views_of[i] {
+            // When two neighbours share a view, the nearer one keeps it; the other stays
+            // reachable through the global map.
+            let cell = &mut view_to_node[i * VIEWS + view];
+            let better = *cell < 0 || {
+                let cur = m.nodes[*cell as usize];
+                m.graph.distance(m.at, m.nodes[s]) < m.graph.distance(m.at, cur)
+            };
+            if better {
+                *cell = s as i64;
+            }
+        }
+        for s in 0..m.nodes.len() {
+            let j = i * n_max + s;
+            node_mask[j] = 1;
+            node_visited[j] = m.visited[s] as u8;
+            node_steps[j] = m.last_step[s].min(cap).min(t as u32);
+            node_dist[j] = m.graph.distance(m.at, m.nodes[s]) as f32;
+        }
+    }
+    Ok(MapInput {
+        view_to_node: Tensor::from_vec(view_to_node, (a, VIEWS), dev)?,
+        node_mask: Tensor::from_vec(node_mask, (a, n_max), dev)?,
+        node_visited: Tensor::from_vec(node_visited, (a, n_max), dev)?,
+        node_steps: Tensor::from_vec(node_steps, (a, n_max), dev)?,
+        node_dist: Tensor::from_vec(node_dist, (a, n_max), dev)?,
+    })
+}
+
+fn argmax(logits: &[f32]) -> usize {
+    logits
+        .iter()
+        .enumerate()
+        .max_by(|a, b| a.1.total_cmp(b.1).then(b.0.cmp(&a.0)))
+        .map_or(0, |(i, _)| i)
+}
+
+/// Samples from softmax(logits) with our seeded RNG; masked logits have probability 0.
+fn sample(logits: &[f32], rng: &mut ChaCha8Rng) -> usize {
+    let max = logits.iter().copied().fold(f32::NEG_INFINITY, f32::max);
+    let weights: Vec<f64> = logits.iter().map(|&l| ((l - max) as f64).exp()).collect();
+    let total: f64 = weights.iter().sum();
+    let mut u = rng.gen::<f64>() * total;
+    for (i, w) in weights.iter().enumerate() {
+        if u < *w {
+            return i;
+        }
+        u -= w;
+    }
+    argmax(logits)
+}

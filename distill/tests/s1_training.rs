@@ -1,0 +1,129 @@
+//! S1 mechanics on a small synthetic dataset: a few iterations of real training.
+
+use std::path::Path;
+
+use icod_distill::env::synth::{generate, SynthConfig};
+use icod_distill::env::Dataset;
+use icod_distill::model::AgentConfig;
+use icod_distill::train::checkpoint::load_model;
+use icod_distill::train::s1::{evaluate_split, run_s1, S1Settings};
+use icod_distill::train::{CheckpointKind, MemoryReporter};
+
+fn small_dataset(dir: &Path) -> Dataset {
+    let cfg = SynthConfig {
+        seed: 3,
+        train_houses: 3,
+        unseen_houses: 1,
+        paths_per_house: 8,
+        ..SynthConfig::default()
+    };
+    generate(&cfg, dir).unwrap();
+    Dataset::load(dir).unwrap()
+}
+
+fn tiny(ds: &Dataset) -> AgentConfig {
+    AgentConfig::preset("tiny-s")
+        .unwrap()
+        .with_vocab(ds.vocab_size())
+        .with_feat_dim(ds.features().unwrap().dim())
+}
+
+fn settings(iterations: usize) -> S1Settings {
+    S1Settings {
+        iterations,
+        batch_size: 4,
+        eval_every: 2,
+        eval_episodes: 12,
+        resume_every: 2,
+        seed: 11,
+        ..S1Settings::default()
+    }
+}
+
+#[test]
+fn s1_trains_reports_and_checkpoints() {
+    let tmp = tempfile::tempdir().unwrap();
+    let ds = small_dataset(&tmp.path().join("data"));
+    let cfg = tiny(&ds);
+    let mut rep = MemoryReporter::default();
+    let t0 = std::time::Instant::now();
+    let out = run_s1(
+        "L",
+        &cfg,
+        &settings(4),
+        &ds,
+        &tmp.path().join("out"),
+        None,
+        &mut rep,
+    )
+    .unwrap();
+    eprintln!("4 iterations in {:?}", t0.elapsed());
+    let losses = rep.series("loss");
+    assert_eq!(losses.iter().map(|p| p.0).collect::<Vec<_>>(), [1, 2, 3, 4]);
+    assert!(
+        losses.iter().all(|p| p.1.is_finite() && p.1 > 0.0),
+        "{losses:?}"
+    );
+    assert_eq!(rep.series("val_unseen/sr").len(), 2, "validated at 2 and 4");
+    let kinds: Vec<CheckpointKind> = rep.checkpoints.iter().map(|c| c.1).collect();
+    assert!(kinds.contains(&CheckpointKind::Best) && kinds.contains(&CheckpointKind::Last));
+    assert!(kinds.contains(&CheckpointKind::Resume));
+    // The last checkpoint loads and evaluates to the numbers S1 reported at its end.
+    let loaded = load_model(&out.last).unwrap();
+    assert_eq!(loaded.config, cfg);
+    let (s, _) = evaluate_split(&loaded.agent, &ds, "val_unseen", 64, 12, false).unwrap();
+    let reported = rep.series("val_unseen/sr").last().unwrap().1;
+    assert_eq!(s.sr, reported);
+}
+
+#[test]
+fn same_seed_same_first_losses_and_resume_continues_the_run() {
+    let tmp = tempfile::tempdir().unwrap();
+    let ds = small_dataset(&tmp.path().join("data"));
+    let cfg = tiny(&ds);
+    let mut full = MemoryReporter::default();
+    run_s1(
+        "L",
+        &cfg,
+        &settings(4),
+        &ds,
+        &tmp.path().join("a"),
+        None,
+        &mut full,
+    )
+    .unwrap();
+    // Stopped after 2 iterations (a cancel), then resumed from its resume checkpoint.
+    let mut first = MemoryReporter {
+        stop_after: Some(2),
+        ..Default::default()
+    };
+    let dir = tmp.path().join("b");
+    assert!(run_s1("L", &cfg, &settings(4), &ds, &dir, None, &mut first).is_err());
+    let resume = dir.join("L.resume.safetensors");
+    let mut second = MemoryReporter::default();
+    run_s1(
+        "L",
+        &cfg,
+        &settings(4),
+        &ds,
+        &dir,
+        Some(&resume),
+        &mut second,
+    )
+    .unwrap();
+    let a = full.series("loss");
+    let b: Vec<(usize, f64)> = first
+        .series("loss")
+        .into_iter()
+        .chain(second.series("loss"))
+        .collect();
+    assert_eq!(a.len(), 4);
+    assert_eq!(b.len(), 4);
+    for (x, y) in a.iter().zip(&b) {
+        assert_eq!(x.0, y.0);
+        assert!(
+            (x.1 - y.1).abs() < 1e-4,
+            "resumed run diverged: {a:?} vs {b:?}"
+        );
+    }
+}
