@@ -54,7 +54,10 @@ fn tiny_fixture_loads_with_episodes_per_instruction() {
     let kitchen = &unseen[0].tokens;
     assert_eq!(kitchen[0], 2, "[CLS] first");
     assert_eq!(*kitchen.last().unwrap(), 3, "[SEP] last");
-    assert!(kitchen.contains(&1), "'back' and 'kitchen' are not in train: {kitchen:?}");
+    assert!(
+        kitchen.contains(&1),
+        "'back' and 'kitchen' are not in train: {kitchen:?}"
+    );
     // "." and "the" occur twice in train, so they come first, ties in alphabetical order.
     assert_eq!((vocab.id("."), vocab.id("the")), (4, 5));
     let err = ds.split("test").unwrap_err().to_string();
@@ -72,7 +75,11 @@ fn tiny_graph_excludes_unincluded_viewpoints() {
     assert_eq!(g.shortest_path(a, d).unwrap().len(), 4);
     // b → c points along +y: heading 0, the level row, view 12.
     let b = g.node("vpb").unwrap();
-    let to_c = g.neighbours(b).iter().find(|n| g.viewpoint(n.node).id == "vpc").unwrap();
+    let to_c = g
+        .neighbours(b)
+        .iter()
+        .find(|n| g.viewpoint(n.node).id == "vpc")
+        .unwrap();
     assert_eq!(to_c.view_index, 12);
     assert_eq!(to_c.length, 2.0);
     // c → d points along +x: heading 90°, view 15.
@@ -98,7 +105,10 @@ fn hdf5_features_written_by_h5py_read_bit_exactly() {
         assert_eq!(got, want.as_slice(), "viewpoint {vp}");
     }
     let err = store.get("tinyscan", "vpe").unwrap_err().to_string();
-    assert!(err.contains("tinyscan_vpe") && err.contains("views.hdf5"), "{err}");
+    assert!(
+        err.contains("tinyscan_vpe") && err.contains("views.hdf5"),
+        "{err}"
+    );
 }
 
 #[test]
@@ -160,7 +170,10 @@ fn paths_through_unknown_viewpoints_and_scans_are_named() {
     )
     .unwrap();
     let err = Dataset::load(tmp.path()).unwrap_err().to_string();
-    assert!(err.contains("otherscan") && err.contains("no connectivity file"), "{err}");
+    assert!(
+        err.contains("otherscan") && err.contains("no connectivity file"),
+        "{err}"
+    );
 }
 
 #[test]
@@ -191,7 +204,9 @@ fn fingerprint_is_stable_and_sees_every_file() {
     assert_eq!(a.fingerprint().len(), 64);
     // Change one byte of the connectivity file: the fingerprint changes.
     let conn = connectivity_file(&tmp.path().join("connectivity"), "tinyscan");
-    let text = std::fs::read_to_string(&conn).unwrap().replacen("1.5", "1.6", 1);
+    let text = std::fs::read_to_string(&conn)
+        .unwrap()
+        .replacen("1.5", "1.6", 1);
     std::fs::write(&conn, text).unwrap();
     let c = Dataset::load(tmp.path()).unwrap();
     assert_ne!(a.fingerprint(), c.fingerprint());
@@ -233,7 +248,11 @@ fn real_r2r_splits_have_the_published_sizes() {
     assert_eq!(stats.feature_dim, None);
     // val_unseen scans never occur in train.
     let scans = |split| -> BTreeSet<String> {
-        ds.records(split).unwrap().iter().map(|r| r.scan.clone()).collect()
+        ds.records(split)
+            .unwrap()
+            .iter()
+            .map(|r| r.scan.clone())
+            .collect()
     };
     assert!(scans("train").is_disjoint(&scans("val_unseen")));
     // R2R's `distance` field is the length of the reference path along its edges (rounded to
@@ -243,7 +262,11 @@ fn real_r2r_splits_have_the_published_sizes() {
         let nodes: Vec<usize> = r.path.iter().map(|v| g.node(v).unwrap()).collect();
         let along: f64 = nodes.windows(2).map(|w| g.distance(w[0], w[1])).sum();
         let given = r.distance.expect("R2R gives distance");
-        assert!((along - given).abs() <= 0.005 + 1e-9, "path {}: {along} vs {given}", r.path_id);
+        assert!(
+            (along - given).abs() <= 0.005 + 1e-9,
+            "path {}: {along} vs {given}",
+            r.path_id
+        );
         assert!(g.distance(nodes[0], *nodes.last().unwrap()) <= along + 1e-9);
     }
 }
@@ -262,7 +285,11 @@ fn every_real_matterport_graph_is_undirected_with_consistent_shortest_paths() {
         let g: &NavGraph = g;
         for a in 0..g.len() {
             for nb in g.neighbours(a) {
-                assert!(g.are_adjacent(nb.node, a), "{scan}: edge {a}->{} has no reverse", nb.node);
+                assert!(
+                    g.are_adjacent(nb.node, a),
+                    "{scan}: edge {a}->{} has no reverse",
+                    nb.node
+                );
                 assert!((g.distance(a, nb.node) - g.distance(nb.node, a)).abs() < 1e-9);
                 assert!(g.distance(a, nb.node) <= nb.length + 1e-12);
             }

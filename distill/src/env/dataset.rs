@@ -77,7 +77,10 @@ pub fn read_annotations(path: &Path) -> Result<Vec<PathRecord>> {
     let mut seen = BTreeSet::new();
     for r in &records {
         if r.path.is_empty() {
-            return Err(EnvError::invalid(path, format!("path {} is empty", r.path_id)));
+            return Err(EnvError::invalid(
+                path,
+                format!("path {} is empty", r.path_id),
+            ));
         }
         if r.instructions.is_empty() {
             return Err(EnvError::invalid(
@@ -273,7 +276,12 @@ impl Dataset {
     /// The size of the token id space the model's embedding must cover.
     pub fn vocab_size(&self) -> usize {
         if self.uses_encodings {
-            let max = self.splits.values().flatten().flat_map(|e| e.tokens.iter()).max();
+            let max = self
+                .splits
+                .values()
+                .flatten()
+                .flat_map(|e| e.tokens.iter())
+                .max();
             max.map_or(0, |&m| m as usize + 1)
         } else {
             self.vocab.len()
@@ -327,7 +335,10 @@ impl Dataset {
                 for r in recs {
                     let g = &self.graphs[&r.scan];
                     let nodes: Vec<usize> = r.path.iter().filter_map(|v| g.node(v)).collect();
-                    metres += nodes.windows(2).map(|w| g.distance(w[0], w[1])).sum::<f64>();
+                    metres += nodes
+                        .windows(2)
+                        .map(|w| g.distance(w[0], w[1]))
+                        .sum::<f64>();
                     steps += r.path.len() - 1;
                 }
                 let words: usize = eps.iter().map(|e| split_words(&e.instruction).len()).sum();

@@ -364,7 +364,11 @@ mod tests {
     #[test]
     fn distances_and_next_hops_match_hand_computation() {
         let g = triangle();
-        let (a, b, c) = (g.node("a").unwrap(), g.node("b").unwrap(), g.node("c").unwrap());
+        let (a, b, c) = (
+            g.node("a").unwrap(),
+            g.node("b").unwrap(),
+            g.node("c").unwrap(),
+        );
         assert_eq!(g.distance(a, b), 3.0);
         assert_eq!(g.distance(b, c), 4.0);
         assert_eq!(g.distance(a, c), 5.0); // direct edge beats 3 + 4
@@ -416,9 +420,15 @@ mod tests {
         let mut bad = entry("a", [0.0; 3], true, &[false]);
         bad.pose.pop();
         let err = NavGraph::from_entries("s", &[bad]).unwrap_err();
-        assert!(err.contains("entry 0 (a)") && err.contains("pose has 15"), "{err}");
+        assert!(
+            err.contains("entry 0 (a)") && err.contains("pose has 15"),
+            "{err}"
+        );
         let bad = entry("a", [0.0; 3], true, &[false, false]);
         let err = NavGraph::from_entries("s", &[bad]).unwrap_err();
-        assert!(err.contains("unobstructed has 2 values, expected 1"), "{err}");
+        assert!(
+            err.contains("unobstructed has 2 values, expected 1"),
+            "{err}"
+        );
     }
 }
