@@ -273,6 +273,12 @@ mod tests {
         assert_eq!(lrs, [0.25, 0.5, 0.75, 1.0, 1.0, 1.0]);
     }
 
+    /// A loss whose gradient changes in size from step to step, so Adam's moments matter.
+    fn changing_loss(w: &Var, i: usize) -> Tensor {
+        let shifted = (w.as_tensor() - i as f64).unwrap();
+        (shifted.sqr().unwrap().sum_all().unwrap() * (1.0 + i as f64)).unwrap()
+    }
+
     #[test]
     fn restored_state_continues_identically() {
         let run = |split: Option<usize>| -> Vec<f32> {
@@ -292,8 +298,7 @@ mod tests {
                     opt = mk(&w);
                     opt.load_state(&state, steps).unwrap();
                 }
-                let loss = w.as_tensor().sqr().unwrap().sum_all().unwrap();
-                opt.backward_step(&loss).unwrap();
+                opt.backward_step(&changing_loss(&w, i)).unwrap();
             }
             w.as_tensor().flatten_all().unwrap().to_vec1().unwrap()
         };
@@ -308,8 +313,7 @@ mod tests {
                     opt =
                         AdamW::new(vec![("w".into(), w.clone())], AdamWConfig::default()).unwrap();
                 }
-                let loss = w.as_tensor().sqr().unwrap().sum_all().unwrap();
-                opt.backward_step(&loss).unwrap();
+                opt.backward_step(&changing_loss(&w, i)).unwrap();
             }
             w.as_tensor()
                 .flatten_all()
