@@ -19,9 +19,16 @@ enum Command {
     /// Create and check R2R-format datasets.
     #[command(subcommand)]
     Dataset(cmd::dataset::DatasetCommand),
-    /// Score navigation trajectories with R2R's metrics.
+    /// Score trajectories, baselines or trained checkpoints with R2R's metrics.
     #[command(subcommand)]
     Eval(cmd::eval::EvalCommand),
+    /// Run a chain in this process, no server (resumable: run again with the same --out).
+    Run(cmd::run::RunArgs),
+    /// Layers, width, parameters and GFLOPs of every model of a chain.
+    Profile(cmd::profile::ProfileArgs),
+    /// Measure speed on this CPU.
+    #[command(subcommand)]
+    Bench(cmd::bench::BenchCommand),
 }
 
 fn main() -> ExitCode {
@@ -36,6 +43,9 @@ fn main() -> ExitCode {
     let result = match cli.command {
         Command::Dataset(c) => cmd::dataset::run(c),
         Command::Eval(c) => cmd::eval::run(c),
+        Command::Run(a) => cmd::run::run(a),
+        Command::Profile(a) => cmd::profile::run(a),
+        Command::Bench(c) => cmd::bench::run(c),
     };
     match result {
         Ok(()) => ExitCode::SUCCESS,

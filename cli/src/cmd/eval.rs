@@ -18,6 +18,34 @@ pub enum EvalCommand {
     Trajectories(TrajectoriesArgs),
     /// Run a baseline agent (stop, random walk, shortest path) on a dataset split and score it.
     Baseline(BaselineArgs),
+    /// Roll out a trained model checkpoint (greedy) on a dataset split and score it.
+    Checkpoint(CheckpointArgs),
+}
+
+#[derive(Debug, Args)]
+pub struct CheckpointArgs {
+    /// A model checkpoint written by `icod run` (`*.best.safetensors`, `*.last.safetensors`).
+    #[arg(long, value_name = "FILE")]
+    pub checkpoint: PathBuf,
+    /// A dataset directory, or a chain spec (TOML) whose dataset is used (synthetic ones are
+    /// generated on the fly).
+    #[arg(long, value_name = "DIR|SPEC")]
+    pub dataset: PathBuf,
+    /// The split to run on, e.g. val_unseen.
+    #[arg(long)]
+    pub split: String,
+    /// Print one JSON object {episodes, ne, sr, osr, spl, tl, ndtw, sdtw}.
+    #[arg(long)]
+    pub json: bool,
+    /// Also write the rollouts as an R2R submission file.
+    #[arg(long, value_name = "OUT")]
+    pub trajectories: Option<PathBuf>,
+    /// Replace every instruction by padding: how well does the agent do without reading?
+    #[arg(long)]
+    pub no_instructions: bool,
+    /// Episodes per rollout batch.
+    #[arg(long, default_value_t = 64)]
+    pub batch: usize,
 }
 
 #[derive(Debug, Args)]
@@ -71,6 +99,7 @@ pub fn run(cmd: EvalCommand) -> anyhow::Result<()> {
     match cmd {
         EvalCommand::Trajectories(args) => trajectories(args),
         EvalCommand::Baseline(args) => baseline(args),
+        EvalCommand::Checkpoint(args) => checkpoint(args),
     }
 }
 
@@ -122,6 +151,49 @@ fn baseline(args: BaselineArgs) -> anyhow::Result<()> {
         args.dataset.display()
     );
     print_summary(&evaluation.summary, args.json, &title)
+}
+
+fn checkpoint(args: CheckpointArgs) -> anyhow::Result<()> {
+    use icod_distill::env::Vocab;
+    use icod_distill::train::checkpoint::load_model;
+    use icod_distill::train::s1::evaluate_split;
+    let model = load_model(&args.checkpoint)?;
+    let mut dataset = super::common::dataset_from_arg(&args.dataset)?;
+    // Read instructions with the vocabulary the model was trained with.
+    if let Some(v) = &model.vocab_json {
+        let vocab = Vocab::from_json(v).map_err(|e| {
+            anyhow::anyhow!("{}: vocabulary in the metadata: {e}", args.checkpoint.display())
+        })?;
+        dataset = dataset.with_vocab(vocab);
+    }
+    if let Some(f) = dataset.features() {
+        anyhow::ensure!(
+            f.dim() == model.config.feat_dim,
+            "{}: the model reads {}-d features, the dataset has {}-d",
+            args.checkpoint.display(),
+            model.config.feat_dim,
+            f.dim()
+        );
+    }
+    let (summary, trajectories) = evaluate_split(
+        &model.agent,
+        &dataset,
+        &args.split,
+        args.batch,
+        0,
+        args.no_instructions,
+    )?;
+    if let Some(out) = &args.trajectories {
+        write_submission(out, &trajectories)?;
+    }
+    let title = format!(
+        "{} on {} of {}{}",
+        args.checkpoint.display(),
+        args.split,
+        args.dataset.display(),
+        if args.no_instructions { " (no instructions)" } else { "" }
+    );
+    print_summary(&summary, args.json, &title)
 }
 
 fn print_summary(s: &Summary, json: bool, title: &str) -> anyhow::Result<()> {

@@ -1,4 +1,8 @@
 //! One module per subcommand group: each parses its arguments with clap and calls the library.
 
+pub mod bench;
+pub mod common;
 pub mod dataset;
 pub mod eval;
+pub mod profile;
+pub mod run;

@@ -273,6 +273,21 @@ impl Dataset {
         self.uses_encodings
     }
 
+    /// Re-encodes every instruction with another vocabulary — the one a checkpoint was trained
+    /// with — so a model reads instructions with the ids it learned. Datasets that ship
+    /// `instr_encodings` keep them.
+    pub fn with_vocab(mut self, vocab: Vocab) -> Self {
+        if !self.uses_encodings {
+            self.splits = self
+                .records
+                .iter()
+                .map(|(name, recs)| (name.clone(), episodes(recs, &vocab, false)))
+                .collect();
+            self.vocab = vocab;
+        }
+        self
+    }
+
     /// The size of the token id space the model's embedding must cover.
     pub fn vocab_size(&self) -> usize {
         if self.uses_encodings {

@@ -4,7 +4,7 @@ use candle::{bail, DType, Device, Module, Result, Tensor, D};
 use candle_nn::{Linear, VarBuilder, VarMap};
 use rand::RngCore;
 
-use super::config::AgentConfig;
+use icod_api::agent::AgentConfig;
 use super::knowledge::{AbilityKnowledge, DecisionKnowledge, MetaKnowledge};
 use super::layers::{
     dropout, key_bias, linear, CrossLayer, CrossOut, Embedding, LayerNorm, PredictionHead,

@@ -7,7 +7,7 @@
 //! and 6 visited nodes ([`PAPER_SETTING`]); its "FLOPs" include the text encoder, which a real
 //! rollout runs once per episode, so [`ModuleCounts::text`] is reported separately.
 
-use super::config::{AgentConfig, ModuleCounts};
+use icod_api::agent::{AgentConfig, ModuleCounts};
 use super::PANO_VIEWS;
 
 /// The paper's measuring point (Sec. 5.2, "Comparisons with State-of-the-Arts").

@@ -11,7 +11,7 @@ use candle_nn::VarMap;
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 
-use super::config::AgentConfig;
+use icod_api::agent::AgentConfig;
 
 /// How a variable starts, decided by its name (BERT's `_init_weights`): LayerNorm scales 1,
 /// biases 0, every other weight (linear, embedding, distance slope) N(0, `init_std`²).

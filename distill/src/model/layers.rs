@@ -9,7 +9,7 @@ use candle::{DType, Module, Result, Tensor, D};
 use candle_nn::{Init, Linear, VarBuilder};
 use rand::{Rng, RngCore};
 
-use super::config::{Activation, AgentConfig};
+use icod_api::agent::{Activation, AgentConfig};
 
 /// Additive attention bias of a masked key. Finite, so a row whose keys are all masked (an
 /// instruction replaced by padding) yields a uniform distribution instead of NaN, and large

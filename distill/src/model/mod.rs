@@ -23,14 +23,14 @@
 //! the five module prefixes `text.`, `visual.`, `local.`, `global.`, `decision.`.
 
 mod agent;
-mod config;
+
 mod flops;
 mod init;
 mod knowledge;
 mod layers;
 
 pub use agent::{Agent, GraphInput, PanoEncoding, PanoInput, StepOutput, TextEncoding};
-pub use config::{Activation, AgentConfig, AgentSpec, ConfigError, ModuleCounts, PRESETS};
+pub use icod_api::agent::{Activation, AgentConfig, AgentSpec, ConfigError, ModuleCounts, PRESETS};
 pub use flops::{flops_per_step, StepShape, PAPER_SETTING};
 pub use init::{init_kind, init_varmap, param_count, param_count_under, InitKind};
 pub use knowledge::{Ability, AbilityKnowledge, DecisionKnowledge, MetaKnowledge};

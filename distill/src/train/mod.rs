@@ -1,6 +1,7 @@
 //! Training: rollouts with graph memory, the optimizer, checkpoints and the stage runners.
 
 pub mod checkpoint;
+pub mod data;
 pub mod optim;
 pub mod reporter;
 pub mod rollout;

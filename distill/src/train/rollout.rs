@@ -75,18 +75,26 @@ struct EpisodeMap<'g> {
     slot: HashMap<usize, usize>,
     visited: Vec<bool>,
     last_step: Vec<u32>,
+    /// Per node slot: the bank row of its pooled panorama (latest visit), and the bank rows of
+    /// the views that saw it while unvisited. Bank rows are the same for every agent.
+    visited_row: Vec<Option<usize>>,
+    seen_rows: Vec<Vec<usize>>,
     trajectory: Vec<Pose>,
     done: bool,
 }
 
-/// One agent's embeddings of one episode's nodes.
+/// One agent's memory: every view and pooled embedding it produced this rollout, stacked
+/// step by step into a *bank*, and its [MEM] per episode. Node embeddings are gathered from the
+/// bank with one `index_select` and one `index_add` per step, instead of hundreds of tiny tensor
+/// ops per episode: on CPU, candle's per-op overhead dominates at these sizes.
 struct AgentMemory {
-    /// Per node slot: the pooled panorama once visited, else (sum of views, count).
-    visited_embed: Vec<Option<Tensor>>,
-    seen_sum: Vec<Option<Tensor>>,
-    seen_count: Vec<f64>,
+    bank: Vec<Tensor>,
+    /// [MEM] of every episode `[B, H]`.
     mem: Tensor,
 }
+
+/// Rows of the bank per observation: 36 views and the pooled panorama.
+const BANK_ROWS: usize = VIEWS + 1;
 
 impl<'g> EpisodeMap<'g> {
     fn slot_of(&mut self, node: usize) -> usize {
@@ -98,6 +106,8 @@ impl<'g> EpisodeMap<'g> {
         self.slot.insert(node, s);
         self.visited.push(false);
         self.last_step.push(0);
+        self.visited_row.push(None);
+        self.seen_rows.push(Vec::new());
         s
     }
 
@@ -276,12 +286,14 @@ pub fn rollout(
             slot: HashMap::new(),
             visited: vec![],
             last_step: vec![],
+            visited_row: vec![],
+            seen_rows: vec![],
             trajectory: vec![Pose::new(e.start().to_string(), e.heading, 0.0)],
             done: false,
         });
     }
     let mut texts_all = Vec::with_capacity(agents.len());
-    let mut memories: Vec<Vec<AgentMemory>> = Vec::with_capacity(agents.len());
+    let mut memories: Vec<AgentMemory> = Vec::with_capacity(agents.len());
     for agent in agents {
         let (ids, mask) = text_batch(
             episodes,
@@ -290,18 +302,12 @@ pub fn rollout(
             &dev,
         )?;
         texts_all.push(agent.encode_text(&ids, &mask, opts.train, rng)?);
-        let mem0 = agent.initial_mem(1, &dev)?.squeeze(0)?;
-        memories.push(
-            (0..bsz)
-                .map(|_| AgentMemory {
-                    visited_embed: vec![],
-                    seen_sum: vec![],
-                    seen_count: vec![],
-                    mem: mem0.clone(),
-                })
-                .collect(),
-        );
+        memories.push(AgentMemory {
+            bank: Vec::new(),
+            mem: agent.initial_mem(bsz, &dev)?,
+        });
     }
+    let mut bank_len = 0usize;
 
     for t in 0..opts.max_action_len {
         let active: Vec<usize> = (0..bsz).filter(|&b| !maps[b].done).collect();
@@ -335,11 +341,13 @@ pub fn rollout(
         };
         // Register the current node and its neighbours in the shared maps.
         let mut views_of: Vec<Vec<(usize, usize)>> = Vec::with_capacity(a); // (view, slot)
-        for &b in &active {
+        for (i, &b) in active.iter().enumerate() {
             let m = &mut maps[b];
+            let base = bank_len + i * BANK_ROWS;
             let here = m.slot_of(m.at);
             m.visited[here] = true;
             m.last_step[here] = t as u32;
+            m.visited_row[here] = Some(base + VIEWS);
             let mut seen = Vec::new();
             let neighbours: Vec<(usize, usize)> = m
                 .graph
@@ -351,62 +359,33 @@ pub fn rollout(
                 let s = m.slot_of(node);
                 if !m.visited[s] {
                     m.last_step[s] = t as u32;
+                    m.seen_rows[s].push(base + view);
                 }
                 seen.push((view, s));
             }
             views_of.push(seen);
         }
-        let n_max = active
-            .iter()
-            .map(|&b| maps[b].nodes.len())
-            .max()
-            .unwrap_or(1);
+        bank_len += a * BANK_ROWS;
+        let n_max = n_max_of(&maps, &active);
+        let gather = node_gather(&maps, &active, n_max, &dev)?;
 
         let mut outputs = Vec::with_capacity(agents.len());
         let mut texts = Vec::with_capacity(agents.len());
         for (k, agent) in agents.iter().enumerate() {
             let pano = agent.encode_panorama(&pano_in, opts.train, rng)?;
             let hidden = agent.config().hidden;
-            let zeros = Tensor::zeros(hidden, DType::F32, &dev)?;
-            let mut node_rows = Vec::with_capacity(a);
-            let mut mems = Vec::with_capacity(a);
-            for (i, &b) in active.iter().enumerate() {
-                let m = &maps[b];
-                let mem = &mut memories[k][b];
-                mem.visited_embed.resize(m.nodes.len(), None);
-                mem.seen_sum.resize(m.nodes.len(), None);
-                mem.seen_count.resize(m.nodes.len(), 0.0);
-                let here = m.slot[&m.at];
-                let embeds_i = pano.embeds.get(i)?;
-                mem.visited_embed[here] = Some(pano.pooled.get(i)?);
-                for &(view, s) in &views_of[i] {
-                    if m.visited[s] {
-                        continue;
-                    }
-                    let v = embeds_i.get(view)?;
-                    mem.seen_sum[s] = Some(match mem.seen_sum[s].take() {
-                        Some(sum) => (sum + v)?,
-                        None => v,
-                    });
-                    mem.seen_count[s] += 1.0;
-                }
-                let mut row = Vec::with_capacity(n_max);
-                for s in 0..n_max {
-                    let e = if s >= m.nodes.len() {
-                        zeros.clone()
-                    } else if let Some(e) = &mem.visited_embed[s] {
-                        e.clone()
-                    } else {
-                        match &mem.seen_sum[s] {
-                            Some(sum) => (sum / mem.seen_count[s])?,
-                            None => zeros.clone(),
-                        }
-                    };
-                    row.push(e);
-                }
-                node_rows.push(Tensor::stack(&row, 0)?);
-                mems.push(mem.mem.clone());
-            }
+            let memory = &mut memories[k];
+            memory.bank.push(
+                Tensor::cat(&[&pano.embeds, &pano.pooled.unsqueeze(1)?], 1)?
+                    .reshape((a * BANK_ROWS, hidden))?,
+            );
+            let bank = Tensor::cat(&memory.bank, 0)?;
+            let node_embeds = gather.embed(&bank, a, n_max, hidden)?;
+            let mem_active = if a == bsz {
+                memory.mem.clone()
+            } else {
+                memory.mem.index_select(&rows, 0)?
+            };
             let graph_in = graph_input(
                 &maps,
                 &active,
@@ -416,7 +395,7 @@ pub fn rollout(
                 agent.config().max_steps,
                 &dev,
             )?
-            .with(Tensor::stack(&node_rows, 0)?, Tensor::stack(&mems, 0)?);
+            .with(node_embeds, mem_active.clone());
             let text = if a == bsz {
                 texts_all[k].clone()
             } else {
@@ -427,9 +406,15 @@ pub fn rollout(
                 }
             };
             let out = agent.step(&text, &pano, &graph_in, opts.train, rng)?;
-            for (i, &b) in active.iter().enumerate() {
-                memories[k][b].mem = out.new_mem.get(i)?;
-            }
+            let memory = &mut memories[k];
+            memory.mem = if a == bsz {
+                out.new_mem.clone()
+            } else {
+                // Replace the active rows: mem + scatter(new − old).
+                memory
+                    .mem
+                    .index_add(&rows, &(&out.new_mem - &mem_active)?, 0)?
+            };
             outputs.push(out);
             texts.push(text);
         }
@@ -480,6 +465,61 @@ pub fn rollout(
             trajectory: m.trajectory,
         })
         .collect())
+}
+
+fn n_max_of(maps: &[EpisodeMap], active: &[usize]) -> usize {
+    active
+        .iter()
+        .map(|&b| maps[b].nodes.len())
+        .max()
+        .unwrap_or(1)
+        .max(1)
+}
+
+/// Which bank rows make each node's embedding, with their weights: a visited node is its
+/// pooled panorama (weight 1), an unvisited one the mean of the views that saw it.
+struct NodeGather {
+    rows: Tensor,
+    weights: Tensor,
+    targets: Tensor,
+}
+
+fn node_gather(maps: &[EpisodeMap], active: &[usize], n_max: usize, dev: &Device) -> Result<NodeGather> {
+    let (mut rows, mut weights, mut targets) = (Vec::new(), Vec::new(), Vec::new());
+    for (i, &b) in active.iter().enumerate() {
+        let m = &maps[b];
+        for s in 0..m.nodes.len() {
+            let target = (i * n_max + s) as u32;
+            if let Some(r) = m.visited_row[s] {
+                rows.push(r as u32);
+                weights.push(1f32);
+                targets.push(target);
+            } else {
+                let w = 1.0 / m.seen_rows[s].len().max(1) as f32;
+                for &r in &m.seen_rows[s] {
+                    rows.push(r as u32);
+                    weights.push(w);
+                    targets.push(target);
+                }
+            }
+        }
+    }
+    let n = rows.len();
+    Ok(NodeGather {
+        rows: Tensor::from_vec(rows, n, dev)?,
+        weights: Tensor::from_vec(weights, (n, 1), dev)?,
+        targets: Tensor::from_vec(targets, n, dev)?,
+    })
+}
+
+impl NodeGather {
+    /// Node embeddings `[A, N, H]` from the agent's bank `[rows, H]`.
+    fn embed(&self, bank: &Tensor, a: usize, n_max: usize, hidden: usize) -> Result<Tensor> {
+        let picked = bank.index_select(&self.rows, 0)?.broadcast_mul(&self.weights)?;
+        Tensor::zeros((a * n_max, hidden), DType::F32, bank.device())?
+            .index_add(&self.targets, &picked, 0)?
+            .reshape((a, n_max, hidden))
+    }
 }
 
 /// The map part of the step input; node embeddings and [MEM] are added per agent.

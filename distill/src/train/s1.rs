@@ -13,7 +13,6 @@ use candle_nn::VarMap;
 use rand::seq::SliceRandom;
 use rand::SeedableRng;
 use rand_chacha::ChaCha8Rng;
-use serde::{Deserialize, Serialize};
 
 use super::checkpoint::{load_resume, save_model, save_resume, ResumeState};
 use super::optim::{AdamW, AdamWConfig};
@@ -23,52 +22,7 @@ use crate::env::{Dataset, Episode};
 use crate::eval::{episode_references, evaluate, Coverage, Summary, TrajectoryRecord};
 use crate::model::{Agent, AgentConfig};
 
-/// The knobs of S1, with the defaults the demo uses.
-#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
-#[serde(deny_unknown_fields, default)]
-pub struct S1Settings {
-    pub iterations: usize,
-    pub batch_size: usize,
-    pub lr: f64,
-    pub warmup_steps: usize,
-    pub weight_decay: f64,
-    pub max_grad_norm: f64,
-    /// Weight of the teacher-forcing rollout's loss.
-    pub teacher_forcing_weight: f64,
-    /// Weight of the sampling rollout's loss.
-    pub sample_weight: f64,
-    pub max_action_len: usize,
-    /// Validate every this many iterations (and at the end).
-    pub eval_every: usize,
-    /// Episodes per validation batch.
-    pub eval_batch_size: usize,
-    /// Validate on at most this many episodes per split (0 = all).
-    pub eval_episodes: usize,
-    /// Write a resume checkpoint every this many iterations (0 = only at the end).
-    pub resume_every: usize,
-    pub seed: u64,
-}
-
-impl Default for S1Settings {
-    fn default() -> Self {
-        S1Settings {
-            iterations: 300,
-            batch_size: 16,
-            lr: 1e-3,
-            warmup_steps: 20,
-            weight_decay: 0.01,
-            max_grad_norm: 40.0,
-            teacher_forcing_weight: 0.2,
-            sample_weight: 1.0,
-            max_action_len: MAX_ACTION_LEN,
-            eval_every: 100,
-            eval_batch_size: 64,
-            eval_episodes: 0,
-            resume_every: 50,
-            seed: 0,
-        }
-    }
-}
+pub use icod_api::spec::S1Settings;
 
 /// What S1 produced.
 #[derive(Debug, Clone)]

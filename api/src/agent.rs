@@ -4,7 +4,7 @@
 //! Two types, as candle-transformers separates a checkpoint's wire config from its runtime
 //! config: [`AgentSpec`] is what a chain spec writes (a preset name and/or any field, all
 //! optional), [`AgentConfig`] is the resolved value with every field filled in — the one stored
-//! in checkpoint metadata and passed to [`crate::model::Agent::new`].
+//! in checkpoint metadata and passed to `icod_distill::model::Agent::new`.
 
 use serde::{Deserialize, Serialize};
 
@@ -56,7 +56,7 @@ pub const PRESETS: [&str; 8] = [
 /// The resolved agent configuration.
 ///
 /// The text encoder is RoBERTa-shaped (Sec. 3.2, "Textual Interpretation Ability"), the
-/// panorama and cross-modal encoders are DUET/GOAT's; see [`crate::model`] for the architecture.
+/// panorama and cross-modal encoders are DUET/GOAT's; see `icod_distill::model` for the architecture.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]
 pub struct AgentConfig {
@@ -219,7 +219,7 @@ impl AgentConfig {
     }
 
     /// Trainable parameters per module, counted from the architecture (equal, variable by
-    /// variable, to what [`crate::model::Agent::new`] creates; a test checks it).
+    /// variable, to what `icod_distill::model::Agent::new` creates; a test checks it).
     pub fn param_breakdown(&self) -> ModuleCounts {
         let (h, i, a) = (
             self.hidden as u64,

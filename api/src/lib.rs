@@ -1,0 +1,5 @@
+//! icod's wire contract: the types the server, the workers and the CLI exchange, and their
+//! validation. Nothing here trains or talks to the network.
+
+pub mod agent;
+pub mod spec;

@@ -1,0 +1,466 @@
+//! The chain spec: what a researcher writes (TOML on disk, JSON over the wire) to ask for a
+//! chain L → B → M → S, and its expansion into stages.
+//!
+//! Validation happens once, here, and every error names the field by its path in the spec
+//! (`models.B.hidden`, `chain[2]`, `s1.lr`), so the message points at the line to fix.
+
+use std::collections::BTreeMap;
+use std::path::PathBuf;
+
+use serde::{Deserialize, Serialize};
+
+use crate::agent::{AgentConfig, AgentSpec};
+
+/// A whole chain request.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct ChainSpec {
+    /// A label for people; not an id.
+    pub name: String,
+    pub dataset: DatasetSpec,
+    /// Models by name; the chain refers to them.
+    pub models: BTreeMap<String, AgentSpec>,
+    /// Teacher first, smallest student last, e.g. `["L", "B", "M", "S"]`.
+    pub chain: Vec<String>,
+    /// S1 (training the first model from scratch).
+    #[serde(default)]
+    pub s1: S1Settings,
+}
+
+/// Where the episodes come from.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, rename_all = "snake_case")]
+pub enum DatasetSpec {
+    /// Seeded synthetic houses, generated wherever the chain runs (identical bytes per seed).
+    Synthetic(SyntheticSpec),
+    /// An R2R-format directory on disk (see `icod dataset check`).
+    R2r(R2rSpec),
+}
+
+/// The synthetic generator's knobs (defaults are the generator's).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct SyntheticSpec {
+    pub seed: u64,
+    pub houses: Option<usize>,
+    pub unseen_houses: Option<usize>,
+    pub paths_per_house: Option<usize>,
+    pub feature_dim: Option<usize>,
+}
+
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct R2rSpec {
+    /// The dataset directory (on a worker: relative to its `--data-root`).
+    pub path: PathBuf,
+    /// When given, the dataset read must have this fingerprint (`icod dataset check` prints it).
+    pub fingerprint: Option<String>,
+}
+
+/// The knobs of S1, with the defaults the demo uses.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct S1Settings {
+    pub iterations: usize,
+    pub batch_size: usize,
+    pub lr: f64,
+    pub warmup_steps: usize,
+    pub weight_decay: f64,
+    /// Global gradient-norm clip.
+    pub max_grad_norm: f64,
+    /// Weight of the teacher-forcing rollout's loss.
+    pub teacher_forcing_weight: f64,
+    /// Weight of the sampling rollout's loss.
+    pub sample_weight: f64,
+    /// Decisions per episode at most (R2R: 15).
+    pub max_action_len: usize,
+    /// Validate every this many iterations (and at the end).
+    pub eval_every: usize,
+    /// Episodes per validation batch.
+    pub eval_batch_size: usize,
+    /// Validate on at most this many episodes per split (0 = all).
+    pub eval_episodes: usize,
+    /// Write a resume checkpoint every this many iterations (0 = only when stopped).
+    pub resume_every: usize,
+    pub seed: u64,
+}
+
+impl Default for S1Settings {
+    fn default() -> Self {
+        S1Settings {
+            iterations: 300,
+            batch_size: 16,
+            lr: 1e-3,
+            warmup_steps: 20,
+            weight_decay: 0.01,
+            max_grad_norm: 40.0,
+            teacher_forcing_weight: 0.2,
+            sample_weight: 1.0,
+            max_action_len: 15,
+            eval_every: 100,
+            eval_batch_size: 64,
+            eval_episodes: 0,
+            resume_every: 50,
+            seed: 0,
+        }
+    }
+}
+
+/// A spec that cannot run, and which field says so.
+#[derive(Debug, Clone, PartialEq, thiserror::Error)]
+#[error("{field}: {message}")]
+pub struct SpecError {
+    /// Path of the field in the spec, e.g. `models.B.hidden`.
+    pub field: String,
+    pub message: String,
+}
+
+fn err(field: impl Into<String>, message: impl Into<String>) -> SpecError {
+    SpecError {
+        field: field.into(),
+        message: message.into(),
+    }
+}
+
+/// Upper bounds that catch typos (an extra zero) rather than limit real use.
+const MAX_ITERATIONS: usize = 10_000_000;
+const MAX_BATCH: usize = 4096;
+const MAX_LR: f64 = 1.0;
+
+impl ChainSpec {
+    /// Reads a TOML spec; syntax and type errors carry the line.
+    pub fn from_toml(text: &str) -> Result<Self, SpecError> {
+        let spec: ChainSpec = toml::from_str(text).map_err(|e| {
+            let field = e
+                .span()
+                .map(|s| {
+                    let line = text[..s.start.min(text.len())].matches('\n').count() + 1;
+                    format!("line {line}")
+                })
+                .unwrap_or_else(|| "spec".to_string());
+            err(field, e.message().to_string())
+        })?;
+        spec.validate()?;
+        Ok(spec)
+    }
+
+    /// Checks everything that can be checked without the dataset.
+    pub fn validate(&self) -> Result<(), SpecError> {
+        if self.name.trim().is_empty() {
+            return Err(err("name", "must not be empty"));
+        }
+        match &self.dataset {
+            DatasetSpec::Synthetic(s) => {
+                for (field, v) in [
+                    ("houses", s.houses),
+                    ("unseen_houses", s.unseen_houses),
+                    ("paths_per_house", s.paths_per_house),
+                ] {
+                    if v == Some(0) {
+                        return Err(err(format!("dataset.synthetic.{field}"), "must be at least 1"));
+                    }
+                }
+                if let Some(d) = s.feature_dim {
+                    if !(8..=4096).contains(&d) {
+                        return Err(err("dataset.synthetic.feature_dim", "must be in 8..=4096"));
+                    }
+                }
+            }
+            DatasetSpec::R2r(r) => {
+                if r.path.as_os_str().is_empty() {
+                    return Err(err("dataset.r2r.path", "must not be empty"));
+                }
+                if let Some(f) = &r.fingerprint {
+                    if f.len() != 64 || !f.bytes().all(|b| b.is_ascii_hexdigit()) {
+                        return Err(err(
+                            "dataset.r2r.fingerprint",
+                            "must be 64 hex digits (a sha256)",
+                        ));
+                    }
+                }
+            }
+        }
+        if self.chain.is_empty() {
+            return Err(err("chain", "must name at least one model"));
+        }
+        for (i, name) in self.chain.iter().enumerate() {
+            if !self.models.contains_key(name) {
+                return Err(err(
+                    format!("chain[{i}]"),
+                    format!(
+                        "names model {name:?}, which [models] does not define (defined: {})",
+                        self.models.keys().cloned().collect::<Vec<_>>().join(", ")
+                    ),
+                ));
+            }
+            if self.chain[..i].contains(name) {
+                return Err(err(format!("chain[{i}]"), format!("model {name:?} appears twice")));
+            }
+        }
+        for (name, model) in &self.models {
+            if !valid_name(name) {
+                return Err(err(
+                    format!("models.{name}"),
+                    "model names are 1-32 letters, digits, '-' or '_'",
+                ));
+            }
+            model.clone().into_config().map_err(|e| {
+                err(format!("models.{name}.{}", e.field()), e.to_string())
+            })?;
+        }
+        self.s1.validate("s1")
+    }
+
+    /// The resolved config of a model, with vocabulary and feature width taken from the
+    /// dataset unless the spec sets them.
+    pub fn model_config(
+        &self,
+        name: &str,
+        dataset_vocab: Option<usize>,
+        dataset_feat_dim: Option<usize>,
+    ) -> Result<AgentConfig, SpecError> {
+        let spec = self
+            .models
+            .get(name)
+            .ok_or_else(|| err("chain", format!("no model {name:?}")))?;
+        let mut cfg = spec
+            .clone()
+            .into_config()
+            .map_err(|e| err(format!("models.{name}.{}", e.field()), e.to_string()))?;
+        if spec.vocab_size.is_none() {
+            if let Some(v) = dataset_vocab {
+                cfg.vocab_size = v;
+            }
+        }
+        if spec.feat_dim.is_none() {
+            if let Some(d) = dataset_feat_dim {
+                cfg.feat_dim = d;
+            }
+        }
+        cfg.validate()
+            .map_err(|e| err(format!("models.{name}.{}", e.field()), e.to_string()))?;
+        Ok(cfg)
+    }
+
+    /// The chain's stages in the order they run.
+    pub fn stages(&self) -> Vec<StagePlan> {
+        plan(&self.chain)
+    }
+}
+
+fn valid_name(name: &str) -> bool {
+    (1..=32).contains(&name.len())
+        && name
+            .bytes()
+            .all(|b| b.is_ascii_alphanumeric() || b == b'-' || b == b'_')
+}
+
+impl S1Settings {
+    fn validate(&self, at: &str) -> Result<(), SpecError> {
+        let f = |name: &str| format!("{at}.{name}");
+        for (name, v, min) in [
+            ("iterations", self.iterations, 1),
+            ("batch_size", self.batch_size, 1),
+            ("max_action_len", self.max_action_len, 1),
+            ("eval_every", self.eval_every, 1),
+            ("eval_batch_size", self.eval_batch_size, 1),
+        ] {
+            if v < min {
+                return Err(err(f(name), format!("must be at least {min}")));
+            }
+        }
+        if self.iterations > MAX_ITERATIONS {
+            return Err(err(f("iterations"), format!("must be at most {MAX_ITERATIONS}")));
+        }
+        if self.batch_size > MAX_BATCH || self.eval_batch_size > MAX_BATCH {
+            return Err(err(f("batch_size"), format!("must be at most {MAX_BATCH}")));
+        }
+        if !(self.lr.is_finite() && self.lr > 0.0 && self.lr <= MAX_LR) {
+            return Err(err(f("lr"), format!("must be in (0, {MAX_LR}], got {}", self.lr)));
+        }
+        for (name, v) in [
+            ("weight_decay", self.weight_decay),
+            ("teacher_forcing_weight", self.teacher_forcing_weight),
+            ("sample_weight", self.sample_weight),
+        ] {
+            if !(v.is_finite() && v >= 0.0) {
+                return Err(err(f(name), format!("must be a finite number ≥ 0, got {v}")));
+            }
+        }
+        if !(self.max_grad_norm.is_finite() && self.max_grad_norm > 0.0) {
+            return Err(err(f("max_grad_norm"), "must be a finite number > 0"));
+        }
+        if self.teacher_forcing_weight + self.sample_weight == 0.0 {
+            return Err(err(f("sample_weight"), "the two rollout weights cannot both be 0"));
+        }
+        Ok(())
+    }
+}
+
+/// The kinds of stage in a chain (Sec. 4.4).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, Serialize, Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum StageKind {
+    /// Train the first model from scratch (imitation learning).
+    S1,
+    /// Distill a student from a frozen teacher trained in S1.
+    S2,
+    /// Co-train teacher and student, each the other's teacher.
+    S3,
+    /// A refined student (from S3) teaches the next, smaller model.
+    S4,
+}
+
+impl StageKind {
+    pub fn as_str(self) -> &'static str {
+        match self {
+            StageKind::S1 => "s1",
+            StageKind::S2 => "s2",
+            StageKind::S3 => "s3",
+            StageKind::S4 => "s4",
+        }
+    }
+}
+
+/// One stage of a chain: its id (`s1:L`, `s2:L>B`, `s3:L<>B`, `s4:B>M`), kind and models.
+#[derive(Debug, Clone, PartialEq, Eq, Serialize, Deserialize)]
+pub struct StagePlan {
+    pub id: String,
+    pub kind: StageKind,
+    /// The model trained from scratch (S1) or the teacher.
+    pub teacher: String,
+    /// The student (S2–S4); `None` for S1.
+    pub student: Option<String>,
+    /// Ids of the stages whose outputs this one consumes.
+    pub depends_on: Vec<String>,
+}
+
+/// DESIGN.md's expansion: `[L, B, M, S]` → s1:L, s2:L>B, s3:L<>B, s4:B>M, s3:B<>M, s4:M>S,
+/// s3:M<>S. A one-model chain is just S1.
+pub fn plan(chain: &[String]) -> Vec<StagePlan> {
+    let Some(first) = chain.first() else {
+        return vec![];
+    };
+    let mut stages = vec![StagePlan {
+        id: format!("s1:{first}"),
+        kind: StageKind::S1,
+        teacher: first.clone(),
+        student: None,
+        depends_on: vec![],
+    }];
+    for (k, pair) in chain.windows(2).enumerate() {
+        let (t, s) = (&pair[0], &pair[1]);
+        let previous = stages.last().expect("s1 is there").id.clone();
+        let (kind, id) = if k == 0 {
+            (StageKind::S2, format!("s2:{t}>{s}"))
+        } else {
+            (StageKind::S4, format!("s4:{t}>{s}"))
+        };
+        stages.push(StagePlan {
+            id: id.clone(),
+            kind,
+            teacher: t.clone(),
+            student: Some(s.clone()),
+            depends_on: vec![previous],
+        });
+        stages.push(StagePlan {
+            id: format!("s3:{t}<>{s}"),
+            kind: StageKind::S3,
+            teacher: t.clone(),
+            student: Some(s.clone()),
+            depends_on: vec![id],
+        });
+    }
+    stages
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    const DEMO: &str = r#"
+name = "demo"
+chain = ["L", "B", "M", "S"]
+
+[dataset.synthetic]
+seed = 1
+
+[models.L]
+preset = "tiny-l"
+[models.B]
+preset = "tiny-b"
+[models.M]
+preset = "tiny-m"
+[models.S]
+preset = "tiny-s"
+
+[s1]
+iterations = 10
+"#;
+
+    fn with(edit: &str) -> Result<ChainSpec, SpecError> {
+        ChainSpec::from_toml(&format!("{DEMO}\n{edit}"))
+    }
+
+    #[test]
+    fn four_models_expand_to_the_seven_stages_of_design_md() {
+        let spec = ChainSpec::from_toml(DEMO).unwrap();
+        let ids: Vec<String> = spec.stages().into_iter().map(|s| s.id).collect();
+        assert_eq!(
+            ids,
+            ["s1:L", "s2:L>B", "s3:L<>B", "s4:B>M", "s3:B<>M", "s4:M>S", "s3:M<>S"]
+        );
+        let stages = spec.stages();
+        assert_eq!(stages[3].depends_on, ["s3:L<>B"], "S4 takes the refined student of S3");
+        assert_eq!(stages[3].teacher, "B");
+        assert_eq!(plan(&["X".to_string()]).len(), 1);
+        assert!(plan(&[]).is_empty());
+    }
+
+    #[test]
+    fn defaults_fill_what_the_spec_leaves_out() {
+        let spec = ChainSpec::from_toml(DEMO).unwrap();
+        assert_eq!(spec.s1.iterations, 10);
+        assert_eq!(spec.s1.teacher_forcing_weight, 0.2);
+        assert_eq!(spec.s1.max_grad_norm, 40.0);
+        let cfg = spec.model_config("B", Some(136), Some(64)).unwrap();
+        assert_eq!((cfg.vocab_size, cfg.feat_dim, cfg.hidden), (136, 64, 48));
+    }
+
+    #[test]
+    fn toml_json_round_trip() {
+        let spec = ChainSpec::from_toml(DEMO).unwrap();
+        let json = serde_json::to_string(&spec).unwrap();
+        let back: ChainSpec = serde_json::from_str(&json).unwrap();
+        assert_eq!(back, spec);
+    }
+
+    #[test]
+    fn errors_name_the_field() {
+        let cases: &[(&str, &str, &str)] = &[
+            ("[models.X]\npreset = \"huge\"", "models.X.preset", "unknown preset"),
+            ("[models.Y]\npreset = \"tiny-l\"\nhidden = 62", "models.Y.heads", "not divisible"),
+            ("[models.Z]\npreset = \"tiny-l\"\ntext_layers = 0", "models.Z.text_layers", ""),
+        ];
+        for (edit, field, words) in cases {
+            let e = with(edit).unwrap_err();
+            assert_eq!(&e.field, field, "{edit}: {e}");
+            assert!(e.message.contains(words), "{edit}: {e}");
+        }
+        let e = ChainSpec::from_toml(&DEMO.replace("iterations = 10", "lr = -0.1")).unwrap_err();
+        assert_eq!(e.field, "s1.lr");
+        let e = ChainSpec::from_toml(&DEMO.replace("\"M\", \"S\"]", "\"M\", \"Q\"]")).unwrap_err();
+        assert_eq!(e.field, "chain[3]");
+        assert!(e.message.contains("\"Q\""), "{e}");
+        let e = ChainSpec::from_toml(&DEMO.replace("[\"L\", \"B\", \"M\", \"S\"]", "[]")).unwrap_err();
+        assert_eq!(e.field, "chain");
+        let e = ChainSpec::from_toml(&DEMO.replace("iterations = 10", "iterations = 10\nbogus = 1"))
+            .unwrap_err();
+        assert!(e.field.starts_with("line "), "{e}");
+        assert!(e.message.contains("bogus"), "{e}");
+        let bad = DEMO.replace("iterations = 10", "iterations = \"ten\"");
+        let line = 1 + bad.lines().position(|l| l.contains("\"ten\"")).unwrap();
+        let e = ChainSpec::from_toml(&bad).unwrap_err();
+        assert_eq!(e.field, format!("line {line}"), "{e}");
+    }
+}

@@ -1,0 +1,231 @@
+//! `icod run SPEC --out DIR [--until STAGE]`: a whole chain in this process, no server.
+//!
+//! The output directory is the run's state: the spec it was started with, the generated
+//! dataset, and one directory per stage holding its checkpoints, `metrics.jsonl` and, once the
+//! stage has finished, `stage.json`. Running again with the same directory skips finished
+//! stages and resumes an interrupted one from its newest resume checkpoint.
+
+use std::io::Write;
+use std::path::{Path, PathBuf};
+use std::time::Instant;
+
+use anyhow::{bail, Context};
+use clap::Args;
+use icod_api::spec::{ChainSpec, StageKind, StagePlan};
+use icod_distill::train::data::open_dataset;
+use icod_distill::train::s1::run_s1;
+use icod_distill::train::{CheckpointKind, MetricPoint, Reporter};
+use indicatif::{ProgressBar, ProgressStyle};
+use serde::{Deserialize, Serialize};
+
+use super::common::read_spec;
+
+#[derive(Debug, Args)]
+pub struct RunArgs {
+    /// The chain spec (TOML).
+    spec: PathBuf,
+    /// The run directory (created; reused to resume).
+    #[arg(long)]
+    out: PathBuf,
+    /// Stop after this stage (e.g. `s1:L`).
+    #[arg(long)]
+    until: Option<String>,
+    /// Threads for tensor ops. One is fastest for the tiny models (candle's thread pool costs
+    /// more than it saves at their sizes); raise it for paper-sized ones.
+    #[arg(long, env = "RAYON_NUM_THREADS", default_value_t = 1)]
+    threads: usize,
+}
+
+/// What a finished stage leaves in `stage.json`.
+#[derive(Debug, Serialize, Deserialize)]
+pub struct StageRecord {
+    pub id: String,
+    pub status: String,
+    pub seconds: f64,
+    pub best_step: Option<usize>,
+    /// `[split, metrics]` of the final validation.
+    pub final_eval: Vec<(String, icod_distill::eval::Summary)>,
+}
+
+/// A stage's directory name: `s1:L` → `s1-L`, `s3:L<>B` → `s3-L-B`.
+pub fn stage_dir(out: &Path, id: &str) -> PathBuf {
+    let name: String = id
+        .replace("<>", "-")
+        .chars()
+        .map(|c| if c == ':' || c == '>' { '-' } else { c })
+        .collect();
+    out.join("stages").join(name)
+}
+
+/// Writes metrics as JSON lines and drives a progress bar.
+struct LocalReporter {
+    metrics: std::fs::File,
+    bar: ProgressBar,
+    last_loss: Option<f64>,
+    last_sr: Option<f64>,
+}
+
+impl Reporter for LocalReporter {
+    fn metrics(&mut self, points: &[MetricPoint]) -> anyhow::Result<()> {
+        for p in points {
+            serde_json::to_writer(&mut self.metrics, p)?;
+            self.metrics.write_all(b"\n")?;
+            match p.key.as_str() {
+                "loss" => self.last_loss = Some(p.value),
+                "val_unseen/sr" => self.last_sr = Some(p.value),
+                _ => {}
+            }
+        }
+        self.metrics.flush()?;
+        let mut msg = String::new();
+        if let Some(l) = self.last_loss {
+            msg.push_str(&format!("loss {l:.3}"));
+        }
+        if let Some(sr) = self.last_sr {
+            msg.push_str(&format!("  val_unseen SR {:.1}%", sr * 100.0));
+        }
+        self.bar.set_message(msg);
+        Ok(())
+    }
+
+    fn checkpoint(&mut self, _: &str, kind: CheckpointKind, it: usize, file: &Path) -> anyhow::Result<()> {
+        tracing::info!(kind = kind.as_str(), iteration = it, file = %file.display(), "checkpoint");
+        Ok(())
+    }
+
+    fn progress(&mut self, done: usize, total: usize) {
+        self.bar.set_length(total as u64);
+        self.bar.set_position(done as u64);
+    }
+}
+
+pub fn run(args: RunArgs) -> anyhow::Result<()> {
+    anyhow::ensure!(args.threads >= 1, "--threads must be at least 1");
+    // N.B. candle sizes its thread pool from this variable on first use, which is after this.
+    std::env::set_var("RAYON_NUM_THREADS", args.threads.to_string());
+    let spec = read_spec(&args.spec)?;
+    let stages = spec.stages();
+    let last = match &args.until {
+        Some(id) => stages.iter().position(|s| &s.id == id).with_context(|| {
+            format!(
+                "--until {id}: no such stage; this chain's stages are {}",
+                stages.iter().map(|s| s.id.as_str()).collect::<Vec<_>>().join(", ")
+            )
+        })?,
+        None => stages.len() - 1,
+    };
+    std::fs::create_dir_all(&args.out).with_context(|| format!("creating {}", args.out.display()))?;
+    pin_spec(&args.out, &spec)?;
+    let dataset = open_dataset(&spec.dataset, &args.out.join("data"), Path::new("."))?;
+    let feat_dim = dataset.features().map(|f| f.dim()).context("the dataset has no features: training needs them")?;
+    eprintln!(
+        "dataset {} ({} train episodes, fingerprint {})",
+        dataset.root().display(),
+        dataset.split("train")?.len(),
+        &dataset.fingerprint()[..12]
+    );
+    for stage in &stages[..=last] {
+        let dir = stage_dir(&args.out, &stage.id);
+        let record_file = dir.join("stage.json");
+        if record_file.is_file() {
+            eprintln!("{}: finished earlier, skipped", stage.id);
+            continue;
+        }
+        std::fs::create_dir_all(&dir)?;
+        let started = Instant::now();
+        let record = match stage.kind {
+            StageKind::S1 => run_s1_stage(&spec, stage, &dataset, feat_dim, &dir)?,
+            other => bail!(
+                "{}: stage kind {} is not implemented yet; run with --until {}",
+                stage.id,
+                other.as_str(),
+                stages[0].id
+            ),
+        };
+        let record = StageRecord {
+            seconds: started.elapsed().as_secs_f64(),
+            ..record
+        };
+        std::fs::write(&record_file, serde_json::to_string_pretty(&record)?)?;
+        print_stage(&record);
+    }
+    Ok(())
+}
+
+fn run_s1_stage(
+    spec: &ChainSpec,
+    stage: &StagePlan,
+    dataset: &icod_distill::env::Dataset,
+    feat_dim: usize,
+    dir: &Path,
+) -> anyhow::Result<StageRecord> {
+    let cfg = spec.model_config(&stage.teacher, Some(dataset.vocab_size()), Some(feat_dim))?;
+    let resume = dir.join(format!("{}.resume.safetensors", stage.teacher));
+    let resume = resume.is_file().then_some(resume);
+    let bar = ProgressBar::new(spec.s1.iterations as u64);
+    bar.set_style(
+        ProgressStyle::with_template("{prefix:>10} [{bar:30}] {pos}/{len} it  {elapsed_precise} eta {eta}  {msg}")
+            .expect("valid template")
+            .progress_chars("=> "),
+    );
+    bar.set_prefix(stage.id.clone());
+    if let Some(r) = &resume {
+        bar.println(format!("{}: resuming from {}", stage.id, r.display()));
+    }
+    let metrics = std::fs::OpenOptions::new()
+        .create(true)
+        .append(true)
+        .open(dir.join("metrics.jsonl"))?;
+    let mut reporter = LocalReporter {
+        metrics,
+        bar: bar.clone(),
+        last_loss: None,
+        last_sr: None,
+    };
+    let outcome = run_s1(&stage.teacher, &cfg, &spec.s1, dataset, dir, resume.as_deref(), &mut reporter)?;
+    bar.finish();
+    Ok(StageRecord {
+        id: stage.id.clone(),
+        status: "done".into(),
+        seconds: 0.0,
+        best_step: outcome.best_step,
+        final_eval: outcome.final_eval,
+    })
+}
+
+/// Keeps a copy of the spec in the run directory and refuses to continue a run of another spec.
+fn pin_spec(out: &Path, spec: &ChainSpec) -> anyhow::Result<()> {
+    let file = out.join("spec.json");
+    let json = serde_json::to_string_pretty(spec)?;
+    if file.is_file() {
+        let old = std::fs::read_to_string(&file)?;
+        let old: ChainSpec = serde_json::from_str(&old)
+            .with_context(|| format!("{}: not a chain spec", file.display()))?;
+        if &old != spec {
+            bail!(
+                "{} holds a run of a different spec; use another --out to start a new run",
+                out.display()
+            );
+        }
+        return Ok(());
+    }
+    std::fs::write(&file, json)?;
+    Ok(())
+}
+
+fn print_stage(r: &StageRecord) {
+    println!("{} done in {:.0} s (best at iteration {})", r.id, r.seconds, r.best_step.map_or("-".into(), |s| s.to_string()));
+    println!("  {:<11} {:>6} {:>6} {:>7} {:>6} {:>6} {:>6}", "split", "SR", "SPL", "NE", "OSR", "nDTW", "sDTW");
+    for (split, s) in &r.final_eval {
+        println!(
+            "  {:<11} {:>5.1}% {:>5.1}% {:>6.2}m {:>5.1}% {:>5.1}% {:>5.1}%",
+            split,
+            s.sr * 100.0,
+            s.spl * 100.0,
+            s.ne,
+            s.osr * 100.0,
+            s.ndtw * 100.0,
+            s.sdtw * 100.0
+        );
+    }
+}

@@ -1,0 +1,73 @@
+//! Turning a chain spec's dataset section into a loaded [`Dataset`].
+
+use std::path::{Path, PathBuf};
+
+use anyhow::Context;
+use icod_api::spec::DatasetSpec;
+
+use crate::env::synth::{generate, SynthConfig};
+use crate::env::Dataset;
+
+/// The synthetic generator's config for a spec.
+pub fn synth_config(s: &icod_api::spec::SyntheticSpec) -> SynthConfig {
+    let d = SynthConfig::default();
+    SynthConfig {
+        seed: s.seed,
+        train_houses: s.houses.unwrap_or(d.train_houses),
+        unseen_houses: s.unseen_houses.unwrap_or(d.unseen_houses),
+        paths_per_house: s.paths_per_house.unwrap_or(d.paths_per_house),
+        feature_dim: s.feature_dim.unwrap_or(d.feature_dim),
+        ..d
+    }
+}
+
+/// Loads the dataset a spec names. Synthetic datasets are generated into
+/// `cache/synth-{hash of the config}` once and reused (generation is deterministic, so a
+/// cached copy is the same bytes); R2R paths are taken relative to `data_root`, and a
+/// fingerprint in the spec must match.
+pub fn open_dataset(spec: &DatasetSpec, cache: &Path, data_root: &Path) -> anyhow::Result<Dataset> {
+    match spec {
+        DatasetSpec::Synthetic(s) => {
+            let cfg = synth_config(s);
+            let key = serde_json::to_string(&cfg).expect("config serialises");
+            let digest = {
+                use sha2::{Digest, Sha256};
+                hex::encode(&Sha256::digest(key.as_bytes())[..8])
+            };
+            let dir = cache.join(format!("synth-{digest}"));
+            let marker = dir.join("synth.json");
+            if !marker.is_file() {
+                let tmp = cache.join(format!("synth-{digest}.partial"));
+                if tmp.exists() {
+                    std::fs::remove_dir_all(&tmp)
+                        .with_context(|| format!("removing {}", tmp.display()))?;
+                }
+                generate(&cfg, &tmp)?;
+                if dir.exists() {
+                    std::fs::remove_dir_all(&dir)
+                        .with_context(|| format!("removing {}", dir.display()))?;
+                }
+                std::fs::rename(&tmp, &dir)
+                    .with_context(|| format!("moving the dataset to {}", dir.display()))?;
+            }
+            Ok(Dataset::load(&dir)?)
+        }
+        DatasetSpec::R2r(r) => {
+            let dir: PathBuf = if r.path.is_absolute() {
+                r.path.clone()
+            } else {
+                data_root.join(&r.path)
+            };
+            let ds = Dataset::load(&dir)?;
+            if let Some(want) = &r.fingerprint {
+                anyhow::ensure!(
+                    ds.fingerprint() == want,
+                    "{}: dataset fingerprint {} differs from the spec's {want}",
+                    dir.display(),
+                    ds.fingerprint()
+                );
+            }
+            Ok(ds)
+        }
+    }
+}
