@@ -157,7 +157,10 @@ impl ChainSpec {
                     ("paths_per_house", s.paths_per_house),
                 ] {
                     if v == Some(0) {
-                        return Err(err(format!("dataset.synthetic.{field}"), "must be at least 1"));
+                        return Err(err(
+                            format!("dataset.synthetic.{field}"),
+                            "must be at least 1",
+                        ));
                     }
                 }
                 if let Some(d) = s.feature_dim {
@@ -194,7 +197,10 @@ impl ChainSpec {
                 ));
             }
             if self.chain[..i].contains(name) {
-                return Err(err(format!("chain[{i}]"), format!("model {name:?} appears twice")));
+                return Err(err(
+                    format!("chain[{i}]"),
+                    format!("model {name:?} appears twice"),
+                ));
             }
         }
         for (name, model) in &self.models {
@@ -204,9 +210,10 @@ impl ChainSpec {
                     "model names are 1-32 letters, digits, '-' or '_'",
                 ));
             }
-            model.clone().into_config().map_err(|e| {
-                err(format!("models.{name}.{}", e.field()), e.to_string())
-            })?;
+            model
+                .clone()
+                .into_config()
+                .map_err(|e| err(format!("models.{name}.{}", e.field()), e.to_string()))?;
         }
         self.s1.validate("s1")
     }
@@ -270,13 +277,19 @@ impl S1Settings {
             }
         }
         if self.iterations > MAX_ITERATIONS {
-            return Err(err(f("iterations"), format!("must be at most {MAX_ITERATIONS}")));
+            return Err(err(
+                f("iterations"),
+                format!("must be at most {MAX_ITERATIONS}"),
+            ));
         }
         if self.batch_size > MAX_BATCH || self.eval_batch_size > MAX_BATCH {
             return Err(err(f("batch_size"), format!("must be at most {MAX_BATCH}")));
         }
         if !(self.lr.is_finite() && self.lr > 0.0 && self.lr <= MAX_LR) {
-            return Err(err(f("lr"), format!("must be in (0, {MAX_LR}], got {}", self.lr)));
+            return Err(err(
+                f("lr"),
+                format!("must be in (0, {MAX_LR}], got {}", self.lr),
+            ));
         }
         for (name, v) in [
             ("weight_decay", self.weight_decay),
@@ -284,14 +297,20 @@ impl S1Settings {
             ("sample_weight", self.sample_weight),
         ] {
             if !(v.is_finite() && v >= 0.0) {
-                return Err(err(f(name), format!("must be a finite number ≥ 0, got {v}")));
+                return Err(err(
+                    f(name),
+                    format!("must be a finite number ≥ 0, got {v}"),
+                ));
             }
         }
         if !(self.max_grad_norm.is_finite() && self.max_grad_norm > 0.0) {
             return Err(err(f("max_grad_norm"), "must be a finite number > 0"));
         }
         if self.teacher_forcing_weight + self.sample_weight == 0.0 {
-            return Err(err(f("sample_weight"), "the two rollout weights cannot both be 0"));
+            return Err(err(
+                f("sample_weight"),
+                "the two rollout weights cannot both be 0",
+            ));
         }
         Ok(())
     }
@@ -411,7 +430,11 @@ iterations = 10
             ["s1:L", "s2:L>B", "s3:L<>B", "s4:B>M", "s3:B<>M", "s4:M>S", "s3:M<>S"]
         );
         let stages = spec.stages();
-        assert_eq!(stages[3].depends_on, ["s3:L<>B"], "S4 takes the refined student of S3");
+        assert_eq!(
+            stages[3].depends_on,
+            ["s3:L<>B"],
+            "S4 takes the refined student of S3"
+        );
         assert_eq!(stages[3].teacher, "B");
         assert_eq!(plan(&["X".to_string()]).len(), 1);
         assert!(plan(&[]).is_empty());
@@ -438,9 +461,21 @@ iterations = 10
     #[test]
     fn errors_name_the_field() {
         let cases: &[(&str, &str, &str)] = &[
-            ("[models.X]\npreset = \"huge\"", "models.X.preset", "unknown preset"),
-            ("[models.Y]\npreset = \"tiny-l\"\nhidden = 62", "models.Y.heads", "not divisible"),
-            ("[models.Z]\npreset = \"tiny-l\"\ntext_layers = 0", "models.Z.text_layers", ""),
+            (
+                "[models.X]\npreset = \"huge\"",
+                "models.X.preset",
+                "unknown preset",
+            ),
+            (
+                "[models.Y]\npreset = \"tiny-l\"\nhidden = 62",
+                "models.Y.heads",
+                "not divisible",
+            ),
+            (
+                "[models.Z]\npreset = \"tiny-l\"\ntext_layers = 0",
+                "models.Z.text_layers",
+                "",
+            ),
         ];
         for (edit, field, words) in cases {
             let e = with(edit).unwrap_err();
@@ -452,10 +487,12 @@ iterations = 10
         let e = ChainSpec::from_toml(&DEMO.replace("\"M\", \"S\"]", "\"M\", \"Q\"]")).unwrap_err();
         assert_eq!(e.field, "chain[3]");
         assert!(e.message.contains("\"Q\""), "{e}");
-        let e = ChainSpec::from_toml(&DEMO.replace("[\"L\", \"B\", \"M\", \"S\"]", "[]")).unwrap_err();
+        let e =
+            ChainSpec::from_toml(&DEMO.replace("[\"L\", \"B\", \"M\", \"S\"]", "[]")).unwrap_err();
         assert_eq!(e.field, "chain");
-        let e = ChainSpec::from_toml(&DEMO.replace("iterations = 10", "iterations = 10\nbogus = 1"))
-            .unwrap_err();
+        let e =
+            ChainSpec::from_toml(&DEMO.replace("iterations = 10", "iterations = 10\nbogus = 1"))
+                .unwrap_err();
         assert!(e.field.starts_with("line "), "{e}");
         assert!(e.message.contains("bogus"), "{e}");
         let bad = DEMO.replace("iterations = 10", "iterations = \"ten\"");

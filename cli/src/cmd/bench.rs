@@ -70,9 +70,15 @@ fn inputs(agent: &Agent, batch: usize) -> candle::Result<StepInputs> {
     let dev = Device::Cpu;
     let mut rng = ChaCha8Rng::seed_from_u64(7);
     let len = PAPER_SETTING.text_len.min(cfg.max_text_len);
-    let ids: Vec<u32> = (0..batch * len).map(|_| rng.gen_range(0..cfg.vocab_size as u32)).collect();
-    let feats: Vec<f32> = (0..batch * 36 * cfg.feat_dim).map(|_| rng.gen::<f32>() - 0.5).collect();
-    let angles: Vec<f32> = (0..batch * 36 * cfg.angle_dim).map(|_| rng.gen::<f32>() - 0.5).collect();
+    let ids: Vec<u32> = (0..batch * len)
+        .map(|_| rng.gen_range(0..cfg.vocab_size as u32))
+        .collect();
+    let feats: Vec<f32> = (0..batch * 36 * cfg.feat_dim)
+        .map(|_| rng.gen::<f32>() - 0.5)
+        .collect();
+    let angles: Vec<f32> = (0..batch * 36 * cfg.angle_dim)
+        .map(|_| rng.gen::<f32>() - 0.5)
+        .collect();
     let (cands, visited) = (PAPER_SETTING.cands, PAPER_SETTING.visited);
     let n = cands + visited;
     let mut v2n = vec![-1i64; batch * 36];
@@ -82,7 +88,9 @@ fn inputs(agent: &Agent, batch: usize) -> candle::Result<StepInputs> {
         }
     }
     let node_visited: Vec<u8> = (0..batch * n).map(|i| ((i % n) < visited) as u8).collect();
-    let node_steps: Vec<u32> = (0..batch * n).map(|i| ((i % n).min(visited - 1)) as u32).collect();
+    let node_steps: Vec<u32> = (0..batch * n)
+        .map(|i| ((i % n).min(visited - 1)) as u32)
+        .collect();
     let node_dist: Vec<f32> = (0..batch * n).map(|i| (i % n) as f32 * 1.7).collect();
     Ok(StepInputs {
         tokens: Tensor::from_vec(ids, (batch, len), &dev)?,
@@ -160,8 +168,14 @@ fn infer(args: InferArgs) -> anyhow::Result<()> {
         return Ok(());
     }
     let threads = std::env::var("RAYON_NUM_THREADS").unwrap_or_else(|_| "all".into());
-    println!("decision steps per second at batch {} (threads: {threads})", args.batch);
-    println!("{:<8} {:>8} {:>10} {:>10} {:>8}", "model", "steps", "FPS", "ms/step", "vs first");
+    println!(
+        "decision steps per second at batch {} (threads: {threads})",
+        args.batch
+    );
+    println!(
+        "{:<8} {:>8} {:>10} {:>10} {:>8}",
+        "model", "steps", "FPS", "ms/step", "vs first"
+    );
     for r in &results {
         println!(
             "{:<8} {:>8} {:>10.1} {:>10.2} {:>8.2}",

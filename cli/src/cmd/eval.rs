@@ -162,7 +162,10 @@ fn checkpoint(args: CheckpointArgs) -> anyhow::Result<()> {
     // Read instructions with the vocabulary the model was trained with.
     if let Some(v) = &model.vocab_json {
         let vocab = Vocab::from_json(v).map_err(|e| {
-            anyhow::anyhow!("{}: vocabulary in the metadata: {e}", args.checkpoint.display())
+            anyhow::anyhow!(
+                "{}: vocabulary in the metadata: {e}",
+                args.checkpoint.display()
+            )
         })?;
         dataset = dataset.with_vocab(vocab);
     }
@@ -191,7 +194,11 @@ fn checkpoint(args: CheckpointArgs) -> anyhow::Result<()> {
         args.checkpoint.display(),
         args.split,
         args.dataset.display(),
-        if args.no_instructions { " (no instructions)" } else { "" }
+        if args.no_instructions {
+            " (no instructions)"
+        } else {
+            ""
+        }
     );
     print_summary(&summary, args.json, &title)
 }

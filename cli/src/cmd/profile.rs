@@ -41,7 +41,11 @@ pub struct ModelProfile {
 pub fn chain_configs(spec: &ChainSpec) -> anyhow::Result<Vec<(String, AgentConfig)>> {
     let dims = match &spec.dataset {
         DatasetSpec::Synthetic(_) => {
-            let ds = icod_distill::train::data::open_dataset(&spec.dataset, &cache_dir(), Path::new("."))?;
+            let ds = icod_distill::train::data::open_dataset(
+                &spec.dataset,
+                &cache_dir(),
+                Path::new("."),
+            )?;
             Some((ds.vocab_size(), ds.features().map(|f| f.dim())))
         }
         DatasetSpec::R2r(_) => None,
@@ -61,7 +65,9 @@ pub fn profiles(spec: &ChainSpec) -> anyhow::Result<Vec<ModelProfile>> {
         let flops = flops_per_step(&cfg, PAPER_SETTING);
         let params_m = cfg.param_count() as f64 / 1e6;
         let gflops = flops.total() as f64 / 1e9;
-        let (p0, g0) = out.first().map_or((params_m, gflops), |f| (f.params_m, f.gflops));
+        let (p0, g0) = out
+            .first()
+            .map_or((params_m, gflops), |f| (f.params_m, f.gflops));
         out.push(ModelProfile {
             model: name,
             text_layers: cfg.text_layers,

@@ -88,7 +88,13 @@ impl Reporter for LocalReporter {
         Ok(())
     }
 
-    fn checkpoint(&mut self, _: &str, kind: CheckpointKind, it: usize, file: &Path) -> anyhow::Result<()> {
+    fn checkpoint(
+        &mut self,
+        _: &str,
+        kind: CheckpointKind,
+        it: usize,
+        file: &Path,
+    ) -> anyhow::Result<()> {
         tracing::info!(kind = kind.as_str(), iteration = it, file = %file.display(), "checkpoint");
         Ok(())
     }
@@ -109,15 +115,23 @@ pub fn run(args: RunArgs) -> anyhow::Result<()> {
         Some(id) => stages.iter().position(|s| &s.id == id).with_context(|| {
             format!(
                 "--until {id}: no such stage; this chain's stages are {}",
-                stages.iter().map(|s| s.id.as_str()).collect::<Vec<_>>().join(", ")
+                stages
+                    .iter()
+                    .map(|s| s.id.as_str())
+                    .collect::<Vec<_>>()
+                    .join(", ")
             )
         })?,
         None => stages.len() - 1,
     };
-    std::fs::create_dir_all(&args.out).with_context(|| format!("creating {}", args.out.display()))?;
+    std::fs::create_dir_all(&args.out)
+        .with_context(|| format!("creating {}", args.out.display()))?;
     pin_spec(&args.out, &spec)?;
     let dataset = open_dataset(&spec.dataset, &args.out.join("data"), Path::new("."))?;
-    let feat_dim = dataset.features().map(|f| f.dim()).context("the dataset has no features: training needs them")?;
+    let feat_dim = dataset
+        .features()
+        .map(|f| f.dim())
+        .context("the dataset has no features: training needs them")?;
     eprintln!(
         "dataset {} ({} train episodes, fingerprint {})",
         dataset.root().display(),
@@ -164,9 +178,11 @@ fn run_s1_stage(
     let resume = resume.is_file().then_some(resume);
     let bar = ProgressBar::new(spec.s1.iterations as u64);
     bar.set_style(
-        ProgressStyle::with_template("{prefix:>10} [{bar:30}] {pos}/{len} it  {elapsed_precise} eta {eta}  {msg}")
-            .expect("valid template")
-            .progress_chars("=> "),
+        ProgressStyle::with_template(
+            "{prefix:>10} [{bar:30}] {pos}/{len} it  {elapsed_precise} eta {eta}  {msg}",
+        )
+        .expect("valid template")
+        .progress_chars("=> "),
     );
     bar.set_prefix(stage.id.clone());
     if let Some(r) = &resume {
@@ -182,7 +198,15 @@ fn run_s1_stage(
         last_loss: None,
         last_sr: None,
     };
-    let outcome = run_s1(&stage.teacher, &cfg, &spec.s1, dataset, dir, resume.as_deref(), &mut reporter)?;
+    let outcome = run_s1(
+        &stage.teacher,
+        &cfg,
+        &spec.s1,
+        dataset,
+        dir,
+        resume.as_deref(),
+        &mut reporter,
+    )?;
     bar.finish();
     Ok(StageRecord {
         id: stage.id.clone(),
@@ -214,8 +238,16 @@ fn pin_spec(out: &Path, spec: &ChainSpec) -> anyhow::Result<()> {
 }
 
 fn print_stage(r: &StageRecord) {
-    println!("{} done in {:.0} s (best at iteration {})", r.id, r.seconds, r.best_step.map_or("-".into(), |s| s.to_string()));
-    println!("  {:<11} {:>6} {:>6} {:>7} {:>6} {:>6} {:>6}", "split", "SR", "SPL", "NE", "OSR", "nDTW", "sDTW");
+    println!(
+        "{} done in {:.0} s (best at iteration {})",
+        r.id,
+        r.seconds,
+        r.best_step.map_or("-".into(), |s| s.to_string())
+    );
+    println!(
+        "  {:<11} {:>6} {:>6} {:>7} {:>6} {:>6} {:>6}",
+        "split", "SR", "SPL", "NE", "OSR", "nDTW", "sDTW"
+    );
     for (split, s) in &r.final_eval {
         println!(
             "  {:<11} {:>5.1}% {:>5.1}% {:>6.2}m {:>5.1}% {:>5.1}% {:>5.1}%",

@@ -4,13 +4,13 @@ use candle::{bail, DType, Device, Module, Result, Tensor, D};
 use candle_nn::{Linear, VarBuilder, VarMap};
 use rand::RngCore;
 
-use icod_api::agent::AgentConfig;
 use super::knowledge::{AbilityKnowledge, DecisionKnowledge, MetaKnowledge};
 use super::layers::{
     dropout, key_bias, linear, CrossLayer, CrossOut, Embedding, LayerNorm, PredictionHead,
     SelfLayer,
 };
 use super::MASKED_LOGIT;
+use icod_api::agent::AgentConfig;
 
 // Token types of the cross-modal encoders' input tables: 0 and 1 are the mask values themselves
 // (local: a view that leads nowhere / a navigable view; global: an unvisited / visited node),

@@ -7,8 +7,8 @@
 //! and 6 visited nodes ([`PAPER_SETTING`]); its "FLOPs" include the text encoder, which a real
 //! rollout runs once per episode, so [`ModuleCounts::text`] is reported separately.
 
-use icod_api::agent::{AgentConfig, ModuleCounts};
 use super::PANO_VIEWS;
+use icod_api::agent::{AgentConfig, ModuleCounts};
 
 /// The paper's measuring point (Sec. 5.2, "Comparisons with State-of-the-Arts").
 pub const PAPER_SETTING: StepShape = StepShape {

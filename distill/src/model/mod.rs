@@ -30,8 +30,8 @@ mod knowledge;
 mod layers;
 
 pub use agent::{Agent, GraphInput, PanoEncoding, PanoInput, StepOutput, TextEncoding};
-pub use icod_api::agent::{Activation, AgentConfig, AgentSpec, ConfigError, ModuleCounts, PRESETS};
 pub use flops::{flops_per_step, StepShape, PAPER_SETTING};
+pub use icod_api::agent::{Activation, AgentConfig, AgentSpec, ConfigError, ModuleCounts, PRESETS};
 pub use init::{init_kind, init_varmap, param_count, param_count_under, InitKind};
 pub use knowledge::{Ability, AbilityKnowledge, DecisionKnowledge, MetaKnowledge};
 

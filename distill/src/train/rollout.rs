@@ -484,7 +484,12 @@ struct NodeGather {
     targets: Tensor,
 }
 
-fn node_gather(maps: &[EpisodeMap], active: &[usize], n_max: usize, dev: &Device) -> Result<NodeGather> {
+fn node_gather(
+    maps: &[EpisodeMap],
+    active: &[usize],
+    n_max: usize,
+    dev: &Device,
+) -> Result<NodeGather> {
     let (mut rows, mut weights, mut targets) = (Vec::new(), Vec::new(), Vec::new());
     for (i, &b) in active.iter().enumerate() {
         let m = &maps[b];
@@ -515,7 +520,9 @@ fn node_gather(maps: &[EpisodeMap], active: &[usize], n_max: usize, dev: &Device
 impl NodeGather {
     /// Node embeddings `[A, N, H]` from the agent's bank `[rows, H]`.
     fn embed(&self, bank: &Tensor, a: usize, n_max: usize, hidden: usize) -> Result<Tensor> {
-        let picked = bank.index_select(&self.rows, 0)?.broadcast_mul(&self.weights)?;
+        let picked = bank
+            .index_select(&self.rows, 0)?
+            .broadcast_mul(&self.weights)?;
         Tensor::zeros((a * n_max, hidden), DType::F32, bank.device())?
             .index_add(&self.targets, &picked, 0)?
             .reshape((a, n_max, hidden))
