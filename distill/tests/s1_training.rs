@@ -127,3 +127,55 @@ fn same_seed_same_first_losses_and_resume_continues_the_run() {
         );
     }
 }
+
+#[test]
+fn another_seed_gives_another_first_loss() {
+    let tmp = tempfile::tempdir().unwrap();
+    let ds = small_dataset(&tmp.path().join("data"));
+    let cfg = tiny(&ds);
+    let first_loss = |seed: u64, dir: &str| {
+        let mut rep = MemoryReporter::default();
+        let s = S1Settings {
+            seed,
+            ..settings(1)
+        };
+        run_s1("L", &cfg, &s, &ds, &tmp.path().join(dir), None, &mut rep).unwrap();
+        rep.series("loss")[0].1
+    };
+    let a = first_loss(11, "a");
+    assert_eq!(a, first_loss(11, "b"), "same seed, same first-iteration loss");
+    assert_ne!(a, first_loss(12, "c"));
+}
+
+/// Model checkpoints open in Python's `safetensors` (installed by `.ci/run`): same tensor names
+/// and shapes, and the agent config in the metadata.
+#[test]
+fn checkpoints_load_in_python_safetensors() {
+    let tmp = tempfile::tempdir().unwrap();
+    let ds = small_dataset(&tmp.path().join("data"));
+    let cfg = tiny(&ds);
+    let mut rep = MemoryReporter::default();
+    let out = run_s1("L", &cfg, &settings(1), &ds, &tmp.path().join("out"), None, &mut rep).unwrap();
+    let script = Path::new(env!("CARGO_MANIFEST_DIR")).join("../scripts/check_checkpoint.py");
+    let o = std::process::Command::new("python3")
+        .arg(&script)
+        .arg(&out.last)
+        .output()
+        .expect("python3 runs");
+    assert!(
+        o.status.success(),
+        "python could not load the checkpoint (needs `pip install safetensors numpy`, as .ci/run does): {}",
+        String::from_utf8_lossy(&o.stderr)
+    );
+    let got: serde_json::Value = serde_json::from_slice(&o.stdout).unwrap();
+    let back: AgentConfig = serde_json::from_value(got["config"].clone()).unwrap();
+    assert_eq!(back, cfg);
+    let loaded = load_model(&out.last).unwrap();
+    let vars = loaded.varmap.data().lock().unwrap();
+    let tensors = got["tensors"].as_object().unwrap();
+    assert_eq!(tensors.len(), vars.len());
+    for (name, var) in vars.iter() {
+        let shape: Vec<usize> = serde_json::from_value(tensors[name].clone()).unwrap();
+        assert_eq!(shape, var.dims(), "{name}");
+    }
+}
