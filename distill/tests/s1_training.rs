@@ -143,7 +143,11 @@ fn another_seed_gives_another_first_loss() {
         rep.series("loss")[0].1
     };
     let a = first_loss(11, "a");
-    assert_eq!(a, first_loss(11, "b"), "same seed, same first-iteration loss");
+    assert_eq!(
+        a,
+        first_loss(11, "b"),
+        "same seed, same first-iteration loss"
+    );
     assert_ne!(a, first_loss(12, "c"));
 }
 
@@ -155,7 +159,16 @@ fn checkpoints_load_in_python_safetensors() {
     let ds = small_dataset(&tmp.path().join("data"));
     let cfg = tiny(&ds);
     let mut rep = MemoryReporter::default();
-    let out = run_s1("L", &cfg, &settings(1), &ds, &tmp.path().join("out"), None, &mut rep).unwrap();
+    let out = run_s1(
+        "L",
+        &cfg,
+        &settings(1),
+        &ds,
+        &tmp.path().join("out"),
+        None,
+        &mut rep,
+    )
+    .unwrap();
     let script = Path::new(env!("CARGO_MANIFEST_DIR")).join("../scripts/check_checkpoint.py");
     let o = std::process::Command::new("python3")
         .arg(&script)
