@@ -72,6 +72,11 @@ pub struct S1Settings {
     pub teacher_forcing_weight: f64,
     /// Weight of the sampling rollout's loss.
     pub sample_weight: f64,
+    /// The first this many iterations use the teacher-forcing rollout alone (weight 1).
+    /// N.B. DUET and GOAT sample from a *pre-trained* model; sampling from a random one yields
+    /// off-path states whose expert targets the instruction does not describe, which stalls
+    /// learning from scratch (measured on the demo houses). 0 = the paper's mix from the start.
+    pub teacher_forcing_only: usize,
     /// Decisions per episode at most (R2R: 15).
     pub max_action_len: usize,
     /// Validate every this many iterations (and at the end).
@@ -96,6 +101,7 @@ impl Default for S1Settings {
             max_grad_norm: 40.0,
             teacher_forcing_weight: 0.2,
             sample_weight: 1.0,
+            teacher_forcing_only: 0,
             max_action_len: 15,
             eval_every: 100,
             eval_batch_size: 64,

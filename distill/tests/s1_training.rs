@@ -192,3 +192,23 @@ fn checkpoints_load_in_python_safetensors() {
         assert_eq!(shape, var.dims(), "{name}");
     }
 }
+
+#[test]
+fn teacher_forcing_only_phase_skips_the_sampling_rollout() {
+    let tmp = tempfile::tempdir().unwrap();
+    let ds = small_dataset(&tmp.path().join("data"));
+    let cfg = tiny(&ds);
+    let mut rep = MemoryReporter::default();
+    let s = S1Settings {
+        teacher_forcing_only: 2,
+        ..settings(3)
+    };
+    run_s1("L", &cfg, &s, &ds, &tmp.path().join("out"), None, &mut rep).unwrap();
+    let sampled: Vec<usize> = rep.series("loss/sample").iter().map(|p| p.0).collect();
+    assert_eq!(sampled, [3], "iterations 1 and 2 are teacher forcing alone");
+    // In the warm-up the loss is the teacher-forcing loss itself; afterwards the weighted mix.
+    let (loss, tf) = (rep.series("loss"), rep.series("loss/teacher_forcing"));
+    assert_eq!(loss[0].1, tf[0].1);
+    let mix = 0.2 * tf[2].1 + rep.series("loss/sample")[0].1;
+    assert!((loss[2].1 - mix).abs() < 1e-5, "{} vs {mix}", loss[2].1);
+}

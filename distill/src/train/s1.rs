@@ -277,50 +277,40 @@ pub fn run_s1(
             no_instructions: false,
         };
         rollout(&[&agent], 0, dataset, &batch, opts, &mut rng, |r| tf.add(r))?;
-        let mut sample = CeAccumulator::new();
-        let opts = RolloutOptions {
-            policy: Policy::Sample,
-            ..opts
-        };
-        rollout(&[&agent], 0, dataset, &batch, opts, &mut rng, |r| {
-            sample.add(r)
-        })?;
-        let (tf, sample) = (tf.mean()?, sample.mean()?);
-        let (Some(tf), Some(sample)) = (tf, sample) else {
+        let Some(tf) = tf.mean()? else {
             anyhow::bail!("a rollout made no decision");
         };
-        let loss =
-            ((&tf * settings.teacher_forcing_weight)? + (&sample * settings.sample_weight)?)?;
+        let scalar = |t: &Tensor| -> anyhow::Result<f64> { Ok(t.to_scalar::<f32>()? as f64) };
+        let mut points = Vec::with_capacity(8);
+        let loss = if it < settings.teacher_forcing_only {
+            tf.clone()
+        } else {
+            let mut sample = CeAccumulator::new();
+            let opts = RolloutOptions {
+                policy: Policy::Sample,
+                ..opts
+            };
+            rollout(&[&agent], 0, dataset, &batch, opts, &mut rng, |r| sample.add(r))?;
+            let Some(sample) = sample.mean()? else {
+                anyhow::bail!("a rollout made no decision");
+            };
+            points.push(("loss/sample", scalar(&sample)?));
+            ((&tf * settings.teacher_forcing_weight)? + (&sample * settings.sample_weight)?)?
+        };
         let info = optimizer.backward_step(&loss)?;
         let step = it + 1;
-        let scalar = |t: &Tensor| -> anyhow::Result<f64> { Ok(t.to_scalar::<f32>()? as f64) };
-        let mut points = vec![
-            MetricPoint {
+        points.push(("loss", scalar(&loss)?));
+        points.push(("loss/teacher_forcing", scalar(&tf)?));
+        points.push(("grad_norm", info.grad_norm));
+        points.push(("lr", info.lr));
+        let mut points: Vec<MetricPoint> = points
+            .into_iter()
+            .map(|(key, value)| MetricPoint {
                 iteration: step,
-                key: "loss".into(),
-                value: scalar(&loss)?,
-            },
-            MetricPoint {
-                iteration: step,
-                key: "loss/teacher_forcing".into(),
-                value: scalar(&tf)?,
-            },
-            MetricPoint {
-                iteration: step,
-                key: "loss/sample".into(),
-                value: scalar(&sample)?,
-            },
-            MetricPoint {
-                iteration: step,
-                key: "grad_norm".into(),
-                value: info.grad_norm,
-            },
-            MetricPoint {
-                iteration: step,
-                key: "lr".into(),
-                value: info.lr,
-            },
-        ];
+                key: key.to_string(),
+                value,
+            })
+            .collect();
         let validate = step % settings.eval_every.max(1) == 0 || step == settings.iterations;
         if validate {
             final_eval.clear();
