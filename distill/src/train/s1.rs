@@ -290,7 +290,9 @@ pub fn run_s1(
                 policy: Policy::Sample,
                 ..opts
             };
-            rollout(&[&agent], 0, dataset, &batch, opts, &mut rng, |r| sample.add(r))?;
+            rollout(&[&agent], 0, dataset, &batch, opts, &mut rng, |r| {
+                sample.add(r)
+            })?;
             let Some(sample) = sample.mean()? else {
                 anyhow::bail!("a rollout made no decision");
             };
