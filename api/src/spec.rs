@@ -46,6 +46,8 @@ pub struct SyntheticSpec {
     pub unseen_houses: Option<usize>,
     pub paths_per_house: Option<usize>,
     pub feature_dim: Option<usize>,
+    /// Standard deviation of the Gaussian noise added to every feature component.
+    pub noise: Option<f32>,
 }
 
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
@@ -167,6 +169,11 @@ impl ChainSpec {
                             format!("dataset.synthetic.{field}"),
                             "must be at least 1",
                         ));
+                    }
+                }
+                if let Some(n) = s.noise {
+                    if !(n.is_finite() && (0.0..=10.0).contains(&n)) {
+                        return Err(err("dataset.synthetic.noise", "must be in 0..=10"));
                     }
                 }
                 if let Some(d) = s.feature_dim {
@@ -488,6 +495,9 @@ iterations = 10
             assert_eq!(&e.field, field, "{edit}: {e}");
             assert!(e.message.contains(words), "{edit}: {e}");
         }
+        let e =
+            ChainSpec::from_toml(&DEMO.replace("seed = 1", "seed = 1\nnoise = -0.5")).unwrap_err();
+        assert_eq!(e.field, "dataset.synthetic.noise");
         let e = ChainSpec::from_toml(&DEMO.replace("iterations = 10", "lr = -0.1")).unwrap_err();
         assert_eq!(e.field, "s1.lr");
         let e = ChainSpec::from_toml(&DEMO.replace("\"M\", \"S\"]", "\"M\", \"Q\"]")).unwrap_err();

@@ -35,6 +35,9 @@ pub struct SynthArgs {
     /// Width of the view features.
     #[arg(long)]
     feature_dim: Option<usize>,
+    /// Standard deviation of the noise added to every feature component.
+    #[arg(long)]
+    noise: Option<f32>,
 }
 
 #[derive(Debug, Args)]
@@ -61,6 +64,7 @@ fn synth(args: SynthArgs) -> anyhow::Result<()> {
         unseen_houses: args.unseen_houses.unwrap_or(defaults.unseen_houses),
         paths_per_house: args.paths_per_house.unwrap_or(defaults.paths_per_house),
         feature_dim: args.feature_dim.unwrap_or(defaults.feature_dim),
+        noise: args.noise.unwrap_or(defaults.noise),
         ..defaults
     };
     let summary = generate(&cfg, &args.out)

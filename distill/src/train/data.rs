@@ -17,6 +17,7 @@ pub fn synth_config(s: &icod_api::spec::SyntheticSpec) -> SynthConfig {
         unseen_houses: s.unseen_houses.unwrap_or(d.unseen_houses),
         paths_per_house: s.paths_per_house.unwrap_or(d.paths_per_house),
         feature_dim: s.feature_dim.unwrap_or(d.feature_dim),
+        noise: s.noise.unwrap_or(d.noise),
         ..d
     }
 }
