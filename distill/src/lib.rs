@@ -1,4 +1,5 @@
 pub mod env;
 pub mod eval;
+pub mod kd;
 pub mod model;
 pub mod train;

@@ -1,0 +1,192 @@
+//! What to distil and how to weigh it; every knob of Sec. 4.1–4.3.
+
+use serde::{Deserialize, Serialize};
+
+use crate::model::Ability;
+
+/// Which meta-abilities are distilled (Table 4 ablations switch these).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct AbilitySwitches {
+    pub text: bool,
+    pub visual: bool,
+    pub local: bool,
+    pub global: bool,
+    pub decision: bool,
+}
+
+impl Default for AbilitySwitches {
+    fn default() -> Self {
+        Self {
+            text: true,
+            visual: true,
+            local: true,
+            global: true,
+            decision: true,
+        }
+    }
+}
+
+impl AbilitySwitches {
+    pub fn get(&self, ability: Ability) -> bool {
+        match ability {
+            Ability::Text => self.text,
+            Ability::Visual => self.visual,
+            Ability::Local => self.local,
+            Ability::Global => self.global,
+            Ability::Decision => self.decision,
+        }
+    }
+}
+
+/// Which kinds of meta-knowledge are compared: attention probabilities and features for the
+/// four encoder abilities, logits for the decision ability.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct KindSwitches {
+    pub attn: bool,
+    pub feat: bool,
+    pub logits: bool,
+}
+
+impl Default for KindSwitches {
+    fn default() -> Self {
+        Self {
+            attn: true,
+            feat: true,
+            logits: true,
+        }
+    }
+}
+
+/// How the per-ability losses are weighed (Sec. 4.2 and its ablation alternatives).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize, Default)]
+#[serde(rename_all = "kebab-case")]
+pub enum Weighting {
+    /// MKRW: λ = K·softmax(λ̃/τ_w), λ̃ ~ N(0, 1)^M every step.
+    #[default]
+    Mkrw,
+    /// λ = 1 for every ability.
+    Equal,
+    /// λ = K·softmax(θ) with trainable θ ([`super::LearnedWeights`]).
+    Learned,
+    /// λ_i ∝ 1/‖∇ at ability i's last layer‖, normalised to sum to M.
+    GradAdjust,
+}
+
+/// The distillation configuration (MAKD + MKRW + MKTD).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct KdConfig {
+    pub abilities: AbilitySwitches,
+    pub kinds: KindSwitches,
+    /// α: L = α·KD + (1−α)·CE.
+    pub alpha: f64,
+    /// τ of the behaviour KL.
+    pub tau: f64,
+    pub weighting: Weighting,
+    /// K of MKRW (and of `learned`): the λ sum to K.
+    pub mkrw_k: f64,
+    /// τ_w of MKRW.
+    pub mkrw_temperature: f64,
+    /// β of MKTD; 0 turns MKTD off (γ = 1).
+    pub beta: f64,
+}
+
+impl Default for KdConfig {
+    fn default() -> Self {
+        Self {
+            abilities: AbilitySwitches::default(),
+            kinds: KindSwitches::default(),
+            alpha: 0.5,
+            tau: 2.0,
+            weighting: Weighting::Mkrw,
+            mkrw_k: 5.0,
+            mkrw_temperature: 4.0,
+            beta: 0.7,
+        }
+    }
+}
+
+/// An invalid [`KdConfig`]; `field` is the dotted name of the offending field.
+#[derive(Debug, Clone, PartialEq, thiserror::Error)]
+#[error("kd config field `{field}`: {reason}")]
+pub struct KdConfigError {
+    pub field: &'static str,
+    pub reason: String,
+}
+
+impl KdConfigError {
+    pub fn field(&self) -> &'static str {
+        self.field
+    }
+}
+
+fn check(ok: bool, field: &'static str, reason: impl Into<String>) -> Result<(), KdConfigError> {
+    if ok {
+        Ok(())
+    } else {
+        Err(KdConfigError {
+            field,
+            reason: reason.into(),
+        })
+    }
+}
+
+impl KdConfig {
+    pub fn validate(&self) -> Result<(), KdConfigError> {
+        let a = self.alpha;
+        check(
+            a.is_finite() && (0.0..=1.0).contains(&a),
+            "alpha",
+            format!("{a} is not in [0, 1]"),
+        )?;
+        check(
+            self.tau.is_finite() && self.tau > 0.0,
+            "tau",
+            format!("{} is not > 0", self.tau),
+        )?;
+        check(
+            self.mkrw_k.is_finite() && self.mkrw_k > 0.0,
+            "mkrw_k",
+            format!("{} is not > 0", self.mkrw_k),
+        )?;
+        check(
+            self.mkrw_temperature.is_finite() && self.mkrw_temperature > 0.0,
+            "mkrw_temperature",
+            format!("{} is not > 0", self.mkrw_temperature),
+        )?;
+        check(
+            self.beta.is_finite() && self.beta >= 0.0,
+            "beta",
+            format!("{} is not >= 0", self.beta),
+        )?;
+        let encoders_on = [
+            Ability::Text,
+            Ability::Visual,
+            Ability::Local,
+            Ability::Global,
+        ]
+        .iter()
+        .any(|&ab| self.abilities.get(ab));
+        check(
+            !encoders_on || self.kinds.attn || self.kinds.feat,
+            "kinds",
+            "an encoder ability is enabled but both `attn` and `feat` are off",
+        )?;
+        check(
+            !self.abilities.decision || self.kinds.logits,
+            "kinds.logits",
+            "the decision ability is enabled but `logits` is off",
+        )?;
+        Ok(())
+    }
+
+    /// The M enabled abilities, in [`Ability::ALL`] order; λ has one entry per element.
+    pub fn enabled_abilities(&self) -> Vec<Ability> {
+        Ability::ALL
+            .into_iter()
+            .filter(|&a| self.abilities.get(a))
+            .collect()
+    }
+}

@@ -1,0 +1,197 @@
+//! MAKD losses (Sec. 4.1, Eqs. attn/feat/kd), each per sample `[B]`, padding masked out.
+
+use candle::{DType, Device, Module, Result, Tensor, D};
+use candle_nn::{Linear, VarBuilder, VarMap};
+use rand::SeedableRng;
+use rand_chacha::ChaCha8Rng;
+use rand_distr::{Distribution, Normal};
+
+use super::KdConfig;
+use crate::model::{Ability, MetaKnowledge, MASKED_LOGIT};
+
+/// Variable-name prefix of the student→teacher projections: `kd_proj.{ability}.weight|bias`.
+pub const PROJECTION_PREFIX: &str = "kd_proj";
+
+/// Per-sample MSE of the last layer's self-attention probabilities.
+///
+/// `student` is `[B, H_s, T, T]`, `teacher` `[B, H_t, T, T]`; both are cut to their first
+/// `h = min(H_s, H_t)` heads. `mask` `[B, T]` (u8, 1 = real) selects the valid query rows and key
+/// columns. Returns `[B]`: Σ_{h,q,k valid} (A_S − A_T)² / (h · n_valid²) — a mean over valid
+/// entries (0 for a sample without valid tokens). The teacher is detached.
+pub fn attention_mse(student: &Tensor, teacher: &Tensor, mask: &Tensor) -> Result<Tensor> {
+    let teacher = teacher.detach();
+    let h = student.dim(1)?.min(teacher.dim(1)?);
+    let s = student.narrow(1, 0, h)?;
+    let t = teacher.narrow(1, 0, h)?.to_dtype(s.dtype())?;
+    let m = mask.to_dtype(s.dtype())?;
+    let pair = m.unsqueeze(2)?.broadcast_mul(&m.unsqueeze(1)?)?; // [B, T, T]
+    let sq = (s - t)?.sqr()?.broadcast_mul(&pair.unsqueeze(1)?)?; // [B, h, T, T]
+    let num = sq.flatten_from(1)?.sum(1)?;
+    let den = (pair.flatten_from(1)?.sum(1)? * h as f64)?.maximum(1.0)?;
+    num / den
+}
+
+/// Per-sample MSE between the projected student features `proj(student)` (`[B, T, d_s]` →
+/// `[B, T, d_t]`, i.e. FT_S·W_s + b_s) and the teacher features `[B, T, d_t]`, over the valid
+/// tokens of `mask` `[B, T]`. Returns `[B]`: Σ_{t valid, d} (·)² / (n_valid · d_t). The teacher
+/// is detached; the gradient reaches both the student features and the projection.
+pub fn feature_mse(
+    student: &Tensor,
+    teacher: &Tensor,
+    mask: &Tensor,
+    proj: &Linear,
+) -> Result<Tensor> {
+    let teacher = teacher.detach();
+    let p = proj.forward(student)?;
+    let t = teacher.to_dtype(p.dtype())?;
+    let d_t = t.dim(D::Minus1)?;
+    let m = mask.to_dtype(p.dtype())?;
+    let sq = (p - t)?.sqr()?.sum(D::Minus1)?; // [B, T]
+    let num = (sq * &m)?.sum(1)?;
+    let den = (m.sum(1)? * d_t as f64)?.maximum(1.0)?;
+    num / den
+}
+
+/// Per-sample behaviour distillation KL(softmax(T/τ) ‖ softmax(S/τ))·τ² over the valid
+/// candidates of `mask` `[B, C]` (u8): invalid candidates are removed from both distributions,
+/// whatever their logits. Returns `[B]`; 0 when the valid logits agree. The teacher is detached.
+pub fn behaviour_kl(student: &Tensor, teacher: &Tensor, mask: &Tensor, tau: f64) -> Result<Tensor> {
+    let teacher = teacher.detach().to_dtype(student.dtype())?;
+    let neg =
+        Tensor::full(MASKED_LOGIT, student.shape(), student.device())?.to_dtype(student.dtype())?;
+    let s = mask.where_cond(&(student / tau)?, &neg)?;
+    let t = mask.where_cond(&(teacher / tau)?, &neg)?;
+    let log_t = candle_nn::ops::log_softmax(&t, D::Minus1)?;
+    let log_s = candle_nn::ops::log_softmax(&s, D::Minus1)?;
+    let term = (log_t.exp()? * (&log_t - log_s)?)?;
+    let term = mask.where_cond(&term, &term.zeros_like()?)?;
+    term.sum(D::Minus1)? * (tau * tau)
+}
+
+/// The learned student→teacher projections (W_s, b_s) of the feature loss, one
+/// `candle_nn::Linear` per encoder ability, named `kd_proj.{ability}.{weight,bias}`.
+///
+/// **Training-only parameters.** Build them in their own `VarMap` (not the student's), give
+/// that map's variables to the optimizer alongside the student's, and never save it with the
+/// student checkpoint: the exported student is the student's `VarMap` alone.
+#[derive(Debug, Clone)]
+pub struct KdProjections {
+    layers: Vec<(Ability, Linear)>,
+}
+
+impl KdProjections {
+    /// Projections `student_hidden → teacher_hidden` for each of `abilities` (the decision ability
+    /// is skipped), read from / created in `vb` under [`PROJECTION_PREFIX`]. Fresh variables get
+    /// candle's default initialisation; prefer [`Self::seeded`] for reproducible runs.
+    pub fn new(
+        vb: VarBuilder,
+        abilities: &[Ability],
+        student_hidden: usize,
+        teacher_hidden: usize,
+    ) -> Result<Self> {
+        let vb = vb.pp(PROJECTION_PREFIX);
+        let mut layers = Vec::new();
+        for &a in abilities {
+            if a == Ability::Decision {
+                continue;
+            }
+            let lin = candle_nn::linear(student_hidden, teacher_hidden, vb.pp(a.name()))?;
+            layers.push((a, lin));
+        }
+        Ok(Self { layers })
+    }
+
+    /// Like [`Self::new`] in `varmap` (f32 on `device`), then initialises every `kd_proj.*`
+    /// variable from a `ChaCha8Rng` seeded with `seed` (weights N(0, 0.02²), biases 0), so
+    /// candle's own RNG is never used.
+    pub fn seeded(
+        varmap: &VarMap,
+        abilities: &[Ability],
+        student_hidden: usize,
+        teacher_hidden: usize,
+        seed: u64,
+        device: &Device,
+    ) -> Result<Self> {
+        let vb = VarBuilder::from_varmap(varmap, DType::F32, device);
+        let this = Self::new(vb, abilities, student_hidden, teacher_hidden)?;
+        let data = varmap.data().lock().expect("varmap lock poisoned");
+        let mut names: Vec<&String> = data
+            .keys()
+            .filter(|n| n.starts_with(&format!("{PROJECTION_PREFIX}.")))
+            .collect();
+        names.sort();
+        let mut rng = ChaCha8Rng::seed_from_u64(seed);
+        let normal = Normal::new(0.0f32, 0.02).expect("valid normal");
+        for name in names {
+            let var = &data[name];
+            let n = var.elem_count();
+            let values: Vec<f32> = if name.ends_with(".bias") {
+                vec![0.0; n]
+            } else {
+                (0..n).map(|_| normal.sample(&mut rng)).collect()
+            };
+            let t = Tensor::from_vec(values, var.shape(), var.device())?.to_dtype(var.dtype())?;
+            var.set(&t)?;
+        }
+        drop(data);
+        Ok(this)
+    }
+
+    /// The projection of `ability`, if it has one.
+    pub fn get(&self, ability: Ability) -> Option<&Linear> {
+        self.layers
+            .iter()
+            .find(|(a, _)| *a == ability)
+            .map(|(_, l)| l)
+    }
+}
+
+/// The MAKD loss of every enabled ability of `cfg`, per sample: for an encoder ability the sum
+/// of its enabled kinds ([`attention_mse`], [`feature_mse`]), for the decision ability
+/// [`behaviour_kl`] with `cfg.tau`. Masks are the student's (same trajectory as the teacher's).
+/// The order is [`KdConfig::enabled_abilities`], the order λ must follow.
+pub fn makd_losses(
+    cfg: &KdConfig,
+    student: &MetaKnowledge,
+    teacher: &MetaKnowledge,
+    proj: &KdProjections,
+) -> Result<Vec<(Ability, Tensor)>> {
+    let mut out = Vec::new();
+    for ability in cfg.enabled_abilities() {
+        let loss = match (student.encoder(ability), teacher.encoder(ability)) {
+            (Some(s), Some(t)) => {
+                let mut loss: Option<Tensor> = None;
+                if cfg.kinds.attn {
+                    loss = Some(attention_mse(&s.attn, &t.attn, &s.mask)?);
+                }
+                if cfg.kinds.feat {
+                    let p = proj.get(ability).ok_or_else(|| {
+                        candle::Error::Msg(format!("no kd projection for {}", ability.name()))
+                    })?;
+                    let f = feature_mse(&s.hidden, &t.hidden, &s.mask, p)?;
+                    loss = Some(match loss {
+                        Some(l) => (l + f)?,
+                        None => f,
+                    });
+                }
+                match loss {
+                    Some(l) => l,
+                    None => continue,
+                }
+            }
+            _ => {
+                if !cfg.kinds.logits {
+                    continue;
+                }
+                behaviour_kl(
+                    &student.decision.logits,
+                    &teacher.decision.logits,
+                    &student.decision.mask,
+                    cfg.tau,
+                )?
+            }
+        };
+        out.push((ability, loss));
+    }
+    Ok(out)
+}
