@@ -13,6 +13,8 @@
 //! This is how a frozen teacher runs "on the student's own trajectory" in S2/S4 (Sec. 4.4).
 //!
 //! Episodes end on stop, after `max_action_len` decisions, or when no unvisited node is left.
+//! An agent acting by itself (sampling, greedy) then walks back to the visited node where its
+//! stop probability was highest, as DUET does; the expert's walk ends where it stops.
 
 use std::collections::HashMap;
 use std::f64::consts::PI;
@@ -79,6 +81,8 @@ struct EpisodeMap<'g> {
     /// the views that saw it while unvisited. Bank rows are the same for every agent.
     visited_row: Vec<Option<usize>>,
     seen_rows: Vec<Vec<usize>>,
+    /// Per node slot: the leader's stop probability when it stood there (−∞ if never).
+    stop_prob: Vec<f32>,
     trajectory: Vec<Pose>,
     done: bool,
 }
@@ -108,7 +112,31 @@ impl<'g> EpisodeMap<'g> {
         self.last_step.push(0);
         self.visited_row.push(None);
         self.seen_rows.push(Vec::new());
+        self.stop_prob.push(f32::NEG_INFINITY);
         s
+    }
+
+    /// Ends the episode. Like DUET, an agent that acts by itself finishes at the visited node
+    /// where its stop probability was highest, walking back there through visited nodes: it
+    /// may have passed the goal before deciding to stop, and the map remembers where.
+    fn finish(&mut self, return_to_best_stop: bool) {
+        self.done = true;
+        if !return_to_best_stop {
+            return;
+        }
+        let best = (0..self.nodes.len())
+            .filter(|&s| self.visited[s])
+            .max_by(|&a, &b| {
+                self.stop_prob[a]
+                    .total_cmp(&self.stop_prob[b])
+                    .then(b.cmp(&a))
+            });
+        if let Some(s) = best {
+            let node = self.nodes[s];
+            if node != self.at && self.stop_prob[s].is_finite() {
+                self.travel_to(node);
+            }
+        }
     }
 
     fn selectable(&self) -> impl Iterator<Item = usize> + '_ {
@@ -174,7 +202,7 @@ impl<'g> EpisodeMap<'g> {
             if u == goal {
                 break;
             }
-            if !self.visited[u] {
+            if u != start && !self.visited[u] {
                 continue; // frontier nodes are not passed through
             }
             for nb in self.graph.neighbours(self.nodes[u]) {
@@ -288,6 +316,7 @@ pub fn rollout(
             last_step: vec![],
             visited_row: vec![],
             seen_rows: vec![],
+            stop_prob: vec![],
             trajectory: vec![Pose::new(e.start().to_string(), e.heading, 0.0)],
             done: false,
         });
@@ -433,27 +462,26 @@ pub fn rollout(
             texts: &texts,
         })?;
         let logits: Vec<Vec<f32>> = outputs[leader].logits.to_vec2()?;
+        // The expert's own walk ends where it stops, at the goal.
+        let return_to_best_stop = opts.policy != Policy::Expert;
         for (i, &b) in active.iter().enumerate() {
+            let m = &mut maps[b];
+            let here = m.slot[&m.at];
+            m.stop_prob[here] = softmax_at(&logits[i], 0);
             let action = match opts.policy {
                 Policy::Expert => experts[i] as usize,
                 Policy::Greedy => argmax(&logits[i]),
                 Policy::Sample => sample(&logits[i], rng),
             };
-            let m = &mut maps[b];
             if action == 0 {
-                m.done = true;
+                m.finish(return_to_best_stop);
                 continue;
             }
             let target = m.nodes[action - 1];
             m.travel_to(target);
-            if t + 1 == opts.max_action_len {
-                m.done = true;
-            }
-        }
-        // An episode whose map has no unvisited node left ends where it is.
-        for &b in &active {
-            if maps[b].selectable().next().is_none() {
-                maps[b].done = true;
+            if t + 1 == opts.max_action_len || m.selectable().next().is_none() {
+                // Out of decisions, or nothing left to explore.
+                m.finish(return_to_best_stop);
             }
         }
     }
@@ -599,6 +627,13 @@ fn graph_input(
     })
 }
 
+/// softmax(logits)[k], computed stably.
+fn softmax_at(logits: &[f32], k: usize) -> f32 {
+    let max = logits.iter().copied().fold(f32::NEG_INFINITY, f32::max);
+    let total: f32 = logits.iter().map(|&l| (l - max).exp()).sum();
+    (logits[k] - max).exp() / total
+}
+
 fn argmax(logits: &[f32]) -> usize {
     logits
         .iter()
@@ -620,4 +655,91 @@ fn sample(logits: &[f32], rng: &mut ChaCha8Rng) -> usize {
         u -= w;
     }
     argmax(logits)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::env::graph::ConnectivityEntry;
+
+    /// A corridor a — b — c — d, 2 m apart along +y.
+    fn corridor() -> NavGraph {
+        let n = 4;
+        let entries: Vec<ConnectivityEntry> = (0..n)
+            .map(|i| {
+                let mut pose = vec![0.0; 16];
+                pose[7] = 2.0 * i as f64;
+                ConnectivityEntry {
+                    image_id: ["a", "b", "c", "d"][i].to_string(),
+                    pose,
+                    included: true,
+                    unobstructed: (0..n).map(|j| j + 1 == i || i + 1 == j).collect(),
+                    visible: vec![],
+                    height: None,
+                }
+            })
+            .collect();
+        NavGraph::from_entries("corridor", &entries).unwrap()
+    }
+
+    fn walked_to_d(g: &NavGraph) -> EpisodeMap<'_> {
+        let mut m = EpisodeMap {
+            graph: g,
+            goal: 1,
+            at: 0,
+            heading: 0.0,
+            nodes: vec![],
+            slot: HashMap::new(),
+            visited: vec![],
+            last_step: vec![],
+            visited_row: vec![],
+            seen_rows: vec![],
+            stop_prob: vec![],
+            trajectory: vec![Pose::new("a", 0.0, 0.0)],
+            done: false,
+        };
+        // Visit a, b, c with stop probabilities 0.1, 0.7, 0.2, then move on to d.
+        for (node, p) in [(0, 0.1), (1, 0.7), (2, 0.2)] {
+            let s = m.slot_of(node);
+            m.visited[s] = true;
+            m.stop_prob[s] = p;
+            for nb in g.neighbours(node).to_vec() {
+                m.slot_of(nb.node);
+            }
+            let next = node + 1;
+            m.travel_to(next);
+        }
+        m
+    }
+
+    #[test]
+    fn finishing_walks_back_to_the_most_likely_stop_through_adjacent_steps() {
+        let g = corridor();
+        let mut m = walked_to_d(&g);
+        assert_eq!(m.at, 3);
+        m.finish(true);
+        assert!(m.done);
+        let ids: Vec<&str> = m.trajectory.iter().map(|p| p.viewpoint.as_str()).collect();
+        assert_eq!(
+            ids,
+            ["a", "b", "c", "d", "c", "b"],
+            "back to b, one edge at a time"
+        );
+    }
+
+    #[test]
+    fn the_expert_finishes_where_it_stands() {
+        let g = corridor();
+        let mut m = walked_to_d(&g);
+        m.finish(false);
+        assert_eq!(m.trajectory.last().unwrap().viewpoint, "d");
+    }
+
+    #[test]
+    fn softmax_at_matches_the_definition() {
+        let p = softmax_at(&[0.0, (2f32).ln(), MASKED], 1);
+        assert!((p - 2.0 / 3.0).abs() < 1e-6, "{p}");
+    }
+
+    const MASKED: f32 = crate::model::MASKED_LOGIT;
 }
