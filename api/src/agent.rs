@@ -103,8 +103,8 @@ impl AgentConfig {
     /// A paper preset (`paper-l|b|m|s`, Table 3: 6 text / 2 panorama / 3 cross-modal layers,
     /// hidden 768/384/256/128, heads hidden/64, FFN 4×, RoBERTa vocabulary, CLIP features) or a
     /// tiny CPU preset (`tiny-l|b|m|s`: hidden 64/48/32/16, 2/1/1 layers, heads hidden/16).
-    /// Tiny presets carry placeholder `vocab_size` and `feat_dim`: set them from the dataset with
-    /// [`Self::with_vocab`] and [`Self::with_feat_dim`].
+    /// Tiny presets carry a default `vocab_size` and `feat_dim`; chain specs take both from the
+    /// dataset, and code sets them with [`Self::with_vocab`] and [`Self::with_feat_dim`].
     pub fn preset(name: &str) -> Option<Self> {
         let paper = |hidden: usize| AgentConfig {
             vocab_size: 50265,

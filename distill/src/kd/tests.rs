@@ -230,7 +230,7 @@ fn var(rng: &mut ChaCha8Rng, shape: &[usize]) -> Var {
     Var::from_tensor(&f32s(&v, shape)).unwrap()
 }
 
-/// A fake step's knowledge whose every tensor is a function of a fresh Var.
+/// A hand-built step's knowledge whose every tensor is a function of a fresh Var.
 fn knowledge(rng: &mut ChaCha8Rng, heads: usize, hidden: usize) -> (MetaKnowledge, Vec<Var>) {
     let (b, t, c) = (2, 3, 4);
     let mut vars = Vec::new();
@@ -274,7 +274,7 @@ fn knowledge(rng: &mut ChaCha8Rng, heads: usize, hidden: usize) -> (MetaKnowledg
     )
 }
 
-/// Full MAKD + MKRW + MKTD + combine on fake knowledge: the teacher's Vars get no gradient,
+/// Full MAKD + MKRW + MKTD + combine on hand-built knowledge: the teacher's Vars get no gradient,
 /// every student Var and every projection Var gets a non-zero one, projections live only in
 /// the KD VarMap, and learned weights get a gradient too.
 #[test]
