@@ -96,6 +96,29 @@ pub struct ConnectivityEntry {
     pub height: Option<f64>,
 }
 
+impl ConnectivityEntry {
+    /// An entry at `position` with an identity rotation, as small hand-built graphs need.
+    pub fn at(
+        id: impl Into<String>,
+        position: [f64; 3],
+        included: bool,
+        unobstructed: Vec<bool>,
+    ) -> Self {
+        let [x, y, z] = position;
+        let pose = vec![
+            1.0, 0.0, 0.0, x, 0.0, 1.0, 0.0, y, 0.0, 0.0, 1.0, z, 0.0, 0.0, 0.0, 1.0,
+        ];
+        ConnectivityEntry {
+            image_id: id.into(),
+            pose,
+            included,
+            unobstructed,
+            visible: vec![],
+            height: None,
+        }
+    }
+}
+
 impl NavGraph {
     /// Reads `{scan}_connectivity.json`.
     pub fn load(path: &Path, scan: &str) -> Result<Self> {
@@ -328,18 +351,7 @@ mod tests {
     use super::*;
 
     fn entry(id: &str, pos: [f64; 3], included: bool, open: &[bool]) -> ConnectivityEntry {
-        let mut pose = vec![0.0; 16];
-        pose[3] = pos[0];
-        pose[7] = pos[1];
-        pose[11] = pos[2];
-        ConnectivityEntry {
-            image_id: id.into(),
-            pose,
-            included,
-            unobstructed: open.to_vec(),
-            visible: vec![],
-            height: None,
-        }
+        ConnectivityEntry::at(id, pos, included, open.to_vec())
     }
 
     /// a(0,0) — b(3,0) — c(3,4), plus a–c directly (5 m), and an excluded d linked to a.

@@ -148,23 +148,13 @@ mod tests {
         let entries: Vec<ConnectivityEntry> = (0..n)
             .map(|i| {
                 let (x, y) = (f64::from(i % 3) * 2.0, f64::from(i / 3) * 2.0);
-                let mut pose = vec![0.0; 16];
-                pose[3] = x;
-                pose[7] = y;
                 let unobstructed = (0..n)
                     .map(|j| {
                         let (dx, dy) = (i % 3 - j % 3, i / 3 - j / 3);
                         dx.abs() + dy.abs() == 1
                     })
                     .collect();
-                ConnectivityEntry {
-                    image_id: format!("v{i}"),
-                    pose,
-                    included: true,
-                    unobstructed,
-                    visible: vec![],
-                    height: None,
-                }
+                ConnectivityEntry::at(format!("v{i}"), [x, y, 0.0], true, unobstructed)
             })
             .collect();
         NavGraph::from_entries("grid", &entries).unwrap()

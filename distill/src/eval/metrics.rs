@@ -364,18 +364,7 @@ mod tests {
     use crate::eval::submission::Pose;
 
     fn entry(id: &str, pos: [f64; 3], open: &[bool]) -> ConnectivityEntry {
-        let mut pose = vec![0.0; 16];
-        pose[3] = pos[0];
-        pose[7] = pos[1];
-        pose[11] = pos[2];
-        ConnectivityEntry {
-            image_id: id.into(),
-            pose,
-            included: true,
-            unobstructed: open.to_vec(),
-            visible: vec![],
-            height: None,
-        }
+        ConnectivityEntry::at(id, pos, true, open.to_vec())
     }
 
     /// A corridor with a side room, all on the floor (z = 0):

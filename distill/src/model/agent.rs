@@ -30,6 +30,15 @@ fn ones_mask(b: usize, n: usize, dev: &Device) -> Result<Tensor> {
     Tensor::ones((b, n), DType::U8, dev)
 }
 
+/// Head scores `[B, 2+K]` over [STOP], [MEM] and K tokens → logits `[B, 1+K]`: [STOP] then the
+/// tokens ([MEM] is never an action).
+fn drop_mem_score(scores: &Tensor, k: usize) -> Result<Tensor> {
+    Tensor::cat(
+        &[&scores.narrow(1, 0, 1)?, &scores.narrow(1, SPECIAL, k)?],
+        1,
+    )
+}
+
 fn check_dims(what: &str, t: &Tensor, want: &[usize]) -> Result<()> {
     if t.dims() != want {
         bail!("{what}: expected shape {want:?}, got {:?}", t.dims())
@@ -378,11 +387,7 @@ impl LocalEncoder {
         let mask = Tensor::cat(&[&ones_mask(b, SPECIAL, x.device())?, &pano.mask], 1)?;
         let res = run_cross(&self.layers, x, text, &key_bias(&mask)?, mask, train, rng)?;
         let scores = self.head.forward(&res.hidden)?; // [B, 2+V]
-        let logits = Tensor::cat(
-            &[&scores.narrow(1, 0, 1)?, &scores.narrow(1, SPECIAL, v)?],
-            1,
-        )?;
-        Ok((res, logits))
+        Ok((res, drop_mem_score(&scores, v)?))
     }
 }
 
@@ -469,11 +474,7 @@ impl GlobalEncoder {
         debug_assert_eq!(self_bias.dim(1)?, self.heads);
         let res = run_cross(&self.layers, x, text, &self_bias, mask, train, rng)?;
         let scores = self.head.forward(&res.hidden)?; // [B, 2+N]
-        let logits = Tensor::cat(
-            &[&scores.narrow(1, 0, 1)?, &scores.narrow(1, SPECIAL, n)?],
-            1,
-        )?;
-        Ok((res, logits))
+        Ok((res, drop_mem_score(&scores, n)?))
     }
 }
 

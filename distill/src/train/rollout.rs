@@ -667,16 +667,12 @@ mod tests {
         let n = 4;
         let entries: Vec<ConnectivityEntry> = (0..n)
             .map(|i| {
-                let mut pose = vec![0.0; 16];
-                pose[7] = 2.0 * i as f64;
-                ConnectivityEntry {
-                    image_id: ["a", "b", "c", "d"][i].to_string(),
-                    pose,
-                    included: true,
-                    unobstructed: (0..n).map(|j| j + 1 == i || i + 1 == j).collect(),
-                    visible: vec![],
-                    height: None,
-                }
+                ConnectivityEntry::at(
+                    ["a", "b", "c", "d"][i],
+                    [0.0, 2.0 * i as f64, 0.0],
+                    true,
+                    (0..n).map(|j| j + 1 == i || i + 1 == j).collect(),
+                )
             })
             .collect();
         NavGraph::from_entries("corridor", &entries).unwrap()
