@@ -2,4 +2,5 @@
 //! validation. Nothing here trains or talks to the network.
 
 pub mod agent;
+pub mod kd;
 pub mod spec;

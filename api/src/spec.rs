@@ -10,6 +10,7 @@ use std::path::PathBuf;
 use serde::{Deserialize, Serialize};
 
 use crate::agent::{AgentConfig, AgentSpec};
+use crate::kd::KdConfig;
 
 /// A whole chain request.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
@@ -24,7 +25,20 @@ pub struct ChainSpec {
     pub chain: Vec<String>,
     /// S1 (training the first model from scratch).
     #[serde(default)]
-    pub s1: S1Settings,
+    pub s1: StageSettings,
+    /// S2 (the first student distilled from the frozen S1 model).
+    #[serde(default)]
+    pub s2: StageSettings,
+    /// Every S3 (teacher and student co-trained). The paper lowers the learning rate here
+    /// (5e-6 against 5e-5, Sec. 5.1); set `lr` accordingly, the default is the shared one.
+    #[serde(default)]
+    pub s3: StageSettings,
+    /// Every S4 (a refined student teaching the next model); absent = the `[s2]` settings.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub s4: Option<StageSettings>,
+    /// What S2–S4 distil and how (MAKD, MKRW, MKTD).
+    #[serde(default)]
+    pub kd: KdConfig,
 }
 
 /// Where the episodes come from.
@@ -60,9 +74,12 @@ pub struct R2rSpec {
 }
 
 /// The knobs of S1, with the defaults the demo uses.
+/// The settings of S1 (kept under its old name).
+pub type S1Settings = StageSettings;
+
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields, default)]
-pub struct S1Settings {
+pub struct StageSettings {
     pub iterations: usize,
     pub batch_size: usize,
     pub lr: f64,
@@ -92,9 +109,9 @@ pub struct S1Settings {
     pub seed: u64,
 }
 
-impl Default for S1Settings {
+impl Default for StageSettings {
     fn default() -> Self {
-        S1Settings {
+        StageSettings {
             iterations: 300,
             batch_size: 16,
             lr: 1e-3,
@@ -228,7 +245,25 @@ impl ChainSpec {
                 .into_config()
                 .map_err(|e| err(format!("models.{name}.{}", e.field()), e.to_string()))?;
         }
-        self.s1.validate("s1")
+        self.s1.validate("s1")?;
+        self.s2.validate("s2")?;
+        self.s3.validate("s3")?;
+        if let Some(s4) = &self.s4 {
+            s4.validate("s4")?;
+        }
+        self.kd
+            .validate()
+            .map_err(|e| err(format!("kd.{}", e.field()), e.reason.clone()))
+    }
+
+    /// The settings a stage of `kind` runs with.
+    pub fn settings(&self, kind: StageKind) -> &StageSettings {
+        match kind {
+            StageKind::S1 => &self.s1,
+            StageKind::S2 => &self.s2,
+            StageKind::S3 => &self.s3,
+            StageKind::S4 => self.s4.as_ref().unwrap_or(&self.s2),
+        }
     }
 
     /// The resolved config of a model, with vocabulary and feature width taken from the
@@ -275,7 +310,7 @@ fn valid_name(name: &str) -> bool {
             .all(|b| b.is_ascii_alphanumeric() || b == b'-' || b == b'_')
 }
 
-impl S1Settings {
+impl StageSettings {
     fn validate(&self, at: &str) -> Result<(), SpecError> {
         let f = |name: &str| format!("{at}.{name}");
         for (name, v, min) in [
@@ -464,6 +499,44 @@ iterations = 10
     }
 
     #[test]
+    fn s4_defaults_to_s2_and_kd_to_the_papers_values() {
+        let spec = ChainSpec::from_toml(&format!("{DEMO}\n[s2]\niterations = 7\n")).unwrap();
+        assert_eq!(spec.settings(StageKind::S4).iterations, 7);
+        assert_eq!(spec.settings(StageKind::S3).iterations, 300);
+        let spec = ChainSpec::from_toml(&format!(
+            "{DEMO}\n[s2]\niterations = 7\n[s4]\niterations = 9\n"
+        ))
+        .unwrap();
+        assert_eq!(spec.settings(StageKind::S4).iterations, 9);
+        let kd = &spec.kd;
+        assert_eq!(
+            (kd.alpha, kd.tau, kd.mkrw_k, kd.mkrw_temperature, kd.beta),
+            (0.5, 2.0, 5.0, 4.0, 0.7)
+        );
+    }
+
+    #[test]
+    fn every_config_in_the_repository_is_a_valid_spec() {
+        let root = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("../configs");
+        let mut files = vec![];
+        for dir in [root.clone(), root.join("ablations")] {
+            for entry in std::fs::read_dir(&dir).unwrap() {
+                let path = entry.unwrap().path();
+                if path.extension().is_some_and(|e| e == "toml") {
+                    files.push(path);
+                }
+            }
+        }
+        assert!(files.len() >= 22, "{files:?}");
+        for f in &files {
+            let text = std::fs::read_to_string(f).unwrap();
+            if let Err(e) = ChainSpec::from_toml(&text) {
+                panic!("{}: {e}", f.display());
+            }
+        }
+    }
+
+    #[test]
     fn toml_json_round_trip() {
         let spec = ChainSpec::from_toml(DEMO).unwrap();
         let json = serde_json::to_string(&spec).unwrap();
@@ -479,6 +552,8 @@ iterations = 10
                 "models.X.preset",
                 "unknown preset",
             ),
+            ("[kd]\nbeta = -1.0", "kd.beta", "not >= 0"),
+            ("[s3]\nlr = 2.0", "s3.lr", "must be in"),
             (
                 "[models.Y]\npreset = \"tiny-l\"\nhidden = 62",
                 "models.Y.heads",

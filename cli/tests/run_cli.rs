@@ -37,6 +37,19 @@ batch_size = 4
 eval_every = 3
 resume_every = 1
 seed = 2
+
+[s2]
+iterations = 2
+batch_size = 4
+eval_every = 2
+eval_episodes = 6
+teacher_forcing_only = 1
+
+[s3]
+iterations = 1
+batch_size = 4
+lr = 1e-4
+eval_episodes = 6
 "#;
 
 fn stderr(o: &Output) -> String {
@@ -146,7 +159,7 @@ fn run_until_s1_then_eval_checkpoint_reproduces_the_reported_metrics() {
     let blind: serde_json::Value = serde_json::from_slice(&o.stdout).unwrap();
     assert_eq!(blind["episodes"], got["episodes"]);
 
-    // Running again skips the finished stage; the next stage kind says it is not implemented.
+    // Running again skips the finished stage and runs the rest of the chain: S2, then S3.
     let o = icod(
         &[
             "run",
@@ -156,13 +169,78 @@ fn run_until_s1_then_eval_checkpoint_reproduces_the_reported_metrics() {
         ],
         tmp.path(),
     );
-    assert_eq!(o.status.code(), Some(2));
     let err = stderr(&o);
+    assert!(o.status.success(), "{err}");
     assert!(err.contains("s1:L: finished earlier, skipped"), "{err}");
-    assert!(
-        err.contains("s2:L>S") && err.contains("not implemented"),
-        "{err}"
+    let read = |p: &str| -> serde_json::Value {
+        serde_json::from_str(&std::fs::read_to_string(out.join(p)).unwrap()).unwrap()
+    };
+    let s2 = read("stages/s2-L-S/stage.json");
+    let models = s2["models"].as_array().unwrap();
+    assert_eq!(models.len(), 2);
+    assert_eq!(models[0]["name"], "L");
+    assert_eq!(models[0]["trained"], false);
+    assert_eq!(models[1]["name"], "S");
+    assert_eq!(models[1]["trained"], true);
+    // S3 starts from S2's student and S1's teacher and hands on both.
+    let s3 = read("stages/s3-L-S/stage.json");
+    for m in s3["models"].as_array().unwrap() {
+        let file = out.join(m["output"].as_str().unwrap());
+        assert!(file.starts_with(out.join("stages/s3-L-S")), "{file:?}");
+        assert!(file.is_file(), "{file:?}");
+    }
+    let report = read("report.json");
+    let names: Vec<&str> = report["models"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .map(|m| m["model"].as_str().unwrap())
+        .collect();
+    assert_eq!(names, ["L", "S"]);
+    for m in report["models"].as_array().unwrap() {
+        assert_eq!(m["stage"], "s3:L<>S");
+        assert!(m["fps"].as_f64().unwrap() > 0.0);
+        assert!(m["params_m"].as_f64().unwrap() > 0.0);
+    }
+    // The S3 row's "after" is the S3 stage record's, "before" S3's own validation.
+    let row = &report["s3"][0];
+    assert_eq!(row["stage"], "s3:L<>S");
+    let s3_models = s3["models"].as_array().unwrap();
+    for (i, m) in row["models"].as_array().unwrap().iter().enumerate() {
+        let unseen = |key: &str| {
+            s3_models[i][key]
+                .as_array()
+                .unwrap()
+                .iter()
+                .find(|e| e[0] == "val_unseen")
+                .unwrap()[1]
+                .clone()
+        };
+        assert_eq!(m["before_unseen"], unseen("before"));
+        assert_eq!(m["after_unseen"], unseen("after"));
+    }
+    let md = std::fs::read_to_string(out.join("report.md")).unwrap();
+    for needle in [
+        "| L | s3:L<>S |",
+        "| S | s3:L<>S |",
+        "| s3:L<>S | L |",
+        "| s3:L<>S | S |",
+    ] {
+        assert!(md.contains(needle), "{needle} in\n{md}");
+    }
+    // A third run has nothing left to do.
+    let o = icod(
+        &[
+            "run",
+            spec.to_str().unwrap(),
+            "--out",
+            out.to_str().unwrap(),
+        ],
+        tmp.path(),
     );
+    let err = stderr(&o);
+    assert!(o.status.success(), "{err}");
+    assert_eq!(err.matches("finished earlier, skipped").count(), 3, "{err}");
 }
 
 #[test]
@@ -178,6 +256,12 @@ fn bad_specs_and_arguments_exit_2_naming_the_problem() {
             "chain[1]",
         ),
         (TINY.replace("seed = 2", "seed = 2\nlr = -1.0"), "s1.lr"),
+        (TINY.replace("lr = 1e-4", "lr = 0.0"), "s3.lr"),
+        (format!("{TINY}\n[kd]\nalpha = 1.5\n"), "kd.alpha"),
+        (
+            format!("{TINY}\n[kd]\nweighting = \"random\"\n"),
+            "line 38: unknown variant `random`",
+        ),
         (
             TINY.replace("seed = 2", "seed = 2\nbatchsize = 3"),
             "batchsize",

@@ -18,6 +18,8 @@ use super::profile::chain_configs;
 pub enum BenchCommand {
     /// Decision steps per second (FPS) of every model of a chain.
     Infer(InferArgs),
+    /// Training iterations and episodes per second of every stage of a chain.
+    Train(super::bench_train::TrainArgs),
 }
 
 #[derive(Debug, Args)]
@@ -49,6 +51,7 @@ pub struct InferResult {
 pub fn run(cmd: BenchCommand) -> anyhow::Result<()> {
     match cmd {
         BenchCommand::Infer(args) => infer(args),
+        BenchCommand::Train(args) => super::bench_train::train(args),
     }
 }
 
@@ -110,7 +113,7 @@ fn inputs(agent: &Agent, batch: usize) -> candle::Result<StepInputs> {
 
 /// Times one decision (panorama encoding, local and global encoders, fused decision; the text
 /// is encoded once per episode and not counted), repeated for `seconds`.
-fn time_steps(agent: &Agent, batch: usize, seconds: f64) -> candle::Result<(usize, Duration)> {
+pub fn time_steps(agent: &Agent, batch: usize, seconds: f64) -> candle::Result<(usize, Duration)> {
     let x = inputs(agent, batch)?;
     let mut rng = ChaCha8Rng::seed_from_u64(0);
     let text = agent.encode_text(&x.tokens, &x.text_mask, false, &mut rng)?;

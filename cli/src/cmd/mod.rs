@@ -1,8 +1,10 @@
 //! One module per subcommand group: each parses its arguments with clap and calls the library.
 
 pub mod bench;
+pub mod bench_train;
 pub mod common;
 pub mod dataset;
 pub mod eval;
 pub mod profile;
+pub mod report;
 pub mod run;

@@ -13,6 +13,7 @@ use anyhow::{bail, Context};
 use clap::Args;
 use icod_api::spec::{ChainSpec, StageKind, StagePlan};
 use icod_distill::train::data::open_dataset;
+use icod_distill::train::distill::{run_distill, DistillInputs, Mode, ModelOutcome, StudentInit};
 use icod_distill::train::s1::run_s1;
 use icod_distill::train::{CheckpointKind, MetricPoint, Reporter};
 use indicatif::{ProgressBar, ProgressStyle};
@@ -37,14 +38,25 @@ pub struct RunArgs {
 }
 
 /// What a finished stage leaves in `stage.json`.
-#[derive(Debug, Serialize, Deserialize)]
+#[derive(Debug, Clone, Serialize, Deserialize)]
 pub struct StageRecord {
     pub id: String,
     pub status: String,
     pub seconds: f64,
     pub best_step: Option<usize>,
-    /// `[split, metrics]` of the final validation.
+    /// `[split, metrics]` of the final validation (S1).
     pub final_eval: Vec<(String, icod_distill::eval::Summary)>,
+    /// Each model of the stage: before, after, and the checkpoint it hands on (paths relative
+    /// to the run directory).
+    #[serde(default)]
+    pub models: Vec<ModelOutcome>,
+}
+
+impl StageRecord {
+    /// The checkpoint this stage hands on for `model`, if it touched it.
+    pub fn output_of(&self, model: &str) -> Option<&ModelOutcome> {
+        self.models.iter().find(|m| m.name == model)
+    }
 }
 
 /// A stage's directory name: `s1:L` → `s1-L`, `s3:L<>B` → `s3-L-B`.
@@ -70,10 +82,10 @@ impl Reporter for LocalReporter {
         for p in points {
             serde_json::to_writer(&mut self.metrics, p)?;
             self.metrics.write_all(b"\n")?;
-            match p.key.as_str() {
-                "loss" => self.last_loss = Some(p.value),
-                "val_unseen/sr" => self.last_sr = Some(p.value),
-                _ => {}
+            if p.key == "loss" {
+                self.last_loss = Some(p.value);
+            } else if p.key == "val_unseen/sr" || p.key.ends_with("/val_unseen/sr") {
+                self.last_sr = Some(p.value);
             }
         }
         self.metrics.flush()?;
@@ -138,32 +150,145 @@ pub fn run(args: RunArgs) -> anyhow::Result<()> {
         dataset.split("train")?.len(),
         &dataset.fingerprint()[..12]
     );
+    let mut records: Vec<StageRecord> = Vec::new();
     for stage in &stages[..=last] {
         let dir = stage_dir(&args.out, &stage.id);
         let record_file = dir.join("stage.json");
         if record_file.is_file() {
+            let record: StageRecord = serde_json::from_str(&std::fs::read_to_string(&record_file)?)
+                .with_context(|| format!("{}: not a stage record", record_file.display()))?;
             eprintln!("{}: finished earlier, skipped", stage.id);
+            records.push(record);
             continue;
         }
         std::fs::create_dir_all(&dir)?;
         let started = Instant::now();
-        let record = match stage.kind {
+        let mut record = match stage.kind {
             StageKind::S1 => run_s1_stage(&spec, stage, &dataset, feat_dim, &dir)?,
-            other => bail!(
-                "{}: stage kind {} is not implemented yet; run with --until {}",
-                stage.id,
-                other.as_str(),
-                stages[0].id
-            ),
+            StageKind::S2 | StageKind::S3 | StageKind::S4 => {
+                run_distill_stage(&spec, stage, &dataset, feat_dim, &args.out, &records, &dir)?
+            }
         };
-        let record = StageRecord {
-            seconds: started.elapsed().as_secs_f64(),
-            ..record
-        };
+        record.seconds = started.elapsed().as_secs_f64();
+        for m in &mut record.models {
+            relativise(&mut m.output, &args.out);
+            if let Some(last) = &mut m.last {
+                relativise(last, &args.out);
+            }
+        }
         std::fs::write(&record_file, serde_json::to_string_pretty(&record)?)?;
         print_stage(&record);
+        records.push(record);
     }
+    let report = super::report::build(&spec, &stages, &records, &args.out)?;
+    super::report::write(&args.out, &report)?;
+    eprintln!(
+        "report: {} and {}",
+        args.out.join("report.md").display(),
+        args.out.join("report.json").display()
+    );
     Ok(())
+}
+
+/// Stores `path` relative to the run directory, so the directory can be moved.
+fn relativise(path: &mut PathBuf, out: &Path) {
+    if let Ok(rel) = path.strip_prefix(out) {
+        *path = rel.to_path_buf();
+    }
+}
+
+/// The newest checkpoint of `model` among the finished stages.
+fn checkpoint_of(model: &str, records: &[StageRecord], out: &Path) -> anyhow::Result<PathBuf> {
+    records
+        .iter()
+        .rev()
+        .find_map(|r| r.output_of(model))
+        .map(|m| out.join(&m.output))
+        .with_context(|| format!("no finished stage has produced model {model}"))
+}
+
+fn progress_bar(id: &str, iterations: usize) -> ProgressBar {
+    let bar = ProgressBar::new(iterations as u64);
+    bar.set_style(
+        ProgressStyle::with_template(
+            "{prefix:>10} [{bar:30}] {pos}/{len} it  {elapsed_precise} eta {eta}  {msg}",
+        )
+        .expect("valid template")
+        .progress_chars("=> "),
+    );
+    bar.set_prefix(id.to_string());
+    bar
+}
+
+fn local_reporter(dir: &Path, bar: &ProgressBar) -> anyhow::Result<LocalReporter> {
+    let metrics = std::fs::OpenOptions::new()
+        .create(true)
+        .append(true)
+        .open(dir.join("metrics.jsonl"))?;
+    Ok(LocalReporter {
+        metrics,
+        bar: bar.clone(),
+        last_loss: None,
+        last_sr: None,
+    })
+}
+
+fn run_distill_stage(
+    spec: &ChainSpec,
+    stage: &StagePlan,
+    dataset: &icod_distill::env::Dataset,
+    feat_dim: usize,
+    out: &Path,
+    records: &[StageRecord],
+    dir: &Path,
+) -> anyhow::Result<StageRecord> {
+    let student = stage
+        .student
+        .clone()
+        .context("distillation stages have a student")?;
+    let settings = spec.settings(stage.kind);
+    let (mode, student_init) = match stage.kind {
+        StageKind::S3 => (
+            Mode::CoTrain,
+            StudentInit::Checkpoint(checkpoint_of(&student, records, out)?),
+        ),
+        _ => (
+            Mode::Distill,
+            StudentInit::Scratch(spec.model_config(
+                &student,
+                Some(dataset.vocab_size()),
+                Some(feat_dim),
+            )?),
+        ),
+    };
+    let inputs = DistillInputs {
+        mode,
+        teacher_name: stage.teacher.clone(),
+        teacher: checkpoint_of(&stage.teacher, records, out)?,
+        student_name: student,
+        student: student_init,
+    };
+    let bar = progress_bar(&stage.id, settings.iterations);
+    bar.println(format!(
+        "{}: validating the models before training",
+        stage.id
+    ));
+    let mut reporter = local_reporter(dir, &bar)?;
+    let outcome = run_distill(&inputs, settings, &spec.kd, dataset, dir, &mut reporter)?;
+    bar.finish();
+    let best_step = outcome
+        .models
+        .iter()
+        .rfind(|m| m.trained)
+        .map(|m| m.best_step);
+    Ok(StageRecord {
+        id: stage.id.clone(),
+        status: "done".into(),
+        seconds: 0.0,
+        best_step,
+        final_eval: vec![],
+        models: outcome.models,
+    })
 }
 
 fn run_s1_stage(
@@ -176,28 +301,11 @@ fn run_s1_stage(
     let cfg = spec.model_config(&stage.teacher, Some(dataset.vocab_size()), Some(feat_dim))?;
     let resume = dir.join(format!("{}.resume.safetensors", stage.teacher));
     let resume = resume.is_file().then_some(resume);
-    let bar = ProgressBar::new(spec.s1.iterations as u64);
-    bar.set_style(
-        ProgressStyle::with_template(
-            "{prefix:>10} [{bar:30}] {pos}/{len} it  {elapsed_precise} eta {eta}  {msg}",
-        )
-        .expect("valid template")
-        .progress_chars("=> "),
-    );
-    bar.set_prefix(stage.id.clone());
+    let bar = progress_bar(&stage.id, spec.s1.iterations);
     if let Some(r) = &resume {
         bar.println(format!("{}: resuming from {}", stage.id, r.display()));
     }
-    let metrics = std::fs::OpenOptions::new()
-        .create(true)
-        .append(true)
-        .open(dir.join("metrics.jsonl"))?;
-    let mut reporter = LocalReporter {
-        metrics,
-        bar: bar.clone(),
-        last_loss: None,
-        last_sr: None,
-    };
+    let mut reporter = local_reporter(dir, &bar)?;
     let outcome = run_s1(
         &stage.teacher,
         &cfg,
@@ -208,11 +316,25 @@ fn run_s1_stage(
         &mut reporter,
     )?;
     bar.finish();
+    let after = if outcome.best_eval.is_empty() {
+        outcome.final_eval.clone()
+    } else {
+        outcome.best_eval.clone()
+    };
     Ok(StageRecord {
         id: stage.id.clone(),
         status: "done".into(),
         seconds: 0.0,
         best_step: outcome.best_step,
+        models: vec![ModelOutcome {
+            name: stage.teacher.clone(),
+            trained: true,
+            output: outcome.best.clone().unwrap_or_else(|| outcome.last.clone()),
+            last: Some(outcome.last.clone()),
+            best_step: outcome.best_step.unwrap_or(0),
+            before: vec![],
+            after,
+        }],
         final_eval: outcome.final_eval,
     })
 }
@@ -245,12 +367,27 @@ fn print_stage(r: &StageRecord) {
         r.best_step.map_or("-".into(), |s| s.to_string())
     );
     println!(
-        "  {:<11} {:>6} {:>6} {:>7} {:>6} {:>6} {:>6}",
+        "  {:<13} {:>6} {:>6} {:>7} {:>6} {:>6} {:>6}",
         "split", "SR", "SPL", "NE", "OSR", "nDTW", "sDTW"
     );
-    for (split, s) in &r.final_eval {
+    let rows: Vec<(String, &icod_distill::eval::Summary)> = if r.models.len() > 1 {
+        r.models
+            .iter()
+            .flat_map(|m| {
+                m.after
+                    .iter()
+                    .map(|(split, s)| (format!("{} {split}", m.name), s))
+            })
+            .collect()
+    } else {
+        r.final_eval
+            .iter()
+            .map(|(split, s)| (split.clone(), s))
+            .collect()
+    };
+    for (split, s) in rows {
         println!(
-            "  {:<11} {:>5.1}% {:>5.1}% {:>6.2}m {:>5.1}% {:>5.1}% {:>5.1}%",
+            "  {:<13} {:>5.1}% {:>5.1}% {:>6.2}m {:>5.1}% {:>5.1}% {:>5.1}%",
             split,
             s.sr * 100.0,
             s.spl * 100.0,

@@ -11,7 +11,6 @@
 //! training-only projections ([`KdProjections`]), which live in their own `VarMap` and are never
 //! exported with the student.
 
-mod config;
 mod losses;
 mod mktd;
 mod weighting;
@@ -19,7 +18,7 @@ mod weighting;
 #[cfg(test)]
 mod tests;
 
-pub use config::{AbilitySwitches, KdConfig, KdConfigError, KindSwitches, Weighting};
+pub use icod_api::kd::{AbilitySwitches, KdConfig, KdConfigError, KindSwitches, Weighting};
 pub use losses::{
     attention_mse, behaviour_kl, feature_mse, makd_losses, KdProjections, PROJECTION_PREFIX,
 };

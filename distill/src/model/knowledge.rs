@@ -7,39 +7,7 @@
 
 use candle::Tensor;
 
-/// The five meta-abilities of Sec. 3.2.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, PartialOrd, Ord)]
-pub enum Ability {
-    Text,
-    Visual,
-    Local,
-    Global,
-    Decision,
-}
-
-impl Ability {
-    pub const ALL: [Ability; 5] = [
-        Ability::Text,
-        Ability::Visual,
-        Ability::Local,
-        Ability::Global,
-        Ability::Decision,
-    ];
-
-    pub fn name(self) -> &'static str {
-        match self {
-            Ability::Text => "text",
-            Ability::Visual => "visual",
-            Ability::Local => "local",
-            Ability::Global => "global",
-            Ability::Decision => "decision",
-        }
-    }
-
-    pub fn from_name(name: &str) -> Option<Self> {
-        Self::ALL.into_iter().find(|a| a.name() == name)
-    }
-}
+pub use icod_api::kd::Ability;
 
 /// The last layer of an encoder module.
 #[derive(Debug, Clone)]

@@ -2,6 +2,8 @@
 
 pub mod checkpoint;
 pub mod data;
+pub mod distill;
+pub mod kd_loss;
 pub mod optim;
 pub mod reporter;
 pub mod rollout;

@@ -49,6 +49,9 @@ pub struct RolloutOptions {
     pub max_action_len: usize,
     /// Forward in training mode (dropout on).
     pub train: bool,
+    /// The agents other than the leader run in evaluation mode even when `train` is set: a
+    /// frozen teacher (S2, S4) gives its undisturbed knowledge, as the paper's teachers do.
+    pub frozen_followers: bool,
     /// Replace every instruction by padding (the `--no-instructions` probe).
     pub no_instructions: bool,
 }
@@ -323,14 +326,15 @@ pub fn rollout(
     }
     let mut texts_all = Vec::with_capacity(agents.len());
     let mut memories: Vec<AgentMemory> = Vec::with_capacity(agents.len());
-    for agent in agents {
+    let train_mode = |k: usize| opts.train && !(opts.frozen_followers && k != leader);
+    for (k, agent) in agents.iter().enumerate() {
         let (ids, mask) = text_batch(
             episodes,
             opts.no_instructions,
             agent.config().max_text_len,
             &dev,
         )?;
-        texts_all.push(agent.encode_text(&ids, &mask, opts.train, rng)?);
+        texts_all.push(agent.encode_text(&ids, &mask, train_mode(k), rng)?);
         memories.push(AgentMemory {
             bank: Vec::new(),
             mem: agent.initial_mem(bsz, &dev)?,
@@ -401,7 +405,7 @@ pub fn rollout(
         let mut outputs = Vec::with_capacity(agents.len());
         let mut texts = Vec::with_capacity(agents.len());
         for (k, agent) in agents.iter().enumerate() {
-            let pano = agent.encode_panorama(&pano_in, opts.train, rng)?;
+            let pano = agent.encode_panorama(&pano_in, train_mode(k), rng)?;
             let hidden = agent.config().hidden;
             let memory = &mut memories[k];
             memory.bank.push(
@@ -434,7 +438,7 @@ pub fn rollout(
                     mask: select_rows(&texts_all[k].mask, &rows)?,
                 }
             };
-            let out = agent.step(&text, &pano, &graph_in, opts.train, rng)?;
+            let out = agent.step(&text, &pano, &graph_in, train_mode(k), rng)?;
             let memory = &mut memories[k];
             memory.mem = if a == bsz {
                 out.new_mem.clone()

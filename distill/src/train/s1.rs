@@ -22,7 +22,7 @@ use crate::env::{Dataset, Episode};
 use crate::eval::{episode_references, evaluate, Coverage, Summary, TrajectoryRecord};
 use crate::model::{Agent, AgentConfig};
 
-pub use icod_api::spec::S1Settings;
+pub use icod_api::spec::{S1Settings, StageSettings};
 
 /// What S1 produced.
 #[derive(Debug, Clone)]
@@ -30,6 +30,9 @@ pub struct S1Outcome {
     pub best: Option<PathBuf>,
     pub last: PathBuf,
     pub best_step: Option<usize>,
+    /// Validation of the best checkpoint, per split (empty without a best one).
+    pub best_eval: Vec<(String, Summary)>,
+    /// Validation at the last iteration, per split.
     pub final_eval: Vec<(String, Summary)>,
 }
 
@@ -93,6 +96,7 @@ pub fn evaluate_split(
         policy: Policy::Greedy,
         max_action_len: MAX_ACTION_LEN,
         train: false,
+        frozen_followers: false,
         no_instructions,
     };
     let mut trajectories = Vec::with_capacity(episodes.len());
@@ -258,6 +262,7 @@ pub fn run_s1(
     };
 
     let mut final_eval = Vec::new();
+    let mut best_eval = Vec::new();
     for it in start..settings.iterations {
         if reporter.should_stop() {
             write_resume(&optimizer, &rng, &cursor, it, best_score, best_step)?;
@@ -274,6 +279,7 @@ pub fn run_s1(
             policy: Policy::Expert,
             max_action_len: settings.max_action_len,
             train: true,
+            frozen_followers: false,
             no_instructions: false,
         };
         rollout(&[&agent], 0, dataset, &batch, opts, &mut rng, |r| tf.add(r))?;
@@ -329,16 +335,16 @@ pub fn run_s1(
                     false,
                 )?;
                 points.extend(summary_points(split, &s, step));
-                if split == "val_unseen" {
-                    let score = s.sr + s.spl;
-                    if best_score.is_none_or(|b| score > b) {
-                        best_score = Some(score);
-                        best_step = Some(step);
-                        save_model(&best_path, &varmap, cfg, vocab_json.as_deref())?;
-                        reporter.checkpoint(name, CheckpointKind::Best, step, &best_path)?;
-                    }
-                }
+                let is_unseen = split == "val_unseen";
+                let score = s.sr + s.spl;
                 final_eval.push((split.to_string(), s));
+                if is_unseen && best_score.is_none_or(|b| score > b) {
+                    best_score = Some(score);
+                    best_step = Some(step);
+                    best_eval = final_eval.clone();
+                    save_model(&best_path, &varmap, cfg, vocab_json.as_deref())?;
+                    reporter.checkpoint(name, CheckpointKind::Best, step, &best_path)?;
+                }
             }
         }
         reporter.metrics(&points)?;
@@ -357,6 +363,7 @@ pub fn run_s1(
         best: best_step.map(|_| best_path),
         last: last_path,
         best_step,
+        best_eval,
         final_eval,
     })
 }

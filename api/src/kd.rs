@@ -1,8 +1,42 @@
-//! What to distil and how to weigh it; every knob of Sec. 4.1–4.3.
+//! What to distil and how to weigh it; every knob of Sec. 4.1–4.3 (the `[kd]` table of a chain
+//! spec), and the five meta-abilities it switches.
 
 use serde::{Deserialize, Serialize};
 
-use crate::model::Ability;
+/// The five meta-abilities of Sec. 3.2.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, PartialOrd, Ord, Serialize, Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum Ability {
+    Text,
+    Visual,
+    Local,
+    Global,
+    Decision,
+}
+
+impl Ability {
+    pub const ALL: [Ability; 5] = [
+        Ability::Text,
+        Ability::Visual,
+        Ability::Local,
+        Ability::Global,
+        Ability::Decision,
+    ];
+
+    pub fn name(self) -> &'static str {
+        match self {
+            Ability::Text => "text",
+            Ability::Visual => "visual",
+            Ability::Local => "local",
+            Ability::Global => "global",
+            Ability::Decision => "decision",
+        }
+    }
+
+    pub fn from_name(name: &str) -> Option<Self> {
+        Self::ALL.into_iter().find(|a| a.name() == name)
+    }
+}
 
 /// Which meta-abilities are distilled (Table 4 ablations switch these).
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
@@ -68,7 +102,7 @@ pub enum Weighting {
     Mkrw,
     /// λ = 1 for every ability.
     Equal,
-    /// λ = K·softmax(θ) with trainable θ ([`super::LearnedWeights`]).
+    /// λ = K·softmax(θ) with trainable θ (`icod_distill::kd::LearnedWeights`).
     Learned,
     /// λ_i ∝ 1/‖∇ at ability i's last layer‖, normalised to sum to M.
     GradAdjust,

@@ -1,0 +1,407 @@
+//! S2/S3/S4 mechanics on a small synthetic dataset: gradient flow through the distillation
+//! rollouts, and the runner's checkpoints, metrics and before/after validation.
+
+use std::collections::BTreeSet;
+use std::path::Path;
+
+use candle::{DType, Device, Tensor};
+use candle_nn::VarMap;
+use icod_distill::env::synth::{generate, SynthConfig};
+use icod_distill::env::{Dataset, Episode};
+use icod_distill::kd::{combine, mkrw_weights, KdConfig, KdProjections, Weighting};
+use icod_distill::model::{Agent, AgentConfig};
+use icod_distill::train::checkpoint::{read_tensors, save_model};
+use icod_distill::train::distill::{run_distill, DistillInputs, Mode, StudentInit};
+use icod_distill::train::kd_loss::KdAccumulator;
+use icod_distill::train::rollout::{rollout, Policy, RolloutOptions};
+use icod_distill::train::s1::StageSettings;
+use icod_distill::train::MemoryReporter;
+use rand::SeedableRng;
+use rand_chacha::ChaCha8Rng;
+
+fn small_dataset(dir: &Path) -> Dataset {
+    let cfg = SynthConfig {
+        seed: 4,
+        train_houses: 2,
+        unseen_houses: 1,
+        paths_per_house: 6,
+        ..SynthConfig::default()
+    };
+    generate(&cfg, dir).unwrap();
+    Dataset::load(dir).unwrap()
+}
+
+fn config(ds: &Dataset, preset: &str) -> AgentConfig {
+    AgentConfig::preset(preset)
+        .unwrap()
+        .with_vocab(ds.vocab_size())
+        .with_feat_dim(ds.features().unwrap().dim())
+}
+
+fn settings(iterations: usize) -> StageSettings {
+    StageSettings {
+        iterations,
+        batch_size: 4,
+        eval_every: 2,
+        eval_episodes: 8,
+        teacher_forcing_only: 1,
+        seed: 5,
+        ..StageSettings::default()
+    }
+}
+
+fn vars_of(varmap: &VarMap) -> Vec<(String, Tensor)> {
+    let data = varmap.data().lock().unwrap();
+    let mut v: Vec<(String, Tensor)> = data
+        .iter()
+        .map(|(k, v)| (k.clone(), v.as_tensor().clone()))
+        .collect();
+    v.sort_by(|a, b| a.0.cmp(&b.0));
+    v
+}
+
+fn grad_abs_sum(grads: &candle::backprop::GradStore, t: &Tensor) -> Option<f32> {
+    grads.get(t).map(|g| {
+        g.abs()
+            .unwrap()
+            .sum_all()
+            .unwrap()
+            .to_scalar::<f32>()
+            .unwrap()
+    })
+}
+
+/// The variables of `varmap` whose gradient is missing or zero.
+fn without_gradient(grads: &candle::backprop::GradStore, varmap: &VarMap) -> Vec<String> {
+    vars_of(varmap)
+        .into_iter()
+        .filter(|(_, t)| !grad_abs_sum(grads, t).is_some_and(|g| g > 0.0 && g.is_finite()))
+        .map(|(n, _)| n)
+        .collect()
+}
+
+/// One teacher-forcing distillation rollout of `batch`: each learner (by index into
+/// `[teacher, student]`) accumulates its MAKD + CE loss against the other; returns the sum of
+/// the learners' combined losses.
+fn distillation_loss(
+    agents: [&Agent; 2],
+    learners: &[(usize, &KdProjections)],
+    frozen_teacher: bool,
+    ds: &Dataset,
+    batch: &[&Episode],
+    kd: &KdConfig,
+) -> Tensor {
+    let mut rng = ChaCha8Rng::seed_from_u64(3);
+    let opts = RolloutOptions {
+        policy: Policy::Expert,
+        max_action_len: 15,
+        train: true,
+        frozen_followers: frozen_teacher,
+        no_instructions: false,
+    };
+    let mut accs: Vec<KdAccumulator> = learners
+        .iter()
+        .map(|(_, p)| KdAccumulator::new(kd, p))
+        .collect();
+    rollout(&agents, 1, ds, batch, opts, &mut rng, |r| {
+        for (acc, (k, _)) in accs.iter_mut().zip(learners) {
+            acc.add_step(r.t, &r.outputs[*k], &r.outputs[1 - *k], r.targets)?;
+        }
+        Ok(())
+    })
+    .unwrap();
+    let mut total: Option<Tensor> = None;
+    for acc in accs {
+        let r = acc.finish().unwrap().unwrap();
+        assert_eq!(r.abilities.len(), 5, "all five abilities contribute");
+        let lambda = Tensor::new(
+            mkrw_weights(5, kd.mkrw_k, kd.mkrw_temperature, &mut rng).as_slice(),
+            &Device::Cpu,
+        )
+        .unwrap();
+        let per: Vec<_> = r
+            .abilities
+            .iter()
+            .map(|(a, t)| (*a, t.reshape(1).unwrap()))
+            .collect();
+        let ones = Tensor::ones(1, DType::F32, &Device::Cpu).unwrap();
+        let c = combine(&per, &lambda, &ones, &r.ce, kd.alpha).unwrap();
+        assert!(c.kd > 0.0 && c.ce > 0.0, "kd {} ce {}", c.kd, c.ce);
+        total = Some(match total {
+            Some(t) => (t + c.total).unwrap(),
+            None => c.total,
+        });
+    }
+    total.unwrap()
+}
+
+fn projections(aux: &VarMap, kd: &KdConfig, own: usize, partner: usize) -> KdProjections {
+    KdProjections::seeded(aux, &kd.enabled_abilities(), own, partner, 9, &Device::Cpu).unwrap()
+}
+
+#[test]
+fn s2_reaches_every_student_variable_and_no_teacher_variable() {
+    let tmp = tempfile::tempdir().unwrap();
+    let ds = small_dataset(&tmp.path().join("data"));
+    let dev = Device::Cpu;
+    let (teacher, teacher_vars) = Agent::build(&config(&ds, "tiny-l"), 1, &dev).unwrap();
+    let (student, student_vars) = Agent::build(&config(&ds, "tiny-s"), 2, &dev).unwrap();
+    let kd = KdConfig::default();
+    let aux = VarMap::new();
+    let proj = projections(&aux, &kd, 16, 64);
+    let train = ds.split("train").unwrap();
+    let batch: Vec<&Episode> = train.iter().take(6).collect();
+    let loss = distillation_loss([&teacher, &student], &[(1, &proj)], true, &ds, &batch, &kd);
+    let grads = loss.backward().unwrap();
+    assert_eq!(
+        without_gradient(&grads, &student_vars),
+        Vec::<String>::new()
+    );
+    assert_eq!(without_gradient(&grads, &aux), Vec::<String>::new());
+    let reached: Vec<String> = vars_of(&teacher_vars)
+        .into_iter()
+        .filter(|(_, t)| grad_abs_sum(&grads, t).is_some_and(|g| g != 0.0))
+        .map(|(n, _)| n)
+        .collect();
+    assert_eq!(
+        reached,
+        Vec::<String>::new(),
+        "teacher variables with gradient"
+    );
+}
+
+#[test]
+fn s3_reaches_every_variable_of_both_models() {
+    let tmp = tempfile::tempdir().unwrap();
+    let ds = small_dataset(&tmp.path().join("data"));
+    let dev = Device::Cpu;
+    let (teacher, teacher_vars) = Agent::build(&config(&ds, "tiny-b"), 1, &dev).unwrap();
+    let (student, student_vars) = Agent::build(&config(&ds, "tiny-s"), 2, &dev).unwrap();
+    let kd = KdConfig::default();
+    let (aux_t, aux_s) = (VarMap::new(), VarMap::new());
+    let proj_t = projections(&aux_t, &kd, 48, 16);
+    let proj_s = projections(&aux_s, &kd, 16, 48);
+    let train = ds.split("train").unwrap();
+    let batch: Vec<&Episode> = train.iter().take(6).collect();
+    let loss = distillation_loss(
+        [&teacher, &student],
+        &[(0, &proj_t), (1, &proj_s)],
+        false,
+        &ds,
+        &batch,
+        &kd,
+    );
+    let grads = loss.backward().unwrap();
+    for (name, vars) in [
+        ("teacher", &teacher_vars),
+        ("student", &student_vars),
+        ("teacher projections", &aux_t),
+        ("student projections", &aux_s),
+    ] {
+        assert_eq!(
+            without_gradient(&grads, vars),
+            Vec::<String>::new(),
+            "{name}"
+        );
+    }
+}
+
+fn write_teacher(ds: &Dataset, dir: &Path, preset: &str, seed: u64) -> std::path::PathBuf {
+    let cfg = config(ds, preset);
+    let (_, varmap) = Agent::build(&cfg, seed, &Device::Cpu).unwrap();
+    let path = dir.join(format!("{preset}.safetensors"));
+    save_model(&path, &varmap, &cfg, Some(&ds.vocab().to_json())).unwrap();
+    path
+}
+
+fn tensor_names(path: &Path) -> BTreeSet<String> {
+    read_tensors(path).unwrap().0.into_keys().collect()
+}
+
+#[test]
+fn s2_trains_the_student_leaves_the_teacher_and_exports_no_projection() {
+    let tmp = tempfile::tempdir().unwrap();
+    let ds = small_dataset(&tmp.path().join("data"));
+    let teacher = write_teacher(&ds, tmp.path(), "tiny-b", 1);
+    let teacher_bytes = std::fs::read(&teacher).unwrap();
+    let student_cfg = config(&ds, "tiny-s");
+    let inputs = DistillInputs {
+        mode: Mode::Distill,
+        teacher_name: "B".into(),
+        teacher: teacher.clone(),
+        student_name: "S".into(),
+        student: StudentInit::Scratch(student_cfg.clone()),
+    };
+    let mut rep = MemoryReporter::default();
+    let out = run_distill(
+        &inputs,
+        &settings(3),
+        &KdConfig::default(),
+        &ds,
+        &tmp.path().join("s2"),
+        &mut rep,
+    )
+    .unwrap();
+    assert_eq!(std::fs::read(&teacher).unwrap(), teacher_bytes);
+    let [t, s] = &out.models[..] else {
+        panic!("two models: {:?}", out.models)
+    };
+    assert!(!t.trained && t.output == teacher && t.before == t.after);
+    assert!(s.trained && s.last.is_some());
+    // Validated before (iteration 0) and at 2 and 3.
+    let seen: Vec<usize> = rep.series("S/val_unseen/sr").iter().map(|p| p.0).collect();
+    assert_eq!(seen, [0, 2, 3]);
+    assert_eq!(
+        rep.series("B/val_unseen/sr").len(),
+        1,
+        "the frozen teacher once"
+    );
+    // MKRW's λ sum to K = 5 every iteration; γ is a probability-like weight.
+    for it in 1..=3 {
+        let lambda: f64 = rep
+            .points
+            .iter()
+            .filter(|p| p.iteration == it && p.key.starts_with("S/lambda/"))
+            .map(|p| p.value)
+            .sum();
+        assert!((lambda - 5.0).abs() < 1e-4, "iteration {it}: Σλ = {lambda}");
+    }
+    assert!(rep
+        .series("S/gamma")
+        .iter()
+        .all(|p| p.1 > 0.0 && p.1 <= 1.0));
+    // The exported student has exactly a fresh student's variables: no kd_proj, no weights.
+    let (_, fresh) = Agent::build(&student_cfg, 0, &Device::Cpu).unwrap();
+    let want: BTreeSet<String> = vars_of(&fresh).into_iter().map(|(n, _)| n).collect();
+    for file in [&s.output, s.last.as_ref().unwrap()] {
+        assert_eq!(tensor_names(file), want, "{}", file.display());
+    }
+}
+
+#[test]
+fn s3_changes_both_models_and_keeps_the_better_of_before_and_after() {
+    let tmp = tempfile::tempdir().unwrap();
+    let ds = small_dataset(&tmp.path().join("data"));
+    let teacher = write_teacher(&ds, tmp.path(), "tiny-b", 1);
+    let student = write_teacher(&ds, tmp.path(), "tiny-s", 2);
+    let inputs = DistillInputs {
+        mode: Mode::CoTrain,
+        teacher_name: "B".into(),
+        teacher: teacher.clone(),
+        student_name: "S".into(),
+        student: StudentInit::Checkpoint(student.clone()),
+    };
+    let mut rep = MemoryReporter::default();
+    let out = run_distill(
+        &inputs,
+        &settings(2),
+        &KdConfig {
+            beta: 0.0,
+            ..KdConfig::default()
+        },
+        &ds,
+        &tmp.path().join("s3"),
+        &mut rep,
+    )
+    .unwrap();
+    assert_eq!(out.models.len(), 2);
+    for (m, input) in out.models.iter().zip([&teacher, &student]) {
+        assert!(m.trained, "{}", m.name);
+        let before = read_tensors(input).unwrap().0;
+        let after = read_tensors(m.last.as_ref().unwrap()).unwrap().0;
+        let changed = before.iter().any(|(k, t)| {
+            let d = (t - &after[k]).unwrap().abs().unwrap().sum_all().unwrap();
+            d.to_scalar::<f32>().unwrap() > 0.0
+        });
+        assert!(changed, "{}: co-training changed no weight", m.name);
+        // Best = whichever of before and after scores higher on val_unseen.
+        let score = |e: &[(String, icod_distill::eval::Summary)]| {
+            let s = &e.iter().find(|(s, _)| s == "val_unseen").unwrap().1;
+            s.sr + s.spl
+        };
+        assert!(score(&m.after) >= score(&m.before), "{}", m.name);
+        assert!(rep.series(&format!("{}/loss", m.name)).len() == 2);
+    }
+    // β = 0 turns MKTD off: γ is exactly 1.
+    assert!(rep.series("S/gamma").iter().all(|p| p.1 == 1.0));
+    assert!(rep.series("B/gamma").iter().all(|p| p.1 == 1.0));
+}
+
+#[test]
+fn weightings_and_ability_switches_reach_the_reported_lambda() {
+    let tmp = tempfile::tempdir().unwrap();
+    let ds = small_dataset(&tmp.path().join("data"));
+    let teacher = write_teacher(&ds, tmp.path(), "tiny-b", 1);
+    let run = |kd: KdConfig, dir: &str| {
+        let inputs = DistillInputs {
+            mode: Mode::Distill,
+            teacher_name: "B".into(),
+            teacher: teacher.clone(),
+            student_name: "S".into(),
+            student: StudentInit::Scratch(config(&ds, "tiny-s")),
+        };
+        let mut rep = MemoryReporter::default();
+        run_distill(
+            &inputs,
+            &StageSettings {
+                eval_every: 100,
+                ..settings(2)
+            },
+            &kd,
+            &ds,
+            &tmp.path().join(dir),
+            &mut rep,
+        )
+        .unwrap();
+        rep
+    };
+    let lambdas = |rep: &MemoryReporter, it: usize| -> Vec<(String, f64)> {
+        rep.points
+            .iter()
+            .filter(|p| p.iteration == it && p.key.starts_with("S/lambda/"))
+            .map(|p| (p.key.clone(), p.value))
+            .collect()
+    };
+    let equal = run(
+        KdConfig {
+            weighting: Weighting::Equal,
+            ..KdConfig::default()
+        },
+        "equal",
+    );
+    assert!(lambdas(&equal, 1).iter().all(|(_, v)| *v == 1.0));
+    let learned = run(
+        KdConfig {
+            weighting: Weighting::Learned,
+            ..KdConfig::default()
+        },
+        "learned",
+    );
+    // θ starts at 0: λ = K/M = 1 each; after a step they move but still sum to K.
+    assert!(lambdas(&learned, 1)
+        .iter()
+        .all(|(_, v)| (v - 1.0).abs() < 1e-6));
+    let sum2: f64 = lambdas(&learned, 2).iter().map(|(_, v)| v).sum();
+    assert!((sum2 - 5.0).abs() < 1e-4, "{sum2}");
+    assert!(lambdas(&learned, 2)
+        .iter()
+        .any(|(_, v)| (v - 1.0).abs() > 1e-7));
+    let adjusted = run(
+        KdConfig {
+            weighting: Weighting::GradAdjust,
+            ..KdConfig::default()
+        },
+        "grad-adjust",
+    );
+    let sum: f64 = lambdas(&adjusted, 1).iter().map(|(_, v)| v).sum();
+    assert!((sum - 5.0).abs() < 1e-3, "grad-adjust λ sum to M: {sum}");
+    // Only the decision ability: one λ, and one KD component.
+    let mut only = KdConfig::default();
+    only.abilities.text = false;
+    only.abilities.visual = false;
+    only.abilities.local = false;
+    only.abilities.global = false;
+    let rep = run(only, "decision-only");
+    let names: Vec<String> = lambdas(&rep, 1).into_iter().map(|(k, _)| k).collect();
+    assert_eq!(names, ["S/lambda/decision"]);
+}
