@@ -239,6 +239,7 @@ fn s2_trains_the_student_leaves_the_teacher_and_exports_no_projection() {
         &KdConfig::default(),
         &ds,
         &tmp.path().join("s2"),
+        false,
         &mut rep,
     )
     .unwrap();
@@ -301,6 +302,7 @@ fn s3_changes_both_models_and_keeps_the_better_of_before_and_after() {
         },
         &ds,
         &tmp.path().join("s3"),
+        false,
         &mut rep,
     )
     .unwrap();
@@ -350,6 +352,7 @@ fn weightings_and_ability_switches_reach_the_reported_lambda() {
             &kd,
             &ds,
             &tmp.path().join(dir),
+            false,
             &mut rep,
         )
         .unwrap();
@@ -404,4 +407,63 @@ fn weightings_and_ability_switches_reach_the_reported_lambda() {
     let rep = run(only, "decision-only");
     let names: Vec<String> = lambdas(&rep, 1).into_iter().map(|(k, _)| k).collect();
     assert_eq!(names, ["S/lambda/decision"]);
+}
+
+#[test]
+fn a_stopped_s3_resumes_to_the_uninterrupted_runs_losses() {
+    let tmp = tempfile::tempdir().unwrap();
+    let ds = small_dataset(&tmp.path().join("data"));
+    let teacher = write_teacher(&ds, tmp.path(), "tiny-b", 1);
+    let student = write_teacher(&ds, tmp.path(), "tiny-s", 2);
+    let inputs = DistillInputs {
+        mode: Mode::CoTrain,
+        teacher_name: "B".into(),
+        teacher,
+        student_name: "S".into(),
+        student: StudentInit::Checkpoint(student),
+    };
+    // Learned weights: their θ lives outside the models and must be restored too.
+    let kd = KdConfig {
+        weighting: Weighting::Learned,
+        ..KdConfig::default()
+    };
+    let s = StageSettings {
+        resume_every: 0,
+        ..settings(4)
+    };
+    let mut full = MemoryReporter::default();
+    run_distill(
+        &inputs,
+        &s,
+        &kd,
+        &ds,
+        &tmp.path().join("a"),
+        false,
+        &mut full,
+    )
+    .unwrap();
+    let dir = tmp.path().join("b");
+    let mut first = MemoryReporter {
+        stop_after: Some(2),
+        ..Default::default()
+    };
+    let err = run_distill(&inputs, &s, &kd, &ds, &dir, false, &mut first).unwrap_err();
+    assert!(err.to_string().contains("stopped at iteration 2"), "{err}");
+    assert!(icod_distill::train::distill::can_resume(&inputs, &dir));
+    let mut second = MemoryReporter::default();
+    let out = run_distill(&inputs, &s, &kd, &ds, &dir, true, &mut second).unwrap();
+    for key in ["B/loss", "S/loss", "S/lambda/text", "S/val_unseen/sr"] {
+        let a = full.series(key);
+        let b: Vec<(usize, f64)> = first
+            .series(key)
+            .into_iter()
+            .chain(second.series(key))
+            .collect();
+        assert_eq!(a.len(), b.len(), "{key}: {a:?} vs {b:?}");
+        for (x, y) in a.iter().zip(&b) {
+            assert_eq!(x.0, y.0, "{key}");
+            assert!((x.1 - y.1).abs() < 1e-4, "{key} diverged: {a:?} vs {b:?}");
+        }
+    }
+    assert_eq!(out.models.len(), 2);
 }

@@ -139,7 +139,9 @@ pub fn train(args: TrainArgs) -> anyhow::Result<()> {
                     student_name: student,
                     student: init,
                 };
-                run_distill(&inputs, &settings, &spec.kd, &dataset, &dir, &mut clock)?;
+                run_distill(
+                    &inputs, &settings, &spec.kd, &dataset, &dir, false, &mut clock,
+                )?;
                 learning
             }
         };

@@ -13,7 +13,9 @@ use anyhow::{bail, Context};
 use clap::Args;
 use icod_api::spec::{ChainSpec, StageKind, StagePlan};
 use icod_distill::train::data::open_dataset;
-use icod_distill::train::distill::{run_distill, DistillInputs, Mode, ModelOutcome, StudentInit};
+use icod_distill::train::distill::{
+    can_resume, run_distill, DistillInputs, Mode, ModelOutcome, StudentInit,
+};
 use icod_distill::train::s1::run_s1;
 use icod_distill::train::{CheckpointKind, MetricPoint, Reporter};
 use indicatif::{ProgressBar, ProgressStyle};
@@ -269,12 +271,29 @@ fn run_distill_stage(
         student: student_init,
     };
     let bar = progress_bar(&stage.id, settings.iterations);
-    bar.println(format!(
-        "{}: validating the models before training",
-        stage.id
-    ));
+    let resume = can_resume(&inputs, dir);
+    if resume {
+        bar.println(format!(
+            "{}: resuming from the checkpoints in {}",
+            stage.id,
+            dir.display()
+        ));
+    } else {
+        bar.println(format!(
+            "{}: validating the models before training",
+            stage.id
+        ));
+    }
     let mut reporter = local_reporter(dir, &bar)?;
-    let outcome = run_distill(&inputs, settings, &spec.kd, dataset, dir, &mut reporter)?;
+    let outcome = run_distill(
+        &inputs,
+        settings,
+        &spec.kd,
+        dataset,
+        dir,
+        resume,
+        &mut reporter,
+    )?;
     bar.finish();
     let best_step = outcome
         .models

@@ -68,6 +68,10 @@ pub struct ResumeState {
     /// is for small scalars).
     #[serde(default)]
     pub extra: BTreeMap<String, f64>,
+    /// Validation of the best checkpoint so far, per split, so a resumed stage still reports
+    /// what its best checkpoint scored.
+    #[serde(default)]
+    pub best_eval: Vec<(String, crate::eval::Summary)>,
 }
 
 fn sorted_vars(varmap: &VarMap) -> Vec<(String, Tensor)> {
@@ -218,10 +222,30 @@ pub fn save_resume(
     optimizer_state: Vec<(String, Tensor)>,
     state: &ResumeState,
 ) -> Result<(), CheckpointError> {
+    save_resume_with_aux(path, varmap, None, cfg, optimizer_state, state)
+}
+
+/// [`save_resume`] plus the training-only variables of `aux` (KD projections, learned
+/// weights) under `aux.`: they are part of the run, not of the model.
+pub fn save_resume_with_aux(
+    path: &Path,
+    varmap: &VarMap,
+    aux: Option<&VarMap>,
+    cfg: &AgentConfig,
+    optimizer_state: Vec<(String, Tensor)>,
+    state: &ResumeState,
+) -> Result<(), CheckpointError> {
     let mut tensors: Vec<(String, Tensor)> = sorted_vars(varmap)
         .into_iter()
         .map(|(k, t)| (format!("model.{k}"), t))
         .collect();
+    if let Some(aux) = aux {
+        tensors.extend(
+            sorted_vars(aux)
+                .into_iter()
+                .map(|(k, t)| (format!("aux.{k}"), t)),
+        );
+    }
     tensors.extend(
         optimizer_state
             .into_iter()

@@ -12,7 +12,9 @@
 //! `teacher_forcing_only` iterations) a sampling rollout, weighted as S1 weighs them. Every
 //! model is validated before training; each learner keeps its best checkpoint by SR + SPL on
 //! val_unseen (seeded with its score before training, so a stage never hands on a model worse
-//! than the one it received) and its last one.
+//! than the one it received) and its last one. Every `resume_every` iterations, and when
+//! stopped, each learner writes a resume checkpoint (weights, KD projections, moments, RNG,
+//! data cursor, best so far), from which the stage continues exactly.
 
 use std::path::{Path, PathBuf};
 
@@ -22,7 +24,9 @@ use candle_nn::{VarBuilder, VarMap};
 use rand::SeedableRng;
 use rand_chacha::ChaCha8Rng;
 
-use super::checkpoint::{load_model, save_model};
+use super::checkpoint::{
+    assign_vars, load_model, load_resume, save_model, save_resume_with_aux, ResumeState,
+};
 use super::kd_loss::{KdAccumulator, RolloutLoss};
 use super::optim::{AdamW, AdamWConfig};
 use super::reporter::{CheckpointKind, MetricPoint, Reporter};
@@ -98,6 +102,7 @@ struct Learner {
     varmap: VarMap,
     /// Projections into the partner's width and learned ability weights: trained with the
     /// model, never exported with it.
+    aux: VarMap,
     proj: KdProjections,
     learned: Option<LearnedWeights>,
     optimizer: AdamW,
@@ -106,6 +111,58 @@ struct Learner {
     best_eval: Vec<(String, Summary)>,
     best_path: PathBuf,
     last_path: PathBuf,
+    resume_path: PathBuf,
+}
+
+impl Learner {
+    fn write_resume(
+        &self,
+        rng: &ChaCha8Rng,
+        cursor: &DataCursor,
+        step: usize,
+    ) -> anyhow::Result<()> {
+        let state = ResumeState {
+            step,
+            rng_seed: rng.get_seed(),
+            rng_stream: rng.get_stream(),
+            rng_word_pos: rng.get_word_pos(),
+            epoch: cursor.epoch,
+            cursor: cursor.position,
+            best_score: Some(self.best_score),
+            best_step: Some(self.best_step),
+            extra: Default::default(),
+            best_eval: self.best_eval.clone(),
+        };
+        save_resume_with_aux(
+            &self.resume_path,
+            &self.varmap,
+            Some(&self.aux),
+            &self.cfg,
+            self.optimizer.state_tensors(),
+            &state,
+        )?;
+        Ok(())
+    }
+
+    /// Restores weights, training-only variables, moments and best-so-far from this
+    /// learner's resume checkpoint; returns its state.
+    fn restore(&mut self) -> anyhow::Result<ResumeState> {
+        let path = &self.resume_path;
+        let r = load_resume(path)?;
+        anyhow::ensure!(
+            r.config == self.cfg,
+            "{}: the resume checkpoint was written for another model config",
+            path.display()
+        );
+        assign_vars(path, &self.varmap, &r.tensors, "model.")?;
+        assign_vars(path, &self.aux, &r.tensors, "aux.")?;
+        self.optimizer
+            .load_state(&r.optimizer_state(), r.state.step)?;
+        self.best_score = r.state.best_score.unwrap_or(self.best_score);
+        self.best_step = r.state.best_step.unwrap_or(0);
+        self.best_eval = r.state.best_eval.clone();
+        Ok(r.state)
+    }
 }
 
 const SPLITS: [&str; 2] = ["val_seen", "val_unseen"];
@@ -201,13 +258,22 @@ fn ability_weights(
     Ok(Tensor::from_vec(values, m, &dev)?)
 }
 
-/// Runs a distillation stage, writing checkpoints into `out_dir`.
+/// Whether `out_dir` holds a resume checkpoint of every model that learns in this stage.
+pub fn can_resume(inputs: &DistillInputs, out_dir: &Path) -> bool {
+    let file = |name: &str| out_dir.join(format!("{name}.resume.safetensors")).is_file();
+    file(&inputs.student_name) && (inputs.mode == Mode::Distill || file(&inputs.teacher_name))
+}
+
+/// Runs a distillation stage, writing checkpoints into `out_dir`. With `resume`, continues the
+/// run whose resume checkpoints are in `out_dir` (see [`can_resume`]): the same iterations,
+/// batches and random draws as an uninterrupted run.
 pub fn run_distill(
     inputs: &DistillInputs,
     settings: &StageSettings,
     kd: &KdConfig,
     dataset: &Dataset,
     out_dir: &Path,
+    resume: bool,
     reporter: &mut dyn Reporter,
 ) -> anyhow::Result<DistillOutcome> {
     kd.validate().map_err(|e| anyhow::anyhow!("{e}"))?;
@@ -239,12 +305,21 @@ pub fn run_distill(
     );
     let vocab_json = (!dataset.uses_encodings()).then(|| dataset.vocab().to_json());
 
-    // Validation before training.
+    anyhow::ensure!(
+        !resume || can_resume(inputs, out_dir),
+        "{}: no resume checkpoint for every learning model",
+        out_dir.display()
+    );
+
+    // Validation of the input models (recomputed on resume: greedy and deterministic, so the
+    // same numbers; reported only once).
     let teacher_before = validate(&teacher.agent, dataset, settings)?;
     let student_before = validate(&student_agent, dataset, settings)?;
-    let mut points = eval_points(&inputs.teacher_name, &teacher_before, 0);
-    points.extend(eval_points(&inputs.student_name, &student_before, 0));
-    reporter.metrics(&points)?;
+    if !resume {
+        let mut points = eval_points(&inputs.teacher_name, &teacher_before, 0);
+        points.extend(eval_points(&inputs.student_name, &student_before, 0));
+        reporter.metrics(&points)?;
+    }
 
     let abilities = kd.enabled_abilities();
     let make_learner = |index: usize,
@@ -286,13 +361,16 @@ pub fn run_distill(
             },
         )?;
         let best_path = out_dir.join(format!("{name}.best.safetensors"));
-        save_model(&best_path, &varmap, &cfg, vocab_json.as_deref())?;
+        if !resume {
+            save_model(&best_path, &varmap, &cfg, vocab_json.as_deref())?;
+        }
         Ok(Learner {
             index,
             name: name.to_string(),
             cfg,
             agent,
             varmap,
+            aux,
             proj,
             learned,
             optimizer,
@@ -301,6 +379,7 @@ pub fn run_distill(
             best_eval: before.to_vec(),
             best_path,
             last_path: out_dir.join(format!("{name}.last.safetensors")),
+            resume_path: out_dir.join(format!("{name}.resume.safetensors")),
         })
     };
     let teacher_hidden = teacher.config.hidden;
@@ -329,19 +408,41 @@ pub fn run_distill(
         teacher_hidden,
         &student_before,
     )?);
-    for l in &learners {
-        reporter.checkpoint(&l.name, CheckpointKind::Best, 0, &l.best_path)?;
+    let mut rng = ChaCha8Rng::seed_from_u64(settings.seed);
+    let mut cursor = DataCursor::new(settings.seed, train.len(), 0, 0);
+    let mut start = 0;
+    if resume {
+        let mut states = Vec::with_capacity(learners.len());
+        for l in &mut learners {
+            states.push(l.restore()?);
+        }
+        let s = &states[0];
+        anyhow::ensure!(
+            states
+                .iter()
+                .all(|x| x.step == s.step && x.rng_seed == s.rng_seed),
+            "{}: the resume checkpoints of this stage are from different iterations",
+            out_dir.display()
+        );
+        rng = ChaCha8Rng::from_seed(s.rng_seed);
+        rng.set_stream(s.rng_stream);
+        rng.set_word_pos(s.rng_word_pos);
+        cursor = DataCursor::new(settings.seed, train.len(), s.epoch, s.cursor);
+        start = s.step;
+    } else {
+        for l in &learners {
+            reporter.checkpoint(&l.name, CheckpointKind::Best, 0, &l.best_path)?;
+        }
     }
 
     let agents = [&teacher_agent, &student_agent];
-    let mut rng = ChaCha8Rng::seed_from_u64(settings.seed);
-    let mut cursor = DataCursor::new(settings.seed, train.len(), 0, 0);
-    for it in 0..settings.iterations {
+    for it in start..settings.iterations {
         if reporter.should_stop() {
-            anyhow::bail!(
-                "stopped at iteration {it} of {} (distillation stages restart from their inputs)",
-                settings.iterations
-            );
+            for l in &learners {
+                l.write_resume(&rng, &cursor, it)?;
+                reporter.checkpoint(&l.name, CheckpointKind::Resume, it, &l.resume_path)?;
+            }
+            anyhow::bail!("stopped at iteration {it} of {}", settings.iterations);
         }
         let batch: Vec<&Episode> = cursor
             .next_batch(settings.batch_size)
@@ -480,6 +581,15 @@ pub fn run_distill(
         }
         reporter.metrics(&points)?;
         reporter.progress(step, settings.iterations);
+        if settings.resume_every > 0
+            && step % settings.resume_every == 0
+            && step < settings.iterations
+        {
+            for l in &learners {
+                l.write_resume(&rng, &cursor, step)?;
+                reporter.checkpoint(&l.name, CheckpointKind::Resume, step, &l.resume_path)?;
+            }
+        }
     }
 
     let mut models = Vec::with_capacity(2);

@@ -211,6 +211,7 @@ pub fn run_s1(
     let mut rng = ChaCha8Rng::seed_from_u64(settings.seed);
     let mut cursor = DataCursor::new(settings.seed, train.len(), 0, 0);
     let (mut best_score, mut best_step) = (None::<f64>, None::<usize>);
+    let mut best_eval: Vec<(String, Summary)> = Vec::new();
     let mut start = 0;
     if let Some(path) = resume {
         let r = load_resume(path)?;
@@ -226,6 +227,7 @@ pub fn run_s1(
         rng.set_word_pos(r.state.rng_word_pos);
         cursor = DataCursor::new(settings.seed, train.len(), r.state.epoch, r.state.cursor);
         best_score = r.state.best_score;
+        best_eval = r.state.best_eval.clone();
         best_step = r.state.best_step;
         start = r.state.step;
     }
@@ -238,7 +240,8 @@ pub fn run_s1(
                         cursor: &DataCursor,
                         step: usize,
                         best_score: Option<f64>,
-                        best_step: Option<usize>|
+                        best_step: Option<usize>,
+                        best_eval: &[(String, Summary)]|
      -> anyhow::Result<()> {
         let state = ResumeState {
             step,
@@ -250,6 +253,7 @@ pub fn run_s1(
             best_score,
             best_step,
             extra: Default::default(),
+            best_eval: best_eval.to_vec(),
         };
         save_resume(
             &resume_path,
@@ -262,10 +266,11 @@ pub fn run_s1(
     };
 
     let mut final_eval = Vec::new();
-    let mut best_eval = Vec::new();
     for it in start..settings.iterations {
         if reporter.should_stop() {
-            write_resume(&optimizer, &rng, &cursor, it, best_score, best_step)?;
+            write_resume(
+                &optimizer, &rng, &cursor, it, best_score, best_step, &best_eval,
+            )?;
             reporter.checkpoint(name, CheckpointKind::Resume, it, &resume_path)?;
             anyhow::bail!("stopped at iteration {it} of {}", settings.iterations);
         }
@@ -353,7 +358,9 @@ pub fn run_s1(
             && step % settings.resume_every == 0
             && step < settings.iterations
         {
-            write_resume(&optimizer, &rng, &cursor, step, best_score, best_step)?;
+            write_resume(
+                &optimizer, &rng, &cursor, step, best_score, best_step, &best_eval,
+            )?;
             reporter.checkpoint(name, CheckpointKind::Resume, step, &resume_path)?;
         }
     }
