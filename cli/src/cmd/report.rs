@@ -71,10 +71,7 @@ pub struct BeforeAfter {
 }
 
 fn split_of(evals: &[(String, Summary)], split: &str) -> Option<Summary> {
-    evals
-        .iter()
-        .find(|(s, _)| s == split)
-        .map(|(_, s)| *s)
+    evals.iter().find(|(s, _)| s == split).map(|(_, s)| *s)
 }
 
 /// Builds the report from the finished stages.
