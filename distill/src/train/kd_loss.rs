@@ -111,3 +111,110 @@ impl<'a> KdAccumulator<'a> {
         }))
     }
 }
+
+#[cfg(test)]
+mod tests {
+    use candle::{Device, Tensor};
+
+    use super::*;
+    use crate::model::{AbilityKnowledge, DecisionKnowledge, MetaKnowledge};
+
+    fn t(v: &[f32], shape: &[usize]) -> Tensor {
+        Tensor::from_vec(v.to_vec(), shape, &Device::Cpu).unwrap()
+    }
+
+    /// A step of `a` rows: every encoder shows attention `attn` (`[2, 2]`, one head, two real
+    /// tokens), the decision `logits` over two valid candidates.
+    fn output(a: usize, attn: [f32; 4], logits: [f32; 2]) -> StepOutput {
+        let attn: Vec<f32> = (0..a).flat_map(|_| attn).collect();
+        let enc = AbilityKnowledge {
+            hidden: Tensor::zeros((a, 2, 4), candle::DType::F32, &Device::Cpu).unwrap(),
+            attn: t(&attn, &[a, 1, 2, 2]),
+            cross_attn: None,
+            mask: Tensor::ones((a, 2), candle::DType::U8, &Device::Cpu).unwrap(),
+        };
+        let logits_v: Vec<f32> = (0..a).flat_map(|_| logits).collect();
+        let logits = t(&logits_v, &[a, 2]);
+        let mask = Tensor::ones((a, 2), candle::DType::U8, &Device::Cpu).unwrap();
+        StepOutput {
+            logits: logits.clone(),
+            mask: mask.clone(),
+            new_mem: Tensor::zeros((a, 4), candle::DType::F32, &Device::Cpu).unwrap(),
+            knowledge: MetaKnowledge {
+                text: enc.clone(),
+                visual: enc.clone(),
+                local: enc.clone(),
+                global: enc,
+                decision: DecisionKnowledge {
+                    logits,
+                    mask,
+                    fuse_weight: Tensor::zeros((a, 1), candle::DType::F32, &Device::Cpu).unwrap(),
+                },
+            },
+        }
+    }
+
+    fn scalar(x: &Tensor) -> f64 {
+        x.to_scalar::<f32>().unwrap() as f64
+    }
+
+    /// Text at the first decision only, the other abilities and CE over every decision, each
+    /// sample weighted by the partner's γ — against values worked out by hand.
+    #[test]
+    fn means_over_decisions_text_once_and_gamma_weighted() {
+        let mut cfg = KdConfig::default();
+        cfg.abilities.visual = false;
+        cfg.abilities.local = false;
+        cfg.abilities.global = false;
+        cfg.kinds.feat = false;
+        cfg.tau = 1.0;
+        let proj = KdProjections::new(
+            candle_nn::VarBuilder::zeros(candle::DType::F32, &Device::Cpu),
+            &[],
+            4,
+            4,
+        )
+        .unwrap();
+        let eye = [1.0, 0.0, 0.0, 1.0];
+        let half = [0.5; 4];
+        let ln3 = 3f32.ln();
+        // Teacher p = (3/4, 1/4), student p = (1/2, 1/2); the expert action is candidate 0.
+        let me0 = output(2, eye, [0.0, 0.0]);
+        let partner0 = output(2, half, [ln3, 0.0]);
+        // At the second decision the text attention differs wildly: it must not count.
+        let me1 = output(1, [1.0, 0.0, 1.0, 0.0], [0.0, 0.0]);
+        let partner1 = output(1, [0.0, 1.0, 0.0, 1.0], [ln3, 0.0]);
+        let targets0 = Tensor::new(&[0u32, 0], &Device::Cpu).unwrap();
+        let targets1 = Tensor::new(&[0u32], &Device::Cpu).unwrap();
+        for beta in [0.0, 0.7] {
+            cfg.beta = beta;
+            let mut acc = KdAccumulator::new(&cfg, &proj);
+            acc.add_step(0, &me0, &partner0, &targets0).unwrap();
+            acc.add_step(1, &me1, &partner1, &targets1).unwrap();
+            let r = acc.finish().unwrap().unwrap();
+            // γ = exp(−β·(−ln 3/4)).
+            let gamma = (-beta * -(0.75f64.ln())).exp();
+            // Attention MSE: four squared differences of 1/4 over four pairs and one head.
+            let text = 0.25 * gamma;
+            // KL((3/4, 1/4) ‖ (1/2, 1/2)) = 3/4·ln(3/2) + 1/4·ln(1/2).
+            let kl = (0.75 * 1.5f64.ln() + 0.25 * 0.5f64.ln()) * gamma;
+            let got: Vec<(Ability, f64)> =
+                r.abilities.iter().map(|(a, x)| (*a, scalar(x))).collect();
+            assert_eq!(got.len(), 2);
+            assert_eq!(got[0].0, Ability::Text);
+            assert!(
+                (got[0].1 - text).abs() < 1e-6,
+                "β {beta}: text {got:?} vs {text}"
+            );
+            assert_eq!(got[1].0, Ability::Decision);
+            assert!(
+                (got[1].1 - kl).abs() < 1e-6,
+                "β {beta}: decision {got:?} vs {kl}"
+            );
+            assert!((scalar(&r.ce) - 2f64.ln()).abs() < 1e-6);
+            assert!((r.mean_gamma - gamma).abs() < 1e-6);
+        }
+        // No decision, no loss.
+        assert!(KdAccumulator::new(&cfg, &proj).finish().unwrap().is_none());
+    }
+}
