@@ -29,6 +29,11 @@ enum Command {
     /// Measure speed on this CPU.
     #[command(subcommand)]
     Bench(cmd::bench::BenchCommand),
+    /// The orchestrator: chains, stages, leases, checkpoints and metrics over HTTP.
+    Server(cmd::server::ServerArgs),
+    /// Create, revoke and list the server's API tokens (works on its database directly).
+    #[command(subcommand)]
+    Token(cmd::server::TokenCommand),
 }
 
 fn main() -> ExitCode {
@@ -46,6 +51,8 @@ fn main() -> ExitCode {
         Command::Run(a) => cmd::run::run(a),
         Command::Profile(a) => cmd::profile::run(a),
         Command::Bench(c) => cmd::bench::run(c),
+        Command::Server(a) => cmd::server::run_server(a),
+        Command::Token(c) => cmd::server::run_token(c),
     };
     match result {
         Ok(()) => ExitCode::SUCCESS,

@@ -8,3 +8,4 @@ pub mod eval;
 pub mod profile;
 pub mod report;
 pub mod run;
+pub mod server;

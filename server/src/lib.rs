@@ -1,0 +1,21 @@
+//! icod-server: the orchestrator. It keeps chains, their stages, leases, checkpoints and
+//! metrics in SQLite, and hands stages to pulling workers under leases (DESIGN.md,
+//! "Orchestration").
+//!
+//! Layout: [`routes`] (thin handlers) → [`store`] (every SQL statement) and [`blobs`]
+//! (checkpoint bytes on disk); [`error`] renders every failure as one JSON shape; [`auth`]
+//! checks bearer tokens; [`sweeper`] expires leases; [`startup`] wires it together.
+
+pub mod auth;
+pub mod blobs;
+pub mod config;
+pub mod error;
+pub mod routes;
+pub mod startup;
+pub mod state;
+pub mod store;
+pub mod sweeper;
+
+pub use config::Config;
+pub use routes::app;
+pub use startup::{shutdown_signal, Application, StartError};

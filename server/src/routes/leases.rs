@@ -1,0 +1,250 @@
+//! Reports on a lease. Each is fenced in the store: a lease that is not current gets 409 and
+//! nothing it sent is stored.
+
+use axum::body::Body;
+use axum::extract::State;
+use axum::http::{HeaderMap, StatusCode};
+use axum::routing::{post, put};
+use axum::Router;
+use serde::{Deserialize, Serialize};
+use uuid::Uuid;
+
+use crate::auth::WorkerRole;
+use crate::blobs::{is_sha256, ReceiveError};
+use crate::error::{ApiError, ApiResult, AppJson, AppPath, AppQuery};
+use crate::state::AppState;
+use crate::store::checkpoints::{Checkpoint, NewCheckpoint, RecordError};
+use crate::store::leases::{HeartbeatReply, StageOutcome};
+use crate::store::metrics::Point;
+
+pub fn router() -> Router<AppState> {
+    Router::new()
+        .route("/api/v1/leases/{id}/heartbeat", post(heartbeat))
+        .route("/api/v1/leases/{id}/metrics", post(metrics))
+        .route("/api/v1/leases/{id}/complete", post(complete))
+        .route("/api/v1/leases/{id}/fail", post(fail))
+        .route("/api/v1/leases/{id}/checkpoints", put(checkpoint))
+}
+
+async fn heartbeat(
+    State(state): State<AppState>,
+    _: WorkerRole,
+    AppPath(id): AppPath<Uuid>,
+) -> ApiResult<AppJson<HeartbeatReply>> {
+    Ok(AppJson(
+        state
+            .store
+            .heartbeat(&id.to_string(), state.config.lease_duration)
+            .await?,
+    ))
+}
+
+#[derive(Debug, Deserialize)]
+#[serde(deny_unknown_fields)]
+struct MetricsBatch {
+    points: Vec<Point>,
+}
+
+#[derive(Debug, Serialize)]
+struct Stored {
+    stored: usize,
+}
+
+const MAX_POINTS: usize = 10_000;
+const MAX_KEY: usize = 128;
+
+fn valid_key(key: &str) -> bool {
+    (1..=MAX_KEY).contains(&key.len())
+        && key
+            .bytes()
+            .all(|b| b.is_ascii_alphanumeric() || matches!(b, b'_' | b'.' | b'/' | b'-' | b':'))
+}
+
+async fn metrics(
+    State(state): State<AppState>,
+    _: WorkerRole,
+    AppPath(id): AppPath<Uuid>,
+    AppJson(batch): AppJson<MetricsBatch>,
+) -> ApiResult<AppJson<Stored>> {
+    if batch.points.len() > MAX_POINTS {
+        return Err(ApiError::invalid(
+            "points",
+            format!("at most {MAX_POINTS} points per batch"),
+        ));
+    }
+    for (i, p) in batch.points.iter().enumerate() {
+        if !valid_key(&p.key) {
+            return Err(ApiError::invalid(
+                format!("points[{i}].key"),
+                format!("keys are 1-{MAX_KEY} letters, digits or _ . / - :"),
+            ));
+        }
+        if !p.value.is_finite() {
+            return Err(ApiError::invalid(
+                format!("points[{i}].value"),
+                "must be finite",
+            ));
+        }
+        if p.iteration < 0 {
+            return Err(ApiError::invalid(
+                format!("points[{i}].iteration"),
+                "must be ≥ 0",
+            ));
+        }
+    }
+    let stored = state
+        .store
+        .insert_metrics(&id.to_string(), &batch.points)
+        .await?;
+    Ok(AppJson(Stored { stored }))
+}
+
+/// Idempotent: completing again with the same lease answers the same and changes nothing.
+async fn complete(
+    State(state): State<AppState>,
+    _: WorkerRole,
+    AppPath(id): AppPath<Uuid>,
+) -> ApiResult<AppJson<StageOutcome>> {
+    let outcome = state.store.complete(&id.to_string()).await?;
+    tracing::info!(lease = %id, stage = %outcome.stage_id, "stage succeeded");
+    state.ready.notify_waiters();
+    Ok(AppJson(outcome))
+}
+
+#[derive(Debug, Deserialize)]
+#[serde(deny_unknown_fields)]
+struct Failure {
+    /// Worth another attempt (a transient fault) rather than a stage that cannot succeed.
+    retryable: bool,
+    message: String,
+}
+
+const MAX_MESSAGE: usize = 4096;
+
+async fn fail(
+    State(state): State<AppState>,
+    _: WorkerRole,
+    AppPath(id): AppPath<Uuid>,
+    AppJson(f): AppJson<Failure>,
+) -> ApiResult<AppJson<StageOutcome>> {
+    if f.message.len() > MAX_MESSAGE {
+        return Err(ApiError::invalid(
+            "message",
+            format!("at most {MAX_MESSAGE} bytes"),
+        ));
+    }
+    let c = &state.config;
+    let outcome = state
+        .store
+        .fail(
+            &id.to_string(),
+            f.retryable,
+            &f.message,
+            (c.retry_backoff, c.max_backoff),
+        )
+        .await?;
+    tracing::warn!(lease = %id, stage = %outcome.stage_id, status = %outcome.status,
+                   message = %f.message, "stage attempt failed");
+    state.ready.notify_waiters();
+    Ok(AppJson(outcome))
+}
+
+#[derive(Debug, Clone, Copy, Deserialize)]
+#[serde(rename_all = "lowercase")]
+enum CheckpointKind {
+    Resume,
+    Best,
+    Last,
+}
+
+impl CheckpointKind {
+    fn as_str(self) -> &'static str {
+        match self {
+            CheckpointKind::Resume => "resume",
+            CheckpointKind::Best => "best",
+            CheckpointKind::Last => "last",
+        }
+    }
+}
+
+#[derive(Debug, Deserialize)]
+#[serde(deny_unknown_fields)]
+struct CheckpointQuery {
+    kind: CheckpointKind,
+    model: String,
+    sha256: String,
+}
+
+/// Streams the body to a temp file while hashing it; stores it only when the hash matches the
+/// announced one and the lease is still current at the end of the upload. The model must be
+/// one the stage trains (checked in the store), which also keeps `../` and friends out.
+async fn checkpoint(
+    State(state): State<AppState>,
+    _: WorkerRole,
+    AppPath(id): AppPath<Uuid>,
+    AppQuery(q): AppQuery<CheckpointQuery>,
+    headers: HeaderMap,
+    body: Body,
+) -> ApiResult<(StatusCode, AppJson<Checkpoint>)> {
+    let lease_id = id.to_string();
+    if !is_sha256(&q.sha256) {
+        return Err(ApiError::invalid(
+            "sha256",
+            "must be 64 lowercase hex digits",
+        ));
+    }
+    let limit = state.config.max_checkpoint_bytes;
+    let announced = headers
+        .get(axum::http::header::CONTENT_LENGTH)
+        .and_then(|v| v.to_str().ok())
+        .and_then(|v| v.parse::<u64>().ok());
+    if announced.is_some_and(|n| n > limit) {
+        return Err(ApiError::TooLarge(format!(
+            "checkpoint larger than the limit of {limit} bytes"
+        )));
+    }
+    state.store.check_upload(&lease_id, &q.model).await?;
+    let mut received = state
+        .blobs
+        .receive(body, limit)
+        .await
+        .map_err(|e| match e {
+            ReceiveError::TooLarge(n) => {
+                ApiError::TooLarge(format!("checkpoint larger than the limit of {n} bytes"))
+            }
+            ReceiveError::Body(e) => ApiError::BadRequest {
+                message: format!("upload interrupted: {e}"),
+                field: Some("body".into()),
+            },
+            ReceiveError::Io(e) => ApiError::Io(e),
+        })?;
+    if received.sha256 != q.sha256 {
+        return Err(ApiError::invalid(
+            "sha256",
+            format!(
+                "the body hashes to {}, not the announced {}; nothing stored",
+                received.sha256, q.sha256
+            ),
+        ));
+    }
+    let sha256 = received.sha256.clone();
+    let new = NewCheckpoint {
+        lease_id: &lease_id,
+        kind: q.kind.as_str(),
+        model: &q.model,
+        sha256: &sha256,
+        size: received.size,
+    };
+    let blobs = state.blobs.clone();
+    let checkpoint = state
+        .store
+        .record_checkpoint(new, || blobs.publish(&mut received))
+        .await
+        .map_err(|e| match e {
+            RecordError::Store(e) => ApiError::Store(e),
+            RecordError::Publish(e) => ApiError::Io(e),
+        })?;
+    tracing::info!(id = %checkpoint.id, sha256 = %checkpoint.sha256, kind = %checkpoint.kind,
+                   size = checkpoint.size, "checkpoint stored");
+    Ok((StatusCode::CREATED, AppJson(checkpoint)))
+}

@@ -1,0 +1,79 @@
+use std::collections::BTreeMap;
+
+use axum::extract::State;
+use axum::routing::get;
+use axum::Router;
+use serde::{Deserialize, Serialize};
+use uuid::Uuid;
+
+use crate::auth::AnyRole;
+use crate::error::{ApiError, ApiResult, AppJson, AppPath, AppQuery};
+use crate::state::AppState;
+use crate::store::checkpoints::Checkpoint;
+use crate::store::metrics::Series;
+
+pub fn router() -> Router<AppState> {
+    Router::new()
+        .route("/api/v1/stages/{id}/checkpoints", get(checkpoints))
+        .route("/api/v1/stages/{id}/metrics", get(metrics))
+}
+
+async fn checkpoints(
+    State(state): State<AppState>,
+    _: AnyRole,
+    AppPath(id): AppPath<Uuid>,
+) -> ApiResult<AppJson<Vec<Checkpoint>>> {
+    let id = id.to_string();
+    if !state.store.stage_exists(&id).await? {
+        return Err(ApiError::not_found("stage", id));
+    }
+    Ok(AppJson(state.store.stage_checkpoints(&id).await?))
+}
+
+#[derive(Debug, Deserialize)]
+#[serde(deny_unknown_fields)]
+struct MetricsQuery {
+    /// Comma-separated keys; absent = every key of the stage.
+    keys: Option<String>,
+    /// At most this many points per series (≥ 2: the first and the last are always kept).
+    max_points: Option<usize>,
+}
+
+#[derive(Debug, Serialize)]
+struct MetricsReply {
+    stage_id: String,
+    series: BTreeMap<String, Series>,
+}
+
+const DEFAULT_POINTS: usize = 500;
+const MAX_POINTS: usize = 100_000;
+
+async fn metrics(
+    State(state): State<AppState>,
+    _: AnyRole,
+    AppPath(id): AppPath<Uuid>,
+    AppQuery(q): AppQuery<MetricsQuery>,
+) -> ApiResult<AppJson<MetricsReply>> {
+    let max_points = q.max_points.unwrap_or(DEFAULT_POINTS);
+    if !(2..=MAX_POINTS).contains(&max_points) {
+        return Err(ApiError::invalid(
+            "max_points",
+            format!("must be in 2..={MAX_POINTS}"),
+        ));
+    }
+    let keys: Vec<String> = q
+        .keys
+        .as_deref()
+        .unwrap_or("")
+        .split(',')
+        .map(str::trim)
+        .filter(|k| !k.is_empty())
+        .map(String::from)
+        .collect();
+    let id = id.to_string();
+    let series = state.store.stage_metrics(&id, &keys, max_points).await?;
+    Ok(AppJson(MetricsReply {
+        stage_id: id,
+        series,
+    }))
+}

@@ -1,0 +1,97 @@
+use std::time::Duration;
+
+use axum::extract::State;
+use axum::http::StatusCode;
+use axum::response::{IntoResponse, Response};
+use axum::routing::post;
+use axum::Router;
+use serde::Deserialize;
+use uuid::Uuid;
+
+use crate::auth::WorkerRole;
+use crate::error::{ApiError, ApiResult, AppJson, AppPath, AppQuery};
+use crate::state::AppState;
+use crate::store::leases::Worker;
+
+pub fn router() -> Router<AppState> {
+    Router::new()
+        .route("/api/v1/workers/register", post(register))
+        .route("/api/v1/workers/{id}/lease", post(lease))
+}
+
+#[derive(Debug, Deserialize)]
+#[serde(deny_unknown_fields)]
+struct Register {
+    /// For people: usually the host name.
+    name: String,
+}
+
+async fn register(
+    State(state): State<AppState>,
+    WorkerRole(caller): WorkerRole,
+    AppJson(req): AppJson<Register>,
+) -> ApiResult<(StatusCode, AppJson<Worker>)> {
+    let worker = state
+        .store
+        .register_worker(&req.name, &caller.token_id)
+        .await?;
+    tracing::info!(id = %worker.id, name = %worker.name, "worker registered");
+    Ok((StatusCode::CREATED, AppJson(worker)))
+}
+
+#[derive(Debug, Deserialize)]
+#[serde(deny_unknown_fields)]
+struct LeaseQuery {
+    /// Seconds to wait for a ready stage (default 20; clamped to the server's maximum).
+    wait: Option<u64>,
+}
+
+const DEFAULT_WAIT: Duration = Duration::from_secs(20);
+
+/// How often a long poll looks again without being woken: a backoff ending wakes nobody.
+const RECHECK: Duration = Duration::from_secs(1);
+
+/// Long-polls for a stage: 200 with the grant, or 204 when none became ready within `wait`.
+async fn lease(
+    State(state): State<AppState>,
+    _: WorkerRole,
+    AppPath(id): AppPath<Uuid>,
+    AppQuery(q): AppQuery<LeaseQuery>,
+) -> ApiResult<Response> {
+    let worker_id = id.to_string();
+    if !state.store.worker_exists(&worker_id).await? {
+        return Err(ApiError::not_found("worker", worker_id));
+    }
+    let wait = q
+        .wait
+        .map(Duration::from_secs)
+        .unwrap_or(DEFAULT_WAIT)
+        .min(state.config.max_lease_wait);
+    let deadline = tokio::time::Instant::now() + wait;
+    loop {
+        // N.B. register interest before looking, so a wake-up between the look and the wait
+        // is not lost.
+        let notified = state.ready.notified();
+        tokio::pin!(notified);
+        notified.as_mut().enable();
+        if let Some(grant) = state
+            .store
+            .grant(&worker_id, state.config.lease_duration)
+            .await?
+        {
+            tracing::info!(lease = %grant.lease_id, stage = %grant.stage, attempt = grant.attempt,
+                           worker = %worker_id, "stage leased");
+            return Ok(AppJson(grant).into_response());
+        }
+        let now = tokio::time::Instant::now();
+        if now >= deadline {
+            return Ok(StatusCode::NO_CONTENT.into_response());
+        }
+        let nap = (deadline - now).min(RECHECK);
+        tokio::select! {
+            _ = &mut notified => {}
+            _ = tokio::time::sleep(nap) => {}
+            _ = state.shutdown.cancelled() => return Ok(StatusCode::NO_CONTENT.into_response()),
+        }
+    }
+}

@@ -1,0 +1,418 @@
+//! Chains and their stages: submission (one transaction), listing, detail, and the operator's
+//! verbs (cancel, pause, resume, retry).
+//!
+//! A chain's status follows its stages ([`refresh_chain`]) except for the two an operator sets:
+//! `paused` (no new leases; running stages go on) and `canceled` (terminal).
+
+use icod_api::spec::{ChainSpec, StageKind};
+use serde::{Deserialize, Serialize};
+use sqlx::SqliteConnection;
+
+use super::{new_id, now_ms, Store, StoreError, StoreResult};
+
+#[derive(Debug, Clone, Serialize, Deserialize, sqlx::FromRow)]
+pub struct Chain {
+    pub id: String,
+    pub name: String,
+    pub status: String,
+    pub created_at: i64,
+    pub updated_at: i64,
+}
+
+#[derive(Debug, Clone, Serialize, Deserialize)]
+pub struct ChainDetail {
+    #[serde(flatten)]
+    pub chain: Chain,
+    pub spec: serde_json::Value,
+    pub stages: Vec<Stage>,
+}
+
+#[derive(Debug, Clone, Serialize, Deserialize)]
+pub struct ChainPage {
+    pub chains: Vec<Chain>,
+    /// Pass as `cursor` to get the next page; absent on the last page.
+    pub next_cursor: Option<String>,
+}
+
+#[derive(Debug, Clone, sqlx::FromRow)]
+pub(crate) struct StageRow {
+    pub id: String,
+    pub chain_id: String,
+    pub name: String,
+    pub position: i64,
+    pub kind: String,
+    pub teacher: String,
+    pub student: Option<String>,
+    pub config: String,
+    pub status: String,
+    pub attempt: i64,
+    pub failures: i64,
+    pub max_attempts: i64,
+    pub not_before: i64,
+    pub current_lease: Option<String>,
+    pub last_error: Option<String>,
+    pub started_at: Option<i64>,
+    pub finished_at: Option<i64>,
+}
+
+pub(crate) const STAGE_COLUMNS: &str = "id, chain_id, name, position, kind, teacher, student, \
+     config, status, attempt, failures, max_attempts, not_before, current_lease, last_error, \
+     started_at, finished_at";
+
+#[derive(Debug, Clone, Serialize, Deserialize)]
+pub struct Stage {
+    pub id: String,
+    pub chain_id: String,
+    /// The plan's id, e.g. `s3:L<>B`.
+    pub name: String,
+    pub position: i64,
+    pub kind: String,
+    pub teacher: String,
+    pub student: Option<String>,
+    /// Names of the stages this one consumes.
+    pub depends_on: Vec<String>,
+    /// The resolved settings and specs the worker runs with.
+    pub config: serde_json::Value,
+    pub status: String,
+    /// Leases granted so far (the current or last attempt's number).
+    pub attempt: i64,
+    /// Attempts used up by failures.
+    pub failures: i64,
+    pub max_attempts: i64,
+    pub not_before: i64,
+    pub current_lease: Option<String>,
+    pub last_error: Option<String>,
+    pub started_at: Option<i64>,
+    pub finished_at: Option<i64>,
+}
+
+impl StageRow {
+    pub(crate) fn into_stage(self, depends_on: Vec<String>) -> StoreResult<Stage> {
+        let config = serde_json::from_str(&self.config)
+            .map_err(|e| StoreError::Corrupt(format!("stage {} config: {e}", self.id)))?;
+        Ok(Stage {
+            id: self.id,
+            chain_id: self.chain_id,
+            name: self.name,
+            position: self.position,
+            kind: self.kind,
+            teacher: self.teacher,
+            student: self.student,
+            depends_on,
+            config,
+            status: self.status,
+            attempt: self.attempt,
+            failures: self.failures,
+            max_attempts: self.max_attempts,
+            not_before: self.not_before,
+            current_lease: self.current_lease,
+            last_error: self.last_error,
+            started_at: self.started_at,
+            finished_at: self.finished_at,
+        })
+    }
+}
+
+/// What a worker needs to run one stage, stored with it so a later edit of nothing can change
+/// a stage already submitted.
+#[derive(Serialize)]
+struct StageConfig<'a> {
+    settings: &'a icod_api::spec::StageSettings,
+    /// The distillation knobs; absent for S1, which has no teacher to distil from.
+    #[serde(skip_serializing_if = "Option::is_none")]
+    kd: Option<&'a icod_api::kd::KdConfig>,
+    teacher: &'a icod_api::agent::AgentSpec,
+    #[serde(skip_serializing_if = "Option::is_none")]
+    student: Option<&'a icod_api::agent::AgentSpec>,
+    dataset: &'a icod_api::spec::DatasetSpec,
+}
+
+/// Chain statuses a listing may filter on.
+pub const CHAIN_STATUSES: [&str; 6] = [
+    "queued",
+    "running",
+    "paused",
+    "succeeded",
+    "failed",
+    "canceled",
+];
+
+/// Recomputes a chain's status from its stages. `paused` and `canceled` are kept: an operator
+/// set them.
+pub(crate) async fn refresh_chain(conn: &mut SqliteConnection, chain_id: &str) -> StoreResult<()> {
+    sqlx::query(
+        "UPDATE chains SET updated_at = ?2, status = CASE
+            WHEN status IN ('paused', 'canceled') THEN status
+            WHEN EXISTS (SELECT 1 FROM stages WHERE chain_id = ?1 AND status = 'failed')
+                THEN 'failed'
+            WHEN NOT EXISTS (SELECT 1 FROM stages WHERE chain_id = ?1 AND status != 'succeeded')
+                THEN 'succeeded'
+            WHEN EXISTS (SELECT 1 FROM stages
+                         WHERE chain_id = ?1 AND status IN ('running', 'succeeded'))
+                THEN 'running'
+            ELSE 'queued' END
+         WHERE id = ?1",
+    )
+    .bind(chain_id)
+    .bind(now_ms())
+    .execute(conn)
+    .await?;
+    Ok(())
+}
+
+async fn chain_status(conn: &mut SqliteConnection, id: &str) -> StoreResult<String> {
+    let row: Option<(String,)> = sqlx::query_as("SELECT status FROM chains WHERE id = ?1")
+        .bind(id)
+        .fetch_optional(conn)
+        .await?;
+    row.map(|r| r.0)
+        .ok_or_else(|| StoreError::not_found("chain", id))
+}
+
+impl Store {
+    /// Stores a validated spec as a chain and its stages, in one transaction.
+    ///
+    /// # Errors
+    /// The spec must already have passed `ChainSpec::validate`; this does not validate again.
+    pub async fn create_chain(&self, spec: &ChainSpec, max_attempts: u32) -> StoreResult<String> {
+        let now = now_ms();
+        let chain_id = new_id();
+        let spec_json = serde_json::to_string(spec)
+            .map_err(|e| StoreError::Corrupt(format!("spec does not serialize: {e}")))?;
+        let mut tx = self.write().await?;
+        sqlx::query(
+            "INSERT INTO chains (id, name, spec, status, created_at, updated_at)
+             VALUES (?1, ?2, ?3, 'queued', ?4, ?4)",
+        )
+        .bind(&chain_id)
+        .bind(&spec.name)
+        .bind(&spec_json)
+        .bind(now)
+        .execute(&mut *tx)
+        .await?;
+        let plan = spec.stages();
+        let mut ids = std::collections::HashMap::new();
+        for (position, stage) in plan.iter().enumerate() {
+            let id = new_id();
+            let config = StageConfig {
+                settings: spec.settings(stage.kind),
+                kd: (stage.kind != StageKind::S1).then_some(&spec.kd),
+                teacher: &spec.models[&stage.teacher],
+                student: stage.student.as_ref().map(|s| &spec.models[s]),
+                dataset: &spec.dataset,
+            };
+            let config = serde_json::to_string(&config)
+                .map_err(|e| StoreError::Corrupt(format!("stage config: {e}")))?;
+            sqlx::query(
+                "INSERT INTO stages (id, chain_id, name, position, kind, teacher, student, config,
+                                     status, max_attempts, created_at)
+                 VALUES (?1, ?2, ?3, ?4, ?5, ?6, ?7, ?8, 'queued', ?9, ?10)",
+            )
+            .bind(&id)
+            .bind(&chain_id)
+            .bind(&stage.id)
+            .bind(position as i64)
+            .bind(stage.kind.as_str())
+            .bind(&stage.teacher)
+            .bind(&stage.student)
+            .bind(&config)
+            .bind(i64::from(max_attempts))
+            .bind(now)
+            .execute(&mut *tx)
+            .await?;
+            for dep in &stage.depends_on {
+                let dep_id: &String = ids.get(dep).ok_or_else(|| {
+                    StoreError::Corrupt(format!("plan: {} depends on unknown {dep}", stage.id))
+                })?;
+                sqlx::query("INSERT INTO stage_deps (stage_id, depends_on) VALUES (?1, ?2)")
+                    .bind(&id)
+                    .bind(dep_id)
+                    .execute(&mut *tx)
+                    .await?;
+            }
+            ids.insert(stage.id.clone(), id);
+        }
+        tx.commit().await?;
+        Ok(chain_id)
+    }
+
+    /// Newest first. `cursor` is the last id of the previous page (ids are time-ordered).
+    pub async fn list_chains(
+        &self,
+        status: Option<&str>,
+        cursor: Option<&str>,
+        limit: u32,
+    ) -> StoreResult<ChainPage> {
+        let mut chains = sqlx::query_as::<_, Chain>(
+            "SELECT id, name, status, created_at, updated_at FROM chains
+             WHERE (?1 IS NULL OR status = ?1) AND (?2 IS NULL OR id < ?2)
+             ORDER BY id DESC LIMIT ?3",
+        )
+        .bind(status)
+        .bind(cursor)
+        .bind(i64::from(limit) + 1)
+        .fetch_all(&self.pool)
+        .await?;
+        let next_cursor = if chains.len() > limit as usize {
+            chains.truncate(limit as usize);
+            chains.last().map(|c| c.id.clone())
+        } else {
+            None
+        };
+        Ok(ChainPage {
+            chains,
+            next_cursor,
+        })
+    }
+
+    pub async fn chain_detail(&self, id: &str) -> StoreResult<ChainDetail> {
+        let mut conn = self.pool.acquire().await?;
+        let row: Option<(String, String, String, String, i64, i64)> = sqlx::query_as(
+            "SELECT id, name, status, spec, created_at, updated_at FROM chains WHERE id = ?1",
+        )
+        .bind(id)
+        .fetch_optional(&mut *conn)
+        .await?;
+        let (id, name, status, spec, created_at, updated_at) =
+            row.ok_or_else(|| StoreError::not_found("chain", id))?;
+        let spec = serde_json::from_str(&spec)
+            .map_err(|e| StoreError::Corrupt(format!("chain {id} spec: {e}")))?;
+        let rows = sqlx::query_as::<_, StageRow>(&format!(
+            "SELECT {STAGE_COLUMNS} FROM stages WHERE chain_id = ?1 ORDER BY position"
+        ))
+        .bind(&id)
+        .fetch_all(&mut *conn)
+        .await?;
+        let deps: Vec<(String, String)> = sqlx::query_as(
+            "SELECT d.stage_id, p.name FROM stage_deps d JOIN stages p ON p.id = d.depends_on
+             WHERE p.chain_id = ?1 ORDER BY p.position",
+        )
+        .bind(&id)
+        .fetch_all(&mut *conn)
+        .await?;
+        let stages = rows
+            .into_iter()
+            .map(|row| {
+                let mine = deps
+                    .iter()
+                    .filter(|(s, _)| *s == row.id)
+                    .map(|(_, n)| n.clone())
+                    .collect();
+                row.into_stage(mine)
+            })
+            .collect::<StoreResult<Vec<_>>>()?;
+        Ok(ChainDetail {
+            chain: Chain {
+                id,
+                name,
+                status,
+                created_at,
+                updated_at,
+            },
+            spec,
+            stages,
+        })
+    }
+
+    /// Cancels a chain: stages not yet finished become `canceled`. A worker running one is
+    /// told to stop at its next heartbeat. Cancelling twice is not an error.
+    pub async fn cancel_chain(&self, id: &str) -> StoreResult<()> {
+        let mut tx = self.write().await?;
+        match chain_status(&mut tx, id).await?.as_str() {
+            "canceled" => return Ok(()),
+            "succeeded" => {
+                return Err(StoreError::Conflict(format!(
+                    "chain {id} has succeeded; there is nothing to cancel"
+                )))
+            }
+            _ => {}
+        }
+        let now = now_ms();
+        sqlx::query(
+            "UPDATE stages SET status = 'canceled', finished_at = ?2
+             WHERE chain_id = ?1 AND status IN ('queued', 'running')",
+        )
+        .bind(id)
+        .bind(now)
+        .execute(&mut *tx)
+        .await?;
+        sqlx::query("UPDATE chains SET status = 'canceled', updated_at = ?2 WHERE id = ?1")
+            .bind(id)
+            .bind(now)
+            .execute(&mut *tx)
+            .await?;
+        tx.commit().await?;
+        Ok(())
+    }
+
+    /// Stops granting the chain's stages; running ones go on. Idempotent.
+    pub async fn pause_chain(&self, id: &str) -> StoreResult<()> {
+        let mut tx = self.write().await?;
+        match chain_status(&mut tx, id).await?.as_str() {
+            "paused" => return Ok(()),
+            "queued" | "running" => {}
+            other => {
+                return Err(StoreError::Conflict(format!(
+                    "chain {id} is {other}; only a queued or running chain can be paused"
+                )))
+            }
+        }
+        sqlx::query("UPDATE chains SET status = 'paused', updated_at = ?2 WHERE id = ?1")
+            .bind(id)
+            .bind(now_ms())
+            .execute(&mut *tx)
+            .await?;
+        tx.commit().await?;
+        Ok(())
+    }
+
+    /// Lifts a pause. Resuming a chain that is not paused but still live is not an error.
+    pub async fn resume_chain(&self, id: &str) -> StoreResult<()> {
+        let mut tx = self.write().await?;
+        match chain_status(&mut tx, id).await?.as_str() {
+            "paused" => {}
+            "queued" | "running" => return Ok(()),
+            other => {
+                return Err(StoreError::Conflict(format!(
+                    "chain {id} is {other}; only a paused chain can be resumed"
+                )))
+            }
+        }
+        // Leave `paused` first, or refresh_chain keeps it.
+        sqlx::query("UPDATE chains SET status = 'queued' WHERE id = ?1")
+            .bind(id)
+            .execute(&mut *tx)
+            .await?;
+        refresh_chain(&mut tx, id).await?;
+        tx.commit().await?;
+        Ok(())
+    }
+
+    /// Puts the chain's failed stages back in the queue with a fresh set of attempts.
+    pub async fn retry_chain(&self, id: &str) -> StoreResult<u64> {
+        let mut tx = self.write().await?;
+        let status = chain_status(&mut tx, id).await?;
+        if status == "canceled" {
+            return Err(StoreError::Conflict(format!(
+                "chain {id} is canceled; submit it again instead"
+            )));
+        }
+        let done = sqlx::query(
+            "UPDATE stages SET status = 'queued', failures = 0, not_before = 0,
+                               finished_at = NULL
+             WHERE chain_id = ?1 AND status = 'failed'",
+        )
+        .bind(id)
+        .execute(&mut *tx)
+        .await?
+        .rows_affected();
+        if done == 0 {
+            return Err(StoreError::Conflict(format!(
+                "chain {id} has no failed stage to retry"
+            )));
+        }
+        refresh_chain(&mut tx, id).await?;
+        tx.commit().await?;
+        Ok(done)
+    }
+}

@@ -1,0 +1,172 @@
+//! Checkpoint metadata and lineage. The bytes live in the blob store (`crate::blobs`), named
+//! by their sha256; a row here says which stage and attempt produced them and, through
+//! `checkpoint_consumers`, which stages consumed them.
+
+use serde::{Deserialize, Serialize};
+
+use super::leases::{fence, Fenced};
+use super::{new_id, now_ms, Store, StoreError, StoreResult};
+
+#[derive(Debug, Clone, Serialize, Deserialize, sqlx::FromRow)]
+pub struct Checkpoint {
+    pub id: String,
+    pub stage_id: String,
+    pub lease_id: String,
+    pub attempt: i64,
+    /// `resume` (to continue a stage), `best` (by the stage's validation score), `last`.
+    pub kind: String,
+    pub model: String,
+    pub sha256: String,
+    pub size: i64,
+    pub created_at: i64,
+}
+
+pub(crate) const CHECKPOINT_COLUMNS: &str =
+    "id, stage_id, lease_id, attempt, kind, model, sha256, size, created_at";
+
+#[derive(Debug, Clone, Serialize, Deserialize, sqlx::FromRow)]
+pub struct Consumer {
+    pub stage_id: String,
+    pub lease_id: String,
+}
+
+#[derive(Debug, Clone, Serialize, Deserialize)]
+pub struct CheckpointDetail {
+    #[serde(flatten)]
+    pub checkpoint: Checkpoint,
+    /// The stages (and their leases) that took this checkpoint as an input or resumed from it.
+    pub consumers: Vec<Consumer>,
+}
+
+/// What an upload is about to store; checked before the body is read and again, under the
+/// write lock, before the row is written.
+#[derive(Debug, Clone)]
+pub struct NewCheckpoint<'a> {
+    pub lease_id: &'a str,
+    pub kind: &'a str,
+    pub model: &'a str,
+    pub sha256: &'a str,
+    pub size: u64,
+}
+
+fn check_model(fenced: &Fenced, model: &str) -> StoreResult<()> {
+    if fenced.teacher == model || fenced.student.as_deref() == Some(model) {
+        Ok(())
+    } else {
+        Err(StoreError::Invalid {
+            field: "model".into(),
+            message: format!(
+                "the stage trains {}, not {model:?}",
+                std::iter::once(fenced.teacher.as_str())
+                    .chain(fenced.student.as_deref())
+                    .collect::<Vec<_>>()
+                    .join(" and ")
+            ),
+        })
+    }
+}
+
+impl Store {
+    /// Fails early (before any byte is read) for a stale lease or a model the stage does not
+    /// train.
+    pub async fn check_upload(&self, lease_id: &str, model: &str) -> StoreResult<()> {
+        let mut conn = self.pool.acquire().await?;
+        let fenced = fence(&mut conn, lease_id, now_ms()).await?;
+        check_model(&fenced, model)
+    }
+
+    /// Writes the checkpoint's row if the lease is still current. `publish` (which moves the
+    /// verified blob into place) runs inside the transaction, before the commit, so a committed
+    /// row always has its blob; a blob without a row is harmless (content-addressed).
+    pub async fn record_checkpoint(
+        &self,
+        new: NewCheckpoint<'_>,
+        publish: impl FnOnce() -> std::io::Result<()>,
+    ) -> Result<Checkpoint, RecordError> {
+        let now = now_ms();
+        let mut tx = self.write().await?;
+        let fenced = fence(&mut tx, new.lease_id, now).await?;
+        check_model(&fenced, new.model)?;
+        let checkpoint = Checkpoint {
+            id: new_id(),
+            stage_id: fenced.stage_id,
+            lease_id: new.lease_id.to_string(),
+            attempt: fenced.attempt,
+            kind: new.kind.to_string(),
+            model: new.model.to_string(),
+            sha256: new.sha256.to_string(),
+            size: new.size as i64,
+            created_at: now,
+        };
+        sqlx::query(&format!(
+            "INSERT INTO checkpoints ({CHECKPOINT_COLUMNS})
+             VALUES (?1, ?2, ?3, ?4, ?5, ?6, ?7, ?8, ?9)"
+        ))
+        .bind(&checkpoint.id)
+        .bind(&checkpoint.stage_id)
+        .bind(&checkpoint.lease_id)
+        .bind(checkpoint.attempt)
+        .bind(&checkpoint.kind)
+        .bind(&checkpoint.model)
+        .bind(&checkpoint.sha256)
+        .bind(checkpoint.size)
+        .bind(checkpoint.created_at)
+        .execute(&mut *tx)
+        .await
+        .map_err(StoreError::from)?;
+        publish().map_err(RecordError::Publish)?;
+        tx.commit().await.map_err(StoreError::from)?;
+        Ok(checkpoint)
+    }
+
+    pub async fn checkpoint(&self, id: &str) -> StoreResult<Checkpoint> {
+        sqlx::query_as::<_, Checkpoint>(&format!(
+            "SELECT {CHECKPOINT_COLUMNS} FROM checkpoints WHERE id = ?1"
+        ))
+        .bind(id)
+        .fetch_optional(&self.pool)
+        .await?
+        .ok_or_else(|| StoreError::not_found("checkpoint", id))
+    }
+
+    pub async fn checkpoint_detail(&self, id: &str) -> StoreResult<CheckpointDetail> {
+        let checkpoint = self.checkpoint(id).await?;
+        let consumers = sqlx::query_as::<_, Consumer>(
+            "SELECT stage_id, lease_id FROM checkpoint_consumers WHERE checkpoint_id = ?1
+             ORDER BY lease_id",
+        )
+        .bind(id)
+        .fetch_all(&self.pool)
+        .await?;
+        Ok(CheckpointDetail {
+            checkpoint,
+            consumers,
+        })
+    }
+
+    /// A stage's checkpoints, oldest first.
+    pub async fn stage_checkpoints(&self, stage_id: &str) -> StoreResult<Vec<Checkpoint>> {
+        Ok(sqlx::query_as::<_, Checkpoint>(&format!(
+            "SELECT {CHECKPOINT_COLUMNS} FROM checkpoints WHERE stage_id = ?1
+             ORDER BY created_at, id"
+        ))
+        .bind(stage_id)
+        .fetch_all(&self.pool)
+        .await?)
+    }
+}
+
+/// Why a checkpoint row was not written.
+#[derive(Debug, thiserror::Error)]
+pub enum RecordError {
+    #[error(transparent)]
+    Store(#[from] StoreError),
+    #[error("moving the blob into place: {0}")]
+    Publish(std::io::Error),
+}
+
+impl From<sqlx::Error> for RecordError {
+    fn from(e: sqlx::Error) -> Self {
+        RecordError::Store(StoreError::Db(e))
+    }
+}

@@ -1,0 +1,509 @@
+//! Workers and leases: the grant, heartbeats, completion, failure, and expiry.
+//!
+//! Attempt accounting: `stages.attempt` counts leases granted (the n-th lease runs attempt n);
+//! `stages.failures` counts attempts used up. An expired lease (a lost worker) requeues the stage
+//! without touching `failures`; a failure reported by the worker increments it, and the stage is
+//! retried after a backoff only while `failures < max_attempts` and the failure is retryable.
+
+use std::time::Duration;
+
+use serde::{Deserialize, Serialize};
+use sqlx::SqliteConnection;
+
+use super::chains::refresh_chain;
+use super::checkpoints::{Checkpoint, CHECKPOINT_COLUMNS};
+use super::{ms, new_id, now_ms, Store, StoreError, StoreResult};
+
+#[derive(Debug, Clone, Serialize, Deserialize, sqlx::FromRow)]
+pub struct Worker {
+    pub id: String,
+    pub name: String,
+    pub registered_at: i64,
+    pub last_seen_at: i64,
+}
+
+/// A granted lease and everything the worker needs to run its stage.
+#[derive(Debug, Clone, Serialize, Deserialize)]
+pub struct Grant {
+    pub lease_id: String,
+    pub stage_id: String,
+    pub chain_id: String,
+    /// The plan's id, e.g. `s2:L>B`.
+    pub stage: String,
+    pub kind: String,
+    pub teacher: String,
+    pub student: Option<String>,
+    pub attempt: i64,
+    pub expires_at: i64,
+    pub heartbeat_ms: i64,
+    pub config: serde_json::Value,
+    /// The dependencies' outputs: per dependency and model, the `best` checkpoint of its
+    /// successful attempt, or its `last` when it kept no best.
+    pub inputs: Vec<Checkpoint>,
+    /// The newest resume checkpoint of this stage, from any earlier attempt.
+    pub resume_from: Option<Checkpoint>,
+}
+
+#[derive(Debug, Clone, Serialize, Deserialize)]
+pub struct HeartbeatReply {
+    /// Stop now: the chain or stage was canceled. The lease has ended.
+    pub cancel: bool,
+    pub expires_at: Option<i64>,
+}
+
+/// The outcome of the worker's `complete` or `fail`.
+#[derive(Debug, Clone, Serialize, Deserialize)]
+pub struct StageOutcome {
+    pub stage_id: String,
+    /// The stage's status afterwards (`succeeded`, `queued` for a retry, `failed`).
+    pub status: String,
+    /// For a retry: not granted before this time.
+    pub not_before: Option<i64>,
+}
+
+/// What a current lease is: the stage it runs and which attempt.
+#[derive(Debug, Clone)]
+pub struct Fenced {
+    pub stage_id: String,
+    pub chain_id: String,
+    pub attempt: i64,
+    pub teacher: String,
+    pub student: Option<String>,
+}
+
+/// Checks that `lease_id` is current; see the module docs of `store`. 404 for a lease that
+/// never existed, 409 for one that is not current.
+pub(crate) async fn fence(
+    conn: &mut SqliteConnection,
+    lease_id: &str,
+    now: i64,
+) -> StoreResult<Fenced> {
+    let row = sqlx::query_as::<_, LeaseState>(
+        "SELECT l.status, l.expires_at, l.stage_id, l.attempt, s.chain_id, s.status AS stage_status,
+                s.teacher, s.student, s.current_lease
+         FROM leases l JOIN stages s ON s.id = l.stage_id WHERE l.id = ?1",
+    )
+    .bind(lease_id)
+    .fetch_optional(&mut *conn)
+    .await?;
+    let row = row.ok_or_else(|| StoreError::not_found("lease", lease_id))?;
+    if row.status != "active"
+        || row.expires_at <= now
+        || row.stage_status != "running"
+        || row.current_lease.as_deref() != Some(lease_id)
+    {
+        return Err(StoreError::StaleLease(lease_id.to_string()));
+    }
+    Ok(Fenced {
+        stage_id: row.stage_id,
+        chain_id: row.chain_id,
+        attempt: row.attempt,
+        teacher: row.teacher,
+        student: row.student,
+    })
+}
+
+#[derive(sqlx::FromRow)]
+struct LeaseState {
+    status: String,
+    expires_at: i64,
+    stage_id: String,
+    attempt: i64,
+    chain_id: String,
+    stage_status: String,
+    teacher: String,
+    student: Option<String>,
+    current_lease: Option<String>,
+}
+
+#[derive(sqlx::FromRow)]
+struct Claimed {
+    id: String,
+    chain_id: String,
+    attempt: i64,
+    name: String,
+    kind: String,
+    teacher: String,
+    student: Option<String>,
+    config: String,
+}
+
+/// The inputs a stage consumes (see [`Grant::inputs`]).
+async fn stage_inputs(conn: &mut SqliteConnection, stage_id: &str) -> StoreResult<Vec<Checkpoint>> {
+    let candidates = sqlx::query_as::<_, Checkpoint>(&format!(
+        "SELECT {} FROM checkpoints c
+         JOIN stage_deps d ON d.depends_on = c.stage_id
+         JOIN leases l ON l.id = c.lease_id AND l.status = 'completed'
+         WHERE d.stage_id = ?1 AND c.kind IN ('best', 'last')
+         ORDER BY c.created_at DESC, c.id DESC",
+        CHECKPOINT_COLUMNS
+            .split(", ")
+            .map(|c| format!("c.{c}"))
+            .collect::<Vec<_>>()
+            .join(", ")
+    ))
+    .bind(stage_id)
+    .fetch_all(&mut *conn)
+    .await?;
+    let mut inputs: Vec<Checkpoint> = vec![];
+    for kind in ["best", "last"] {
+        for c in candidates.iter().filter(|c| c.kind == kind) {
+            if !inputs
+                .iter()
+                .any(|i| i.stage_id == c.stage_id && i.model == c.model)
+            {
+                inputs.push(c.clone());
+            }
+        }
+    }
+    Ok(inputs)
+}
+
+impl Store {
+    pub async fn register_worker(&self, name: &str, token_id: &str) -> StoreResult<Worker> {
+        let name = name.trim();
+        if name.is_empty() || name.chars().count() > 128 {
+            return Err(StoreError::Invalid {
+                field: "name".into(),
+                message: "must be 1-128 characters".into(),
+            });
+        }
+        let now = now_ms();
+        let worker = Worker {
+            id: new_id(),
+            name: name.to_string(),
+            registered_at: now,
+            last_seen_at: now,
+        };
+        sqlx::query(
+            "INSERT INTO workers (id, name, token_id, registered_at, last_seen_at)
+             VALUES (?1, ?2, ?3, ?4, ?4)",
+        )
+        .bind(&worker.id)
+        .bind(&worker.name)
+        .bind(token_id)
+        .bind(now)
+        .execute(&self.pool)
+        .await?;
+        Ok(worker)
+    }
+
+    pub async fn worker_exists(&self, id: &str) -> StoreResult<bool> {
+        let row: Option<(i64,)> = sqlx::query_as("SELECT 1 FROM workers WHERE id = ?1")
+            .bind(id)
+            .fetch_optional(&self.pool)
+            .await?;
+        Ok(row.is_some())
+    }
+
+    /// Grants the oldest ready stage to `worker_id`, or `None` when no stage is ready.
+    ///
+    /// A stage is ready when it is queued, past its backoff, in a chain neither paused nor
+    /// canceled, and every stage it depends on has succeeded. The claim is one
+    /// `UPDATE … WHERE id = (SELECT …) AND status = 'queued' RETURNING` under the write lock,
+    /// so two workers can never be granted the same stage; the partial unique index
+    /// `one_active_lease_per_stage` backs that up in the schema.
+    pub async fn grant(
+        &self,
+        worker_id: &str,
+        lease_duration: Duration,
+    ) -> StoreResult<Option<Grant>> {
+        let now = now_ms();
+        let lease_id = new_id();
+        let mut tx = self.write().await?;
+        let claimed = sqlx::query_as::<_, Claimed>(
+            "UPDATE stages
+                 SET status = 'running', attempt = attempt + 1, current_lease = ?1,
+                     started_at = COALESCE(started_at, ?2), last_error = NULL
+                 WHERE status = 'queued' AND id = (
+                     SELECT s.id FROM stages s JOIN chains c ON c.id = s.chain_id
+                     WHERE s.status = 'queued' AND s.not_before <= ?2
+                       AND c.status IN ('queued', 'running')
+                       AND NOT EXISTS (
+                           SELECT 1 FROM stage_deps d JOIN stages p ON p.id = d.depends_on
+                           WHERE d.stage_id = s.id AND p.status != 'succeeded')
+                     ORDER BY c.id, s.position
+                     LIMIT 1)
+                 RETURNING id, chain_id, attempt, name, kind, teacher, student, config",
+        )
+        .bind(&lease_id)
+        .bind(now)
+        .fetch_optional(&mut *tx)
+        .await?;
+        let Some(Claimed {
+            id: stage_id,
+            chain_id,
+            attempt,
+            name,
+            kind,
+            teacher,
+            student,
+            config,
+        }) = claimed
+        else {
+            return Ok(None);
+        };
+        let expires_at = now + ms(lease_duration);
+        sqlx::query(
+            "INSERT INTO leases (id, stage_id, worker_id, attempt, status, granted_at, expires_at)
+             VALUES (?1, ?2, ?3, ?4, 'active', ?5, ?6)",
+        )
+        .bind(&lease_id)
+        .bind(&stage_id)
+        .bind(worker_id)
+        .bind(attempt)
+        .bind(now)
+        .bind(expires_at)
+        .execute(&mut *tx)
+        .await?;
+        let inputs = stage_inputs(&mut tx, &stage_id).await?;
+        let resume_from = sqlx::query_as::<_, Checkpoint>(&format!(
+            "SELECT {CHECKPOINT_COLUMNS} FROM checkpoints
+             WHERE stage_id = ?1 AND kind = 'resume' ORDER BY created_at DESC, id DESC LIMIT 1"
+        ))
+        .bind(&stage_id)
+        .fetch_optional(&mut *tx)
+        .await?;
+        for c in inputs.iter().chain(resume_from.iter()) {
+            sqlx::query(
+                "INSERT INTO checkpoint_consumers (checkpoint_id, stage_id, lease_id)
+                 VALUES (?1, ?2, ?3)",
+            )
+            .bind(&c.id)
+            .bind(&stage_id)
+            .bind(&lease_id)
+            .execute(&mut *tx)
+            .await?;
+        }
+        sqlx::query("UPDATE workers SET last_seen_at = ?2 WHERE id = ?1")
+            .bind(worker_id)
+            .bind(now)
+            .execute(&mut *tx)
+            .await?;
+        refresh_chain(&mut tx, &chain_id).await?;
+        tx.commit().await?;
+        let config = serde_json::from_str(&config)
+            .map_err(|e| StoreError::Corrupt(format!("stage {stage_id} config: {e}")))?;
+        Ok(Some(Grant {
+            lease_id,
+            stage_id,
+            chain_id,
+            stage: name,
+            kind,
+            teacher,
+            student,
+            attempt,
+            expires_at,
+            heartbeat_ms: ms(lease_duration / 3),
+            config,
+            inputs,
+            resume_from,
+        }))
+    }
+
+    /// Extends a current lease, or ends it and answers `cancel` when its stage was canceled.
+    pub async fn heartbeat(
+        &self,
+        lease_id: &str,
+        lease_duration: Duration,
+    ) -> StoreResult<HeartbeatReply> {
+        let now = now_ms();
+        let mut tx = self.write().await?;
+        let row: Option<(String, i64, String, String, Option<String>, String)> = sqlx::query_as(
+            "SELECT l.status, l.expires_at, l.worker_id, s.status, s.current_lease, c.status
+             FROM leases l JOIN stages s ON s.id = l.stage_id JOIN chains c ON c.id = s.chain_id
+             WHERE l.id = ?1",
+        )
+        .bind(lease_id)
+        .fetch_optional(&mut *tx)
+        .await?;
+        let (status, expires_at, worker_id, stage_status, current, chain_status) =
+            row.ok_or_else(|| StoreError::not_found("lease", lease_id))?;
+        if status != "active" || expires_at <= now || current.as_deref() != Some(lease_id) {
+            return Err(StoreError::StaleLease(lease_id.to_string()));
+        }
+        sqlx::query("UPDATE workers SET last_seen_at = ?2 WHERE id = ?1")
+            .bind(&worker_id)
+            .bind(now)
+            .execute(&mut *tx)
+            .await?;
+        if stage_status == "canceled" || chain_status == "canceled" {
+            sqlx::query(
+                "UPDATE leases SET status = 'canceled', ended_at = ?2, reason = 'chain canceled'
+                 WHERE id = ?1",
+            )
+            .bind(lease_id)
+            .bind(now)
+            .execute(&mut *tx)
+            .await?;
+            tx.commit().await?;
+            return Ok(HeartbeatReply {
+                cancel: true,
+                expires_at: None,
+            });
+        }
+        if stage_status != "running" {
+            return Err(StoreError::StaleLease(lease_id.to_string()));
+        }
+        let expires_at = now + ms(lease_duration);
+        sqlx::query("UPDATE leases SET expires_at = ?2 WHERE id = ?1")
+            .bind(lease_id)
+            .bind(expires_at)
+            .execute(&mut *tx)
+            .await?;
+        tx.commit().await?;
+        Ok(HeartbeatReply {
+            cancel: false,
+            expires_at: Some(expires_at),
+        })
+    }
+
+    /// Marks the stage succeeded. Completing again with the same lease answers the same.
+    pub async fn complete(&self, lease_id: &str) -> StoreResult<StageOutcome> {
+        let now = now_ms();
+        let mut tx = self.write().await?;
+        let row: Option<(String, String)> =
+            sqlx::query_as("SELECT status, stage_id FROM leases WHERE id = ?1")
+                .bind(lease_id)
+                .fetch_optional(&mut *tx)
+                .await?;
+        if let Some((status, stage_id)) = &row {
+            if status == "completed" {
+                return Ok(StageOutcome {
+                    stage_id: stage_id.clone(),
+                    status: "succeeded".into(),
+                    not_before: None,
+                });
+            }
+        }
+        let fenced = fence(&mut tx, lease_id, now).await?;
+        sqlx::query("UPDATE leases SET status = 'completed', ended_at = ?2 WHERE id = ?1")
+            .bind(lease_id)
+            .bind(now)
+            .execute(&mut *tx)
+            .await?;
+        sqlx::query(
+            "UPDATE stages SET status = 'succeeded', finished_at = ?2, current_lease = NULL
+             WHERE id = ?1",
+        )
+        .bind(&fenced.stage_id)
+        .bind(now)
+        .execute(&mut *tx)
+        .await?;
+        refresh_chain(&mut tx, &fenced.chain_id).await?;
+        tx.commit().await?;
+        Ok(StageOutcome {
+            stage_id: fenced.stage_id,
+            status: "succeeded".into(),
+            not_before: None,
+        })
+    }
+
+    /// Records a failure reported by the worker; see the module docs for the accounting.
+    pub async fn fail(
+        &self,
+        lease_id: &str,
+        retryable: bool,
+        message: &str,
+        backoff: (Duration, Duration),
+    ) -> StoreResult<StageOutcome> {
+        let now = now_ms();
+        let mut tx = self.write().await?;
+        let fenced = fence(&mut tx, lease_id, now).await?;
+        sqlx::query(
+            "UPDATE leases SET status = 'failed', ended_at = ?2, reason = ?3 WHERE id = ?1",
+        )
+        .bind(lease_id)
+        .bind(now)
+        .bind(message)
+        .execute(&mut *tx)
+        .await?;
+        let (failures, max_attempts): (i64, i64) = sqlx::query_as(
+            "UPDATE stages SET failures = failures + 1, current_lease = NULL, last_error = ?2
+             WHERE id = ?1 RETURNING failures, max_attempts",
+        )
+        .bind(&fenced.stage_id)
+        .bind(format!("attempt {}: {message}", fenced.attempt))
+        .fetch_one(&mut *tx)
+        .await?;
+        let outcome = if retryable && failures < max_attempts {
+            let (base, cap) = backoff;
+            let factor = 1u32 << (failures - 1).clamp(0, 20) as u32;
+            let delay = base.saturating_mul(factor).min(cap);
+            let not_before = now + ms(delay);
+            sqlx::query("UPDATE stages SET status = 'queued', not_before = ?2 WHERE id = ?1")
+                .bind(&fenced.stage_id)
+                .bind(not_before)
+                .execute(&mut *tx)
+                .await?;
+            StageOutcome {
+                stage_id: fenced.stage_id.clone(),
+                status: "queued".into(),
+                not_before: Some(not_before),
+            }
+        } else {
+            sqlx::query("UPDATE stages SET status = 'failed', finished_at = ?2 WHERE id = ?1")
+                .bind(&fenced.stage_id)
+                .bind(now)
+                .execute(&mut *tx)
+                .await?;
+            StageOutcome {
+                stage_id: fenced.stage_id.clone(),
+                status: "failed".into(),
+                not_before: None,
+            }
+        };
+        refresh_chain(&mut tx, &fenced.chain_id).await?;
+        tx.commit().await?;
+        Ok(outcome)
+    }
+
+    /// Ends every lease past its expiry and queues its stage again as a new attempt (without
+    /// using up one). Returns how many stages were requeued.
+    pub async fn expire_leases(&self) -> StoreResult<u64> {
+        let now = now_ms();
+        let mut tx = self.write().await?;
+        let expired: Vec<(String, String)> = sqlx::query_as(
+            "UPDATE leases SET status = 'expired', ended_at = ?1,
+                               reason = 'no heartbeat before expiry (worker lost)'
+             WHERE status = 'active' AND expires_at <= ?1
+             RETURNING id, stage_id",
+        )
+        .bind(now)
+        .fetch_all(&mut *tx)
+        .await?;
+        let mut requeued = 0;
+        for (lease_id, stage_id) in &expired {
+            let chain: Option<(String,)> = sqlx::query_as(
+                "UPDATE stages SET status = 'queued', current_lease = NULL,
+                                   last_error = 'lease ' || ?2 || ' expired; requeued'
+                 WHERE id = ?1 AND status = 'running' AND current_lease = ?2
+                 RETURNING chain_id",
+            )
+            .bind(stage_id)
+            .bind(lease_id)
+            .fetch_optional(&mut *tx)
+            .await?;
+            if let Some((chain_id,)) = chain {
+                requeued += 1;
+                refresh_chain(&mut tx, &chain_id).await?;
+            }
+        }
+        tx.commit().await?;
+        if !expired.is_empty() {
+            tracing::info!(expired = expired.len(), requeued, "leases expired");
+        }
+        Ok(requeued)
+    }
+
+    /// At start-up: every live lease gets one full lease period from now, so workers that kept
+    /// training while the server was down can reconnect before their stage is requeued.
+    pub async fn grant_grace(&self, lease_duration: Duration) -> StoreResult<u64> {
+        let done = sqlx::query("UPDATE leases SET expires_at = ?1 WHERE status = 'active'")
+            .bind(now_ms() + ms(lease_duration))
+            .execute(&self.pool)
+            .await?
+            .rows_affected();
+        Ok(done)
+    }
+}

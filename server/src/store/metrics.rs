@@ -1,0 +1,142 @@
+//! Metric points: stored raw, one row per (iteration, key, value), served downsampled.
+
+use std::collections::BTreeMap;
+
+use serde::{Deserialize, Serialize};
+
+use super::leases::fence;
+use super::{now_ms, Store, StoreError, StoreResult};
+
+#[derive(Debug, Clone, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct Point {
+    pub iteration: i64,
+    pub key: String,
+    pub value: f64,
+}
+
+/// One key's series: parallel arrays, ordered by iteration.
+#[derive(Debug, Clone, Default, PartialEq, Serialize, Deserialize)]
+pub struct Series {
+    pub iterations: Vec<i64>,
+    pub values: Vec<f64>,
+    /// Points stored for this key, before downsampling.
+    pub total: usize,
+}
+
+impl Store {
+    pub async fn stage_exists(&self, id: &str) -> StoreResult<bool> {
+        let row: Option<(i64,)> = sqlx::query_as("SELECT 1 FROM stages WHERE id = ?1")
+            .bind(id)
+            .fetch_optional(&self.pool)
+            .await?;
+        Ok(row.is_some())
+    }
+
+    /// Stores a batch if the lease is current: all points or none.
+    pub async fn insert_metrics(&self, lease_id: &str, points: &[Point]) -> StoreResult<usize> {
+        let mut tx = self.write().await?;
+        let fenced = fence(&mut tx, lease_id, now_ms()).await?;
+        for p in points {
+            sqlx::query(
+                "INSERT INTO metrics (stage_id, lease_id, attempt, iteration, key, value)
+                 VALUES (?1, ?2, ?3, ?4, ?5, ?6)",
+            )
+            .bind(&fenced.stage_id)
+            .bind(lease_id)
+            .bind(fenced.attempt)
+            .bind(p.iteration)
+            .bind(&p.key)
+            .bind(p.value)
+            .execute(&mut *tx)
+            .await?;
+        }
+        tx.commit().await?;
+        Ok(points.len())
+    }
+
+    /// The stage's series for `keys` (all keys when empty), each downsampled to at most
+    /// `max_points` points.
+    pub async fn stage_metrics(
+        &self,
+        stage_id: &str,
+        keys: &[String],
+        max_points: usize,
+    ) -> StoreResult<BTreeMap<String, Series>> {
+        if !self.stage_exists(stage_id).await? {
+            return Err(StoreError::not_found("stage", stage_id));
+        }
+        let keys: Vec<String> = if keys.is_empty() {
+            sqlx::query_as::<_, (String,)>(
+                "SELECT DISTINCT key FROM metrics WHERE stage_id = ?1 ORDER BY key",
+            )
+            .bind(stage_id)
+            .fetch_all(&self.pool)
+            .await?
+            .into_iter()
+            .map(|r| r.0)
+            .collect()
+        } else {
+            keys.to_vec()
+        };
+        let mut out = BTreeMap::new();
+        for key in keys {
+            let rows: Vec<(i64, f64)> = sqlx::query_as(
+                "SELECT iteration, value FROM metrics WHERE stage_id = ?1 AND key = ?2
+                 ORDER BY iteration, id",
+            )
+            .bind(stage_id)
+            .bind(&key)
+            .fetch_all(&self.pool)
+            .await?;
+            let picked = downsample(rows.len(), max_points);
+            let series = Series {
+                iterations: picked.iter().map(|&i| rows[i].0).collect(),
+                values: picked.iter().map(|&i| rows[i].1).collect(),
+                total: rows.len(),
+            };
+            out.insert(key, series);
+        }
+        Ok(out)
+    }
+}
+
+/// Indices of at most `max` points out of `len`, evenly spread, always the first and the last.
+/// `max` below 2 is treated as 2 (a series of one point keeps it).
+pub fn downsample(len: usize, max: usize) -> Vec<usize> {
+    let max = max.max(2);
+    if len <= max {
+        return (0..len).collect();
+    }
+    let mut picked: Vec<usize> = (0..max)
+        .map(|i| {
+            ((i as u128 * (len as u128 - 1) + (max as u128 - 1) / 2) / (max as u128 - 1)) as usize
+        })
+        .collect();
+    picked.dedup();
+    picked
+}
+
+#[cfg(test)]
+mod tests {
+    use super::downsample;
+
+    #[test]
+    fn downsampling_keeps_first_and_last_and_respects_the_bound() {
+        for len in [0usize, 1, 2, 3, 10, 11, 999, 1000, 12345] {
+            for max in [2usize, 3, 7, 100, 1000] {
+                let p = downsample(len, max);
+                assert!(p.len() <= max.max(2), "len {len} max {max}: {}", p.len());
+                assert!(p.windows(2).all(|w| w[0] < w[1]), "strictly increasing");
+                if len > 0 {
+                    assert_eq!(p[0], 0);
+                    assert_eq!(*p.last().unwrap(), len - 1);
+                }
+                if len <= max {
+                    assert_eq!(p.len(), len);
+                }
+            }
+        }
+        assert_eq!(downsample(5, 3), vec![0, 2, 4]);
+    }
+}

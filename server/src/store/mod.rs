@@ -1,0 +1,150 @@
+//! Every SQL statement of the server lives under this module; handlers call typed functions.
+//!
+//! # Transactions, locks, and timeouts
+//!
+//! SQLite has one writer at a time. Every transaction that writes starts with `BEGIN IMMEDIATE`
+//! ([`Store::write`]), which takes the write lock up front: a deferred transaction that reads
+//! first and writes later can fail with `SQLITE_BUSY` when another writer committed in between,
+//! and the busy timeout does not help there. With the lock taken at `BEGIN`, concurrent writers
+//! queue on the busy timeout instead, and a check made at the start of a transaction (is this
+//! lease still current? is this stage still queued?) still holds when it commits.
+//!
+//! Reads use the same pool outside transactions; WAL lets them run beside the writer.
+//!
+//! # Fencing
+//!
+//! A lease is *current* when it is `active`, not past `expires_at`, and its stage is `running`
+//! with `current_lease` pointing at it ([`leases::fence`]). Every report from a worker checks
+//! that inside the transaction that stores the report, so a worker whose lease expired (and
+//! whose stage may already run elsewhere as a new attempt) can never write a row.
+
+pub mod chains;
+pub mod checkpoints;
+pub mod leases;
+pub mod metrics;
+pub mod tokens;
+
+use std::path::Path;
+use std::str::FromStr;
+use std::time::{Duration, SystemTime, UNIX_EPOCH};
+
+use axum::http::StatusCode;
+use sqlx::sqlite::{SqliteConnectOptions, SqliteJournalMode, SqlitePoolOptions, SqliteSynchronous};
+use sqlx::{Sqlite, SqlitePool, Transaction};
+
+/// The migrations in the workspace's `migrations/`, embedded in the binary.
+pub static MIGRATOR: sqlx::migrate::Migrator = sqlx::migrate!("../migrations");
+
+#[derive(Debug, thiserror::Error)]
+pub enum StoreError {
+    #[error("no {what} with id {id}")]
+    NotFound { what: &'static str, id: String },
+    /// The lease the caller reports on is not the stage's current one any more.
+    #[error("lease {0} is no longer current (expired, ended, or its stage moved on)")]
+    StaleLease(String),
+    #[error("{0}")]
+    Conflict(String),
+    #[error("{field}: {message}")]
+    Invalid { field: String, message: String },
+    #[error("database: {0}")]
+    Db(#[from] sqlx::Error),
+    #[error("migrations: {0}")]
+    Migrate(#[from] sqlx::migrate::MigrateError),
+    /// A stored value that does not decode (a row written by another version, or edited).
+    #[error("corrupt row: {0}")]
+    Corrupt(String),
+}
+
+impl StoreError {
+    pub fn status(&self) -> StatusCode {
+        match self {
+            StoreError::NotFound { .. } => StatusCode::NOT_FOUND,
+            StoreError::StaleLease(_) | StoreError::Conflict(_) => StatusCode::CONFLICT,
+            StoreError::Invalid { .. } => StatusCode::UNPROCESSABLE_ENTITY,
+            StoreError::Db(_) | StoreError::Migrate(_) | StoreError::Corrupt(_) => {
+                StatusCode::INTERNAL_SERVER_ERROR
+            }
+        }
+    }
+
+    pub fn code(&self) -> &'static str {
+        match self {
+            StoreError::NotFound { .. } => "not_found",
+            StoreError::StaleLease(_) => "stale_lease",
+            StoreError::Conflict(_) => "conflict",
+            StoreError::Invalid { .. } => "invalid",
+            StoreError::Db(_) | StoreError::Migrate(_) | StoreError::Corrupt(_) => "internal",
+        }
+    }
+
+    pub fn field(&self) -> Option<&str> {
+        match self {
+            StoreError::Invalid { field, .. } => Some(field),
+            _ => None,
+        }
+    }
+
+    pub(crate) fn not_found(what: &'static str, id: impl Into<String>) -> Self {
+        StoreError::NotFound {
+            what,
+            id: id.into(),
+        }
+    }
+}
+
+pub type StoreResult<T> = Result<T, StoreError>;
+
+/// Milliseconds since the Unix epoch: the unit of every time column.
+pub fn now_ms() -> i64 {
+    SystemTime::now()
+        .duration_since(UNIX_EPOCH)
+        .map(|d| d.as_millis() as i64)
+        .unwrap_or(0)
+}
+
+pub(crate) fn ms(d: Duration) -> i64 {
+    d.as_millis().min(i64::MAX as u128) as i64
+}
+
+/// A new time-ordered id.
+pub(crate) fn new_id() -> String {
+    uuid::Uuid::now_v7().to_string()
+}
+
+/// The pool plus the few settings store functions need.
+#[derive(Debug, Clone)]
+pub struct Store {
+    pub pool: SqlitePool,
+}
+
+impl Store {
+    /// Opens (creating if missing) the database at `url` with WAL, a busy timeout and foreign
+    /// keys on, and applies the migrations.
+    pub async fn open(url: &str) -> StoreResult<Store> {
+        let options = SqliteConnectOptions::from_str(url)?
+            .create_if_missing(true)
+            .journal_mode(SqliteJournalMode::Wal)
+            // N.B. NORMAL is durable across process crashes in WAL mode; only a power loss can
+            // drop the last transactions.
+            .synchronous(SqliteSynchronous::Normal)
+            .busy_timeout(Duration::from_secs(10))
+            .foreign_keys(true);
+        if let Some(parent) = options.get_filename().parent() {
+            if !parent.as_os_str().is_empty() && !Path::new(parent).exists() {
+                std::fs::create_dir_all(parent).map_err(|e| StoreError::Db(sqlx::Error::Io(e)))?;
+            }
+        }
+        let pool = SqlitePoolOptions::new()
+            .max_connections(8)
+            .acquire_timeout(Duration::from_secs(30))
+            .connect_with(options)
+            .await?;
+        MIGRATOR.run(&pool).await?;
+        Ok(Store { pool })
+    }
+
+    /// A write transaction holding SQLite's write lock from its first statement.
+    pub async fn write(&self) -> StoreResult<Transaction<'static, Sqlite>> {
+        Ok(self.pool.begin_with("BEGIN IMMEDIATE").await?)
+    }
+}

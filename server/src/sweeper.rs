@@ -1,0 +1,21 @@
+//! The background task that expires leases whose workers stopped heartbeating.
+
+use crate::state::AppState;
+
+/// Runs until `state.shutdown` is cancelled. A failed sweep is logged and tried again on the
+/// next tick: the lease rows stay as they are, so nothing is lost by waiting.
+pub async fn run(state: AppState) {
+    let mut tick = tokio::time::interval(state.config.sweep_interval);
+    tick.set_missed_tick_behavior(tokio::time::MissedTickBehavior::Delay);
+    loop {
+        tokio::select! {
+            _ = tick.tick() => {}
+            _ = state.shutdown.cancelled() => return,
+        }
+        match state.store.expire_leases().await {
+            Ok(0) => {}
+            Ok(_) => state.ready.notify_waiters(),
+            Err(e) => tracing::error!(error = %e, "lease sweep failed"),
+        }
+    }
+}

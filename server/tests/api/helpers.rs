@@ -1,0 +1,333 @@
+//! `spawn_app`: a real server on 127.0.0.1:0 with a temporary SQLite file and data dir, in its
+//! own tokio runtime so a test can kill it abruptly (`kill`) and start another on the same
+//! directory. Logs stay quiet unless `TEST_LOG` is set.
+
+use std::collections::BTreeMap;
+use std::path::PathBuf;
+use std::sync::{Arc, Once};
+use std::time::Duration;
+
+use icod_server::{Application, Config};
+use reqwest::{Method, StatusCode};
+use serde_json::{json, Value};
+
+pub const ADMIN: &str = "test-admin-secret";
+
+static TRACING: Once = Once::new();
+
+fn init_tracing() {
+    TRACING.call_once(|| {
+        if std::env::var_os("TEST_LOG").is_some() {
+            tracing_subscriber::fmt()
+                .with_env_filter(tracing_subscriber::EnvFilter::new("info"))
+                .with_test_writer()
+                .init();
+        }
+    });
+}
+
+pub struct TestApp {
+    pub base: String,
+    pub client: reqwest::Client,
+    pub dir: Arc<tempfile::TempDir>,
+    pub bootstrap_token: Option<String>,
+    runtime: Option<tokio::runtime::Runtime>,
+    stop: Option<tokio::sync::oneshot::Sender<()>>,
+    served: Option<tokio::task::JoinHandle<Result<(), icod_server::StartError>>>,
+}
+
+/// Short leases and a fast sweeper, so expiry tests take a second or two.
+pub fn test_config(dir: &tempfile::TempDir) -> Config {
+    Config {
+        bind: "127.0.0.1:0".parse().unwrap(),
+        data_dir: dir.path().to_path_buf(),
+        database_url: Some(format!(
+            "sqlite://{}",
+            dir.path().join("test.sqlite").display()
+        )),
+        lease_duration: Duration::from_secs(30),
+        sweep_interval: Duration::from_millis(100),
+        retry_backoff: Duration::from_millis(200),
+        max_checkpoint_bytes: 1 << 20,
+        admin_token: Some(ADMIN.to_string()),
+        ..Config::default()
+    }
+}
+
+pub async fn spawn_app() -> TestApp {
+    spawn_app_with(Arc::new(tempfile::tempdir().unwrap()), |_| {}).await
+}
+
+pub async fn spawn_app_with(
+    dir: Arc<tempfile::TempDir>,
+    edit: impl FnOnce(&mut Config),
+) -> TestApp {
+    init_tracing();
+    let mut config = test_config(&dir);
+    edit(&mut config);
+    let runtime = tokio::runtime::Builder::new_multi_thread()
+        .worker_threads(2)
+        .enable_all()
+        .build()
+        .unwrap();
+    let app = runtime
+        .spawn(Application::build(config))
+        .await
+        .unwrap()
+        .expect("server builds");
+    let base = format!("http://{}", app.local_addr());
+    let bootstrap_token = app.bootstrap_token().map(String::from);
+    let (stop, stopped) = tokio::sync::oneshot::channel::<()>();
+    let served = runtime.spawn(app.run_until(async move {
+        let _ = stopped.await;
+    }));
+    TestApp {
+        base,
+        client: reqwest::Client::new(),
+        dir,
+        bootstrap_token,
+        runtime: Some(runtime),
+        stop: Some(stop),
+        served: Some(served),
+    }
+}
+
+impl Drop for TestApp {
+    fn drop(&mut self) {
+        if let Some(rt) = self.runtime.take() {
+            rt.shutdown_background();
+        }
+    }
+}
+
+/// A response: status and JSON body (`Value::Null` when empty or not JSON).
+#[derive(Debug)]
+pub struct Reply {
+    pub status: StatusCode,
+    pub body: Value,
+    pub content_type: Option<String>,
+}
+
+impl TestApp {
+    pub fn url(&self, path: &str) -> String {
+        format!("{}{path}", self.base)
+    }
+
+    pub fn db_path(&self) -> PathBuf {
+        self.dir.path().join("test.sqlite")
+    }
+
+    /// Stops the server like SIGKILL would: every task dropped mid-flight, nothing flushed.
+    pub fn kill(mut self) {
+        if let Some(rt) = self.runtime.take() {
+            rt.shutdown_background();
+        }
+    }
+
+    /// Graceful shutdown; returns what `run_until` returned.
+    pub async fn stop(mut self) -> Result<(), icod_server::StartError> {
+        self.stop.take().unwrap().send(()).unwrap();
+        self.served.take().unwrap().await.unwrap()
+    }
+
+    pub async fn send(
+        &self,
+        method: Method,
+        path: &str,
+        token: Option<&str>,
+        body: Option<Value>,
+    ) -> Reply {
+        let mut req = self.client.request(method, self.url(path));
+        if let Some(t) = token {
+            req = req.bearer_auth(t);
+        }
+        if let Some(b) = body {
+            req = req.json(&b);
+        }
+        reply(req.send().await.expect("request sent")).await
+    }
+
+    pub async fn get(&self, path: &str, token: &str) -> Reply {
+        self.send(Method::GET, path, Some(token), None).await
+    }
+
+    pub async fn post(&self, path: &str, token: &str, body: Value) -> Reply {
+        self.send(Method::POST, path, Some(token), Some(body)).await
+    }
+
+    pub async fn post_empty(&self, path: &str, token: &str) -> Reply {
+        self.send(Method::POST, path, Some(token), None).await
+    }
+
+    pub async fn token(&self, role: &str) -> String {
+        let r = self
+            .post(
+                "/api/v1/tokens",
+                ADMIN,
+                json!({"name": format!("test {role}"), "role": role}),
+            )
+            .await;
+        assert_eq!(r.status, StatusCode::CREATED, "{:?}", r.body);
+        r.body["token"].as_str().unwrap().to_string()
+    }
+
+    /// Submits a spec; returns the chain detail.
+    pub async fn submit(&self, spec: Value) -> Value {
+        let r = self.post("/api/v1/chains", ADMIN, spec).await;
+        assert_eq!(r.status, StatusCode::CREATED, "{:?}", r.body);
+        r.body
+    }
+
+    pub async fn register(&self, worker_token: &str, name: &str) -> String {
+        let r = self
+            .post(
+                "/api/v1/workers/register",
+                worker_token,
+                json!({ "name": name }),
+            )
+            .await;
+        assert_eq!(r.status, StatusCode::CREATED, "{:?}", r.body);
+        r.body["id"].as_str().unwrap().to_string()
+    }
+
+    /// Long-polls for at most `wait` seconds: the grant, or `None` on 204.
+    pub async fn lease(&self, worker_token: &str, worker: &str, wait: u64) -> Option<Value> {
+        let r = self
+            .post_empty(
+                &format!("/api/v1/workers/{worker}/lease?wait={wait}"),
+                worker_token,
+            )
+            .await;
+        match r.status {
+            StatusCode::OK => Some(r.body),
+            StatusCode::NO_CONTENT => None,
+            s => panic!("lease answered {s}: {:?}", r.body),
+        }
+    }
+
+    pub async fn put_checkpoint(
+        &self,
+        worker_token: &str,
+        lease: &str,
+        kind: &str,
+        model: &str,
+        sha256: &str,
+        bytes: Vec<u8>,
+    ) -> Reply {
+        let r = self
+            .client
+            .put(self.url(&format!(
+                "/api/v1/leases/{lease}/checkpoints?kind={kind}&model={model}&sha256={sha256}"
+            )))
+            .bearer_auth(worker_token)
+            .body(bytes)
+            .send()
+            .await
+            .expect("request sent");
+        reply(r).await
+    }
+
+    /// Rows per table, read straight from the database file.
+    pub async fn counts(&self) -> BTreeMap<String, i64> {
+        let pool = sqlx::SqlitePool::connect(&format!("sqlite://{}", self.db_path().display()))
+            .await
+            .unwrap();
+        let mut out = BTreeMap::new();
+        for table in [
+            "tokens",
+            "chains",
+            "stages",
+            "stage_deps",
+            "workers",
+            "leases",
+            "checkpoints",
+            "checkpoint_consumers",
+            "metrics",
+        ] {
+            let (n,): (i64,) = sqlx::query_as(&format!("SELECT COUNT(*) FROM {table}"))
+                .fetch_one(&pool)
+                .await
+                .unwrap();
+            out.insert(table.to_string(), n);
+        }
+        pool.close().await;
+        out
+    }
+
+    /// One value from the database, for assertions on columns the API does not show.
+    pub async fn scalar(&self, sql: &str) -> Value {
+        let pool = sqlx::SqlitePool::connect(&format!("sqlite://{}", self.db_path().display()))
+            .await
+            .unwrap();
+        let row: (Option<String>,) = sqlx::query_as(sql).fetch_one(&pool).await.unwrap();
+        pool.close().await;
+        row.0.map(Value::String).unwrap_or(Value::Null)
+    }
+
+    /// Files under `DATA_DIR/sub`, recursively.
+    pub fn files_under(&self, sub: &str) -> Vec<PathBuf> {
+        fn walk(dir: &std::path::Path, out: &mut Vec<PathBuf>) {
+            if let Ok(entries) = std::fs::read_dir(dir) {
+                for e in entries.flatten() {
+                    let p = e.path();
+                    if p.is_dir() {
+                        walk(&p, out);
+                    } else {
+                        out.push(p);
+                    }
+                }
+            }
+        }
+        let mut out = vec![];
+        walk(&self.dir.path().join(sub), &mut out);
+        out.sort();
+        out
+    }
+}
+
+pub async fn reply(r: reqwest::Response) -> Reply {
+    let status = r.status();
+    let content_type = r
+        .headers()
+        .get(reqwest::header::CONTENT_TYPE)
+        .and_then(|v| v.to_str().ok())
+        .map(String::from);
+    let text = r.text().await.unwrap_or_default();
+    let body = serde_json::from_str(&text).unwrap_or(Value::Null);
+    Reply {
+        status,
+        body,
+        content_type,
+    }
+}
+
+/// A chain of tiny models with few iterations; `chain` names them.
+pub fn spec(name: &str, chain: &[&str]) -> Value {
+    let presets = ["tiny-l", "tiny-b", "tiny-m", "tiny-s"];
+    let models: serde_json::Map<String, Value> = chain
+        .iter()
+        .enumerate()
+        .map(|(i, m)| (m.to_string(), json!({ "preset": presets[i % 4] })))
+        .collect();
+    json!({
+        "name": name,
+        "dataset": { "synthetic": { "seed": 1 } },
+        "models": models,
+        "chain": chain,
+        "s1": { "iterations": 10 },
+    })
+}
+
+pub fn sha256_hex(bytes: &[u8]) -> String {
+    use sha2::Digest;
+    hex::encode(sha2::Sha256::digest(bytes))
+}
+
+pub fn stage_named<'a>(chain: &'a Value, name: &str) -> &'a Value {
+    chain["stages"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .find(|s| s["name"] == name)
+        .unwrap_or_else(|| panic!("no stage {name} in {chain}"))
+}

@@ -1,0 +1,192 @@
+//! The lease protocol: exclusive grants under concurrency, expiry, fencing, idempotent
+//! completion.
+
+use std::collections::HashSet;
+use std::sync::Arc;
+use std::time::Duration;
+
+use reqwest::StatusCode;
+use serde_json::json;
+
+use crate::helpers::*;
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn fifty_long_polling_workers_over_ten_stages_lease_each_exactly_once() {
+    let app = Arc::new(spawn_app().await);
+    let wt = app.token("worker").await;
+    // Half the stages are ready before the workers ask, half arrive while they wait.
+    for i in 0..5 {
+        app.submit(spec(&format!("early {i}"), &["L"])).await;
+    }
+    let mut workers = vec![];
+    for i in 0..50 {
+        workers.push(app.register(&wt, &format!("w{i}")).await);
+    }
+    let mut polls = vec![];
+    for w in workers {
+        let (app, wt) = (app.clone(), wt.clone());
+        polls.push(tokio::spawn(async move { app.lease(&wt, &w, 4).await }));
+    }
+    tokio::time::sleep(Duration::from_millis(300)).await;
+    for i in 0..5 {
+        app.submit(spec(&format!("late {i}"), &["L"])).await;
+    }
+    let mut granted = vec![];
+    let mut empty = 0;
+    for p in polls {
+        match p.await.unwrap() {
+            Some(g) => granted.push(g),
+            None => empty += 1,
+        }
+    }
+    let stages: HashSet<String> = granted
+        .iter()
+        .map(|g| g["stage_id"].as_str().unwrap().to_string())
+        .collect();
+    assert_eq!(granted.len(), 10, "ten grants");
+    assert_eq!(stages.len(), 10, "ten distinct stages: none leased twice");
+    assert_eq!(empty, 40);
+    assert!(granted.iter().all(|g| g["attempt"] == 1));
+    let counts = app.counts().await;
+    assert_eq!(counts["leases"], 10);
+    assert_eq!(
+        app.scalar("SELECT CAST(COUNT(*) AS TEXT) FROM stages WHERE status = 'running'")
+            .await,
+        "10"
+    );
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn an_expired_lease_is_fenced_out_and_the_stage_runs_again_as_attempt_2() {
+    let dir = Arc::new(tempfile::tempdir().unwrap());
+    let app = spawn_app_with(dir, |c| c.lease_duration = Duration::from_secs(1)).await;
+    let wt = app.token("worker").await;
+    let chain = app.submit(spec("expiry", &["L", "B"])).await;
+    let (a, b) = (app.register(&wt, "a").await, app.register(&wt, "b").await);
+    let first = app.lease(&wt, &a, 1).await.expect("s1 granted");
+    assert_eq!(first["stage"], "s1:L");
+    assert_eq!(first["attempt"], 1);
+    let old = first["lease_id"].as_str().unwrap().to_string();
+    let r = app
+        .post(
+            &format!("/api/v1/leases/{old}/metrics"),
+            &wt,
+            json!({"points": [{"iteration": 0, "key": "loss", "value": 1.5}]}),
+        )
+        .await;
+    assert_eq!(r.status, StatusCode::OK, "{:?}", r.body);
+
+    // Worker a goes silent; b long-polls and gets the stage once the sweeper requeues it.
+    let second = app.lease(&wt, &b, 5).await.expect("requeued and granted");
+    assert_eq!(second["stage_id"], first["stage_id"]);
+    assert_eq!(second["attempt"], 2);
+    let new = second["lease_id"].as_str().unwrap().to_string();
+    assert_ne!(new, old);
+
+    let before = app.counts().await;
+    let r = app
+        .post_empty(&format!("/api/v1/leases/{old}/heartbeat"), &wt)
+        .await;
+    assert_eq!(r.status, StatusCode::CONFLICT, "{:?}", r.body);
+    assert_eq!(r.body["error"]["code"], "stale_lease");
+    let r = app
+        .post(
+            &format!("/api/v1/leases/{old}/metrics"),
+            &wt,
+            json!({"points": [{"iteration": 1, "key": "loss", "value": 1.0}]}),
+        )
+        .await;
+    assert_eq!(r.status, StatusCode::CONFLICT);
+    let bytes = b"weights of a zombie".to_vec();
+    let r = app
+        .put_checkpoint(&wt, &old, "best", "L", &sha256_hex(&bytes), bytes)
+        .await;
+    assert_eq!(r.status, StatusCode::CONFLICT, "{:?}", r.body);
+    let r = app
+        .post_empty(&format!("/api/v1/leases/{old}/complete"), &wt)
+        .await;
+    assert_eq!(r.status, StatusCode::CONFLICT);
+    let r = app
+        .post(
+            &format!("/api/v1/leases/{old}/fail"),
+            &wt,
+            json!({"retryable": true, "message": "late"}),
+        )
+        .await;
+    assert_eq!(r.status, StatusCode::CONFLICT);
+    assert_eq!(
+        app.counts().await,
+        before,
+        "no row of the stale lease stored"
+    );
+    assert!(app.files_under("blobs").is_empty(), "no blob stored");
+    assert!(app.files_under("tmp").is_empty(), "no temp file left");
+    let stored = app
+        .scalar("SELECT CAST(COUNT(*) AS TEXT) FROM metrics WHERE iteration = 1")
+        .await;
+    assert_eq!(stored, "0");
+
+    // The lost worker did not use up an attempt.
+    let id = chain["id"].as_str().unwrap();
+    let detail = app.get(&format!("/api/v1/chains/{id}"), ADMIN).await.body;
+    let s1 = stage_named(&detail, "s1:L");
+    assert_eq!(s1["attempt"], 2);
+    assert_eq!(s1["failures"], 0);
+    assert_eq!(s1["current_lease"], new.as_str());
+    assert_eq!(
+        app.scalar(&format!("SELECT status FROM leases WHERE id = '{old}'"))
+            .await,
+        "expired"
+    );
+
+    // The current lease works, and completing twice is idempotent.
+    let r = app
+        .post_empty(&format!("/api/v1/leases/{new}/heartbeat"), &wt)
+        .await;
+    assert_eq!(r.status, StatusCode::OK);
+    assert_eq!(r.body["cancel"], false);
+    let r = app
+        .post_empty(&format!("/api/v1/leases/{new}/complete"), &wt)
+        .await;
+    assert_eq!(r.status, StatusCode::OK, "{:?}", r.body);
+    assert_eq!(r.body["status"], "succeeded");
+    let after_first = app.counts().await;
+    let r = app
+        .post_empty(&format!("/api/v1/leases/{new}/complete"), &wt)
+        .await;
+    assert_eq!(r.status, StatusCode::OK);
+    assert_eq!(r.body["status"], "succeeded");
+    assert_eq!(app.counts().await, after_first);
+    let r = app
+        .post_empty(&format!("/api/v1/leases/{old}/complete"), &wt)
+        .await;
+    assert_eq!(r.status, StatusCode::CONFLICT, "the old lease stays fenced");
+    // After a heartbeat-less lease period, the completed stage is not requeued.
+    tokio::time::sleep(Duration::from_millis(1300)).await;
+    let detail = app.get(&format!("/api/v1/chains/{id}"), ADMIN).await.body;
+    assert_eq!(stage_named(&detail, "s1:L")["status"], "succeeded");
+    assert_eq!(stage_named(&detail, "s2:L>B")["status"], "queued");
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn heartbeats_keep_a_lease_alive_past_its_first_expiry() {
+    let dir = Arc::new(tempfile::tempdir().unwrap());
+    let app = spawn_app_with(dir, |c| c.lease_duration = Duration::from_secs(1)).await;
+    let wt = app.token("worker").await;
+    app.submit(spec("alive", &["L"])).await;
+    let w = app.register(&wt, "w").await;
+    let g = app.lease(&wt, &w, 1).await.unwrap();
+    let lease = g["lease_id"].as_str().unwrap();
+    for _ in 0..6 {
+        tokio::time::sleep(Duration::from_millis(400)).await;
+        let r = app
+            .post_empty(&format!("/api/v1/leases/{lease}/heartbeat"), &wt)
+            .await;
+        assert_eq!(r.status, StatusCode::OK, "{:?}", r.body);
+    }
+    let r = app
+        .post_empty(&format!("/api/v1/leases/{lease}/complete"), &wt)
+        .await;
+    assert_eq!(r.status, StatusCode::OK);
+    assert_eq!(app.counts().await["leases"], 1);
+}

@@ -1,0 +1,10 @@
+//! Tests against a real server on loopback (issue 5), one binary with a module per area.
+
+mod auth;
+mod bad_input;
+mod chains;
+mod checkpoints;
+mod helpers;
+mod leasing;
+mod metrics;
+mod restart;

@@ -1,0 +1,94 @@
+//! Metrics: raw storage, downsampled reads that keep the first and last point.
+
+use reqwest::StatusCode;
+use serde_json::json;
+
+use crate::helpers::*;
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn series_are_downsampled_to_max_points_keeping_first_and_last() {
+    let app = spawn_app().await;
+    let wt = app.token("worker").await;
+    let w = app.register(&wt, "w").await;
+    app.submit(spec("m", &["L"])).await;
+    let g = app.lease(&wt, &w, 1).await.unwrap();
+    let (l, stage) = (
+        g["lease_id"].as_str().unwrap(),
+        g["stage_id"].as_str().unwrap(),
+    );
+    for batch in 0..4 {
+        let points: Vec<_> = (0..250)
+            .map(|i| {
+                let it = batch * 250 + i;
+                json!({"iteration": it, "key": "loss", "value": 10.0 - it as f64 / 100.0})
+            })
+            .collect();
+        let r = app
+            .post(
+                &format!("/api/v1/leases/{l}/metrics"),
+                &wt,
+                json!({ "points": points }),
+            )
+            .await;
+        assert_eq!(r.status, StatusCode::OK);
+        assert_eq!(r.body["stored"], 250);
+    }
+    let sr: Vec<_> = (0..3)
+        .map(|i| json!({"iteration": i * 100, "key": "val_unseen/sr", "value": 0.1 * i as f64}))
+        .collect();
+    app.post(
+        &format!("/api/v1/leases/{l}/metrics"),
+        &wt,
+        json!({ "points": sr }),
+    )
+    .await;
+    assert_eq!(app.counts().await["metrics"], 1003);
+
+    let r = app
+        .get(
+            &format!("/api/v1/stages/{stage}/metrics?keys=loss&max_points=50"),
+            ADMIN,
+        )
+        .await;
+    assert_eq!(r.status, StatusCode::OK);
+    let loss = &r.body["series"]["loss"];
+    let its = loss["iterations"].as_array().unwrap();
+    assert_eq!(its.len(), 50);
+    assert_eq!(loss["values"].as_array().unwrap().len(), 50);
+    assert_eq!(its[0], 0);
+    assert_eq!(its[49], 999);
+    // N.B. serde_json's default float parsing can be one ulp off; compare with a tolerance.
+    let last = loss["values"][49].as_f64().unwrap();
+    assert!((last - (10.0 - 999.0 / 100.0)).abs() < 1e-12, "{last}");
+    assert_eq!(loss["total"], 1000);
+    assert!(
+        r.body["series"].get("val_unseen/sr").is_none(),
+        "only the keys asked for"
+    );
+
+    let all = app
+        .get(
+            &format!("/api/v1/stages/{stage}/metrics?max_points=2"),
+            ADMIN,
+        )
+        .await
+        .body;
+    assert_eq!(all["series"]["loss"]["iterations"], json!([0, 999]));
+    assert_eq!(
+        all["series"]["val_unseen/sr"]["iterations"],
+        json!([0, 200])
+    );
+    let few = app
+        .get(
+            &format!("/api/v1/stages/{stage}/metrics?keys=val_unseen/sr,nothing"),
+            ADMIN,
+        )
+        .await
+        .body;
+    assert_eq!(
+        few["series"]["val_unseen/sr"]["iterations"],
+        json!([0, 100, 200]),
+        "fewer points than the bound: all"
+    );
+    assert_eq!(few["series"]["nothing"]["total"], 0);
+}
