@@ -388,3 +388,67 @@ fn profile_of_the_paper_chain_matches_table_3() {
     assert!(o.status.success(), "{}", stderr(&o));
     assert!(String::from_utf8_lossy(&o.stdout).contains("params (M)"));
 }
+
+/// Ctrl-C during S1 stops after the current iteration with a resume checkpoint and exit code
+/// 130; running again continues where it stopped, so every iteration is in the log once.
+#[test]
+fn ctrl_c_saves_a_resume_checkpoint_and_the_next_run_continues() {
+    let tmp = tempfile::tempdir().unwrap();
+    let spec = tmp.path().join("long.toml");
+    let long = TINY
+        .replace("iterations = 3\n", "iterations = 60\n")
+        .replace("eval_every = 3\n", "eval_every = 60\neval_episodes = 4\n")
+        .replace("resume_every = 1\n", "resume_every = 0\n");
+    std::fs::write(&spec, &long).unwrap();
+    let out = tmp.path().join("run");
+    let args = [
+        "run",
+        spec.to_str().unwrap(),
+        "--out",
+        out.to_str().unwrap(),
+        "--until",
+        "s1:L",
+    ];
+    let child = Command::new(env!("CARGO_BIN_EXE_icod"))
+        .args(args)
+        .env("ICOD_CACHE", tmp.path())
+        .stderr(std::process::Stdio::piped())
+        .spawn()
+        .unwrap();
+    let metrics = out.join("stages/s1-L/metrics.jsonl");
+    let losses = |text: &str| -> Vec<u64> {
+        text.lines()
+            .filter_map(|l| serde_json::from_str::<serde_json::Value>(l).ok())
+            .filter(|p| p["key"] == "loss")
+            .map(|p| p["iteration"].as_u64().unwrap())
+            .collect()
+    };
+    let started = std::time::Instant::now();
+    while losses(&std::fs::read_to_string(&metrics).unwrap_or_default()).len() < 2 {
+        assert!(started.elapsed().as_secs() < 120, "no training progress");
+        std::thread::sleep(std::time::Duration::from_millis(50));
+    }
+    let pid = child.id().to_string();
+    assert!(Command::new("kill")
+        .args(["-INT", &pid])
+        .status()
+        .unwrap()
+        .success());
+    let o = child.wait_with_output().unwrap();
+    let err = stderr(&o);
+    assert_eq!(o.status.code(), Some(130), "{err}");
+    assert!(
+        err.contains("Run the same command again to continue"),
+        "{err}"
+    );
+    assert!(out.join("stages/s1-L/L.resume.safetensors").is_file());
+    assert!(!out.join("stages/s1-L/stage.json").exists());
+    let done_before = losses(&std::fs::read_to_string(&metrics).unwrap()).len();
+    assert!(done_before < 60, "stopped early: {done_before}");
+
+    let o = icod(&args, tmp.path());
+    assert!(o.status.success(), "{}", stderr(&o));
+    assert!(stderr(&o).contains("resuming from"), "{}", stderr(&o));
+    let all = losses(&std::fs::read_to_string(&metrics).unwrap());
+    assert_eq!(all, (1..=60).collect::<Vec<u64>>());
+}

@@ -7,6 +7,7 @@
 
 use std::io::Write;
 use std::path::{Path, PathBuf};
+use std::sync::atomic::{AtomicBool, Ordering};
 use std::time::Instant;
 
 use anyhow::{bail, Context};
@@ -117,10 +118,44 @@ impl Reporter for LocalReporter {
         self.bar.set_length(total as u64);
         self.bar.set_position(done as u64);
     }
+
+    fn should_stop(&mut self) -> bool {
+        INTERRUPTED.load(Ordering::SeqCst)
+    }
+}
+
+/// Set by the first Ctrl-C (SIGINT): the running stage stops after its current iteration and
+/// writes a resume checkpoint, so no finished iteration is lost. A second Ctrl-C exits at once.
+static INTERRUPTED: AtomicBool = AtomicBool::new(false);
+
+/// Exit code after an interruption (128 + SIGINT, as shells report it).
+const EXIT_INTERRUPTED: i32 = 130;
+
+/// Watches for Ctrl-C on a thread of its own: the training loop runs on this one.
+fn watch_interrupts() -> anyhow::Result<()> {
+    let runtime = tokio::runtime::Builder::new_current_thread()
+        .enable_io()
+        .build()
+        .context("starting the signal watcher")?;
+    std::thread::spawn(move || {
+        runtime.block_on(async {
+            while tokio::signal::ctrl_c().await.is_ok() {
+                if INTERRUPTED.swap(true, Ordering::SeqCst) {
+                    std::process::exit(EXIT_INTERRUPTED);
+                }
+                eprintln!(
+                    "interrupted: stopping after this iteration and saving a resume checkpoint \
+                     (Ctrl-C again to quit at once)"
+                );
+            }
+        })
+    });
+    Ok(())
 }
 
 pub fn run(args: RunArgs) -> anyhow::Result<()> {
     anyhow::ensure!(args.threads >= 1, "--threads must be at least 1");
+    watch_interrupts()?;
     // N.B. candle sizes its thread pool from this variable on first use, which is after this.
     std::env::set_var("RAYON_NUM_THREADS", args.threads.to_string());
     let spec = read_spec(&args.spec)?;
@@ -165,12 +200,22 @@ pub fn run(args: RunArgs) -> anyhow::Result<()> {
         }
         std::fs::create_dir_all(&dir)?;
         let started = Instant::now();
-        let mut record = match stage.kind {
-            StageKind::S1 => run_s1_stage(&spec, stage, &dataset, feat_dim, &dir)?,
+        let result = match stage.kind {
+            StageKind::S1 => run_s1_stage(&spec, stage, &dataset, feat_dim, &dir),
             StageKind::S2 | StageKind::S3 | StageKind::S4 => {
-                run_distill_stage(&spec, stage, &dataset, feat_dim, &args.out, &records, &dir)?
+                run_distill_stage(&spec, stage, &dataset, feat_dim, &args.out, &records, &dir)
             }
         };
+        if INTERRUPTED.load(Ordering::SeqCst) {
+            eprintln!(
+                "{}: stopped; its resume checkpoint is in {}. Run the same command again to \
+                 continue.",
+                stage.id,
+                dir.display()
+            );
+            std::process::exit(EXIT_INTERRUPTED);
+        }
+        let mut record = result?;
         record.seconds = started.elapsed().as_secs_f64();
         for m in &mut record.models {
             relativise(&mut m.output, &args.out);
@@ -273,16 +318,15 @@ fn run_distill_stage(
     let bar = progress_bar(&stage.id, settings.iterations);
     let resume = can_resume(&inputs, dir);
     if resume {
-        bar.println(format!(
-            "{}: resuming from the checkpoints in {}",
-            stage.id,
-            dir.display()
-        ));
+        bar.suspend(|| {
+            eprintln!(
+                "{}: resuming from the checkpoints in {}",
+                stage.id,
+                dir.display()
+            )
+        });
     } else {
-        bar.println(format!(
-            "{}: validating the models before training",
-            stage.id
-        ));
+        bar.suspend(|| eprintln!("{}: validating the models before training", stage.id));
     }
     let mut reporter = local_reporter(dir, &bar)?;
     let outcome = run_distill(
@@ -322,7 +366,7 @@ fn run_s1_stage(
     let resume = resume.is_file().then_some(resume);
     let bar = progress_bar(&stage.id, spec.s1.iterations);
     if let Some(r) = &resume {
-        bar.println(format!("{}: resuming from {}", stage.id, r.display()));
+        bar.suspend(|| eprintln!("{}: resuming from {}", stage.id, r.display()));
     }
     let mut reporter = local_reporter(dir, &bar)?;
     let outcome = run_s1(
