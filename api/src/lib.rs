@@ -4,3 +4,4 @@
 pub mod agent;
 pub mod kd;
 pub mod spec;
+pub mod stage;

@@ -39,6 +39,15 @@ pub struct ChainSpec {
     /// What S2–S4 distil and how (MAKD, MKRW, MKTD).
     #[serde(default)]
     pub kd: KdConfig,
+    /// Reuse a finished stage with the same cache key (kind, resolved config, inputs' sha256,
+    /// dataset fingerprint, code version) instead of training it again. Off (`false`) to force
+    /// every stage of this chain to run, e.g. to check that a result reproduces.
+    #[serde(default = "default_cache")]
+    pub cache: bool,
+}
+
+fn default_cache() -> bool {
+    true
 }
 
 /// Where the episodes come from.
@@ -278,23 +287,8 @@ impl ChainSpec {
             .models
             .get(name)
             .ok_or_else(|| err("chain", format!("no model {name:?}")))?;
-        let mut cfg = spec
-            .clone()
-            .into_config()
-            .map_err(|e| err(format!("models.{name}.{}", e.field()), e.to_string()))?;
-        if spec.vocab_size.is_none() {
-            if let Some(v) = dataset_vocab {
-                cfg.vocab_size = v;
-            }
-        }
-        if spec.feat_dim.is_none() {
-            if let Some(d) = dataset_feat_dim {
-                cfg.feat_dim = d;
-            }
-        }
-        cfg.validate()
-            .map_err(|e| err(format!("models.{name}.{}", e.field()), e.to_string()))?;
-        Ok(cfg)
+        crate::stage::resolve_model_config(spec, dataset_vocab, dataset_feat_dim)
+            .map_err(|e| err(format!("models.{name}.{}", e.field()), e.to_string()))
     }
 
     /// The chain's stages in the order they run.
@@ -534,6 +528,18 @@ iterations = 10
                 panic!("{}: {e}", f.display());
             }
         }
+    }
+
+    #[test]
+    fn the_stage_cache_is_on_unless_the_spec_turns_it_off() {
+        assert!(ChainSpec::from_toml(DEMO).unwrap().cache);
+        let off = ChainSpec::from_toml(
+            &DEMO.replace("name = \"demo\"", "name = \"demo\"\ncache = false"),
+        )
+        .unwrap();
+        assert!(!off.cache);
+        let text = DEMO.replace("name = \"demo\"", "name = \"demo\"\ncache = \"yes\"");
+        assert!(ChainSpec::from_toml(&text).is_err(), "a flag, not a string");
     }
 
     #[test]

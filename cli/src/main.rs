@@ -34,6 +34,20 @@ enum Command {
     /// Create, revoke and list the server's API tokens (works on its database directly).
     #[command(subcommand)]
     Token(cmd::server::TokenCommand),
+    /// Lease stages from a server and train them on this machine.
+    Worker(cmd::worker::WorkerArgs),
+    /// Submit a chain spec to a server; prints the chain's id.
+    Submit(cmd::client::SubmitArgs),
+    /// The server's newest chains.
+    Chains(cmd::client::ChainsArgs),
+    /// One chain and its stages.
+    Chain(cmd::client::ChainArgs),
+    /// Cancel a chain: its running stages stop at their next heartbeat.
+    Cancel(cmd::client::ChainArgs),
+    /// Queue a chain's failed stages again, with a fresh set of attempts.
+    Retry(cmd::client::ChainArgs),
+    /// Download the best checkpoint of one model of a chain (sha256 verified).
+    Fetch(cmd::client::FetchArgs),
 }
 
 fn main() -> ExitCode {
@@ -53,6 +67,13 @@ fn main() -> ExitCode {
         Command::Bench(c) => cmd::bench::run(c),
         Command::Server(a) => cmd::server::run_server(a),
         Command::Token(c) => cmd::server::run_token(c),
+        Command::Worker(a) => cmd::worker::run(a),
+        Command::Submit(a) => cmd::client::submit(a),
+        Command::Chains(a) => cmd::client::chains(a),
+        Command::Chain(a) => cmd::client::chain(a),
+        Command::Cancel(a) => cmd::client::cancel(a),
+        Command::Retry(a) => cmd::client::retry(a),
+        Command::Fetch(a) => cmd::client::fetch(a),
     };
     match result {
         Ok(()) => ExitCode::SUCCESS,

@@ -102,15 +102,18 @@ impl ApiError {
     }
 }
 
-#[derive(Serialize)]
-struct ErrorBody<'a> {
+/// The body of every error response (also its schema in the OpenAPI document).
+#[derive(Serialize, utoipa::ToSchema)]
+pub struct ErrorBody<'a> {
     error: ErrorDetail<'a>,
 }
 
-#[derive(Serialize)]
-struct ErrorDetail<'a> {
+#[derive(Serialize, utoipa::ToSchema)]
+pub struct ErrorDetail<'a> {
+    /// Stable and machine-readable, e.g. `invalid`, `stale_lease`, `not_found`.
     code: &'a str,
     message: String,
+    /// The culprit in the request, e.g. `chain[2]` or `sha256`.
     field: Option<&'a str>,
 }
 

@@ -4,12 +4,14 @@
 //!
 //! Layout: [`routes`] (thin handlers) → [`store`] (every SQL statement) and [`blobs`]
 //! (checkpoint bytes on disk); [`error`] renders every failure as one JSON shape; [`auth`]
-//! checks bearer tokens; [`sweeper`] expires leases; [`startup`] wires it together.
+//! checks bearer tokens; [`sweeper`] expires leases; [`events`] carries status changes to SSE
+//! subscribers; [`startup`] wires it together. The stage cache lives in [`store::cache`].
 
 pub mod auth;
 pub mod blobs;
 pub mod config;
 pub mod error;
+pub mod events;
 pub mod routes;
 pub mod startup;
 pub mod state;
@@ -17,5 +19,5 @@ pub mod store;
 pub mod sweeper;
 
 pub use config::Config;
-pub use routes::app;
+pub use routes::{app, openapi_document};
 pub use startup::{shutdown_signal, Application, StartError};

@@ -2,6 +2,7 @@
 
 pub mod bench;
 pub mod bench_train;
+pub mod client;
 pub mod common;
 pub mod dataset;
 pub mod eval;
@@ -9,3 +10,4 @@ pub mod profile;
 pub mod report;
 pub mod run;
 pub mod server;
+pub mod worker;

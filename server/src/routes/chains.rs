@@ -1,9 +1,9 @@
 use axum::extract::State;
 use axum::http::StatusCode;
-use axum::routing::{get, post};
-use axum::Router;
 use icod_api::spec::ChainSpec;
 use serde::Deserialize;
+use utoipa_axum::router::OpenApiRouter;
+use utoipa_axum::routes;
 use uuid::Uuid;
 
 use crate::auth::{Admin, AnyRole};
@@ -11,18 +11,25 @@ use crate::error::{ApiError, ApiResult, AppJson, AppPath, AppQuery};
 use crate::state::AppState;
 use crate::store::chains::{ChainDetail, ChainPage, CHAIN_STATUSES};
 
-pub fn router() -> Router<AppState> {
-    Router::new()
-        .route("/api/v1/chains", get(list).post(create))
-        .route("/api/v1/chains/{id}", get(detail))
-        .route("/api/v1/chains/{id}/cancel", post(cancel))
-        .route("/api/v1/chains/{id}/pause", post(pause))
-        .route("/api/v1/chains/{id}/resume", post(resume))
-        .route("/api/v1/chains/{id}/retry", post(retry))
+pub fn router() -> OpenApiRouter<AppState> {
+    OpenApiRouter::new()
+        .routes(routes!(list, create))
+        .routes(routes!(detail))
+        .routes(routes!(cancel))
+        .routes(routes!(pause))
+        .routes(routes!(resume))
+        .routes(routes!(retry))
 }
 
 /// Validates with the wire contract's own `ChainSpec::validate` (the field it names is the
 /// error's `field`), then stores the chain and its stages in one transaction.
+#[utoipa::path(
+    post,
+    path = "/api/v1/chains",
+    tag = "chains",
+    request_body(content = Object, description = "A ChainSpec (`icod_api::spec::ChainSpec`) as JSON; admin only"),
+    responses((status = 201, body = ChainDetail), (status = "4XX", description = "Refused: see the error's code, message and field", body = crate::error::ErrorBody))
+)]
 async fn create(
     State(state): State<AppState>,
     _: Admin,
@@ -42,8 +49,9 @@ async fn create(
     ))
 }
 
-#[derive(Debug, Deserialize)]
+#[derive(Debug, Deserialize, utoipa::IntoParams)]
 #[serde(deny_unknown_fields)]
+#[into_params(parameter_in = Query)]
 struct ListQuery {
     status: Option<String>,
     cursor: Option<Uuid>,
@@ -52,6 +60,13 @@ struct ListQuery {
 
 const MAX_PAGE: u32 = 200;
 
+#[utoipa::path(
+    get,
+    path = "/api/v1/chains",
+    tag = "chains",
+    params(ListQuery),
+    responses((status = 200, body = ChainPage), (status = "4XX", description = "Refused: see the error's code, message and field", body = crate::error::ErrorBody))
+)]
 async fn list(
     State(state): State<AppState>,
     _: AnyRole,
@@ -81,6 +96,13 @@ async fn list(
     ))
 }
 
+#[utoipa::path(
+    get,
+    path = "/api/v1/chains/{id}",
+    tag = "chains",
+    params(("id" = uuid::Uuid, Path, description = "The chain's id")),
+    responses((status = 200, body = ChainDetail), (status = "4XX", description = "Refused: see the error's code, message and field", body = crate::error::ErrorBody))
+)]
 async fn detail(
     State(state): State<AppState>,
     _: AnyRole,
@@ -89,6 +111,13 @@ async fn detail(
     Ok(AppJson(state.store.chain_detail(&id.to_string()).await?))
 }
 
+#[utoipa::path(
+    post,
+    path = "/api/v1/chains/{id}/cancel",
+    tag = "chains",
+    params(("id" = uuid::Uuid, Path, description = "The chain's id")),
+    responses((status = 200, body = ChainDetail), (status = "4XX", description = "Refused: see the error's code, message and field", body = crate::error::ErrorBody))
+)]
 async fn cancel(
     State(state): State<AppState>,
     _: Admin,
@@ -100,6 +129,13 @@ async fn cancel(
     Ok(AppJson(state.store.chain_detail(&id).await?))
 }
 
+#[utoipa::path(
+    post,
+    path = "/api/v1/chains/{id}/pause",
+    tag = "chains",
+    params(("id" = uuid::Uuid, Path, description = "The chain's id")),
+    responses((status = 200, body = ChainDetail), (status = "4XX", description = "Refused: see the error's code, message and field", body = crate::error::ErrorBody))
+)]
 async fn pause(
     State(state): State<AppState>,
     _: Admin,
@@ -110,6 +146,13 @@ async fn pause(
     Ok(AppJson(state.store.chain_detail(&id).await?))
 }
 
+#[utoipa::path(
+    post,
+    path = "/api/v1/chains/{id}/resume",
+    tag = "chains",
+    params(("id" = uuid::Uuid, Path, description = "The chain's id")),
+    responses((status = 200, body = ChainDetail), (status = "4XX", description = "Refused: see the error's code, message and field", body = crate::error::ErrorBody))
+)]
 async fn resume(
     State(state): State<AppState>,
     _: Admin,
@@ -121,6 +164,13 @@ async fn resume(
     Ok(AppJson(state.store.chain_detail(&id).await?))
 }
 
+#[utoipa::path(
+    post,
+    path = "/api/v1/chains/{id}/retry",
+    tag = "chains",
+    params(("id" = uuid::Uuid, Path, description = "The chain's id")),
+    responses((status = 200, body = ChainDetail), (status = "4XX", description = "Refused: see the error's code, message and field", body = crate::error::ErrorBody))
+)]
 async fn retry(
     State(state): State<AppState>,
     _: Admin,

@@ -4,9 +4,9 @@
 use axum::body::Body;
 use axum::extract::State;
 use axum::http::{HeaderMap, StatusCode};
-use axum::routing::{post, put};
-use axum::Router;
 use serde::{Deserialize, Serialize};
+use utoipa_axum::router::OpenApiRouter;
+use utoipa_axum::routes;
 use uuid::Uuid;
 
 use crate::auth::WorkerRole;
@@ -17,15 +17,22 @@ use crate::store::checkpoints::{Checkpoint, NewCheckpoint, RecordError};
 use crate::store::leases::{HeartbeatReply, StageOutcome};
 use crate::store::metrics::Point;
 
-pub fn router() -> Router<AppState> {
-    Router::new()
-        .route("/api/v1/leases/{id}/heartbeat", post(heartbeat))
-        .route("/api/v1/leases/{id}/metrics", post(metrics))
-        .route("/api/v1/leases/{id}/complete", post(complete))
-        .route("/api/v1/leases/{id}/fail", post(fail))
-        .route("/api/v1/leases/{id}/checkpoints", put(checkpoint))
+pub fn router() -> OpenApiRouter<AppState> {
+    OpenApiRouter::new()
+        .routes(routes!(heartbeat))
+        .routes(routes!(metrics))
+        .routes(routes!(complete))
+        .routes(routes!(fail))
+        .routes(routes!(checkpoint))
 }
 
+#[utoipa::path(
+    post,
+    path = "/api/v1/leases/{id}/heartbeat",
+    tag = "workers",
+    params(("id" = uuid::Uuid, Path, description = "The lease's id")),
+    responses((status = 200, body = HeartbeatReply), (status = "4XX", description = "Refused: see the error's code, message and field", body = crate::error::ErrorBody))
+)]
 async fn heartbeat(
     State(state): State<AppState>,
     _: WorkerRole,
@@ -39,13 +46,13 @@ async fn heartbeat(
     ))
 }
 
-#[derive(Debug, Deserialize)]
+#[derive(Debug, Deserialize, utoipa::ToSchema)]
 #[serde(deny_unknown_fields)]
 struct MetricsBatch {
     points: Vec<Point>,
 }
 
-#[derive(Debug, Serialize)]
+#[derive(Debug, Serialize, utoipa::ToSchema)]
 struct Stored {
     stored: usize,
 }
@@ -60,6 +67,14 @@ fn valid_key(key: &str) -> bool {
             .all(|b| b.is_ascii_alphanumeric() || matches!(b, b'_' | b'.' | b'/' | b'-' | b':'))
 }
 
+#[utoipa::path(
+    post,
+    path = "/api/v1/leases/{id}/metrics",
+    tag = "workers",
+    params(("id" = uuid::Uuid, Path, description = "The lease's id")),
+    request_body(content = MetricsBatch),
+    responses((status = 200, body = Stored), (status = "4XX", description = "Refused: see the error's code, message and field", body = crate::error::ErrorBody))
+)]
 async fn metrics(
     State(state): State<AppState>,
     _: WorkerRole,
@@ -100,6 +115,13 @@ async fn metrics(
 }
 
 /// Idempotent: completing again with the same lease answers the same and changes nothing.
+#[utoipa::path(
+    post,
+    path = "/api/v1/leases/{id}/complete",
+    tag = "workers",
+    params(("id" = uuid::Uuid, Path, description = "The lease's id")),
+    responses((status = 200, body = StageOutcome), (status = "4XX", description = "Refused: see the error's code, message and field", body = crate::error::ErrorBody))
+)]
 async fn complete(
     State(state): State<AppState>,
     _: WorkerRole,
@@ -111,7 +133,7 @@ async fn complete(
     Ok(AppJson(outcome))
 }
 
-#[derive(Debug, Deserialize)]
+#[derive(Debug, Deserialize, utoipa::ToSchema)]
 #[serde(deny_unknown_fields)]
 struct Failure {
     /// Worth another attempt (a transient fault) rather than a stage that cannot succeed.
@@ -121,6 +143,14 @@ struct Failure {
 
 const MAX_MESSAGE: usize = 4096;
 
+#[utoipa::path(
+    post,
+    path = "/api/v1/leases/{id}/fail",
+    tag = "workers",
+    params(("id" = uuid::Uuid, Path, description = "The lease's id")),
+    request_body(content = Failure),
+    responses((status = 200, body = StageOutcome), (status = "4XX", description = "Refused: see the error's code, message and field", body = crate::error::ErrorBody))
+)]
 async fn fail(
     State(state): State<AppState>,
     _: WorkerRole,
@@ -149,7 +179,7 @@ async fn fail(
     Ok(AppJson(outcome))
 }
 
-#[derive(Debug, Clone, Copy, Deserialize)]
+#[derive(Debug, Clone, Copy, Deserialize, utoipa::ToSchema)]
 #[serde(rename_all = "lowercase")]
 enum CheckpointKind {
     Resume,
@@ -167,17 +197,29 @@ impl CheckpointKind {
     }
 }
 
-#[derive(Debug, Deserialize)]
+#[derive(Debug, Deserialize, utoipa::IntoParams)]
 #[serde(deny_unknown_fields)]
+#[into_params(parameter_in = Query)]
 struct CheckpointQuery {
+    #[param(inline)]
     kind: CheckpointKind,
+    /// The model the checkpoint holds: one the stage trains.
     model: String,
+    /// The body's sha256, 64 lowercase hex digits.
     sha256: String,
 }
 
 /// Streams the body to a temp file while hashing it; stores it only when the hash matches the
 /// announced one and the lease is still current at the end of the upload. The model must be
 /// one the stage trains (checked in the store), which also keeps `../` and friends out.
+#[utoipa::path(
+    put,
+    path = "/api/v1/leases/{id}/checkpoints",
+    tag = "workers",
+    params(("id" = uuid::Uuid, Path, description = "The lease's id"), CheckpointQuery),
+    request_body(content = crate::routes::openapi::Bytes, content_type = "application/octet-stream", description = "The checkpoint's bytes, streamed; they must hash to `sha256`"),
+    responses((status = 201, body = Checkpoint), (status = "4XX", description = "Refused: see the error's code, message and field", body = crate::error::ErrorBody))
+)]
 async fn checkpoint(
     State(state): State<AppState>,
     _: WorkerRole,

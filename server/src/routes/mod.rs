@@ -3,8 +3,11 @@
 
 mod chains;
 mod checkpoints;
+mod events;
 mod health;
 mod leases;
+mod openapi;
+mod prometheus;
 mod stages;
 mod tokens;
 mod workers;
@@ -18,17 +21,19 @@ use axum::extract::{DefaultBodyLimit, Request};
 use axum::http::{header, HeaderValue, Uri};
 use axum::middleware::{self, Next};
 use axum::response::Response;
-use axum::Router;
+use axum::{Extension, Router};
 use futures_util::StreamExt;
 use tower_http::trace::TraceLayer;
+use utoipa::OpenApi as _;
+use utoipa_axum::router::OpenApiRouter;
 
 use crate::error::ApiError;
 use crate::state::AppState;
 
-/// The whole application, without a socket (tests can drive it with `oneshot`).
-pub fn app(state: AppState) -> Router {
-    let limit = state.config.max_json_bytes;
-    Router::new()
+/// Every route, with its OpenAPI description: the one table both the router and the document
+/// are built from.
+fn api() -> OpenApiRouter<AppState> {
+    OpenApiRouter::with_openapi(openapi::Base::openapi())
         .merge(health::router())
         .merge(tokens::router())
         .merge(chains::router())
@@ -36,6 +41,27 @@ pub fn app(state: AppState) -> Router {
         .merge(leases::router())
         .merge(checkpoints::router())
         .merge(stages::router())
+        .merge(events::router())
+        .merge(prometheus::router())
+        .merge(openapi::router())
+}
+
+/// The OpenAPI document `GET /api/openapi.json` serves.
+pub fn openapi_document() -> utoipa::openapi::OpenApi {
+    let mut doc = api().split_for_parts().1;
+    doc.info.version = env!("CARGO_PKG_VERSION").to_string();
+    doc
+}
+
+/// The whole application, without a socket (tests can drive it with `oneshot`).
+pub fn app(state: AppState) -> Router {
+    let limit = state.config.max_json_bytes;
+    let (router, _) = api().split_for_parts();
+    let doc = openapi_document()
+        .to_json()
+        .expect("the OpenAPI document serializes");
+    router
+        .layer(Extension(openapi::Document(Arc::new(doc))))
         .fallback(|uri: Uri| async move { ApiError::NoRoute(uri.path().to_string()) })
         .method_not_allowed_fallback(|| async { ApiError::MethodNotAllowed })
         // N.B. applies to the buffering extractors (JSON); the checkpoint upload reads the raw

@@ -1,9 +1,9 @@
 use std::collections::BTreeMap;
 
 use axum::extract::State;
-use axum::routing::get;
-use axum::Router;
 use serde::{Deserialize, Serialize};
+use utoipa_axum::router::OpenApiRouter;
+use utoipa_axum::routes;
 use uuid::Uuid;
 
 use crate::auth::AnyRole;
@@ -12,12 +12,19 @@ use crate::state::AppState;
 use crate::store::checkpoints::Checkpoint;
 use crate::store::metrics::Series;
 
-pub fn router() -> Router<AppState> {
-    Router::new()
-        .route("/api/v1/stages/{id}/checkpoints", get(checkpoints))
-        .route("/api/v1/stages/{id}/metrics", get(metrics))
+pub fn router() -> OpenApiRouter<AppState> {
+    OpenApiRouter::new()
+        .routes(routes!(checkpoints))
+        .routes(routes!(metrics))
 }
 
+#[utoipa::path(
+    get,
+    path = "/api/v1/stages/{id}/checkpoints",
+    tag = "stages",
+    params(("id" = uuid::Uuid, Path, description = "The stage's id")),
+    responses((status = 200, body = Vec<Checkpoint>), (status = "4XX", description = "Refused: see the error's code, message and field", body = crate::error::ErrorBody))
+)]
 async fn checkpoints(
     State(state): State<AppState>,
     _: AnyRole,
@@ -30,8 +37,9 @@ async fn checkpoints(
     Ok(AppJson(state.store.stage_checkpoints(&id).await?))
 }
 
-#[derive(Debug, Deserialize)]
+#[derive(Debug, Deserialize, utoipa::IntoParams)]
 #[serde(deny_unknown_fields)]
+#[into_params(parameter_in = Query)]
 struct MetricsQuery {
     /// Comma-separated keys; absent = every key of the stage.
     keys: Option<String>,
@@ -39,7 +47,7 @@ struct MetricsQuery {
     max_points: Option<usize>,
 }
 
-#[derive(Debug, Serialize)]
+#[derive(Debug, Serialize, utoipa::ToSchema)]
 struct MetricsReply {
     stage_id: String,
     series: BTreeMap<String, Series>,
@@ -48,6 +56,13 @@ struct MetricsReply {
 const DEFAULT_POINTS: usize = 500;
 const MAX_POINTS: usize = 100_000;
 
+#[utoipa::path(
+    get,
+    path = "/api/v1/stages/{id}/metrics",
+    tag = "stages",
+    params(("id" = uuid::Uuid, Path, description = "The stage's id"), MetricsQuery),
+    responses((status = 200, body = MetricsReply), (status = "4XX", description = "Refused: see the error's code, message and field", body = crate::error::ErrorBody))
+)]
 async fn metrics(
     State(state): State<AppState>,
     _: AnyRole,

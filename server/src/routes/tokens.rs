@@ -1,8 +1,8 @@
 use axum::extract::State;
 use axum::http::StatusCode;
-use axum::routing::{delete, get};
-use axum::Router;
 use serde::Deserialize;
+use utoipa_axum::router::OpenApiRouter;
+use utoipa_axum::routes;
 use uuid::Uuid;
 
 use crate::auth::Admin;
@@ -10,19 +10,26 @@ use crate::error::{ApiResult, AppJson, AppPath};
 use crate::state::AppState;
 use crate::store::tokens::{NewToken, Role, TokenInfo};
 
-pub fn router() -> Router<AppState> {
-    Router::new()
-        .route("/api/v1/tokens", get(list).post(create))
-        .route("/api/v1/tokens/{id}", delete(revoke))
+pub fn router() -> OpenApiRouter<AppState> {
+    OpenApiRouter::new()
+        .routes(routes!(list, create))
+        .routes(routes!(revoke))
 }
 
-#[derive(Debug, Deserialize)]
+#[derive(Debug, Deserialize, utoipa::ToSchema)]
 #[serde(deny_unknown_fields)]
 struct CreateToken {
     name: String,
     role: Role,
 }
 
+#[utoipa::path(
+    post,
+    path = "/api/v1/tokens",
+    tag = "tokens",
+    request_body(content = CreateToken),
+    responses((status = 201, body = NewToken), (status = "4XX", description = "Refused: see the error's code, message and field", body = crate::error::ErrorBody))
+)]
 async fn create(
     State(state): State<AppState>,
     _: Admin,
@@ -33,10 +40,23 @@ async fn create(
     Ok((StatusCode::CREATED, AppJson(token)))
 }
 
+#[utoipa::path(
+    get,
+    path = "/api/v1/tokens",
+    tag = "tokens",
+    responses((status = 200, body = Vec<TokenInfo>), (status = "4XX", description = "Refused: see the error's code, message and field", body = crate::error::ErrorBody))
+)]
 async fn list(State(state): State<AppState>, _: Admin) -> ApiResult<AppJson<Vec<TokenInfo>>> {
     Ok(AppJson(state.store.list_tokens().await?))
 }
 
+#[utoipa::path(
+    delete,
+    path = "/api/v1/tokens/{id}",
+    tag = "tokens",
+    params(("id" = uuid::Uuid, Path, description = "The token's id")),
+    responses((status = 200, body = TokenInfo), (status = "4XX", description = "Refused: see the error's code, message and field", body = crate::error::ErrorBody))
+)]
 async fn revoke(
     State(state): State<AppState>,
     _: Admin,

@@ -3,29 +3,36 @@ use std::time::Duration;
 use axum::extract::State;
 use axum::http::StatusCode;
 use axum::response::{IntoResponse, Response};
-use axum::routing::post;
-use axum::Router;
 use serde::Deserialize;
+use utoipa_axum::router::OpenApiRouter;
+use utoipa_axum::routes;
 use uuid::Uuid;
 
 use crate::auth::WorkerRole;
 use crate::error::{ApiError, ApiResult, AppJson, AppPath, AppQuery};
 use crate::state::AppState;
-use crate::store::leases::Worker;
+use crate::store::leases::{Grant, Worker};
 
-pub fn router() -> Router<AppState> {
-    Router::new()
-        .route("/api/v1/workers/register", post(register))
-        .route("/api/v1/workers/{id}/lease", post(lease))
+pub fn router() -> OpenApiRouter<AppState> {
+    OpenApiRouter::new()
+        .routes(routes!(register))
+        .routes(routes!(lease))
 }
 
-#[derive(Debug, Deserialize)]
+#[derive(Debug, Deserialize, utoipa::ToSchema)]
 #[serde(deny_unknown_fields)]
 struct Register {
     /// For people: usually the host name.
     name: String,
 }
 
+#[utoipa::path(
+    post,
+    path = "/api/v1/workers/register",
+    tag = "workers",
+    request_body(content = Register),
+    responses((status = 201, body = Worker), (status = "4XX", description = "Refused: see the error's code, message and field", body = crate::error::ErrorBody))
+)]
 async fn register(
     State(state): State<AppState>,
     WorkerRole(caller): WorkerRole,
@@ -39,8 +46,9 @@ async fn register(
     Ok((StatusCode::CREATED, AppJson(worker)))
 }
 
-#[derive(Debug, Deserialize)]
+#[derive(Debug, Deserialize, utoipa::IntoParams)]
 #[serde(deny_unknown_fields)]
+#[into_params(parameter_in = Query)]
 struct LeaseQuery {
     /// Seconds to wait for a ready stage (default 20; clamped to the server's maximum).
     wait: Option<u64>,
@@ -52,6 +60,13 @@ const DEFAULT_WAIT: Duration = Duration::from_secs(20);
 const RECHECK: Duration = Duration::from_secs(1);
 
 /// Long-polls for a stage: 200 with the grant, or 204 when none became ready within `wait`.
+#[utoipa::path(
+    post,
+    path = "/api/v1/workers/{id}/lease",
+    tag = "workers",
+    params(("id" = uuid::Uuid, Path, description = "The worker's id"), LeaseQuery),
+    responses((status = 200, description = "A stage was granted", body = Grant), (status = 204, description = "No stage became ready within `wait` seconds"), (status = "4XX", description = "Refused: see the error's code, message and field", body = crate::error::ErrorBody))
+)]
 async fn lease(
     State(state): State<AppState>,
     _: WorkerRole,

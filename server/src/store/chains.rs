@@ -8,9 +8,11 @@ use icod_api::spec::{ChainSpec, StageKind};
 use serde::{Deserialize, Serialize};
 use sqlx::SqliteConnection;
 
+use super::cache::settle;
 use super::{new_id, now_ms, Store, StoreError, StoreResult};
+use crate::events::EventBody;
 
-#[derive(Debug, Clone, Serialize, Deserialize, sqlx::FromRow)]
+#[derive(Debug, Clone, Serialize, Deserialize, sqlx::FromRow, utoipa::ToSchema)]
 pub struct Chain {
     pub id: String,
     pub name: String,
@@ -19,15 +21,16 @@ pub struct Chain {
     pub updated_at: i64,
 }
 
-#[derive(Debug, Clone, Serialize, Deserialize)]
+#[derive(Debug, Clone, Serialize, Deserialize, utoipa::ToSchema)]
 pub struct ChainDetail {
     #[serde(flatten)]
     pub chain: Chain,
+    #[schema(value_type = Object)]
     pub spec: serde_json::Value,
     pub stages: Vec<Stage>,
 }
 
-#[derive(Debug, Clone, Serialize, Deserialize)]
+#[derive(Debug, Clone, Serialize, Deserialize, utoipa::ToSchema)]
 pub struct ChainPage {
     pub chains: Vec<Chain>,
     /// Pass as `cursor` to get the next page; absent on the last page.
@@ -53,13 +56,15 @@ pub(crate) struct StageRow {
     pub last_error: Option<String>,
     pub started_at: Option<i64>,
     pub finished_at: Option<i64>,
+    pub cache_key: Option<String>,
+    pub cached_from: Option<String>,
 }
 
 pub(crate) const STAGE_COLUMNS: &str = "id, chain_id, name, position, kind, teacher, student, \
      config, status, attempt, failures, max_attempts, not_before, current_lease, last_error, \
-     started_at, finished_at";
+     started_at, finished_at, cache_key, cached_from";
 
-#[derive(Debug, Clone, Serialize, Deserialize)]
+#[derive(Debug, Clone, Serialize, Deserialize, utoipa::ToSchema)]
 pub struct Stage {
     pub id: String,
     pub chain_id: String,
@@ -72,6 +77,7 @@ pub struct Stage {
     /// Names of the stages this one consumes.
     pub depends_on: Vec<String>,
     /// The resolved settings and specs the worker runs with.
+    #[schema(value_type = Object)]
     pub config: serde_json::Value,
     pub status: String,
     /// Leases granted so far (the current or last attempt's number).
@@ -84,6 +90,11 @@ pub struct Stage {
     pub last_error: Option<String>,
     pub started_at: Option<i64>,
     pub finished_at: Option<i64>,
+    /// See `store::cache`; absent until the stage is ready, or when it is not cacheable.
+    pub cache_key: Option<String>,
+    /// Set when the stage succeeded from the cache: the stage that produced the outputs it
+    /// reuses (its checkpoints are this stage's outputs).
+    pub cached_from: Option<String>,
 }
 
 impl StageRow {
@@ -109,6 +120,8 @@ impl StageRow {
             last_error: self.last_error,
             started_at: self.started_at,
             finished_at: self.finished_at,
+            cache_key: self.cache_key,
+            cached_from: self.cached_from,
         })
     }
 }
@@ -138,9 +151,13 @@ pub const CHAIN_STATUSES: [&str; 6] = [
 ];
 
 /// Recomputes a chain's status from its stages. `paused` and `canceled` are kept: an operator
-/// set them.
-pub(crate) async fn refresh_chain(conn: &mut SqliteConnection, chain_id: &str) -> StoreResult<()> {
-    sqlx::query(
+/// set them. Returns the event to announce when the status changed.
+pub(crate) async fn refresh_chain(
+    conn: &mut SqliteConnection,
+    chain_id: &str,
+) -> StoreResult<Option<EventBody>> {
+    let before = chain_status(conn, chain_id).await?;
+    let (after,): (String,) = sqlx::query_as(
         "UPDATE chains SET updated_at = ?2, status = CASE
             WHEN status IN ('paused', 'canceled') THEN status
             WHEN EXISTS (SELECT 1 FROM stages WHERE chain_id = ?1 AND status = 'failed')
@@ -151,13 +168,45 @@ pub(crate) async fn refresh_chain(conn: &mut SqliteConnection, chain_id: &str) -
                          WHERE chain_id = ?1 AND status IN ('running', 'succeeded'))
                 THEN 'running'
             ELSE 'queued' END
-         WHERE id = ?1",
+         WHERE id = ?1 RETURNING status",
     )
     .bind(chain_id)
     .bind(now_ms())
-    .execute(conn)
+    .fetch_one(conn)
     .await?;
-    Ok(())
+    Ok((after != before).then(|| chain_event(chain_id, after)))
+}
+
+fn chain_event(chain_id: &str, status: impl Into<String>) -> EventBody {
+    EventBody::Chain {
+        chain_id: chain_id.to_string(),
+        status: status.into(),
+    }
+}
+
+#[derive(sqlx::FromRow)]
+pub(crate) struct Changed {
+    id: String,
+    pub(crate) chain_id: String,
+    name: String,
+    status: String,
+    attempt: i64,
+}
+
+/// `RETURNING` columns for stage updates that announce themselves.
+pub(crate) const CHANGED: &str = "RETURNING id, chain_id, name, status, attempt";
+
+impl From<Changed> for EventBody {
+    fn from(c: Changed) -> Self {
+        EventBody::Stage {
+            chain_id: c.chain_id,
+            stage_id: c.id,
+            stage: c.name,
+            status: c.status,
+            attempt: c.attempt,
+            cached_from: None,
+        }
+    }
 }
 
 async fn chain_status(conn: &mut SqliteConnection, id: &str) -> StoreResult<String> {
@@ -181,13 +230,14 @@ impl Store {
             .map_err(|e| StoreError::Corrupt(format!("spec does not serialize: {e}")))?;
         let mut tx = self.write().await?;
         sqlx::query(
-            "INSERT INTO chains (id, name, spec, status, created_at, updated_at)
-             VALUES (?1, ?2, ?3, 'queued', ?4, ?4)",
+            "INSERT INTO chains (id, name, spec, status, created_at, updated_at, cache)
+             VALUES (?1, ?2, ?3, 'queued', ?4, ?4, ?5)",
         )
         .bind(&chain_id)
         .bind(&spec.name)
         .bind(&spec_json)
         .bind(now)
+        .bind(spec.cache)
         .execute(&mut *tx)
         .await?;
         let plan = spec.stages();
@@ -232,7 +282,9 @@ impl Store {
             }
             ids.insert(stage.id.clone(), id);
         }
-        tx.commit().await?;
+        let mut events = vec![chain_event(&chain_id, "queued")];
+        settle(&mut tx, &mut events).await?;
+        self.commit(tx, events).await?;
         Ok(chain_id)
     }
 
@@ -328,20 +380,22 @@ impl Store {
             _ => {}
         }
         let now = now_ms();
-        sqlx::query(
+        let stages = sqlx::query_as::<_, Changed>(&format!(
             "UPDATE stages SET status = 'canceled', finished_at = ?2
-             WHERE chain_id = ?1 AND status IN ('queued', 'running')",
-        )
+             WHERE chain_id = ?1 AND status IN ('queued', 'running') {CHANGED}"
+        ))
         .bind(id)
         .bind(now)
-        .execute(&mut *tx)
+        .fetch_all(&mut *tx)
         .await?;
         sqlx::query("UPDATE chains SET status = 'canceled', updated_at = ?2 WHERE id = ?1")
             .bind(id)
             .bind(now)
             .execute(&mut *tx)
             .await?;
-        tx.commit().await?;
+        let mut events: Vec<EventBody> = stages.into_iter().map(EventBody::from).collect();
+        events.push(chain_event(id, "canceled"));
+        self.commit(tx, events).await?;
         Ok(())
     }
 
@@ -362,7 +416,7 @@ impl Store {
             .bind(now_ms())
             .execute(&mut *tx)
             .await?;
-        tx.commit().await?;
+        self.commit(tx, vec![chain_event(id, "paused")]).await?;
         Ok(())
     }
 
@@ -383,8 +437,13 @@ impl Store {
             .bind(id)
             .execute(&mut *tx)
             .await?;
-        refresh_chain(&mut tx, id).await?;
-        tx.commit().await?;
+        // N.B. announced as it ends up, not as the intermediate `queued`.
+        let mut events: Vec<EventBody> = refresh_chain(&mut tx, id).await?.into_iter().collect();
+        if events.is_empty() {
+            events.push(chain_event(id, "queued"));
+        }
+        settle(&mut tx, &mut events).await?;
+        self.commit(tx, events).await?;
         Ok(())
     }
 
@@ -397,22 +456,24 @@ impl Store {
                 "chain {id} is canceled; submit it again instead"
             )));
         }
-        let done = sqlx::query(
+        let stages = sqlx::query_as::<_, Changed>(&format!(
             "UPDATE stages SET status = 'queued', failures = 0, not_before = 0,
                                finished_at = NULL
-             WHERE chain_id = ?1 AND status = 'failed'",
-        )
+             WHERE chain_id = ?1 AND status = 'failed' {CHANGED}"
+        ))
         .bind(id)
-        .execute(&mut *tx)
-        .await?
-        .rows_affected();
+        .fetch_all(&mut *tx)
+        .await?;
+        let done = stages.len() as u64;
         if done == 0 {
             return Err(StoreError::Conflict(format!(
                 "chain {id} has no failed stage to retry"
             )));
         }
-        refresh_chain(&mut tx, id).await?;
-        tx.commit().await?;
+        let mut events: Vec<EventBody> = stages.into_iter().map(EventBody::from).collect();
+        events.extend(refresh_chain(&mut tx, id).await?);
+        settle(&mut tx, &mut events).await?;
+        self.commit(tx, events).await?;
         Ok(done)
     }
 }

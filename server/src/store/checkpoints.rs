@@ -7,7 +7,7 @@ use serde::{Deserialize, Serialize};
 use super::leases::{fence, Fenced};
 use super::{new_id, now_ms, Store, StoreError, StoreResult};
 
-#[derive(Debug, Clone, Serialize, Deserialize, sqlx::FromRow)]
+#[derive(Debug, Clone, Serialize, Deserialize, sqlx::FromRow, utoipa::ToSchema)]
 pub struct Checkpoint {
     pub id: String,
     pub stage_id: String,
@@ -24,13 +24,13 @@ pub struct Checkpoint {
 pub(crate) const CHECKPOINT_COLUMNS: &str =
     "id, stage_id, lease_id, attempt, kind, model, sha256, size, created_at";
 
-#[derive(Debug, Clone, Serialize, Deserialize, sqlx::FromRow)]
+#[derive(Debug, Clone, Serialize, Deserialize, sqlx::FromRow, utoipa::ToSchema)]
 pub struct Consumer {
     pub stage_id: String,
     pub lease_id: String,
 }
 
-#[derive(Debug, Clone, Serialize, Deserialize)]
+#[derive(Debug, Clone, Serialize, Deserialize, utoipa::ToSchema)]
 pub struct CheckpointDetail {
     #[serde(flatten)]
     pub checkpoint: Checkpoint,
@@ -144,10 +144,12 @@ impl Store {
         })
     }
 
-    /// A stage's checkpoints, oldest first.
+    /// A stage's checkpoints, oldest first. For a stage completed from the cache, those of the
+    /// stage it reused (their `stage_id` names that producer).
     pub async fn stage_checkpoints(&self, stage_id: &str) -> StoreResult<Vec<Checkpoint>> {
         Ok(sqlx::query_as::<_, Checkpoint>(&format!(
-            "SELECT {CHECKPOINT_COLUMNS} FROM checkpoints WHERE stage_id = ?1
+            "SELECT {CHECKPOINT_COLUMNS} FROM checkpoints
+             WHERE stage_id = (SELECT COALESCE(cached_from, id) FROM stages WHERE id = ?1)
              ORDER BY created_at, id"
         ))
         .bind(stage_id)

@@ -10,11 +10,13 @@ use std::time::Duration;
 use serde::{Deserialize, Serialize};
 use sqlx::SqliteConnection;
 
-use super::chains::refresh_chain;
+use super::cache::{cache_key, settle};
+use super::chains::{refresh_chain, Changed, CHANGED};
 use super::checkpoints::{Checkpoint, CHECKPOINT_COLUMNS};
 use super::{ms, new_id, now_ms, Store, StoreError, StoreResult};
+use crate::events::EventBody;
 
-#[derive(Debug, Clone, Serialize, Deserialize, sqlx::FromRow)]
+#[derive(Debug, Clone, Serialize, Deserialize, sqlx::FromRow, utoipa::ToSchema)]
 pub struct Worker {
     pub id: String,
     pub name: String,
@@ -23,7 +25,7 @@ pub struct Worker {
 }
 
 /// A granted lease and everything the worker needs to run its stage.
-#[derive(Debug, Clone, Serialize, Deserialize)]
+#[derive(Debug, Clone, Serialize, Deserialize, utoipa::ToSchema)]
 pub struct Grant {
     pub lease_id: String,
     pub stage_id: String,
@@ -36,6 +38,7 @@ pub struct Grant {
     pub attempt: i64,
     pub expires_at: i64,
     pub heartbeat_ms: i64,
+    #[schema(value_type = Object)]
     pub config: serde_json::Value,
     /// The dependencies' outputs: per dependency and model, the `best` checkpoint of its
     /// successful attempt, or its `last` when it kept no best.
@@ -44,7 +47,7 @@ pub struct Grant {
     pub resume_from: Option<Checkpoint>,
 }
 
-#[derive(Debug, Clone, Serialize, Deserialize)]
+#[derive(Debug, Clone, Serialize, Deserialize, utoipa::ToSchema)]
 pub struct HeartbeatReply {
     /// Stop now: the chain or stage was canceled. The lease has ended.
     pub cancel: bool,
@@ -52,7 +55,7 @@ pub struct HeartbeatReply {
 }
 
 /// The outcome of the worker's `complete` or `fail`.
-#[derive(Debug, Clone, Serialize, Deserialize)]
+#[derive(Debug, Clone, Serialize, Deserialize, utoipa::ToSchema)]
 pub struct StageOutcome {
     pub stage_id: String,
     /// The stage's status afterwards (`succeeded`, `queued` for a retry, `failed`).
@@ -128,11 +131,16 @@ struct Claimed {
     config: String,
 }
 
-/// The inputs a stage consumes (see [`Grant::inputs`]).
-async fn stage_inputs(conn: &mut SqliteConnection, stage_id: &str) -> StoreResult<Vec<Checkpoint>> {
+/// The inputs a stage consumes (see [`Grant::inputs`]). A dependency completed from the cache
+/// hands on the outputs of the stage it reused (`cached_from`).
+pub(crate) async fn stage_inputs(
+    conn: &mut SqliteConnection,
+    stage_id: &str,
+) -> StoreResult<Vec<Checkpoint>> {
     let candidates = sqlx::query_as::<_, Checkpoint>(&format!(
-        "SELECT {} FROM checkpoints c
-         JOIN stage_deps d ON d.depends_on = c.stage_id
+        "SELECT {} FROM stage_deps d
+         JOIN stages p ON p.id = d.depends_on
+         JOIN checkpoints c ON c.stage_id = COALESCE(p.cached_from, p.id)
          JOIN leases l ON l.id = c.lease_id AND l.status = 'completed'
          WHERE d.stage_id = ?1 AND c.kind IN ('best', 'last')
          ORDER BY c.created_at DESC, c.id DESC",
@@ -203,6 +211,10 @@ impl Store {
     /// `UPDATE … WHERE id = (SELECT …) AND status = 'queued' RETURNING` under the write lock,
     /// so two workers can never be granted the same stage; the partial unique index
     /// `one_active_lease_per_stage` backs that up in the schema.
+    ///
+    /// A stage of a caching chain whose cache key equals that of a stage running now waits:
+    /// when the twin succeeds, [`settle`] completes it from the cache instead of training it a
+    /// second time; when the twin fails for good, it is granted.
     pub async fn grant(
         &self,
         worker_id: &str,
@@ -222,6 +234,9 @@ impl Store {
                        AND NOT EXISTS (
                            SELECT 1 FROM stage_deps d JOIN stages p ON p.id = d.depends_on
                            WHERE d.stage_id = s.id AND p.status != 'succeeded')
+                       AND NOT (c.cache AND s.cache_key IS NOT NULL AND EXISTS (
+                           SELECT 1 FROM stages t
+                           WHERE t.cache_key = s.cache_key AND t.status = 'running'))
                      ORDER BY c.id, s.position
                      LIMIT 1)
                  RETURNING id, chain_id, attempt, name, kind, teacher, student, config",
@@ -257,6 +272,14 @@ impl Store {
         .execute(&mut *tx)
         .await?;
         let inputs = stage_inputs(&mut tx, &stage_id).await?;
+        // N.B. normally `settle` stored it already when the stage became ready; computing it
+        // here too makes sure every stage a worker runs can serve the cache once it succeeds.
+        let key = cache_key(&kind, &teacher, student.as_deref(), &config, &inputs)?;
+        sqlx::query("UPDATE stages SET cache_key = ?2 WHERE id = ?1")
+            .bind(&stage_id)
+            .bind(&key)
+            .execute(&mut *tx)
+            .await?;
         let resume_from = sqlx::query_as::<_, Checkpoint>(&format!(
             "SELECT {CHECKPOINT_COLUMNS} FROM checkpoints
              WHERE stage_id = ?1 AND kind = 'resume' ORDER BY created_at DESC, id DESC LIMIT 1"
@@ -280,8 +303,16 @@ impl Store {
             .bind(now)
             .execute(&mut *tx)
             .await?;
-        refresh_chain(&mut tx, &chain_id).await?;
-        tx.commit().await?;
+        let mut events = vec![EventBody::Stage {
+            chain_id: chain_id.clone(),
+            stage_id: stage_id.clone(),
+            stage: name.clone(),
+            status: "running".into(),
+            attempt,
+            cached_from: None,
+        }];
+        events.extend(refresh_chain(&mut tx, &chain_id).await?);
+        self.commit(tx, events).await?;
         let config = serde_json::from_str(&config)
             .map_err(|e| StoreError::Corrupt(format!("stage {stage_id} config: {e}")))?;
         Ok(Some(Grant {
@@ -382,16 +413,20 @@ impl Store {
             .bind(now)
             .execute(&mut *tx)
             .await?;
-        sqlx::query(
+        let changed = sqlx::query_as::<_, Changed>(&format!(
             "UPDATE stages SET status = 'succeeded', finished_at = ?2, current_lease = NULL
-             WHERE id = ?1",
-        )
+             WHERE id = ?1 {CHANGED}"
+        ))
         .bind(&fenced.stage_id)
         .bind(now)
-        .execute(&mut *tx)
+        .fetch_one(&mut *tx)
         .await?;
-        refresh_chain(&mut tx, &fenced.chain_id).await?;
-        tx.commit().await?;
+        let mut events = vec![EventBody::from(changed)];
+        events.extend(refresh_chain(&mut tx, &fenced.chain_id).await?);
+        // Dependents may now be ready, and stages waiting on this one as their running twin
+        // can take its outputs.
+        settle(&mut tx, &mut events).await?;
+        self.commit(tx, events).await?;
         Ok(StageOutcome {
             stage_id: fenced.stage_id,
             status: "succeeded".into(),
@@ -426,35 +461,42 @@ impl Store {
         .bind(format!("attempt {}: {message}", fenced.attempt))
         .fetch_one(&mut *tx)
         .await?;
+        let mut events: Vec<EventBody> = vec![];
         let outcome = if retryable && failures < max_attempts {
             let (base, cap) = backoff;
             let factor = 1u32 << (failures - 1).clamp(0, 20) as u32;
             let delay = base.saturating_mul(factor).min(cap);
             let not_before = now + ms(delay);
-            sqlx::query("UPDATE stages SET status = 'queued', not_before = ?2 WHERE id = ?1")
-                .bind(&fenced.stage_id)
-                .bind(not_before)
-                .execute(&mut *tx)
-                .await?;
+            let changed = sqlx::query_as::<_, Changed>(&format!(
+                "UPDATE stages SET status = 'queued', not_before = ?2 WHERE id = ?1 {CHANGED}"
+            ))
+            .bind(&fenced.stage_id)
+            .bind(not_before)
+            .fetch_one(&mut *tx)
+            .await?;
+            events.push(changed.into());
             StageOutcome {
                 stage_id: fenced.stage_id.clone(),
                 status: "queued".into(),
                 not_before: Some(not_before),
             }
         } else {
-            sqlx::query("UPDATE stages SET status = 'failed', finished_at = ?2 WHERE id = ?1")
-                .bind(&fenced.stage_id)
-                .bind(now)
-                .execute(&mut *tx)
-                .await?;
+            let changed = sqlx::query_as::<_, Changed>(&format!(
+                "UPDATE stages SET status = 'failed', finished_at = ?2 WHERE id = ?1 {CHANGED}"
+            ))
+            .bind(&fenced.stage_id)
+            .bind(now)
+            .fetch_one(&mut *tx)
+            .await?;
+            events.push(changed.into());
             StageOutcome {
                 stage_id: fenced.stage_id.clone(),
                 status: "failed".into(),
                 not_before: None,
             }
         };
-        refresh_chain(&mut tx, &fenced.chain_id).await?;
-        tx.commit().await?;
+        events.extend(refresh_chain(&mut tx, &fenced.chain_id).await?);
+        self.commit(tx, events).await?;
         Ok(outcome)
     }
 
@@ -473,23 +515,25 @@ impl Store {
         .fetch_all(&mut *tx)
         .await?;
         let mut requeued = 0;
+        let mut events: Vec<EventBody> = vec![];
         for (lease_id, stage_id) in &expired {
-            let chain: Option<(String,)> = sqlx::query_as(
+            let changed = sqlx::query_as::<_, Changed>(&format!(
                 "UPDATE stages SET status = 'queued', current_lease = NULL,
                                    last_error = 'lease ' || ?2 || ' expired; requeued'
-                 WHERE id = ?1 AND status = 'running' AND current_lease = ?2
-                 RETURNING chain_id",
-            )
+                 WHERE id = ?1 AND status = 'running' AND current_lease = ?2 {CHANGED}"
+            ))
             .bind(stage_id)
             .bind(lease_id)
             .fetch_optional(&mut *tx)
             .await?;
-            if let Some((chain_id,)) = chain {
+            if let Some(changed) = changed {
                 requeued += 1;
-                refresh_chain(&mut tx, &chain_id).await?;
+                let chain_id = changed.chain_id.clone();
+                events.push(changed.into());
+                events.extend(refresh_chain(&mut tx, &chain_id).await?);
             }
         }
-        tx.commit().await?;
+        self.commit(tx, events).await?;
         if !expired.is_empty() {
             tracing::info!(expired = expired.len(), requeued, "leases expired");
         }

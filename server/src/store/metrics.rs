@@ -6,8 +6,9 @@ use serde::{Deserialize, Serialize};
 
 use super::leases::fence;
 use super::{now_ms, Store, StoreError, StoreResult};
+use crate::events::EventBody;
 
-#[derive(Debug, Clone, Serialize, Deserialize)]
+#[derive(Debug, Clone, Serialize, Deserialize, utoipa::ToSchema)]
 #[serde(deny_unknown_fields)]
 pub struct Point {
     pub iteration: i64,
@@ -16,7 +17,7 @@ pub struct Point {
 }
 
 /// One key's series: parallel arrays, ordered by iteration.
-#[derive(Debug, Clone, Default, PartialEq, Serialize, Deserialize)]
+#[derive(Debug, Clone, Default, PartialEq, Serialize, Deserialize, utoipa::ToSchema)]
 pub struct Series {
     pub iterations: Vec<i64>,
     pub values: Vec<f64>,
@@ -51,7 +52,19 @@ impl Store {
             .execute(&mut *tx)
             .await?;
         }
-        tx.commit().await?;
+        let events =
+            points
+                .iter()
+                .map(|p| p.iteration)
+                .max()
+                .map(|iteration| EventBody::Progress {
+                    chain_id: fenced.chain_id.clone(),
+                    stage_id: fenced.stage_id.clone(),
+                    lease_id: lease_id.to_string(),
+                    iteration,
+                    points: points.len(),
+                });
+        self.commit(tx, events.into_iter().collect()).await?;
         Ok(points.len())
     }
 

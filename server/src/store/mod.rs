@@ -18,19 +18,24 @@
 //! that inside the transaction that stores the report, so a worker whose lease expired (and
 //! whose stage may already run elsewhere as a new attempt) can never write a row.
 
+pub mod cache;
 pub mod chains;
 pub mod checkpoints;
 pub mod leases;
 pub mod metrics;
+pub mod stats;
 pub mod tokens;
 
 use std::path::Path;
 use std::str::FromStr;
+use std::sync::Arc;
 use std::time::{Duration, SystemTime, UNIX_EPOCH};
 
 use axum::http::StatusCode;
 use sqlx::sqlite::{SqliteConnectOptions, SqliteJournalMode, SqlitePoolOptions, SqliteSynchronous};
 use sqlx::{Sqlite, SqlitePool, Transaction};
+
+use crate::events::{EventBody, EventBus};
 
 /// The migrations in the workspace's `migrations/`, embedded in the binary.
 pub static MIGRATOR: sqlx::migrate::Migrator = sqlx::migrate!("../migrations");
@@ -111,10 +116,11 @@ pub(crate) fn new_id() -> String {
     uuid::Uuid::now_v7().to_string()
 }
 
-/// The pool plus the few settings store functions need.
+/// The pool, and the bus its writes announce themselves on.
 #[derive(Debug, Clone)]
 pub struct Store {
     pub pool: SqlitePool,
+    pub events: Arc<EventBus>,
 }
 
 impl Store {
@@ -140,11 +146,23 @@ impl Store {
             .connect_with(options)
             .await?;
         MIGRATOR.run(&pool).await?;
-        Ok(Store { pool })
+        Ok(Store {
+            pool,
+            events: Arc::new(EventBus::default()),
+        })
     }
 
     /// A write transaction holding SQLite's write lock from its first statement.
     pub async fn write(&self) -> StoreResult<Transaction<'static, Sqlite>> {
         Ok(self.pool.begin_with("BEGIN IMMEDIATE").await?)
+    }
+
+    /// Commits a write transaction and then announces what it changed (see [`crate::events`]).
+    pub(crate) async fn commit(
+        &self,
+        tx: Transaction<'static, Sqlite>,
+        events: Vec<EventBody>,
+    ) -> StoreResult<()> {
+        Ok(self.events.commit(tx, events).await?)
     }
 }

@@ -9,7 +9,7 @@ use super::{new_id, now_ms, Store, StoreError, StoreResult};
 
 /// What a token may do. `admin` manages tokens and chains, `worker` runs stages, `reader` only
 /// reads; every role may read.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize, utoipa::ToSchema)]
 #[serde(rename_all = "lowercase")]
 pub enum Role {
     Admin,
@@ -37,7 +37,7 @@ impl Role {
 }
 
 /// A token as listed: never the secret.
-#[derive(Debug, Clone, Serialize, Deserialize, sqlx::FromRow)]
+#[derive(Debug, Clone, Serialize, Deserialize, sqlx::FromRow, utoipa::ToSchema)]
 pub struct TokenInfo {
     pub id: String,
     pub name: String,
@@ -47,7 +47,7 @@ pub struct TokenInfo {
 }
 
 /// A freshly created token: the only time the secret exists outside its holder.
-#[derive(Debug, Clone, Serialize, Deserialize)]
+#[derive(Debug, Clone, Serialize, Deserialize, utoipa::ToSchema)]
 pub struct NewToken {
     #[serde(flatten)]
     pub info: TokenInfo,

@@ -185,6 +185,15 @@ async fn every_route_answers_401_without_a_token_and_403_for_the_wrong_role() {
             AnyToken,
             StatusCode::OK,
         ),
+        // N.B. `/api/v1/events` never ends its body; `observability` checks its auth.
+        (M::GET, "/metrics".into(), None, AnyToken, StatusCode::OK),
+        (
+            M::GET,
+            "/api/openapi.json".into(),
+            None,
+            Everyone,
+            StatusCode::OK,
+        ),
     ];
     for (method, path, body, allowed, ok) in routes {
         for who in [Who::Nobody, Who::Reader, Who::Worker, Who::Admin] {

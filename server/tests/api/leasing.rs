@@ -14,9 +14,15 @@ use crate::helpers::*;
 async fn fifty_long_polling_workers_over_ten_stages_lease_each_exactly_once() {
     let app = Arc::new(spawn_app().await);
     let wt = app.token("worker").await;
-    // Half the stages are ready before the workers ask, half arrive while they wait.
+    // Half the stages are ready before the workers ask, half arrive while they wait. Each on
+    // its own dataset seed: identical stages would be merged by the stage cache.
+    let distinct = |name: String, seed: u64| {
+        let mut s = spec(&name, &["L"]);
+        s["dataset"]["synthetic"]["seed"] = json!(seed);
+        s
+    };
     for i in 0..5 {
-        app.submit(spec(&format!("early {i}"), &["L"])).await;
+        app.submit(distinct(format!("early {i}"), i)).await;
     }
     let mut workers = vec![];
     for i in 0..50 {
@@ -29,7 +35,7 @@ async fn fifty_long_polling_workers_over_ten_stages_lease_each_exactly_once() {
     }
     tokio::time::sleep(Duration::from_millis(300)).await;
     for i in 0..5 {
-        app.submit(spec(&format!("late {i}"), &["L"])).await;
+        app.submit(distinct(format!("late {i}"), 100 + i)).await;
     }
     let mut granted = vec![];
     let mut empty = 0;

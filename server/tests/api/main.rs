@@ -2,9 +2,12 @@
 
 mod auth;
 mod bad_input;
+mod cache;
 mod chains;
 mod checkpoints;
 mod helpers;
 mod leasing;
 mod metrics;
+mod observability;
+mod openapi;
 mod restart;

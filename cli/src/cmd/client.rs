@@ -1,0 +1,205 @@
+//! The operator's commands against a server: submit, list, inspect, cancel, retry, fetch.
+//! Errors from the server are shown as its message (the caller exits with code 2).
+
+use std::path::PathBuf;
+
+use anyhow::Context;
+use clap::Args;
+use icod_worker::wire::{ChainDetail, Checkpoint};
+use icod_worker::Client;
+
+use super::common::read_spec;
+
+#[derive(Debug, Args)]
+pub struct ServerOpts {
+    /// The server's URL.
+    #[arg(long, env = "ICOD_SERVER", default_value = "http://127.0.0.1:8080")]
+    server: String,
+    /// An API token (admin to submit, cancel or retry; any role to read).
+    #[arg(long, env = "ICOD_TOKEN", hide_env_values = true)]
+    token: String,
+}
+
+impl ServerOpts {
+    fn client(&self) -> anyhow::Result<Client> {
+        Ok(Client::new(&self.server, &self.token)?)
+    }
+}
+
+#[derive(Debug, Args)]
+pub struct SubmitArgs {
+    /// The chain spec (TOML).
+    spec: PathBuf,
+    #[command(flatten)]
+    server: ServerOpts,
+}
+
+#[derive(Debug, Args)]
+pub struct ChainsArgs {
+    /// At most this many, newest first.
+    #[arg(long, default_value_t = 50)]
+    limit: u32,
+    #[command(flatten)]
+    server: ServerOpts,
+}
+
+#[derive(Debug, Args)]
+pub struct ChainArgs {
+    /// The chain's id.
+    id: String,
+    #[command(flatten)]
+    server: ServerOpts,
+}
+
+#[derive(Debug, Args)]
+pub struct FetchArgs {
+    /// The chain's id.
+    id: String,
+    /// The model, by its name in the spec (e.g. S).
+    #[arg(long)]
+    model: String,
+    /// Where to write the checkpoint.
+    #[arg(short, long)]
+    output: PathBuf,
+    #[command(flatten)]
+    server: ServerOpts,
+}
+
+fn block_on<T>(f: impl std::future::Future<Output = anyhow::Result<T>>) -> anyhow::Result<T> {
+    tokio::runtime::Builder::new_current_thread()
+        .enable_all()
+        .build()
+        .context("starting the async runtime")?
+        .block_on(f)
+}
+
+pub fn submit(args: SubmitArgs) -> anyhow::Result<()> {
+    // Validated here first, so a typo is reported with the file's name before any request.
+    let spec = read_spec(&args.spec)?;
+    let client = args.server.client()?;
+    block_on(async {
+        let chain = client.submit(&spec).await?;
+        eprintln!(
+            "submitted chain {} ({} stages)",
+            chain.chain.name,
+            chain.stages.len()
+        );
+        println!("{}", chain.chain.id);
+        Ok(())
+    })
+}
+
+pub fn chains(args: ChainsArgs) -> anyhow::Result<()> {
+    let client = args.server.client()?;
+    block_on(async {
+        let chains = client.chains(args.limit).await?;
+        println!("{:<36}  {:<10}  NAME", "ID", "STATUS");
+        for c in chains {
+            println!("{:<36}  {:<10}  {}", c.id, c.status, c.name);
+        }
+        Ok(())
+    })
+}
+
+fn print_chain(c: &ChainDetail) {
+    println!(
+        "chain {} ({}): {}",
+        c.chain.id, c.chain.name, c.chain.status
+    );
+    println!(
+        "{:<12}  {:<10}  {:>7}  {:>8}  {:>8}  ERROR",
+        "STAGE", "STATUS", "ATTEMPT", "FAILURES", "SECONDS"
+    );
+    for s in &c.stages {
+        let secs = match (s.started_at, s.finished_at) {
+            (Some(a), Some(b)) => format!("{:.1}", (b - a) as f64 / 1000.0),
+            _ => "-".into(),
+        };
+        let mut status = s.status.clone();
+        if s.cached_from.is_some() {
+            status.push_str(" (cached)");
+        }
+        println!(
+            "{:<12}  {:<10}  {:>7}  {:>8}  {:>8}  {}",
+            s.name,
+            status,
+            s.attempt,
+            s.failures,
+            secs,
+            s.last_error.as_deref().unwrap_or("")
+        );
+    }
+}
+
+pub fn chain(args: ChainArgs) -> anyhow::Result<()> {
+    let client = args.server.client()?;
+    block_on(async {
+        print_chain(&client.chain(&args.id).await?);
+        Ok(())
+    })
+}
+
+pub fn cancel(args: ChainArgs) -> anyhow::Result<()> {
+    let client = args.server.client()?;
+    block_on(async {
+        print_chain(&client.cancel(&args.id).await?);
+        Ok(())
+    })
+}
+
+pub fn retry(args: ChainArgs) -> anyhow::Result<()> {
+    let client = args.server.client()?;
+    block_on(async {
+        print_chain(&client.retry(&args.id).await?);
+        Ok(())
+    })
+}
+
+/// The checkpoint a chain hands on for `model`: the best (else last) one of the last
+/// succeeded stage that touched the model.
+async fn output_of(
+    client: &Client,
+    chain: &ChainDetail,
+    model: &str,
+) -> anyhow::Result<Checkpoint> {
+    for s in chain.stages.iter().rev() {
+        let touches = s.teacher == model || s.student.as_deref() == Some(model);
+        if !touches || s.status != "succeeded" {
+            continue;
+        }
+        let all = client.stage_checkpoints(&s.id).await?;
+        let pick = |kind: &str| {
+            all.iter()
+                .rfind(|c| c.model == model && c.kind == kind)
+                .cloned()
+        };
+        if let Some(c) = pick("best").or_else(|| pick("last")) {
+            return Ok(c);
+        }
+    }
+    anyhow::bail!(
+        "no succeeded stage of chain {} has a checkpoint of model {model}",
+        chain.chain.id
+    )
+}
+
+pub fn fetch(args: FetchArgs) -> anyhow::Result<()> {
+    let client = args.server.client()?;
+    block_on(async {
+        let chain = client.chain(&args.id).await?;
+        let c = output_of(&client, &chain, &args.model).await?;
+        client
+            .download_checkpoint(&c.id, &c.sha256, &args.output)
+            .await?;
+        eprintln!(
+            "{}: {} checkpoint of {} from stage {} ({} bytes, sha256 {})",
+            args.output.display(),
+            c.kind,
+            c.model,
+            c.stage_id,
+            c.size,
+            c.sha256
+        );
+        Ok(())
+    })
+}

@@ -1,0 +1,115 @@
+//! Live updates for `GET /api/v1/events`: chain and stage status changes and training progress.
+//!
+//! The store emits events after the transaction that made the change commits, so a subscriber
+//! never sees a change that was rolled back. Ids increase by one per event within one server
+//! process, in commit order (see [`EventBus::commit`]); they start again at 1 after a restart,
+//! so they order events but are no resume cursor (`Last-Event-ID` is not honoured: a client that
+//! reconnects reads the current state from the API).
+
+use serde::Serialize;
+use sqlx::{Sqlite, Transaction};
+use tokio::sync::{broadcast, Mutex};
+
+use crate::store::now_ms;
+
+/// Events buffered for slow subscribers; one that falls further behind is told how many it
+/// missed and goes on with the newest.
+const CAPACITY: usize = 1024;
+
+#[derive(Debug, Clone, PartialEq, Serialize, utoipa::ToSchema)]
+pub struct Event {
+    pub id: u64,
+    /// Milliseconds since the Unix epoch.
+    pub at: i64,
+    #[serde(flatten)]
+    pub body: EventBody,
+}
+
+#[derive(Debug, Clone, PartialEq, Serialize, utoipa::ToSchema)]
+#[serde(tag = "type", rename_all = "snake_case")]
+pub enum EventBody {
+    Chain {
+        chain_id: String,
+        status: String,
+    },
+    Stage {
+        chain_id: String,
+        stage_id: String,
+        /// The plan's id, e.g. `s2:L>B`.
+        stage: String,
+        status: String,
+        attempt: i64,
+        /// Set when the stage succeeded from the cache: the stage whose outputs it reuses.
+        #[serde(skip_serializing_if = "Option::is_none")]
+        cached_from: Option<String>,
+    },
+    /// A batch of metric points was stored; `iteration` is the highest in the batch.
+    Progress {
+        chain_id: String,
+        stage_id: String,
+        lease_id: String,
+        iteration: i64,
+        points: usize,
+    },
+}
+
+impl EventBody {
+    /// The SSE `event:` name.
+    pub fn kind(&self) -> &'static str {
+        match self {
+            EventBody::Chain { .. } => "chain",
+            EventBody::Stage { .. } => "stage",
+            EventBody::Progress { .. } => "progress",
+        }
+    }
+}
+
+#[derive(Debug)]
+pub struct EventBus {
+    sender: broadcast::Sender<Event>,
+    /// The last id handed out. Held across the commit so ids follow commit order.
+    last_id: Mutex<u64>,
+}
+
+impl Default for EventBus {
+    fn default() -> Self {
+        EventBus {
+            sender: broadcast::channel(CAPACITY).0,
+            last_id: Mutex::new(0),
+        }
+    }
+}
+
+impl EventBus {
+    pub fn subscribe(&self) -> broadcast::Receiver<Event> {
+        self.sender.subscribe()
+    }
+
+    /// Commits `tx`, then publishes `events` with the next ids.
+    ///
+    /// N.B. the id lock is taken *before* the commit: while this transaction holds SQLite's write
+    /// lock no other writer can commit, and once it has committed the next writer waits here
+    /// until these events are out, so event order is commit order.
+    pub async fn commit(
+        &self,
+        tx: Transaction<'static, Sqlite>,
+        events: Vec<EventBody>,
+    ) -> Result<(), sqlx::Error> {
+        if events.is_empty() {
+            return tx.commit().await;
+        }
+        let mut last = self.last_id.lock().await;
+        tx.commit().await?;
+        let at = now_ms();
+        for body in events {
+            *last += 1;
+            // N.B. an error only means nobody is subscribed.
+            let _ = self.sender.send(Event {
+                id: *last,
+                at,
+                body,
+            });
+        }
+        Ok(())
+    }
+}

@@ -1,0 +1,182 @@
+//! The stage cache: a ready stage whose cache key matches a stage that already succeeded is
+//! completed at once, without a lease, reusing that stage's output checkpoints (DESIGN.md, "The
+//! chain": chains that share a prefix share work).
+//!
+//! The key is a sha256 over the stage's kind and model names, its resolved config exactly as
+//! stored, its input checkpoints' sha256, the dataset fingerprint and [`CODE_VERSION`]. It can
+//! only be computed once the stage is ready (its inputs exist), so it is (re)computed by
+//! [`settle`] for every ready stage and stored in `stages.cache_key`; [`Store::grant`] fills it
+//! in for a stage it leases, so every stage that succeeds through a worker can serve others.
+//!
+//! A chain submitted with `cache = false` never takes outputs from the cache, but its stages
+//! still get keys: what they produce is as valid as any other run, and serves later chains.
+//!
+//! Lineage: a stage completed from the cache points at the stage that produced the outputs in
+//! `stages.cached_from`; its dependents take their inputs from that producer's checkpoints.
+//!
+//! [`Store::grant`]: super::Store::grant
+
+use icod_api::spec::DatasetSpec;
+use sha2::{Digest, Sha256};
+use sqlx::SqliteConnection;
+
+use super::chains::refresh_chain;
+use super::checkpoints::Checkpoint;
+use super::leases::stage_inputs;
+use super::{now_ms, StoreError, StoreResult};
+use crate::events::EventBody;
+
+/// Part of every key: a server of another version may train differently, so its results are
+/// not reused.
+pub const CODE_VERSION: &str = env!("CARGO_PKG_VERSION");
+
+/// What identifies the data a stage trains on, or `None` when nothing does: an R2R directory
+/// without a declared `fingerprint` may change on disk under the same path, so its stages are
+/// never cached. A synthetic dataset is fully described by its spec (its canonical JSON).
+fn dataset_fingerprint(config: &str) -> StoreResult<Option<String>> {
+    #[derive(serde::Deserialize)]
+    struct WithDataset {
+        dataset: DatasetSpec,
+    }
+    let parsed: WithDataset = serde_json::from_str(config)
+        .map_err(|e| StoreError::Corrupt(format!("stage config without a dataset: {e}")))?;
+    Ok(match parsed.dataset {
+        DatasetSpec::Synthetic(s) => Some(format!(
+            "synthetic:{}",
+            serde_json::to_string(&s)
+                .map_err(|e| StoreError::Corrupt(format!("dataset spec: {e}")))?
+        )),
+        DatasetSpec::R2r(r) => r.fingerprint.map(|f| format!("r2r:{}", f.to_lowercase())),
+    })
+}
+
+/// The stage's cache key, or `None` when it is not cacheable (see [`dataset_fingerprint`]).
+pub(crate) fn cache_key(
+    kind: &str,
+    teacher: &str,
+    student: Option<&str>,
+    config: &str,
+    inputs: &[Checkpoint],
+) -> StoreResult<Option<String>> {
+    let Some(dataset) = dataset_fingerprint(config)? else {
+        return Ok(None);
+    };
+    // N.B. the model names are part of the key: checkpoints carry them, and a dependent stage
+    // looks its inputs up by name.
+    let mut inputs: Vec<(&str, &str)> = inputs
+        .iter()
+        .map(|c| (c.model.as_str(), c.sha256.as_str()))
+        .collect();
+    inputs.sort_unstable();
+    // A JSON array is an unambiguous encoding of the parts (no separator can be forged).
+    let canonical = serde_json::json!([
+        "icod-stage-cache/1",
+        CODE_VERSION,
+        kind,
+        teacher,
+        student,
+        config,
+        inputs,
+        dataset,
+    ]);
+    Ok(Some(hex::encode(Sha256::digest(canonical.to_string()))))
+}
+
+#[derive(sqlx::FromRow)]
+struct Ready {
+    id: String,
+    chain_id: String,
+    name: String,
+    kind: String,
+    teacher: String,
+    student: Option<String>,
+    config: String,
+    attempt: i64,
+    cache_key: Option<String>,
+    cache: bool,
+}
+
+/// Computes and stores the cache key of every ready stage and completes from the cache those
+/// whose chain allows it and whose key matches a succeeded stage; repeats while that makes more
+/// stages ready. Runs inside the caller's write transaction; pushes the status changes onto
+/// `events`. Returns how many stages were completed from the cache.
+pub(crate) async fn settle(
+    conn: &mut SqliteConnection,
+    events: &mut Vec<EventBody>,
+) -> StoreResult<u64> {
+    let mut completed = 0;
+    loop {
+        let ready = sqlx::query_as::<_, Ready>(
+            "SELECT s.id, s.chain_id, s.name, s.kind, s.teacher, s.student, s.config, s.attempt,
+                    s.cache_key, c.cache
+             FROM stages s JOIN chains c ON c.id = s.chain_id
+             WHERE s.status = 'queued' AND c.status IN ('queued', 'running')
+               AND NOT EXISTS (
+                   SELECT 1 FROM stage_deps d JOIN stages p ON p.id = d.depends_on
+                   WHERE d.stage_id = s.id AND p.status != 'succeeded')
+             ORDER BY c.id, s.position",
+        )
+        .fetch_all(&mut *conn)
+        .await?;
+        let mut progressed = false;
+        for stage in ready {
+            let inputs = stage_inputs(conn, &stage.id).await?;
+            let key = cache_key(
+                &stage.kind,
+                &stage.teacher,
+                stage.student.as_deref(),
+                &stage.config,
+                &inputs,
+            )?;
+            if key != stage.cache_key {
+                sqlx::query("UPDATE stages SET cache_key = ?2 WHERE id = ?1")
+                    .bind(&stage.id)
+                    .bind(&key)
+                    .execute(&mut *conn)
+                    .await?;
+            }
+            let (Some(key), true) = (key, stage.cache) else {
+                continue;
+            };
+            let source: Option<(String,)> = sqlx::query_as(
+                "SELECT COALESCE(cached_from, id) FROM stages
+                 WHERE cache_key = ?1 AND status = 'succeeded' AND id != ?2
+                 ORDER BY finished_at, id LIMIT 1",
+            )
+            .bind(&key)
+            .bind(&stage.id)
+            .fetch_optional(&mut *conn)
+            .await?;
+            let Some((source,)) = source else {
+                continue;
+            };
+            let now = now_ms();
+            sqlx::query(
+                "UPDATE stages SET status = 'succeeded', cached_from = ?2, started_at = ?3,
+                                   finished_at = ?3, not_before = 0, last_error = NULL
+                 WHERE id = ?1",
+            )
+            .bind(&stage.id)
+            .bind(&source)
+            .bind(now)
+            .execute(&mut *conn)
+            .await?;
+            tracing::info!(stage = %stage.id, name = %stage.name, from = %source,
+                           "stage completed from the cache");
+            events.push(EventBody::Stage {
+                chain_id: stage.chain_id.clone(),
+                stage_id: stage.id,
+                stage: stage.name,
+                status: "succeeded".into(),
+                attempt: stage.attempt,
+                cached_from: Some(source),
+            });
+            events.extend(refresh_chain(conn, &stage.chain_id).await?);
+            completed += 1;
+            progressed = true;
+        }
+        if !progressed {
+            return Ok(completed);
+        }
+    }
+}

@@ -1,0 +1,372 @@
+//! A typed client for the server's HTTP API: the worker's protocol and the operator's verbs.
+//!
+//! Every call sends `Authorization: Bearer <token>`. A refusal from the server becomes
+//! [`ClientError::Api`] carrying its `{code, message, field}`, so callers can tell a stale
+//! lease (409) from a network fault worth retrying ([`ClientError::is_transient`]).
+
+use std::path::{Path, PathBuf};
+use std::time::Duration;
+
+use reqwest::{Method, RequestBuilder, Response, StatusCode};
+use serde::de::DeserializeOwned;
+use serde::{Deserialize, Serialize};
+use sha2::{Digest, Sha256};
+use tokio::io::AsyncWriteExt;
+
+use crate::wire::{
+    Chain, ChainDetail, ChainPage, Checkpoint, Grant, HeartbeatReply, Point, StageOutcome, Worker,
+};
+
+#[derive(Debug, thiserror::Error)]
+pub enum ClientError {
+    /// The server answered with an error body.
+    #[error("{message}")]
+    Api {
+        status: StatusCode,
+        code: String,
+        message: String,
+        field: Option<String>,
+    },
+    /// No answer (connection refused, reset, timeout) or an unreadable one.
+    #[error("talking to the server: {0}")]
+    Http(#[from] reqwest::Error),
+    #[error("{path}: {source}")]
+    Io {
+        path: PathBuf,
+        source: std::io::Error,
+    },
+    /// A download whose bytes do not hash to what the server said they are.
+    #[error("checkpoint {id}: the bytes hash to {got}, not {want}")]
+    HashMismatch {
+        id: String,
+        got: String,
+        want: String,
+    },
+}
+
+impl ClientError {
+    /// Worth trying again: the server could not be reached, or it failed on its side (5xx).
+    pub fn is_transient(&self) -> bool {
+        match self {
+            ClientError::Http(e) => !e.is_decode() && !e.is_builder(),
+            ClientError::Api { status, .. } => status.is_server_error(),
+            ClientError::HashMismatch { .. } => true,
+            ClientError::Io { .. } => false,
+        }
+    }
+
+    /// The lease is no longer current (expired, canceled, or taken over): stop working on it.
+    pub fn is_stale_lease(&self) -> bool {
+        matches!(self, ClientError::Api { status, .. } if *status == StatusCode::CONFLICT)
+    }
+
+    pub fn status(&self) -> Option<StatusCode> {
+        match self {
+            ClientError::Api { status, .. } => Some(*status),
+            ClientError::Http(e) => e.status(),
+            _ => None,
+        }
+    }
+}
+
+pub type ClientResult<T> = Result<T, ClientError>;
+
+fn io_err(path: &Path) -> impl FnOnce(std::io::Error) -> ClientError + '_ {
+    move |source| ClientError::Io {
+        path: path.to_path_buf(),
+        source,
+    }
+}
+
+#[derive(Deserialize)]
+struct ErrorBody {
+    error: ErrorDetail,
+}
+
+#[derive(Deserialize)]
+struct ErrorDetail {
+    code: String,
+    message: String,
+    field: Option<String>,
+}
+
+/// Which file of a stage an upload is.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum UploadKind {
+    Resume,
+    Best,
+    Last,
+}
+
+impl UploadKind {
+    pub fn as_str(self) -> &'static str {
+        match self {
+            UploadKind::Resume => "resume",
+            UploadKind::Best => "best",
+            UploadKind::Last => "last",
+        }
+    }
+}
+
+/// Cheap to clone: the connection pool is shared.
+#[derive(Debug, Clone)]
+pub struct Client {
+    base: String,
+    token: String,
+    http: reqwest::Client,
+}
+
+/// Generous for a long poll (the server clamps `wait`), short enough to notice a dead server.
+const REQUEST_TIMEOUT: Duration = Duration::from_secs(90);
+
+impl Client {
+    /// `base` is the server's root URL, e.g. `http://10.0.0.5:8080`.
+    pub fn new(base: &str, token: &str) -> ClientResult<Self> {
+        let http = reqwest::Client::builder()
+            .connect_timeout(Duration::from_secs(10))
+            .build()?;
+        Ok(Client {
+            base: base.trim_end_matches('/').to_string(),
+            token: token.to_string(),
+            http,
+        })
+    }
+
+    pub fn base(&self) -> &str {
+        &self.base
+    }
+
+    fn request(&self, method: Method, path: &str) -> RequestBuilder {
+        self.http
+            .request(method, format!("{}{path}", self.base))
+            .bearer_auth(&self.token)
+    }
+
+    /// Sends, and turns an error status into [`ClientError::Api`].
+    async fn send(&self, req: RequestBuilder) -> ClientResult<Response> {
+        let resp = req.send().await?;
+        let status = resp.status();
+        if status.is_success() {
+            return Ok(resp);
+        }
+        let text = resp.text().await.unwrap_or_default();
+        Err(match serde_json::from_str::<ErrorBody>(&text) {
+            Ok(b) => ClientError::Api {
+                status,
+                code: b.error.code,
+                message: b.error.message,
+                field: b.error.field,
+            },
+            Err(_) => ClientError::Api {
+                status,
+                code: "http".into(),
+                message: format!("HTTP {status}: {}", text.trim()),
+                field: None,
+            },
+        })
+    }
+
+    async fn json<T: DeserializeOwned>(&self, req: RequestBuilder) -> ClientResult<T> {
+        Ok(self
+            .send(req.timeout(REQUEST_TIMEOUT))
+            .await?
+            .json()
+            .await?)
+    }
+
+    // --- the worker's protocol ---
+
+    pub async fn register(&self, name: &str) -> ClientResult<Worker> {
+        #[derive(Serialize)]
+        struct Register<'a> {
+            name: &'a str,
+        }
+        self.json(
+            self.request(Method::POST, "/api/v1/workers/register")
+                .json(&Register { name }),
+        )
+        .await
+    }
+
+    /// Long-polls for up to `wait`; `None` when nothing became ready.
+    pub async fn lease(&self, worker_id: &str, wait: Duration) -> ClientResult<Option<Grant>> {
+        let req = self
+            .request(
+                Method::POST,
+                &format!("/api/v1/workers/{worker_id}/lease?wait={}", wait.as_secs()),
+            )
+            .timeout(wait + Duration::from_secs(30));
+        let resp = self.send(req).await?;
+        if resp.status() == StatusCode::NO_CONTENT {
+            return Ok(None);
+        }
+        Ok(Some(resp.json().await?))
+    }
+
+    pub async fn heartbeat(&self, lease_id: &str) -> ClientResult<HeartbeatReply> {
+        self.json(self.request(
+            Method::POST,
+            &format!("/api/v1/leases/{lease_id}/heartbeat"),
+        ))
+        .await
+    }
+
+    pub async fn metrics(&self, lease_id: &str, points: &[Point]) -> ClientResult<()> {
+        #[derive(Serialize)]
+        struct Batch<'a> {
+            points: &'a [Point],
+        }
+        let _: serde_json::Value = self
+            .json(
+                self.request(Method::POST, &format!("/api/v1/leases/{lease_id}/metrics"))
+                    .json(&Batch { points }),
+            )
+            .await?;
+        Ok(())
+    }
+
+    /// Streams `file` to the server; `sha256` is its hash (see [`sha256_file`]).
+    pub async fn upload_checkpoint(
+        &self,
+        lease_id: &str,
+        kind: UploadKind,
+        model: &str,
+        sha256: &str,
+        file: &Path,
+    ) -> ClientResult<Checkpoint> {
+        let f = tokio::fs::File::open(file).await.map_err(io_err(file))?;
+        let len = f.metadata().await.map_err(io_err(file))?.len();
+        let body = reqwest::Body::wrap_stream(tokio_util::io::ReaderStream::new(f));
+        let req = self
+            .request(
+                Method::PUT,
+                &format!("/api/v1/leases/{lease_id}/checkpoints"),
+            )
+            .query(&[
+                ("kind", kind.as_str()),
+                ("model", model),
+                ("sha256", sha256),
+            ])
+            .header(reqwest::header::CONTENT_LENGTH, len)
+            .header(reqwest::header::CONTENT_TYPE, "application/octet-stream")
+            .body(body);
+        Ok(self.send(req).await?.json().await?)
+    }
+
+    pub async fn complete(&self, lease_id: &str) -> ClientResult<StageOutcome> {
+        self.json(self.request(Method::POST, &format!("/api/v1/leases/{lease_id}/complete")))
+            .await
+    }
+
+    pub async fn fail(
+        &self,
+        lease_id: &str,
+        retryable: bool,
+        message: &str,
+    ) -> ClientResult<StageOutcome> {
+        #[derive(Serialize)]
+        struct Failure<'a> {
+            retryable: bool,
+            message: &'a str,
+        }
+        // The server caps messages at 4 KiB; keep the head, which names the error.
+        let mut end = message.len().min(4000);
+        while !message.is_char_boundary(end) {
+            end -= 1;
+        }
+        self.json(
+            self.request(Method::POST, &format!("/api/v1/leases/{lease_id}/fail"))
+                .json(&Failure {
+                    retryable,
+                    message: &message[..end],
+                }),
+        )
+        .await
+    }
+
+    /// Downloads a checkpoint's bytes to `dest` (through a temporary file next to it, renamed
+    /// only once the hash matches `sha256`).
+    pub async fn download_checkpoint(
+        &self,
+        id: &str,
+        sha256: &str,
+        dest: &Path,
+    ) -> ClientResult<()> {
+        let mut resp = self
+            .send(self.request(Method::GET, &format!("/api/v1/checkpoints/{id}/blob")))
+            .await?;
+        let tmp = dest.with_extension(format!("partial-{}", std::process::id()));
+        let mut out = tokio::fs::File::create(&tmp).await.map_err(io_err(&tmp))?;
+        let mut hasher = Sha256::new();
+        let result = async {
+            while let Some(chunk) = resp.chunk().await? {
+                hasher.update(&chunk);
+                out.write_all(&chunk).await.map_err(io_err(&tmp))?;
+            }
+            out.flush().await.map_err(io_err(&tmp))?;
+            drop(out);
+            let got = hex::encode(hasher.finalize());
+            if got != sha256 {
+                return Err(ClientError::HashMismatch {
+                    id: id.to_string(),
+                    got,
+                    want: sha256.to_string(),
+                });
+            }
+            tokio::fs::rename(&tmp, dest).await.map_err(io_err(dest))
+        }
+        .await;
+        if result.is_err() {
+            let _ = tokio::fs::remove_file(&tmp).await;
+        }
+        result
+    }
+
+    pub async fn stage_checkpoints(&self, stage_id: &str) -> ClientResult<Vec<Checkpoint>> {
+        self.json(self.request(
+            Method::GET,
+            &format!("/api/v1/stages/{stage_id}/checkpoints"),
+        ))
+        .await
+    }
+
+    // --- chains ---
+
+    /// Submits a chain spec (as JSON: the server validates it again).
+    pub async fn submit(&self, spec: &impl Serialize) -> ClientResult<ChainDetail> {
+        self.json(self.request(Method::POST, "/api/v1/chains").json(spec))
+            .await
+    }
+
+    /// The newest chains, at most `limit`.
+    pub async fn chains(&self, limit: u32) -> ClientResult<Vec<Chain>> {
+        let page: ChainPage = self
+            .json(self.request(Method::GET, &format!("/api/v1/chains?limit={limit}")))
+            .await?;
+        Ok(page.chains)
+    }
+
+    pub async fn chain(&self, id: &str) -> ClientResult<ChainDetail> {
+        self.json(self.request(Method::GET, &format!("/api/v1/chains/{id}")))
+            .await
+    }
+
+    pub async fn cancel(&self, id: &str) -> ClientResult<ChainDetail> {
+        self.json(self.request(Method::POST, &format!("/api/v1/chains/{id}/cancel")))
+            .await
+    }
+
+    pub async fn retry(&self, id: &str) -> ClientResult<ChainDetail> {
+        self.json(self.request(Method::POST, &format!("/api/v1/chains/{id}/retry")))
+            .await
+    }
+}
+
+/// The sha256 of a file, hex: what the server names blobs by. Blocking: call it off the async
+/// threads (or on a small file).
+pub fn sha256_file(path: &Path) -> std::io::Result<String> {
+    let mut f = std::fs::File::open(path)?;
+    let mut hasher = Sha256::new();
+    std::io::copy(&mut f, &mut hasher)?;
+    Ok(hex::encode(hasher.finalize()))
+}

@@ -1,0 +1,10 @@
+//! icod's worker and HTTP client. The worker pulls stages from the server, trains them with
+//! `icod-distill` on a blocking thread, and reports metrics and checkpoints back; the client is
+//! shared with the CLI's operator commands.
+
+pub mod client;
+pub mod wire;
+pub mod worker;
+
+pub use client::{Client, ClientError};
+pub use worker::{run_worker, WorkerError, WorkerOptions};

@@ -1,0 +1,113 @@
+//! The server's replies as the client reads them. Mirrors of `icod-server`'s types, kept here so
+//! a worker does not link the server; unknown fields are ignored, so the server may add some.
+
+use serde::{Deserialize, Serialize};
+
+#[derive(Debug, Clone, Serialize, Deserialize)]
+pub struct Worker {
+    pub id: String,
+    pub name: String,
+}
+
+/// A checkpoint's metadata; its bytes are at `/api/v1/checkpoints/{id}/blob`.
+#[derive(Debug, Clone, Serialize, Deserialize)]
+pub struct Checkpoint {
+    pub id: String,
+    pub stage_id: String,
+    pub lease_id: String,
+    pub attempt: i64,
+    /// `resume`, `best` or `last`.
+    pub kind: String,
+    pub model: String,
+    pub sha256: String,
+    pub size: i64,
+    pub created_at: i64,
+}
+
+/// A granted lease and everything needed to run its stage.
+#[derive(Debug, Clone, Serialize, Deserialize)]
+pub struct Grant {
+    pub lease_id: String,
+    pub stage_id: String,
+    pub chain_id: String,
+    /// The plan's id, e.g. `s2:L>B`.
+    pub stage: String,
+    /// `s1`, `s2`, `s3` or `s4`.
+    pub kind: String,
+    pub teacher: String,
+    pub student: Option<String>,
+    pub attempt: i64,
+    /// Unix milliseconds.
+    pub expires_at: i64,
+    pub heartbeat_ms: i64,
+    /// An `icod_api::stage::StageConfig`, parsed by the worker (a bad one fails the stage).
+    pub config: serde_json::Value,
+    pub inputs: Vec<Checkpoint>,
+    pub resume_from: Option<Checkpoint>,
+}
+
+#[derive(Debug, Clone, Serialize, Deserialize)]
+pub struct HeartbeatReply {
+    pub cancel: bool,
+    pub expires_at: Option<i64>,
+}
+
+#[derive(Debug, Clone, Serialize, Deserialize)]
+pub struct StageOutcome {
+    pub stage_id: String,
+    pub status: String,
+    pub not_before: Option<i64>,
+}
+
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct Point {
+    pub iteration: i64,
+    pub key: String,
+    pub value: f64,
+}
+
+#[derive(Debug, Clone, Serialize, Deserialize)]
+pub struct Chain {
+    pub id: String,
+    pub name: String,
+    pub status: String,
+    pub created_at: i64,
+    pub updated_at: i64,
+}
+
+#[derive(Debug, Clone, Serialize, Deserialize)]
+pub struct ChainPage {
+    pub chains: Vec<Chain>,
+    pub next_cursor: Option<String>,
+}
+
+#[derive(Debug, Clone, Serialize, Deserialize)]
+pub struct ChainDetail {
+    #[serde(flatten)]
+    pub chain: Chain,
+    pub spec: serde_json::Value,
+    pub stages: Vec<Stage>,
+}
+
+#[derive(Debug, Clone, Serialize, Deserialize)]
+pub struct Stage {
+    pub id: String,
+    pub chain_id: String,
+    pub name: String,
+    pub position: i64,
+    pub kind: String,
+    pub teacher: String,
+    pub student: Option<String>,
+    #[serde(default)]
+    pub depends_on: Vec<String>,
+    pub config: serde_json::Value,
+    pub status: String,
+    pub attempt: i64,
+    pub failures: i64,
+    pub max_attempts: i64,
+    pub last_error: Option<String>,
+    pub started_at: Option<i64>,
+    pub finished_at: Option<i64>,
+    #[serde(default)]
+    pub cached_from: Option<String>,
+}

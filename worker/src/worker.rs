@@ -1,0 +1,838 @@
+//! The worker loop: register, long-poll for a lease, run its stage, report, repeat.
+//!
+//! One stage at a time. The runner (CPU-bound, blocking) runs on a blocking thread and talks
+//! to the server through [`WorkerReporter`], which blocks on the async client: metrics are
+//! batched (every second or 500 points), resume checkpoints are uploaded before the runner
+//! goes on, so a worker killed at any moment loses at most the iterations since the last one.
+//! A heartbeat task renews the lease; the runner stops at its next iteration when the server
+//! says cancel, when the lease is gone (409), when no heartbeat got through for a whole lease
+//! period, or on shutdown (SIGTERM/SIGINT, via the caller's token).
+//!
+//! On shutdown the runner writes and uploads a resume checkpoint; the lease is then left to
+//! expire rather than failed, because a failure would use up one of the stage's attempts and a
+//! stopped worker is not the stage's fault (the server requeues an expired lease for free).
+
+use std::collections::HashMap;
+use std::future::Future;
+use std::path::{Path, PathBuf};
+use std::sync::atomic::{AtomicBool, Ordering};
+use std::sync::Arc;
+use std::time::{Duration, Instant};
+
+use icod_api::spec::StageKind;
+use icod_api::stage::{resolve_model_config, StageConfig};
+use icod_distill::train::data::open_dataset;
+use icod_distill::train::distill::{can_resume, run_distill, DistillInputs, Mode, StudentInit};
+use icod_distill::train::s1::run_s1;
+use icod_distill::train::{CheckpointKind, MetricPoint, Reporter};
+use tokio::runtime::Handle;
+use tokio_util::sync::CancellationToken;
+
+use crate::client::{sha256_file, Client, ClientError, ClientResult, UploadKind};
+use crate::wire::{Checkpoint, Grant, Point};
+
+/// How a worker finds its server and where it keeps its files.
+#[derive(Debug, Clone)]
+pub struct WorkerOptions {
+    pub server: String,
+    pub token: String,
+    /// For people (the server's worker list): usually the host name.
+    pub name: String,
+    /// Downloaded checkpoints (by sha256), generated datasets and stage scratch directories.
+    pub cache: PathBuf,
+    /// Where R2R datasets named by relative paths live.
+    pub data_root: PathBuf,
+    /// Run one stage, then exit.
+    pub once: bool,
+    /// How long one long poll may wait for a stage.
+    pub poll_wait: Duration,
+}
+
+#[derive(Debug, thiserror::Error)]
+pub enum WorkerError {
+    #[error(transparent)]
+    Client(#[from] ClientError),
+    #[error("{path}: {source}")]
+    Io {
+        path: PathBuf,
+        source: std::io::Error,
+    },
+}
+
+/// Why a stage did not produce its outputs; decides what the server is told.
+#[derive(Debug, thiserror::Error)]
+enum StageError {
+    /// The stage cannot run as configured: failing again would not help.
+    #[error("{0}")]
+    Config(String),
+    /// A fault while running (I/O, numerics, a download): worth another attempt.
+    #[error("{0:#}")]
+    Runtime(anyhow::Error),
+}
+
+/// Set by the heartbeat task and the reporter; read by the runner through `should_stop`.
+#[derive(Debug, Default)]
+struct Flags {
+    canceled: AtomicBool,
+    lost: AtomicBool,
+}
+
+impl Flags {
+    fn canceled(&self) -> bool {
+        self.canceled.load(Ordering::Relaxed)
+    }
+    fn lost(&self) -> bool {
+        self.lost.load(Ordering::Relaxed)
+    }
+}
+
+const MAX_BACKOFF: Duration = Duration::from_secs(10);
+
+/// Calls `f` until it succeeds, fails for good, `deadline` passes, or (when `shutdown` is
+/// given) the worker is shutting down. Only transient errors are retried, with doubling
+/// backoff.
+async fn retry<T, F, Fut>(
+    what: &str,
+    deadline: Option<Instant>,
+    shutdown: Option<&CancellationToken>,
+    mut f: F,
+) -> ClientResult<T>
+where
+    F: FnMut() -> Fut,
+    Fut: Future<Output = ClientResult<T>>,
+{
+    let mut backoff = Duration::from_millis(250);
+    loop {
+        match f().await {
+            Ok(v) => return Ok(v),
+            Err(e) if e.is_transient() => {
+                if deadline.is_some_and(|d| Instant::now() + backoff > d) {
+                    return Err(e);
+                }
+                tracing::warn!(error = %e, retry_in = ?backoff, "{what} failed; retrying");
+                match shutdown {
+                    Some(s) => tokio::select! {
+                        _ = tokio::time::sleep(backoff) => {}
+                        _ = s.cancelled() => return Err(e),
+                    },
+                    None => tokio::time::sleep(backoff).await,
+                }
+                backoff = (backoff * 2).min(MAX_BACKOFF);
+            }
+            Err(e) => return Err(e),
+        }
+    }
+}
+
+/// Runs until `shutdown` is cancelled (or after one stage with `once`).
+///
+/// # Errors
+/// Only what retrying cannot fix: a refused token, an unwritable cache.
+pub async fn run_worker(
+    opts: WorkerOptions,
+    shutdown: CancellationToken,
+) -> Result<(), WorkerError> {
+    let client = Client::new(&opts.server, &opts.token)?;
+    for dir in ["blobs", "data", "stages"] {
+        let d = opts.cache.join(dir);
+        std::fs::create_dir_all(&d).map_err(|source| WorkerError::Io { path: d, source })?;
+    }
+    let register = || async {
+        retry("registering", None, Some(&shutdown), || {
+            client.register(&opts.name)
+        })
+        .await
+    };
+    let mut worker = match register().await {
+        Ok(w) => w,
+        Err(_) if shutdown.is_cancelled() => return Ok(()),
+        Err(e) => return Err(e.into()),
+    };
+    tracing::info!(id = %worker.id, server = %client.base(), "worker registered");
+    let mut backoff = Duration::from_millis(250);
+    while !shutdown.is_cancelled() {
+        let polled = tokio::select! {
+            r = client.lease(&worker.id, opts.poll_wait) => r,
+            _ = shutdown.cancelled() => break,
+        };
+        match polled {
+            Ok(Some(grant)) => {
+                backoff = Duration::from_millis(250);
+                run_lease(&client, &opts, grant, &shutdown).await;
+                if opts.once {
+                    break;
+                }
+            }
+            Ok(None) => backoff = Duration::from_millis(250),
+            Err(e) if e.status() == Some(reqwest::StatusCode::NOT_FOUND) => {
+                // The server forgot us (a new database): introduce ourselves again.
+                tracing::warn!(error = %e, "the server does not know this worker; registering again");
+                worker = match register().await {
+                    Ok(w) => w,
+                    Err(_) if shutdown.is_cancelled() => break,
+                    Err(e) => return Err(e.into()),
+                };
+            }
+            Err(e) if e.is_transient() => {
+                tracing::warn!(error = %e, retry_in = ?backoff, "polling for a stage failed");
+                tokio::select! {
+                    _ = tokio::time::sleep(backoff) => {}
+                    _ = shutdown.cancelled() => break,
+                }
+                backoff = (backoff * 2).min(MAX_BACKOFF);
+            }
+            Err(e) => return Err(e.into()),
+        }
+    }
+    tracing::info!("worker stopped");
+    Ok(())
+}
+
+/// The learning models of a stage: those that get resume checkpoints.
+fn learners(grant: &Grant, kind: StageKind) -> Vec<String> {
+    match (kind, &grant.student) {
+        (StageKind::S1, _) | (_, None) => vec![grant.teacher.clone()],
+        (StageKind::S3, Some(s)) => vec![grant.teacher.clone(), s.clone()],
+        (_, Some(s)) => vec![s.clone()],
+    }
+}
+
+fn parse_kind(kind: &str) -> Option<StageKind> {
+    Some(match kind {
+        "s1" => StageKind::S1,
+        "s2" => StageKind::S2,
+        "s3" => StageKind::S3,
+        "s4" => StageKind::S4,
+        _ => return None,
+    })
+}
+
+/// Picks the resume checkpoints to continue from: one per learner, all from the same
+/// iteration. With one learner that is the server's `resume_from`. With two (S3), both are
+/// written at the same iterations within a lease, so the n-th of each in the newest lease
+/// holding both pair up (n = the smaller count: a kill between the two uploads leaves one
+/// unpaired).
+fn pick_resume(
+    learners: &[String],
+    resume_from: Option<&Checkpoint>,
+    all: &[Checkpoint],
+) -> Vec<Checkpoint> {
+    if let [only] = learners {
+        return resume_from
+            .filter(|c| &c.model == only)
+            .cloned()
+            .into_iter()
+            .collect();
+    }
+    let mut leases: Vec<&str> = Vec::new();
+    for c in all.iter().filter(|c| c.kind == "resume") {
+        if !leases.contains(&c.lease_id.as_str()) {
+            leases.push(&c.lease_id);
+        }
+    }
+    for lease in leases.iter().rev() {
+        let per_model: Vec<Vec<&Checkpoint>> = learners
+            .iter()
+            .map(|m| {
+                all.iter()
+                    .filter(|c| c.kind == "resume" && c.lease_id == *lease && &c.model == m)
+                    .collect()
+            })
+            .collect();
+        let n = per_model.iter().map(Vec::len).min().unwrap_or(0);
+        if n > 0 {
+            return per_model.iter().map(|v| v[n - 1].clone()).collect();
+        }
+    }
+    Vec::new()
+}
+
+/// Downloads a checkpoint into the blob cache unless it is there already; returns its path.
+/// Gives up at `deadline`: by then the lease is gone anyway.
+async fn fetch_blob(
+    client: &Client,
+    cache: &Path,
+    c: &Checkpoint,
+    deadline: Instant,
+) -> ClientResult<PathBuf> {
+    let path = cache
+        .join("blobs")
+        .join(format!("{}.safetensors", c.sha256));
+    if path.is_file() {
+        let p = path.clone();
+        let sha = tokio::task::spawn_blocking(move || sha256_file(&p))
+            .await
+            .map_err(|e| ClientError::Io {
+                path: path.clone(),
+                source: std::io::Error::other(e),
+            })?;
+        if sha.as_deref().ok() == Some(c.sha256.as_str()) {
+            return Ok(path);
+        }
+        tracing::warn!(file = %path.display(), "cached checkpoint does not match its hash; fetching again");
+    }
+    retry("downloading a checkpoint", Some(deadline), None, || {
+        client.download_checkpoint(&c.id, &c.sha256, &path)
+    })
+    .await?;
+    Ok(path)
+}
+
+/// Everything the blocking runner needs, owned.
+struct Job {
+    kind: StageKind,
+    config: StageConfig,
+    teacher: String,
+    student: Option<String>,
+    /// Input checkpoints by model.
+    inputs: HashMap<String, PathBuf>,
+    dir: PathBuf,
+    cache: PathBuf,
+    data_root: PathBuf,
+    /// Resume checkpoints were placed in `dir` under the runner's names.
+    resumed: bool,
+}
+
+/// A file to upload once the stage has finished.
+struct Output {
+    model: String,
+    kind: UploadKind,
+    file: PathBuf,
+}
+
+async fn run_lease(
+    client: &Client,
+    opts: &WorkerOptions,
+    grant: Grant,
+    shutdown: &CancellationToken,
+) {
+    let lease = grant.lease_id.clone();
+    tracing::info!(lease = %lease, stage = %grant.stage, attempt = grant.attempt, "stage leased");
+    let flags = Arc::new(Flags::default());
+    // N.B. from the heartbeat interval (a third of the lease), not `expires_at`: the server's
+    // clock need not agree with ours.
+    let lease_period = Duration::from_millis(
+        u64::try_from(grant.heartbeat_ms.saturating_mul(3))
+            .unwrap_or(0)
+            .max(1000),
+    );
+    let done = CancellationToken::new();
+    let beat = tokio::spawn(heartbeat(
+        client.clone(),
+        lease.clone(),
+        Duration::from_millis(u64::try_from(grant.heartbeat_ms).unwrap_or(1000).max(100)),
+        lease_period,
+        flags.clone(),
+        done.clone(),
+    ));
+    let dir = opts.cache.join("stages").join(&lease);
+    let result = prepare_and_run(client, opts, &grant, &dir, &flags, lease_period, shutdown).await;
+    if flags.canceled() || flags.lost() {
+        tracing::warn!(stage = %grant.stage, canceled = flags.canceled(), lost = flags.lost(),
+                       "stage stopped: the lease has ended");
+    } else {
+        report(client, &grant, result, lease_period, shutdown).await;
+    }
+    done.cancel();
+    let _ = beat.await;
+    if let Err(e) = std::fs::remove_dir_all(&dir) {
+        if e.kind() != std::io::ErrorKind::NotFound {
+            tracing::warn!(dir = %dir.display(), error = %e, "removing the stage directory");
+        }
+    }
+}
+
+/// Tells the server how the stage ended: uploads its outputs and completes, or fails it.
+async fn report(
+    client: &Client,
+    grant: &Grant,
+    result: Result<Vec<Output>, StageError>,
+    lease_period: Duration,
+    shutdown: &CancellationToken,
+) {
+    let lease = &grant.lease_id;
+    let deadline = Some(Instant::now() + lease_period);
+    let outputs = match result {
+        Ok(outputs) => outputs,
+        Err(_) if shutdown.is_cancelled() => {
+            tracing::warn!(stage = %grant.stage,
+                           "shutting down; the lease is left to expire and the stage resumes elsewhere");
+            return;
+        }
+        Err(e) => {
+            let retryable = matches!(e, StageError::Runtime(_));
+            tracing::error!(error = %e, stage = %grant.stage, retryable, "stage failed");
+            let msg = e.to_string();
+            if let Err(e) = retry("failing", deadline, None, || {
+                client.fail(lease, retryable, &msg)
+            })
+            .await
+            {
+                tracing::error!(error = %e, "reporting the failure failed");
+            }
+            return;
+        }
+    };
+    for o in &outputs {
+        if let Err(e) = upload(client, lease, o.kind, &o.model, &o.file, deadline).await {
+            tracing::error!(error = %e, model = %o.model, kind = o.kind.as_str(), "upload failed");
+            let msg = format!(
+                "uploading the {} checkpoint of {}: {e}",
+                o.kind.as_str(),
+                o.model
+            );
+            if let Err(e) =
+                retry("failing", deadline, None, || client.fail(lease, true, &msg)).await
+            {
+                tracing::error!(error = %e, "reporting the failure failed");
+            }
+            return;
+        }
+    }
+    match retry("completing", deadline, None, || client.complete(lease)).await {
+        Ok(o) => tracing::info!(stage = %grant.stage, status = %o.status, "stage completed"),
+        Err(e) => tracing::error!(error = %e, stage = %grant.stage, "completing the stage failed"),
+    }
+}
+
+async fn upload(
+    client: &Client,
+    lease: &str,
+    kind: UploadKind,
+    model: &str,
+    file: &Path,
+    deadline: Option<Instant>,
+) -> ClientResult<Checkpoint> {
+    let f = file.to_path_buf();
+    let sha = tokio::task::spawn_blocking(move || sha256_file(&f))
+        .await
+        .map_err(std::io::Error::other)
+        .and_then(|r| r)
+        .map_err(|source| ClientError::Io {
+            path: file.to_path_buf(),
+            source,
+        })?;
+    retry("uploading a checkpoint", deadline, None, || {
+        client.upload_checkpoint(lease, kind, model, &sha, file)
+    })
+    .await
+}
+
+async fn prepare_and_run(
+    client: &Client,
+    opts: &WorkerOptions,
+    grant: &Grant,
+    dir: &Path,
+    flags: &Arc<Flags>,
+    lease_period: Duration,
+    shutdown: &CancellationToken,
+) -> Result<Vec<Output>, StageError> {
+    let config: StageConfig = serde_json::from_value(grant.config.clone())
+        .map_err(|e| StageError::Config(format!("the stage's config does not parse: {e}")))?;
+    let kind = parse_kind(&grant.kind)
+        .ok_or_else(|| StageError::Config(format!("unknown stage kind {:?}", grant.kind)))?;
+    let runtime = |e: ClientError| StageError::Runtime(anyhow::Error::new(e));
+    let _ = std::fs::remove_dir_all(dir);
+    std::fs::create_dir_all(dir)
+        .map_err(|e| StageError::Runtime(anyhow::anyhow!("creating {}: {e}", dir.display())))?;
+    let mut inputs = HashMap::new();
+    for c in &grant.inputs {
+        let path = fetch_blob(client, &opts.cache, c, Instant::now() + lease_period)
+            .await
+            .map_err(runtime)?;
+        inputs.insert(c.model.clone(), path);
+    }
+    let learners = learners(grant, kind);
+    let all = if learners.len() > 1 {
+        retry(
+            "listing the stage's checkpoints",
+            Some(Instant::now() + lease_period),
+            None,
+            || client.stage_checkpoints(&grant.stage_id),
+        )
+        .await
+        .map_err(runtime)?
+    } else {
+        Vec::new()
+    };
+    let resume = pick_resume(&learners, grant.resume_from.as_ref(), &all);
+    for c in &resume {
+        let blob = fetch_blob(client, &opts.cache, c, Instant::now() + lease_period)
+            .await
+            .map_err(runtime)?;
+        let to = dir.join(format!("{}.resume.safetensors", c.model));
+        std::fs::copy(&blob, &to).map_err(|e| {
+            StageError::Runtime(anyhow::anyhow!("copying to {}: {e}", to.display()))
+        })?;
+        tracing::info!(model = %c.model, checkpoint = %c.id, "resuming from a checkpoint of attempt {}", c.attempt);
+    }
+    let job = Job {
+        kind,
+        config,
+        teacher: grant.teacher.clone(),
+        student: grant.student.clone(),
+        inputs,
+        dir: dir.to_path_buf(),
+        cache: opts.cache.clone(),
+        data_root: opts.data_root.clone(),
+        resumed: !resume.is_empty(),
+    };
+    if shutdown.is_cancelled() {
+        return Err(StageError::Runtime(anyhow::anyhow!(
+            "shut down before the stage started"
+        )));
+    }
+    let mut reporter = WorkerReporter {
+        rt: Handle::current(),
+        client: client.clone(),
+        lease: grant.lease_id.clone(),
+        flags: flags.clone(),
+        shutdown: shutdown.clone(),
+        buffer: Vec::new(),
+        last_flush: Instant::now(),
+        lease_period,
+        reported: false,
+    };
+    let (outputs, mut reporter) = tokio::task::spawn_blocking(move || {
+        let r = run_job(&job, &mut reporter);
+        reporter.flush();
+        (r, reporter)
+    })
+    .await
+    .map_err(|e| StageError::Runtime(anyhow::anyhow!("the stage runner panicked: {e}")))?;
+    // N.B. flushed again outside the runner thread in case its last flush failed.
+    tokio::task::spawn_blocking(move || reporter.flush())
+        .await
+        .map_err(|e| StageError::Runtime(anyhow::anyhow!("{e}")))?;
+    outputs
+}
+
+/// Runs the stage's runner; blocking.
+fn run_job(job: &Job, reporter: &mut WorkerReporter) -> Result<Vec<Output>, StageError> {
+    let settings = &job.config.settings;
+    let dataset = open_dataset(&job.config.dataset, &job.cache.join("data"), &job.data_root)
+        .map_err(|e| StageError::Config(format!("the stage's dataset: {e:#}")))?;
+    let vocab = Some(dataset.vocab_size());
+    let feat_dim = dataset.features().map(|f| f.dim());
+    if feat_dim.is_none() {
+        return Err(StageError::Config(
+            "the dataset has no features: training needs them".into(),
+        ));
+    }
+    let input = |model: &str| {
+        job.inputs.get(model).cloned().ok_or_else(|| {
+            StageError::Config(format!("the server sent no checkpoint of model {model}"))
+        })
+    };
+    let model_config = |spec, name: &str| {
+        resolve_model_config(spec, vocab, feat_dim)
+            .map_err(|e| StageError::Config(format!("model {name}: {e}")))
+    };
+    match job.kind {
+        StageKind::S1 => {
+            let cfg = model_config(&job.config.teacher, &job.teacher)?;
+            let resume = job.dir.join(format!("{}.resume.safetensors", job.teacher));
+            let resume = (job.resumed && resume.is_file()).then_some(resume);
+            let out = run_s1(
+                &job.teacher,
+                &cfg,
+                settings,
+                &dataset,
+                &job.dir,
+                resume.as_deref(),
+                reporter,
+            )
+            .map_err(StageError::Runtime)?;
+            let mut outputs = vec![Output {
+                model: job.teacher.clone(),
+                kind: UploadKind::Best,
+                file: out.best.unwrap_or_else(|| out.last.clone()),
+            }];
+            outputs.push(Output {
+                model: job.teacher.clone(),
+                kind: UploadKind::Last,
+                file: out.last,
+            });
+            Ok(outputs)
+        }
+        StageKind::S2 | StageKind::S3 | StageKind::S4 => {
+            let student = job
+                .student
+                .clone()
+                .ok_or_else(|| StageError::Config("a distillation stage has a student".into()))?;
+            let kd = job.config.kd.as_ref().ok_or_else(|| {
+                StageError::Config("a distillation stage has [kd] settings".into())
+            })?;
+            let (mode, init) = if job.kind == StageKind::S3 {
+                (Mode::CoTrain, StudentInit::Checkpoint(input(&student)?))
+            } else {
+                let spec = job.config.student.as_ref().ok_or_else(|| {
+                    StageError::Config(format!("no model spec for the student {student}"))
+                })?;
+                (
+                    Mode::Distill,
+                    StudentInit::Scratch(model_config(spec, &student)?),
+                )
+            };
+            let inputs = DistillInputs {
+                mode,
+                teacher_name: job.teacher.clone(),
+                teacher: input(&job.teacher)?,
+                student_name: student,
+                student: init,
+            };
+            let resume = job.resumed && can_resume(&inputs, &job.dir);
+            let out = run_distill(&inputs, settings, kd, &dataset, &job.dir, resume, reporter)
+                .map_err(StageError::Runtime)?;
+            let mut outputs = Vec::new();
+            for m in out.models {
+                // N.B. the frozen teacher too: the server hands a stage only its direct
+                // dependencies' outputs, and the S3 after an S2 needs the S2's teacher.
+                outputs.push(Output {
+                    model: m.name.clone(),
+                    kind: UploadKind::Best,
+                    file: m.output,
+                });
+                if let Some(last) = m.last {
+                    outputs.push(Output {
+                        model: m.name,
+                        kind: UploadKind::Last,
+                        file: last,
+                    });
+                }
+            }
+            Ok(outputs)
+        }
+    }
+}
+
+async fn heartbeat(
+    client: Client,
+    lease: String,
+    every: Duration,
+    lease_period: Duration,
+    flags: Arc<Flags>,
+    done: CancellationToken,
+) {
+    let mut last_ok = Instant::now();
+    loop {
+        tokio::select! {
+            _ = tokio::time::sleep(every) => {}
+            _ = done.cancelled() => return,
+        }
+        let beat = tokio::select! {
+            r = client.heartbeat(&lease) => r,
+            _ = done.cancelled() => return,
+        };
+        match beat {
+            Ok(reply) if reply.cancel => {
+                tracing::warn!(lease = %lease, "the server canceled the stage");
+                flags.canceled.store(true, Ordering::Relaxed);
+                return;
+            }
+            Ok(_) => last_ok = Instant::now(),
+            Err(e) if e.is_stale_lease() => {
+                tracing::warn!(lease = %lease, error = %e, "lease lost");
+                flags.lost.store(true, Ordering::Relaxed);
+                return;
+            }
+            Err(e) => {
+                if last_ok.elapsed() >= lease_period {
+                    tracing::error!(lease = %lease, error = %e,
+                                    "no heartbeat got through for a whole lease period; stopping");
+                    flags.lost.store(true, Ordering::Relaxed);
+                    return;
+                }
+                tracing::warn!(lease = %lease, error = %e, "heartbeat failed");
+            }
+        }
+    }
+}
+
+/// Points per metrics request; the server takes at most 10 000.
+const BATCH: usize = 500;
+const FLUSH_EVERY: Duration = Duration::from_secs(1);
+/// Points kept while the server cannot be reached; beyond this the oldest are dropped.
+const MAX_BUFFER: usize = 100_000;
+
+/// The runner's side of the lease: forwards to the server, blocking on the async client.
+struct WorkerReporter {
+    rt: Handle,
+    client: Client,
+    lease: String,
+    flags: Arc<Flags>,
+    shutdown: CancellationToken,
+    buffer: Vec<Point>,
+    last_flush: Instant,
+    lease_period: Duration,
+    /// Whether a point was reported yet: the first one's iteration is logged, which shows
+    /// where a resumed stage picked up.
+    reported: bool,
+}
+
+impl WorkerReporter {
+    /// Sends the buffered points. Keeps them when the server cannot be reached (the next flush
+    /// tries again); drops them when the lease is gone or the server refuses them.
+    fn flush(&mut self) {
+        self.last_flush = Instant::now();
+        if self.flags.lost() || self.flags.canceled() {
+            self.buffer.clear();
+            return;
+        }
+        while !self.buffer.is_empty() {
+            let n = self.buffer.len().min(5_000);
+            let deadline = Some(Instant::now() + self.lease_period);
+            let (client, lease, batch) = (&self.client, &self.lease, &self.buffer[..n]);
+            let r = self
+                .rt
+                .block_on(retry("sending metrics", deadline, None, || {
+                    client.metrics(lease, batch)
+                }));
+            match r {
+                Ok(()) => {
+                    self.buffer.drain(..n);
+                }
+                Err(e) if e.is_stale_lease() => {
+                    tracing::warn!(error = %e, "lease lost while sending metrics");
+                    self.flags.lost.store(true, Ordering::Relaxed);
+                    self.buffer.clear();
+                }
+                Err(e) if e.is_transient() => {
+                    tracing::warn!(error = %e, kept = self.buffer.len(), "metrics not sent yet");
+                    if self.buffer.len() > MAX_BUFFER {
+                        let extra = self.buffer.len() - MAX_BUFFER;
+                        self.buffer.drain(..extra);
+                    }
+                    return;
+                }
+                Err(e) => {
+                    tracing::error!(error = %e, points = n, "the server refused metrics; dropped");
+                    self.buffer.drain(..n);
+                }
+            }
+        }
+    }
+}
+
+impl Reporter for WorkerReporter {
+    fn metrics(&mut self, points: &[MetricPoint]) -> anyhow::Result<()> {
+        if let (false, Some(first)) = (self.reported, points.first()) {
+            self.reported = true;
+            tracing::info!(
+                first_iteration = first.iteration,
+                "first metrics of this lease"
+            );
+        }
+        self.buffer.extend(points.iter().map(|p| Point {
+            iteration: i64::try_from(p.iteration).unwrap_or(i64::MAX),
+            key: p.key.clone(),
+            value: p.value,
+        }));
+        if self.buffer.len() >= BATCH || self.last_flush.elapsed() >= FLUSH_EVERY {
+            self.flush();
+        }
+        Ok(())
+    }
+
+    /// Uploads resume checkpoints right away (the runner overwrites the file next time);
+    /// best and last are uploaded from the stage's outcome once it has finished.
+    fn checkpoint(
+        &mut self,
+        model: &str,
+        kind: CheckpointKind,
+        iteration: usize,
+        file: &Path,
+    ) -> anyhow::Result<()> {
+        if kind != CheckpointKind::Resume || self.flags.lost() || self.flags.canceled() {
+            return Ok(());
+        }
+        // Metrics first: a stage resumed elsewhere then has every point up to this iteration.
+        self.flush();
+        let deadline = Some(Instant::now() + self.lease_period);
+        let r = self.rt.block_on(upload(
+            &self.client,
+            &self.lease,
+            UploadKind::Resume,
+            model,
+            file,
+            deadline,
+        ));
+        match r {
+            Ok(c) => {
+                tracing::info!(model, iteration, checkpoint = %c.id, "resume checkpoint uploaded")
+            }
+            Err(e) if e.is_stale_lease() => {
+                tracing::warn!(error = %e, "lease lost while uploading");
+                self.flags.lost.store(true, Ordering::Relaxed);
+            }
+            // N.B. not fatal: training goes on, and the next resume checkpoint may get through.
+            Err(e) => {
+                tracing::warn!(error = %e, model, iteration, "resume checkpoint not uploaded")
+            }
+        }
+        Ok(())
+    }
+
+    fn progress(&mut self, done: usize, total: usize) {
+        tracing::debug!(done, total, "progress");
+    }
+
+    fn should_stop(&mut self) -> bool {
+        self.flags.lost() || self.flags.canceled() || self.shutdown.is_cancelled()
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn cp(id: &str, lease: &str, kind: &str, model: &str) -> Checkpoint {
+        Checkpoint {
+            id: id.into(),
+            stage_id: "st".into(),
+            lease_id: lease.into(),
+            attempt: 1,
+            kind: kind.into(),
+            model: model.into(),
+            sha256: "0".repeat(64),
+            size: 1,
+            created_at: 0,
+        }
+    }
+
+    fn ids(v: &[Checkpoint]) -> Vec<&str> {
+        v.iter().map(|c| c.id.as_str()).collect()
+    }
+
+    #[test]
+    fn one_learner_resumes_from_the_servers_pick() {
+        let from = cp("r", "a", "resume", "S");
+        let l = ["S".to_string()];
+        assert_eq!(ids(&pick_resume(&l, Some(&from), &[])), ["r"]);
+        assert!(pick_resume(&["L".to_string()], Some(&from), &[]).is_empty());
+        assert!(pick_resume(&l, None, &[]).is_empty());
+    }
+
+    #[test]
+    fn co_training_pairs_the_checkpoints_of_one_iteration() {
+        let l = ["L".to_string(), "S".to_string()];
+        let all = [
+            cp("a1L", "a", "resume", "L"),
+            cp("a1S", "a", "resume", "S"),
+            cp("best", "a", "best", "S"),
+            cp("b1L", "b", "resume", "L"),
+            cp("b1S", "b", "resume", "S"),
+            // killed between the two uploads of the next iteration
+            cp("b2L", "b", "resume", "L"),
+        ];
+        assert_eq!(ids(&pick_resume(&l, None, &all)), ["b1L", "b1S"]);
+        // A newest lease with one model only falls back to the one before.
+        let all = [
+            cp("a1L", "a", "resume", "L"),
+            cp("a1S", "a", "resume", "S"),
+            cp("c1L", "c", "resume", "L"),
+        ];
+        assert_eq!(ids(&pick_resume(&l, None, &all)), ["a1L", "a1S"]);
+        assert!(pick_resume(&l, None, &[]).is_empty());
+    }
+}
