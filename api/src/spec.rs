@@ -44,6 +44,44 @@ pub struct ChainSpec {
     /// every stage of this chain to run, e.g. to check that a result reproduces.
     #[serde(default = "default_cache")]
     pub cache: bool,
+    /// How the server retries a stage that fails (a lost worker never counts as a failure).
+    #[serde(default, skip_serializing_if = "RetrySettings::is_default")]
+    pub retry: RetrySettings,
+}
+
+/// `[retry]`: failed attempts a stage may have, and the backoff before the next one (it
+/// doubles after each further failure). Unset fields take the server's defaults.
+#[derive(Debug, Clone, Default, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct RetrySettings {
+    pub max_attempts: Option<u32>,
+    pub backoff_seconds: Option<f64>,
+}
+
+impl RetrySettings {
+    fn is_default(&self) -> bool {
+        self == &RetrySettings::default()
+    }
+
+    fn validate(&self) -> Result<(), SpecError> {
+        if let Some(n) = self.max_attempts {
+            if !(1..=100).contains(&n) {
+                return Err(err(
+                    "retry.max_attempts",
+                    format!("must be in 1..=100, got {n}"),
+                ));
+            }
+        }
+        if let Some(b) = self.backoff_seconds {
+            if !(b.is_finite() && b > 0.0 && b <= 86_400.0) {
+                return Err(err(
+                    "retry.backoff_seconds",
+                    format!("must be in (0, 86400] seconds, got {b}"),
+                ));
+            }
+        }
+        Ok(())
+    }
 }
 
 fn default_cache() -> bool {
@@ -260,6 +298,7 @@ impl ChainSpec {
         if let Some(s4) = &self.s4 {
             s4.validate("s4")?;
         }
+        self.retry.validate()?;
         self.kd
             .validate()
             .map_err(|e| err(format!("kd.{}", e.field()), e.reason.clone()))

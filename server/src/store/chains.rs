@@ -223,7 +223,13 @@ impl Store {
     ///
     /// # Errors
     /// The spec must already have passed `ChainSpec::validate`; this does not validate again.
+    /// `max_attempts` is the server's default, for a spec without `[retry] max_attempts`.
     pub async fn create_chain(&self, spec: &ChainSpec, max_attempts: u32) -> StoreResult<String> {
+        let max_attempts = spec.retry.max_attempts.unwrap_or(max_attempts);
+        let backoff_ms = spec
+            .retry
+            .backoff_seconds
+            .map(|s| (s * 1000.0).round() as i64);
         let now = now_ms();
         let chain_id = new_id();
         let spec_json = serde_json::to_string(spec)
@@ -255,8 +261,8 @@ impl Store {
                 .map_err(|e| StoreError::Corrupt(format!("stage config: {e}")))?;
             sqlx::query(
                 "INSERT INTO stages (id, chain_id, name, position, kind, teacher, student, config,
-                                     status, max_attempts, created_at)
-                 VALUES (?1, ?2, ?3, ?4, ?5, ?6, ?7, ?8, 'queued', ?9, ?10)",
+                                     status, max_attempts, created_at, backoff_ms)
+                 VALUES (?1, ?2, ?3, ?4, ?5, ?6, ?7, ?8, 'queued', ?9, ?10, ?11)",
             )
             .bind(&id)
             .bind(&chain_id)
@@ -268,6 +274,7 @@ impl Store {
             .bind(&config)
             .bind(i64::from(max_attempts))
             .bind(now)
+            .bind(backoff_ms)
             .execute(&mut *tx)
             .await?;
             for dep in &stage.depends_on {

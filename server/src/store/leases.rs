@@ -453,9 +453,9 @@ impl Store {
         .bind(message)
         .execute(&mut *tx)
         .await?;
-        let (failures, max_attempts): (i64, i64) = sqlx::query_as(
+        let (failures, max_attempts, backoff_ms): (i64, i64, Option<i64>) = sqlx::query_as(
             "UPDATE stages SET failures = failures + 1, current_lease = NULL, last_error = ?2
-             WHERE id = ?1 RETURNING failures, max_attempts",
+             WHERE id = ?1 RETURNING failures, max_attempts, backoff_ms",
         )
         .bind(&fenced.stage_id)
         .bind(format!("attempt {}: {message}", fenced.attempt))
@@ -463,9 +463,11 @@ impl Store {
         .await?;
         let mut events: Vec<EventBody> = vec![];
         let outcome = if retryable && failures < max_attempts {
+            // The chain's own `[retry] backoff_seconds` wins over the server's default.
             let (base, cap) = backoff;
+            let base = backoff_ms.map_or(base, |b| Duration::from_millis(b.max(0) as u64));
             let factor = 1u32 << (failures - 1).clamp(0, 20) as u32;
-            let delay = base.saturating_mul(factor).min(cap);
+            let delay = base.saturating_mul(factor).min(cap.max(base));
             let not_before = now + ms(delay);
             let changed = sqlx::query_as::<_, Changed>(&format!(
                 "UPDATE stages SET status = 'queued', not_before = ?2 WHERE id = ?1 {CHANGED}"

@@ -290,3 +290,74 @@ async fn failures_use_up_attempts_with_backoff_and_retry_requeues_failed_stages(
         "a non-retryable failure is final at once"
     );
 }
+
+/// `[retry]` in the spec overrides the server's attempts and backoff for that chain only.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_specs_retry_settings_override_the_servers() {
+    let dir = std::sync::Arc::new(tempfile::tempdir().unwrap());
+    let app = spawn_app_with(dir, |c| c.max_attempts = 5).await;
+    let wt = app.token("worker").await;
+    let w = app.register(&wt, "w").await;
+    let mut one = spec("once", &["L"]);
+    one["retry"] = json!({"max_attempts": 1});
+    let id = app.submit(one).await["id"].as_str().unwrap().to_string();
+    let c = app.get(&format!("/api/v1/chains/{id}"), ADMIN).await.body;
+    assert_eq!(c["stages"][0]["max_attempts"], 1);
+    let g = app.lease(&wt, &w, 1).await.unwrap();
+    let l = g["lease_id"].as_str().unwrap();
+    let r = app
+        .post(
+            &format!("/api/v1/leases/{l}/fail"),
+            &wt,
+            json!({"retryable": true, "message": "oom"}),
+        )
+        .await;
+    assert_eq!(
+        r.body["status"], "failed",
+        "one attempt allowed: {:?}",
+        r.body
+    );
+
+    let mut slow = spec("slow", &["L"]);
+    slow["dataset"]["synthetic"]["seed"] = json!(2);
+    slow["retry"] = json!({"backoff_seconds": 30.0});
+    app.submit(slow).await;
+    let g = app.lease(&wt, &w, 1).await.unwrap();
+    let l = g["lease_id"].as_str().unwrap();
+    let before = std::time::SystemTime::now()
+        .duration_since(std::time::UNIX_EPOCH)
+        .unwrap()
+        .as_millis() as i64;
+    let r = app
+        .post(
+            &format!("/api/v1/leases/{l}/fail"),
+            &wt,
+            json!({"retryable": true, "message": "oom"}),
+        )
+        .await;
+    assert_eq!(r.body["status"], "queued");
+    let wait = r.body["not_before"].as_i64().unwrap() - before;
+    assert!(
+        (29_000..=31_000).contains(&wait),
+        "the spec's 30 s backoff, not the server's 0.2 s: {wait} ms"
+    );
+
+    for (retry, field) in [
+        (json!({"max_attempts": 0}), "retry.max_attempts"),
+        (json!({"backoff_seconds": -1.0}), "retry.backoff_seconds"),
+        (json!({"attempts": 2}), ""),
+    ] {
+        let mut bad = spec("bad", &["L"]);
+        bad["retry"] = retry.clone();
+        let r = app.post("/api/v1/chains", ADMIN, bad).await;
+        assert_eq!(
+            r.status,
+            StatusCode::UNPROCESSABLE_ENTITY,
+            "{retry}: {:?}",
+            r.body
+        );
+        if !field.is_empty() {
+            assert_eq!(r.body["error"]["field"], field, "{retry}");
+        }
+    }
+}
