@@ -350,16 +350,7 @@ pub fn run_distill(
             .transpose()?;
         let mut vars = named_vars(&varmap);
         vars.extend(named_vars(&aux));
-        let optimizer = AdamW::new(
-            vars,
-            AdamWConfig {
-                lr: settings.lr,
-                weight_decay: settings.weight_decay,
-                warmup_steps: settings.warmup_steps,
-                max_grad_norm: Some(settings.max_grad_norm),
-                ..Default::default()
-            },
-        )?;
+        let optimizer = AdamW::new(vars, AdamWConfig::from_stage(settings))?;
         let best_path = out_dir.join(format!("{name}.best.safetensors"));
         if !resume {
             save_model(&best_path, &varmap, &cfg, vocab_json.as_deref())?;

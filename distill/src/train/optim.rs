@@ -23,6 +23,19 @@ pub struct AdamWConfig {
     pub max_grad_norm: Option<f64>,
 }
 
+impl AdamWConfig {
+    /// A stage's optimizer: its lr, weight decay, warmup and clipping, Adam's usual betas.
+    pub fn from_stage(settings: &icod_api::spec::StageSettings) -> Self {
+        AdamWConfig {
+            lr: settings.lr,
+            weight_decay: settings.weight_decay,
+            warmup_steps: settings.warmup_steps,
+            max_grad_norm: Some(settings.max_grad_norm),
+            ..Default::default()
+        }
+    }
+}
+
 impl Default for AdamWConfig {
     fn default() -> Self {
         AdamWConfig {

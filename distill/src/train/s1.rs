@@ -198,16 +198,7 @@ pub fn run_s1(
     let train = dataset.split("train")?;
     anyhow::ensure!(!train.is_empty(), "the train split is empty");
     let (agent, varmap) = Agent::build(cfg, settings.seed, &Device::Cpu)?;
-    let mut optimizer = AdamW::new(
-        named_vars(&varmap),
-        AdamWConfig {
-            lr: settings.lr,
-            weight_decay: settings.weight_decay,
-            warmup_steps: settings.warmup_steps,
-            max_grad_norm: Some(settings.max_grad_norm),
-            ..Default::default()
-        },
-    )?;
+    let mut optimizer = AdamW::new(named_vars(&varmap), AdamWConfig::from_stage(settings))?;
     let mut rng = ChaCha8Rng::seed_from_u64(settings.seed);
     let mut cursor = DataCursor::new(settings.seed, train.len(), 0, 0);
     let (mut best_score, mut best_step) = (None::<f64>, None::<usize>);
