@@ -14,7 +14,8 @@ use sha2::{Digest, Sha256};
 use tokio::io::AsyncWriteExt;
 
 use crate::wire::{
-    Chain, ChainDetail, ChainPage, Checkpoint, Grant, HeartbeatReply, Point, StageOutcome, Worker,
+    Chain, ChainDetail, ChainPage, Checkpoint, Grant, HeartbeatReply, MetricsReply, Point,
+    StageOutcome, Worker,
 };
 
 #[derive(Debug, thiserror::Error)]
@@ -176,14 +177,30 @@ impl Client {
 
     // --- the worker's protocol ---
 
+    /// Registers as `name`, describing this machine (host, cores, memory, icod version) so
+    /// the lab can see where its stages run.
     pub async fn register(&self, name: &str) -> ClientResult<Worker> {
         #[derive(Serialize)]
         struct Register<'a> {
             name: &'a str,
+            #[serde(skip_serializing_if = "Option::is_none")]
+            host: Option<String>,
+            #[serde(skip_serializing_if = "Option::is_none")]
+            cores: Option<usize>,
+            #[serde(skip_serializing_if = "Option::is_none")]
+            memory_mib: Option<u64>,
+            version: &'static str,
         }
+        let body = Register {
+            name,
+            host: host_name(),
+            cores: std::thread::available_parallelism().ok().map(|n| n.get()),
+            memory_mib: memory_mib(),
+            version: env!("CARGO_PKG_VERSION"),
+        };
         self.json(
             self.request(Method::POST, "/api/v1/workers/register")
-                .json(&Register { name }),
+                .json(&body),
         )
         .await
     }
@@ -360,6 +377,40 @@ impl Client {
         self.json(self.request(Method::POST, &format!("/api/v1/chains/{id}/retry")))
             .await
     }
+
+    /// Unpauses a paused chain.
+    pub async fn resume(&self, id: &str) -> ClientResult<ChainDetail> {
+        self.json(self.request(Method::POST, &format!("/api/v1/chains/{id}/resume")))
+            .await
+    }
+
+    /// Opens the Server-Sent Events stream; read it with [`Response::chunk`].
+    ///
+    /// N.B. no request timeout: the stream is meant to stay open (the server sends keep-alive
+    /// comments).
+    pub async fn events(&self) -> ClientResult<Response> {
+        self.send(
+            self.request(Method::GET, "/api/v1/events")
+                .header(reqwest::header::ACCEPT, "text/event-stream"),
+        )
+        .await
+    }
+
+    /// A stage's metric series for `keys` (all when empty), downsampled to `max_points` each.
+    pub async fn stage_metrics(
+        &self,
+        stage_id: &str,
+        keys: &[&str],
+        max_points: usize,
+    ) -> ClientResult<MetricsReply> {
+        let mut req = self
+            .request(Method::GET, &format!("/api/v1/stages/{stage_id}/metrics"))
+            .query(&[("max_points", max_points.to_string())]);
+        if !keys.is_empty() {
+            req = req.query(&[("keys", keys.join(","))]);
+        }
+        self.json(req).await
+    }
 }
 
 /// The sha256 of a file, hex: what the server names blobs by. Blocking: call it off the async
@@ -369,4 +420,27 @@ pub fn sha256_file(path: &Path) -> std::io::Result<String> {
     let mut hasher = Sha256::new();
     std::io::copy(&mut f, &mut hasher)?;
     Ok(hex::encode(hasher.finalize()))
+}
+
+/// This machine's host name (Linux: /etc/hostname, else `$HOSTNAME`).
+fn host_name() -> Option<String> {
+    std::fs::read_to_string("/etc/hostname")
+        .ok()
+        .or_else(|| std::env::var("HOSTNAME").ok())
+        .map(|h| h.trim().to_string())
+        .filter(|h| !h.is_empty() && h.chars().count() <= 128)
+}
+
+/// Total memory in MiB from /proc/meminfo (Linux); `None` elsewhere.
+fn memory_mib() -> Option<u64> {
+    let info = std::fs::read_to_string("/proc/meminfo").ok()?;
+    let kib: u64 = info
+        .lines()
+        .find_map(|l| l.strip_prefix("MemTotal:"))?
+        .trim()
+        .trim_end_matches("kB")
+        .trim()
+        .parse()
+        .ok()?;
+    Some(kib / 1024).filter(|&m| m > 0)
 }

@@ -8,40 +8,32 @@ use utoipa_axum::router::OpenApiRouter;
 use utoipa_axum::routes;
 use uuid::Uuid;
 
+use crate::auth::AnyRole;
 use crate::auth::WorkerRole;
 use crate::error::{ApiError, ApiResult, AppJson, AppPath, AppQuery};
 use crate::state::AppState;
-use crate::store::leases::{Grant, Worker};
+use crate::store::leases::{Grant, Worker, WorkerInfo};
 
 pub fn router() -> OpenApiRouter<AppState> {
     OpenApiRouter::new()
         .routes(routes!(register))
+        .routes(routes!(list))
         .routes(routes!(lease))
-}
-
-#[derive(Debug, Deserialize, utoipa::ToSchema)]
-#[serde(deny_unknown_fields)]
-struct Register {
-    /// For people: usually the host name.
-    name: String,
 }
 
 #[utoipa::path(
     post,
     path = "/api/v1/workers/register",
     tag = "workers",
-    request_body(content = Register),
+    request_body(content = WorkerInfo),
     responses((status = 201, body = Worker), (status = "4XX", description = "Refused: see the error's code, message and field", body = crate::error::ErrorBody))
 )]
 async fn register(
     State(state): State<AppState>,
     WorkerRole(caller): WorkerRole,
-    AppJson(req): AppJson<Register>,
+    AppJson(req): AppJson<WorkerInfo>,
 ) -> ApiResult<(StatusCode, AppJson<Worker>)> {
-    let worker = state
-        .store
-        .register_worker(&req.name, &caller.token_id)
-        .await?;
+    let worker = state.store.register_worker(&req, &caller.token_id).await?;
     tracing::info!(id = %worker.id, name = %worker.name, "worker registered");
     Ok((StatusCode::CREATED, AppJson(worker)))
 }
@@ -52,6 +44,17 @@ async fn register(
 struct LeaseQuery {
     /// Seconds to wait for a ready stage (default 20; clamped to the server's maximum).
     wait: Option<u64>,
+}
+
+/// The registered workers, most recently seen first (any token).
+#[utoipa::path(
+    get,
+    path = "/api/v1/workers",
+    tag = "workers",
+    responses((status = 200, body = Vec<Worker>), (status = "4XX", description = "Refused: see the error's code, message and field", body = crate::error::ErrorBody))
+)]
+async fn list(State(state): State<AppState>, _: AnyRole) -> ApiResult<AppJson<Vec<Worker>>> {
+    Ok(AppJson(state.store.workers().await?))
 }
 
 const DEFAULT_WAIT: Duration = Duration::from_secs(20);

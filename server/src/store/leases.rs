@@ -20,8 +20,30 @@ use crate::events::EventBody;
 pub struct Worker {
     pub id: String,
     pub name: String,
+    /// The machine, as the worker described it at registration.
+    pub host: Option<String>,
+    pub cores: Option<i64>,
+    pub memory_mib: Option<i64>,
+    /// The worker's icod version.
+    pub version: Option<String>,
     pub registered_at: i64,
     pub last_seen_at: i64,
+}
+
+/// What a worker says about itself when it registers; everything but the name is optional.
+#[derive(Debug, Clone, Default, Deserialize, utoipa::ToSchema)]
+#[serde(deny_unknown_fields)]
+pub struct WorkerInfo {
+    /// For people: usually the host name.
+    pub name: String,
+    #[serde(default)]
+    pub host: Option<String>,
+    #[serde(default)]
+    pub cores: Option<u32>,
+    #[serde(default)]
+    pub memory_mib: Option<u64>,
+    #[serde(default)]
+    pub version: Option<String>,
 }
 
 /// A granted lease and everything the worker needs to run its stage.
@@ -168,32 +190,75 @@ pub(crate) async fn stage_inputs(
 }
 
 impl Store {
-    pub async fn register_worker(&self, name: &str, token_id: &str) -> StoreResult<Worker> {
-        let name = name.trim();
-        if name.is_empty() || name.chars().count() > 128 {
-            return Err(StoreError::Invalid {
-                field: "name".into(),
-                message: "must be 1-128 characters".into(),
-            });
+    pub async fn register_worker(&self, info: &WorkerInfo, token_id: &str) -> StoreResult<Worker> {
+        let text = |field: &str, v: Option<&str>, min: usize| -> StoreResult<Option<String>> {
+            let Some(v) = v.map(str::trim) else {
+                return Ok(None);
+            };
+            if v.chars().count() < min || v.chars().count() > 128 {
+                return Err(StoreError::Invalid {
+                    field: field.into(),
+                    message: format!("must be {min}-128 characters"),
+                });
+            }
+            Ok(Some(v.to_string()))
+        };
+        let name = text("name", Some(&info.name), 1)?.expect("given");
+        let host = text("host", info.host.as_deref(), 1)?;
+        let version = text("version", info.version.as_deref(), 1)?;
+        if let Some(c) = info.cores {
+            if !(1..=65_536).contains(&c) {
+                return Err(StoreError::Invalid {
+                    field: "cores".into(),
+                    message: format!("must be in 1..=65536, got {c}"),
+                });
+            }
+        }
+        if let Some(m) = info.memory_mib {
+            if !(1..=1 << 40).contains(&m) {
+                return Err(StoreError::Invalid {
+                    field: "memory_mib".into(),
+                    message: format!("must be in 1..=2^40, got {m}"),
+                });
+            }
         }
         let now = now_ms();
         let worker = Worker {
             id: new_id(),
-            name: name.to_string(),
+            name,
+            host,
+            cores: info.cores.map(i64::from),
+            memory_mib: info.memory_mib.map(|m| m as i64),
+            version,
             registered_at: now,
             last_seen_at: now,
         };
         sqlx::query(
-            "INSERT INTO workers (id, name, token_id, registered_at, last_seen_at)
-             VALUES (?1, ?2, ?3, ?4, ?4)",
+            "INSERT INTO workers (id, name, token_id, registered_at, last_seen_at, host, cores,
+                                  memory_mib, version)
+             VALUES (?1, ?2, ?3, ?4, ?4, ?5, ?6, ?7, ?8)",
         )
         .bind(&worker.id)
         .bind(&worker.name)
         .bind(token_id)
         .bind(now)
+        .bind(&worker.host)
+        .bind(worker.cores)
+        .bind(worker.memory_mib)
+        .bind(&worker.version)
         .execute(&self.pool)
         .await?;
         Ok(worker)
+    }
+
+    /// Every registered worker, most recently seen first.
+    pub async fn workers(&self) -> StoreResult<Vec<Worker>> {
+        Ok(sqlx::query_as::<_, Worker>(
+            "SELECT id, name, host, cores, memory_mib, version, registered_at, last_seen_at
+             FROM workers ORDER BY last_seen_at DESC, id",
+        )
+        .fetch_all(&self.pool)
+        .await?)
     }
 
     pub async fn worker_exists(&self, id: &str) -> StoreResult<bool> {

@@ -109,6 +109,13 @@ async fn every_route_answers_401_without_a_token_and_403_for_the_wrong_role() {
             StatusCode::CONFLICT,
         ),
         (
+            M::GET,
+            "/api/v1/workers".into(),
+            None,
+            AnyToken,
+            StatusCode::OK,
+        ),
+        (
             M::POST,
             "/api/v1/workers/register".into(),
             Some(json!({"name": "w"})),

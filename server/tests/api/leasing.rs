@@ -196,3 +196,59 @@ async fn heartbeats_keep_a_lease_alive_past_its_first_expiry() {
     assert_eq!(r.status, StatusCode::OK);
     assert_eq!(app.counts().await["leases"], 1);
 }
+
+/// A worker's description of its machine is stored and listed; bad values are refused.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn registration_records_the_machine_and_workers_are_listed() {
+    let app = spawn_app().await;
+    let wt = app.token("worker").await;
+    let r = app
+        .post(
+            "/api/v1/workers/register",
+            &wt,
+            json!({"name": "w1", "host": "lab-3", "cores": 2, "memory_mib": 24576, "version": "0.1.0"}),
+        )
+        .await;
+    assert_eq!(r.status, StatusCode::CREATED, "{:?}", r.body);
+    let old = app.register(&wt, "w0").await;
+    let reader = app.token("reader").await;
+    let list = app.get("/api/v1/workers", &reader).await;
+    assert_eq!(list.status, StatusCode::OK);
+    let rows = list.body.as_array().unwrap();
+    assert_eq!(rows.len(), 2);
+    let w1 = rows.iter().find(|w| w["name"] == "w1").unwrap();
+    assert_eq!(
+        (&w1["host"], &w1["cores"], &w1["memory_mib"], &w1["version"]),
+        (&json!("lab-3"), &json!(2), &json!(24576), &json!("0.1.0"))
+    );
+    let w0 = rows.iter().find(|w| w["id"] == old.as_str()).unwrap();
+    assert!(
+        w0["host"].is_null() && w0["cores"].is_null(),
+        "name-only registration"
+    );
+    for (body, field) in [
+        (json!({"name": "w", "cores": 0}), "cores"),
+        (json!({"name": "w", "host": ""}), "host"),
+        (json!({"name": "w", "memory_mib": 0}), "memory_mib"),
+    ] {
+        let r = app
+            .post("/api/v1/workers/register", &wt, body.clone())
+            .await;
+        assert_eq!(
+            r.status,
+            StatusCode::UNPROCESSABLE_ENTITY,
+            "{body}: {:?}",
+            r.body
+        );
+        assert_eq!(r.body["error"]["field"], field, "{body}");
+    }
+    assert_eq!(
+        app.get("/api/v1/workers", &reader)
+            .await
+            .body
+            .as_array()
+            .unwrap()
+            .len(),
+        2
+    );
+}

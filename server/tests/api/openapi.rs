@@ -27,6 +27,7 @@ const ROUTES: &[(&str, &str)] = &[
     ("post", "/api/v1/chains/{id}/pause"),
     ("post", "/api/v1/chains/{id}/resume"),
     ("post", "/api/v1/chains/{id}/retry"),
+    ("get", "/api/v1/workers"),
     ("post", "/api/v1/workers/register"),
     ("post", "/api/v1/workers/{id}/lease"),
     ("post", "/api/v1/leases/{id}/heartbeat"),
