@@ -48,6 +48,14 @@ enum Command {
     Retry(cmd::client::ChainArgs),
     /// Download the best checkpoint of one model of a chain (sha256 verified).
     Fetch(cmd::client::FetchArgs),
+    /// The workers registered with a server: host, cores, memory, version, last seen.
+    Workers(cmd::client::WorkersArgs),
+    /// Follow a chain live until it ends (exit code 0 when it succeeded, 1 when not).
+    Watch(cmd::watch::WatchArgs),
+    /// The report tables of `icod run` for a chain on a server.
+    Report(cmd::remote_report::ReportArgs),
+    /// A server and workers on this machine running the demo chain, watched to its report.
+    Demo(cmd::demo::DemoArgs),
 }
 
 fn main() -> ExitCode {
@@ -74,6 +82,10 @@ fn main() -> ExitCode {
         Command::Cancel(a) => cmd::client::cancel(a),
         Command::Retry(a) => cmd::client::retry(a),
         Command::Fetch(a) => cmd::client::fetch(a),
+        Command::Workers(a) => cmd::client::workers(a),
+        Command::Watch(a) => cmd::watch::run(a),
+        Command::Report(a) => cmd::remote_report::run(a),
+        Command::Demo(a) => cmd::demo::run(a),
     };
     match result {
         Ok(()) => ExitCode::SUCCESS,

@@ -15,7 +15,7 @@ use tokio::io::AsyncWriteExt;
 
 use crate::wire::{
     Chain, ChainDetail, ChainPage, Checkpoint, Grant, HeartbeatReply, MetricsReply, Point,
-    StageOutcome, Worker,
+    StageOutcome, Worker, WorkerDetail,
 };
 
 #[derive(Debug, thiserror::Error)]
@@ -375,6 +375,12 @@ impl Client {
 
     pub async fn retry(&self, id: &str) -> ClientResult<ChainDetail> {
         self.json(self.request(Method::POST, &format!("/api/v1/chains/{id}/retry")))
+            .await
+    }
+
+    /// The registered workers, most recently seen first.
+    pub async fn workers(&self) -> ClientResult<Vec<WorkerDetail>> {
+        self.json(self.request(Method::GET, "/api/v1/workers"))
             .await
     }
 

@@ -20,6 +20,8 @@ pub enum BenchCommand {
     Infer(InferArgs),
     /// Training iterations and episodes per second of every stage of a chain.
     Train(super::bench_train::TrainArgs),
+    /// Ready → grant latency and metric ingestion of a server with simulated workers.
+    Orchestrator(super::bench_orchestrator::OrchestratorArgs),
 }
 
 #[derive(Debug, Args)]
@@ -52,6 +54,7 @@ pub fn run(cmd: BenchCommand) -> anyhow::Result<()> {
     match cmd {
         BenchCommand::Infer(args) => infer(args),
         BenchCommand::Train(args) => super::bench_train::train(args),
+        BenchCommand::Orchestrator(args) => super::bench_orchestrator::run(args),
     }
 }
 

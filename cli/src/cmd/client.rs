@@ -14,14 +14,14 @@ use super::common::read_spec;
 pub struct ServerOpts {
     /// The server's URL.
     #[arg(long, env = "ICOD_SERVER", default_value = "http://127.0.0.1:8080")]
-    server: String,
+    pub server: String,
     /// An API token (admin to submit, cancel or retry; any role to read).
     #[arg(long, env = "ICOD_TOKEN", hide_env_values = true)]
-    token: String,
+    pub token: String,
 }
 
 impl ServerOpts {
-    fn client(&self) -> anyhow::Result<Client> {
+    pub fn client(&self) -> anyhow::Result<Client> {
         Ok(Client::new(&self.server, &self.token)?)
     }
 }
@@ -30,6 +30,9 @@ impl ServerOpts {
 pub struct SubmitArgs {
     /// The chain spec (TOML).
     spec: PathBuf,
+    /// Then follow the chain like `icod watch` (exit code 0 when it succeeds, 1 when not).
+    #[arg(long)]
+    watch: bool,
     #[command(flatten)]
     server: ServerOpts,
 }
@@ -65,7 +68,7 @@ pub struct FetchArgs {
     server: ServerOpts,
 }
 
-fn block_on<T>(f: impl std::future::Future<Output = anyhow::Result<T>>) -> anyhow::Result<T> {
+pub fn block_on<T>(f: impl std::future::Future<Output = anyhow::Result<T>>) -> anyhow::Result<T> {
     tokio::runtime::Builder::new_current_thread()
         .enable_all()
         .build()
@@ -85,6 +88,12 @@ pub fn submit(args: SubmitArgs) -> anyhow::Result<()> {
             chain.stages.len()
         );
         println!("{}", chain.chain.id);
+        // N.B. the server serves no dashboard page yet (issue 7): this is its API root.
+        eprintln!("server: {}/", client.base());
+        if args.watch {
+            let ending = super::watch::watch(&client, &chain.chain.id).await?;
+            std::process::exit(ending.exit_code());
+        }
         Ok(())
     })
 }
@@ -96,6 +105,40 @@ pub fn chains(args: ChainsArgs) -> anyhow::Result<()> {
         println!("{:<36}  {:<10}  NAME", "ID", "STATUS");
         for c in chains {
             println!("{:<36}  {:<10}  {}", c.id, c.status, c.name);
+        }
+        Ok(())
+    })
+}
+
+#[derive(Debug, Args)]
+pub struct WorkersArgs {
+    #[command(flatten)]
+    server: ServerOpts,
+}
+
+pub fn workers(args: WorkersArgs) -> anyhow::Result<()> {
+    let client = args.server.client()?;
+    block_on(async {
+        let workers = client.workers().await?;
+        let now = std::time::SystemTime::now()
+            .duration_since(std::time::UNIX_EPOCH)
+            .map_or(0, |d| d.as_millis() as i64);
+        println!(
+            "{:<36}  {:<16}  {:<16}  {:>5}  {:>9}  {:<8}  LAST SEEN",
+            "ID", "NAME", "HOST", "CORES", "MEMORY", "VERSION"
+        );
+        let dash = || "-".to_string();
+        for w in workers {
+            println!(
+                "{:<36}  {:<16}  {:<16}  {:>5}  {:>9}  {:<8}  {:.0} s ago",
+                w.id,
+                w.name,
+                w.host.unwrap_or_else(dash),
+                w.cores.map_or_else(dash, |c| c.to_string()),
+                w.memory_mib.map_or_else(dash, |m| format!("{m} MiB")),
+                w.version.unwrap_or_else(dash),
+                (now - w.last_seen_at).max(0) as f64 / 1000.0
+            );
         }
         Ok(())
     })
@@ -156,12 +199,12 @@ pub fn retry(args: ChainArgs) -> anyhow::Result<()> {
 }
 
 /// The checkpoint a chain hands on for `model`: the best (else last) one of the last
-/// succeeded stage that touched the model.
-async fn output_of(
+/// succeeded stage that touched the model; `None` while no such stage has one.
+pub async fn output_of(
     client: &Client,
     chain: &ChainDetail,
     model: &str,
-) -> anyhow::Result<Checkpoint> {
+) -> anyhow::Result<Option<Checkpoint>> {
     for s in chain.stages.iter().rev() {
         let touches = s.teacher == model || s.student.as_deref() == Some(model);
         if !touches || s.status != "succeeded" {
@@ -174,20 +217,24 @@ async fn output_of(
                 .cloned()
         };
         if let Some(c) = pick("best").or_else(|| pick("last")) {
-            return Ok(c);
+            return Ok(Some(c));
         }
     }
-    anyhow::bail!(
-        "no succeeded stage of chain {} has a checkpoint of model {model}",
-        chain.chain.id
-    )
+    Ok(None)
 }
 
 pub fn fetch(args: FetchArgs) -> anyhow::Result<()> {
     let client = args.server.client()?;
     block_on(async {
         let chain = client.chain(&args.id).await?;
-        let c = output_of(&client, &chain, &args.model).await?;
+        let c = output_of(&client, &chain, &args.model)
+            .await?
+            .with_context(|| {
+                format!(
+                    "no succeeded stage of chain {} has a checkpoint of model {}",
+                    chain.chain.id, args.model
+                )
+            })?;
         client
             .download_checkpoint(&c.id, &c.sha256, &args.output)
             .await?;

@@ -101,25 +101,14 @@ pub fn build(
         else {
             continue;
         };
-        let path = out.join(&outcome.output);
-        let loaded = load_model(&path)?;
-        let cfg = &loaded.config;
-        let (steps, elapsed) = time_steps(&loaded.agent, 1, FPS_SECONDS)?;
-        models.push(ModelRow {
-            model: name.clone(),
-            stage: record.id.clone(),
-            checkpoint: outcome.output.display().to_string(),
-            text_layers: cfg.text_layers,
-            pano_layers: cfg.pano_layers,
-            cross_layers: cfg.cross_layers,
-            hidden: cfg.hidden,
-            heads: cfg.heads,
-            params_m: cfg.param_count() as f64 / 1e6,
-            gflops: flops_per_step(cfg, PAPER_SETTING).total() as f64 / 1e9,
-            fps: steps as f64 / elapsed.as_secs_f64(),
-            val_seen: split_of(&outcome.after, "val_seen"),
-            val_unseen: split_of(&outcome.after, "val_unseen"),
-        });
+        models.push(model_row(
+            name,
+            &record.id,
+            outcome.output.display().to_string(),
+            &out.join(&outcome.output),
+            split_of(&outcome.after, "val_seen"),
+            split_of(&outcome.after, "val_unseen"),
+        )?);
     }
     let s3 = stages
         .iter()
@@ -145,6 +134,36 @@ pub fn build(
         stages: stage_rows,
         models,
         s3,
+    })
+}
+
+/// A model's row: its architecture and cost read from the checkpoint at `path` (its FPS
+/// measured here), with the validation metrics given.
+pub fn model_row(
+    model: &str,
+    stage: &str,
+    checkpoint: String,
+    path: &Path,
+    val_seen: Option<Summary>,
+    val_unseen: Option<Summary>,
+) -> anyhow::Result<ModelRow> {
+    let loaded = load_model(path)?;
+    let cfg = &loaded.config;
+    let (steps, elapsed) = time_steps(&loaded.agent, 1, FPS_SECONDS)?;
+    Ok(ModelRow {
+        model: model.to_string(),
+        stage: stage.to_string(),
+        checkpoint,
+        text_layers: cfg.text_layers,
+        pano_layers: cfg.pano_layers,
+        cross_layers: cfg.cross_layers,
+        hidden: cfg.hidden,
+        heads: cfg.heads,
+        params_m: cfg.param_count() as f64 / 1e6,
+        gflops: flops_per_step(cfg, PAPER_SETTING).total() as f64 / 1e9,
+        fps: steps as f64 / elapsed.as_secs_f64(),
+        val_seen,
+        val_unseen,
     })
 }
 

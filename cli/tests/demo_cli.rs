@@ -1,0 +1,262 @@
+//! `icod demo` end to end: the real binary starts its own server and two workers, runs a tiny
+//! chain to its report, and a second run on the same data dir finds the chain finished.
+
+use std::io::{BufRead, BufReader};
+use std::path::Path;
+use std::process::{Child, Command, Output, Stdio};
+use std::time::Instant;
+
+const TINY: &str = r#"
+name = "tiny"
+chain = ["L", "S"]
+
+[dataset.synthetic]
+seed = 5
+houses = 2
+unseen_houses = 1
+paths_per_house = 6
+
+[models.L]
+preset = "tiny-s"
+
+[models.S]
+preset = "tiny-s"
+
+[s1]
+iterations = 3
+batch_size = 4
+eval_every = 3
+eval_episodes = 6
+resume_every = 1
+seed = 2
+
+[s2]
+iterations = 2
+batch_size = 4
+eval_every = 2
+eval_episodes = 6
+resume_every = 1
+teacher_forcing_only = 1
+
+[s3]
+iterations = 1
+batch_size = 4
+lr = 1e-4
+eval_episodes = 6
+resume_every = 1
+"#;
+
+fn icod() -> Command {
+    let mut c = Command::new(env!("CARGO_BIN_EXE_icod"));
+    c.env_remove("ICOD_DATABASE_URL")
+        .env_remove("ICOD_SERVER")
+        .env_remove("ICOD_TOKEN");
+    c
+}
+
+fn demo(spec: &Path, data: &Path) -> Output {
+    icod()
+        .args(["demo", "--workers", "2", "--spec"])
+        .arg(spec)
+        .arg("--data-dir")
+        .arg(data)
+        .output()
+        .expect("icod demo runs")
+}
+
+/// Killed when dropped, so a failing test leaves nothing running.
+struct Proc(Child);
+
+impl Drop for Proc {
+    fn drop(&mut self) {
+        let _ = self.0.kill();
+        let _ = self.0.wait();
+    }
+}
+
+/// `icod server` on the demo's data dir (and its admin token), on a free port.
+fn start_server(data: &Path, admin: &str) -> (Proc, String) {
+    let mut child = icod()
+        .args(["server", "--bind", "127.0.0.1:0"])
+        .arg("--data-dir")
+        .arg(data)
+        .env("ICOD_ADMIN_TOKEN", admin)
+        .stdout(Stdio::null())
+        .stderr(Stdio::piped())
+        .spawn()
+        .expect("icod server starts");
+    let mut lines = BufReader::new(child.stderr.take().unwrap()).lines();
+    let addr = loop {
+        let line = lines
+            .next()
+            .expect("the server says where it listens")
+            .unwrap();
+        if let Some(rest) = line.split("listening on http://").nth(1) {
+            break rest.split_whitespace().next().unwrap().to_string();
+        }
+    };
+    std::thread::spawn(move || for _ in lines {});
+    (Proc(child), format!("http://{addr}"))
+}
+
+/// The model names of the report's models table (rows after its header).
+fn model_rows(md: &str) -> Vec<String> {
+    md.lines()
+        .skip_while(|l| !l.starts_with("| model |"))
+        .skip(2)
+        .take_while(|l| l.starts_with('|'))
+        .filter_map(|l| l.split('|').nth(1).map(|c| c.trim().to_string()))
+        .collect()
+}
+
+#[test]
+fn demo_runs_a_tiny_chain_to_its_report_and_a_rerun_reports_without_training() {
+    let tmp = tempfile::tempdir().unwrap();
+    let spec = tmp.path().join("tiny.toml");
+    std::fs::write(&spec, TINY).unwrap();
+    let data = tmp.path().join("demo");
+
+    let started = Instant::now();
+    let first = demo(&spec, &data);
+    let out = String::from_utf8_lossy(&first.stdout);
+    let err = String::from_utf8_lossy(&first.stderr);
+    assert!(first.status.success(), "{}\n{out}\n{err}", first.status);
+    assert!(err.contains("submitted chain"), "{err}");
+    assert!(err.contains("succeeded"), "{err}");
+    assert_eq!(model_rows(&out), ["L", "S"], "{out}");
+    assert!(out.contains("## Co-training (S3)"), "{out}");
+    eprintln!("first demo run: {:?}", started.elapsed());
+
+    let worker_log = data.join("logs/demo-w1.log");
+    let log_len = std::fs::metadata(&worker_log).unwrap().len();
+    let second = demo(&spec, &data);
+    let out2 = String::from_utf8_lossy(&second.stdout);
+    let err2 = String::from_utf8_lossy(&second.stderr);
+    assert!(second.status.success(), "{}\n{out2}\n{err2}", second.status);
+    assert!(err2.contains("already finished"), "{err2}");
+    assert!(!err2.contains("submitted chain"), "{err2}");
+    assert!(!err2.contains("started 2 workers"), "{err2}");
+    assert_eq!(model_rows(&out2), ["L", "S"], "{out2}");
+    // No worker ran: its log was not even recreated.
+    assert_eq!(std::fs::metadata(&worker_log).unwrap().len(), log_len);
+    // The same numbers as the first time (the FPS column is measured anew: skip it).
+    let metrics = |md: &str| -> Vec<String> {
+        md.lines()
+            .filter(|l| l.starts_with("| L |") || l.starts_with("| S |"))
+            .map(|l| {
+                let cols: Vec<&str> = l.split('|').collect();
+                [&cols[..7], &cols[8..]].concat().join("|")
+            })
+            .collect()
+    };
+    assert_eq!(metrics(&out), metrics(&out2));
+
+    // The demo's server, started again by hand: `icod watch`, `icod report` and
+    // `icod submit --watch` against it.
+    let id = err
+        .lines()
+        .find_map(|l| l.strip_prefix("submitted chain "))
+        .and_then(|l| l.split_whitespace().next())
+        .unwrap()
+        .to_string();
+    let admin = std::fs::read_to_string(data.join("admin-token")).unwrap();
+    let (_server, url) = start_server(&data.join("server"), admin.trim());
+    let with = |args: &[&str]| {
+        icod()
+            .args(args)
+            .args(["--server", &url, "--token", admin.trim()])
+            .output()
+            .unwrap()
+    };
+    let listed = with(&["workers"]);
+    assert!(listed.status.success(), "{listed:?}");
+    let listed = String::from_utf8_lossy(&listed.stdout);
+    assert!(
+        listed.contains("demo-w1") && listed.contains("demo-w2"),
+        "{listed}"
+    );
+    assert_eq!(
+        listed.lines().count(),
+        3,
+        "a header and the two workers: {listed}"
+    );
+
+    let watched = with(&["watch", &id]);
+    assert_eq!(watched.status.code(), Some(0), "{watched:?}");
+    assert!(String::from_utf8_lossy(&watched.stderr).contains("succeeded"));
+
+    let report = with(&["report", &id, "--format", "json"]);
+    assert!(report.status.success(), "{report:?}");
+    let report: serde_json::Value = serde_json::from_slice(&report.stdout).unwrap();
+    let models = report["models"].as_array().unwrap();
+    assert_eq!(models.len(), 2, "{report}");
+    // S's numbers are the stored validation with the best SR + SPL of the stage it came from.
+    let s = &models[1];
+    assert_eq!(s["model"], "S");
+    let client = icod_worker::Client::new(&url, admin.trim()).unwrap();
+    let rt = tokio::runtime::Builder::new_current_thread()
+        .enable_all()
+        .build()
+        .unwrap();
+    let chain = rt.block_on(client.chain(&id)).unwrap();
+    let stage = chain
+        .stages
+        .iter()
+        .find(|st| st.name == s["stage"].as_str().unwrap())
+        .unwrap();
+    let stored = rt
+        .block_on(client.stage_metrics(&stage.id, &["S/val_unseen/sr", "S/val_unseen/spl"], 1000))
+        .unwrap();
+    let sr = &stored.series["S/val_unseen/sr"].values;
+    let spl = &stored.series["S/val_unseen/spl"].values;
+    let best = (0..sr.len())
+        .map(|i| sr[i] + spl[i])
+        .fold(f64::MIN, f64::max);
+    let got = s["val_unseen"]["sr"].as_f64().unwrap() + s["val_unseen"]["spl"].as_f64().unwrap();
+    assert_eq!(got, best, "{report}\n{stored:?}");
+    assert!(sr.contains(&s["val_unseen"]["sr"].as_f64().unwrap()));
+
+    // The same spec again: every stage is served from the cache, so it succeeds without a
+    // worker, and `--watch` exits 0 once it has.
+    let again = with(&["submit", spec.to_str().unwrap(), "--watch"]);
+    assert_eq!(again.status.code(), Some(0), "{again:?}");
+
+    // Uncached and no worker: it waits; canceled, `icod watch` ends with exit code 1.
+    let uncached = tmp.path().join("uncached.toml");
+    std::fs::write(
+        &uncached,
+        TINY.replace("name = \"tiny\"", "name = \"tiny\"\ncache = false"),
+    )
+    .unwrap();
+    let submitted = with(&["submit", uncached.to_str().unwrap()]);
+    assert!(submitted.status.success(), "{submitted:?}");
+    let id2 = String::from_utf8_lossy(&submitted.stdout)
+        .trim()
+        .to_string();
+    let canceled = with(&["cancel", &id2]);
+    assert!(canceled.status.success(), "{canceled:?}");
+    let watched = with(&["watch", &id2]);
+    assert_eq!(watched.status.code(), Some(1), "{watched:?}");
+    assert!(String::from_utf8_lossy(&watched.stderr).contains("canceled"));
+    // A refusal from the server: its message, exit code 2.
+    let missing = with(&["watch", "00000000-0000-7000-8000-000000000000"]);
+    assert_eq!(missing.status.code(), Some(2), "{missing:?}");
+    assert!(String::from_utf8_lossy(&missing.stderr).contains("no chain with id"));
+}
+
+#[test]
+fn bench_orchestrator_measures_grants_and_ingestion() {
+    let out = icod()
+        .args(["bench", "orchestrator", "--workers", "2", "--stages", "5"])
+        .args(["--batches", "2", "--json"])
+        .output()
+        .unwrap();
+    assert!(out.status.success(), "{out:?}");
+    let r: serde_json::Value = serde_json::from_slice(&out.stdout).unwrap();
+    assert_eq!(r["stages"], 5);
+    assert_eq!(r["ingest_points"], 2 * 2 * 500);
+    let p50 = r["grant_p50_ms"].as_f64().unwrap();
+    let p99 = r["grant_p99_ms"].as_f64().unwrap();
+    assert!(p50 > 0.0 && p50 <= p99, "{r}");
+    assert!(r["ingest_points_per_second"].as_f64().unwrap() > 0.0, "{r}");
+}
