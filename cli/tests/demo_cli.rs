@@ -1,58 +1,13 @@
 //! `icod demo` end to end: the real binary starts its own server and two workers, runs a tiny
 //! chain to its report, and a second run on the same data dir finds the chain finished.
 
-use std::io::{BufRead, BufReader};
+mod common;
+
 use std::path::Path;
-use std::process::{Child, Command, Output, Stdio};
+use std::process::Output;
 use std::time::Instant;
 
-const TINY: &str = r#"
-name = "tiny"
-chain = ["L", "S"]
-
-[dataset.synthetic]
-seed = 5
-houses = 2
-unseen_houses = 1
-paths_per_house = 6
-
-[models.L]
-preset = "tiny-s"
-
-[models.S]
-preset = "tiny-s"
-
-[s1]
-iterations = 3
-batch_size = 4
-eval_every = 3
-eval_episodes = 6
-resume_every = 1
-seed = 2
-
-[s2]
-iterations = 2
-batch_size = 4
-eval_every = 2
-eval_episodes = 6
-resume_every = 1
-teacher_forcing_only = 1
-
-[s3]
-iterations = 1
-batch_size = 4
-lr = 1e-4
-eval_episodes = 6
-resume_every = 1
-"#;
-
-fn icod() -> Command {
-    let mut c = Command::new(env!("CARGO_BIN_EXE_icod"));
-    c.env_remove("ICOD_DATABASE_URL")
-        .env_remove("ICOD_SERVER")
-        .env_remove("ICOD_TOKEN");
-    c
-}
+use common::{icod, start_server_on, TINY};
 
 fn demo(spec: &Path, data: &Path) -> Output {
     icod()
@@ -62,41 +17,6 @@ fn demo(spec: &Path, data: &Path) -> Output {
         .arg(data)
         .output()
         .expect("icod demo runs")
-}
-
-/// Killed when dropped, so a failing test leaves nothing running.
-struct Proc(Child);
-
-impl Drop for Proc {
-    fn drop(&mut self) {
-        let _ = self.0.kill();
-        let _ = self.0.wait();
-    }
-}
-
-/// `icod server` on the demo's data dir (and its admin token), on a free port.
-fn start_server(data: &Path, admin: &str) -> (Proc, String) {
-    let mut child = icod()
-        .args(["server", "--bind", "127.0.0.1:0"])
-        .arg("--data-dir")
-        .arg(data)
-        .env("ICOD_ADMIN_TOKEN", admin)
-        .stdout(Stdio::null())
-        .stderr(Stdio::piped())
-        .spawn()
-        .expect("icod server starts");
-    let mut lines = BufReader::new(child.stderr.take().unwrap()).lines();
-    let addr = loop {
-        let line = lines
-            .next()
-            .expect("the server says where it listens")
-            .unwrap();
-        if let Some(rest) = line.split("listening on http://").nth(1) {
-            break rest.split_whitespace().next().unwrap().to_string();
-        }
-    };
-    std::thread::spawn(move || for _ in lines {});
-    (Proc(child), format!("http://{addr}"))
 }
 
 /// The model names of the report's models table (rows after its header).
@@ -160,7 +80,7 @@ fn demo_runs_a_tiny_chain_to_its_report_and_a_rerun_reports_without_training() {
         .unwrap()
         .to_string();
     let admin = std::fs::read_to_string(data.join("admin-token")).unwrap();
-    let (_server, url) = start_server(&data.join("server"), admin.trim());
+    let (_server, url) = start_server_on("127.0.0.1:0", &data.join("server"), admin.trim(), &[]);
     let with = |args: &[&str]| {
         icod()
             .args(args)

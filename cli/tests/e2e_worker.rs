@@ -1,212 +1,85 @@
 //! The whole system as a lab runs it: `icod server`, two `icod worker` processes and the client
 //! commands, all the real binary on loopback.
 
-use std::io::{BufRead, BufReader};
-use std::path::{Path, PathBuf};
-use std::process::{Child, Command, Output, Stdio};
-use std::time::{Duration, Instant};
+mod common;
 
+use std::collections::BTreeSet;
+use std::path::{Path, PathBuf};
+use std::process::Command;
+use std::time::Duration;
+
+use common::*;
 use icod_api::spec::{ChainSpec, StageKind};
 use icod_api::stage::StageConfig;
+use icod_worker::wire::MetricsReply;
 
 const ADMIN: &str = "e2e-worker-test-admin";
 
-const TINY: &str = r#"
-name = "tiny"
-chain = ["L", "S"]
-
-[dataset.synthetic]
-seed = 5
-houses = 2
-unseen_houses = 1
-paths_per_house = 6
-
-[models.L]
-preset = "tiny-s"
-
-[models.S]
-preset = "tiny-s"
-
-[s1]
-iterations = 3
-batch_size = 4
-eval_every = 3
-eval_episodes = 6
-resume_every = 1
-seed = 2
-
-[s2]
-iterations = 2
-batch_size = 4
-eval_every = 2
-eval_episodes = 6
-resume_every = 1
-teacher_forcing_only = 1
-
-[s3]
-iterations = 1
-batch_size = 4
-lr = 1e-4
-eval_episodes = 6
-resume_every = 1
-"#;
-
-/// A child process, killed when dropped so a failing test leaves nothing running.
-struct Proc(Child);
-
-impl Drop for Proc {
-    fn drop(&mut self) {
-        let _ = self.0.kill();
-        let _ = self.0.wait();
-    }
-}
-
-fn icod() -> Command {
-    let mut c = Command::new(env!("CARGO_BIN_EXE_icod"));
-    c.env_remove("ICOD_DATABASE_URL")
-        .env_remove("ICOD_SERVER")
-        .env_remove("ICOD_TOKEN");
-    c
-}
-
-fn run(args: &[&str]) -> Output {
-    icod().args(args).output().expect("icod runs")
-}
-
-fn ok(o: Output, what: &str) -> String {
-    assert!(
-        o.status.success(),
-        "{what} failed: {}\n{}",
-        o.status,
-        String::from_utf8_lossy(&o.stderr)
-    );
-    String::from_utf8(o.stdout).unwrap()
-}
-
-/// `icod server` on a free loopback port; returns it and its URL.
+/// The server as these tests run it: a 6 s lease, so a heartbeat every 2 s.
 fn start_server(data: &Path) -> (Proc, String) {
-    let mut child = icod()
-        .args(["server", "--bind", "127.0.0.1:0", "--lease-seconds", "6"])
-        .arg("--data-dir")
-        .arg(data)
-        .env("ICOD_ADMIN_TOKEN", ADMIN)
-        .stdout(Stdio::null())
-        .stderr(Stdio::piped())
-        .spawn()
-        .expect("icod server starts");
-    let mut lines = BufReader::new(child.stderr.take().unwrap()).lines();
-    let addr = loop {
-        let line = lines
-            .next()
-            .expect("the server says where it listens")
-            .unwrap();
-        if let Some(rest) = line.split("listening on http://").nth(1) {
-            break rest.split_whitespace().next().unwrap().to_string();
+    start_server_on("127.0.0.1:0", data, ADMIN, &["--lease-seconds", "6"])
+}
+
+/// All four models, so the chain has all seven stages. Every validation covers the whole split
+/// (64 episodes is more than it has), so `icod eval checkpoint` sees the same episodes.
+fn seven_stage_spec() -> String {
+    let spec = TINY
+        .replace(r#"chain = ["L", "S"]"#, r#"chain = ["L", "B", "M", "S"]"#)
+        .replace(
+            "[models.S]",
+            "[models.B]\npreset = \"tiny-s\"\n\n[models.M]\npreset = \"tiny-s\"\n\n[models.S]",
+        )
+        .replace("eval_episodes = 6", "eval_episodes = 64");
+    assert!(spec.contains("[models.M]") && spec.contains(r#""B", "M""#));
+    spec
+}
+
+/// The iteration of the first validation with the highest SR + SPL on val_unseen, from the
+/// stored points: the rule the runners use to pick a best checkpoint, applied independently.
+fn best_validation(reply: &MetricsReply, prefix: &str) -> (i64, f64, f64) {
+    let sr = &reply.series[&format!("{prefix}val_unseen/sr")];
+    let spl = &reply.series[&format!("{prefix}val_unseen/spl")];
+    assert_eq!(sr.iterations, spl.iterations);
+    let mut best = (sr.iterations[0], sr.values[0], spl.values[0]);
+    for i in 1..sr.values.len() {
+        if sr.values[i] + spl.values[i] > best.1 + best.2 {
+            best = (sr.iterations[i], sr.values[i], spl.values[i]);
         }
-    };
-    // N.B. keep draining stderr, or the server blocks once the pipe is full.
-    std::thread::spawn(move || for _ in lines {});
-    (Proc(child), format!("http://{addr}"))
-}
-
-fn start_worker(url: &str, token: &str, name: &str, dir: &Path) -> (Proc, PathBuf) {
-    let log = dir.join(format!("{name}.log"));
-    let child = icod()
-        .args(["worker", "--server", url, "--token", token, "--name", name])
-        .arg("--cache")
-        .arg(dir.join(name))
-        .env("ICOD_LOG", "icod_worker=info")
-        .stdout(Stdio::null())
-        .stderr(std::fs::File::create(&log).unwrap())
-        .spawn()
-        .expect("icod worker starts");
-    (Proc(child), log)
-}
-
-/// `icod chain ID` as (stage, status) rows.
-fn stage_table(url: &str, id: &str) -> Vec<(String, String)> {
-    let out = ok(
-        run(&["chain", id, "--server", url, "--token", ADMIN]),
-        "icod chain",
-    );
-    out.lines()
-        .skip(2)
-        .filter_map(|l| {
-            let mut w = l.split_whitespace();
-            Some((w.next()?.to_string(), w.next()?.to_string()))
-        })
-        .collect()
-}
-
-fn logs(files: &[&Path]) -> String {
-    files
-        .iter()
-        .map(|f| {
-            format!(
-                "--- {}\n{}",
-                f.display(),
-                std::fs::read_to_string(f).unwrap_or_default()
-            )
-        })
-        .collect()
+    }
+    best
 }
 
 #[test]
-fn two_workers_run_a_tiny_chain_and_the_student_can_be_fetched_and_evaluated() {
+fn two_workers_run_all_seven_stages_and_the_fetched_student_scores_as_reported() {
     let tmp = tempfile::tempdir().unwrap();
     let data = tmp.path().join("server");
     let (_server, url) = start_server(&data);
-    let worker_token = ok(
-        icod()
-            .args(["token", "create", "--role", "worker", "--name", "w"])
-            .arg("--data-dir")
-            .arg(&data)
-            .output()
-            .unwrap(),
-        "icod token create",
-    )
-    .trim()
-    .to_string();
+    let worker_token = worker_token(&data);
     let (_w1, log1) = start_worker(&url, &worker_token, "w1", tmp.path());
     let (_w2, log2) = start_worker(&url, &worker_token, "w2", tmp.path());
 
+    let spec_text = seven_stage_spec();
     let spec_file = tmp.path().join("tiny.toml");
-    std::fs::write(&spec_file, TINY).unwrap();
-    let id = ok(
-        run(&[
-            "submit",
-            spec_file.to_str().unwrap(),
-            "--server",
-            &url,
-            "--token",
-            ADMIN,
-        ]),
-        "icod submit",
-    )
-    .trim()
-    .to_string();
-    assert_eq!(id.len(), 36, "submit prints the chain id: {id:?}");
-
-    let deadline = Instant::now() + Duration::from_secs(180);
-    let rows = loop {
-        let rows = stage_table(&url, &id);
-        assert!(
-            rows.iter().all(|(_, s)| s != "failed" && s != "canceled"),
-            "a stage did not succeed: {rows:?}\n{}",
-            logs(&[&log1, &log2])
-        );
-        if rows.len() == 3 && rows.iter().all(|(_, s)| s == "succeeded") {
-            break rows;
-        }
-        assert!(
-            Instant::now() < deadline,
-            "the chain did not finish in time: {rows:?}\n{}",
-            logs(&[&log1, &log2])
-        );
-        std::thread::sleep(Duration::from_millis(500));
-    };
+    std::fs::write(&spec_file, &spec_text).unwrap();
+    let id = submit(&spec_file, &url, ADMIN);
+    let rows = wait_for_chain(
+        &url,
+        ADMIN,
+        &id,
+        7,
+        Duration::from_secs(300),
+        &[&log1, &log2],
+    );
     let names: Vec<&str> = rows.iter().map(|(n, _)| n.as_str()).collect();
-    assert_eq!(names, ["s1:L", "s2:L>S", "s3:L<>S"]);
+    assert_eq!(
+        names,
+        ["s1:L", "s2:L>B", "s3:L<>B", "s4:B>M", "s3:B<>M", "s4:M>S", "s3:M<>S"]
+    );
+    // Both workers took part.
+    for log in [&log1, &log2] {
+        let text = strip_ansi(&std::fs::read_to_string(log).unwrap());
+        assert!(text.contains("stage leased"), "{text}");
+    }
 
     let listed = ok(
         run(&["chains", "--server", &url, "--token", ADMIN]),
@@ -238,6 +111,46 @@ fn two_workers_run_a_tiny_chain_and_the_student_can_be_fetched_and_evaluated() {
     let err = String::from_utf8_lossy(&forbidden.stderr);
     assert!(err.contains("admin"), "{err}");
 
+    // `icod report`'s models table against the stored validation points.
+    let report = ok(
+        run(&[
+            "report", &id, "--format", "json", "--server", &url, "--token", ADMIN,
+        ]),
+        "icod report",
+    );
+    let report: serde_json::Value = serde_json::from_str(&report).unwrap();
+    let models = report["models"].as_array().unwrap();
+    let model_names: Vec<&str> = models
+        .iter()
+        .map(|m| m["model"].as_str().unwrap())
+        .collect();
+    assert_eq!(model_names, ["L", "B", "M", "S"], "{report}");
+    let client = icod_worker::Client::new(&url, ADMIN).unwrap();
+    let rt = runtime();
+    let detail = rt.block_on(client.chain(&id)).unwrap();
+    for m in models {
+        let name = m["model"].as_str().unwrap();
+        let stage = detail
+            .stages
+            .iter()
+            .find(|s| s.name == m["stage"].as_str().unwrap())
+            .unwrap_or_else(|| panic!("{name}: no stage {}", m["stage"]));
+        let prefix = if stage.kind == "s1" {
+            String::new()
+        } else {
+            format!("{name}/")
+        };
+        let stored = rt
+            .block_on(client.stage_metrics(&stage.id, &[], 100_000))
+            .unwrap();
+        let (_, sr, spl) = best_validation(&stored, &prefix);
+        assert_eq!(m["val_unseen"]["sr"].as_f64(), Some(sr), "{name}: {m}");
+        assert_eq!(m["val_unseen"]["spl"].as_f64(), Some(spl), "{name}: {m}");
+    }
+    // The last stage's model is where the chain's S comes from.
+    assert_eq!(models[3]["stage"], "s3:M<>S");
+
+    // The fetched S, evaluated here on the same split, scores what the report says.
     let student = tmp.path().join("S.safetensors");
     ok(
         run(&[
@@ -267,17 +180,17 @@ fn two_workers_run_a_tiny_chain_and_the_student_can_be_fetched_and_evaluated() {
         "icod eval checkpoint",
     );
     let summary: serde_json::Value = serde_json::from_str(eval.trim()).unwrap();
-    assert!(summary["sr"].as_f64().is_some(), "{summary}");
+    let reported = &models[3]["val_unseen"];
+    assert_eq!(summary["sr"].as_f64(), reported["sr"].as_f64(), "{summary}");
+    let (a, b) = (
+        summary["spl"].as_f64().unwrap(),
+        reported["spl"].as_f64().unwrap(),
+    );
+    assert!((a - b).abs() < 1e-6, "SPL {a} here, {b} reported");
 
     // The config the server stored per stage is what `icod_api::stage::StageConfig` reads, and
     // it carries the spec's settings for the stage's kind.
-    let spec = ChainSpec::from_toml(TINY).unwrap();
-    let client = icod_worker::Client::new(&url, ADMIN).unwrap();
-    let rt = tokio::runtime::Builder::new_current_thread()
-        .enable_all()
-        .build()
-        .unwrap();
-    let detail = rt.block_on(client.chain(&id)).unwrap();
+    let spec = ChainSpec::from_toml(&spec_text).unwrap();
     for stage in &detail.stages {
         let config: StageConfig = serde_json::from_value(stage.config.clone())
             .unwrap_or_else(|e| panic!("{}: {e}\n{}", stage.name, stage.config));
@@ -285,6 +198,7 @@ fn two_workers_run_a_tiny_chain_and_the_student_can_be_fetched_and_evaluated() {
             "s1" => StageKind::S1,
             "s2" => StageKind::S2,
             "s3" => StageKind::S3,
+            "s4" => StageKind::S4,
             other => panic!("unexpected kind {other}"),
         };
         assert_eq!(&config.settings, spec.settings(kind), "{}", stage.name);
@@ -294,22 +208,16 @@ fn two_workers_run_a_tiny_chain_and_the_student_can_be_fetched_and_evaluated() {
     }
 }
 
-/// Drops the ANSI colour codes tracing puts around field names.
-fn strip_ansi(s: &str) -> String {
-    let mut out = String::with_capacity(s.len());
-    let mut chars = s.chars();
-    while let Some(c) = chars.next() {
-        if c == '\x1b' {
-            for c in chars.by_ref() {
-                if c.is_ascii_alphabetic() {
-                    break;
-                }
-            }
-        } else {
-            out.push(c);
-        }
-    }
-    out
+/// The iteration of w2's first metric batch, from its log.
+fn first_reported_iteration(log: &Path) -> usize {
+    let log = strip_ansi(&std::fs::read_to_string(log).unwrap());
+    assert!(log.contains("resuming from a checkpoint"), "{log}");
+    log.lines()
+        .find(|l| l.contains("first metrics of this lease"))
+        .and_then(|l| l.split("first_iteration=").nth(1))
+        .and_then(|v| v.split_whitespace().next())
+        .and_then(|v| v.parse().ok())
+        .unwrap_or_else(|| panic!("no first iteration in the log:\n{log}"))
 }
 
 #[test]
@@ -317,82 +225,36 @@ fn a_stage_whose_worker_is_killed_resumes_on_another_worker() {
     let tmp = tempfile::tempdir().unwrap();
     let data = tmp.path().join("server");
     let (_server, url) = start_server(&data);
-    let token = ok(
-        icod()
-            .args(["token", "create", "--role", "worker", "--name", "w"])
-            .arg("--data-dir")
-            .arg(&data)
-            .output()
-            .unwrap(),
-        "icod token create",
-    )
-    .trim()
-    .to_string();
-    // A long S1 with a resume checkpoint every few iterations, so the kill lands mid-stage.
-    let spec = TINY.replace(
-        "iterations = 3\nbatch_size = 4\neval_every = 3\neval_episodes = 6\nresume_every = 1",
-        "iterations = 60\nbatch_size = 4\neval_every = 60\neval_episodes = 6\nresume_every = 5",
-    );
-    assert_ne!(spec, TINY);
+    let token = worker_token(&data);
     let spec_file = tmp.path().join("long.toml");
-    std::fs::write(&spec_file, &spec).unwrap();
+    std::fs::write(&spec_file, long_tiny(60)).unwrap();
     let (mut w1, log1) = start_worker(&url, &token, "w1", tmp.path());
-    let id = ok(
-        run(&[
-            "submit",
-            spec_file.to_str().unwrap(),
-            "--server",
-            &url,
-            "--token",
-            ADMIN,
-        ]),
-        "icod submit",
-    )
-    .trim()
-    .to_string();
+    let id = submit(&spec_file, &url, ADMIN);
 
     let client = icod_worker::Client::new(&url, ADMIN).unwrap();
-    let rt = tokio::runtime::Builder::new_current_thread()
-        .enable_all()
-        .build()
-        .unwrap();
+    let rt = runtime();
     let s1 = rt.block_on(client.chain(&id)).unwrap().stages[0].id.clone();
-    let deadline = Instant::now() + Duration::from_secs(120);
-    loop {
-        let cps = rt.block_on(client.stage_checkpoints(&s1)).unwrap();
-        if cps.iter().any(|c| c.kind == "resume") {
-            break;
-        }
-        assert!(
-            Instant::now() < deadline,
-            "no resume checkpoint\n{}",
-            logs(&[&log1])
-        );
-        std::thread::sleep(Duration::from_millis(50));
-    }
+    wait_until(
+        "a resume checkpoint",
+        Duration::from_secs(120),
+        &[&log1],
+        || {
+            let cps = rt.block_on(client.stage_checkpoints(&s1)).unwrap();
+            cps.iter().any(|c| c.kind == "resume")
+        },
+    );
     // SIGKILL: no chance to report anything.
     w1.0.kill().unwrap();
     w1.0.wait().unwrap();
     let (_w2, log2) = start_worker(&url, &token, "w2", tmp.path());
-
-    let deadline = Instant::now() + Duration::from_secs(180);
-    loop {
-        let rows = stage_table(&url, &id);
-        assert!(
-            rows.iter().all(|(_, s)| s != "failed" && s != "canceled"),
-            "{rows:?}\n{}",
-            logs(&[&log1, &log2])
-        );
-        if rows.len() == 3 && rows.iter().all(|(_, s)| s == "succeeded") {
-            break;
-        }
-        assert!(
-            Instant::now() < deadline,
-            "the chain did not finish in time: {rows:?}\n{}",
-            logs(&[&log1, &log2])
-        );
-        std::thread::sleep(Duration::from_millis(500));
-    }
+    wait_for_chain(
+        &url,
+        ADMIN,
+        &id,
+        3,
+        Duration::from_secs(180),
+        &[&log1, &log2],
+    );
     let detail = rt.block_on(client.chain(&id)).unwrap();
     assert!(
         detail.stages[0].attempt >= 2,
@@ -404,16 +266,92 @@ fn a_stage_whose_worker_is_killed_resumes_on_another_worker() {
         "a lost worker uses up no attempt"
     );
     // w2's first lease is the interrupted S1: it must have continued, not started over.
-    let log = strip_ansi(&std::fs::read_to_string(&log2).unwrap());
-    assert!(log.contains("resuming from a checkpoint"), "{log}");
-    let first: usize = log
-        .lines()
-        .find(|l| l.contains("first metrics of this lease"))
-        .and_then(|l| l.split("first_iteration=").nth(1))
-        .and_then(|v| v.split_whitespace().next())
-        .and_then(|v| v.parse().ok())
-        .unwrap_or_else(|| panic!("no first iteration in w2's log:\n{log}"));
-    assert!(first > 0, "w2 started S1 over: {log}");
+    assert!(first_reported_iteration(&log2) > 0, "w2 started S1 over");
+}
+
+/// Every (iteration, value) of every series, as exact bits.
+fn rows(reply: &MetricsReply) -> BTreeSet<(String, i64, u64)> {
+    reply
+        .series
+        .iter()
+        .flat_map(|(k, s)| {
+            s.iterations
+                .iter()
+                .zip(&s.values)
+                .map(move |(&i, v)| (k.clone(), i, v.to_bits()))
+        })
+        .collect()
+}
+
+#[test]
+fn a_server_killed_mid_stage_restarts_and_the_chain_completes_with_every_metric() {
+    let tmp = tempfile::tempdir().unwrap();
+    let data = tmp.path().join("server");
+    let (server, url) = start_server(&data);
+    let addr = url.trim_start_matches("http://").to_string();
+    let token = worker_token(&data);
+    let spec_file = tmp.path().join("long.toml");
+    let iterations = 80;
+    std::fs::write(&spec_file, long_tiny(iterations)).unwrap();
+    let (_w1, log1) = start_worker(&url, &token, "w1", tmp.path());
+    let id = submit(&spec_file, &url, ADMIN);
+
+    let client = icod_worker::Client::new(&url, ADMIN).unwrap();
+    let rt = runtime();
+    let s1 = rt.block_on(client.chain(&id)).unwrap().stages[0].id.clone();
+    wait_until(
+        "S1 reported loss",
+        Duration::from_secs(120),
+        &[&log1],
+        || {
+            let m = rt.block_on(client.stage_metrics(&s1, &["loss"], 100_000));
+            m.is_ok_and(|m| m.series.get("loss").is_some_and(|s| s.total >= 10))
+        },
+    );
+    let before = rt
+        .block_on(client.stage_metrics(&s1, &[], 100_000))
+        .unwrap();
+    let mut server = server;
+    server.0.kill().expect("SIGKILL");
+    server.0.wait().unwrap();
+    drop(server);
+    // The worker goes on training and retries its reports while the server is down.
+    std::thread::sleep(Duration::from_secs(2));
+    let (_server, url2) = start_server_on(&addr, &data, ADMIN, &["--lease-seconds", "6"]);
+    assert_eq!(url2, url);
+
+    wait_for_chain(&url, ADMIN, &id, 3, Duration::from_secs(180), &[&log1]);
+    // N.B. a new client: the old one's pooled connection died with the server.
+    let client = icod_worker::Client::new(&url, ADMIN).unwrap();
+    let detail = rt.block_on(client.chain(&id)).unwrap();
+    assert_eq!(
+        detail.stages[0].attempt, 1,
+        "the worker kept its lease through the restart: {:?}",
+        detail.stages[0]
+    );
+    let after = rt
+        .block_on(client.stage_metrics(&s1, &[], 100_000))
+        .unwrap();
+    let (before, after) = (rows(&before), rows(&after));
+    let lost: Vec<_> = before.difference(&after).collect();
+    assert!(lost.is_empty(), "rows lost in the restart: {lost:?}");
+    // Nor was anything dropped while the server was down: a loss at every iteration.
+    let loss: BTreeSet<i64> = after
+        .iter()
+        .filter(|(k, _, _)| k == "loss")
+        .map(|(_, i, _)| *i)
+        .collect();
+    assert_eq!(
+        loss,
+        (1..=iterations as i64).collect(),
+        "{}",
+        logs(&[&log1])
+    );
+    let log = strip_ansi(&std::fs::read_to_string(&log1).unwrap());
+    assert!(
+        log.contains("metrics not sent yet") || log.contains("heartbeat failed"),
+        "the worker did not see the outage:\n{log}"
+    );
 }
 
 /// Starts a server, one worker and the long chain; returns once the worker has uploaded a
@@ -434,57 +372,23 @@ fn start_long_chain() -> Running {
     let tmp = tempfile::tempdir().unwrap();
     let data = tmp.path().join("server");
     let (server, url) = start_server(&data);
-    let token = ok(
-        icod()
-            .args(["token", "create", "--role", "worker", "--name", "w"])
-            .arg("--data-dir")
-            .arg(&data)
-            .output()
-            .unwrap(),
-        "icod token create",
-    )
-    .trim()
-    .to_string();
-    let spec = TINY.replace(
-        "iterations = 3\nbatch_size = 4\neval_every = 3\neval_episodes = 6\nresume_every = 1",
-        "iterations = 400\nbatch_size = 4\neval_every = 400\neval_episodes = 6\nresume_every = 5",
-    );
+    let token = worker_token(&data);
     let spec_file = tmp.path().join("long.toml");
-    std::fs::write(&spec_file, &spec).unwrap();
+    std::fs::write(&spec_file, long_tiny(400)).unwrap();
     let (worker, log) = start_worker(&url, &token, "w1", tmp.path());
-    let id = ok(
-        run(&[
-            "submit",
-            spec_file.to_str().unwrap(),
-            "--server",
-            &url,
-            "--token",
-            ADMIN,
-        ]),
-        "icod submit",
-    )
-    .trim()
-    .to_string();
+    let id = submit(&spec_file, &url, ADMIN);
     let client = icod_worker::Client::new(&url, ADMIN).unwrap();
-    let rt = tokio::runtime::Builder::new_current_thread()
-        .enable_all()
-        .build()
-        .unwrap();
+    let rt = runtime();
     let s1 = rt.block_on(client.chain(&id)).unwrap().stages[0].id.clone();
-    let deadline = Instant::now() + Duration::from_secs(120);
-    while !rt
-        .block_on(client.stage_checkpoints(&s1))
-        .unwrap()
-        .iter()
-        .any(|c| c.kind == "resume")
-    {
-        assert!(
-            Instant::now() < deadline,
-            "no resume checkpoint\n{}",
-            logs(&[&log])
-        );
-        std::thread::sleep(Duration::from_millis(50));
-    }
+    wait_until(
+        "a resume checkpoint",
+        Duration::from_secs(120),
+        &[&log],
+        || {
+            let cps = rt.block_on(client.stage_checkpoints(&s1)).unwrap();
+            cps.iter().any(|c| c.kind == "resume")
+        },
+    );
     Running {
         _tmp: tmp,
         _server: server,
@@ -495,22 +399,6 @@ fn start_long_chain() -> Running {
         s1,
         client,
         rt,
-    }
-}
-
-/// Waits for `line` in the log, at most `within`.
-fn wait_for_log(log: &Path, line: &str, within: Duration) {
-    let deadline = Instant::now() + within;
-    loop {
-        let text = strip_ansi(&std::fs::read_to_string(log).unwrap_or_default());
-        if text.contains(line) {
-            return;
-        }
-        assert!(
-            Instant::now() < deadline,
-            "{line:?} not logged within {within:?}:\n{text}"
-        );
-        std::thread::sleep(Duration::from_millis(50));
     }
 }
 
@@ -528,7 +416,7 @@ fn cancel_stops_the_running_worker_within_a_heartbeat() {
         "stage stopped: the lease has ended",
         Duration::from_secs(4),
     );
-    let rows = stage_table(&r.url, &r.id);
+    let rows = stage_table(&r.url, ADMIN, &r.id);
     assert!(rows.iter().all(|(_, s)| s == "canceled"), "{rows:?}");
 }
 
@@ -545,18 +433,17 @@ fn sigterm_uploads_a_resume_checkpoint_and_exits() {
         .status()
         .unwrap()
         .success());
-    let deadline = Instant::now() + Duration::from_secs(15);
-    let status = loop {
-        if let Some(s) = r.worker.0.try_wait().unwrap() {
-            break s;
-        }
-        assert!(
-            Instant::now() < deadline,
-            "the worker did not exit\n{}",
-            logs(&[&r.log])
-        );
-        std::thread::sleep(Duration::from_millis(50));
-    };
+    let mut status = None;
+    wait_until(
+        "the worker exits",
+        Duration::from_secs(15),
+        &[&r.log],
+        || {
+            status = r.worker.0.try_wait().unwrap();
+            status.is_some()
+        },
+    );
+    let status = status.unwrap();
     assert!(status.success(), "{status}\n{}", logs(&[&r.log]));
     let log = strip_ansi(&std::fs::read_to_string(&r.log).unwrap());
     assert!(log.contains("shutting down"), "{log}");
