@@ -278,6 +278,10 @@ impl AgentConfig {
     }
 }
 
+/// Views per panorama in R2R (12 headings × 3 elevations): the visual encoder's sequence length
+/// and the FLOPs estimate's view count ([`crate::flops`]).
+pub const PANO_VIEWS: usize = 36;
+
 /// A count (parameters or FLOPs) per meta-ability module.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize, Deserialize)]
 pub struct ModuleCounts {

@@ -149,6 +149,26 @@ fn two_workers_run_all_seven_stages_and_the_fetched_student_scores_as_reported()
     }
     // The last stage's model is where the chain's S comes from.
     assert_eq!(models[3]["stage"], "s3:M<>S");
+    // After its runner, the worker timed both models of the last stage and sent their FPS and
+    // size (what the dashboard shows), one point each at the stage's last iteration.
+    let last = detail.stages.iter().find(|s| s.name == "s3:M<>S").unwrap();
+    let iterations = ChainSpec::from_toml(&spec_text)
+        .unwrap()
+        .settings(StageKind::S3)
+        .iterations as i64;
+    let keys = ["S/fps", "M/fps", "S/params_m", "M/params_m"];
+    let costs = rt
+        .block_on(client.stage_metrics(&last.id, &keys, 100_000))
+        .unwrap();
+    for key in keys {
+        let s = costs
+            .series
+            .get(key)
+            .unwrap_or_else(|| panic!("no {key}: {:?}", costs.series.keys()));
+        assert_eq!(s.values.len(), 1, "{key}: {s:?}");
+        assert!(s.values[0] > 0.0 && s.values[0].is_finite(), "{key}: {s:?}");
+        assert_eq!(s.iterations, [iterations], "{key}");
+    }
 
     // The fetched S, evaluated here on the same split, scores what the report says.
     let student = tmp.path().join("S.safetensors");

@@ -1,29 +1,67 @@
-//! Bearer-token authentication and role checks, as extractors: a handler states the role it
-//! needs in its signature (`Admin`, `WorkerRole`, `AnyRole`). Put the extractor before any body
+//! Token authentication and role checks, as extractors: a handler states the role it needs in
+//! its signature (`Admin`, `WorkerRole`, `AnyRole`). Put the extractor before any body
 //! extractor so an unauthenticated request is refused before its body is parsed.
+//!
+//! A token comes as `Authorization: Bearer …` (the CLI, workers) or as the dashboard's
+//! `icod_token` cookie, set by its login form (SameSite=Strict, so another site's page cannot
+//! act with it). A server started with `--open-dashboard` (loopback only) lets requests
+//! without any token read as [`OPEN_READER`].
 
 use axum::extract::FromRequestParts;
-use axum::http::header::AUTHORIZATION;
+use axum::http::header::{AUTHORIZATION, COOKIE};
 use axum::http::request::Parts;
 
 use crate::error::ApiError;
 use crate::state::AppState;
 use crate::store::tokens::{Caller, Role};
 
-async fn caller(parts: &Parts, state: &AppState) -> Result<Caller, ApiError> {
-    let header = parts
+/// The dashboard's session cookie: the token's secret itself.
+pub const TOKEN_COOKIE: &str = "icod_token";
+
+/// The token id of an anonymous reader on an open dashboard.
+pub const OPEN_READER: &str = "open-dashboard";
+
+/// The secret a request carries: the bearer header first, else the dashboard cookie.
+pub fn secret_of(parts: &Parts) -> Option<String> {
+    if let Some(header) = parts.headers.get(AUTHORIZATION) {
+        return header
+            .to_str()
+            .ok()?
+            .strip_prefix("Bearer ")
+            .map(str::trim)
+            .filter(|s| !s.is_empty())
+            .map(String::from);
+    }
+    parts
         .headers
-        .get(AUTHORIZATION)
-        .and_then(|v| v.to_str().ok())
-        .ok_or(ApiError::Unauthorized)?;
-    let secret = header
-        .strip_prefix("Bearer ")
-        .map(str::trim)
+        .get_all(COOKIE)
+        .iter()
+        .filter_map(|v| v.to_str().ok())
+        .flat_map(|v| v.split(';'))
+        .filter_map(|pair| pair.trim().split_once('='))
+        .find(|(name, _)| *name == TOKEN_COOKIE)
+        .and_then(|(_, value)| cookie_decode(value.trim()))
         .filter(|s| !s.is_empty())
-        .ok_or(ApiError::Unauthorized)?;
-    state
-        .store
-        .authenticate(secret)
+}
+
+/// Who is asking: `Ok(None)` when the request carries no token (and the dashboard is not
+/// open); a token that is unknown or revoked is refused.
+pub async fn caller_if_any(parts: &Parts, state: &AppState) -> Result<Option<Caller>, ApiError> {
+    match secret_of(parts) {
+        Some(secret) => match state.store.authenticate(&secret).await? {
+            Some(c) => Ok(Some(c)),
+            None => Err(ApiError::Unauthorized),
+        },
+        None if state.config.open_dashboard => Ok(Some(Caller {
+            token_id: OPEN_READER.to_string(),
+            role: Role::Reader,
+        })),
+        None => Ok(None),
+    }
+}
+
+async fn caller(parts: &Parts, state: &AppState) -> Result<Caller, ApiError> {
+    caller_if_any(parts, state)
         .await?
         .ok_or(ApiError::Unauthorized)
 }
@@ -73,5 +111,48 @@ impl FromRequestParts<AppState> for AnyRole {
 
     async fn from_request_parts(parts: &mut Parts, state: &AppState) -> Result<Self, ApiError> {
         caller(parts, state).await.map(AnyRole)
+    }
+}
+
+/// Percent-encodes everything but unreserved characters, so any secret fits in a cookie.
+pub fn cookie_encode(s: &str) -> String {
+    let mut out = String::with_capacity(s.len());
+    for b in s.bytes() {
+        if b.is_ascii_alphanumeric() || b"-_.~".contains(&b) {
+            out.push(b as char);
+        } else {
+            out.push_str(&format!("%{b:02X}"));
+        }
+    }
+    out
+}
+
+/// The inverse of [`cookie_encode`]; `None` for a malformed value.
+pub fn cookie_decode(s: &str) -> Option<String> {
+    let mut out = Vec::with_capacity(s.len());
+    let mut bytes = s.bytes();
+    while let Some(b) = bytes.next() {
+        if b == b'%' {
+            let hex = [bytes.next()?, bytes.next()?];
+            out.push(u8::from_str_radix(std::str::from_utf8(&hex).ok()?, 16).ok()?);
+        } else {
+            out.push(b);
+        }
+    }
+    String::from_utf8(out).ok()
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn any_secret_survives_the_cookie() {
+        for s in ["plain-token_1", "with space;and=signs,%", "ünï"] {
+            let e = cookie_encode(s);
+            assert!(!e.contains([' ', ';', ',', '=']), "{e}");
+            assert_eq!(cookie_decode(&e).as_deref(), Some(s));
+        }
+        assert_eq!(cookie_decode("%zz"), None);
     }
 }

@@ -31,6 +31,9 @@ pub struct Config {
     /// When set, this secret is (also) a valid admin token, and no token is generated at first
     /// start. Read from `ICOD_ADMIN_TOKEN` by the CLI.
     pub admin_token: Option<String>,
+    /// Reading (the dashboard and the API's GETs) needs no token. Only on a loopback address:
+    /// [`crate::startup::Application::build`] refuses it elsewhere.
+    pub open_dashboard: bool,
 }
 
 impl Default for Config {
@@ -48,6 +51,7 @@ impl Default for Config {
             max_json_bytes: 1 << 20,
             max_checkpoint_bytes: 8 << 30,
             admin_token: None,
+            open_dashboard: false,
         }
     }
 }

@@ -5,11 +5,13 @@
 //! Layout: [`routes`] (thin handlers) → [`store`] (every SQL statement) and [`blobs`]
 //! (checkpoint bytes on disk); [`error`] renders every failure as one JSON shape; [`auth`]
 //! checks bearer tokens; [`sweeper`] expires leases; [`events`] carries status changes to SSE
-//! subscribers; [`startup`] wires it together. The stage cache lives in [`store::cache`].
+//! subscribers; [`dashboard`] is the web UI at `/`; [`startup`] wires it together. The stage
+//! cache lives in [`store::cache`].
 
 pub mod auth;
 pub mod blobs;
 pub mod config;
+pub mod dashboard;
 pub mod error;
 pub mod events;
 pub mod routes;

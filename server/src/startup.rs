@@ -29,6 +29,8 @@ pub enum StartError {
     },
     #[error("serving: {0}")]
     Serve(std::io::Error),
+    #[error("--open-dashboard lets anyone read without a token, so it is for loopback addresses only, not {0}")]
+    OpenDashboardNotLoopback(SocketAddr),
     #[error(transparent)]
     Store(#[from] StoreError),
 }
@@ -43,6 +45,9 @@ pub struct Application {
 
 impl Application {
     pub async fn build(config: Config) -> Result<Application, StartError> {
+        if config.open_dashboard && !config.bind.ip().is_loopback() {
+            return Err(StartError::OpenDashboardNotLoopback(config.bind));
+        }
         let data_err = |source| StartError::DataDir {
             path: config.data_dir.clone(),
             source,

@@ -16,11 +16,15 @@ use std::collections::HashMap;
 use std::future::Future;
 use std::path::{Path, PathBuf};
 use std::sync::atomic::{AtomicBool, Ordering};
-use std::sync::Arc;
+use std::sync::{Arc, LazyLock, Mutex, PoisonError};
 use std::time::{Duration, Instant};
 
+use icod_api::agent::AgentConfig;
+use icod_api::flops::{flops_per_step, PAPER_SETTING};
 use icod_api::spec::StageKind;
 use icod_api::stage::{resolve_model_config, StageConfig};
+use icod_distill::model::steps_per_second;
+use icod_distill::train::checkpoint::read_config;
 use icod_distill::train::data::open_dataset;
 use icod_distill::train::distill::{can_resume, run_distill, DistillInputs, Mode, StudentInit};
 use icod_distill::train::s1::run_s1;
@@ -495,6 +499,9 @@ async fn prepare_and_run(
     };
     let (outputs, mut reporter) = tokio::task::spawn_blocking(move || {
         let r = run_job(&job, &mut reporter);
+        if let Ok(outputs) = &r {
+            report_model_costs(outputs, job.config.settings.iterations, &mut reporter);
+        }
         reporter.flush();
         (r, reporter)
     })
@@ -603,6 +610,80 @@ fn run_job(job: &Job, reporter: &mut WorkerReporter) -> Result<Vec<Output>, Stag
             }
             Ok(outputs)
         }
+    }
+}
+
+/// How long a model's decision steps are timed for its `{model}/fps` point, in seconds.
+const FPS_SECONDS: f64 = 0.5;
+
+/// Measured decision steps per second at batch 1, by model config (as JSON). FPS depends only on
+/// the architecture, not the weights, so each architecture is timed once per worker process: a
+/// chain whose models share a preset, or a model that several stages output, measures once.
+static FPS_BY_CONFIG: LazyLock<Mutex<HashMap<String, f64>>> = LazyLock::new(Default::default);
+
+/// Decision steps per second at batch 1 of the architecture `cfg` on this machine, timed on
+/// first use (see [`FPS_BY_CONFIG`]).
+fn measured_fps(cfg: &AgentConfig) -> anyhow::Result<f64> {
+    let key = serde_json::to_string(cfg)?;
+    let cached = FPS_BY_CONFIG
+        .lock()
+        .unwrap_or_else(PoisonError::into_inner)
+        .get(&key)
+        .copied();
+    if let Some(fps) = cached {
+        return Ok(fps);
+    }
+    let fps = steps_per_second(cfg, 1, FPS_SECONDS)?;
+    FPS_BY_CONFIG
+        .lock()
+        .unwrap_or_else(PoisonError::into_inner)
+        .insert(key, fps);
+    Ok(fps)
+}
+
+/// After a stage has finished, for every model it outputs (those whose best checkpoints are
+/// uploaded): sends `{model}/fps` (decision steps per second at batch 1, measured on this worker)
+/// and `{model}/params_m` (parameters in millions) at the stage's last iteration, through the
+/// reporter like any other metric, so they are flushed before the lease is completed.
+///
+/// The server's dashboard reads these points from its database for the models' speed and size:
+/// the server has no candle, so it cannot time a model itself. Informational only: a model that
+/// cannot be measured is logged and skipped, never failing a stage that trained fine.
+fn report_model_costs(outputs: &[Output], iteration: usize, reporter: &mut WorkerReporter) {
+    if reporter.flags.lost() || reporter.flags.canceled() {
+        return;
+    }
+    let mut points = Vec::new();
+    for o in outputs.iter().filter(|o| o.kind == UploadKind::Best) {
+        let measured = read_config(&o.file)
+            .map_err(anyhow::Error::new)
+            .and_then(|cfg| {
+                let gflops = flops_per_step(&cfg, PAPER_SETTING).total() as f64 / 1e9;
+                Ok((measured_fps(&cfg)?, cfg.param_count(), gflops))
+            });
+        let (fps, params, gflops) = match measured {
+            Ok(m) => m,
+            Err(e) => {
+                tracing::warn!(model = %o.model, error = %e, "measuring the model's FPS failed");
+                continue;
+            }
+        };
+        tracing::info!(model = %o.model, fps, "model timed");
+        let costs = [
+            ("fps", fps),
+            ("params_m", params as f64 / 1e6),
+            ("gflops", gflops),
+        ];
+        for (metric, value) in costs {
+            points.push(MetricPoint {
+                iteration,
+                key: format!("{}/{metric}", o.model),
+                value,
+            });
+        }
+    }
+    if let Err(e) = reporter.metrics(&points) {
+        tracing::warn!(error = %e, "sending the models' FPS failed");
     }
 }
 

@@ -2,13 +2,10 @@
 //! tests (these machines are noisy); set `RAYON_NUM_THREADS` to fix the thread count.
 
 use std::path::PathBuf;
-use std::time::{Duration, Instant};
 
-use candle::{DType, Device, Tensor};
+use candle::Device;
 use clap::{Args, Subcommand};
-use icod_distill::model::{Agent, GraphInput, PanoInput, PAPER_SETTING};
-use rand::{Rng, SeedableRng};
-use rand_chacha::ChaCha8Rng;
+use icod_distill::model::{time_steps, Agent};
 use serde::Serialize;
 
 use super::common::read_spec;
@@ -22,6 +19,8 @@ pub enum BenchCommand {
     Train(super::bench_train::TrainArgs),
     /// Ready → grant latency and metric ingestion of a server with simulated workers.
     Orchestrator(super::bench_orchestrator::OrchestratorArgs),
+    /// Server time of the dashboard's pages with thousands of chains and many metric points.
+    Dashboard(super::bench_dashboard::DashboardArgs),
 }
 
 #[derive(Debug, Args)]
@@ -55,100 +54,8 @@ pub fn run(cmd: BenchCommand) -> anyhow::Result<()> {
         BenchCommand::Infer(args) => infer(args),
         BenchCommand::Train(args) => super::bench_train::train(args),
         BenchCommand::Orchestrator(args) => super::bench_orchestrator::run(args),
+        BenchCommand::Dashboard(args) => super::bench_dashboard::run(args),
     }
-}
-
-/// One decision step's inputs at the paper's measuring shape (instruction length 44, 3
-/// candidates reachable from 3 of the 36 views, 6 visited nodes), random but seeded.
-struct StepInputs {
-    tokens: Tensor,
-    text_mask: Tensor,
-    pano: PanoInput,
-    view_to_node: Tensor,
-    node_mask: Tensor,
-    node_visited: Tensor,
-    node_steps: Tensor,
-    node_dist: Tensor,
-}
-
-fn inputs(agent: &Agent, batch: usize) -> candle::Result<StepInputs> {
-    let cfg = agent.config();
-    let dev = Device::Cpu;
-    let mut rng = ChaCha8Rng::seed_from_u64(7);
-    let len = PAPER_SETTING.text_len.min(cfg.max_text_len);
-    let ids: Vec<u32> = (0..batch * len)
-        .map(|_| rng.gen_range(0..cfg.vocab_size as u32))
-        .collect();
-    let feats: Vec<f32> = (0..batch * 36 * cfg.feat_dim)
-        .map(|_| rng.gen::<f32>() - 0.5)
-        .collect();
-    let angles: Vec<f32> = (0..batch * 36 * cfg.angle_dim)
-        .map(|_| rng.gen::<f32>() - 0.5)
-        .collect();
-    let (cands, visited) = (PAPER_SETTING.cands, PAPER_SETTING.visited);
-    let n = cands + visited;
-    let mut v2n = vec![-1i64; batch * 36];
-    for b in 0..batch {
-        for c in 0..cands {
-            v2n[b * 36 + 12 + 4 * c] = (visited + c) as i64;
-        }
-    }
-    let node_visited: Vec<u8> = (0..batch * n).map(|i| ((i % n) < visited) as u8).collect();
-    let node_steps: Vec<u32> = (0..batch * n)
-        .map(|i| ((i % n).min(visited - 1)) as u32)
-        .collect();
-    let node_dist: Vec<f32> = (0..batch * n).map(|i| (i % n) as f32 * 1.7).collect();
-    Ok(StepInputs {
-        tokens: Tensor::from_vec(ids, (batch, len), &dev)?,
-        text_mask: Tensor::ones((batch, len), DType::U8, &dev)?,
-        pano: PanoInput {
-            feats: Tensor::from_vec(feats, (batch, 36, cfg.feat_dim), &dev)?,
-            angles: Tensor::from_vec(angles, (batch, 36, cfg.angle_dim), &dev)?,
-            mask: Tensor::ones((batch, 36), DType::U8, &dev)?,
-        },
-        view_to_node: Tensor::from_vec(v2n, (batch, 36), &dev)?,
-        node_mask: Tensor::ones((batch, n), DType::U8, &dev)?,
-        node_visited: Tensor::from_vec(node_visited, (batch, n), &dev)?,
-        node_steps: Tensor::from_vec(node_steps, (batch, n), &dev)?,
-        node_dist: Tensor::from_vec(node_dist, (batch, n), &dev)?,
-    })
-}
-
-/// Times one decision (panorama encoding, local and global encoders, fused decision; the text
-/// is encoded once per episode and not counted), repeated for `seconds`.
-pub fn time_steps(agent: &Agent, batch: usize, seconds: f64) -> candle::Result<(usize, Duration)> {
-    let x = inputs(agent, batch)?;
-    let mut rng = ChaCha8Rng::seed_from_u64(0);
-    let text = agent.encode_text(&x.tokens, &x.text_mask, false, &mut rng)?;
-    let mut mem = agent.initial_mem(batch, &Device::Cpu)?;
-    let n = x.node_mask.dim(1)?;
-    let mut one = |mem: &Tensor| -> candle::Result<Tensor> {
-        let pano = agent.encode_panorama(&x.pano, false, &mut rng)?;
-        let nodes = pano.pooled.unsqueeze(1)?.repeat((1, n, 1))?;
-        let graph = GraphInput {
-            view_to_node: x.view_to_node.clone(),
-            node_embeds: nodes,
-            node_mask: x.node_mask.clone(),
-            node_visited: x.node_visited.clone(),
-            node_steps: x.node_steps.clone(),
-            node_dist: x.node_dist.clone(),
-            mem: mem.clone(),
-        };
-        let out = agent.step(&text, &pano, &graph, false, &mut rng)?;
-        // Reading the logits forces the whole step to be computed.
-        out.logits.sum_all()?.to_scalar::<f32>()?;
-        Ok(out.new_mem.detach())
-    };
-    for _ in 0..3 {
-        mem = one(&mem)?;
-    }
-    let start = Instant::now();
-    let mut steps = 0;
-    while start.elapsed().as_secs_f64() < seconds || steps < 5 {
-        mem = one(&mem)?;
-        steps += 1;
-    }
-    Ok((steps, start.elapsed()))
 }
 
 fn infer(args: InferArgs) -> anyhow::Result<()> {

@@ -88,8 +88,7 @@ pub fn submit(args: SubmitArgs) -> anyhow::Result<()> {
             chain.stages.len()
         );
         println!("{}", chain.chain.id);
-        // N.B. the server serves no dashboard page yet (issue 7): this is its API root.
-        eprintln!("server: {}/", client.base());
+        eprintln!("dashboard: {}/chains/{}", client.base(), chain.chain.id);
         if args.watch {
             let ending = super::watch::watch(&client, &chain.chain.id).await?;
             std::process::exit(ending.exit_code());

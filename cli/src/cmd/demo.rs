@@ -153,7 +153,7 @@ fn port_is_free(port: u16) -> bool {
 fn start_server(dir: &Path, port: u16, admin: &str, log: &Path) -> anyhow::Result<(Proc, String)> {
     let bind = format!("127.0.0.1:{port}");
     let mut child = icod_command()?
-        .args(["server", "--bind", &bind])
+        .args(["server", "--bind", &bind, "--open-dashboard"])
         .arg("--data-dir")
         .arg(dir)
         .env("ICOD_ADMIN_TOKEN", admin)
@@ -256,8 +256,8 @@ pub fn run(args: DemoArgs) -> anyhow::Result<()> {
         Err(e) => return Err(e),
     };
     eprintln!(
-        "icod demo: data in {}; server at {url}/ (its web dashboard is not served yet: it comes \
-         with issue 7); logs in {}",
+        "icod demo: data in {}; dashboard at {url}/ (open to read; log in with the token in \
+         admin-token there to cancel or retry); logs in {}",
         dir.display(),
         dir.join("logs").display()
     );
@@ -289,6 +289,7 @@ pub fn run(args: DemoArgs) -> anyhow::Result<()> {
                 c
             }
         };
+        eprintln!("dashboard: {url}/chains/{}", chain.chain.id);
         if chain.chain.status != "succeeded" {
             let db = icod_server::Config {
                 data_dir: dir.join("server"),

@@ -1,6 +1,7 @@
 //! One module per subcommand group: each parses its arguments with clap and calls the library.
 
 pub mod bench;
+pub mod bench_dashboard;
 pub mod bench_orchestrator;
 pub mod bench_train;
 pub mod client;

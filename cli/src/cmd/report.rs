@@ -11,11 +11,10 @@ use std::path::Path;
 
 use icod_api::spec::{ChainSpec, StageKind, StagePlan};
 use icod_distill::eval::Summary;
-use icod_distill::model::{flops_per_step, PAPER_SETTING};
+use icod_distill::model::{flops_per_step, time_steps, PAPER_SETTING};
 use icod_distill::train::checkpoint::load_model;
 use serde::{Deserialize, Serialize};
 
-use super::bench::time_steps;
 use super::run::StageRecord;
 
 /// How long each model's FPS is measured, in seconds.

@@ -57,6 +57,10 @@ pub struct ServerArgs {
     /// Use this secret as an admin token instead of generating one at the first start.
     #[arg(long, env = "ICOD_ADMIN_TOKEN", hide_env_values = true)]
     admin_token: Option<String>,
+    /// Let the dashboard (and the API's reads) be read without a token. Loopback addresses
+    /// only; acting (cancel, retry) still needs an admin token, given at the login form.
+    #[arg(long)]
+    open_dashboard: bool,
 }
 
 pub fn run_server(args: ServerArgs) -> anyhow::Result<()> {
@@ -72,20 +76,28 @@ pub fn run_server(args: ServerArgs) -> anyhow::Result<()> {
         retry_backoff: Duration::from_secs(args.retry_backoff_seconds),
         max_checkpoint_bytes: args.max_checkpoint_mib.saturating_mul(1 << 20),
         admin_token: args.admin_token.clone(),
+        open_dashboard: args.open_dashboard,
         ..args.store.config()
     };
     let runtime = tokio::runtime::Runtime::new().context("starting the async runtime")?;
     runtime.block_on(async move {
         let data_dir = config.data_dir.clone();
+        let open = config.open_dashboard;
         let app = Application::build(config).await?;
         if let Some(token) = app.bootstrap_token() {
             eprintln!("first start: created an admin token; it is shown only this once:");
             println!("{token}");
         }
         eprintln!(
-            "icod server listening on http://{} (data in {})",
+            "icod server listening on http://{} (data in {}); dashboard at http://{}/{}",
             app.local_addr(),
-            data_dir.display()
+            data_dir.display(),
+            app.local_addr(),
+            if open {
+                " (open: no token needed to read)"
+            } else {
+                ""
+            }
         );
         app.run_until(icod_server::shutdown_signal()).await?;
         anyhow::Ok(())

@@ -24,19 +24,20 @@
 
 mod agent;
 
-mod flops;
 mod init;
 mod knowledge;
 mod layers;
+mod timing;
 
 pub use agent::{Agent, GraphInput, PanoEncoding, PanoInput, StepOutput, TextEncoding};
-pub use flops::{flops_per_step, StepShape, PAPER_SETTING};
-pub use icod_api::agent::{Activation, AgentConfig, AgentSpec, ConfigError, ModuleCounts, PRESETS};
+pub use icod_api::agent::{
+    Activation, AgentConfig, AgentSpec, ConfigError, ModuleCounts, PANO_VIEWS, PRESETS,
+};
+// The analytic FLOPs estimate lives in `icod_api`: the server needs it without candle.
+pub use icod_api::flops::{flops_per_step, StepShape, PAPER_SETTING};
 pub use init::{init_kind, init_varmap, param_count, param_count_under, InitKind};
 pub use knowledge::{Ability, AbilityKnowledge, DecisionKnowledge, MetaKnowledge};
-
-/// Views per panorama in R2R (12 headings × 3 elevations), the FLOPs estimate's view count.
-pub const PANO_VIEWS: usize = 36;
+pub use timing::{steps_per_second, time_steps};
 
 /// The logit of an invalid candidate. Finite on purpose: `exp` underflows to exactly 0 in f32,
 /// so its probability is exactly 0, yet `0 · log p` and teacher−student logit differences stay

@@ -188,6 +188,37 @@ pub fn assign_vars(
     Ok(())
 }
 
+/// The `AgentConfig` of a model (or resume) checkpoint, read from the safetensors header alone:
+/// no tensor is read, so it is cheap even for a paper-size model (the worker uses it to look up
+/// a model's measured FPS, which depends only on the architecture).
+pub fn read_config(path: &Path) -> Result<AgentConfig, CheckpointError> {
+    use std::io::Read;
+    let err = |e: std::io::Error| invalid(path, e.to_string());
+    let mut file = std::fs::File::open(path).map_err(err)?;
+    let mut len = [0u8; 8];
+    file.read_exact(&mut len).map_err(err)?;
+    // The safetensors crate's own limit on the header size.
+    let len = u64::from_le_bytes(len);
+    if len > 100_000_000 {
+        return Err(invalid(path, "not a safetensors file: header too large"));
+    }
+    let mut header = vec![0u8; len as usize];
+    file.read_exact(&mut header).map_err(err)?;
+    let header: serde_json::Value = serde_json::from_slice(&header)
+        .map_err(|e| invalid(path, format!("not a safetensors file: {e}")))?;
+    let config_json = header
+        .get("__metadata__")
+        .and_then(|m| m.get(META_CONFIG))
+        .and_then(|c| c.as_str())
+        .ok_or_else(|| {
+            invalid(
+                path,
+                format!("no {META_CONFIG} in the metadata: not an icod checkpoint"),
+            )
+        })?;
+    serde_json::from_str(config_json).map_err(|e| invalid(path, format!("{META_CONFIG}: {e}")))
+}
+
 /// Loads a model checkpoint (or the model part of a resume checkpoint).
 pub fn load_model(path: &Path) -> Result<LoadedModel, CheckpointError> {
     let (tensors, meta) = read_tensors(path)?;
@@ -301,4 +332,31 @@ pub fn load_resume(path: &Path) -> Result<Resume, CheckpointError> {
         state,
         config,
     })
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn read_config_reads_the_header_only_config() {
+        let dir = tempfile::tempdir().unwrap();
+        let path = dir.path().join("m.safetensors");
+        let cfg = AgentConfig::preset("tiny-s").unwrap();
+        let (_agent, varmap) = Agent::build(&cfg, 0, &Device::Cpu).unwrap();
+        save_model(&path, &varmap, &cfg, None).unwrap();
+        assert_eq!(read_config(&path).unwrap(), cfg);
+        assert_eq!(
+            read_config(&path).unwrap(),
+            load_model(&path).unwrap().config
+        );
+
+        let bare = dir.path().join("bare.safetensors");
+        let t = Tensor::zeros(2, DType::F32, &Device::Cpu).unwrap();
+        write_tensors(&bare, &[("t".into(), t)], HashMap::new()).unwrap();
+        let e = read_config(&bare).unwrap_err().to_string();
+        assert!(e.contains(META_CONFIG), "{e}");
+        std::fs::write(&bare, b"nope").unwrap();
+        assert!(read_config(&bare).is_err());
+    }
 }

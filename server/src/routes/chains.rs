@@ -1,7 +1,7 @@
 use axum::extract::State;
 use axum::http::StatusCode;
 use icod_api::spec::ChainSpec;
-use serde::Deserialize;
+use serde::{Deserialize, Serialize};
 use utoipa_axum::router::OpenApiRouter;
 use utoipa_axum::routes;
 use uuid::Uuid;
@@ -10,6 +10,7 @@ use crate::auth::{Admin, AnyRole};
 use crate::error::{ApiError, ApiResult, AppJson, AppPath, AppQuery};
 use crate::state::AppState;
 use crate::store::chains::{ChainDetail, ChainPage, CHAIN_STATUSES};
+use crate::store::report::ChainReport;
 
 pub fn router() -> OpenApiRouter<AppState> {
     OpenApiRouter::new()
@@ -101,14 +102,25 @@ async fn list(
     path = "/api/v1/chains/{id}",
     tag = "chains",
     params(("id" = uuid::Uuid, Path, description = "The chain's id")),
-    responses((status = 200, body = ChainDetail), (status = "4XX", description = "Refused: see the error's code, message and field", body = crate::error::ErrorBody))
+    responses((status = 200, body = ChainWithReport), (status = "4XX", description = "Refused: see the error's code, message and field", body = crate::error::ErrorBody))
 )]
 async fn detail(
     State(state): State<AppState>,
     _: AnyRole,
     AppPath(id): AppPath<Uuid>,
-) -> ApiResult<AppJson<ChainDetail>> {
-    Ok(AppJson(state.store.chain_detail(&id.to_string()).await?))
+) -> ApiResult<AppJson<ChainWithReport>> {
+    let detail = state.store.chain_detail(&id.to_string()).await?;
+    let report = state.store.chain_report(&detail).await?;
+    Ok(AppJson(ChainWithReport { detail, report }))
+}
+
+/// A chain with its report tables (the models table and each S3's before and after), as
+/// `icod report` and the dashboard show them.
+#[derive(Debug, Serialize, utoipa::ToSchema)]
+pub struct ChainWithReport {
+    #[serde(flatten)]
+    pub detail: ChainDetail,
+    pub report: ChainReport,
 }
 
 #[utoipa::path(

@@ -61,6 +61,7 @@ pub fn app(state: AppState) -> Router {
         .to_json()
         .expect("the OpenAPI document serializes");
     router
+        .merge(crate::dashboard::router())
         .layer(Extension(openapi::Document(Arc::new(doc))))
         .fallback(|uri: Uri| async move { ApiError::NoRoute(uri.path().to_string()) })
         .method_not_allowed_fallback(|| async { ApiError::MethodNotAllowed })

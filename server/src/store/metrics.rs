@@ -37,11 +37,12 @@ impl Store {
     /// Stores a batch if the lease is current: all points or none.
     pub async fn insert_metrics(&self, lease_id: &str, points: &[Point]) -> StoreResult<usize> {
         let mut tx = self.write().await?;
-        let fenced = fence(&mut tx, lease_id, now_ms()).await?;
+        let now = now_ms();
+        let fenced = fence(&mut tx, lease_id, now).await?;
         for p in points {
             sqlx::query(
-                "INSERT INTO metrics (stage_id, lease_id, attempt, iteration, key, value)
-                 VALUES (?1, ?2, ?3, ?4, ?5, ?6)",
+                "INSERT INTO metrics (stage_id, lease_id, attempt, iteration, key, value, received_at)
+                 VALUES (?1, ?2, ?3, ?4, ?5, ?6, ?7)",
             )
             .bind(&fenced.stage_id)
             .bind(lease_id)
@@ -49,6 +50,7 @@ impl Store {
             .bind(p.iteration)
             .bind(&p.key)
             .bind(p.value)
+            .bind(now)
             .execute(&mut *tx)
             .await?;
         }

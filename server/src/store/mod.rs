@@ -21,8 +21,10 @@
 pub mod cache;
 pub mod chains;
 pub mod checkpoints;
+pub mod dashboard;
 pub mod leases;
 pub mod metrics;
+pub mod report;
 pub mod stats;
 pub mod tokens;
 

@@ -6,9 +6,12 @@
 //! sizes). The paper measured with `thop` at batch 8, instruction length 44, 3 candidate nodes
 //! and 6 visited nodes ([`PAPER_SETTING`]); its "FLOPs" include the text encoder, which a real
 //! rollout runs once per episode, so [`ModuleCounts::text`] is reported separately.
+//!
+//! Pure arithmetic on an [`AgentConfig`], so it lives in the wire crate: the server (which has no
+//! candle) computes GFLOPs of a chain's models from their configs, and `icod_distill::model`
+//! re-exports it for `icod profile` and `icod report`.
 
-use super::PANO_VIEWS;
-use icod_api::agent::{AgentConfig, ModuleCounts};
+use crate::agent::{AgentConfig, ModuleCounts, PANO_VIEWS};
 
 /// The paper's measuring point (Sec. 5.2, "Comparisons with State-of-the-Arts").
 pub const PAPER_SETTING: StepShape = StepShape {

@@ -1,0 +1,138 @@
+//! Measured speed of one decision step on this CPU: the FPS column of `icod bench infer` and
+//! `icod report`, and the `{model}/fps` metric a worker sends after each stage.
+//!
+//! It lives next to the model (not in the CLI) because both the CLI and the worker time models,
+//! and both must time the same work on the same inputs for their numbers to be comparable. The
+//! inputs are random but seeded, at the paper's measuring shape ([`PAPER_SETTING`]); the weights
+//! do not matter, only the architecture, so a freshly initialised agent times like a trained one.
+
+use std::time::{Duration, Instant};
+
+use candle::{DType, Device, Tensor};
+use rand::{Rng, SeedableRng};
+use rand_chacha::ChaCha8Rng;
+
+use super::{Agent, AgentConfig, GraphInput, PanoInput, PANO_VIEWS, PAPER_SETTING};
+
+/// One decision step's inputs at the paper's measuring shape (instruction length 44, 3
+/// candidates reachable from 3 of the 36 views, 6 visited nodes), random but seeded.
+struct StepInputs {
+    tokens: Tensor,
+    text_mask: Tensor,
+    pano: PanoInput,
+    view_to_node: Tensor,
+    node_mask: Tensor,
+    node_visited: Tensor,
+    node_steps: Tensor,
+    node_dist: Tensor,
+}
+
+fn inputs(agent: &Agent, batch: usize) -> candle::Result<StepInputs> {
+    let cfg = agent.config();
+    let dev = Device::Cpu;
+    let v = PANO_VIEWS;
+    let mut rng = ChaCha8Rng::seed_from_u64(7);
+    let len = PAPER_SETTING.text_len.min(cfg.max_text_len);
+    let ids: Vec<u32> = (0..batch * len)
+        .map(|_| rng.gen_range(0..cfg.vocab_size as u32))
+        .collect();
+    let feats: Vec<f32> = (0..batch * v * cfg.feat_dim)
+        .map(|_| rng.gen::<f32>() - 0.5)
+        .collect();
+    let angles: Vec<f32> = (0..batch * v * cfg.angle_dim)
+        .map(|_| rng.gen::<f32>() - 0.5)
+        .collect();
+    let (cands, visited) = (PAPER_SETTING.cands, PAPER_SETTING.visited);
+    let n = cands + visited;
+    let mut v2n = vec![-1i64; batch * v];
+    for b in 0..batch {
+        for c in 0..cands {
+            v2n[b * v + 12 + 4 * c] = (visited + c) as i64;
+        }
+    }
+    let node_visited: Vec<u8> = (0..batch * n).map(|i| ((i % n) < visited) as u8).collect();
+    let node_steps: Vec<u32> = (0..batch * n)
+        .map(|i| ((i % n).min(visited - 1)) as u32)
+        .collect();
+    let node_dist: Vec<f32> = (0..batch * n).map(|i| (i % n) as f32 * 1.7).collect();
+    Ok(StepInputs {
+        tokens: Tensor::from_vec(ids, (batch, len), &dev)?,
+        text_mask: Tensor::ones((batch, len), DType::U8, &dev)?,
+        pano: PanoInput {
+            feats: Tensor::from_vec(feats, (batch, v, cfg.feat_dim), &dev)?,
+            angles: Tensor::from_vec(angles, (batch, v, cfg.angle_dim), &dev)?,
+            mask: Tensor::ones((batch, v), DType::U8, &dev)?,
+        },
+        view_to_node: Tensor::from_vec(v2n, (batch, v), &dev)?,
+        node_mask: Tensor::ones((batch, n), DType::U8, &dev)?,
+        node_visited: Tensor::from_vec(node_visited, (batch, n), &dev)?,
+        node_steps: Tensor::from_vec(node_steps, (batch, n), &dev)?,
+        node_dist: Tensor::from_vec(node_dist, (batch, n), &dev)?,
+    })
+}
+
+/// Times one decision (panorama encoding, local and global encoders, fused decision; the text
+/// is encoded once per episode and not counted), repeated for `seconds` after 3 warm-up steps
+/// and at least 5 times. Returns the steps taken and their wall time; each step decides `batch`
+/// episodes, so FPS is `steps / elapsed`.
+pub fn time_steps(agent: &Agent, batch: usize, seconds: f64) -> candle::Result<(usize, Duration)> {
+    let x = inputs(agent, batch)?;
+    let mut rng = ChaCha8Rng::seed_from_u64(0);
+    let text = agent.encode_text(&x.tokens, &x.text_mask, false, &mut rng)?;
+    let mut mem = agent.initial_mem(batch, &Device::Cpu)?;
+    let n = x.node_mask.dim(1)?;
+    let mut one = |mem: &Tensor| -> candle::Result<Tensor> {
+        let pano = agent.encode_panorama(&x.pano, false, &mut rng)?;
+        let nodes = pano.pooled.unsqueeze(1)?.repeat((1, n, 1))?;
+        let graph = GraphInput {
+            view_to_node: x.view_to_node.clone(),
+            node_embeds: nodes,
+            node_mask: x.node_mask.clone(),
+            node_visited: x.node_visited.clone(),
+            node_steps: x.node_steps.clone(),
+            node_dist: x.node_dist.clone(),
+            mem: mem.clone(),
+        };
+        let out = agent.step(&text, &pano, &graph, false, &mut rng)?;
+        // Reading the logits forces the whole step to be computed.
+        out.logits.sum_all()?.to_scalar::<f32>()?;
+        Ok(out.new_mem.detach())
+    };
+    for _ in 0..3 {
+        mem = one(&mem)?;
+    }
+    let start = Instant::now();
+    let mut steps = 0;
+    while start.elapsed().as_secs_f64() < seconds || steps < 5 {
+        mem = one(&mem)?;
+        steps += 1;
+    }
+    Ok((steps, start.elapsed()))
+}
+
+/// Decision steps per second of the architecture `cfg` at `batch`, timed with [`time_steps`]
+/// for `seconds` on a freshly initialised agent (seed 0) on the CPU: no checkpoint is needed,
+/// because the weights do not change the work done.
+pub fn steps_per_second(cfg: &AgentConfig, batch: usize, seconds: f64) -> candle::Result<f64> {
+    let (agent, _vars) = Agent::build(cfg, 0, &Device::Cpu)?;
+    let (steps, elapsed) = time_steps(&agent, batch, seconds)?;
+    Ok(steps as f64 / elapsed.as_secs_f64())
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn time_steps_runs_at_least_five_steps() {
+        let cfg = AgentConfig::preset("tiny-s").unwrap();
+        let (agent, _vars) = Agent::build(&cfg, 0, &Device::Cpu).unwrap();
+        for batch in [1, 2] {
+            let (steps, elapsed) = time_steps(&agent, batch, 0.0).unwrap();
+            assert!(steps >= 5, "batch {batch}: {steps} steps");
+            assert!(elapsed > Duration::ZERO);
+        }
+        let fps = steps_per_second(&cfg, 1, 0.0).unwrap();
+        assert!(fps.is_finite() && fps > 0.0, "{fps}");
+    }
+}

@@ -1,0 +1,335 @@
+//! The dashboard's pages. Each reads what it shows from the store and renders one template;
+//! `?fragment=NAME` renders just that block of it, which the page's script fetches to redraw
+//! a part when an event says it changed.
+
+use std::collections::HashMap;
+
+use axum::extract::{Path, Query, State};
+use axum::http::header::LOCATION;
+use axum::http::StatusCode;
+use axum::response::{IntoResponse, Response};
+use minijinja::{context, Value};
+use serde::{Deserialize, Serialize};
+use uuid::Uuid;
+
+use super::session::{AdminViewer, Viewer};
+use super::templates;
+use super::view::{duration, page_error, render};
+use crate::state::AppState;
+use crate::store::chains::{ChainDetail, CHAIN_STATUSES};
+use crate::store::checkpoints::Checkpoint;
+use crate::store::dashboard::StageProgress;
+use crate::store::{ms, StoreError};
+
+/// Chains per page of the list.
+const PER_PAGE: u32 = 50;
+
+fn store_error(e: StoreError) -> Response {
+    if e.status().is_server_error() {
+        tracing::error!(error = %e, "dashboard page");
+    }
+    page_error(e.status(), &e.to_string())
+}
+
+/// Renders the whole template, or only the block named by `fragment`.
+fn render_page(name: &str, fragment: Option<&str>, ctx: Value) -> Response {
+    let Some(block) = fragment else {
+        return render(StatusCode::OK, name, ctx);
+    };
+    let rendered = templates().get_template(name).and_then(|t| {
+        t.render_captured(ctx)?
+            .with_state_mut(|state| state.render_block(block))
+    });
+    match rendered {
+        Ok(html) => axum::response::Html(html).into_response(),
+        Err(e) => page_error(
+            StatusCode::NOT_FOUND,
+            &format!("fragment: {block:?} is not a part of this page ({e})"),
+        ),
+    }
+}
+
+fn viewer_ctx(v: &Viewer) -> Value {
+    context! { admin => v.is_admin(), logged_in => v.logged_in(), role => v.0.role.as_str() }
+}
+
+#[derive(Deserialize)]
+pub struct ChainsQuery {
+    status: Option<String>,
+    page: Option<u32>,
+    fragment: Option<String>,
+}
+
+pub async fn chains(
+    State(state): State<AppState>,
+    viewer: Viewer,
+    Query(q): Query<ChainsQuery>,
+) -> Response {
+    let status = q.status.filter(|s| !s.is_empty() && s != "all");
+    if let Some(s) = &status {
+        if !CHAIN_STATUSES.contains(&s.as_str()) {
+            return page_error(
+                StatusCode::UNPROCESSABLE_ENTITY,
+                &format!("status: {s:?} is not one of {}", CHAIN_STATUSES.join(", ")),
+            );
+        }
+    }
+    let page = q.page.unwrap_or(0);
+    let listing = match state
+        .store
+        .chain_listing(status.as_deref(), page, PER_PAGE)
+        .await
+    {
+        Ok(l) => l,
+        Err(e) => return store_error(e),
+    };
+    let pages = (listing.total as u32).div_ceil(PER_PAGE).max(1);
+    let all_count: i64 = listing.by_status.values().sum();
+    render_page(
+        "chains.html",
+        q.fragment.as_deref(),
+        context! {
+            title => "Chains",
+            nav => "chains",
+            viewer => viewer_ctx(&viewer),
+            listing => listing,
+            all_count => all_count,
+            status => status,
+            statuses => CHAIN_STATUSES,
+            page => page,
+            pages => pages,
+        },
+    )
+}
+
+/// A stage as its box and progress line show it.
+#[derive(Serialize)]
+struct StageView<'a> {
+    id: &'a str,
+    name: &'a str,
+    kind: &'a str,
+    status: &'a str,
+    attempt: i64,
+    failures: i64,
+    max_attempts: i64,
+    last_error: Option<&'a str>,
+    cached: bool,
+    progress: &'a StageProgress,
+    /// Percent done, 0–100.
+    percent: f64,
+    eta: Option<String>,
+}
+
+/// The chain drawn as models and the stages between them: S1 under the first model, then per
+/// teacher → student pair its S2/S4 and S3.
+#[derive(Serialize)]
+struct Link<'a> {
+    from: &'a str,
+    to: &'a str,
+    stages: Vec<&'a StageView<'a>>,
+}
+
+#[derive(Deserialize)]
+pub struct ChainQuery {
+    /// The stage whose learning curves are shown first.
+    stage: Option<String>,
+    fragment: Option<String>,
+}
+
+pub async fn chain(
+    State(state): State<AppState>,
+    viewer: Viewer,
+    Path(id): Path<String>,
+    Query(q): Query<ChainQuery>,
+) -> Response {
+    if Uuid::parse_str(&id).is_err() {
+        return page_error(
+            StatusCode::UNPROCESSABLE_ENTITY,
+            &format!("id: {id:?} is not a chain id (a UUID)"),
+        );
+    }
+    let loaded = async {
+        let detail = state.store.chain_detail(&id).await?;
+        let report = state.store.chain_report(&detail).await?;
+        let progress = state.store.stage_progress(&detail).await?;
+        let mut checkpoints = Vec::new();
+        for s in &detail.stages {
+            checkpoints.push((
+                s.name.clone(),
+                shown_checkpoints(state.store.stage_checkpoints(&s.id).await?),
+            ));
+        }
+        Ok::<_, StoreError>((detail, report, progress, checkpoints))
+    };
+    let (detail, report, progress, checkpoints) = match loaded.await {
+        Ok(x) => x,
+        Err(e) => return store_error(e),
+    };
+    let stages = stage_views(&detail, &progress);
+    let models: Vec<&str> = detail.spec["chain"]
+        .as_array()
+        .map(|a| a.iter().filter_map(|m| m.as_str()).collect())
+        .unwrap_or_default();
+    let first: Vec<&StageView> = stages.iter().filter(|s| s.kind == "s1").collect();
+    let links: Vec<Link> = models
+        .windows(2)
+        .map(|pair| Link {
+            from: pair[0],
+            to: pair[1],
+            stages: detail
+                .stages
+                .iter()
+                .zip(&stages)
+                .filter(|(s, _)| s.teacher == pair[0] && s.student.as_deref() == Some(pair[1]))
+                .map(|(_, v)| v)
+                .collect(),
+        })
+        .collect();
+    let selected = q
+        .stage
+        .filter(|s| detail.stages.iter().any(|st| &st.id == s))
+        .or_else(|| {
+            let pick = |status: &str| detail.stages.iter().rfind(|s| s.status == status);
+            pick("running")
+                .or_else(|| pick("succeeded"))
+                .or(detail.stages.first())
+                .map(|s| s.id.clone())
+        });
+    let finished = matches!(
+        detail.chain.status.as_str(),
+        "succeeded" | "failed" | "canceled"
+    );
+    render_page(
+        "chain.html",
+        q.fragment.as_deref(),
+        context! {
+            title => detail.chain.name.clone(),
+            nav => "chains",
+            viewer => viewer_ctx(&viewer),
+            chain => &detail.chain,
+            finished => finished,
+            models => models,
+            first => first,
+            links => links,
+            stages => &stages,
+            report => &report,
+            checkpoints => checkpoints,
+            selected => selected,
+        },
+    )
+}
+
+/// The checkpoints worth listing: every best and last one, and only the newest resume
+/// checkpoint per model (a stage writes one every `resume_every` iterations).
+fn shown_checkpoints(all: Vec<Checkpoint>) -> Vec<Checkpoint> {
+    let mut newest_resume: HashMap<String, usize> = HashMap::new();
+    for (i, c) in all.iter().enumerate() {
+        if c.kind == "resume" {
+            newest_resume.insert(c.model.clone(), i);
+        }
+    }
+    all.into_iter()
+        .enumerate()
+        .filter(|(i, c)| c.kind != "resume" || newest_resume.get(&c.model) == Some(i))
+        .map(|(_, c)| c)
+        .collect()
+}
+
+fn stage_views<'a>(
+    detail: &'a ChainDetail,
+    progress: &'a HashMap<String, StageProgress>,
+) -> Vec<StageView<'a>> {
+    static NONE: StageProgress = StageProgress {
+        iteration: 0,
+        total: 0,
+        rate: None,
+        eta_seconds: None,
+        worker: None,
+    };
+    detail
+        .stages
+        .iter()
+        .map(|s| {
+            let p = progress.get(&s.id).unwrap_or(&NONE);
+            StageView {
+                id: &s.id,
+                name: &s.name,
+                kind: &s.kind,
+                status: &s.status,
+                attempt: s.attempt,
+                failures: s.failures,
+                max_attempts: s.max_attempts,
+                last_error: s.last_error.as_deref(),
+                cached: s.cached_from.is_some(),
+                progress: p,
+                percent: if p.total > 0 {
+                    (p.iteration as f64 / p.total as f64 * 100.0).clamp(0.0, 100.0)
+                } else {
+                    0.0
+                },
+                eta: p.eta_seconds.map(duration),
+            }
+        })
+        .collect()
+}
+
+#[derive(Deserialize)]
+pub struct FragmentQuery {
+    fragment: Option<String>,
+}
+
+pub async fn workers(
+    State(state): State<AppState>,
+    viewer: Viewer,
+    Query(q): Query<FragmentQuery>,
+) -> Response {
+    let offline_after = ms(state.config.lease_duration);
+    match state.store.worker_rows(offline_after).await {
+        Ok(workers) => render_page(
+            "workers.html",
+            q.fragment.as_deref(),
+            context! {
+                title => "Workers",
+                nav => "workers",
+                viewer => viewer_ctx(&viewer),
+                workers => workers,
+            },
+        ),
+        Err(e) => store_error(e),
+    }
+}
+
+fn back_to(id: &str) -> Response {
+    (StatusCode::SEE_OTHER, [(LOCATION, format!("/chains/{id}"))]).into_response()
+}
+
+pub async fn cancel(
+    State(state): State<AppState>,
+    _: AdminViewer,
+    Path(id): Path<Uuid>,
+) -> Response {
+    let id = id.to_string();
+    match state.store.cancel_chain(&id).await {
+        Ok(()) => {
+            tracing::info!(%id, "chain canceled from the dashboard");
+            back_to(&id)
+        }
+        Err(e) => store_error(e),
+    }
+}
+
+pub async fn retry(
+    State(state): State<AppState>,
+    _: AdminViewer,
+    Path(id): Path<Uuid>,
+) -> Response {
+    let id = id.to_string();
+    match state.store.retry_chain(&id).await {
+        Ok(n) => {
+            tracing::info!(%id, stages = n, "failed stages requeued from the dashboard");
+            state.ready.notify_waiters();
+            back_to(&id)
+        }
+        Err(e) => store_error(e),
+    }
+}

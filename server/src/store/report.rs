@@ -1,0 +1,284 @@
+//! A chain's report tables, from the database alone: the models table (each model's
+//! architecture, cost and validation scores) and, per S3, each model before and after.
+//!
+//! The rules are `icod report`'s (cli/src/cmd/remote_report.rs), so the dashboard, `GET
+//! /api/v1/chains/{id}` and the CLI agree:
+//! - a model's row is the checkpoint the chain hands on for it: the best (else last) one of the
+//!   last succeeded stage that touched the model;
+//! - its scores are the points its stage reported (`{model}/{split}/{metric}`, or
+//!   `{split}/{metric}` for S1) at that checkpoint's validation: for `best` the first validation
+//!   with the highest SR + SPL on val_unseen, for `last` the last one;
+//! - parameters, GFLOPs and FPS are what the worker measured and reported when the stage ended
+//!   (`{model}/params_m`, `{model}/gflops`, `{model}/fps`); layers and widths come from the
+//!   stage's resolved config.
+//!
+//! A stage completed from the cache reads its producer's checkpoints and points.
+
+use std::collections::BTreeMap;
+
+use icod_api::agent::{AgentConfig, AgentSpec};
+use serde::{Deserialize, Serialize};
+
+use super::chains::{ChainDetail, Stage};
+use super::checkpoints::Checkpoint;
+use super::{Store, StoreResult};
+
+const METRICS: [&str; 7] = ["sr", "spl", "ne", "osr", "tl", "ndtw", "sdtw"];
+const SPLITS: [&str; 2] = ["val_seen", "val_unseen"];
+/// What a worker measures of each model it outputs (see icod-worker).
+const COSTS: [&str; 3] = ["params_m", "gflops", "fps"];
+
+/// One validation's scores (fractions, metres).
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize, utoipa::ToSchema)]
+pub struct Scores {
+    pub sr: f64,
+    pub spl: f64,
+    pub ne: f64,
+    pub osr: f64,
+    pub tl: f64,
+    pub ndtw: f64,
+    pub sdtw: f64,
+}
+
+#[derive(Debug, Clone, Serialize, Deserialize, utoipa::ToSchema)]
+pub struct ModelRow {
+    pub model: String,
+    /// The stage (plan id) whose output this row describes.
+    pub stage: String,
+    pub checkpoint: Checkpoint,
+    pub text_layers: Option<u64>,
+    pub pano_layers: Option<u64>,
+    pub cross_layers: Option<u64>,
+    pub hidden: Option<u64>,
+    pub heads: Option<u64>,
+    pub params_m: Option<f64>,
+    pub gflops: Option<f64>,
+    /// Decision steps per second at batch 1, on the worker that ran the stage.
+    pub fps: Option<f64>,
+    pub val_seen: Option<Scores>,
+    pub val_unseen: Option<Scores>,
+}
+
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize, utoipa::ToSchema)]
+pub struct BeforeAfter {
+    pub model: String,
+    pub before_seen: Option<Scores>,
+    pub before_unseen: Option<Scores>,
+    pub after_seen: Option<Scores>,
+    pub after_unseen: Option<Scores>,
+}
+
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize, utoipa::ToSchema)]
+pub struct S3Row {
+    pub stage: String,
+    pub models: Vec<BeforeAfter>,
+}
+
+#[derive(Debug, Clone, Default, Serialize, Deserialize, utoipa::ToSchema)]
+pub struct ChainReport {
+    /// In chain order; a model no stage has output yet is absent.
+    pub models: Vec<ModelRow>,
+    /// Succeeded S3 stages, in chain order.
+    pub s3: Vec<S3Row>,
+}
+
+/// One model's points in one stage: `series[key] = [(iteration, value)]`, ascending.
+struct Points {
+    prefix: String,
+    series: BTreeMap<String, Vec<(i64, f64)>>,
+}
+
+impl Points {
+    fn value(&self, split: &str, metric: &str, iteration: i64) -> Option<f64> {
+        let s = self
+            .series
+            .get(&format!("{}{split}/{metric}", self.prefix))?;
+        s.iter().find(|(it, _)| *it == iteration).map(|(_, v)| *v)
+    }
+
+    fn validations(&self, split: &str) -> Vec<i64> {
+        self.series
+            .get(&format!("{}{split}/sr", self.prefix))
+            .map(|s| s.iter().map(|(it, _)| *it).collect())
+            .unwrap_or_default()
+    }
+
+    /// The first validation with the highest SR + SPL on val_unseen (else val_seen).
+    fn best(&self) -> Option<i64> {
+        let split = if self.validations("val_unseen").is_empty() {
+            "val_seen"
+        } else {
+            "val_unseen"
+        };
+        let mut best: Option<(i64, f64)> = None;
+        for it in self.validations(split) {
+            let score = self.value(split, "sr", it)? + self.value(split, "spl", it)?;
+            if best.is_none_or(|(_, b)| score > b) {
+                best = Some((it, score));
+            }
+        }
+        best.map(|(it, _)| it)
+    }
+
+    fn last(&self) -> Option<i64> {
+        SPLITS
+            .iter()
+            .filter_map(|s| self.validations(s).last().copied())
+            .max()
+    }
+
+    fn scores(&self, split: &str, iteration: Option<i64>) -> Option<Scores> {
+        let it = iteration?;
+        let v = |m| self.value(split, m, it);
+        Some(Scores {
+            sr: v("sr")?,
+            spl: v("spl")?,
+            ne: v("ne")?,
+            osr: v("osr")?,
+            tl: v("tl")?,
+            ndtw: v("ndtw")?,
+            sdtw: v("sdtw")?,
+        })
+    }
+
+    /// The newest value of a per-model cost point (`{model}/fps`, …).
+    fn cost(&self, model: &str, what: &str) -> Option<f64> {
+        self.series
+            .get(&format!("{model}/{what}"))?
+            .last()
+            .map(|(_, v)| *v)
+    }
+}
+
+/// The stage whose rows (checkpoints, points) stand for `stage`'s.
+fn source(stage: &Stage) -> &str {
+    stage.cached_from.as_deref().unwrap_or(&stage.id)
+}
+
+fn touches(stage: &Stage, model: &str) -> bool {
+    stage.teacher == model || stage.student.as_deref() == Some(model)
+}
+
+impl Store {
+    /// The report tables of a chain (see the module docs for the rules).
+    pub async fn chain_report(&self, chain: &ChainDetail) -> StoreResult<ChainReport> {
+        let models: Vec<String> = chain.spec["chain"]
+            .as_array()
+            .map(|a| {
+                a.iter()
+                    .filter_map(|m| m.as_str().map(String::from))
+                    .collect()
+            })
+            .unwrap_or_default();
+        let mut report = ChainReport::default();
+        for model in &models {
+            if let Some(row) = self.model_row(chain, model).await? {
+                report.models.push(row);
+            }
+        }
+        for stage in chain
+            .stages
+            .iter()
+            .filter(|s| s.kind == "s3" && s.status == "succeeded")
+        {
+            let mut rows = Vec::new();
+            for model in std::iter::once(&stage.teacher).chain(stage.student.as_ref()) {
+                let p = self.points(stage, model).await?;
+                let best = p.best();
+                rows.push(BeforeAfter {
+                    model: model.clone(),
+                    before_seen: p.scores("val_seen", Some(0)),
+                    before_unseen: p.scores("val_unseen", Some(0)),
+                    after_seen: p.scores("val_seen", best),
+                    after_unseen: p.scores("val_unseen", best),
+                });
+            }
+            report.s3.push(S3Row {
+                stage: stage.name.clone(),
+                models: rows,
+            });
+        }
+        Ok(report)
+    }
+
+    async fn model_row(&self, chain: &ChainDetail, model: &str) -> StoreResult<Option<ModelRow>> {
+        for stage in chain.stages.iter().rev() {
+            if !touches(stage, model) || stage.status != "succeeded" {
+                continue;
+            }
+            let all = self.stage_checkpoints(&stage.id).await?;
+            let pick = |kind: &str| {
+                all.iter()
+                    .rfind(|c| c.model == model && c.kind == kind)
+                    .cloned()
+            };
+            let Some(checkpoint) = pick("best").or_else(|| pick("last")) else {
+                continue;
+            };
+            let p = self.points(stage, model).await?;
+            let at = if checkpoint.kind == "best" {
+                p.best()
+            } else {
+                p.last()
+            };
+            let role = if stage.teacher == model {
+                "teacher"
+            } else {
+                "student"
+            };
+            // N.B. layers and widths do not depend on the dataset: no need to resolve against it.
+            let arch = serde_json::from_value::<AgentSpec>(stage.config[role].clone())
+                .ok()
+                .and_then(|spec| spec.into_config().ok());
+            let field = |f: fn(&AgentConfig) -> usize| arch.as_ref().map(|c| f(c) as u64);
+            return Ok(Some(ModelRow {
+                model: model.to_string(),
+                stage: stage.name.clone(),
+                checkpoint,
+                text_layers: field(|c| c.text_layers),
+                pano_layers: field(|c| c.pano_layers),
+                cross_layers: field(|c| c.cross_layers),
+                hidden: field(|c| c.hidden),
+                heads: field(|c| c.heads),
+                params_m: p.cost(model, "params_m"),
+                gflops: p.cost(model, "gflops"),
+                fps: p.cost(model, "fps"),
+                val_seen: p.scores("val_seen", at),
+                val_unseen: p.scores("val_unseen", at),
+            }));
+        }
+        Ok(None)
+    }
+
+    /// `model`'s validation and cost points in `stage`, read by exact key (the series index).
+    async fn points(&self, stage: &Stage, model: &str) -> StoreResult<Points> {
+        // S1 trains one model and names its points without a model prefix.
+        let prefix = if stage.kind == "s1" {
+            String::new()
+        } else {
+            format!("{model}/")
+        };
+        let mut keys: Vec<String> = SPLITS
+            .iter()
+            .flat_map(|s| {
+                let prefix = &prefix;
+                METRICS.iter().map(move |m| format!("{prefix}{s}/{m}"))
+            })
+            .collect();
+        keys.extend(COSTS.iter().map(|c| format!("{model}/{c}")));
+        let marks = vec!["?"; keys.len()].join(", ");
+        let sql = format!(
+            "SELECT key, iteration, value FROM metrics WHERE stage_id = ? AND key IN ({marks})
+             ORDER BY key, iteration, id"
+        );
+        let mut q = sqlx::query_as::<_, (String, i64, f64)>(&sql).bind(source(stage));
+        for k in &keys {
+            q = q.bind(k);
+        }
+        let mut series: BTreeMap<String, Vec<(i64, f64)>> = BTreeMap::new();
+        for (key, it, v) in q.fetch_all(&self.pool).await? {
+            series.entry(key).or_default().push((it, v));
+        }
+        Ok(Points { prefix, series })
+    }
+}

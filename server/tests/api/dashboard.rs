@@ -1,0 +1,232 @@
+//! The dashboard's server side (issue 7): the report tables in `GET /api/v1/chains/{id}` by
+//! hand-computed rules, the pages' numbers, and who may read and act.
+
+use reqwest::StatusCode;
+use serde_json::{json, Value};
+
+use crate::helpers::*;
+
+/// All seven metrics of one validation, `sr` and `spl` as given.
+fn validation(prefix: &str, split: &str, it: i64, sr: f64, spl: f64) -> Vec<Value> {
+    [
+        ("sr", sr),
+        ("spl", spl),
+        ("ne", 5.0 + it as f64),
+        ("osr", 0.5),
+        ("tl", 9.0),
+        ("ndtw", 0.4),
+        ("sdtw", 0.2),
+    ]
+    .into_iter()
+    .map(|(m, v)| json!({"iteration": it, "key": format!("{prefix}{split}/{m}"), "value": v}))
+    .collect()
+}
+
+async fn html(app: &TestApp, path: &str, cookie: Option<&str>) -> (StatusCode, String) {
+    let mut req = app.client.get(app.url(path));
+    if let Some(c) = cookie {
+        req = req.header("cookie", format!("icod_token={c}"));
+    }
+    let r = req.send().await.unwrap();
+    (r.status(), r.text().await.unwrap())
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn the_report_scores_the_first_best_validation_and_shows_the_workers_costs() {
+    let app = spawn_app().await;
+    let wt = app.token("worker").await;
+    let w = app.register(&wt, "w").await;
+    let chain = app.submit(spec("report", &["L", "B"])).await;
+    let id = chain["id"].as_str().unwrap();
+    let g = app.lease(&wt, &w, 1).await.unwrap();
+    let lease = g["lease_id"].as_str().unwrap();
+    // SR + SPL on val_unseen: 0.30 at 10, 0.55 at 20, 0.55 at 30 (SR 0.35): the first
+    // best is 20, though 30 has the highest SR.
+    let mut points = Vec::new();
+    for (it, sr, spl) in [(10, 0.2, 0.1), (20, 0.3, 0.25), (30, 0.35, 0.2)] {
+        points.extend(validation("", "val_unseen", it, sr, spl));
+        points.extend(validation("", "val_seen", it, sr + 0.1, spl + 0.1));
+    }
+    for (m, v) in [("fps", 123.5), ("params_m", 1.25), ("gflops", 0.75)] {
+        points.push(json!({"iteration": 30, "key": format!("L/{m}"), "value": v}));
+    }
+    let r = app
+        .post(
+            &format!("/api/v1/leases/{lease}/metrics"),
+            &wt,
+            json!({ "points": points }),
+        )
+        .await;
+    assert_eq!(r.status, StatusCode::OK, "{:?}", r.body);
+    let weights = b"best weights".to_vec();
+    let r = app
+        .put_checkpoint(&wt, lease, "best", "L", &sha256_hex(&weights), weights)
+        .await;
+    assert_eq!(r.status, StatusCode::CREATED, "{:?}", r.body);
+    let r = app
+        .post_empty(&format!("/api/v1/leases/{lease}/complete"), &wt)
+        .await;
+    assert_eq!(r.status, StatusCode::OK);
+
+    let r = app.get(&format!("/api/v1/chains/{id}"), ADMIN).await;
+    assert_eq!(r.status, StatusCode::OK);
+    let models = r.body["report"]["models"].as_array().unwrap();
+    assert_eq!(models.len(), 1, "only L has an output yet: {}", r.body);
+    let l = &models[0];
+    assert_eq!(l["model"], "L");
+    assert_eq!(l["stage"], "s1:L");
+    assert_eq!(l["checkpoint"]["kind"], "best");
+    assert_eq!(l["hidden"], 64, "tiny-l");
+    assert_eq!(l["fps"], 123.5);
+    assert_eq!(l["params_m"], 1.25);
+    assert_eq!(l["gflops"], 0.75);
+    assert_eq!(l["val_unseen"]["sr"], 0.3);
+    assert_eq!(l["val_unseen"]["spl"], 0.25);
+    assert_eq!(l["val_unseen"]["ne"], 25.0, "NE of iteration 20");
+    assert_eq!(l["val_seen"]["sr"], 0.4);
+    assert_eq!(r.body["report"]["s3"], json!([]));
+
+    // The chains page: 1 of 7 stages done, the highest val_unseen SR L reported, none for B.
+    let (status, page) = html(&app, "/", Some(ADMIN)).await;
+    assert_eq!(status, StatusCode::OK);
+    assert!(page.contains("1/3"), "{page}");
+    assert!(page.contains(r#"data-model="L">L 35.0<"#), "{page}");
+    assert!(page.contains(r#"data-model="B">B –<"#), "{page}");
+    // The chain page's models table: the same numbers as the API.
+    let (status, page) = html(&app, &format!("/chains/{id}"), Some(ADMIN)).await;
+    assert_eq!(status, StatusCode::OK);
+    for cell in [
+        r#"<td data-field="sr">30.0</td>"#,
+        r#"<td data-field="spl">25.0</td>"#,
+        r#"<td data-field="ne">25.00</td>"#,
+        r#"<td data-field="fps">123.5</td>"#,
+    ] {
+        assert!(page.contains(cell), "{cell} missing:\n{page}");
+    }
+    // A fragment is one block of the page; an unknown one is refused.
+    let (status, boxes) = html(&app, &format!("/chains/{id}?fragment=boxes"), Some(ADMIN)).await;
+    assert_eq!(status, StatusCode::OK);
+    assert!(
+        boxes.contains(r#"data-stage="s1:L" data-status="succeeded""#),
+        "{boxes}"
+    );
+    assert!(!boxes.contains("<html"), "{boxes}");
+    let (status, _) = html(&app, &format!("/chains/{id}?fragment=nope"), Some(ADMIN)).await;
+    assert_eq!(status, StatusCode::NOT_FOUND);
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn reading_needs_a_token_and_acting_needs_an_admin() {
+    let app = spawn_app().await;
+    let reader = app.token("reader").await;
+    let chain = app.submit(spec("auth", &["L", "B"])).await;
+    let id = chain["id"].as_str().unwrap();
+
+    for path in ["/", &format!("/chains/{id}"), "/workers"] {
+        let (status, page) = html(&app, path, None).await;
+        assert_eq!(status, StatusCode::UNAUTHORIZED, "{path}");
+        assert!(page.contains(r#"id="login""#), "{path}: {page}");
+        let (status, _) = html(&app, path, Some("revoked-or-made-up")).await;
+        assert_eq!(status, StatusCode::UNAUTHORIZED, "{path}");
+        let (status, _) = html(&app, path, Some(&reader)).await;
+        assert_eq!(status, StatusCode::OK, "{path}");
+    }
+    // The cookie reads the API too (the pages' scripts use it).
+    let (status, _) = html(&app, &format!("/api/v1/chains/{id}"), Some(&reader)).await;
+    assert_eq!(status, StatusCode::OK);
+
+    let no_redirect = reqwest::Client::builder()
+        .redirect(reqwest::redirect::Policy::none())
+        .build()
+        .unwrap();
+    let login = |token: &str| {
+        no_redirect
+            .post(app.url("/login"))
+            .form(&[("token", token), ("next", "//evil.example/")])
+            .send()
+    };
+    let r = login("made-up").await.unwrap();
+    assert_eq!(r.status(), StatusCode::UNAUTHORIZED);
+    assert!(r.text().await.unwrap().contains("not a valid token"));
+    let r = login(&reader).await.unwrap();
+    assert_eq!(r.status(), StatusCode::SEE_OTHER);
+    assert_eq!(r.headers()["location"], "/", "never off-site");
+    let cookie = r.headers()["set-cookie"].to_str().unwrap();
+    assert!(
+        cookie.contains("HttpOnly") && cookie.contains("SameSite=Strict"),
+        "{cookie}"
+    );
+
+    // A reader cannot act; nothing changes.
+    let act = |token: &str, verb: &str| {
+        no_redirect
+            .post(app.url(&format!("/chains/{id}/{verb}")))
+            .header("cookie", format!("icod_token={token}"))
+            .send()
+    };
+    let r = act(&reader, "cancel").await.unwrap();
+    assert_eq!(r.status(), StatusCode::FORBIDDEN);
+    assert!(r.text().await.unwrap().contains("admin token"));
+    let r = app.get(&format!("/api/v1/chains/{id}"), ADMIN).await;
+    assert_eq!(r.body["status"], "queued");
+    let r = act(ADMIN, "cancel").await.unwrap();
+    assert_eq!(r.status(), StatusCode::SEE_OTHER);
+    let r = app.get(&format!("/api/v1/chains/{id}"), ADMIN).await;
+    assert_eq!(r.body["status"], "canceled");
+
+    // Bad input: named, 4xx, an HTML page.
+    let (status, page) = html(&app, "/?status=bogus", Some(ADMIN)).await;
+    assert_eq!(status, StatusCode::UNPROCESSABLE_ENTITY);
+    assert!(page.contains("status:"), "{page}");
+    let (status, page) = html(&app, "/chains/not-a-uuid", Some(ADMIN)).await;
+    assert_eq!(status, StatusCode::UNPROCESSABLE_ENTITY);
+    assert!(page.contains("id:"), "{page}");
+    let (status, page) = html(
+        &app,
+        "/chains/00000000-0000-7000-8000-000000000000",
+        Some(ADMIN),
+    )
+    .await;
+    assert_eq!(status, StatusCode::NOT_FOUND);
+    assert!(page.contains("no chain with id"), "{page}");
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn an_open_dashboard_reads_without_a_token_but_does_not_act() {
+    let app = spawn_app_with(std::sync::Arc::new(tempfile::tempdir().unwrap()), |c| {
+        c.open_dashboard = true
+    })
+    .await;
+    let chain = app.submit(spec("open", &["L"])).await;
+    let id = chain["id"].as_str().unwrap();
+    let (status, page) = html(&app, &format!("/chains/{id}"), None).await;
+    assert_eq!(status, StatusCode::OK);
+    assert!(page.contains("reading without a token"), "{page}");
+    assert!(!page.contains(r#"id="cancel""#), "{page}");
+    let r = app
+        .client
+        .post(app.url(&format!("/chains/{id}/cancel")))
+        .send()
+        .await
+        .unwrap();
+    assert_eq!(r.status(), StatusCode::FORBIDDEN);
+    // Reading the API needs no token either; writing still does.
+    let r = app
+        .send(
+            reqwest::Method::GET,
+            &format!("/api/v1/chains/{id}"),
+            None,
+            None,
+        )
+        .await;
+    assert_eq!(r.status, StatusCode::OK);
+    let r = app
+        .send(
+            reqwest::Method::POST,
+            &format!("/api/v1/chains/{id}/cancel"),
+            None,
+            None,
+        )
+        .await;
+    assert_eq!(r.status, StatusCode::FORBIDDEN, "{:?}", r.body);
+}
