@@ -14,8 +14,8 @@ use sha2::{Digest, Sha256};
 use tokio::io::AsyncWriteExt;
 
 use crate::wire::{
-    Chain, ChainDetail, ChainPage, Checkpoint, Grant, HeartbeatReply, MetricsReply, Point,
-    StageOutcome, Worker, WorkerDetail,
+    Chain, ChainDetail, ChainPage, ChainWithReport, Checkpoint, Grant, HeartbeatReply,
+    MetricsReply, Point, StageOutcome, Worker, WorkerDetail,
 };
 
 #[derive(Debug, thiserror::Error)]
@@ -364,6 +364,12 @@ impl Client {
     }
 
     pub async fn chain(&self, id: &str) -> ClientResult<ChainDetail> {
+        self.json(self.request(Method::GET, &format!("/api/v1/chains/{id}")))
+            .await
+    }
+
+    /// The chain with its report tables (the same request as [`Client::chain`], read whole).
+    pub async fn chain_report(&self, id: &str) -> ClientResult<ChainWithReport> {
         self.json(self.request(Method::GET, &format!("/api/v1/chains/{id}")))
             .await
     }

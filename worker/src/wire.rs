@@ -112,6 +112,67 @@ pub struct Stage {
     pub cached_from: Option<String>,
 }
 
+/// `GET /api/v1/chains/{id}`: the chain and its report tables, which the server computes from
+/// its records (server/src/store/report.rs).
+#[derive(Debug, Clone, Deserialize)]
+pub struct ChainWithReport {
+    #[serde(flatten)]
+    pub detail: ChainDetail,
+    pub report: ReportTables,
+}
+
+#[derive(Debug, Clone, Default, Deserialize)]
+pub struct ReportTables {
+    pub models: Vec<ReportModel>,
+    pub s3: Vec<ReportS3>,
+}
+
+/// One validation's scores (fractions, metres).
+#[derive(Debug, Clone, Copy, PartialEq, Deserialize)]
+pub struct Scores {
+    pub sr: f64,
+    pub spl: f64,
+    pub ne: f64,
+    pub osr: f64,
+    pub tl: f64,
+    pub ndtw: f64,
+    pub sdtw: f64,
+}
+
+/// A model's row: the checkpoint the chain hands on for it, its architecture, what its worker
+/// measured, and the validation that checkpoint was picked by.
+#[derive(Debug, Clone, Deserialize)]
+pub struct ReportModel {
+    pub model: String,
+    pub stage: String,
+    pub checkpoint: Checkpoint,
+    pub text_layers: Option<usize>,
+    pub pano_layers: Option<usize>,
+    pub cross_layers: Option<usize>,
+    pub hidden: Option<usize>,
+    pub heads: Option<usize>,
+    pub params_m: Option<f64>,
+    pub gflops: Option<f64>,
+    pub fps: Option<f64>,
+    pub val_seen: Option<Scores>,
+    pub val_unseen: Option<Scores>,
+}
+
+#[derive(Debug, Clone, Deserialize)]
+pub struct ReportS3 {
+    pub stage: String,
+    pub models: Vec<ReportBeforeAfter>,
+}
+
+#[derive(Debug, Clone, Deserialize)]
+pub struct ReportBeforeAfter {
+    pub model: String,
+    pub before_seen: Option<Scores>,
+    pub before_unseen: Option<Scores>,
+    pub after_seen: Option<Scores>,
+    pub after_unseen: Option<Scores>,
+}
+
 /// One metric key of a stage: iterations and values, in iteration order.
 #[derive(Debug, Clone, Default, Serialize, Deserialize)]
 pub struct Series {

@@ -5,7 +5,7 @@ use std::path::PathBuf;
 
 use anyhow::Context;
 use clap::Args;
-use icod_worker::wire::{ChainDetail, Checkpoint};
+use icod_worker::wire::ChainDetail;
 use icod_worker::Client;
 
 use super::common::read_spec;
@@ -197,41 +197,21 @@ pub fn retry(args: ChainArgs) -> anyhow::Result<()> {
     })
 }
 
-/// The checkpoint a chain hands on for `model`: the best (else last) one of the last
-/// succeeded stage that touched the model; `None` while no such stage has one.
-pub async fn output_of(
-    client: &Client,
-    chain: &ChainDetail,
-    model: &str,
-) -> anyhow::Result<Option<Checkpoint>> {
-    for s in chain.stages.iter().rev() {
-        let touches = s.teacher == model || s.student.as_deref() == Some(model);
-        if !touches || s.status != "succeeded" {
-            continue;
-        }
-        let all = client.stage_checkpoints(&s.id).await?;
-        let pick = |kind: &str| {
-            all.iter()
-                .rfind(|c| c.model == model && c.kind == kind)
-                .cloned()
-        };
-        if let Some(c) = pick("best").or_else(|| pick("last")) {
-            return Ok(Some(c));
-        }
-    }
-    Ok(None)
-}
-
 pub fn fetch(args: FetchArgs) -> anyhow::Result<()> {
     let client = args.server.client()?;
     block_on(async {
-        let chain = client.chain(&args.id).await?;
-        let c = output_of(&client, &chain, &args.model)
-            .await?
+        // The server's models table names the checkpoint the chain hands on for each model.
+        let chain = client.chain_report(&args.id).await?;
+        let c = chain
+            .report
+            .models
+            .iter()
+            .find(|m| m.model == args.model)
+            .map(|m| m.checkpoint.clone())
             .with_context(|| {
                 format!(
                     "no succeeded stage of chain {} has a checkpoint of model {}",
-                    chain.chain.id, args.model
+                    chain.detail.chain.id, args.model
                 )
             })?;
         client

@@ -235,7 +235,7 @@ pub fn run(args: DemoArgs) -> anyhow::Result<()> {
     anyhow::ensure!(args.workers >= 1, "--workers must be at least 1");
     let spec = read_spec(&args.spec)?;
     let dir = args.data_dir.clone().unwrap_or_else(default_data_dir);
-    for sub in ["server", "logs", "workers", "report-checkpoints"] {
+    for sub in ["server", "logs", "workers"] {
         std::fs::create_dir_all(dir.join(sub))
             .with_context(|| format!("creating {}", dir.join(sub).display()))?;
     }
@@ -329,9 +329,10 @@ pub fn run(args: DemoArgs) -> anyhow::Result<()> {
             _ = term.recv() => Outcome::Interrupted,
         };
         if let Outcome::Ended(_) = &outcome {
-            let chain = client.chain(&chain.chain.id).await?;
-            let report =
-                remote_report::build(&client, &chain, &dir.join("report-checkpoints")).await;
+            let report = match client.chain_report(&chain.chain.id).await {
+                Ok(c) => remote_report::build(&c),
+                Err(e) => Err(e.into()),
+            };
             match report {
                 Ok(r) => remote_report::print(&r, Format::Md)?,
                 Err(e) => eprintln!("no report: {e:#}"),

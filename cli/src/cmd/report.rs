@@ -46,10 +46,11 @@ pub struct ModelRow {
     pub cross_layers: usize,
     pub hidden: usize,
     pub heads: usize,
-    pub params_m: f64,
-    pub gflops: f64,
-    /// Decision steps per second at batch 1 on this machine.
-    pub fps: f64,
+    /// Absent when not measured (a chain on a server from before workers reported them).
+    pub params_m: Option<f64>,
+    pub gflops: Option<f64>,
+    /// Decision steps per second at batch 1 on the machine that ran the stage.
+    pub fps: Option<f64>,
     pub val_seen: Option<Summary>,
     pub val_unseen: Option<Summary>,
 }
@@ -158,9 +159,9 @@ pub fn model_row(
         cross_layers: cfg.cross_layers,
         hidden: cfg.hidden,
         heads: cfg.heads,
-        params_m: cfg.param_count() as f64 / 1e6,
-        gflops: flops_per_step(cfg, PAPER_SETTING).total() as f64 / 1e9,
-        fps: steps as f64 / elapsed.as_secs_f64(),
+        params_m: Some(cfg.param_count() as f64 / 1e6),
+        gflops: Some(flops_per_step(cfg, PAPER_SETTING).total() as f64 / 1e9),
+        fps: Some(steps as f64 / elapsed.as_secs_f64()),
         val_seen,
         val_unseen,
     })
@@ -169,6 +170,10 @@ pub fn model_row(
 fn pct(s: &Option<Summary>, f: impl Fn(&Summary) -> f64) -> String {
     s.as_ref()
         .map_or("–".to_string(), |s| format!("{:.1}", f(s) * 100.0))
+}
+
+fn fixed(v: Option<f64>, digits: usize) -> String {
+    v.map_or("–".to_string(), |v| format!("{v:.digits$}"))
 }
 
 /// The report as Markdown tables.
@@ -191,7 +196,7 @@ pub fn markdown(r: &Report) -> String {
         md,
         "\n## Models (final checkpoints)\n\nGFLOPs: one decision step at batch {}, instruction \
          length {}, {} candidates, {} visited nodes. FPS: decision steps per second at batch 1 \
-         on this machine. Metrics in %, NE in metres.\n",
+         on the machine that ran the stage. Metrics in %, NE in metres.\n",
         PAPER_SETTING.batch, PAPER_SETTING.text_len, PAPER_SETTING.cands, PAPER_SETTING.visited
     );
     let _ = writeln!(
@@ -207,16 +212,16 @@ pub fn markdown(r: &Report) -> String {
         let u = &m.val_unseen;
         let _ = writeln!(
             md,
-            "| {} | {} | {}/{}/{} | {} | {:.3} | {:.4} | {:.1} | {} | {} | {} | {} | {} | {} | {} | {} |",
+            "| {} | {} | {}/{}/{} | {} | {} | {} | {} | {} | {} | {} | {} | {} | {} | {} | {} |",
             m.model,
             m.stage,
             m.text_layers,
             m.pano_layers,
             m.cross_layers,
             m.hidden,
-            m.params_m,
-            m.gflops,
-            m.fps,
+            fixed(m.params_m, 3),
+            fixed(m.gflops, 4),
+            fixed(m.fps, 1),
             pct(&m.val_seen, |s| s.sr),
             pct(&m.val_seen, |s| s.spl),
             pct(u, |s| s.sr),

@@ -114,6 +114,13 @@ pub(crate) async fn settle(
                AND NOT EXISTS (
                    SELECT 1 FROM stage_deps d JOIN stages p ON p.id = d.depends_on
                    WHERE d.stage_id = s.id AND p.status != 'succeeded')
+               -- N.B. a stage's key never changes once computed (its inputs are finished
+               -- stages' outputs), so only keyless stages and those with a finished twin are
+               -- worth a look: with thousands of waiting chains, every write would otherwise
+               -- hash every ready stage's config again.
+               AND (s.cache_key IS NULL OR (c.cache AND EXISTS (
+                   SELECT 1 FROM stages t
+                   WHERE t.cache_key = s.cache_key AND t.status = 'succeeded' AND t.id != s.id)))
              ORDER BY c.id, s.position",
         )
         .fetch_all(&mut *conn)

@@ -51,6 +51,7 @@ pub struct StageProgress {
     pub rate: Option<f64>,
     /// Seconds left at that rate.
     pub eta_seconds: Option<f64>,
+    /// The worker of the newest attempt (running it, or the one that ran it).
     pub worker: Option<String>,
 }
 
@@ -199,6 +200,17 @@ impl Store {
                 total,
                 ..StageProgress::default()
             };
+            if stage.attempt > 0 {
+                // The worker of the newest attempt: running it now, or the one that ran it.
+                let worker: Option<(String,)> = sqlx::query_as(
+                    "SELECT w.name FROM leases l JOIN workers w ON w.id = l.worker_id
+                     WHERE l.stage_id = ?1 ORDER BY l.attempt DESC LIMIT 1",
+                )
+                .bind(&stage.id)
+                .fetch_optional(&self.pool)
+                .await?;
+                p.worker = worker.map(|w| w.0);
+            }
             match (stage.status.as_str(), &stage.current_lease) {
                 ("succeeded", _) => p.iteration = total,
                 ("running", Some(lease)) => {
@@ -212,14 +224,6 @@ impl Store {
                     p.iteration = newest.map_or(0, |r| r.0);
                     p.rate = self.lease_rate(lease, now).await?;
                     p.eta_seconds = p.rate.map(|r| (total - p.iteration).max(0) as f64 / r);
-                    let worker: Option<(String,)> = sqlx::query_as(
-                        "SELECT w.name FROM leases l JOIN workers w ON w.id = l.worker_id
-                         WHERE l.id = ?1",
-                    )
-                    .bind(lease)
-                    .fetch_optional(&self.pool)
-                    .await?;
-                    p.worker = worker.map(|w| w.0);
                 }
                 _ => {}
             }
