@@ -141,6 +141,15 @@ fn http() -> reqwest::Client {
         .unwrap()
 }
 
+/// `GET url` as JSON, with the admin token when `admin`.
+async fn get_json(url: &str, admin: bool) -> Value {
+    let mut req = http().get(url);
+    if admin {
+        req = req.bearer_auth(ADMIN);
+    }
+    req.send().await.unwrap().json().await.unwrap()
+}
+
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn the_chain_page_follows_a_running_chain_and_cancels_it() {
     let tmp = tempfile::tempdir().unwrap();
@@ -329,15 +338,7 @@ async fn the_chain_page_follows_a_running_chain_and_cancels_it() {
         "stage stopped: the lease has ended",
         Duration::from_secs(4),
     );
-    let api: Value = web
-        .get(format!("{url}/api/v1/chains/{id}"))
-        .bearer_auth(ADMIN)
-        .send()
-        .await
-        .unwrap()
-        .json()
-        .await
-        .unwrap();
+    let api = get_json(&format!("{url}/api/v1/chains/{id}"), true).await;
     assert_eq!(api["status"], "canceled");
     screenshot(c, "chain-canceled").await;
     b.client.close().await.unwrap();
@@ -377,14 +378,7 @@ async fn a_finished_chain_shows_the_models_table_of_the_api() {
     c.goto(&format!("{url}/chains/{id}")).await.unwrap();
     c.wait().for_element(Locator::Css("#models")).await.unwrap();
     assert!(c.find(Locator::Css("#cancel")).await.is_err());
-    let api: Value = http()
-        .get(format!("{url}/api/v1/chains/{id}"))
-        .send()
-        .await
-        .unwrap()
-        .json()
-        .await
-        .unwrap();
+    let api = get_json(&format!("{url}/api/v1/chains/{id}"), false).await;
     assert_eq!(api["status"], "succeeded");
     let models = api["report"]["models"].as_array().unwrap();
     assert_eq!(models.len(), 2, "{api}");

@@ -5,53 +5,30 @@
 //! HTTP is spoken by hand (HTTP/1.1, `Connection: close`) to keep the cli crate's dependencies
 //! as they are; the server's own API tests use reqwest.
 
-use std::io::{BufRead, BufReader, Read, Write};
+mod common;
+
+use std::io::{Read, Write};
 use std::net::TcpStream;
 use std::path::Path;
-use std::process::{Child, Command, Stdio};
+use std::process::{Command, Stdio};
 use std::time::Duration;
+
+use common::{start_server_on, Proc};
 
 use serde_json::{json, Value};
 
 const ADMIN: &str = "server-cli-test-admin";
 
-/// The server process; killed when dropped, so a failing test leaves nothing running.
+/// The server process (killed when dropped) and its address.
 struct Server {
-    child: Child,
+    child: Proc,
     addr: String,
-}
-
-impl Drop for Server {
-    fn drop(&mut self) {
-        let _ = self.child.kill();
-        let _ = self.child.wait();
-    }
 }
 
 /// Starts `icod server` on a free loopback port and waits for the line that names it.
 fn start(data: &Path) -> Server {
-    let mut child = Command::new(env!("CARGO_BIN_EXE_icod"))
-        .args(["server", "--bind", "127.0.0.1:0", "--lease-seconds", "3"])
-        .arg("--data-dir")
-        .arg(data)
-        .env("ICOD_ADMIN_TOKEN", ADMIN)
-        .env_remove("ICOD_DATABASE_URL")
-        .stdout(Stdio::null())
-        .stderr(Stdio::piped())
-        .spawn()
-        .expect("icod starts");
-    let mut lines = BufReader::new(child.stderr.take().unwrap()).lines();
-    let addr = loop {
-        let line = lines
-            .next()
-            .expect("the server says where it listens")
-            .unwrap();
-        if let Some(rest) = line.split("listening on http://").nth(1) {
-            break rest.split_whitespace().next().unwrap().to_string();
-        }
-    };
-    // N.B. keep draining stderr, or the server blocks once the pipe is full.
-    std::thread::spawn(move || for _ in lines {});
+    let (child, url) = start_server_on("127.0.0.1:0", data, ADMIN, &["--lease-seconds", "3"]);
+    let addr = url.trim_start_matches("http://").to_string();
     Server { child, addr }
 }
 
@@ -210,8 +187,8 @@ fn a_sigkilled_server_restarts_with_every_row_and_the_lease_goes_on() {
     );
 
     let mut server = server;
-    server.child.kill().expect("SIGKILL");
-    let status = server.child.wait().unwrap();
+    server.child.0.kill().expect("SIGKILL");
+    let status = server.child.0.wait().unwrap();
     assert!(!status.success(), "killed, not exited: {status:?}");
     drop(server);
     // Longer than the 3 s lease: without the grace period, l2 would expire at once.
@@ -280,12 +257,12 @@ fn a_sigkilled_server_restarts_with_every_row_and_the_lease_goes_on() {
 
     // SIGTERM: a graceful stop, exit status 0.
     let mut server = server;
-    let pid = server.child.id().to_string();
+    let pid = server.child.0.id().to_string();
     assert!(Command::new("kill")
         .args(["-TERM", &pid])
         .status()
         .unwrap()
         .success());
-    let status = server.child.wait().unwrap();
+    let status = server.child.0.wait().unwrap();
     assert!(status.success(), "{status:?}");
 }

@@ -16,9 +16,9 @@ use icod_server::store::leases::WorkerInfo;
 use icod_server::store::metrics::Point;
 use icod_server::store::tokens::Role;
 use icod_server::store::Store;
-use icod_server::{Application, Config};
 use serde::Serialize;
-use tokio_util::sync::CancellationToken;
+
+use super::bench_orchestrator::{percentile, InProcessServer};
 
 #[derive(Debug, Args)]
 pub struct DashboardArgs {
@@ -140,31 +140,12 @@ async fn seed(store: &Store, args: &DashboardArgs) -> anyhow::Result<(String, St
     Ok((chain, stage))
 }
 
-fn percentile(sorted: &[f64], p: f64) -> f64 {
-    let i = ((sorted.len() as f64 - 1.0) * p).round() as usize;
-    sorted[i.min(sorted.len() - 1)]
-}
-
 async fn bench(args: &DashboardArgs) -> anyhow::Result<Results> {
-    let dir = tempfile::tempdir().context("creating a data directory")?;
     let admin = "icod-bench-dashboard-admin".to_string();
-    let config = Config {
-        bind: "127.0.0.1:0".parse().expect("a valid address"),
-        data_dir: dir.path().to_path_buf(),
-        admin_token: Some(admin.clone()),
-        ..Config::default()
-    };
-    let db = config.database_url();
-    let app = Application::build(config).await?;
-    let url = format!("http://{}", app.local_addr());
-    let shutdown = CancellationToken::new();
-    let server = {
-        let s = shutdown.clone();
-        tokio::spawn(async move { app.run_until(async move { s.cancelled().await }).await })
-    };
-    let store = Store::open(&db).await?;
+    let server = InProcessServer::start(&admin).await?;
+    let (url, store) = (server.url.clone(), &server.store);
     let started = Instant::now();
-    let (chain, stage) = seed(&store, args).await?;
+    let (chain, stage) = seed(store, args).await?;
     let seed_seconds = started.elapsed().as_secs_f64();
 
     let client = reqwest::Client::new();
@@ -205,9 +186,8 @@ async fn bench(args: &DashboardArgs) -> anyhow::Result<Results> {
             p99_ms: percentile(&ms, 0.99),
         });
     }
-    shutdown.cancel();
-    server.await??;
     let points = store.stats().await?.metric_points;
+    server.stop().await?;
     Ok(Results {
         chains: args.chains,
         points: points as usize,

@@ -130,7 +130,51 @@ async fn worker(
     }
 }
 
-fn percentile(sorted: &[f64], p: f64) -> f64 {
+/// A real server on a loopback port with a temporary data dir, in this process, and a second
+/// handle on its store for seeding: what the benches measure against.
+pub(super) struct InProcessServer {
+    pub url: String,
+    pub store: Store,
+    shutdown: CancellationToken,
+    served: tokio::task::JoinHandle<Result<(), icod_server::StartError>>,
+    _dir: tempfile::TempDir,
+}
+
+impl InProcessServer {
+    pub async fn start(admin: &str) -> anyhow::Result<Self> {
+        let dir = tempfile::tempdir().context("creating a data directory")?;
+        let config = Config {
+            bind: "127.0.0.1:0".parse().expect("a valid address"),
+            data_dir: dir.path().to_path_buf(),
+            admin_token: Some(admin.to_string()),
+            ..Config::default()
+        };
+        let db = config.database_url();
+        let app = Application::build(config).await?;
+        let url = format!("http://{}", app.local_addr());
+        let shutdown = CancellationToken::new();
+        let served = {
+            let s = shutdown.clone();
+            tokio::spawn(async move { app.run_until(async move { s.cancelled().await }).await })
+        };
+        let store = Store::open(&db).await?;
+        Ok(InProcessServer {
+            url,
+            store,
+            shutdown,
+            served,
+            _dir: dir,
+        })
+    }
+
+    pub async fn stop(self) -> anyhow::Result<()> {
+        self.shutdown.cancel();
+        self.served.await.context("the server task panicked")??;
+        Ok(())
+    }
+}
+
+pub(super) fn percentile(sorted: &[f64], p: f64) -> f64 {
     let i = ((sorted.len() as f64 - 1.0) * p).round() as usize;
     sorted[i.min(sorted.len() - 1)]
 }
@@ -157,23 +201,9 @@ pub fn run(args: OrchestratorArgs) -> anyhow::Result<()> {
 }
 
 async fn bench(args: &OrchestratorArgs) -> anyhow::Result<Results> {
-    let dir = tempfile::tempdir().context("creating a data directory")?;
     let admin = "icod-bench-orchestrator-admin".to_string();
-    let config = Config {
-        bind: "127.0.0.1:0".parse().expect("a valid address"),
-        data_dir: dir.path().to_path_buf(),
-        admin_token: Some(admin.clone()),
-        ..Config::default()
-    };
-    let db = config.database_url();
-    let app = Application::build(config).await?;
-    let url = format!("http://{}", app.local_addr());
-    let shutdown = CancellationToken::new();
-    let server = {
-        let s = shutdown.clone();
-        tokio::spawn(async move { app.run_until(async move { s.cancelled().await }).await })
-    };
-    let store = Store::open(&db).await?;
+    let server = InProcessServer::start(&admin).await?;
+    let (url, store) = (server.url.clone(), &server.store);
     let token = store
         .create_token("bench workers", Role::Worker)
         .await?
@@ -240,8 +270,7 @@ async fn bench(args: &OrchestratorArgs) -> anyhow::Result<Results> {
     for w in workers {
         w.await.context("a simulated worker panicked")??;
     }
-    shutdown.cancel();
-    server.await.context("the server task panicked")??;
+    server.stop().await?;
 
     latencies.sort_by(f64::total_cmp);
     let seconds = match (first, last) {
