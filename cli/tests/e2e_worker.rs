@@ -352,6 +352,8 @@ fn a_server_killed_mid_stage_restarts_and_the_chain_completes_with_every_metric(
     let after = rt
         .block_on(client.stage_metrics(&s1, &[], 100_000))
         .unwrap();
+    // Nor stored twice: a batch resent after the restart is taken once.
+    assert_eq!(after.series["loss"].total, iterations, "{}", logs(&[&log1]));
     let (before, after) = (rows(&before), rows(&after));
     let lost: Vec<_> = before.difference(&after).collect();
     assert!(lost.is_empty(), "rows lost in the restart: {lost:?}");

@@ -54,6 +54,7 @@ struct MetricsBatch {
 
 #[derive(Debug, Serialize, utoipa::ToSchema)]
 struct Stored {
+    /// Points new to this lease; a point it already stored (a resent batch) is not counted.
     stored: usize,
 }
 

@@ -34,15 +34,19 @@ impl Store {
         Ok(row.is_some())
     }
 
-    /// Stores a batch if the lease is current: all points or none.
+    /// Stores a batch if the lease is current: all points or none. A point this lease already
+    /// stored (same key and iteration: a resent batch) is not stored again; returns how many
+    /// were new.
     pub async fn insert_metrics(&self, lease_id: &str, points: &[Point]) -> StoreResult<usize> {
         let mut tx = self.write().await?;
         let now = now_ms();
         let fenced = fence(&mut tx, lease_id, now).await?;
+        let mut stored = 0;
         for p in points {
-            sqlx::query(
+            stored += sqlx::query(
                 "INSERT INTO metrics (stage_id, lease_id, attempt, iteration, key, value, received_at)
-                 VALUES (?1, ?2, ?3, ?4, ?5, ?6, ?7)",
+                 VALUES (?1, ?2, ?3, ?4, ?5, ?6, ?7)
+                 ON CONFLICT (lease_id, key, iteration) DO NOTHING",
             )
             .bind(&fenced.stage_id)
             .bind(lease_id)
@@ -52,7 +56,8 @@ impl Store {
             .bind(p.value)
             .bind(now)
             .execute(&mut *tx)
-            .await?;
+            .await?
+            .rows_affected() as usize;
         }
         let events =
             points
@@ -64,10 +69,10 @@ impl Store {
                     stage_id: fenced.stage_id.clone(),
                     lease_id: lease_id.to_string(),
                     iteration,
-                    points: points.len(),
+                    points: stored,
                 });
         self.commit(tx, events.into_iter().collect()).await?;
-        Ok(points.len())
+        Ok(stored)
     }
 
     /// The stage's series for `keys` (all keys when empty), each downsampled to at most

@@ -92,3 +92,29 @@ async fn series_are_downsampled_to_max_points_keeping_first_and_last() {
     );
     assert_eq!(few["series"]["nothing"]["total"], 0);
 }
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_resent_batch_is_not_stored_twice() {
+    let app = spawn_app().await;
+    let wt = app.token("worker").await;
+    let w = app.register(&wt, "w").await;
+    app.submit(spec("resend", &["L"])).await;
+    let g = app.lease(&wt, &w, 1).await.unwrap();
+    let l = g["lease_id"].as_str().unwrap();
+    let batch = |from: i64| {
+        let points: Vec<_> = (from..from + 10)
+            .map(|it| json!({"iteration": it, "key": "loss", "value": it as f64}))
+            .collect();
+        json!({ "points": points })
+    };
+    let path = format!("/api/v1/leases/{l}/metrics");
+    let r = app.post(&path, &wt, batch(0)).await;
+    assert_eq!(r.body["stored"], 10);
+    // The same batch again (its answer was lost), then one overlapping it by half.
+    let r = app.post(&path, &wt, batch(0)).await;
+    assert_eq!(r.status, StatusCode::OK);
+    assert_eq!(r.body["stored"], 0);
+    let r = app.post(&path, &wt, batch(5)).await;
+    assert_eq!(r.body["stored"], 5);
+    assert_eq!(app.counts().await["metrics"], 15);
+}
