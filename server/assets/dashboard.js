@@ -51,7 +51,7 @@ const icod = (() => {
 
   // Which chart a series belongs to, by its key (see the stage runners' metric names).
   function groupOf(key) {
-    if (/(^|\/)val_(seen|unseen)\/(sr|spl|ndtw)$/.test(key)) return "validation";
+    if (/(^|\/)val_unseen\/(sr|spl|ndtw)$/.test(key)) return "validation";
     if (/(^|\/)lambda\//.test(key)) return "lambda";
     if (/(^|\/)kd\//.test(key)) return "kd";
     if (/(^|\/)gamma$/.test(key)) return "gamma";
