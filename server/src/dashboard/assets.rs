@@ -10,22 +10,22 @@ const FILES: [(&str, &str, &str); 4] = [
     (
         "uplot.js",
         "text/javascript; charset=utf-8",
-        include_str!("../../assets/vendor/uplot/uPlot.iife.min.js"),
+        include_str!("../../../web/assets/vendor/uplot/uPlot.iife.min.js"),
     ),
     (
         "uplot.css",
         "text/css; charset=utf-8",
-        include_str!("../../assets/vendor/uplot/uPlot.min.css"),
+        include_str!("../../../web/assets/vendor/uplot/uPlot.min.css"),
     ),
     (
         "dashboard.js",
         "text/javascript; charset=utf-8",
-        include_str!("../../assets/dashboard.js"),
+        include_str!("../../../web/assets/dashboard.js"),
     ),
     (
         "dashboard.css",
         "text/css; charset=utf-8",
-        include_str!("../../assets/dashboard.css"),
+        include_str!("../../../web/assets/dashboard.css"),
     ),
 ];
 

@@ -1,6 +1,6 @@
 //! The web dashboard at `/`: server-rendered pages (minijinja templates compiled into the
 //! binary), live over the SSE stream `/api/v1/events`, with learning curves drawn in the
-//! browser by uPlot (vendored under `server/assets/vendor/uplot`, MIT) from the API's
+//! browser by uPlot (vendored under `web/assets/vendor/uplot`, MIT) from the API's
 //! downsampled series. Nothing to build on a fresh machine: templates and assets are
 //! `include_str!`ed.
 //!
@@ -38,11 +38,26 @@ fn templates() -> &'static Environment<'static> {
     ENV.get_or_init(|| {
         let mut env = Environment::new();
         for (name, source) in [
-            ("base.html", include_str!("../../templates/base.html")),
-            ("login.html", include_str!("../../templates/login.html")),
-            ("chains.html", include_str!("../../templates/chains.html")),
-            ("chain.html", include_str!("../../templates/chain.html")),
-            ("workers.html", include_str!("../../templates/workers.html")),
+            (
+                "base.html",
+                include_str!("../../../web/templates/base.html"),
+            ),
+            (
+                "login.html",
+                include_str!("../../../web/templates/login.html"),
+            ),
+            (
+                "chains.html",
+                include_str!("../../../web/templates/chains.html"),
+            ),
+            (
+                "chain.html",
+                include_str!("../../../web/templates/chain.html"),
+            ),
+            (
+                "workers.html",
+                include_str!("../../../web/templates/workers.html"),
+            ),
         ] {
             env.add_template(name, source)
                 .unwrap_or_else(|e| panic!("template {name}: {e}"));
