@@ -230,3 +230,48 @@ async fn an_open_dashboard_reads_without_a_token_but_does_not_act() {
         .await;
     assert_eq!(r.status, StatusCode::FORBIDDEN, "{:?}", r.body);
 }
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn iterations_per_second_and_eta_come_from_when_points_arrived() {
+    let app = spawn_app().await;
+    let wt = app.token("worker").await;
+    let w = app.register(&wt, "w-rate").await;
+    let mut s = spec("rate", &["L"]);
+    s["s1"]["iterations"] = json!(100);
+    let chain = app.submit(s).await;
+    let id = chain["id"].as_str().unwrap();
+    let g = app.lease(&wt, &w, 1).await.unwrap();
+    let lease = g["lease_id"].as_str().unwrap();
+    let points: Vec<_> = (1..=21)
+        .map(|it| json!({"iteration": it, "key": "loss", "value": 1.0}))
+        .collect();
+    let r = app
+        .post(
+            &format!("/api/v1/leases/{lease}/metrics"),
+            &wt,
+            json!({ "points": points }),
+        )
+        .await;
+    assert_eq!(r.status, StatusCode::OK);
+    // As if iteration i had arrived (21 − i) × 2 s ago: 20 iterations in 40 s, 0.5 it/s, and
+    // 79 iterations left: 158 s.
+    let pool = sqlx::SqlitePool::connect(&format!("sqlite://{}", app.db_path().display()))
+        .await
+        .unwrap();
+    sqlx::query("UPDATE metrics SET received_at = received_at - (21 - iteration) * 2000")
+        .execute(&pool)
+        .await
+        .unwrap();
+    pool.close().await;
+    let (_, boxes) = html(&app, &format!("/chains/{id}?fragment=boxes"), Some(ADMIN)).await;
+    assert!(boxes.contains(r#"data-iteration="21">21 / 100"#), "{boxes}");
+    assert!(boxes.contains("0.50 it/s"), "{boxes}");
+    assert!(boxes.contains("ETA 2 min 38 s"), "{boxes}");
+    assert!(boxes.contains("on w-rate"), "{boxes}");
+    let (_, workers) = html(&app, "/workers", Some(ADMIN)).await;
+    assert!(
+        workers.contains(r#"data-worker="w-rate" data-status="busy""#),
+        "{workers}"
+    );
+    assert!(workers.contains("<td>0.50</td>"), "{workers}");
+}
