@@ -299,36 +299,38 @@ pub async fn workers(
     }
 }
 
-fn back_to(id: &str) -> Response {
-    (StatusCode::SEE_OTHER, [(LOCATION, format!("/chains/{id}"))]).into_response()
+/// What an admin can do to a chain from its page.
+#[derive(Debug, Clone, Copy, Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum Verb {
+    Cancel,
+    Pause,
+    Resume,
+    Retry,
 }
 
-pub async fn cancel(
+/// `POST /chains/{id}/{verb}` from the page's buttons: does it, then back to the chain.
+pub async fn act(
     State(state): State<AppState>,
     _: AdminViewer,
-    Path(id): Path<Uuid>,
+    Path((id, verb)): Path<(Uuid, Verb)>,
 ) -> Response {
     let id = id.to_string();
-    match state.store.cancel_chain(&id).await {
+    let store = &state.store;
+    let done = match verb {
+        Verb::Cancel => store.cancel_chain(&id).await,
+        Verb::Pause => store.pause_chain(&id).await,
+        Verb::Resume => store.resume_chain(&id).await,
+        Verb::Retry => store.retry_chain(&id).await.map(|_| ()),
+    };
+    match done {
         Ok(()) => {
-            tracing::info!(%id, "chain canceled from the dashboard");
-            back_to(&id)
-        }
-        Err(e) => store_error(e),
-    }
-}
-
-pub async fn retry(
-    State(state): State<AppState>,
-    _: AdminViewer,
-    Path(id): Path<Uuid>,
-) -> Response {
-    let id = id.to_string();
-    match state.store.retry_chain(&id).await {
-        Ok(n) => {
-            tracing::info!(%id, stages = n, "failed stages requeued from the dashboard");
-            state.ready.notify_waiters();
-            back_to(&id)
+            tracing::info!(%id, ?verb, "chain changed from the dashboard");
+            if matches!(verb, Verb::Resume | Verb::Retry) {
+                // Stages may be ready now: wake the long-polling workers.
+                state.ready.notify_waiters();
+            }
+            (StatusCode::SEE_OTHER, [(LOCATION, format!("/chains/{id}"))]).into_response()
         }
         Err(e) => store_error(e),
     }

@@ -169,6 +169,12 @@ async fn reading_needs_a_token_and_acting_needs_an_admin() {
     assert!(r.text().await.unwrap().contains("admin token"));
     let r = app.get(&format!("/api/v1/chains/{id}"), ADMIN).await;
     assert_eq!(r.body["status"], "queued");
+    for (verb, status) in [("pause", "paused"), ("resume", "queued")] {
+        let r = act(ADMIN, verb).await.unwrap();
+        assert_eq!(r.status(), StatusCode::SEE_OTHER, "{verb}");
+        let r = app.get(&format!("/api/v1/chains/{id}"), ADMIN).await;
+        assert_eq!(r.body["status"], status, "after {verb}");
+    }
     let r = act(ADMIN, "cancel").await.unwrap();
     assert_eq!(r.status(), StatusCode::SEE_OTHER);
     let r = app.get(&format!("/api/v1/chains/{id}"), ADMIN).await;
