@@ -134,6 +134,47 @@ async fn boxes(c: &Client) -> Vec<(String, String)> {
     serde_json::from_value(v).unwrap()
 }
 
+/// The text and `data-status` of the element matching `css`, once it exists, read in one
+/// script: live parts of a page are replaced as events arrive, so an element handle held
+/// across two WebDriver calls can go stale.
+async fn read_live(c: &Client, css: &str) -> (String, String) {
+    let sel = serde_json::to_string(css).unwrap();
+    wait_js(
+        c,
+        css,
+        Duration::from_secs(30),
+        &format!("return document.querySelector({sel}) !== null;"),
+    )
+    .await;
+    let v = js(
+        c,
+        &format!(
+            "const e = document.querySelector({sel}); return [e.innerText, e.dataset.status || ''];"
+        ),
+    )
+    .await;
+    serde_json::from_value(v).unwrap()
+}
+
+/// Clicks the element matching `css` like a user, trying again when a live refresh replaced
+/// it between finding and clicking.
+async fn click_live(c: &Client, css: &str) {
+    for attempt in 0.. {
+        let clicked = match c.find(Locator::Css(css)).await {
+            Ok(e) => e.click().await,
+            Err(e) => Err(e),
+        };
+        match clicked {
+            Ok(()) => return,
+            Err(e) if attempt < 20 => {
+                eprintln!("clicking {css}: {e}; again");
+                tokio::time::sleep(Duration::from_millis(100)).await;
+            }
+            Err(e) => panic!("clicking {css}: {e}"),
+        }
+    }
+}
+
 fn http() -> reqwest::Client {
     reqwest::Client::builder()
         .redirect(reqwest::redirect::Policy::none())
@@ -289,42 +330,23 @@ async fn the_chain_page_follows_a_running_chain_and_cancels_it() {
     screenshot(c, "chain-running").await;
 
     c.goto(&format!("{url}/")).await.unwrap();
-    let row = c
-        .wait()
-        .for_element(Locator::Css(&format!("tr[data-chain-id=\"{id}\"]")))
-        .await
-        .unwrap();
-    let text = row.text().await.unwrap();
-    assert!(
-        text.contains("running") && text.contains("s1:L on w1"),
-        "{text}"
-    );
+    let (text, status) = read_live(c, &format!("tr[data-chain-id=\"{id}\"]")).await;
+    assert_eq!(status, "running");
+    assert!(text.contains("s1:L on w1"), "{text}");
     assert!(text.contains("0/3"), "{text}");
     screenshot(c, "chains").await;
 
     c.goto(&format!("{url}/workers")).await.unwrap();
-    let row = c
-        .wait()
-        .for_element(Locator::Css("tr[data-worker=\"w1\"]"))
-        .await
-        .unwrap();
-    assert_eq!(
-        row.attr("data-status").await.unwrap().as_deref(),
-        Some("busy")
-    );
-    assert!(row.text().await.unwrap().contains("s1:L"));
+    let (text, status) = read_live(c, "tr[data-worker=\"w1\"]").await;
+    assert_eq!(status, "busy");
+    assert!(text.contains("s1:L"), "{text}");
     screenshot(c, "workers").await;
 
     // Cancel from the page: the worker stops within a heartbeat.
     c.goto(&format!("{url}/chains/{id}")).await.unwrap();
     c.wait().for_element(Locator::Css("#cancel")).await.unwrap();
     js(c, "window.confirm = () => true; return true;").await;
-    c.find(Locator::Css("#cancel"))
-        .await
-        .unwrap()
-        .click()
-        .await
-        .unwrap();
+    click_live(c, "#cancel").await;
     wait_js(
         c,
         "the chain shown canceled",
@@ -437,12 +459,7 @@ async fn a_finished_chain_shows_the_models_table_of_the_api() {
     assert!(blob.headers().contains_key("x-icod-sha256"));
     // Clicking another stage shows its curves without leaving the page.
     js(c, "window.__same_page = 7; return true;").await;
-    c.find(Locator::Css(".stage[data-stage=\"s1:L\"]"))
-        .await
-        .unwrap()
-        .click()
-        .await
-        .unwrap();
+    click_live(c, ".stage[data-stage=\"s1:L\"]").await;
     wait_js(
         c,
         "S1's validation curve",
