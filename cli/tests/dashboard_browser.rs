@@ -238,6 +238,8 @@ async fn the_chain_page_follows_a_running_chain_and_cancels_it() {
     let c = &b.client;
     c.goto(&format!("{url}/chains/{id}")).await.unwrap();
     c.wait().for_element(Locator::Css("#login")).await.unwrap();
+    let (asked, _) = read_live(c, "#login-message").await;
+    assert!(asked.contains("needs a token"), "{asked}");
     screenshot(c, "login").await;
     let field = c.find(Locator::Css("input[name=token]")).await.unwrap();
     field.send_keys("not-a-token").await.unwrap();
@@ -247,12 +249,14 @@ async fn the_chain_page_follows_a_running_chain_and_cancels_it() {
         .click()
         .await
         .unwrap();
-    let msg = c
-        .wait()
-        .for_element(Locator::Css("#login-message"))
-        .await
-        .unwrap();
-    assert!(msg.text().await.unwrap().contains("not a valid token"));
+    // N.B. the first login page has a message too ("needs a token"): wait for the new one.
+    wait_js(
+        c,
+        "the wrong token refused",
+        Duration::from_secs(10),
+        "return (document.getElementById('login-message')?.innerText || '').includes('not a valid token');",
+    )
+    .await;
     let field = c.find(Locator::Css("input[name=token]")).await.unwrap();
     field.send_keys(ADMIN).await.unwrap();
     c.find(Locator::Css("#login button"))
