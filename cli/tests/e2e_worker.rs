@@ -242,40 +242,20 @@ fn first_reported_iteration(log: &Path) -> usize {
 
 #[test]
 fn a_stage_whose_worker_is_killed_resumes_on_another_worker() {
-    let tmp = tempfile::tempdir().unwrap();
-    let data = tmp.path().join("server");
-    let (_server, url) = start_server(&data);
-    let token = worker_token(&data);
-    let spec_file = tmp.path().join("long.toml");
-    std::fs::write(&spec_file, long_tiny(60)).unwrap();
-    let (mut w1, log1) = start_worker(&url, &token, "w1", tmp.path());
-    let id = submit(&spec_file, &url, ADMIN);
-
-    let client = icod_worker::Client::new(&url, ADMIN).unwrap();
-    let rt = runtime();
-    let s1 = rt.block_on(client.chain(&id)).unwrap().stages[0].id.clone();
-    wait_until(
-        "a resume checkpoint",
-        Duration::from_secs(120),
-        &[&log1],
-        || {
-            let cps = rt.block_on(client.stage_checkpoints(&s1)).unwrap();
-            cps.iter().any(|c| c.kind == "resume")
-        },
-    );
+    let mut r = start_long_chain(60);
     // SIGKILL: no chance to report anything.
-    w1.0.kill().unwrap();
-    w1.0.wait().unwrap();
-    let (_w2, log2) = start_worker(&url, &token, "w2", tmp.path());
+    r.worker.0.kill().unwrap();
+    r.worker.0.wait().unwrap();
+    let (_w2, log2) = start_worker(&r.url, &r.token, "w2", r.tmp.path());
     wait_for_chain(
-        &url,
+        &r.url,
         ADMIN,
-        &id,
+        &r.id,
         3,
         Duration::from_secs(180),
-        &[&log1, &log2],
+        &[&r.log, &log2],
     );
-    let detail = rt.block_on(client.chain(&id)).unwrap();
+    let detail = r.rt.block_on(r.client.chain(&r.id)).unwrap();
     assert!(
         detail.stages[0].attempt >= 2,
         "S1 ended before the kill: {:?}",
@@ -379,8 +359,9 @@ fn a_server_killed_mid_stage_restarts_and_the_chain_completes_with_every_metric(
 /// Starts a server, one worker and the long chain; returns once the worker has uploaded a
 /// resume checkpoint of S1 (so it is mid-stage).
 struct Running {
-    _tmp: tempfile::TempDir,
+    tmp: tempfile::TempDir,
     _server: Proc,
+    token: String,
     url: String,
     worker: Proc,
     log: PathBuf,
@@ -390,13 +371,13 @@ struct Running {
     rt: tokio::runtime::Runtime,
 }
 
-fn start_long_chain() -> Running {
+fn start_long_chain(s1_iterations: usize) -> Running {
     let tmp = tempfile::tempdir().unwrap();
     let data = tmp.path().join("server");
     let (server, url) = start_server(&data);
     let token = worker_token(&data);
     let spec_file = tmp.path().join("long.toml");
-    std::fs::write(&spec_file, long_tiny(400)).unwrap();
+    std::fs::write(&spec_file, long_tiny(s1_iterations)).unwrap();
     let (worker, log) = start_worker(&url, &token, "w1", tmp.path());
     let id = submit(&spec_file, &url, ADMIN);
     let client = icod_worker::Client::new(&url, ADMIN).unwrap();
@@ -412,8 +393,9 @@ fn start_long_chain() -> Running {
         },
     );
     Running {
-        _tmp: tmp,
+        tmp,
         _server: server,
+        token,
         url,
         worker,
         log,
@@ -426,7 +408,7 @@ fn start_long_chain() -> Running {
 
 #[test]
 fn cancel_stops_the_running_worker_within_a_heartbeat() {
-    let r = start_long_chain();
+    let r = start_long_chain(400);
     let out = ok(
         run(&["cancel", &r.id, "--server", &r.url, "--token", ADMIN]),
         "icod cancel",
@@ -444,7 +426,7 @@ fn cancel_stops_the_running_worker_within_a_heartbeat() {
 
 #[test]
 fn sigterm_uploads_a_resume_checkpoint_and_exits() {
-    let mut r = start_long_chain();
+    let mut r = start_long_chain(400);
     let before =
         r.rt.block_on(r.client.stage_checkpoints(&r.s1))
             .unwrap()

@@ -19,6 +19,7 @@ use crate::state::AppState;
 use crate::store::chains::{ChainDetail, CHAIN_STATUSES};
 use crate::store::checkpoints::Checkpoint;
 use crate::store::dashboard::StageProgress;
+use crate::store::report::chain_models;
 use crate::store::{ms, StoreError};
 
 /// Chains per page of the list.
@@ -166,21 +167,20 @@ pub async fn chain(
         Err(e) => return store_error(e),
     };
     let stages = stage_views(&detail, &progress);
-    let models: Vec<&str> = detail.spec["chain"]
-        .as_array()
-        .map(|a| a.iter().filter_map(|m| m.as_str()).collect())
-        .unwrap_or_default();
+    let models = chain_models(&detail.spec);
     let first: Vec<&StageView> = stages.iter().filter(|s| s.kind == "s1").collect();
     let links: Vec<Link> = models
         .windows(2)
         .map(|pair| Link {
-            from: pair[0],
-            to: pair[1],
+            from: &pair[0],
+            to: &pair[1],
             stages: detail
                 .stages
                 .iter()
                 .zip(&stages)
-                .filter(|(s, _)| s.teacher == pair[0] && s.student.as_deref() == Some(pair[1]))
+                .filter(|(s, _)| {
+                    s.teacher == pair[0] && s.student.as_deref() == Some(pair[1].as_str())
+                })
                 .map(|(_, v)| v)
                 .collect(),
         })

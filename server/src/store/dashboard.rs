@@ -12,6 +12,7 @@ use std::collections::{BTreeMap, HashMap};
 use serde::Serialize;
 
 use super::chains::{ChainDetail, Stage};
+use super::report::chain_models;
 use super::{now_ms, Store, StoreResult};
 
 /// How far back the iteration rate looks.
@@ -151,15 +152,8 @@ impl Store {
             .map(|(id, name, status, created_at, spec)| {
                 let mine: Vec<_> = stages.iter().filter(|s| &s.0 == id).collect();
                 let running = mine.iter().find(|s| s.2 == "running");
-                let models: Vec<String> = serde_json::from_str::<serde_json::Value>(spec)
-                    .ok()
-                    .and_then(|v| {
-                        v["chain"].as_array().map(|a| {
-                            a.iter()
-                                .filter_map(|m| m.as_str().map(String::from))
-                                .collect()
-                        })
-                    })
+                let models = serde_json::from_str::<serde_json::Value>(spec)
+                    .map(|v| chain_models(&v))
                     .unwrap_or_default();
                 ChainRow {
                     id: id.clone(),

@@ -150,6 +150,18 @@ impl Points {
     }
 }
 
+/// The model names of a stored spec, in chain order (empty for a spec without a chain).
+pub(crate) fn chain_models(spec: &serde_json::Value) -> Vec<String> {
+    spec["chain"]
+        .as_array()
+        .map(|a| {
+            a.iter()
+                .filter_map(|m| m.as_str().map(String::from))
+                .collect()
+        })
+        .unwrap_or_default()
+}
+
 /// The stage whose rows (checkpoints, points) stand for `stage`'s.
 fn source(stage: &Stage) -> &str {
     stage.cached_from.as_deref().unwrap_or(&stage.id)
@@ -162,14 +174,7 @@ fn touches(stage: &Stage, model: &str) -> bool {
 impl Store {
     /// The report tables of a chain (see the module docs for the rules).
     pub async fn chain_report(&self, chain: &ChainDetail) -> StoreResult<ChainReport> {
-        let models: Vec<String> = chain.spec["chain"]
-            .as_array()
-            .map(|a| {
-                a.iter()
-                    .filter_map(|m| m.as_str().map(String::from))
-                    .collect()
-            })
-            .unwrap_or_default();
+        let models = chain_models(&chain.spec);
         let mut report = ChainReport::default();
         for model in &models {
             if let Some(row) = self.model_row(chain, model).await? {
