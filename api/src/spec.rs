@@ -143,6 +143,19 @@ pub struct StageSettings {
     /// off-path states whose expert targets the instruction does not describe, which stalls
     /// learning from scratch (measured on the demo houses). 0 = the paper's mix from the start.
     pub teacher_forcing_only: usize,
+    /// The first this many iterations are grounding pre-training (`train::grounding` in
+    /// icod-distill): each view of a reference path learns which instruction of the batch
+    /// describes it, through the cross-modal encoders' first cross-attention. A light stand-in
+    /// for the pre-trained weights the paper's teachers start from. Counted in `iterations`.
+    /// S1 only; 0 = none.
+    pub grounding_iterations: usize,
+    /// Episodes per grounding batch: each view is told apart from the other instructions.
+    pub grounding_batch_size: usize,
+    /// Each batch is split into this many shards, rolled out and back-propagated on as many
+    /// threads, their gradients summed: data parallelism over a machine's cores. A run's
+    /// numbers depend on it (each shard has its own RNG stream), not on the cores there are.
+    /// S1 only; 1 = one thread.
+    pub shards: usize,
     /// Decisions per episode at most (R2R: 15).
     pub max_action_len: usize,
     /// Validate every this many iterations (and at the end).
@@ -168,6 +181,9 @@ impl Default for StageSettings {
             teacher_forcing_weight: 0.2,
             sample_weight: 1.0,
             teacher_forcing_only: 0,
+            grounding_iterations: 0,
+            grounding_batch_size: 64,
+            shards: 1,
             max_action_len: 15,
             eval_every: 100,
             eval_batch_size: 64,
@@ -383,6 +399,36 @@ impl StageSettings {
                     format!("must be a finite number ≥ 0, got {v}"),
                 ));
             }
+        }
+        if !(1..=64).contains(&self.shards) {
+            return Err(err(f("shards"), "must be in 1..=64"));
+        }
+        if self.shards > 1 && at != "s1" {
+            return Err(err(
+                f("shards"),
+                "only S1 splits its batches into shards so far; use 1",
+            ));
+        }
+        if self.grounding_iterations > 0 && at != "s1" {
+            return Err(err(
+                f("grounding_iterations"),
+                "only S1 pre-trains grounding: the other stages' students learn it from their teachers' attention (MAKD)",
+            ));
+        }
+        if self.grounding_iterations >= self.iterations {
+            return Err(err(
+                f("grounding_iterations"),
+                format!(
+                    "must be less than iterations ({}): imitation learning needs at least one",
+                    self.iterations
+                ),
+            ));
+        }
+        if self.grounding_iterations > 0 && !(2..=MAX_BATCH).contains(&self.grounding_batch_size) {
+            return Err(err(
+                f("grounding_batch_size"),
+                format!("must be in 2..={MAX_BATCH}: a view is told apart from the others"),
+            ));
         }
         if !(self.max_grad_norm.is_finite() && self.max_grad_norm > 0.0) {
             return Err(err(f("max_grad_norm"), "must be a finite number > 0"));
@@ -615,6 +661,28 @@ iterations = 10
             assert_eq!(&e.field, field, "{edit}: {e}");
             assert!(e.message.contains(words), "{edit}: {e}");
         }
+        let e = ChainSpec::from_toml(&DEMO.replace(
+            "iterations = 10",
+            "iterations = 10\ngrounding_iterations = 10",
+        ))
+        .unwrap_err();
+        assert_eq!(e.field, "s1.grounding_iterations");
+        assert!(e.message.contains("less than iterations (10)"), "{e}");
+        let e = ChainSpec::from_toml(&DEMO.replace(
+            "iterations = 10",
+            "iterations = 10\ngrounding_iterations = 2\ngrounding_batch_size = 1",
+        ))
+        .unwrap_err();
+        assert_eq!(e.field, "s1.grounding_batch_size");
+        let e = with("[s2]\ngrounding_iterations = 5").unwrap_err();
+        assert_eq!(e.field, "s2.grounding_iterations");
+        assert!(e.message.contains("only S1"), "{e}");
+        let ok = ChainSpec::from_toml(&DEMO.replace(
+            "iterations = 10",
+            "iterations = 10\ngrounding_iterations = 9\ngrounding_batch_size = 2",
+        ))
+        .unwrap();
+        assert_eq!(ok.s1.grounding_iterations, 9);
         let e =
             ChainSpec::from_toml(&DEMO.replace("seed = 1", "seed = 1\nnoise = -0.5")).unwrap_err();
         assert_eq!(e.field, "dataset.synthetic.noise");

@@ -212,3 +212,51 @@ fn teacher_forcing_only_phase_skips_the_sampling_rollout() {
     let mix = 0.2 * tf[2].1 + rep.series("loss/sample")[0].1;
     assert!((loss[2].1 - mix).abs() < 1e-5, "{} vs {mix}", loss[2].1);
 }
+
+#[test]
+fn shards_compute_the_same_loss_and_step_as_one_batch() {
+    // Without dropout, teacher forcing draws no randomness, so two shards must give the very
+    // loss and update of the whole batch: iteration 2's loss shows the first step was equal.
+    let tmp = tempfile::tempdir().unwrap();
+    let ds = small_dataset(&tmp.path().join("data"));
+    let cfg = AgentConfig {
+        dropout: 0.0,
+        ..tiny(&ds)
+    };
+    let run = |shards: usize, dir: &str| {
+        let mut rep = MemoryReporter::default();
+        let s = S1Settings {
+            shards,
+            teacher_forcing_only: 3,
+            eval_every: 3,
+            resume_every: 0,
+            ..settings(3)
+        };
+        run_s1("L", &cfg, &s, &ds, &tmp.path().join(dir), None, &mut rep).unwrap();
+        rep
+    };
+    let one = run(1, "one");
+    let two = run(2, "two");
+    let (a, b) = (one.series("loss"), two.series("loss"));
+    assert_eq!(a.len(), 3);
+    for ((_, x), (_, y)) in a.iter().zip(&b) {
+        assert!((x - y).abs() < 1e-5 * x.abs().max(1.0), "{a:?} vs {b:?}");
+    }
+    let (ga, gb) = (one.series("grad_norm"), two.series("grad_norm"));
+    assert!(
+        (ga[0].1 - gb[0].1).abs() < 1e-4 * ga[0].1,
+        "{ga:?} vs {gb:?}"
+    );
+    // With dropout the shards' own RNG streams make another, but reproducible, run.
+    let cfg = tiny(&ds);
+    let with_dropout = |dir: &str| {
+        let mut rep = MemoryReporter::default();
+        let s = S1Settings {
+            shards: 2,
+            ..settings(2)
+        };
+        run_s1("L", &cfg, &s, &ds, &tmp.path().join(dir), None, &mut rep).unwrap();
+        rep.series("loss")
+    };
+    assert_eq!(with_dropout("d1"), with_dropout("d2"));
+}

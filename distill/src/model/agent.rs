@@ -689,6 +689,79 @@ impl Agent {
     }
 }
 
+/// Word↔view matching scores `[S, B]` from pre-softmax cross-attention scores
+/// `[heads, S, B, L]`: a soft maximum (log-sum-exp) over each instruction's words, averaged over
+/// heads. High when some word of instruction b draws view s's attention.
+fn match_scores(scores: &Tensor) -> Result<Tensor> {
+    let m = scores.max_keepdim(3)?.detach();
+    let lse = (scores.broadcast_sub(&m)?.exp()?.sum_keepdim(3)?.log()? + m)?.squeeze(3)?;
+    lse.mean(0)
+}
+
+/// The cross-modal encoders' first cross-attention, scored for grounding pre-training.
+#[derive(Debug, Clone)]
+pub struct GroundingScores {
+    /// Local encoder: each navigable view against each instruction `[S, B]`.
+    pub local: Tensor,
+    /// Global encoder: each view's frontier node against each instruction `[S, B]`.
+    pub global: Tensor,
+}
+
+impl Agent {
+    /// How strongly each of S views, as a navigable view of the local encoder and as the
+    /// frontier node it shows in the global encoder, attends to some word of each of B
+    /// instructions. Grounding pre-training (see `train::grounding`) raises the score of a view
+    /// of the path against its own instruction above the others, which trains the queries and
+    /// keys the decision later reads through.
+    ///
+    /// `views [S, hidden]`: the views' panorama embeddings ([`PanoEncoding::embeds`] rows);
+    /// `angles [S, angle_dim]`: their angles relative to the agent's heading; `steps [S]` u32:
+    /// the step at which each was seen.
+    pub fn grounding_scores(
+        &self,
+        text: &TextEncoding,
+        views: &Tensor,
+        angles: &Tensor,
+        steps: &Tensor,
+    ) -> Result<GroundingScores> {
+        let (s, h) = views.dims2()?;
+        check_dims("grounding angles", angles, &[s, self.cfg.angle_dim])?;
+        check_dims("grounding steps", steps, &[s])?;
+        let text_bias =
+            (text.mask.to_dtype(DType::F32)? - 1.0)?.affine(-super::layers::MASK_BIAS, 0.0)?;
+        let local_tokens = self.local.norm.forward(
+            &(self.local.view.forward(views)? + self.local.ang.forward(angles)?)?
+                .broadcast_add(&self.local.types.row(1)?.reshape((1, h))?)?,
+        )?;
+        let steps = steps
+            .to_dtype(DType::U32)?
+            .minimum((self.global.steps.rows() - 1) as u32)?;
+        let global_tokens = self.global.norm.forward(
+            &(self.global.node.forward(views)? + self.global.steps.forward(&steps)?)?
+                .broadcast_add(&self.global.types.row(0)?.reshape((1, h))?)?,
+        )?;
+        let local = self.local.layers[0].cross().all_pair_scores(
+            &local_tokens,
+            &text.hidden,
+            &text_bias,
+        )?;
+        let global = self.global.layers[0].cross().all_pair_scores(
+            &global_tokens,
+            &text.hidden,
+            &text_bias,
+        )?;
+        Ok(GroundingScores {
+            local: match_scores(&local)?,
+            global: match_scores(&global)?,
+        })
+    }
+}
+
+#[cfg(test)]
+pub(crate) fn match_scores_for_tests(scores: &Tensor) -> Tensor {
+    match_scores(scores).unwrap()
+}
+
 #[cfg(test)]
 pub(crate) fn local_on_nodes_for_tests(
     logits: &Tensor,

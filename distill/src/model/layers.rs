@@ -175,6 +175,30 @@ impl Attention {
         let out = dropout(&self.out.forward(&ctx)?, self.dropout, train, rng)?;
         Ok((self.norm.forward(&(out + x)?)?, probs))
     }
+
+    /// Scaled pre-softmax scores of every query against every batch element's keys, with no
+    /// residual, value or dropout: `x [S, H]` queries, `kv [B, L, H]`, `bias [B, L]` additive
+    /// key mask → `[heads, S, B, L]`. Grounding pre-training trains these directly.
+    pub(crate) fn all_pair_scores(&self, x: &Tensor, kv: &Tensor, bias: &Tensor) -> Result<Tensor> {
+        let (s, _) = x.dims2()?;
+        let (b, l, _) = kv.dims3()?;
+        let q = self
+            .query
+            .forward(x)?
+            .reshape((s, self.heads, self.head_dim))?
+            .transpose(0, 1)?
+            .contiguous()?; // [heads, S, d]
+        let k = self
+            .key
+            .forward(kv)?
+            .reshape((b * l, self.heads, self.head_dim))?
+            .transpose(0, 1)?
+            .contiguous()?; // [heads, B·L, d]
+        let scores = (q.matmul(&k.t()?)? / (self.head_dim as f64).sqrt())?;
+        scores
+            .reshape((self.heads, s, b, l))?
+            .broadcast_add(&bias.unsqueeze(0)?.unsqueeze(0)?)
+    }
 }
 
 /// Position-wise feed-forward with residual and LayerNorm. Variables `intermediate.dense`,
@@ -278,6 +302,11 @@ impl CrossLayer {
         })
     }
 
+    /// The cross-attention to the instruction.
+    pub(crate) fn cross(&self) -> &Attention {
+        &self.cross
+    }
+
     #[allow(clippy::too_many_arguments)]
     pub(crate) fn forward(
         &self,
@@ -353,6 +382,53 @@ mod tests {
         let mut rng = ChaCha8Rng::seed_from_u64(0);
         let same = dropout(&x, 0.25, false, &mut rng).unwrap();
         assert_eq!(same.sum_all().unwrap().to_scalar::<f32>().unwrap(), 1024.0);
+    }
+
+    #[test]
+    fn all_pair_scores_are_the_attention_logits_of_every_pair() {
+        // Independent definition: the softmax over one instruction's words of the pair scores
+        // of view s is the attention that view would get from `forward` on that instruction.
+        let cfg = AgentConfig::preset("tiny-l").unwrap();
+        let dev = Device::Cpu;
+        let varmap = candle_nn::VarMap::new();
+        let attn =
+            Attention::new(VarBuilder::from_varmap(&varmap, DType::F32, &dev), &cfg).unwrap();
+        super::super::init::init_varmap(&varmap, &cfg, 5).unwrap();
+        let (s, b, l) = (3, 2, 5);
+        let x = Tensor::randn(0f32, 1.0, (s, cfg.hidden), &dev).unwrap();
+        let kv = Tensor::randn(0f32, 1.0, (b, l, cfg.hidden), &dev).unwrap();
+        let mask = Tensor::new(&[[1u8, 1, 1, 1, 1], [1, 1, 1, 0, 0]], &dev).unwrap();
+        let bias = key_bias(&mask)
+            .unwrap()
+            .squeeze(1)
+            .unwrap()
+            .squeeze(1)
+            .unwrap();
+        let pairs = attn.all_pair_scores(&x, &kv, &bias).unwrap();
+        assert_eq!(pairs.dims(), &[cfg.heads, s, b, l]);
+        let mut rng = ChaCha8Rng::seed_from_u64(0);
+        for bi in 0..b {
+            let kv_b = kv.narrow(0, bi, 1).unwrap();
+            let bias_b = key_bias(&mask.narrow(0, bi, 1).unwrap()).unwrap();
+            let (_, probs) = attn
+                .forward(&x.unsqueeze(0).unwrap(), &kv_b, &bias_b, false, &mut rng)
+                .unwrap(); // [1, heads, S, L]
+            let want = probs.squeeze(0).unwrap();
+            let got = candle_nn::ops::softmax(
+                &pairs.narrow(2, bi, 1).unwrap().squeeze(2).unwrap(),
+                D::Minus1,
+            )
+            .unwrap();
+            let diff = (got - want)
+                .unwrap()
+                .abs()
+                .unwrap()
+                .max_all()
+                .unwrap()
+                .to_scalar::<f32>()
+                .unwrap();
+            assert!(diff < 1e-6, "instruction {bi}: {diff}");
+        }
     }
 
     #[test]

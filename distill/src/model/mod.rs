@@ -29,7 +29,9 @@ mod knowledge;
 mod layers;
 mod timing;
 
-pub use agent::{Agent, GraphInput, PanoEncoding, PanoInput, StepOutput, TextEncoding};
+pub use agent::{
+    Agent, GraphInput, GroundingScores, PanoEncoding, PanoInput, StepOutput, TextEncoding,
+};
 pub use icod_api::agent::{
     Activation, AgentConfig, AgentSpec, ConfigError, ModuleCounts, PANO_VIEWS, PRESETS,
 };

@@ -535,3 +535,26 @@ fn several_views_of_one_node_combine_by_logsumexp() {
     assert!((mapped[0][1] + 1.0).abs() < 1e-6);
     assert_eq!(mapped[0][2], 0.0, "a node no view reaches gets a neutral 0");
 }
+
+#[test]
+fn grounding_match_scores_are_a_soft_max_over_words_averaged_over_heads() {
+    let dev = Device::Cpu;
+    // [heads 2, S 1, B 2, L 3]; instruction 1's third word is masked out.
+    let masked = MASK_BIAS_FOR_TESTS;
+    let scores = Tensor::new(
+        &[
+            [[[0.0f32, 1.0, 2.0], [3.0, 0.0, masked]]],
+            [[[1.0f32, 1.0, 1.0], [-1.0, 1.0, masked]]],
+        ],
+        &dev,
+    )
+    .unwrap();
+    let got = vec2(&super::agent::match_scores_for_tests(&scores));
+    let lse = |xs: &[f32]| xs.iter().map(|x| x.exp()).sum::<f32>().ln();
+    let want0 = (lse(&[0.0, 1.0, 2.0]) + lse(&[1.0, 1.0, 1.0])) / 2.0;
+    let want1 = (lse(&[3.0, 0.0]) + lse(&[-1.0, 1.0])) / 2.0;
+    assert!((got[0][0] - want0).abs() < 1e-5, "{got:?} vs {want0}");
+    assert!((got[0][1] - want1).abs() < 1e-5, "{got:?} vs {want1}");
+}
+
+const MASK_BIAS_FOR_TESTS: f32 = -1e9;

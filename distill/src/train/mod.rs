@@ -3,10 +3,12 @@
 pub mod checkpoint;
 pub mod data;
 pub mod distill;
+pub mod grounding;
 pub mod kd_loss;
 pub mod optim;
 pub mod reporter;
 pub mod rollout;
 pub mod s1;
+pub mod shards;
 
 pub use reporter::{CheckpointKind, MemoryReporter, MetricPoint, Reporter};

@@ -231,7 +231,7 @@ impl<'g> EpisodeMap<'g> {
 
 /// Angle features of the 36 views relative to the agent's heading: (sin, cos) of the relative
 /// heading and of the elevation.
-fn view_angles(heading: f64) -> [[f32; 4]; VIEWS] {
+pub(crate) fn view_angles(heading: f64) -> [[f32; 4]; VIEWS] {
     let mut out = [[0f32; 4]; VIEWS];
     for (i, row) in out.iter_mut().enumerate() {
         let h = (i % HEADINGS) as f64 * 2.0 * PI / HEADINGS as f64 - heading;
@@ -247,7 +247,7 @@ fn view_angles(heading: f64) -> [[f32; 4]; VIEWS] {
 }
 
 /// Token ids and mask `[B, L]` of a batch, padded with 0.
-fn text_batch(
+pub(crate) fn text_batch(
     episodes: &[&Episode],
     no_instructions: bool,
     max_len: usize,

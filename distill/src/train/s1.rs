@@ -8,16 +8,19 @@
 use std::path::{Path, PathBuf};
 
 use anyhow::Context;
-use candle::{Device, Tensor};
+use candle::backprop::GradStore;
+use candle::{Device, Tensor, Var};
 use candle_nn::VarMap;
 use rand::seq::SliceRandom;
 use rand::SeedableRng;
 use rand_chacha::ChaCha8Rng;
 
 use super::checkpoint::{load_resume, save_model, save_resume, ResumeState};
+use super::grounding::grounding_grads;
 use super::optim::{AdamW, AdamWConfig};
 use super::reporter::{CheckpointKind, MetricPoint, Reporter};
 use super::rollout::{rollout, Policy, RolloutOptions, StepRecord, MAX_ACTION_LEN};
+use super::shards::{parallel_map, shard_seeds, split, sum_grads};
 use crate::env::{Dataset, Episode};
 use crate::eval::{episode_references, evaluate, Coverage, Summary, TrajectoryRecord};
 use crate::model::{Agent, AgentConfig};
@@ -59,13 +62,6 @@ impl CeAccumulator {
         self.count += rec.active.len();
         Ok(())
     }
-
-    fn mean(self) -> candle::Result<Option<Tensor>> {
-        match self.sum {
-            Some(s) => Ok(Some((s / self.count.max(1) as f64)?)),
-            None => Ok(None),
-        }
-    }
 }
 
 /// Σ_rows −log softmax(logits)[target]. Masked logits (−1e9) get probability 0, so this is
@@ -91,7 +87,6 @@ pub fn evaluate_split(
     } else {
         episodes
     };
-    let mut rng = ChaCha8Rng::seed_from_u64(0);
     let opts = RolloutOptions {
         policy: Policy::Greedy,
         max_action_len: MAX_ACTION_LEN,
@@ -99,18 +94,19 @@ pub fn evaluate_split(
         frozen_followers: false,
         no_instructions,
     };
+    // Greedy rollouts without dropout draw no randomness, so batches are independent and run
+    // on all cores: the metrics are the same whatever the number of threads.
+    let threads = std::thread::available_parallelism().map_or(1, |n| n.get());
+    let chunks: Vec<&[Episode]> = episodes.chunks(batch_size.max(1)).collect();
     let mut trajectories = Vec::with_capacity(episodes.len());
-    for chunk in episodes.chunks(batch_size.max(1)) {
-        let batch: Vec<&Episode> = chunk.iter().collect();
-        trajectories.extend(rollout(
-            &[agent],
-            0,
-            dataset,
-            &batch,
-            opts,
-            &mut rng,
-            |_| Ok(()),
-        )?);
+    for wave in chunks.chunks(threads) {
+        for result in parallel_map(wave, |_, chunk| {
+            let batch: Vec<&Episode> = chunk.iter().collect();
+            let mut rng = ChaCha8Rng::seed_from_u64(0);
+            rollout(&[agent], 0, dataset, &batch, opts, &mut rng, |_| Ok(()))
+        }) {
+            trajectories.extend(result?);
+        }
     }
     let refs = episode_references(episodes);
     let eval = evaluate(&refs, dataset.graphs(), &trajectories, Coverage::All)?;
@@ -183,6 +179,126 @@ impl DataCursor {
     }
 }
 
+/// One iteration's imitation learning: gradients and the losses reported.
+struct ImitationStep {
+    grads: GradStore,
+    loss: f64,
+    teacher_forcing: f64,
+    sample: Option<f64>,
+}
+
+/// One shard's rollouts: cross-entropy sums and decision counts.
+struct ShardLosses {
+    teacher_forcing: CeAccumulator,
+    sample: Option<CeAccumulator>,
+}
+
+/// The teacher-forcing rollout (and, in the sampling phase, the sampling rollout) of `batch`,
+/// in `settings.shards` shards on as many threads, and the gradient of the iteration's loss:
+/// each rollout's cross-entropy averaged over all its decisions in the batch, weighted
+/// (teacher forcing alone has weight 1). Each shard back-propagates its part of that loss
+/// on its own thread; the parts sum to the whole.
+fn imitation_grads(
+    agent: &Agent,
+    vars: &[Var],
+    dataset: &Dataset,
+    batch: &[&Episode],
+    settings: &S1Settings,
+    sample_phase: bool,
+    rng: &mut ChaCha8Rng,
+) -> anyhow::Result<ImitationStep> {
+    let parts = split(batch, settings.shards);
+    let jobs: Vec<(&[&Episode], u64)> = parts
+        .iter()
+        .copied()
+        .zip(shard_seeds(rng, parts.len()))
+        .collect();
+    let opts = RolloutOptions {
+        policy: Policy::Expert,
+        max_action_len: settings.max_action_len,
+        train: true,
+        frozen_followers: false,
+        no_instructions: false,
+    };
+    let shards = parallel_map(
+        &jobs,
+        |_, &(episodes, seed)| -> candle::Result<ShardLosses> {
+            let mut rng = ChaCha8Rng::seed_from_u64(seed);
+            let mut teacher_forcing = CeAccumulator::new();
+            rollout(&[agent], 0, dataset, episodes, opts, &mut rng, |r| {
+                teacher_forcing.add(r)
+            })?;
+            let sample = if sample_phase {
+                let mut acc = CeAccumulator::new();
+                let opts = RolloutOptions {
+                    policy: Policy::Sample,
+                    ..opts
+                };
+                rollout(&[agent], 0, dataset, episodes, opts, &mut rng, |r| {
+                    acc.add(r)
+                })?;
+                Some(acc)
+            } else {
+                None
+            };
+            Ok(ShardLosses {
+                teacher_forcing,
+                sample,
+            })
+        },
+    )
+    .into_iter()
+    .collect::<candle::Result<Vec<_>>>()?;
+
+    let (w_tf, w_sample) = if sample_phase {
+        (settings.teacher_forcing_weight, settings.sample_weight)
+    } else {
+        (1.0, 0.0)
+    };
+    let tf_count: usize = shards.iter().map(|s| s.teacher_forcing.count).sum();
+    let sample_count: usize = shards
+        .iter()
+        .filter_map(|s| s.sample.as_ref())
+        .map(|s| s.count)
+        .sum();
+    anyhow::ensure!(
+        tf_count > 0 && (!sample_phase || sample_count > 0),
+        "a rollout made no decision"
+    );
+    let mut parts = Vec::with_capacity(shards.len());
+    let (mut tf_sum, mut sample_sum) = (0f64, 0f64);
+    for shard in &shards {
+        let mut part: Option<Tensor> = None;
+        let mut add = |t: Tensor| -> candle::Result<()> {
+            part = Some(match part.take() {
+                Some(p) => (p + t)?,
+                None => t,
+            });
+            Ok(())
+        };
+        if let Some(sum) = &shard.teacher_forcing.sum {
+            tf_sum += sum.to_scalar::<f32>()? as f64;
+            add((sum * (w_tf / tf_count as f64))?)?;
+        }
+        if let Some(sum) = shard.sample.as_ref().and_then(|s| s.sum.as_ref()) {
+            sample_sum += sum.to_scalar::<f32>()? as f64;
+            add((sum * (w_sample / sample_count as f64))?)?;
+        }
+        parts.extend(part);
+    }
+    let stores = parallel_map(&parts, |_, loss| loss.backward())
+        .into_iter()
+        .collect::<candle::Result<Vec<_>>>()?;
+    let teacher_forcing = tf_sum / tf_count as f64;
+    let sample = sample_phase.then(|| sample_sum / sample_count as f64);
+    Ok(ImitationStep {
+        grads: sum_grads(stores, vars)?,
+        loss: w_tf * teacher_forcing + w_sample * sample.unwrap_or(0.0),
+        teacher_forcing,
+        sample,
+    })
+}
+
 /// Runs S1 for the model `name`, writing checkpoints into `out_dir`. With `resume`, continues
 /// the run that wrote that resume checkpoint.
 pub fn run_s1(
@@ -199,6 +315,7 @@ pub fn run_s1(
     anyhow::ensure!(!train.is_empty(), "the train split is empty");
     let (agent, varmap) = Agent::build(cfg, settings.seed, &Device::Cpu)?;
     let mut optimizer = AdamW::new(named_vars(&varmap), AdamWConfig::from_stage(settings))?;
+    let vars: Vec<Var> = named_vars(&varmap).into_iter().map(|(_, v)| v).collect();
     let mut rng = ChaCha8Rng::seed_from_u64(settings.seed);
     let mut cursor = DataCursor::new(settings.seed, train.len(), 0, 0);
     let (mut best_score, mut best_step) = (None::<f64>, None::<usize>);
@@ -265,46 +382,61 @@ pub fn run_s1(
             reporter.checkpoint(name, CheckpointKind::Resume, it, &resume_path)?;
             anyhow::bail!("stopped at iteration {it} of {}", settings.iterations);
         }
+        if it < settings.grounding_iterations {
+            let batch: Vec<&Episode> = cursor
+                .next_batch(settings.grounding_batch_size)
+                .into_iter()
+                .map(|i| &train[i])
+                .collect();
+            let g = grounding_grads(&agent, &vars, dataset, &batch, settings.shards, &mut rng)?;
+            let info = optimizer.step_with(&g.grads)?;
+            let step = it + 1;
+            let points: Vec<MetricPoint> = [
+                ("loss/grounding", g.loss),
+                ("grounding/accuracy", g.accuracy),
+                ("grad_norm", info.grad_norm),
+                ("lr", info.lr),
+            ]
+            .into_iter()
+            .map(|(key, value)| MetricPoint {
+                iteration: step,
+                key: key.to_string(),
+                value,
+            })
+            .collect();
+            reporter.metrics(&points)?;
+            reporter.progress(step, settings.iterations);
+            if settings.resume_every > 0 && step % settings.resume_every == 0 {
+                write_resume(
+                    &optimizer, &rng, &cursor, step, best_score, best_step, &best_eval,
+                )?;
+                reporter.checkpoint(name, CheckpointKind::Resume, step, &resume_path)?;
+            }
+            continue;
+        }
         let batch: Vec<&Episode> = cursor
             .next_batch(settings.batch_size)
             .into_iter()
             .map(|i| &train[i])
             .collect();
-        let mut tf = CeAccumulator::new();
-        let opts = RolloutOptions {
-            policy: Policy::Expert,
-            max_action_len: settings.max_action_len,
-            train: true,
-            frozen_followers: false,
-            no_instructions: false,
-        };
-        rollout(&[&agent], 0, dataset, &batch, opts, &mut rng, |r| tf.add(r))?;
-        let Some(tf) = tf.mean()? else {
-            anyhow::bail!("a rollout made no decision");
-        };
-        let scalar = |t: &Tensor| -> anyhow::Result<f64> { Ok(t.to_scalar::<f32>()? as f64) };
+        let sample_phase = it >= settings.teacher_forcing_only;
+        let im = imitation_grads(
+            &agent,
+            &vars,
+            dataset,
+            &batch,
+            settings,
+            sample_phase,
+            &mut rng,
+        )?;
         let mut points = Vec::with_capacity(8);
-        let loss = if it < settings.teacher_forcing_only {
-            tf.clone()
-        } else {
-            let mut sample = CeAccumulator::new();
-            let opts = RolloutOptions {
-                policy: Policy::Sample,
-                ..opts
-            };
-            rollout(&[&agent], 0, dataset, &batch, opts, &mut rng, |r| {
-                sample.add(r)
-            })?;
-            let Some(sample) = sample.mean()? else {
-                anyhow::bail!("a rollout made no decision");
-            };
-            points.push(("loss/sample", scalar(&sample)?));
-            ((&tf * settings.teacher_forcing_weight)? + (&sample * settings.sample_weight)?)?
-        };
-        let info = optimizer.backward_step(&loss)?;
+        if let Some(sample) = im.sample {
+            points.push(("loss/sample", sample));
+        }
+        let info = optimizer.step_with(&im.grads)?;
         let step = it + 1;
-        points.push(("loss", scalar(&loss)?));
-        points.push(("loss/teacher_forcing", scalar(&tf)?));
+        points.push(("loss", im.loss));
+        points.push(("loss/teacher_forcing", im.teacher_forcing));
         points.push(("grad_norm", info.grad_norm));
         points.push(("lr", info.lr));
         let mut points: Vec<MetricPoint> = points
