@@ -147,14 +147,15 @@ pub struct StageSettings {
     /// icod-distill): each view of a reference path learns which instruction of the batch
     /// describes it, through the cross-modal encoders' first cross-attention. A light stand-in
     /// for the pre-trained weights the paper's teachers start from. Counted in `iterations`.
-    /// S1 only; 0 = none.
+    /// S1, and the students from scratch of S2 and S4; not S3. 0 = none.
     pub grounding_iterations: usize,
     /// Episodes per grounding batch: each view is told apart from the other instructions.
     pub grounding_batch_size: usize,
     /// Each batch is split into this many shards, rolled out and back-propagated on as many
     /// threads, their gradients summed: data parallelism over a machine's cores. A run's
     /// numbers depend on it (each shard has its own RNG stream), not on the cores there are.
-    /// S1 only; 1 = one thread.
+    /// S1 shards everything; S2 and S4 only their grounding phase; S3 nothing (must be 1).
+    /// 1 = one thread.
     pub shards: usize,
     /// Decisions per episode at most (R2R: 15).
     pub max_action_len: usize,
@@ -403,16 +404,16 @@ impl StageSettings {
         if !(1..=64).contains(&self.shards) {
             return Err(err(f("shards"), "must be in 1..=64"));
         }
-        if self.shards > 1 && at != "s1" {
+        if self.shards > 1 && at == "s3" {
             return Err(err(
                 f("shards"),
-                "only S1 splits its batches into shards so far; use 1",
+                "S3 does not split its batches into shards; use 1",
             ));
         }
-        if self.grounding_iterations > 0 && at != "s1" {
+        if self.grounding_iterations > 0 && at == "s3" {
             return Err(err(
                 f("grounding_iterations"),
-                "only S1 pre-trains grounding: the other stages' students learn it from their teachers' attention (MAKD)",
+                "S3 co-trains models that are already trained; grounding pre-training is for a model from scratch (s1, s2, s4)",
             ));
         }
         if self.grounding_iterations >= self.iterations {
@@ -674,9 +675,10 @@ iterations = 10
         ))
         .unwrap_err();
         assert_eq!(e.field, "s1.grounding_batch_size");
-        let e = with("[s2]\ngrounding_iterations = 5").unwrap_err();
-        assert_eq!(e.field, "s2.grounding_iterations");
-        assert!(e.message.contains("only S1"), "{e}");
+        let e = with("[s3]\ngrounding_iterations = 5").unwrap_err();
+        assert_eq!(e.field, "s3.grounding_iterations");
+        assert!(e.message.contains("from scratch"), "{e}");
+        assert!(with("[s2]\ngrounding_iterations = 5").is_ok());
         let ok = ChainSpec::from_toml(&DEMO.replace(
             "iterations = 10",
             "iterations = 10\ngrounding_iterations = 9\ngrounding_batch_size = 2",

@@ -467,3 +467,64 @@ fn a_stopped_s3_resumes_to_the_uninterrupted_runs_losses() {
     }
     assert_eq!(out.models.len(), 2);
 }
+
+#[test]
+fn an_s2_student_from_scratch_grounds_first_and_s3_refuses_grounding() {
+    let tmp = tempfile::tempdir().unwrap();
+    let ds = small_dataset(&tmp.path().join("data"));
+    let teacher = write_teacher(&ds, tmp.path(), "tiny-b", 1);
+    let inputs = DistillInputs {
+        mode: Mode::Distill,
+        teacher_name: "B".into(),
+        teacher: teacher.clone(),
+        student_name: "S".into(),
+        student: StudentInit::Scratch(config(&ds, "tiny-s")),
+    };
+    let with_grounding = StageSettings {
+        grounding_iterations: 2,
+        grounding_batch_size: 6,
+        ..settings(4)
+    };
+    let mut rep = MemoryReporter::default();
+    run_distill(
+        &inputs,
+        &with_grounding,
+        &KdConfig::default(),
+        &ds,
+        &tmp.path().join("s2"),
+        false,
+        &mut rep,
+    )
+    .unwrap();
+    let iterations = |key: &str| rep.series(key).iter().map(|p| p.0).collect::<Vec<_>>();
+    assert_eq!(iterations("S/loss/grounding"), [1, 2]);
+    assert!(rep.series("S/loss/grounding").iter().all(|p| p.1 > 0.0));
+    assert_eq!(iterations("S/kd"), [3, 4], "distillation after grounding");
+    assert_eq!(
+        iterations("S/lr"),
+        [1, 2, 3, 4],
+        "one optimizer over both phases"
+    );
+    assert_eq!(
+        iterations("S/val_unseen/sr"),
+        [0, 4],
+        "before, then after grounding"
+    );
+
+    let co_train = DistillInputs {
+        mode: Mode::CoTrain,
+        student: StudentInit::Checkpoint(write_teacher(&ds, tmp.path(), "tiny-s", 2)),
+        ..inputs
+    };
+    let err = run_distill(
+        &co_train,
+        &with_grounding,
+        &KdConfig::default(),
+        &ds,
+        &tmp.path().join("s3"),
+        false,
+        &mut MemoryReporter::default(),
+    )
+    .unwrap_err();
+    assert!(err.to_string().contains("grounding_iterations"), "{err}");
+}

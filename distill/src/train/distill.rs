@@ -8,6 +8,10 @@
 //!   led by the student on even iterations and by the teacher on odd ones, so each model sees
 //!   the states its own mistakes lead to.
 //!
+//! A student from scratch (S2, S4) may start with `grounding_iterations` of grounding
+//! pre-training, as S1's model does (`train::grounding`), split over `shards` threads;
+//! validation waits for them to end. The distillation iterations run on one thread.
+//!
 //! Each iteration rolls out like S1: a teacher-forcing rollout and (after
 //! `teacher_forcing_only` iterations) a sampling rollout, weighted as S1 weighs them. Every
 //! model is validated before training; each learner keeps its best checkpoint by SR + SPL on
@@ -19,7 +23,7 @@
 use std::path::{Path, PathBuf};
 
 use anyhow::Context;
-use candle::{DType, Device, Tensor};
+use candle::{DType, Device, Tensor, Var};
 use candle_nn::{VarBuilder, VarMap};
 use rand::SeedableRng;
 use rand_chacha::ChaCha8Rng;
@@ -27,6 +31,7 @@ use rand_chacha::ChaCha8Rng;
 use super::checkpoint::{
     assign_vars, load_model, load_resume, save_model, save_resume_with_aux, ResumeState,
 };
+use super::grounding::grounding_grads;
 use super::kd_loss::{KdAccumulator, RolloutLoss};
 use super::optim::{AdamW, AdamWConfig};
 use super::reporter::{CheckpointKind, MetricPoint, Reporter};
@@ -426,6 +431,11 @@ pub fn run_distill(
         }
     }
 
+    anyhow::ensure!(
+        settings.grounding_iterations == 0
+            || (inputs.mode == Mode::Distill && matches!(inputs.student, StudentInit::Scratch(_))),
+        "grounding_iterations: only a student trained from scratch (S2, S4) pre-trains grounding"
+    );
     let agents = [&teacher_agent, &student_agent];
     for it in start..settings.iterations {
         if reporter.should_stop() {
@@ -434,6 +444,52 @@ pub fn run_distill(
                 reporter.checkpoint(&l.name, CheckpointKind::Resume, it, &l.resume_path)?;
             }
             anyhow::bail!("stopped at iteration {it} of {}", settings.iterations);
+        }
+        if it < settings.grounding_iterations {
+            // Grounding pre-training of the student, as in S1 (`train::grounding`).
+            let batch: Vec<&Episode> = cursor
+                .next_batch(settings.grounding_batch_size)
+                .into_iter()
+                .map(|i| &train[i])
+                .collect();
+            let student = learners.last_mut().expect("the student learns");
+            let vars: Vec<Var> = named_vars(&student.varmap)
+                .into_iter()
+                .map(|(_, v)| v)
+                .collect();
+            let g = grounding_grads(
+                &student.agent,
+                &vars,
+                dataset,
+                &batch,
+                settings.shards,
+                &mut rng,
+            )?;
+            let info = student.optimizer.step_with(&g.grads)?;
+            let step = it + 1;
+            let n = &student.name;
+            let points: Vec<MetricPoint> = [
+                (format!("{n}/loss/grounding"), g.loss),
+                (format!("{n}/grounding/accuracy"), g.accuracy),
+                (format!("{n}/grad_norm"), info.grad_norm),
+                (format!("{n}/lr"), info.lr),
+            ]
+            .into_iter()
+            .map(|(key, value)| MetricPoint {
+                iteration: step,
+                key,
+                value,
+            })
+            .collect();
+            reporter.metrics(&points)?;
+            reporter.progress(step, settings.iterations);
+            if settings.resume_every > 0 && step % settings.resume_every == 0 {
+                for l in &learners {
+                    l.write_resume(&rng, &cursor, step)?;
+                    reporter.checkpoint(&l.name, CheckpointKind::Resume, step, &l.resume_path)?;
+                }
+            }
+            continue;
         }
         let batch: Vec<&Episode> = cursor
             .next_batch(settings.batch_size)
