@@ -437,6 +437,11 @@ pub fn run_distill(
         "grounding_iterations: only a student trained from scratch (S2, S4) pre-trains grounding"
     );
     let agents = [&teacher_agent, &student_agent];
+    // What grounding trains: the student's own variables (not its KD projections).
+    let student_vars: Vec<Var> = named_vars(&learners.last().expect("the student learns").varmap)
+        .into_iter()
+        .map(|(_, v)| v)
+        .collect();
     for it in start..settings.iterations {
         if reporter.should_stop() {
             for l in &learners {
@@ -453,13 +458,9 @@ pub fn run_distill(
                 .map(|i| &train[i])
                 .collect();
             let student = learners.last_mut().expect("the student learns");
-            let vars: Vec<Var> = named_vars(&student.varmap)
-                .into_iter()
-                .map(|(_, v)| v)
-                .collect();
             let g = grounding_grads(
                 &student.agent,
-                &vars,
+                &student_vars,
                 dataset,
                 &batch,
                 settings.shards,
@@ -468,19 +469,15 @@ pub fn run_distill(
             let info = student.optimizer.step_with(&g.grads)?;
             let step = it + 1;
             let n = &student.name;
-            let points: Vec<MetricPoint> = [
-                (format!("{n}/loss/grounding"), g.loss),
-                (format!("{n}/grounding/accuracy"), g.accuracy),
-                (format!("{n}/grad_norm"), info.grad_norm),
-                (format!("{n}/lr"), info.lr),
-            ]
-            .into_iter()
-            .map(|(key, value)| MetricPoint {
-                iteration: step,
-                key,
-                value,
-            })
-            .collect();
+            let points = MetricPoint::at(
+                step,
+                [
+                    (format!("{n}/loss/grounding"), g.loss),
+                    (format!("{n}/grounding/accuracy"), g.accuracy),
+                    (format!("{n}/grad_norm"), info.grad_norm),
+                    (format!("{n}/lr"), info.lr),
+                ],
+            );
             reporter.metrics(&points)?;
             reporter.progress(step, settings.iterations);
             if settings.resume_every > 0 && step % settings.resume_every == 0 {
@@ -594,14 +591,7 @@ pub fn run_distill(
             points.push((format!("{}/grad_norm", learner.name), info.grad_norm));
             points.push((format!("{}/lr", learner.name), info.lr));
         }
-        let mut points: Vec<MetricPoint> = points
-            .into_iter()
-            .map(|(key, value)| MetricPoint {
-                iteration: step,
-                key,
-                value,
-            })
-            .collect();
+        let mut points = MetricPoint::at(step, points);
         if step % settings.eval_every.max(1) == 0 || step == settings.iterations {
             for learner in &mut learners {
                 let eval = validate(&learner.agent, dataset, settings)?;

@@ -23,7 +23,7 @@ use candle::{DType, Device, Result, Tensor, Var};
 use rand::SeedableRng;
 use rand_chacha::ChaCha8Rng;
 
-use super::rollout::{text_batch, view_angles};
+use super::rollout::{features_of, text_batch, view_angles};
 use super::shards::{parallel_map, shard_seeds, split, sum_grads};
 use crate::env::graph::{direction, VIEWS};
 use crate::env::{Dataset, Episode};
@@ -101,12 +101,7 @@ fn grounding_parts(
     rng: &mut ChaCha8Rng,
 ) -> Result<(Vec<Part>, usize)> {
     let dev = Device::Cpu;
-    let features = dataset.features().ok_or_else(|| {
-        candle::Error::Msg(format!(
-            "{}: the dataset has no features",
-            dataset.root().display()
-        ))
-    })?;
+    let features = features_of(dataset)?;
     let views = path_views(dataset, episodes)?;
     if views.is_empty() {
         candle::bail!("no reference path of the batch has a step");

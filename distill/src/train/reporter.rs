@@ -34,6 +34,23 @@ pub struct MetricPoint {
     pub value: f64,
 }
 
+impl MetricPoint {
+    /// Points of one iteration from `(key, value)` pairs, in their order.
+    pub fn at<K: Into<String>>(
+        iteration: usize,
+        pairs: impl IntoIterator<Item = (K, f64)>,
+    ) -> Vec<MetricPoint> {
+        pairs
+            .into_iter()
+            .map(|(key, value)| MetricPoint {
+                iteration,
+                key: key.into(),
+                value,
+            })
+            .collect()
+    }
+}
+
 /// The runner's side of a stage.
 pub trait Reporter {
     /// A batch of measurements (losses, λ, γ, validation metrics).

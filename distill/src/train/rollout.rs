@@ -23,6 +23,7 @@ use candle::{DType, Device, Result, Tensor};
 use rand::Rng;
 use rand_chacha::ChaCha8Rng;
 
+use crate::env::features::FeatureStore;
 use crate::env::graph::{direction, NavGraph, HEADINGS, VIEWS};
 use crate::env::{Dataset, Episode};
 use crate::eval::{Pose, TrajectoryRecord};
@@ -279,6 +280,16 @@ fn select_rows(t: &Tensor, rows: &Tensor) -> Result<Tensor> {
     t.index_select(rows, 0)
 }
 
+/// The dataset's view features, or an error naming the dataset: agents cannot run without.
+pub(crate) fn features_of(dataset: &Dataset) -> Result<&FeatureStore> {
+    dataset.features().ok_or_else(|| {
+        candle::Error::Msg(format!(
+            "{}: the dataset has no features",
+            dataset.root().display()
+        ))
+    })
+}
+
 /// Walks `episodes` with `agents` (the `leader` acts), calling `on_step` after each decision.
 /// Returns each episode's trajectory in R2R submission form.
 pub fn rollout(
@@ -291,12 +302,7 @@ pub fn rollout(
     mut on_step: impl FnMut(&StepRecord) -> Result<()>,
 ) -> Result<Vec<TrajectoryRecord>> {
     let dev = Device::Cpu;
-    let features = dataset.features().ok_or_else(|| {
-        candle::Error::Msg(format!(
-            "{}: the dataset has no features",
-            dataset.root().display()
-        ))
-    })?;
+    let features = features_of(dataset)?;
     let feat_dim = features.dim();
     let bsz = episodes.len();
 

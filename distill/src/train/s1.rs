@@ -115,7 +115,7 @@ pub fn evaluate_split(
 
 /// Validation metrics as points named `{split}/{metric}`.
 pub fn summary_points(split: &str, s: &Summary, iteration: usize) -> Vec<MetricPoint> {
-    [
+    let pairs = [
         ("sr", s.sr),
         ("spl", s.spl),
         ("ne", s.ne),
@@ -123,14 +123,8 @@ pub fn summary_points(split: &str, s: &Summary, iteration: usize) -> Vec<MetricP
         ("tl", s.tl),
         ("ndtw", s.ndtw),
         ("sdtw", s.sdtw),
-    ]
-    .into_iter()
-    .map(|(k, v)| MetricPoint {
-        iteration,
-        key: format!("{split}/{k}"),
-        value: v,
-    })
-    .collect()
+    ];
+    MetricPoint::at(iteration, pairs.map(|(k, v)| (format!("{split}/{k}"), v)))
 }
 
 /// The training data order: a fresh permutation per epoch, derived from the seed alone, so a
@@ -391,19 +385,15 @@ pub fn run_s1(
             let g = grounding_grads(&agent, &vars, dataset, &batch, settings.shards, &mut rng)?;
             let info = optimizer.step_with(&g.grads)?;
             let step = it + 1;
-            let points: Vec<MetricPoint> = [
-                ("loss/grounding", g.loss),
-                ("grounding/accuracy", g.accuracy),
-                ("grad_norm", info.grad_norm),
-                ("lr", info.lr),
-            ]
-            .into_iter()
-            .map(|(key, value)| MetricPoint {
-                iteration: step,
-                key: key.to_string(),
-                value,
-            })
-            .collect();
+            let points = MetricPoint::at(
+                step,
+                [
+                    ("loss/grounding", g.loss),
+                    ("grounding/accuracy", g.accuracy),
+                    ("grad_norm", info.grad_norm),
+                    ("lr", info.lr),
+                ],
+            );
             reporter.metrics(&points)?;
             reporter.progress(step, settings.iterations);
             if settings.resume_every > 0 && step % settings.resume_every == 0 {
@@ -439,14 +429,7 @@ pub fn run_s1(
         points.push(("loss/teacher_forcing", im.teacher_forcing));
         points.push(("grad_norm", info.grad_norm));
         points.push(("lr", info.lr));
-        let mut points: Vec<MetricPoint> = points
-            .into_iter()
-            .map(|(key, value)| MetricPoint {
-                iteration: step,
-                key: key.to_string(),
-                value,
-            })
-            .collect();
+        let mut points = MetricPoint::at(step, points);
         let validate = step % settings.eval_every.max(1) == 0 || step == settings.iterations;
         if validate {
             final_eval.clear();
