@@ -267,6 +267,30 @@ fn a_stage_whose_worker_is_killed_resumes_on_another_worker() {
     );
     // w2's first lease is the interrupted S1: it must have continued, not started over.
     assert!(first_reported_iteration(&log2) > 0, "w2 started S1 over");
+    // The best checkpoint S1 hands on is the best validation of its surviving history, even
+    // when an attempt that was killed reached it: its iteration is that validation's.
+    let stored =
+        r.rt.block_on(r.client.stage_metrics(&r.s1, &[], 100_000))
+            .unwrap();
+    let (best_iteration, _, _) = best_validation(&stored, "");
+    let checkpoints = r.rt.block_on(r.client.stage_checkpoints(&r.s1)).unwrap();
+    let completed = detail.stages[0].attempt;
+    let handed_on: Vec<_> = checkpoints
+        .iter()
+        .filter(|c| c.kind == "best" && c.attempt == completed)
+        .collect();
+    let newest = handed_on.last().unwrap_or_else(|| {
+        panic!(
+            "the completing attempt uploaded no best: {checkpoints:?}\n{}",
+            logs(&[&r.log, &log2])
+        )
+    });
+    assert_eq!(
+        newest.iteration,
+        Some(best_iteration),
+        "{checkpoints:?}\n{}",
+        logs(&[&r.log, &log2])
+    );
 }
 
 /// Every (iteration, value) of every series, as exact bits.
@@ -430,7 +454,9 @@ fn sigterm_uploads_a_resume_checkpoint_and_exits() {
     let before =
         r.rt.block_on(r.client.stage_checkpoints(&r.s1))
             .unwrap()
-            .len();
+            .iter()
+            .filter(|c| c.kind == "resume")
+            .count();
     let pid = r.worker.0.id().to_string();
     assert!(Command::new("kill")
         .args(["-TERM", &pid])
@@ -459,6 +485,7 @@ fn sigterm_uploads_a_resume_checkpoint_and_exits() {
     );
     // The stop wrote one more resume checkpoint, uploaded before the exit.
     let after = r.rt.block_on(r.client.stage_checkpoints(&r.s1)).unwrap();
-    assert!(after.len() > before, "{before} → {}\n{log}", after.len());
-    assert!(after.iter().all(|c| c.kind == "resume"));
+    let resumes = after.iter().filter(|c| c.kind == "resume").count();
+    assert!(resumes > before, "{before} → {resumes}\n{log}");
+    assert!(after.iter().all(|c| c.kind == "resume" || c.kind == "best"));
 }

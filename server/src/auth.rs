@@ -114,6 +114,48 @@ impl FromRequestParts<AppState> for AnyRole {
     }
 }
 
+/// The header a registered worker identifies itself with on the lease poll and every lease
+/// verb: the key its registration returned.
+pub const WORKER_KEY_HEADER: &str = "icod-worker-key";
+
+/// A worker token together with the registered worker calling with it, named by its
+/// `Icod-Worker-Key`: who may use a lease. Workers sharing a token are still told apart.
+#[derive(Debug)]
+pub struct WorkerCaller {
+    pub caller: Caller,
+    pub worker_id: String,
+}
+
+impl FromRequestParts<AppState> for WorkerCaller {
+    type Rejection = ApiError;
+
+    async fn from_request_parts(parts: &mut Parts, state: &AppState) -> Result<Self, ApiError> {
+        let WorkerRole(caller) = WorkerRole::from_request_parts(parts, state).await?;
+        let key = parts
+            .headers
+            .get(WORKER_KEY_HEADER)
+            .and_then(|v| v.to_str().ok())
+            .map(str::trim)
+            .filter(|k| !k.is_empty())
+            .ok_or_else(|| ApiError::BadRequest {
+                message: "the lease protocol needs the Icod-Worker-Key header that \
+                          POST /api/v1/workers/register returned"
+                    .into(),
+                field: Some("Icod-Worker-Key".into()),
+            })?;
+        match state.store.worker_by_key(key).await? {
+            None => Err(ApiError::not_found(
+                "worker",
+                "holding this Icod-Worker-Key",
+            )),
+            Some((_, token)) if token != caller.token_id => Err(ApiError::NotThisWorker(
+                "Icod-Worker-Key: this worker was registered with another token".into(),
+            )),
+            Some((worker_id, _)) => Ok(WorkerCaller { caller, worker_id }),
+        }
+    }
+}
+
 /// Percent-encodes everything but unreserved characters, so any secret fits in a cookie.
 pub fn cookie_encode(s: &str) -> String {
     let mut out = String::with_capacity(s.len());

@@ -24,6 +24,10 @@ pub enum ApiError {
         needed: &'static str,
         has: &'static str,
     },
+    /// A worker acting as another worker (a lease poll under another id, a key registered
+    /// with another token).
+    #[error("{0}")]
+    NotThisWorker(String),
     #[error("no {what} with id {id}")]
     NotFound { what: &'static str, id: String },
     #[error("no route {0}")]
@@ -71,7 +75,7 @@ impl ApiError {
     pub fn status(&self) -> StatusCode {
         match self {
             ApiError::Unauthorized => StatusCode::UNAUTHORIZED,
-            ApiError::Forbidden { .. } => StatusCode::FORBIDDEN,
+            ApiError::Forbidden { .. } | ApiError::NotThisWorker(_) => StatusCode::FORBIDDEN,
             ApiError::NotFound { .. } | ApiError::NoRoute(_) => StatusCode::NOT_FOUND,
             ApiError::MethodNotAllowed => StatusCode::METHOD_NOT_ALLOWED,
             ApiError::Conflict(_) => StatusCode::CONFLICT,
@@ -88,7 +92,7 @@ impl ApiError {
     pub fn code(&self) -> &'static str {
         match self {
             ApiError::Unauthorized => "unauthorized",
-            ApiError::Forbidden { .. } => "forbidden",
+            ApiError::Forbidden { .. } | ApiError::NotThisWorker(_) => "forbidden",
             ApiError::NotFound { .. } | ApiError::NoRoute(_) => "not_found",
             ApiError::MethodNotAllowed => "method_not_allowed",
             ApiError::Conflict(_) => "conflict",

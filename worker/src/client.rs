@@ -56,9 +56,12 @@ impl ClientError {
         }
     }
 
-    /// The lease is no longer current (expired, canceled, or taken over): stop working on it.
+    /// The lease is no longer this worker's to use (expired, canceled, taken over, or the
+    /// server does not know it or says it belongs to another worker): stop working on it.
     pub fn is_stale_lease(&self) -> bool {
-        matches!(self, ClientError::Api { status, .. } if *status == StatusCode::CONFLICT)
+        matches!(self, ClientError::Api { status, .. }
+            if [StatusCode::CONFLICT, StatusCode::FORBIDDEN, StatusCode::NOT_FOUND]
+                .contains(status))
     }
 
     pub fn status(&self) -> Option<StatusCode> {
@@ -114,6 +117,8 @@ impl UploadKind {
 pub struct Client {
     base: String,
     token: String,
+    /// The registered worker's key (see [`Client::as_worker`]), sent with every request.
+    worker_key: Option<String>,
     http: reqwest::Client,
 }
 
@@ -129,8 +134,18 @@ impl Client {
         Ok(Client {
             base: base.trim_end_matches('/').to_string(),
             token: token.to_string(),
+            worker_key: None,
             http,
         })
+    }
+
+    /// This client, speaking as the registered worker whose key is `key`: the server lets
+    /// only the worker a lease was granted to use it.
+    pub fn as_worker(&self, key: &str) -> Client {
+        Client {
+            worker_key: Some(key.to_string()),
+            ..self.clone()
+        }
     }
 
     pub fn base(&self) -> &str {
@@ -138,9 +153,14 @@ impl Client {
     }
 
     fn request(&self, method: Method, path: &str) -> RequestBuilder {
-        self.http
+        let req = self
+            .http
             .request(method, format!("{}{path}", self.base))
-            .bearer_auth(&self.token)
+            .bearer_auth(&self.token);
+        match &self.worker_key {
+            Some(key) => req.header("Icod-Worker-Key", key),
+            None => req,
+        }
     }
 
     /// Sends, and turns an error status into [`ClientError::Api`].
@@ -248,6 +268,7 @@ impl Client {
         lease_id: &str,
         kind: UploadKind,
         model: &str,
+        iteration: usize,
         sha256: &str,
         file: &Path,
     ) -> ClientResult<Checkpoint> {
@@ -263,6 +284,7 @@ impl Client {
                 ("kind", kind.as_str()),
                 ("model", model),
                 ("sha256", sha256),
+                ("iteration", &iteration.to_string()),
             ])
             .header(reqwest::header::CONTENT_LENGTH, len)
             .header(reqwest::header::CONTENT_TYPE, "application/octet-stream")

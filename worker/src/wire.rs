@@ -3,10 +3,12 @@
 
 use serde::{Deserialize, Serialize};
 
+/// A registration's answer: the worker's id and the key it sends with every lease verb.
 #[derive(Debug, Clone, Serialize, Deserialize)]
 pub struct Worker {
     pub id: String,
     pub name: String,
+    pub key: String,
 }
 
 /// A checkpoint's metadata; its bytes are at `/api/v1/checkpoints/{id}/blob`.
@@ -22,6 +24,9 @@ pub struct Checkpoint {
     pub sha256: String,
     pub size: i64,
     pub created_at: i64,
+    /// The training iteration it was written at.
+    #[serde(default)]
+    pub iteration: Option<i64>,
 }
 
 /// A granted lease and everything needed to run its stage.
@@ -43,7 +48,11 @@ pub struct Grant {
     /// An `icod_api::stage::StageConfig`, parsed by the worker (a bad one fails the stage).
     pub config: serde_json::Value,
     pub inputs: Vec<Checkpoint>,
-    pub resume_from: Option<Checkpoint>,
+    /// The iteration this attempt continues from; `None` when it starts afresh.
+    pub resume_iteration: Option<i64>,
+    /// Per learning model: its resume checkpoint of `resume_iteration` and the best checkpoint
+    /// as of then.
+    pub resume: Vec<Checkpoint>,
 }
 
 #[derive(Debug, Clone, Serialize, Deserialize)]

@@ -136,14 +136,14 @@ pub async fn run_worker(
     opts: WorkerOptions,
     shutdown: CancellationToken,
 ) -> Result<(), WorkerError> {
-    let client = Client::new(&opts.server, &opts.token)?;
+    let anonymous = Client::new(&opts.server, &opts.token)?;
     for dir in ["blobs", "data", "stages"] {
         let d = opts.cache.join(dir);
         std::fs::create_dir_all(&d).map_err(|source| WorkerError::Io { path: d, source })?;
     }
     let register = || async {
         retry("registering", None, Some(&shutdown), || {
-            client.register(&opts.name)
+            anonymous.register(&opts.name)
         })
         .await
     };
@@ -152,6 +152,8 @@ pub async fn run_worker(
         Err(_) if shutdown.is_cancelled() => return Ok(()),
         Err(e) => return Err(e.into()),
     };
+    // From here on every request names this worker, so its leases answer to it alone.
+    let mut client = anonymous.as_worker(&worker.key);
     tracing::info!(id = %worker.id, server = %client.base(), "worker registered");
     let mut backoff = Duration::from_millis(250);
     while !shutdown.is_cancelled() {
@@ -176,6 +178,7 @@ pub async fn run_worker(
                     Err(_) if shutdown.is_cancelled() => break,
                     Err(e) => return Err(e.into()),
                 };
+                client = anonymous.as_worker(&worker.key);
             }
             Err(e) if e.is_transient() => {
                 tracing::warn!(error = %e, retry_in = ?backoff, "polling for a stage failed");
@@ -192,15 +195,6 @@ pub async fn run_worker(
     Ok(())
 }
 
-/// The learning models of a stage: those that get resume checkpoints.
-fn learners(grant: &Grant, kind: StageKind) -> Vec<String> {
-    match (kind, &grant.student) {
-        (StageKind::S1, _) | (_, None) => vec![grant.teacher.clone()],
-        (StageKind::S3, Some(s)) => vec![grant.teacher.clone(), s.clone()],
-        (_, Some(s)) => vec![s.clone()],
-    }
-}
-
 fn parse_kind(kind: &str) -> Option<StageKind> {
     Some(match kind {
         "s1" => StageKind::S1,
@@ -209,46 +203,6 @@ fn parse_kind(kind: &str) -> Option<StageKind> {
         "s4" => StageKind::S4,
         _ => return None,
     })
-}
-
-/// Picks the resume checkpoints to continue from: one per learner, all from the same
-/// iteration. With one learner that is the server's `resume_from`. With two (S3), both are
-/// written at the same iterations within a lease, so the n-th of each in the newest lease
-/// holding both pair up (n = the smaller count: a kill between the two uploads leaves one
-/// unpaired).
-fn pick_resume(
-    learners: &[String],
-    resume_from: Option<&Checkpoint>,
-    all: &[Checkpoint],
-) -> Vec<Checkpoint> {
-    if let [only] = learners {
-        return resume_from
-            .filter(|c| &c.model == only)
-            .cloned()
-            .into_iter()
-            .collect();
-    }
-    let mut leases: Vec<&str> = Vec::new();
-    for c in all.iter().filter(|c| c.kind == "resume") {
-        if !leases.contains(&c.lease_id.as_str()) {
-            leases.push(&c.lease_id);
-        }
-    }
-    for lease in leases.iter().rev() {
-        let per_model: Vec<Vec<&Checkpoint>> = learners
-            .iter()
-            .map(|m| {
-                all.iter()
-                    .filter(|c| c.kind == "resume" && c.lease_id == *lease && &c.model == m)
-                    .collect()
-            })
-            .collect();
-        let n = per_model.iter().map(Vec::len).min().unwrap_or(0);
-        if n > 0 {
-            return per_model.iter().map(|v| v[n - 1].clone()).collect();
-        }
-    }
-    Vec::new()
 }
 
 /// Downloads a checkpoint into the blob cache unless it is there already; returns its path.
@@ -301,6 +255,8 @@ struct Job {
 struct Output {
     model: String,
     kind: UploadKind,
+    /// The iteration it holds the weights of.
+    iteration: usize,
     file: PathBuf,
 }
 
@@ -378,7 +334,17 @@ async fn report(
         }
     };
     for o in &outputs {
-        if let Err(e) = upload(client, lease, o.kind, &o.model, &o.file, deadline).await {
+        if let Err(e) = upload(
+            client,
+            lease,
+            o.kind,
+            &o.model,
+            o.iteration,
+            &o.file,
+            deadline,
+        )
+        .await
+        {
             tracing::error!(error = %e, model = %o.model, kind = o.kind.as_str(), "upload failed");
             let msg = format!(
                 "uploading the {} checkpoint of {}: {e}",
@@ -404,6 +370,7 @@ async fn upload(
     lease: &str,
     kind: UploadKind,
     model: &str,
+    iteration: usize,
     file: &Path,
     deadline: Option<Instant>,
 ) -> ClientResult<Checkpoint> {
@@ -417,7 +384,7 @@ async fn upload(
             source,
         })?;
     retry("uploading a checkpoint", deadline, None, || {
-        client.upload_checkpoint(lease, kind, model, &sha, file)
+        client.upload_checkpoint(lease, kind, model, iteration, &sha, file)
     })
     .await
 }
@@ -446,30 +413,21 @@ async fn prepare_and_run(
             .map_err(runtime)?;
         inputs.insert(c.model.clone(), path);
     }
-    let learners = learners(grant, kind);
-    let all = if learners.len() > 1 {
-        retry(
-            "listing the stage's checkpoints",
-            Some(Instant::now() + lease_period),
-            None,
-            || client.stage_checkpoints(&grant.stage_id),
-        )
-        .await
-        .map_err(runtime)?
-    } else {
-        Vec::new()
-    };
-    let resume = pick_resume(&learners, grant.resume_from.as_ref(), &all);
-    for c in &resume {
+    // The server names what this attempt continues from: per learning model its resume
+    // checkpoint and the best checkpoint as of that iteration, which the runner hands on if
+    // nothing better comes (an earlier attempt's stage directory is gone).
+    for c in &grant.resume {
         let blob = fetch_blob(client, &opts.cache, c, Instant::now() + lease_period)
             .await
             .map_err(runtime)?;
-        let to = dir.join(format!("{}.resume.safetensors", c.model));
+        let to = dir.join(format!("{}.{}.safetensors", c.model, c.kind));
         std::fs::copy(&blob, &to).map_err(|e| {
             StageError::Runtime(anyhow::anyhow!("copying to {}: {e}", to.display()))
         })?;
-        tracing::info!(model = %c.model, checkpoint = %c.id, "resuming from a checkpoint of attempt {}", c.attempt);
+        tracing::info!(model = %c.model, kind = %c.kind, checkpoint = %c.id, iteration = ?c.iteration,
+                       "resuming from a checkpoint of attempt {}", c.attempt);
     }
+    let resumed = grant.resume.iter().any(|c| c.kind == "resume");
     let job = Job {
         kind,
         config,
@@ -479,7 +437,7 @@ async fn prepare_and_run(
         dir: dir.to_path_buf(),
         cache: opts.cache.clone(),
         data_root: opts.data_root.clone(),
-        resumed: !resume.is_empty(),
+        resumed,
     };
     if shutdown.is_cancelled() {
         return Err(StageError::Runtime(anyhow::anyhow!(
@@ -496,6 +454,7 @@ async fn prepare_and_run(
         last_flush: Instant::now(),
         lease_period,
         reported: false,
+        uploaded: HashMap::new(),
     };
     let (outputs, mut reporter) = tokio::task::spawn_blocking(move || {
         let r = run_job(&job, &mut reporter);
@@ -507,11 +466,19 @@ async fn prepare_and_run(
     })
     .await
     .map_err(|e| StageError::Runtime(anyhow::anyhow!("the stage runner panicked: {e}")))?;
-    // N.B. flushed again outside the runner thread in case its last flush failed.
-    tokio::task::spawn_blocking(move || reporter.flush())
-        .await
-        .map_err(|e| StageError::Runtime(anyhow::anyhow!("{e}")))?;
-    outputs
+    // N.B. flushed again outside the runner thread in case its last flush failed; and the
+    // outputs this lease uploaded already (a best checkpoint, when it improved) are not sent
+    // twice.
+    tokio::task::spawn_blocking(move || {
+        reporter.flush();
+        let outputs = outputs?;
+        Ok(outputs
+            .into_iter()
+            .filter(|o| !reporter.uploaded_already(o))
+            .collect())
+    })
+    .await
+    .map_err(|e| StageError::Runtime(anyhow::anyhow!("{e}")))?
 }
 
 /// Runs the stage's runner; blocking.
@@ -550,14 +517,17 @@ fn run_job(job: &Job, reporter: &mut WorkerReporter) -> Result<Vec<Output>, Stag
                 reporter,
             )
             .map_err(StageError::Runtime)?;
+            let iterations = settings.iterations;
             let mut outputs = vec![Output {
                 model: job.teacher.clone(),
                 kind: UploadKind::Best,
+                iteration: out.best_step.unwrap_or(iterations),
                 file: out.best.unwrap_or_else(|| out.last.clone()),
             }];
             outputs.push(Output {
                 model: job.teacher.clone(),
                 kind: UploadKind::Last,
+                iteration: iterations,
                 file: out.last,
             });
             Ok(outputs)
@@ -598,12 +568,14 @@ fn run_job(job: &Job, reporter: &mut WorkerReporter) -> Result<Vec<Output>, Stag
                 outputs.push(Output {
                     model: m.name.clone(),
                     kind: UploadKind::Best,
+                    iteration: m.best_step,
                     file: m.output,
                 });
                 if let Some(last) = m.last {
                     outputs.push(Output {
                         model: m.name,
                         kind: UploadKind::Last,
+                        iteration: settings.iterations,
                         file: last,
                     });
                 }
@@ -749,6 +721,8 @@ struct WorkerReporter {
     /// Whether a point was reported yet: the first one's iteration is logged, which shows
     /// where a resumed stage picked up.
     reported: bool,
+    /// The sha256 of the newest best checkpoint this lease uploaded, per model.
+    uploaded: HashMap<String, String>,
 }
 
 impl WorkerReporter {
@@ -795,6 +769,17 @@ impl WorkerReporter {
     }
 }
 
+impl WorkerReporter {
+    /// Whether `o` is a best checkpoint this lease has uploaded already, byte for byte.
+    fn uploaded_already(&self, o: &Output) -> bool {
+        o.kind == UploadKind::Best
+            && self
+                .uploaded
+                .get(&o.model)
+                .is_some_and(|sha| sha256_file(&o.file).is_ok_and(|s| &s == sha))
+    }
+}
+
 impl Reporter for WorkerReporter {
     fn metrics(&mut self, points: &[MetricPoint]) -> anyhow::Result<()> {
         if let (false, Some(first)) = (self.reported, points.first()) {
@@ -815,8 +800,10 @@ impl Reporter for WorkerReporter {
         Ok(())
     }
 
-    /// Uploads resume checkpoints right away (the runner overwrites the file next time);
-    /// best and last are uploaded from the stage's outcome once it has finished.
+    /// Uploads resume and best checkpoints right away (the runner overwrites the file next
+    /// time): the server then holds every best any attempt reached, and an attempt that
+    /// continues elsewhere gets the best its resume checkpoint's record names. Last is
+    /// uploaded from the stage's outcome once it has finished.
     fn checkpoint(
         &mut self,
         model: &str,
@@ -824,7 +811,12 @@ impl Reporter for WorkerReporter {
         iteration: usize,
         file: &Path,
     ) -> anyhow::Result<()> {
-        if kind != CheckpointKind::Resume || self.flags.lost() || self.flags.canceled() {
+        let kind = match kind {
+            CheckpointKind::Resume => UploadKind::Resume,
+            CheckpointKind::Best => UploadKind::Best,
+            CheckpointKind::Last => return Ok(()),
+        };
+        if self.flags.lost() || self.flags.canceled() {
             return Ok(());
         }
         // Metrics first: a stage resumed elsewhere then has every point up to this iteration.
@@ -833,22 +825,29 @@ impl Reporter for WorkerReporter {
         let r = self.rt.block_on(upload(
             &self.client,
             &self.lease,
-            UploadKind::Resume,
+            kind,
             model,
+            iteration,
             file,
             deadline,
         ));
         match r {
             Ok(c) => {
-                tracing::info!(model, iteration, checkpoint = %c.id, "resume checkpoint uploaded")
+                if kind == UploadKind::Best {
+                    self.uploaded.insert(model.to_string(), c.sha256.clone());
+                }
+                tracing::info!(model, iteration, checkpoint = %c.id,
+                               "{} checkpoint uploaded", kind.as_str())
             }
             Err(e) if e.is_stale_lease() => {
                 tracing::warn!(error = %e, "lease lost while uploading");
                 self.flags.lost.store(true, Ordering::Relaxed);
             }
-            // N.B. not fatal: training goes on, and the next resume checkpoint may get through.
+            // N.B. not fatal: training goes on, and the next resume checkpoint may get through;
+            // a best that did not get through is uploaded again from the stage's outcome.
             Err(e) => {
-                tracing::warn!(error = %e, model, iteration, "resume checkpoint not uploaded")
+                tracing::warn!(error = %e, model, iteration, kind = kind.as_str(),
+                               "checkpoint not uploaded")
             }
         }
         Ok(())
@@ -860,60 +859,5 @@ impl Reporter for WorkerReporter {
 
     fn should_stop(&mut self) -> bool {
         self.flags.lost() || self.flags.canceled() || self.shutdown.is_cancelled()
-    }
-}
-
-#[cfg(test)]
-mod tests {
-    use super::*;
-
-    fn cp(id: &str, lease: &str, kind: &str, model: &str) -> Checkpoint {
-        Checkpoint {
-            id: id.into(),
-            stage_id: "st".into(),
-            lease_id: lease.into(),
-            attempt: 1,
-            kind: kind.into(),
-            model: model.into(),
-            sha256: "0".repeat(64),
-            size: 1,
-            created_at: 0,
-        }
-    }
-
-    fn ids(v: &[Checkpoint]) -> Vec<&str> {
-        v.iter().map(|c| c.id.as_str()).collect()
-    }
-
-    #[test]
-    fn one_learner_resumes_from_the_servers_pick() {
-        let from = cp("r", "a", "resume", "S");
-        let l = ["S".to_string()];
-        assert_eq!(ids(&pick_resume(&l, Some(&from), &[])), ["r"]);
-        assert!(pick_resume(&["L".to_string()], Some(&from), &[]).is_empty());
-        assert!(pick_resume(&l, None, &[]).is_empty());
-    }
-
-    #[test]
-    fn co_training_pairs_the_checkpoints_of_one_iteration() {
-        let l = ["L".to_string(), "S".to_string()];
-        let all = [
-            cp("a1L", "a", "resume", "L"),
-            cp("a1S", "a", "resume", "S"),
-            cp("best", "a", "best", "S"),
-            cp("b1L", "b", "resume", "L"),
-            cp("b1S", "b", "resume", "S"),
-            // killed between the two uploads of the next iteration
-            cp("b2L", "b", "resume", "L"),
-        ];
-        assert_eq!(ids(&pick_resume(&l, None, &all)), ["b1L", "b1S"]);
-        // A newest lease with one model only falls back to the one before.
-        let all = [
-            cp("a1L", "a", "resume", "L"),
-            cp("a1S", "a", "resume", "S"),
-            cp("c1L", "c", "resume", "L"),
-        ];
-        assert_eq!(ids(&pick_resume(&l, None, &all)), ["a1L", "a1S"]);
-        assert!(pick_resume(&l, None, &[]).is_empty());
     }
 }

@@ -115,7 +115,8 @@ async fn seed(store: &Store, args: &DashboardArgs) -> anyhow::Result<(String, St
             },
             &token.info.id,
         )
-        .await?;
+        .await?
+        .worker;
     let per_stage = args.points / args.metric_chains.max(1);
     // Iterations whose points add up to `per_stage`: 4 a step, 14 more every 50.
     let iterations = (per_stage as f64 / (4.0 + 14.0 / 50.0)).round() as i64;
@@ -128,9 +129,11 @@ async fn seed(store: &Store, args: &DashboardArgs) -> anyhow::Result<(String, St
             .context("no stage was ready")?;
         let points = s1_points(iterations);
         for batch in points.chunks(500) {
-            stored += store.insert_metrics(&grant.lease_id, batch).await?;
+            stored += store
+                .insert_metrics(&grant.lease_id, &worker.id, batch)
+                .await?;
         }
-        store.complete(&grant.lease_id).await?;
+        store.complete(&grant.lease_id, &worker.id).await?;
         (chain, stage) = (grant.chain_id, grant.stage_id);
     }
     for id in ids.iter().skip(args.metric_chains).step_by(2) {

@@ -93,6 +93,7 @@ async fn worker(
     stop: CancellationToken,
 ) -> anyhow::Result<()> {
     let me = client.register(&name).await?;
+    let client = client.as_worker(&me.key);
     loop {
         let grant = tokio::select! {
             g = client.lease(&me.id, Duration::from_secs(20)) => g?,

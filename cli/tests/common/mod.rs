@@ -48,12 +48,13 @@ eval_episodes = 6
 resume_every = 1
 "#;
 
-/// TINY with a long S1 (a resume checkpoint every 5 iterations), so a test can act mid-stage.
+/// TINY with a long S1 (a validation, so maybe a new best checkpoint, and a resume checkpoint
+/// every 5 iterations), so a test can act mid-stage.
 pub fn long_tiny(s1_iterations: usize) -> String {
     let spec = TINY.replace(
         "iterations = 3\nbatch_size = 4\neval_every = 3\neval_episodes = 6\nresume_every = 1",
         &format!(
-            "iterations = {s1_iterations}\nbatch_size = 4\neval_every = {s1_iterations}\n\
+            "iterations = {s1_iterations}\nbatch_size = 4\neval_every = 5\n\
              eval_episodes = 6\nresume_every = 5"
         ),
     );

@@ -166,6 +166,16 @@ impl Learner {
         self.best_score = r.state.best_score.unwrap_or(self.best_score);
         self.best_step = r.state.best_step.unwrap_or(0);
         self.best_eval = r.state.best_eval.clone();
+        if !self.best_path.is_file() {
+            // The best checkpoint the resume record names is not here (an upload of it that
+            // never got through): forget it rather than hand on a file that does not exist.
+            // The stage's final validation then writes a best at the latest.
+            tracing::warn!(file = %self.best_path.display(), step = self.best_step,
+                           "resuming without the recorded best checkpoint; keeping the next best");
+            self.best_score = f64::NEG_INFINITY;
+            self.best_step = 0;
+            self.best_eval.clear();
+        }
         Ok(r.state)
     }
 }

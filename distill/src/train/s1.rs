@@ -335,6 +335,15 @@ pub fn run_s1(
     }
     let vocab_json = (!dataset.uses_encodings()).then(|| dataset.vocab().to_json());
     let best_path = out_dir.join(format!("{name}.best.safetensors"));
+    if best_step.is_some() && !best_path.is_file() {
+        // The best checkpoint the resume record names is not here (an upload of it that never
+        // got through): forget it rather than hand on a file that does not exist. The next
+        // validation writes a new best.
+        tracing::warn!(file = %best_path.display(), step = ?best_step,
+                       "resuming without the recorded best checkpoint; keeping the next best");
+        (best_score, best_step) = (None, None);
+        best_eval.clear();
+    }
     let last_path = out_dir.join(format!("{name}.last.safetensors"));
     let resume_path = out_dir.join(format!("{name}.resume.safetensors"));
     let write_resume = |optimizer: &AdamW,

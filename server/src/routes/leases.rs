@@ -1,5 +1,6 @@
 //! Reports on a lease. Each is fenced in the store: a lease that is not current gets 409 and
-//! nothing it sent is stored.
+//! nothing it sent is stored; a lease of another worker (the caller is named by its
+//! `Icod-Worker-Key`) gets 403, and its holder is not disturbed.
 
 use axum::body::Body;
 use axum::extract::State;
@@ -9,7 +10,7 @@ use utoipa_axum::router::OpenApiRouter;
 use utoipa_axum::routes;
 use uuid::Uuid;
 
-use crate::auth::WorkerRole;
+use crate::auth::WorkerCaller;
 use crate::blobs::{is_sha256, ReceiveError};
 use crate::error::{ApiError, ApiResult, AppJson, AppPath, AppQuery};
 use crate::state::AppState;
@@ -30,18 +31,22 @@ pub fn router() -> OpenApiRouter<AppState> {
     post,
     path = "/api/v1/leases/{id}/heartbeat",
     tag = "workers",
-    params(("id" = uuid::Uuid, Path, description = "The lease's id")),
+    params(("id" = uuid::Uuid, Path, description = "The lease's id"), ("Icod-Worker-Key" = String, Header, description = "The key the worker's registration returned: only the lease's holder may use it")),
     responses((status = 200, body = HeartbeatReply), (status = "4XX", description = "Refused: see the error's code, message and field", body = crate::error::ErrorBody))
 )]
 async fn heartbeat(
     State(state): State<AppState>,
-    _: WorkerRole,
+    worker: WorkerCaller,
     AppPath(id): AppPath<Uuid>,
 ) -> ApiResult<AppJson<HeartbeatReply>> {
     Ok(AppJson(
         state
             .store
-            .heartbeat(&id.to_string(), state.config.lease_duration)
+            .heartbeat(
+                &id.to_string(),
+                &worker.worker_id,
+                state.config.lease_duration,
+            )
             .await?,
     ))
 }
@@ -72,13 +77,13 @@ fn valid_key(key: &str) -> bool {
     post,
     path = "/api/v1/leases/{id}/metrics",
     tag = "workers",
-    params(("id" = uuid::Uuid, Path, description = "The lease's id")),
+    params(("id" = uuid::Uuid, Path, description = "The lease's id"), ("Icod-Worker-Key" = String, Header, description = "The key the worker's registration returned: only the lease's holder may use it")),
     request_body(content = MetricsBatch),
     responses((status = 200, body = Stored), (status = "4XX", description = "Refused: see the error's code, message and field", body = crate::error::ErrorBody))
 )]
 async fn metrics(
     State(state): State<AppState>,
-    _: WorkerRole,
+    worker: WorkerCaller,
     AppPath(id): AppPath<Uuid>,
     AppJson(batch): AppJson<MetricsBatch>,
 ) -> ApiResult<AppJson<Stored>> {
@@ -110,7 +115,7 @@ async fn metrics(
     }
     let stored = state
         .store
-        .insert_metrics(&id.to_string(), &batch.points)
+        .insert_metrics(&id.to_string(), &worker.worker_id, &batch.points)
         .await?;
     Ok(AppJson(Stored { stored }))
 }
@@ -120,15 +125,18 @@ async fn metrics(
     post,
     path = "/api/v1/leases/{id}/complete",
     tag = "workers",
-    params(("id" = uuid::Uuid, Path, description = "The lease's id")),
+    params(("id" = uuid::Uuid, Path, description = "The lease's id"), ("Icod-Worker-Key" = String, Header, description = "The key the worker's registration returned: only the lease's holder may use it")),
     responses((status = 200, body = StageOutcome), (status = "4XX", description = "Refused: see the error's code, message and field", body = crate::error::ErrorBody))
 )]
 async fn complete(
     State(state): State<AppState>,
-    _: WorkerRole,
+    worker: WorkerCaller,
     AppPath(id): AppPath<Uuid>,
 ) -> ApiResult<AppJson<StageOutcome>> {
-    let outcome = state.store.complete(&id.to_string()).await?;
+    let outcome = state
+        .store
+        .complete(&id.to_string(), &worker.worker_id)
+        .await?;
     tracing::info!(lease = %id, stage = %outcome.stage_id, "stage succeeded");
     state.ready.notify_waiters();
     Ok(AppJson(outcome))
@@ -148,13 +156,13 @@ const MAX_MESSAGE: usize = 4096;
     post,
     path = "/api/v1/leases/{id}/fail",
     tag = "workers",
-    params(("id" = uuid::Uuid, Path, description = "The lease's id")),
+    params(("id" = uuid::Uuid, Path, description = "The lease's id"), ("Icod-Worker-Key" = String, Header, description = "The key the worker's registration returned: only the lease's holder may use it")),
     request_body(content = Failure),
     responses((status = 200, body = StageOutcome), (status = "4XX", description = "Refused: see the error's code, message and field", body = crate::error::ErrorBody))
 )]
 async fn fail(
     State(state): State<AppState>,
-    _: WorkerRole,
+    worker: WorkerCaller,
     AppPath(id): AppPath<Uuid>,
     AppJson(f): AppJson<Failure>,
 ) -> ApiResult<AppJson<StageOutcome>> {
@@ -169,6 +177,7 @@ async fn fail(
         .store
         .fail(
             &id.to_string(),
+            &worker.worker_id,
             f.retryable,
             &f.message,
             (c.retry_backoff, c.max_backoff),
@@ -208,6 +217,11 @@ struct CheckpointQuery {
     model: String,
     /// The body's sha256, 64 lowercase hex digits.
     sha256: String,
+    /// The training iteration the checkpoint was written at (0 = before training). Resume
+    /// checkpoints need it: a new attempt continues from the newest iteration every model of
+    /// the stage has one of.
+    #[param(minimum = 0)]
+    iteration: Option<i64>,
 }
 
 /// Streams the body to a temp file while hashing it; stores it only when the hash matches the
@@ -217,13 +231,13 @@ struct CheckpointQuery {
     put,
     path = "/api/v1/leases/{id}/checkpoints",
     tag = "workers",
-    params(("id" = uuid::Uuid, Path, description = "The lease's id"), CheckpointQuery),
+    params(("id" = uuid::Uuid, Path, description = "The lease's id"), ("Icod-Worker-Key" = String, Header, description = "The key the worker's registration returned: only the lease's holder may use it"), CheckpointQuery),
     request_body(content = crate::routes::openapi::Bytes, content_type = "application/octet-stream", description = "The checkpoint's bytes, streamed; they must hash to `sha256`"),
     responses((status = 201, body = Checkpoint), (status = "4XX", description = "Refused: see the error's code, message and field", body = crate::error::ErrorBody))
 )]
 async fn checkpoint(
     State(state): State<AppState>,
-    _: WorkerRole,
+    worker: WorkerCaller,
     AppPath(id): AppPath<Uuid>,
     AppQuery(q): AppQuery<CheckpointQuery>,
     headers: HeaderMap,
@@ -236,6 +250,15 @@ async fn checkpoint(
             "must be 64 lowercase hex digits",
         ));
     }
+    if q.iteration.is_some_and(|i| i < 0) {
+        return Err(ApiError::invalid("iteration", "must be ≥ 0"));
+    }
+    if matches!(q.kind, CheckpointKind::Resume) && q.iteration.is_none() {
+        return Err(ApiError::invalid(
+            "iteration",
+            "a resume checkpoint needs the iteration it was written at",
+        ));
+    }
     let limit = state.config.max_checkpoint_bytes;
     let announced = headers
         .get(axum::http::header::CONTENT_LENGTH)
@@ -246,7 +269,10 @@ async fn checkpoint(
             "checkpoint larger than the limit of {limit} bytes"
         )));
     }
-    state.store.check_upload(&lease_id, &q.model).await?;
+    state
+        .store
+        .check_upload(&lease_id, &worker.worker_id, &q.model)
+        .await?;
     let mut received = state
         .blobs
         .receive(body, limit)
@@ -273,6 +299,8 @@ async fn checkpoint(
     let sha256 = received.sha256.clone();
     let new = NewCheckpoint {
         lease_id: &lease_id,
+        worker_id: &worker.worker_id,
+        iteration: q.iteration,
         kind: q.kind.as_str(),
         model: &q.model,
         sha256: &sha256,

@@ -10,11 +10,13 @@ use crate::auth::AnyRole;
 use crate::error::{ApiError, ApiResult, AppJson, AppPath, AppQuery};
 use crate::state::AppState;
 use crate::store::checkpoints::Checkpoint;
+use crate::store::leases::LeaseRecord;
 use crate::store::metrics::Series;
 
 pub fn router() -> OpenApiRouter<AppState> {
     OpenApiRouter::new()
         .routes(routes!(checkpoints))
+        .routes(routes!(leases))
         .routes(routes!(metrics))
 }
 
@@ -37,6 +39,23 @@ async fn checkpoints(
     Ok(AppJson(state.store.stage_checkpoints(&id).await?))
 }
 
+/// The stage's leases, one per attempt, oldest first: who ran it, how each ended and which
+/// iteration each continued from.
+#[utoipa::path(
+    get,
+    path = "/api/v1/stages/{id}/leases",
+    tag = "stages",
+    params(("id" = uuid::Uuid, Path, description = "The stage's id")),
+    responses((status = 200, body = Vec<LeaseRecord>), (status = "4XX", description = "Refused: see the error's code, message and field", body = crate::error::ErrorBody))
+)]
+async fn leases(
+    State(state): State<AppState>,
+    _: AnyRole,
+    AppPath(id): AppPath<Uuid>,
+) -> ApiResult<AppJson<Vec<LeaseRecord>>> {
+    Ok(AppJson(state.store.stage_leases(&id.to_string()).await?))
+}
+
 #[derive(Debug, Deserialize, utoipa::IntoParams)]
 #[serde(deny_unknown_fields)]
 #[into_params(parameter_in = Query)]
@@ -45,6 +64,9 @@ struct MetricsQuery {
     keys: Option<String>,
     /// At most this many points per series (≥ 2: the first and the last are always kept).
     max_points: Option<usize>,
+    /// One lease's own points instead of the stage's series, including those a later attempt
+    /// discarded because it redid that work.
+    lease: Option<Uuid>,
 }
 
 #[derive(Debug, Serialize, utoipa::ToSchema)]
@@ -86,7 +108,11 @@ async fn metrics(
         .map(String::from)
         .collect();
     let id = id.to_string();
-    let series = state.store.stage_metrics(&id, &keys, max_points).await?;
+    let lease = q.lease.map(|l| l.to_string());
+    let series = state
+        .store
+        .stage_metrics(&id, &keys, max_points, lease.as_deref())
+        .await?;
     Ok(AppJson(MetricsReply {
         stage_id: id,
         series,

@@ -8,11 +8,10 @@ use utoipa_axum::router::OpenApiRouter;
 use utoipa_axum::routes;
 use uuid::Uuid;
 
-use crate::auth::AnyRole;
-use crate::auth::WorkerRole;
+use crate::auth::{AnyRole, WorkerCaller, WorkerRole};
 use crate::error::{ApiError, ApiResult, AppJson, AppPath, AppQuery};
 use crate::state::AppState;
-use crate::store::leases::{Grant, Worker, WorkerInfo};
+use crate::store::leases::{Grant, Registered, Worker, WorkerInfo};
 
 pub fn router() -> OpenApiRouter<AppState> {
     OpenApiRouter::new()
@@ -26,16 +25,17 @@ pub fn router() -> OpenApiRouter<AppState> {
     path = "/api/v1/workers/register",
     tag = "workers",
     request_body(content = WorkerInfo),
-    responses((status = 201, body = Worker), (status = "4XX", description = "Refused: see the error's code, message and field", body = crate::error::ErrorBody))
+    responses((status = 201, body = Registered), (status = "4XX", description = "Refused: see the error's code, message and field", body = crate::error::ErrorBody))
 )]
 async fn register(
     State(state): State<AppState>,
     WorkerRole(caller): WorkerRole,
     AppJson(req): AppJson<WorkerInfo>,
-) -> ApiResult<(StatusCode, AppJson<Worker>)> {
-    let worker = state.store.register_worker(&req, &caller.token_id).await?;
-    tracing::info!(id = %worker.id, name = %worker.name, "worker registered");
-    Ok((StatusCode::CREATED, AppJson(worker)))
+) -> ApiResult<(StatusCode, AppJson<Registered>)> {
+    let registered = state.store.register_worker(&req, &caller.token_id).await?;
+    let w = &registered.worker;
+    tracing::info!(id = %w.id, name = %w.name, "worker registered");
+    Ok((StatusCode::CREATED, AppJson(registered)))
 }
 
 #[derive(Debug, Deserialize, utoipa::IntoParams)]
@@ -67,18 +67,21 @@ const RECHECK: Duration = Duration::from_secs(1);
     post,
     path = "/api/v1/workers/{id}/lease",
     tag = "workers",
-    params(("id" = uuid::Uuid, Path, description = "The worker's id"), LeaseQuery),
+    params(("id" = uuid::Uuid, Path, description = "The worker's id"), ("Icod-Worker-Key" = String, Header, description = "The key this worker's registration returned"), LeaseQuery),
     responses((status = 200, description = "A stage was granted", body = Grant), (status = 204, description = "No stage became ready within `wait` seconds"), (status = "4XX", description = "Refused: see the error's code, message and field", body = crate::error::ErrorBody))
 )]
 async fn lease(
     State(state): State<AppState>,
-    _: WorkerRole,
+    caller: WorkerCaller,
     AppPath(id): AppPath<Uuid>,
     AppQuery(q): AppQuery<LeaseQuery>,
 ) -> ApiResult<Response> {
     let worker_id = id.to_string();
-    if !state.store.worker_exists(&worker_id).await? {
-        return Err(ApiError::not_found("worker", worker_id));
+    if caller.worker_id != worker_id {
+        return Err(ApiError::NotThisWorker(format!(
+            "Icod-Worker-Key belongs to worker {}: a worker leases only as itself",
+            caller.worker_id
+        )));
     }
     let wait = q
         .wait

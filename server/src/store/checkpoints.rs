@@ -19,10 +19,13 @@ pub struct Checkpoint {
     pub sha256: String,
     pub size: i64,
     pub created_at: i64,
+    /// The training iteration it was written at (0 = before training); `None` for checkpoints
+    /// stored before the server recorded it, or uploaded without it.
+    pub iteration: Option<i64>,
 }
 
 pub(crate) const CHECKPOINT_COLUMNS: &str =
-    "id, stage_id, lease_id, attempt, kind, model, sha256, size, created_at";
+    "id, stage_id, lease_id, attempt, kind, model, sha256, size, created_at, iteration";
 
 #[derive(Debug, Clone, Serialize, Deserialize, sqlx::FromRow, utoipa::ToSchema)]
 pub struct Consumer {
@@ -43,6 +46,9 @@ pub struct CheckpointDetail {
 #[derive(Debug, Clone)]
 pub struct NewCheckpoint<'a> {
     pub lease_id: &'a str,
+    /// The worker uploading it, which must hold the lease.
+    pub worker_id: &'a str,
+    pub iteration: Option<i64>,
     pub kind: &'a str,
     pub model: &'a str,
     pub sha256: &'a str,
@@ -69,9 +75,14 @@ fn check_model(fenced: &Fenced, model: &str) -> StoreResult<()> {
 impl Store {
     /// Fails early (before any byte is read) for a stale lease or a model the stage does not
     /// train.
-    pub async fn check_upload(&self, lease_id: &str, model: &str) -> StoreResult<()> {
+    pub async fn check_upload(
+        &self,
+        lease_id: &str,
+        worker_id: &str,
+        model: &str,
+    ) -> StoreResult<()> {
         let mut conn = self.pool.acquire().await?;
-        let fenced = fence(&mut conn, lease_id, now_ms()).await?;
+        let fenced = fence(&mut conn, lease_id, worker_id, now_ms()).await?;
         check_model(&fenced, model)
     }
 
@@ -85,7 +96,7 @@ impl Store {
     ) -> Result<Checkpoint, RecordError> {
         let now = now_ms();
         let mut tx = self.write().await?;
-        let fenced = fence(&mut tx, new.lease_id, now).await?;
+        let fenced = fence(&mut tx, new.lease_id, new.worker_id, now).await?;
         check_model(&fenced, new.model)?;
         let checkpoint = Checkpoint {
             id: new_id(),
@@ -97,10 +108,11 @@ impl Store {
             sha256: new.sha256.to_string(),
             size: new.size as i64,
             created_at: now,
+            iteration: new.iteration,
         };
         sqlx::query(&format!(
             "INSERT INTO checkpoints ({CHECKPOINT_COLUMNS})
-             VALUES (?1, ?2, ?3, ?4, ?5, ?6, ?7, ?8, ?9)"
+             VALUES (?1, ?2, ?3, ?4, ?5, ?6, ?7, ?8, ?9, ?10)"
         ))
         .bind(&checkpoint.id)
         .bind(&checkpoint.stage_id)
@@ -111,6 +123,7 @@ impl Store {
         .bind(&checkpoint.sha256)
         .bind(checkpoint.size)
         .bind(checkpoint.created_at)
+        .bind(checkpoint.iteration)
         .execute(&mut *tx)
         .await
         .map_err(StoreError::from)?;

@@ -13,6 +13,7 @@ use sqlx::SqliteConnection;
 use super::cache::{cache_key, settle};
 use super::chains::{refresh_chain, Changed, CHANGED};
 use super::checkpoints::{Checkpoint, CHECKPOINT_COLUMNS};
+use super::tokens::{generate_key, hash_secret};
 use super::{ms, new_id, now_ms, Store, StoreError, StoreResult};
 use crate::events::EventBody;
 
@@ -28,6 +29,17 @@ pub struct Worker {
     pub version: Option<String>,
     pub registered_at: i64,
     pub last_seen_at: i64,
+}
+
+/// What registration answers: the new worker and its key.
+#[derive(Debug, Clone, Serialize, Deserialize, utoipa::ToSchema)]
+pub struct Registered {
+    #[serde(flatten)]
+    pub worker: Worker,
+    /// The worker's key, sent back as the `Icod-Worker-Key` header with the lease poll and every
+    /// lease verb: a lease answers only to the worker it was granted to, even among workers
+    /// sharing one token. Shown only here; the server keeps its sha256.
+    pub key: String,
 }
 
 /// What a worker says about itself when it registers; everything but the name is optional.
@@ -65,8 +77,28 @@ pub struct Grant {
     /// The dependencies' outputs: per dependency and model, the `best` checkpoint of its
     /// successful attempt, or its `last` when it kept no best.
     pub inputs: Vec<Checkpoint>,
-    /// The newest resume checkpoint of this stage, from any earlier attempt.
-    pub resume_from: Option<Checkpoint>,
+    /// The iteration this attempt continues from; `None` when it starts afresh.
+    pub resume_iteration: Option<i64>,
+    /// What it continues from (see [`resume_set`]): per learning model, its resume checkpoint of
+    /// `resume_iteration` and the newest best checkpoint written up to that iteration.
+    pub resume: Vec<Checkpoint>,
+}
+
+/// One attempt at a stage, for people and tests following a stage's history.
+#[derive(Debug, Clone, Serialize, Deserialize, sqlx::FromRow, utoipa::ToSchema)]
+pub struct LeaseRecord {
+    pub id: String,
+    pub attempt: i64,
+    pub worker_id: String,
+    /// `active`, `completed`, `failed`, `expired` or `canceled`.
+    pub status: String,
+    pub granted_at: i64,
+    pub expires_at: i64,
+    pub ended_at: Option<i64>,
+    /// Why it ended (expiry, the failure message).
+    pub reason: Option<String>,
+    /// The iteration it continued from; `None` when it started afresh.
+    pub resumed_from: Option<i64>,
 }
 
 #[derive(Debug, Clone, Serialize, Deserialize, utoipa::ToSchema)]
@@ -94,24 +126,33 @@ pub struct Fenced {
     pub attempt: i64,
     pub teacher: String,
     pub student: Option<String>,
+    /// The models the stage trains (see [`learners`]).
+    pub learners: Vec<String>,
 }
 
-/// Checks that `lease_id` is current; see the module docs of `store`. 404 for a lease that
-/// never existed, 409 for one that is not current.
+/// Checks that `lease_id` is current and held by `worker_id`; see the module docs of `store`.
+/// 404 for a lease that never existed, 403 for another worker's, 409 for one that is not
+/// current.
 pub(crate) async fn fence(
     conn: &mut SqliteConnection,
     lease_id: &str,
+    worker_id: &str,
     now: i64,
 ) -> StoreResult<Fenced> {
     let row = sqlx::query_as::<_, LeaseState>(
-        "SELECT l.status, l.expires_at, l.stage_id, l.attempt, s.chain_id, s.status AS stage_status,
-                s.teacher, s.student, s.current_lease
+        "SELECT l.status, l.expires_at, l.stage_id, l.attempt, l.worker_id, s.chain_id,
+                s.status AS stage_status, s.kind, s.teacher, s.student, s.current_lease
          FROM leases l JOIN stages s ON s.id = l.stage_id WHERE l.id = ?1",
     )
     .bind(lease_id)
     .fetch_optional(&mut *conn)
     .await?;
     let row = row.ok_or_else(|| StoreError::not_found("lease", lease_id))?;
+    if row.worker_id != worker_id {
+        return Err(StoreError::NotHolder {
+            lease: lease_id.to_string(),
+        });
+    }
     if row.status != "active"
         || row.expires_at <= now
         || row.stage_status != "running"
@@ -119,13 +160,28 @@ pub(crate) async fn fence(
     {
         return Err(StoreError::StaleLease(lease_id.to_string()));
     }
+    let learners = learners(&row.kind, &row.teacher, row.student.as_deref())
+        .into_iter()
+        .map(String::from)
+        .collect();
     Ok(Fenced {
         stage_id: row.stage_id,
         chain_id: row.chain_id,
         attempt: row.attempt,
         teacher: row.teacher,
         student: row.student,
+        learners,
     })
+}
+
+/// The models a stage trains, which write resume checkpoints: S1's model, S2's and S4's
+/// student, S3's teacher and student.
+pub(crate) fn learners<'a>(kind: &str, teacher: &'a str, student: Option<&'a str>) -> Vec<&'a str> {
+    match (kind, student) {
+        ("s1", _) | (_, None) => vec![teacher],
+        ("s3", Some(s)) => vec![teacher, s],
+        (_, Some(s)) => vec![s],
+    }
 }
 
 #[derive(sqlx::FromRow)]
@@ -134,8 +190,10 @@ struct LeaseState {
     expires_at: i64,
     stage_id: String,
     attempt: i64,
+    worker_id: String,
     chain_id: String,
     stage_status: String,
+    kind: String,
     teacher: String,
     student: Option<String>,
     current_lease: Option<String>,
@@ -189,8 +247,104 @@ pub(crate) async fn stage_inputs(
     Ok(inputs)
 }
 
+/// The checkpoints a new attempt of `stage_id` continues from, and their iteration: for every
+/// model in `learners`, its newest resume checkpoint of the newest iteration that all of them
+/// reached (two-model stages upload one per model, so a kill between the uploads leaves that
+/// iteration unpaired and the one before is used), and the newest best checkpoint written up
+/// to that iteration, which is the best the resume checkpoint's own record names. `None` when
+/// no iteration has a resume checkpoint of every learner: the attempt starts afresh.
+pub(crate) async fn resume_set(
+    conn: &mut SqliteConnection,
+    stage_id: &str,
+    learners: &[String],
+) -> StoreResult<Option<(i64, Vec<Checkpoint>)>> {
+    let models = serde_json::to_string(learners).expect("strings serialize");
+    let iteration: Option<(i64,)> = sqlx::query_as(
+        "SELECT iteration FROM checkpoints
+         WHERE stage_id = ?1 AND kind = 'resume' AND iteration IS NOT NULL
+           AND model IN (SELECT value FROM json_each(?2))
+         GROUP BY iteration HAVING COUNT(DISTINCT model) = ?3
+         ORDER BY iteration DESC LIMIT 1",
+    )
+    .bind(stage_id)
+    .bind(&models)
+    .bind(learners.len() as i64)
+    .fetch_optional(&mut *conn)
+    .await?;
+    let Some((iteration,)) = iteration else {
+        return Ok(None);
+    };
+    let mut set = Vec::with_capacity(2 * learners.len());
+    for model in learners {
+        let picks = [
+            "kind = 'resume' AND iteration = ?3 ORDER BY created_at DESC, id DESC",
+            "kind = 'best' AND iteration <= ?3 ORDER BY iteration DESC, created_at DESC, id DESC",
+        ];
+        for pick in picks {
+            let found = sqlx::query_as::<_, Checkpoint>(&format!(
+                "SELECT {CHECKPOINT_COLUMNS} FROM checkpoints
+                 WHERE stage_id = ?1 AND model = ?2 AND {pick} LIMIT 1"
+            ))
+            .bind(stage_id)
+            .bind(model)
+            .bind(iteration)
+            .fetch_optional(&mut *conn)
+            .await?;
+            set.extend(found);
+        }
+    }
+    Ok(Some((iteration, set)))
+}
+
+/// Moves the points earlier attempts of `stage_id` stored past `from` (all of them when the new
+/// attempt starts afresh) out of the stage's series into `discarded_metrics`: that work is
+/// being redone by `lease_id`, and its series must hold each iteration once. Returns how many
+/// points moved.
+async fn discard_redone(
+    conn: &mut SqliteConnection,
+    stage_id: &str,
+    lease_id: &str,
+    from: Option<i64>,
+) -> StoreResult<u64> {
+    let past = from.unwrap_or(-1);
+    let moved = sqlx::query(
+        "INSERT INTO discarded_metrics (stage_id, lease_id, attempt, iteration, key, value,
+                                        received_at, discarded_by)
+         SELECT stage_id, lease_id, attempt, iteration, key, value, received_at, ?3
+         FROM metrics WHERE stage_id = ?1 AND iteration > ?2 AND lease_id != ?3",
+    )
+    .bind(stage_id)
+    .bind(past)
+    .bind(lease_id)
+    .execute(&mut *conn)
+    .await?
+    .rows_affected();
+    sqlx::query("DELETE FROM metrics WHERE stage_id = ?1 AND iteration > ?2 AND lease_id != ?3")
+        .bind(stage_id)
+        .bind(past)
+        .bind(lease_id)
+        .execute(&mut *conn)
+        .await?;
+    Ok(moved)
+}
+
 impl Store {
-    pub async fn register_worker(&self, info: &WorkerInfo, token_id: &str) -> StoreResult<Worker> {
+    /// The worker that holds `key` and the token it registered with; `None` for a key no
+    /// worker holds (a new database: the worker must register again).
+    pub async fn worker_by_key(&self, key: &str) -> StoreResult<Option<(String, String)>> {
+        Ok(
+            sqlx::query_as("SELECT id, token_id FROM workers WHERE key_hash = ?1")
+                .bind(hash_secret(key))
+                .fetch_optional(&self.pool)
+                .await?,
+        )
+    }
+
+    pub async fn register_worker(
+        &self,
+        info: &WorkerInfo,
+        token_id: &str,
+    ) -> StoreResult<Registered> {
         let text = |field: &str, v: Option<&str>, min: usize| -> StoreResult<Option<String>> {
             let Some(v) = v.map(str::trim) else {
                 return Ok(None);
@@ -233,10 +387,11 @@ impl Store {
             registered_at: now,
             last_seen_at: now,
         };
+        let key = generate_key("icodw_");
         sqlx::query(
             "INSERT INTO workers (id, name, token_id, registered_at, last_seen_at, host, cores,
-                                  memory_mib, version)
-             VALUES (?1, ?2, ?3, ?4, ?4, ?5, ?6, ?7, ?8)",
+                                  memory_mib, version, key_hash)
+             VALUES (?1, ?2, ?3, ?4, ?4, ?5, ?6, ?7, ?8, ?9)",
         )
         .bind(&worker.id)
         .bind(&worker.name)
@@ -246,9 +401,10 @@ impl Store {
         .bind(worker.cores)
         .bind(worker.memory_mib)
         .bind(&worker.version)
+        .bind(hash_secret(&key))
         .execute(&self.pool)
         .await?;
-        Ok(worker)
+        Ok(Registered { worker, key })
     }
 
     /// Every registered worker, most recently seen first.
@@ -345,14 +501,26 @@ impl Store {
             .bind(&key)
             .execute(&mut *tx)
             .await?;
-        let resume_from = sqlx::query_as::<_, Checkpoint>(&format!(
-            "SELECT {CHECKPOINT_COLUMNS} FROM checkpoints
-             WHERE stage_id = ?1 AND kind = 'resume' ORDER BY created_at DESC, id DESC LIMIT 1"
-        ))
-        .bind(&stage_id)
-        .fetch_optional(&mut *tx)
-        .await?;
-        for c in inputs.iter().chain(resume_from.iter()) {
+        let learning: Vec<String> = learners(&kind, &teacher, student.as_deref())
+            .into_iter()
+            .map(String::from)
+            .collect();
+        let (resume_iteration, resume) = match resume_set(&mut tx, &stage_id, &learning).await? {
+            Some((iteration, set)) => (Some(iteration), set),
+            None => (None, Vec::new()),
+        };
+        sqlx::query("UPDATE leases SET resumed_from = ?2 WHERE id = ?1")
+            .bind(&lease_id)
+            .bind(resume_iteration)
+            .execute(&mut *tx)
+            .await?;
+        let discarded = discard_redone(&mut tx, &stage_id, &lease_id, resume_iteration).await?;
+        if discarded > 0 {
+            tracing::info!(stage = %stage_id, discarded, from = ?resume_iteration,
+                           "points of redone work left the stage's series");
+        }
+        // N.B. lineage names exactly what the worker is told to use.
+        for c in inputs.iter().chain(&resume) {
             sqlx::query(
                 "INSERT INTO checkpoint_consumers (checkpoint_id, stage_id, lease_id)
                  VALUES (?1, ?2, ?3)",
@@ -393,7 +561,8 @@ impl Store {
             heartbeat_ms: ms(lease_duration / 3),
             config,
             inputs,
-            resume_from,
+            resume_iteration,
+            resume,
         }))
     }
 
@@ -401,6 +570,7 @@ impl Store {
     pub async fn heartbeat(
         &self,
         lease_id: &str,
+        caller_worker: &str,
         lease_duration: Duration,
     ) -> StoreResult<HeartbeatReply> {
         let now = now_ms();
@@ -415,6 +585,11 @@ impl Store {
         .await?;
         let (status, expires_at, worker_id, stage_status, current, chain_status) =
             row.ok_or_else(|| StoreError::not_found("lease", lease_id))?;
+        if worker_id != caller_worker {
+            return Err(StoreError::NotHolder {
+                lease: lease_id.to_string(),
+            });
+        }
         if status != "active" || expires_at <= now || current.as_deref() != Some(lease_id) {
             return Err(StoreError::StaleLease(lease_id.to_string()));
         }
@@ -455,16 +630,16 @@ impl Store {
     }
 
     /// Marks the stage succeeded. Completing again with the same lease answers the same.
-    pub async fn complete(&self, lease_id: &str) -> StoreResult<StageOutcome> {
+    pub async fn complete(&self, lease_id: &str, worker_id: &str) -> StoreResult<StageOutcome> {
         let now = now_ms();
         let mut tx = self.write().await?;
-        let row: Option<(String, String)> =
-            sqlx::query_as("SELECT status, stage_id FROM leases WHERE id = ?1")
+        let row: Option<(String, String, String)> =
+            sqlx::query_as("SELECT status, stage_id, worker_id FROM leases WHERE id = ?1")
                 .bind(lease_id)
                 .fetch_optional(&mut *tx)
                 .await?;
-        if let Some((status, stage_id)) = &row {
-            if status == "completed" {
+        if let Some((status, stage_id, holder)) = &row {
+            if holder == worker_id && status == "completed" {
                 return Ok(StageOutcome {
                     stage_id: stage_id.clone(),
                     status: "succeeded".into(),
@@ -472,7 +647,7 @@ impl Store {
                 });
             }
         }
-        let fenced = fence(&mut tx, lease_id, now).await?;
+        let fenced = fence(&mut tx, lease_id, worker_id, now).await?;
         sqlx::query("UPDATE leases SET status = 'completed', ended_at = ?2 WHERE id = ?1")
             .bind(lease_id)
             .bind(now)
@@ -503,13 +678,14 @@ impl Store {
     pub async fn fail(
         &self,
         lease_id: &str,
+        worker_id: &str,
         retryable: bool,
         message: &str,
         backoff: (Duration, Duration),
     ) -> StoreResult<StageOutcome> {
         let now = now_ms();
         let mut tx = self.write().await?;
-        let fenced = fence(&mut tx, lease_id, now).await?;
+        let fenced = fence(&mut tx, lease_id, worker_id, now).await?;
         sqlx::query(
             "UPDATE leases SET status = 'failed', ended_at = ?2, reason = ?3 WHERE id = ?1",
         )
@@ -605,6 +781,21 @@ impl Store {
             tracing::info!(expired = expired.len(), requeued, "leases expired");
         }
         Ok(requeued)
+    }
+
+    /// A stage's leases (its attempts), in order.
+    pub async fn stage_leases(&self, stage_id: &str) -> StoreResult<Vec<LeaseRecord>> {
+        if !self.stage_exists(stage_id).await? {
+            return Err(StoreError::not_found("stage", stage_id));
+        }
+        Ok(sqlx::query_as::<_, LeaseRecord>(
+            "SELECT id, attempt, worker_id, status, granted_at, expires_at, ended_at, reason,
+                    resumed_from
+             FROM leases WHERE stage_id = ?1 ORDER BY attempt",
+        )
+        .bind(stage_id)
+        .fetch_all(&self.pool)
+        .await?)
     }
 
     /// At start-up: every live lease gets one full lease period from now, so workers that kept

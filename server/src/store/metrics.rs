@@ -37,10 +37,15 @@ impl Store {
     /// Stores a batch if the lease is current: all points or none. A point this lease already
     /// stored (same key and iteration: a resent batch) is not stored again; returns how many
     /// were new.
-    pub async fn insert_metrics(&self, lease_id: &str, points: &[Point]) -> StoreResult<usize> {
+    pub async fn insert_metrics(
+        &self,
+        lease_id: &str,
+        worker_id: &str,
+        points: &[Point],
+    ) -> StoreResult<usize> {
         let mut tx = self.write().await?;
         let now = now_ms();
-        let fenced = fence(&mut tx, lease_id, now).await?;
+        let fenced = fence(&mut tx, lease_id, worker_id, now).await?;
         let mut stored = 0;
         for p in points {
             stored += sqlx::query(
@@ -76,21 +81,42 @@ impl Store {
     }
 
     /// The stage's series for `keys` (all keys when empty), each downsampled to at most
-    /// `max_points` points.
+    /// `max_points` points: its one surviving history, or with `lease` that lease's own points,
+    /// including those a later attempt discarded.
     pub async fn stage_metrics(
         &self,
         stage_id: &str,
         keys: &[String],
         max_points: usize,
+        lease: Option<&str>,
     ) -> StoreResult<BTreeMap<String, Series>> {
         if !self.stage_exists(stage_id).await? {
             return Err(StoreError::not_found("stage", stage_id));
         }
+        // N.B. `?3` is the lease or NULL; `?3 IS NULL` selects the surviving series.
+        let source = "(SELECT id, iteration, key, value FROM metrics
+                        WHERE stage_id = ?1 AND (?3 IS NULL OR lease_id = ?3)
+                       UNION ALL
+                       SELECT id, iteration, key, value FROM discarded_metrics
+                        WHERE stage_id = ?1 AND ?3 IS NOT NULL AND lease_id = ?3)";
+        if let Some(lease) = lease {
+            let found: Option<(i64,)> =
+                sqlx::query_as("SELECT 1 FROM leases WHERE id = ?1 AND stage_id = ?2")
+                    .bind(lease)
+                    .bind(stage_id)
+                    .fetch_optional(&self.pool)
+                    .await?;
+            if found.is_none() {
+                return Err(StoreError::not_found("lease of this stage", lease));
+            }
+        }
         let keys: Vec<String> = if keys.is_empty() {
-            sqlx::query_as::<_, (String,)>(
-                "SELECT DISTINCT key FROM metrics WHERE stage_id = ?1 ORDER BY key",
-            )
+            sqlx::query_as::<_, (String,)>(&format!(
+                "SELECT DISTINCT key FROM {source} ORDER BY key"
+            ))
             .bind(stage_id)
+            .bind(0)
+            .bind(lease)
             .fetch_all(&self.pool)
             .await?
             .into_iter()
@@ -101,12 +127,12 @@ impl Store {
         };
         let mut out = BTreeMap::new();
         for key in keys {
-            let rows: Vec<(i64, f64)> = sqlx::query_as(
-                "SELECT iteration, value FROM metrics WHERE stage_id = ?1 AND key = ?2
-                 ORDER BY iteration, id",
-            )
+            let rows: Vec<(i64, f64)> = sqlx::query_as(&format!(
+                "SELECT iteration, value FROM {source} WHERE key = ?2 ORDER BY iteration, id"
+            ))
             .bind(stage_id)
             .bind(&key)
+            .bind(lease)
             .fetch_all(&self.pool)
             .await?;
             let picked = downsample(rows.len(), max_points);

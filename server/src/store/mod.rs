@@ -17,6 +17,12 @@
 //! with `current_lease` pointing at it ([`leases::fence`]). Every report from a worker checks
 //! that inside the transaction that stores the report, so a worker whose lease expired (and
 //! whose stage may already run elsewhere as a new attempt) can never write a row.
+//!
+//! A lease is also bound to the worker it was granted to: every lease verb names the calling
+//! worker (resolved from the key it got at registration), and a verb from any other worker is
+//! refused with [`StoreError::NotHolder`] (403) before anything else is looked at. 403 rather
+//! than 409: the lease is fine, the caller is not allowed to touch it, and its holder must not be
+//! disturbed; a worker reads 409 as "my lease is gone, stop".
 
 pub mod cache;
 pub mod chains;
@@ -49,6 +55,9 @@ pub enum StoreError {
     /// The lease the caller reports on is not the stage's current one any more.
     #[error("lease {0} is no longer current (expired, ended, or its stage moved on)")]
     StaleLease(String),
+    /// A lease verb from a worker other than the one the lease was granted to.
+    #[error("lease {lease} belongs to another worker; nothing was stored")]
+    NotHolder { lease: String },
     #[error("{0}")]
     Conflict(String),
     #[error("{field}: {message}")]
@@ -67,6 +76,7 @@ impl StoreError {
         match self {
             StoreError::NotFound { .. } => StatusCode::NOT_FOUND,
             StoreError::StaleLease(_) | StoreError::Conflict(_) => StatusCode::CONFLICT,
+            StoreError::NotHolder { .. } => StatusCode::FORBIDDEN,
             StoreError::Invalid { .. } => StatusCode::UNPROCESSABLE_ENTITY,
             StoreError::Db(_) | StoreError::Migrate(_) | StoreError::Corrupt(_) => {
                 StatusCode::INTERNAL_SERVER_ERROR
@@ -78,6 +88,7 @@ impl StoreError {
         match self {
             StoreError::NotFound { .. } => "not_found",
             StoreError::StaleLease(_) => "stale_lease",
+            StoreError::NotHolder { .. } => "not_lease_holder",
             StoreError::Conflict(_) => "conflict",
             StoreError::Invalid { .. } => "invalid",
             StoreError::Db(_) | StoreError::Migrate(_) | StoreError::Corrupt(_) => "internal",

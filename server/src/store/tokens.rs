@@ -66,9 +66,14 @@ pub fn hash_secret(secret: &str) -> String {
 }
 
 fn generate_secret() -> String {
+    generate_key("icod_")
+}
+
+/// 256 random bits from the OS, hex, after `prefix` (which tells a person what the secret is).
+pub(crate) fn generate_key(prefix: &str) -> String {
     let mut bytes = [0u8; 32];
     rand::rngs::OsRng.fill_bytes(&mut bytes);
-    format!("icod_{}", hex::encode(bytes))
+    format!("{prefix}{}", hex::encode(bytes))
 }
 
 const MAX_NAME: usize = 128;

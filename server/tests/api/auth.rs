@@ -29,6 +29,8 @@ async fn every_route_answers_401_without_a_token_and_403_for_the_wrong_role() {
     let app = spawn_app().await;
     let reader = app.token("reader").await;
     let worker = app.token("worker").await;
+    // Registered, so the lease protocol's requests carry a valid Icod-Worker-Key.
+    app.register(&worker, "auth-w").await;
     let chain = app.submit(spec("auth", &["L", "B"])).await;
     let chain_id = chain["id"].as_str().unwrap().to_string();
     let stage_id = chain["stages"][0]["id"].as_str().unwrap().to_string();
@@ -127,7 +129,8 @@ async fn every_route_answers_401_without_a_token_and_403_for_the_wrong_role() {
             format!("/api/v1/workers/{unknown}/lease?wait=0"),
             None,
             Only(Who::Worker),
-            StatusCode::NOT_FOUND,
+            // A worker leases only as itself.
+            StatusCode::FORBIDDEN,
         ),
         (
             M::POST,

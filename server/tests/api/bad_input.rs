@@ -354,11 +354,11 @@ async fn every_bad_input_gets_its_4xx_json_error_and_changes_nothing() {
             Some("name"),
         ),
         case(
-            "lease for an unknown worker",
+            "lease as another (unknown) worker",
             M::POST,
             format!("/api/v1/workers/{unknown}/lease?wait=0"),
             Body::None,
-            404,
+            403,
             None,
         ),
         case(
@@ -557,6 +557,9 @@ async fn every_bad_input_gets_its_4xx_json_error_and_changes_nothing() {
             .client
             .request(c.method.clone(), app.url(&c.path))
             .bearer_auth(token);
+        if let Some(key) = app.key_for(&c.path) {
+            req = req.header("Icod-Worker-Key", key);
+        }
         req = match c.body {
             Body::None => req,
             Body::Json(v) => req.json(&v),

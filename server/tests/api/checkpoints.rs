@@ -104,19 +104,26 @@ async fn a_new_attempt_resumes_from_the_newest_resume_checkpoint() {
     let w = app.register(&wt, "w").await;
     app.submit(spec("resume", &["L"])).await;
     let g = app.lease(&wt, &w, 1).await.unwrap();
-    assert!(g["resume_from"].is_null());
+    assert_eq!(g["resume"], serde_json::json!([]));
     let l = g["lease_id"].as_str().unwrap();
+    let key = app.worker_key(&w);
     let mut newest = None;
     for step in [50u8, 100] {
-        let state = vec![step; 1000];
+        let at = Upload {
+            key: Some(&key),
+            iteration: step.into(),
+            sha256: None,
+        };
         let r = app
-            .put_checkpoint(&wt, l, "resume", "L", &sha256_hex(&state), state)
+            .put_checkpoint_as(&wt, at, l, "resume", "L", vec![step; 1000])
             .await;
-        assert_eq!(r.status, StatusCode::CREATED);
+        assert_eq!(r.status, StatusCode::CREATED, "{:?}", r.body);
+        assert_eq!(r.body["iteration"], step);
         newest = Some(r.body["id"].clone());
-        tokio::time::sleep(Duration::from_millis(5)).await;
     }
     let g2 = app.lease(&wt, &w, 5).await.expect("requeued after expiry");
     assert_eq!(g2["attempt"], 2);
-    assert_eq!(g2["resume_from"]["id"], newest.unwrap());
+    assert_eq!(g2["resume_iteration"], 100);
+    assert_eq!(g2["resume"][0]["id"], newest.unwrap());
+    assert_eq!(g2["resume"].as_array().unwrap().len(), 1, "no best yet");
 }

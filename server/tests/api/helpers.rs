@@ -2,9 +2,9 @@
 //! own tokio runtime so a test can kill it abruptly (`kill`) and start another on the same
 //! directory. Logs stay quiet unless `TEST_LOG` is set.
 
-use std::collections::BTreeMap;
+use std::collections::{BTreeMap, HashMap};
 use std::path::PathBuf;
-use std::sync::{Arc, Once};
+use std::sync::{Arc, Mutex, Once};
 use std::time::Duration;
 
 use icod_server::{Application, Config};
@@ -31,6 +31,11 @@ pub struct TestApp {
     pub client: reqwest::Client,
     pub dir: Arc<tempfile::TempDir>,
     pub bootstrap_token: Option<String>,
+    /// Worker keys by worker id and by the lease ids granted to those workers, so that each
+    /// request of the lease protocol is sent as the worker that holds the lease.
+    keys: Mutex<HashMap<String, String>>,
+    /// The newest registered worker's key: used for lease ids the app never granted.
+    last_key: Mutex<Option<String>>,
     runtime: Option<tokio::runtime::Runtime>,
     stop: Option<tokio::sync::oneshot::Sender<()>>,
     served: Option<tokio::task::JoinHandle<Result<(), icod_server::StartError>>>,
@@ -86,6 +91,8 @@ pub async fn spawn_app_with(
         client: reqwest::Client::new(),
         dir,
         bootstrap_token,
+        keys: Mutex::default(),
+        last_key: Mutex::default(),
         runtime: Some(runtime),
         stop: Some(stop),
         served: Some(served),
@@ -101,6 +108,9 @@ impl Drop for TestApp {
 }
 
 /// A response: status and JSON body (`Value::Null` when empty or not JSON).
+/// What a killed test app knew of its workers' keys.
+pub struct WorkerKeys(HashMap<String, String>, Option<String>);
+
 #[derive(Debug)]
 pub struct Reply {
     pub status: StatusCode,
@@ -118,16 +128,41 @@ impl TestApp {
     }
 
     /// Stops the server like SIGKILL would: every task dropped mid-flight, nothing flushed.
-    pub fn kill(mut self) {
+    /// Kills the server as SIGKILL would; returns the workers' keys (kept in the database),
+    /// for [`TestApp::adopt_keys`] on the server restarted on the same data.
+    pub fn kill(mut self) -> WorkerKeys {
         if let Some(rt) = self.runtime.take() {
             rt.shutdown_background();
         }
+        WorkerKeys(
+            std::mem::take(&mut *self.keys.lock().unwrap()),
+            self.last_key.lock().unwrap().take(),
+        )
+    }
+
+    /// Acts for the workers of a killed server's test app from now on.
+    pub fn adopt_keys(&self, keys: WorkerKeys) {
+        *self.keys.lock().unwrap() = keys.0;
+        *self.last_key.lock().unwrap() = keys.1;
     }
 
     /// Graceful shutdown; returns what `run_until` returned.
     pub async fn stop(mut self) -> Result<(), icod_server::StartError> {
         self.stop.take().unwrap().send(()).unwrap();
         self.served.take().unwrap().await.unwrap()
+    }
+
+    /// The key of the worker a lease-protocol path acts for: the worker named in a lease poll,
+    /// the holder of a lease this app granted, else the newest registered worker.
+    pub fn key_for(&self, path: &str) -> Option<String> {
+        let keys = self.keys.lock().unwrap();
+        let id = path
+            .strip_prefix("/api/v1/workers/")
+            .or_else(|| path.strip_prefix("/api/v1/leases/"))
+            .and_then(|rest| rest.split(['/', '?']).next())?;
+        keys.get(id)
+            .cloned()
+            .or_else(|| self.last_key.lock().unwrap().clone())
     }
 
     pub async fn send(
@@ -137,14 +172,45 @@ impl TestApp {
         token: Option<&str>,
         body: Option<Value>,
     ) -> Reply {
+        let key = self.key_for(path);
+        self.send_as(method, path, token, key.as_deref(), body)
+            .await
+    }
+
+    /// `send` as the worker holding `key` (none: no `Icod-Worker-Key` header).
+    pub async fn send_as(
+        &self,
+        method: Method,
+        path: &str,
+        token: Option<&str>,
+        key: Option<&str>,
+        body: Option<Value>,
+    ) -> Reply {
         let mut req = self.client.request(method, self.url(path));
         if let Some(t) = token {
             req = req.bearer_auth(t);
         }
+        if let Some(k) = key {
+            req = req.header("Icod-Worker-Key", k);
+        }
         if let Some(b) = body {
             req = req.json(&b);
         }
-        reply(req.send().await.expect("request sent")).await
+        let r = reply(req.send().await.expect("request sent")).await;
+        if let (Some(k), Some(lease)) = (key, r.body["lease_id"].as_str()) {
+            if path.contains("/lease?") || path.ends_with("/lease") {
+                self.keys
+                    .lock()
+                    .unwrap()
+                    .insert(lease.to_string(), k.to_string());
+            }
+        }
+        r
+    }
+
+    /// The key the worker `id` got at registration.
+    pub fn worker_key(&self, id: &str) -> String {
+        self.keys.lock().unwrap()[id].clone()
     }
 
     pub async fn get(&self, path: &str, token: &str) -> Reply {
@@ -187,7 +253,14 @@ impl TestApp {
             )
             .await;
         assert_eq!(r.status, StatusCode::CREATED, "{:?}", r.body);
-        r.body["id"].as_str().unwrap().to_string()
+        let id = r.body["id"].as_str().unwrap().to_string();
+        let key = r.body["key"].as_str().expect("registration returns a key");
+        self.keys
+            .lock()
+            .unwrap()
+            .insert(id.clone(), key.to_string());
+        *self.last_key.lock().unwrap() = Some(key.to_string());
+        id
     }
 
     /// Long-polls for at most `wait` seconds: the grant, or `None` on 204.
@@ -214,17 +287,40 @@ impl TestApp {
         sha256: &str,
         bytes: Vec<u8>,
     ) -> Reply {
-        let r = self
-            .client
-            .put(self.url(&format!(
-                "/api/v1/leases/{lease}/checkpoints?kind={kind}&model={model}&sha256={sha256}"
-            )))
-            .bearer_auth(worker_token)
-            .body(bytes)
-            .send()
+        let key = self.key_for(&format!("/api/v1/leases/{lease}"));
+        let at = Upload {
+            key: key.as_deref(),
+            iteration: 1,
+            sha256: Some(sha256),
+        };
+        self.put_checkpoint_as(worker_token, at, lease, kind, model, bytes)
             .await
-            .expect("request sent");
-        reply(r).await
+    }
+
+    /// Uploads `bytes` as a checkpoint, as `at` says.
+    pub async fn put_checkpoint_as(
+        &self,
+        worker_token: &str,
+        at: Upload<'_>,
+        lease: &str,
+        kind: &str,
+        model: &str,
+        bytes: Vec<u8>,
+    ) -> Reply {
+        let Upload {
+            key,
+            iteration,
+            sha256,
+        } = at;
+        let sha256 = sha256.map_or_else(|| sha256_hex(&bytes), String::from);
+        let path = format!(
+            "/api/v1/leases/{lease}/checkpoints?kind={kind}&model={model}&sha256={sha256}&iteration={iteration}"
+        );
+        let mut req = self.client.put(self.url(&path)).bearer_auth(worker_token);
+        if let Some(k) = key {
+            req = req.header("Icod-Worker-Key", k);
+        }
+        reply(req.body(bytes).send().await.expect("request sent")).await
     }
 
     /// Rows per table, read straight from the database file.
@@ -243,6 +339,7 @@ impl TestApp {
             "checkpoints",
             "checkpoint_consumers",
             "metrics",
+            "discarded_metrics",
         ] {
             let (n,): (i64,) = sqlx::query_as(&format!("SELECT COUNT(*) FROM {table}"))
                 .fetch_one(&pool)
@@ -316,6 +413,15 @@ pub fn spec(name: &str, chain: &[&str]) -> Value {
         "chain": chain,
         "s1": { "iterations": 10 },
     })
+}
+
+/// How a checkpoint is uploaded: as which worker, of which iteration, announcing which hash
+/// (`None`: the body's own).
+#[derive(Debug, Clone, Copy)]
+pub struct Upload<'a> {
+    pub key: Option<&'a str>,
+    pub iteration: i64,
+    pub sha256: Option<&'a str>,
 }
 
 pub fn sha256_hex(bytes: &[u8]) -> String {

@@ -7,6 +7,7 @@ mod chains;
 mod checkpoints;
 mod dashboard;
 mod helpers;
+mod holders;
 mod leasing;
 mod metrics;
 mod observability;

@@ -38,6 +38,7 @@ const ROUTES: &[(&str, &str)] = &[
     ("get", "/api/v1/checkpoints/{id}"),
     ("get", "/api/v1/checkpoints/{id}/blob"),
     ("get", "/api/v1/stages/{id}/checkpoints"),
+    ("get", "/api/v1/stages/{id}/leases"),
     ("get", "/api/v1/stages/{id}/metrics"),
 ];
 

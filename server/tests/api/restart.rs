@@ -62,10 +62,11 @@ async fn a_killed_server_restarts_with_every_row_and_live_leases_get_a_grace_per
         .await
         .body;
 
-    app.kill();
+    let keys = app.kill();
     // Longer than the lease: without the grace period, l2 would be expired at once.
     tokio::time::sleep(Duration::from_millis(2500)).await;
     let app = spawn_app_with(dir, short).await;
+    app.adopt_keys(keys);
     assert_eq!(app.counts().await, before, "every row survived");
     let detail = app
         .get(&format!("/api/v1/chains/{chain_id}"), ADMIN)
@@ -116,8 +117,9 @@ async fn a_lease_whose_worker_never_returns_expires_after_the_grace_period() {
     app.submit(spec("orphan", &["L"])).await;
     let w = app.register(&wt, "w").await;
     let g = app.lease(&wt, &w, 1).await.unwrap();
-    app.kill();
+    let keys = app.kill();
     let app = spawn_app_with(dir, short).await;
+    app.adopt_keys(keys);
     let w2 = app.register(&wt, "w2").await;
     let again = app
         .lease(&wt, &w2, 4)
