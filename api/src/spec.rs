@@ -120,6 +120,44 @@ pub struct R2rSpec {
     pub fingerprint: Option<String>,
 }
 
+impl R2rSpec {
+    /// The path must name a directory inside the data root it is resolved against (a worker's
+    /// `--data-root`, the current directory for `icod run`): not empty, not absolute, and with
+    /// no `..` component. A chain spec comes from whoever may submit one, and the worker that
+    /// reads it must not be pointed at the rest of its machine (`../../../../etc`).
+    pub fn check_path(&self) -> Result<(), SpecError> {
+        use std::path::Component;
+        const FIELD: &str = "dataset.r2r.path";
+        if self.path.as_os_str().is_empty() {
+            return Err(err(FIELD, "must not be empty"));
+        }
+        for c in self.path.components() {
+            match c {
+                Component::Prefix(_) | Component::RootDir => {
+                    return Err(err(
+                        FIELD,
+                        format!(
+                            "must be relative to the data root, not absolute: {}",
+                            self.path.display()
+                        ),
+                    ))
+                }
+                Component::ParentDir => {
+                    return Err(err(
+                        FIELD,
+                        format!(
+                            "must stay inside the data root: no '..' component, got {}",
+                            self.path.display()
+                        ),
+                    ))
+                }
+                Component::CurDir | Component::Normal(_) => {}
+            }
+        }
+        Ok(())
+    }
+}
+
 /// The knobs of S1, with the defaults the demo uses.
 /// The settings of S1 (kept under its old name).
 pub type S1Settings = StageSettings;
@@ -264,9 +302,7 @@ impl ChainSpec {
                 }
             }
             DatasetSpec::R2r(r) => {
-                if r.path.as_os_str().is_empty() {
-                    return Err(err("dataset.r2r.path", "must not be empty"));
-                }
+                r.check_path()?;
                 if let Some(f) = &r.fingerprint {
                     if f.len() != 64 || !f.bytes().all(|b| b.is_ascii_hexdigit()) {
                         return Err(err(
@@ -685,6 +721,20 @@ iterations = 10
         ))
         .unwrap();
         assert_eq!(ok.s1.grounding_iterations, 9);
+        for (path, words) in [
+            ("../../../../etc", "no '..' component"),
+            ("r2r/../..", "no '..' component"),
+            ("/etc", "not absolute"),
+            ("", "must not be empty"),
+        ] {
+            let e = ChainSpec::from_toml(&DEMO.replace(
+                "[dataset.synthetic]\nseed = 1",
+                &format!("[dataset.r2r]\npath = {path:?}"),
+            ))
+            .unwrap_err();
+            assert_eq!(e.field, "dataset.r2r.path", "{path:?}: {e}");
+            assert!(e.message.contains(words), "{path:?}: {e}");
+        }
         let e =
             ChainSpec::from_toml(&DEMO.replace("seed = 1", "seed = 1\nnoise = -0.5")).unwrap_err();
         assert_eq!(e.field, "dataset.synthetic.noise");

@@ -52,6 +52,9 @@ lr = 1e-4
 eval_episodes = 6
 "#;
 
+/// `TINY`'s dataset table, for cases that swap it.
+const SYNTHETIC: &str = "[dataset.synthetic]\nseed = 5\nhouses = 2\nunseen_houses = 1\npaths_per_house = 6\n";
+
 fn stderr(o: &Output) -> String {
     String::from_utf8_lossy(&o.stderr).into_owned()
 }
@@ -245,6 +248,7 @@ fn run_until_s1_then_eval_checkpoint_reproduces_the_reported_metrics() {
 
 #[test]
 fn bad_specs_and_arguments_exit_2_naming_the_problem() {
+    assert!(TINY.contains(SYNTHETIC), "the cases below swap this table");
     let tmp = tempfile::tempdir().unwrap();
     let cases = [
         (
@@ -265,6 +269,15 @@ fn bad_specs_and_arguments_exit_2_naming_the_problem() {
         (
             TINY.replace("seed = 2", "seed = 2\nbatchsize = 3"),
             "batchsize",
+        ),
+        // A dataset path may not leave the data root (`..`) or ignore it (absolute).
+        (
+            TINY.replace(SYNTHETIC, "[dataset.r2r]\npath = \"../../../../etc\"\n"),
+            "dataset.r2r.path: must stay inside the data root: no '..' component",
+        ),
+        (
+            TINY.replace(SYNTHETIC, "[dataset.r2r]\npath = \"/etc\"\n"),
+            "dataset.r2r.path: must be relative to the data root, not absolute",
         ),
     ];
     for (i, (text, needle)) in cases.iter().enumerate() {

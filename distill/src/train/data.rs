@@ -24,8 +24,8 @@ pub fn synth_config(s: &icod_api::spec::SyntheticSpec) -> SynthConfig {
 
 /// Loads the dataset a spec names. Synthetic datasets are generated into
 /// `cache/synth-{hash of the config}` once and reused (generation is deterministic, so a
-/// cached copy is the same bytes); R2R paths are taken relative to `data_root`, and a
-/// fingerprint in the spec must match.
+/// cached copy is the same bytes); R2R paths are taken relative to `data_root` and must stay
+/// inside it (no absolute path, no `..`), and a fingerprint in the spec must match.
 pub fn open_dataset(spec: &DatasetSpec, cache: &Path, data_root: &Path) -> anyhow::Result<Dataset> {
     match spec {
         DatasetSpec::Synthetic(s) => {
@@ -54,11 +54,10 @@ pub fn open_dataset(spec: &DatasetSpec, cache: &Path, data_root: &Path) -> anyho
             Ok(Dataset::load(&dir)?)
         }
         DatasetSpec::R2r(r) => {
-            let dir: PathBuf = if r.path.is_absolute() {
-                r.path.clone()
-            } else {
-                data_root.join(&r.path)
-            };
+            // N.B. `ChainSpec::validate` refuses such a path at submission; this keeps a spec
+            // stored before that check (or built by hand) from reading outside `data_root`.
+            r.check_path()?;
+            let dir: PathBuf = data_root.join(&r.path);
             let ds = Dataset::load(&dir)?;
             if let Some(want) = &r.fingerprint {
                 anyhow::ensure!(
@@ -69,6 +68,33 @@ pub fn open_dataset(spec: &DatasetSpec, cache: &Path, data_root: &Path) -> anyho
                 );
             }
             Ok(ds)
+        }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use icod_api::spec::R2rSpec;
+
+    #[test]
+    fn an_r2r_path_outside_the_data_root_is_refused_before_anything_is_read() {
+        let root = tempfile::tempdir().unwrap();
+        let inner = root.path().join("root");
+        std::fs::create_dir(&inner).unwrap();
+        for (path, words) in [
+            ("../", "no '..' component"),
+            ("a/../../b", "no '..' component"),
+            ("/etc", "not absolute"),
+            ("", "must not be empty"),
+        ] {
+            let spec = DatasetSpec::R2r(R2rSpec {
+                path: path.into(),
+                fingerprint: None,
+            });
+            let e = open_dataset(&spec, root.path(), &inner).unwrap_err().to_string();
+            assert!(e.starts_with("dataset.r2r.path: "), "{path:?}: {e}");
+            assert!(e.contains(words), "{path:?}: {e}");
         }
     }
 }

@@ -603,3 +603,39 @@ async fn every_bad_input_gets_its_4xx_json_error_and_changes_nothing() {
         .await;
     assert_eq!(r.status, StatusCode::OK);
 }
+
+/// A spec's R2R path is resolved against each worker's `--data-root`: one that climbs out of
+/// it (`..`) or ignores it (absolute) would let a chain read any directory of the worker's
+/// machine. Refused at submission with a 422 naming `dataset.r2r.path`; nothing is stored.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_dataset_path_outside_the_data_root_is_refused() {
+    let app = spawn_app().await;
+    let before = app.counts().await;
+    let r2r = |path: &str| {
+        let mut s = spec("escape", &["L", "B"]);
+        s["dataset"] = json!({ "r2r": { "path": path } });
+        s
+    };
+    for (path, reason) in [
+        ("../../../../etc", "'..'"),
+        ("r2r/../../secrets", "'..'"),
+        ("..", "'..'"),
+        ("/etc", "absolute"),
+        ("/", "absolute"),
+        ("", "empty"),
+    ] {
+        let r = app.post("/api/v1/chains", ADMIN, r2r(path)).await;
+        assert_eq!(r.status, StatusCode::UNPROCESSABLE_ENTITY, "{path:?}: {:?}", r.body);
+        let e = &r.body["error"];
+        assert_eq!(e["code"], "invalid", "{path:?}: {:?}", r.body);
+        assert_eq!(e["field"], "dataset.r2r.path", "{path:?}: {:?}", r.body);
+        let message = e["message"].as_str().unwrap();
+        assert!(message.contains(reason), "{path:?}: {message}");
+    }
+    assert_eq!(app.counts().await, before, "no chain stored");
+    // Inside the data root is fine, including `.` components.
+    for path in ["r2r", "./r2r", "datasets/r2r-v2"] {
+        let r = app.post("/api/v1/chains", ADMIN, r2r(path)).await;
+        assert_eq!(r.status, StatusCode::CREATED, "{path:?}: {:?}", r.body);
+    }
+}
