@@ -21,42 +21,67 @@ pub const TOKEN_COOKIE: &str = "icod_token";
 /// The token id of an anonymous reader on an open dashboard.
 pub const OPEN_READER: &str = "open-dashboard";
 
-/// The secret a request carries: the bearer header first, else the dashboard cookie.
-pub fn secret_of(parts: &Parts) -> Option<String> {
+/// What a request presents to authenticate.
+#[derive(Debug, PartialEq)]
+pub enum Credential {
+    /// No `Authorization` header and no token cookie: anonymous.
+    None,
+    Secret(String),
+    /// A credential that was meant to authenticate and cannot: never anonymous.
+    Malformed,
+}
+
+/// The credential a request carries: the `Authorization` header first, else the dashboard
+/// cookie. The scheme is case-insensitive (RFC 7235 §2.1): `bearer X` is `Bearer X`. A header
+/// that is not visible ASCII, names another scheme or carries no token is
+/// [`Credential::Malformed`], as is a token cookie that does not decode; an empty token cookie
+/// (what logging out leaves behind) counts as none.
+pub fn credential_of(parts: &Parts) -> Credential {
     if let Some(header) = parts.headers.get(AUTHORIZATION) {
-        return header
-            .to_str()
-            .ok()?
-            .strip_prefix("Bearer ")
-            .map(str::trim)
-            .filter(|s| !s.is_empty())
-            .map(String::from);
+        let Ok(value) = header.to_str() else {
+            return Credential::Malformed;
+        };
+        let value = value.trim();
+        let (scheme, token) = value.split_once([' ', '\t']).unwrap_or((value, ""));
+        let token = token.trim();
+        return if scheme.eq_ignore_ascii_case("bearer") && !token.is_empty() {
+            Credential::Secret(token.to_string())
+        } else {
+            Credential::Malformed
+        };
     }
-    parts
+    let cookie = parts
         .headers
         .get_all(COOKIE)
         .iter()
         .filter_map(|v| v.to_str().ok())
         .flat_map(|v| v.split(';'))
         .filter_map(|pair| pair.trim().split_once('='))
-        .find(|(name, _)| *name == TOKEN_COOKIE)
-        .and_then(|(_, value)| cookie_decode(value.trim()))
-        .filter(|s| !s.is_empty())
+        .find(|(name, _)| *name == TOKEN_COOKIE);
+    match cookie.map(|(_, value)| value.trim()) {
+        None | Some("") => Credential::None,
+        Some(value) => match cookie_decode(value) {
+            Some(secret) if !secret.is_empty() => Credential::Secret(secret),
+            _ => Credential::Malformed,
+        },
+    }
 }
 
-/// Who is asking: `Ok(None)` when the request carries no token (and the dashboard is not
-/// open); a token that is unknown or revoked is refused.
+/// Who is asking: `Ok(None)` when the request carries no credential (and the dashboard is not
+/// open); a token that is unknown, revoked or malformed is refused, also on an open
+/// dashboard: a request that tried to authenticate is never served as the anonymous reader.
 pub async fn caller_if_any(parts: &Parts, state: &AppState) -> Result<Option<Caller>, ApiError> {
-    match secret_of(parts) {
-        Some(secret) => match state.store.authenticate(&secret).await? {
+    match credential_of(parts) {
+        Credential::Secret(secret) => match state.store.authenticate(&secret).await? {
             Some(c) => Ok(Some(c)),
             None => Err(ApiError::Unauthorized),
         },
-        None if state.config.open_dashboard => Ok(Some(Caller {
+        Credential::Malformed => Err(ApiError::Unauthorized),
+        Credential::None if state.config.open_dashboard => Ok(Some(Caller {
             token_id: OPEN_READER.to_string(),
             role: Role::Reader,
         })),
-        None => Ok(None),
+        Credential::None => Ok(None),
     }
 }
 
@@ -154,5 +179,41 @@ mod tests {
             assert_eq!(cookie_decode(&e).as_deref(), Some(s));
         }
         assert_eq!(cookie_decode("%zz"), None);
+    }
+
+    fn parts(headers: &[(&str, &[u8])]) -> Parts {
+        let mut req = axum::http::Request::builder();
+        for (name, value) in headers {
+            req = req.header(*name, axum::http::HeaderValue::from_bytes(value).unwrap());
+        }
+        req.body(()).unwrap().into_parts().0
+    }
+
+    #[test]
+    fn credentials_are_read_case_insensitively_and_malformed_ones_are_not_anonymous() {
+        let secret = |s: &str| Credential::Secret(s.to_string());
+        for (headers, want) in [
+            (vec![], Credential::None),
+            (vec![("authorization", &b"Bearer abc"[..])], secret("abc")),
+            (vec![("authorization", b"bearer abc")], secret("abc")),
+            (vec![("authorization", b"BEARER  abc ")], secret("abc")),
+            (vec![("authorization", b"Bearer\tabc")], secret("abc")),
+            (vec![("authorization", b"Basic abc")], Credential::Malformed),
+            (vec![("authorization", b"Bearer")], Credential::Malformed),
+            (vec![("authorization", b"Bearer   ")], Credential::Malformed),
+            (vec![("authorization", b"BearerX abc")], Credential::Malformed),
+            (vec![("authorization", b"")], Credential::Malformed),
+            (vec![("authorization", b"Bearer \xff")], Credential::Malformed),
+            (vec![("cookie", b"icod_token=a%20b")], secret("a b")),
+            (vec![("cookie", b"theme=dark")], Credential::None),
+            (vec![("cookie", b"icod_token=")], Credential::None),
+            (vec![("cookie", b"icod_token=%zz")], Credential::Malformed),
+            (
+                vec![("authorization", b"Bearer h"), ("cookie", b"icod_token=c")],
+                secret("h"),
+            ),
+        ] {
+            assert_eq!(credential_of(&parts(&headers)), want, "{headers:?}");
+        }
     }
 }

@@ -330,3 +330,80 @@ async fn the_first_start_creates_one_admin_token_and_later_starts_do_not() {
     );
     assert_eq!(app.counts().await["tokens"], 3);
 }
+
+/// RFC 7235: the auth scheme is case-insensitive, so `bearer X` and `BEARER X` are `Bearer X`.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn the_bearer_scheme_is_case_insensitive() {
+    let app = spawn_app().await;
+    let reader = app.token("reader").await;
+    for scheme in ["Bearer", "bearer", "BEARER", "bEaReR"] {
+        let r = app
+            .client
+            .get(app.url("/api/v1/tokens"))
+            .header("authorization", format!("{scheme} {ADMIN}"))
+            .send()
+            .await
+            .unwrap();
+        assert_eq!(r.status(), StatusCode::OK, "{scheme}");
+        // The role is the token's whatever the spelling: a reader is still not an admin.
+        let r = app
+            .client
+            .get(app.url("/api/v1/tokens"))
+            .header("authorization", format!("{scheme} {reader}"))
+            .send()
+            .await
+            .unwrap();
+        assert_eq!(r.status(), StatusCode::FORBIDDEN, "{scheme}");
+    }
+}
+
+/// On an open dashboard only a request with no credentials at all reads anonymously: one that
+/// carries a broken `Authorization` header (or token cookie) meant to authenticate and did not,
+/// and gets 401 rather than being served as somebody else.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn an_open_dashboard_refuses_malformed_credentials_instead_of_reading_anonymously() {
+    let app = spawn_app_with(Arc::new(tempfile::tempdir().unwrap()), |c| {
+        c.open_dashboard = true
+    })
+    .await;
+    let get = |auth: Option<reqwest::header::HeaderValue>, cookie: Option<&'static str>| {
+        let mut req = app.client.get(app.url("/api/v1/chains"));
+        if let Some(a) = auth {
+            req = req.header("authorization", a);
+        }
+        if let Some(c) = cookie {
+            req = req.header("cookie", c);
+        }
+        req.send()
+    };
+    use reqwest::header::HeaderValue;
+    // No credentials: the anonymous reader.
+    assert_eq!(get(None, None).await.unwrap().status(), StatusCode::OK);
+    assert_eq!(
+        get(None, Some("theme=dark")).await.unwrap().status(),
+        StatusCode::OK,
+        "another site's cookie is not a credential"
+    );
+    let malformed = [
+        HeaderValue::from_static("Basic dXNlcjpwYXNz"),
+        HeaderValue::from_static("Bearer"),
+        HeaderValue::from_static("Bearer    "),
+        HeaderValue::from_static("Token abc"),
+        HeaderValue::from_static("BearerX abc"),
+        HeaderValue::from_static(""),
+        HeaderValue::from_bytes(b"Bearer \xff\xfe").unwrap(),
+    ];
+    for value in malformed {
+        let r = get(Some(value.clone()), None).await.unwrap();
+        assert_eq!(r.status(), StatusCode::UNAUTHORIZED, "{value:?}");
+        let body: Value = r.json().await.unwrap();
+        assert_eq!(body["error"]["code"], "unauthorized", "{value:?}");
+    }
+    let r = get(None, Some("icod_token=%zz")).await.unwrap();
+    assert_eq!(r.status(), StatusCode::UNAUTHORIZED, "an undecodable token cookie");
+    // A good token still authenticates as itself.
+    let r = get(Some(HeaderValue::from_static("bearer test-admin-secret")), None)
+        .await
+        .unwrap();
+    assert_eq!(r.status(), StatusCode::OK);
+}
