@@ -54,9 +54,27 @@ async fn create(
 #[serde(deny_unknown_fields)]
 #[into_params(parameter_in = Query)]
 struct ListQuery {
+    /// Only chains in this status.
+    #[param(inline, value_type = Option<ChainStatus>)]
     status: Option<String>,
+    /// A page's `next_cursor`: the chains after it.
     cursor: Option<Uuid>,
+    /// Chains per page (default 50).
+    #[param(minimum = 1, maximum = 200)]
     limit: Option<u32>,
+}
+
+/// The statuses of `CHAIN_STATUSES`, as the document's enum. Only a schema; never built.
+#[derive(utoipa::ToSchema)]
+#[schema(rename_all = "lowercase")]
+#[allow(dead_code)]
+enum ChainStatus {
+    Queued,
+    Running,
+    Paused,
+    Succeeded,
+    Failed,
+    Canceled,
 }
 
 const MAX_PAGE: u32 = 200;

@@ -49,6 +49,7 @@ async fn heartbeat(
 #[derive(Debug, Deserialize, utoipa::ToSchema)]
 #[serde(deny_unknown_fields)]
 struct MetricsBatch {
+    #[schema(max_items = 10_000)]
     points: Vec<Point>,
 }
 
@@ -139,6 +140,8 @@ async fn complete(
 struct Failure {
     /// Worth another attempt (a transient fault) rather than a stage that cannot succeed.
     retryable: bool,
+    /// At most 4096 bytes of UTF-8; 1024 characters always fit.
+    #[schema(max_length = 1024)]
     message: String,
 }
 
@@ -204,9 +207,11 @@ impl CheckpointKind {
 struct CheckpointQuery {
     #[param(inline)]
     kind: CheckpointKind,
-    /// The model the checkpoint holds: one the stage trains.
+    /// The model the checkpoint holds: one the stage trains (a model name of the spec).
+    #[param(pattern = "^[A-Za-z0-9_-]{1,32}$")]
     model: String,
     /// The body's sha256, 64 lowercase hex digits.
+    #[param(pattern = "^[0-9a-f]{64}$")]
     sha256: String,
 }
 

@@ -43,7 +43,9 @@ async fn checkpoints(
 struct MetricsQuery {
     /// Comma-separated keys; absent = every key of the stage.
     keys: Option<String>,
-    /// At most this many points per series (≥ 2: the first and the last are always kept).
+    /// At most this many points per series (default 500; ≥ 2: the first and the last are
+    /// always kept).
+    #[param(minimum = 2, maximum = 100_000)]
     max_points: Option<usize>,
 }
 

@@ -19,6 +19,8 @@ pub fn router() -> OpenApiRouter<AppState> {
 #[derive(Debug, Deserialize, utoipa::ToSchema)]
 #[serde(deny_unknown_fields)]
 struct CreateToken {
+    /// For people; 1-128 characters, surrounding whitespace trimmed (so not blank).
+    #[schema(min_length = 1, max_length = 128, pattern = r"\S")]
     name: String,
     role: Role,
 }

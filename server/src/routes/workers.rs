@@ -43,6 +43,7 @@ async fn register(
 #[into_params(parameter_in = Query)]
 struct LeaseQuery {
     /// Seconds to wait for a ready stage (default 20; clamped to the server's maximum).
+    #[param(minimum = 0)]
     wait: Option<u64>,
 }
 

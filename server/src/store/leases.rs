@@ -34,15 +34,20 @@ pub struct Worker {
 #[derive(Debug, Clone, Default, Deserialize, utoipa::ToSchema)]
 #[serde(deny_unknown_fields)]
 pub struct WorkerInfo {
-    /// For people: usually the host name.
+    /// For people: usually the host name. 1-128 characters, trimmed (so not blank).
+    #[schema(min_length = 1, max_length = 128, pattern = r"\S")]
     pub name: String,
     #[serde(default)]
+    #[schema(min_length = 1, max_length = 128, pattern = r"\S")]
     pub host: Option<String>,
     #[serde(default)]
+    #[schema(minimum = 1, maximum = 65_536)]
     pub cores: Option<u32>,
     #[serde(default)]
+    #[schema(minimum = 1, maximum = 1_099_511_627_776_u64)]
     pub memory_mib: Option<u64>,
     #[serde(default)]
+    #[schema(min_length = 1, max_length = 128, pattern = r"\S")]
     pub version: Option<String>,
 }
 

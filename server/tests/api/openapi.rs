@@ -181,3 +181,117 @@ async fn the_openapi_document_lists_exactly_the_routes_the_router_serves() {
     let r = app.send(Method::GET, "/api/v2/chains", None, None).await;
     assert!(is_no_route(&r), "{:?}", r.body);
 }
+
+/// The document says what the handlers check, so a client generated from it never sends what
+/// gets a 4xx for its shape. Each limit is read from the document, and the live server is
+/// probed on both sides of a few of them.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn the_document_states_the_limits_the_server_enforces() {
+    let app = spawn_app().await;
+    let doc = app
+        .send(Method::GET, "/api/openapi.json", None, None)
+        .await
+        .body;
+    let param = |method: &str, path: &str, name: &str| -> Value {
+        doc["paths"][path][method]["parameters"]
+            .as_array()
+            .unwrap_or_else(|| panic!("{method} {path} has parameters"))
+            .iter()
+            .find(|p| p["name"] == name)
+            .unwrap_or_else(|| panic!("{method} {path} ?{name}"))["schema"]
+            .clone()
+    };
+    let schema = |name: &str| doc["components"]["schemas"][name].clone();
+
+    let max_points = param("get", "/api/v1/stages/{id}/metrics", "max_points");
+    assert_eq!((&max_points["minimum"], &max_points["maximum"]), (&json!(2), &json!(100_000)));
+    let limit = param("get", "/api/v1/chains", "limit");
+    assert_eq!((&limit["minimum"], &limit["maximum"]), (&json!(1), &json!(200)));
+    let status = param("get", "/api/v1/chains", "status");
+    let statuses: BTreeSet<&str> = status["enum"]
+        .as_array()
+        .unwrap_or_else(|| panic!("{status}"))
+        .iter()
+        .filter_map(Value::as_str)
+        .collect();
+    assert_eq!(
+        statuses,
+        icod_server::store::chains::CHAIN_STATUSES.into_iter().collect(),
+        "{status}"
+    );
+    let sha = param("put", "/api/v1/leases/{id}/checkpoints", "sha256");
+    assert_eq!(sha["pattern"], "^[0-9a-f]{64}$");
+    let model = param("put", "/api/v1/leases/{id}/checkpoints", "model");
+    assert_eq!(model["pattern"], "^[A-Za-z0-9_-]{1,32}$");
+
+    let point = schema("Point");
+    assert_eq!(point["properties"]["iteration"]["minimum"], 0, "{point}");
+    let key = &point["properties"]["key"];
+    assert_eq!(key["pattern"], "^[A-Za-z0-9_./:-]{1,128}$", "{key}");
+    assert_eq!((&key["minLength"], &key["maxLength"]), (&json!(1), &json!(128)));
+    assert_eq!(schema("MetricsBatch")["properties"]["points"]["maxItems"], 10_000);
+    assert_eq!(schema("Failure")["properties"]["message"]["maxLength"], 1024);
+    let worker = schema("WorkerInfo");
+    let cores = &worker["properties"]["cores"];
+    assert_eq!((&cores["minimum"], &cores["maximum"]), (&json!(1), &json!(65_536)));
+    let memory = &worker["properties"]["memory_mib"];
+    assert_eq!(
+        (&memory["minimum"], &memory["maximum"]),
+        (&json!(1), &json!(1u64 << 40))
+    );
+    for (s, field) in [
+        ("WorkerInfo", "name"),
+        ("WorkerInfo", "host"),
+        ("WorkerInfo", "version"),
+        ("CreateToken", "name"),
+    ] {
+        let f = &schema(s)["properties"][field];
+        assert_eq!(
+            (&f["minLength"], &f["maxLength"], &f["pattern"]),
+            (&json!(1), &json!(128), &json!("\\S")),
+            "{s}.{field}: {f}"
+        );
+    }
+
+    // The server agrees at the edges.
+    let reader = app.token("reader").await;
+    let chain = app.submit(spec("edges", &["L"])).await;
+    let stage = chain["stages"][0]["id"].as_str().unwrap();
+    for (q, ok) in [(2, true), (100_000, true), (1, false), (100_001, false)] {
+        let r = app
+            .get(&format!("/api/v1/stages/{stage}/metrics?max_points={q}"), &reader)
+            .await;
+        assert_eq!(r.status.is_success(), ok, "max_points={q}: {:?}", r.body);
+    }
+    for (q, ok) in [(1, true), (200, true), (0, false), (201, false)] {
+        let r = app.get(&format!("/api/v1/chains?limit={q}"), &reader).await;
+        assert_eq!(r.status.is_success(), ok, "limit={q}: {:?}", r.body);
+    }
+    for s in &statuses {
+        let r = app.get(&format!("/api/v1/chains?status={s}"), &reader).await;
+        assert_eq!(r.status, StatusCode::OK, "status={s}: {:?}", r.body);
+    }
+    let wt = app.token("worker").await;
+    for (name, ok) in [("x".repeat(128), true), ("é".repeat(128), true), ("x".repeat(129), false), (" ".into(), false)] {
+        let r = app
+            .post("/api/v1/workers/register", &wt, json!({"name": name, "cores": 65_536, "memory_mib": 1u64 << 40}))
+            .await;
+        assert_eq!(r.status.is_success(), ok, "{name:?}: {:?}", r.body);
+        let r = app
+            .post("/api/v1/tokens", ADMIN, json!({"name": name, "role": "reader"}))
+            .await;
+        assert_eq!(r.status.is_success(), ok, "{name:?}: {:?}", r.body);
+    }
+    // The longest documented failure message, in 4-byte characters, is within the byte limit.
+    let w = app.register(&wt, "w").await;
+    let g = app.lease(&wt, &w, 1).await.unwrap();
+    let lease = g["lease_id"].as_str().unwrap();
+    let r = app
+        .post(
+            &format!("/api/v1/leases/{lease}/fail"),
+            &wt,
+            json!({"retryable": false, "message": "🦀".repeat(1024)}),
+        )
+        .await;
+    assert_eq!(r.status, StatusCode::OK, "{:?}", r.body);
+}
