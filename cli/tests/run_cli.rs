@@ -53,7 +53,8 @@ eval_episodes = 6
 "#;
 
 /// `TINY`'s dataset table, for cases that swap it.
-const SYNTHETIC: &str = "[dataset.synthetic]\nseed = 5\nhouses = 2\nunseen_houses = 1\npaths_per_house = 6\n";
+const SYNTHETIC: &str =
+    "[dataset.synthetic]\nseed = 5\nhouses = 2\nunseen_houses = 1\npaths_per_house = 6\n";
 
 fn stderr(o: &Output) -> String {
     String::from_utf8_lossy(&o.stderr).into_owned()

@@ -201,9 +201,15 @@ mod tests {
             (vec![("authorization", b"Basic abc")], Credential::Malformed),
             (vec![("authorization", b"Bearer")], Credential::Malformed),
             (vec![("authorization", b"Bearer   ")], Credential::Malformed),
-            (vec![("authorization", b"BearerX abc")], Credential::Malformed),
+            (
+                vec![("authorization", b"BearerX abc")],
+                Credential::Malformed,
+            ),
             (vec![("authorization", b"")], Credential::Malformed),
-            (vec![("authorization", b"Bearer \xff")], Credential::Malformed),
+            (
+                vec![("authorization", b"Bearer \xff")],
+                Credential::Malformed,
+            ),
             (vec![("cookie", b"icod_token=a%20b")], secret("a b")),
             (vec![("cookie", b"theme=dark")], Credential::None),
             (vec![("cookie", b"icod_token=")], Credential::None),

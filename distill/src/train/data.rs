@@ -92,7 +92,9 @@ mod tests {
                 path: path.into(),
                 fingerprint: None,
             });
-            let e = open_dataset(&spec, root.path(), &inner).unwrap_err().to_string();
+            let e = open_dataset(&spec, root.path(), &inner)
+                .unwrap_err()
+                .to_string();
             assert!(e.starts_with("dataset.r2r.path: "), "{path:?}: {e}");
             assert!(e.contains(words), "{path:?}: {e}");
         }

@@ -14,7 +14,11 @@ pub struct Point {
     #[schema(minimum = 0)]
     pub iteration: i64,
     /// 1-128 letters, digits or `_ . / - :`.
-    #[schema(min_length = 1, max_length = 128, pattern = "^[A-Za-z0-9_./:-]{1,128}$")]
+    #[schema(
+        min_length = 1,
+        max_length = 128,
+        pattern = "^[A-Za-z0-9_./:-]{1,128}$"
+    )]
     pub key: String,
     /// Finite (JSON has no NaN or infinity anyway).
     pub value: f64,

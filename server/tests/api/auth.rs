@@ -400,10 +400,17 @@ async fn an_open_dashboard_refuses_malformed_credentials_instead_of_reading_anon
         assert_eq!(body["error"]["code"], "unauthorized", "{value:?}");
     }
     let r = get(None, Some("icod_token=%zz")).await.unwrap();
-    assert_eq!(r.status(), StatusCode::UNAUTHORIZED, "an undecodable token cookie");
+    assert_eq!(
+        r.status(),
+        StatusCode::UNAUTHORIZED,
+        "an undecodable token cookie"
+    );
     // A good token still authenticates as itself.
-    let r = get(Some(HeaderValue::from_static("bearer test-admin-secret")), None)
-        .await
-        .unwrap();
+    let r = get(
+        Some(HeaderValue::from_static("bearer test-admin-secret")),
+        None,
+    )
+    .await
+    .unwrap();
     assert_eq!(r.status(), StatusCode::OK);
 }

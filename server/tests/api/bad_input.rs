@@ -625,7 +625,12 @@ async fn a_dataset_path_outside_the_data_root_is_refused() {
         ("", "empty"),
     ] {
         let r = app.post("/api/v1/chains", ADMIN, r2r(path)).await;
-        assert_eq!(r.status, StatusCode::UNPROCESSABLE_ENTITY, "{path:?}: {:?}", r.body);
+        assert_eq!(
+            r.status,
+            StatusCode::UNPROCESSABLE_ENTITY,
+            "{path:?}: {:?}",
+            r.body
+        );
         let e = &r.body["error"];
         assert_eq!(e["code"], "invalid", "{path:?}: {:?}", r.body);
         assert_eq!(e["field"], "dataset.r2r.path", "{path:?}: {:?}", r.body);

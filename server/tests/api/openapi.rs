@@ -204,9 +204,15 @@ async fn the_document_states_the_limits_the_server_enforces() {
     let schema = |name: &str| doc["components"]["schemas"][name].clone();
 
     let max_points = param("get", "/api/v1/stages/{id}/metrics", "max_points");
-    assert_eq!((&max_points["minimum"], &max_points["maximum"]), (&json!(2), &json!(100_000)));
+    assert_eq!(
+        (&max_points["minimum"], &max_points["maximum"]),
+        (&json!(2), &json!(100_000))
+    );
     let limit = param("get", "/api/v1/chains", "limit");
-    assert_eq!((&limit["minimum"], &limit["maximum"]), (&json!(1), &json!(200)));
+    assert_eq!(
+        (&limit["minimum"], &limit["maximum"]),
+        (&json!(1), &json!(200))
+    );
     let status = param("get", "/api/v1/chains", "status");
     let statuses: BTreeSet<&str> = status["enum"]
         .as_array()
@@ -216,7 +222,9 @@ async fn the_document_states_the_limits_the_server_enforces() {
         .collect();
     assert_eq!(
         statuses,
-        icod_server::store::chains::CHAIN_STATUSES.into_iter().collect(),
+        icod_server::store::chains::CHAIN_STATUSES
+            .into_iter()
+            .collect(),
         "{status}"
     );
     let sha = param("put", "/api/v1/leases/{id}/checkpoints", "sha256");
@@ -228,12 +236,24 @@ async fn the_document_states_the_limits_the_server_enforces() {
     assert_eq!(point["properties"]["iteration"]["minimum"], 0, "{point}");
     let key = &point["properties"]["key"];
     assert_eq!(key["pattern"], "^[A-Za-z0-9_./:-]{1,128}$", "{key}");
-    assert_eq!((&key["minLength"], &key["maxLength"]), (&json!(1), &json!(128)));
-    assert_eq!(schema("MetricsBatch")["properties"]["points"]["maxItems"], 10_000);
-    assert_eq!(schema("Failure")["properties"]["message"]["maxLength"], 1024);
+    assert_eq!(
+        (&key["minLength"], &key["maxLength"]),
+        (&json!(1), &json!(128))
+    );
+    assert_eq!(
+        schema("MetricsBatch")["properties"]["points"]["maxItems"],
+        10_000
+    );
+    assert_eq!(
+        schema("Failure")["properties"]["message"]["maxLength"],
+        1024
+    );
     let worker = schema("WorkerInfo");
     let cores = &worker["properties"]["cores"];
-    assert_eq!((&cores["minimum"], &cores["maximum"]), (&json!(1), &json!(65_536)));
+    assert_eq!(
+        (&cores["minimum"], &cores["maximum"]),
+        (&json!(1), &json!(65_536))
+    );
     let memory = &worker["properties"]["memory_mib"];
     assert_eq!(
         (&memory["minimum"], &memory["maximum"]),
@@ -259,7 +279,10 @@ async fn the_document_states_the_limits_the_server_enforces() {
     let stage = chain["stages"][0]["id"].as_str().unwrap();
     for (q, ok) in [(2, true), (100_000, true), (1, false), (100_001, false)] {
         let r = app
-            .get(&format!("/api/v1/stages/{stage}/metrics?max_points={q}"), &reader)
+            .get(
+                &format!("/api/v1/stages/{stage}/metrics?max_points={q}"),
+                &reader,
+            )
             .await;
         assert_eq!(r.status.is_success(), ok, "max_points={q}: {:?}", r.body);
     }
@@ -268,17 +291,32 @@ async fn the_document_states_the_limits_the_server_enforces() {
         assert_eq!(r.status.is_success(), ok, "limit={q}: {:?}", r.body);
     }
     for s in &statuses {
-        let r = app.get(&format!("/api/v1/chains?status={s}"), &reader).await;
+        let r = app
+            .get(&format!("/api/v1/chains?status={s}"), &reader)
+            .await;
         assert_eq!(r.status, StatusCode::OK, "status={s}: {:?}", r.body);
     }
     let wt = app.token("worker").await;
-    for (name, ok) in [("x".repeat(128), true), ("é".repeat(128), true), ("x".repeat(129), false), (" ".into(), false)] {
+    for (name, ok) in [
+        ("x".repeat(128), true),
+        ("é".repeat(128), true),
+        ("x".repeat(129), false),
+        (" ".into(), false),
+    ] {
         let r = app
-            .post("/api/v1/workers/register", &wt, json!({"name": name, "cores": 65_536, "memory_mib": 1u64 << 40}))
+            .post(
+                "/api/v1/workers/register",
+                &wt,
+                json!({"name": name, "cores": 65_536, "memory_mib": 1u64 << 40}),
+            )
             .await;
         assert_eq!(r.status.is_success(), ok, "{name:?}: {:?}", r.body);
         let r = app
-            .post("/api/v1/tokens", ADMIN, json!({"name": name, "role": "reader"}))
+            .post(
+                "/api/v1/tokens",
+                ADMIN,
+                json!({"name": name, "role": "reader"}),
+            )
             .await;
         assert_eq!(r.status.is_success(), ok, "{name:?}: {:?}", r.body);
     }
