@@ -662,6 +662,37 @@ fn iterations_of(series: &Value) -> Vec<i64> {
         .unwrap_or_default()
 }
 
+/// What is wrong with stage `k`'s `loss` series, if anything: it must hold each iteration
+/// 1..=N once, and `total` must be N; until the stage is `complete`, only repeats count.
+fn series_problem(c: &Chaos, k: usize, sid: &str, complete: bool) -> Option<String> {
+    let m = match c.api.get(&format!("/api/v1/stages/{sid}/metrics?keys=loss&max_points=100000")) {
+        Ok(m) => m,
+        Err(e) => return Some(e),
+    };
+    let loss = &m["series"]["loss"];
+    let its = iterations_of(loss);
+    let want: Vec<i64> = (1..=ITERATIONS[k]).collect();
+    if its == want && loss["total"].as_i64() == Some(ITERATIONS[k]) {
+        return None;
+    }
+    let mut count = BTreeMap::<i64, usize>::new();
+    for i in &its {
+        *count.entry(*i).or_default() += 1;
+    }
+    let twice: Vec<_> = count.iter().filter(|(_, &n)| n > 1).map(|(i, _)| *i).collect();
+    let missing: Vec<_> = want.iter().filter(|i| !count.contains_key(i)).collect();
+    if !complete && twice.is_empty() {
+        return None;
+    }
+    Some(format!(
+        "{}'s loss series does not hold 1..={} once each: total {}, {} points, more than once: {twice:?}, missing: {missing:?}",
+        STAGES[k],
+        ITERATIONS[k],
+        loss["total"],
+        its.len()
+    ))
+}
+
 #[test]
 fn the_chain_survives_seeded_kills_of_workers_and_the_server() {
     let seed = std::env::var("ICOD_CHAOS_SEED")
@@ -738,10 +769,21 @@ fn the_chain_survives_seeded_kills_of_workers_and_the_server() {
             continue;
         };
         let statuses: Vec<&str> = stages.iter().map(|s| s["status"].as_str().unwrap_or("?")).collect();
-        if let Some(s) = stages.iter().find(|s| s["status"] == "failed" || s["status"] == "canceled") {
+        // N.B. a killed worker or server must cost no attempt: any failure is a finding.
+        if let Some(s) = stages.iter().find(|s| {
+            s["status"] == "failed" || s["status"] == "canceled" || s["failures"].as_i64() != Some(0)
+        }) {
+            let series: Vec<String> = (0..3)
+                .filter_map(|k| series_problem(&c, k, &stage_ids[k], false))
+                .collect();
             c.fail(format!(
-                "stage {} is {} after attempt {}: {}",
-                s["name"], s["status"], s["attempt"], s["last_error"]
+                "stage {} is {} with {} failed attempt(s) of {}: {}\nloss series so far: {}",
+                s["name"],
+                s["status"],
+                s["failures"],
+                s["attempt"],
+                s["last_error"],
+                if series.is_empty() { "no duplicates".to_string() } else { series.join("; ") }
             ));
         }
         if statuses.iter().all(|s| *s == "succeeded") {
@@ -780,7 +822,7 @@ fn the_chain_survives_seeded_kills_of_workers_and_the_server() {
                 if !Chaos::gates_hold(next.what, now, at_last_kill) {
                     fire_at = None;
                 } else if fire_at.is_none() {
-                    fire_at = Some(Instant::now() + Duration::from_millis(c.rng.gen_range(0..1500)));
+                    fire_at = Some(Instant::now() + Duration::from_millis(c.rng.gen_range(0..2500)));
                 } else if fire_at.is_some_and(|t| Instant::now() >= t) {
                     queue.pop_front();
                     fire_at = None;
@@ -824,24 +866,8 @@ fn the_chain_survives_seeded_kills_of_workers_and_the_server() {
 
     // Every stage's loss series: each iteration once.
     for (k, sid) in stage_ids.iter().enumerate() {
-        let m = get_ok(&c, &format!("/api/v1/stages/{sid}/metrics?keys=loss&max_points=100000"));
-        let loss = &m["series"]["loss"];
-        let its = iterations_of(loss);
-        let want: Vec<i64> = (1..=ITERATIONS[k]).collect();
-        if its != want || loss["total"].as_i64() != Some(ITERATIONS[k]) {
-            let mut count = BTreeMap::<i64, usize>::new();
-            for i in &its {
-                *count.entry(*i).or_default() += 1;
-            }
-            let twice: Vec<_> = count.iter().filter(|(_, &n)| n > 1).map(|(i, _)| *i).collect();
-            let missing: Vec<_> = want.iter().filter(|i| !count.contains_key(i)).collect();
-            c.fail(format!(
-                "{}'s loss series does not hold 1..={} once each: total {}, {} points, twice: {twice:?}, missing: {missing:?}",
-                STAGES[k],
-                ITERATIONS[k],
-                loss["total"],
-                its.len()
-            ));
+        if let Some(problem) = series_problem(&c, k, sid, true) {
+            c.fail(problem);
         }
     }
 
