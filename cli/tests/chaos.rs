@@ -177,7 +177,8 @@ impl Proxy {
         let _ = client.set_nodelay(true);
         let _ = server.set_nodelay(true);
         let closed = Arc::new(AtomicBool::new(false));
-        let (mut from_server, mut to_client) = (server.try_clone().unwrap(), client.try_clone().unwrap());
+        let (mut from_server, mut to_client) =
+            (server.try_clone().unwrap(), client.try_clone().unwrap());
         let down_closed = closed.clone();
         std::thread::spawn(move || {
             let _ = std::io::copy(&mut from_server, &mut to_client);
@@ -192,7 +193,13 @@ impl Proxy {
     }
 
     /// Client → server, watching for lease calls and (when armed) a checkpoint upload.
-    fn pump_up(&self, worker: usize, mut client: &TcpStream, mut server: &TcpStream, closed: &AtomicBool) {
+    fn pump_up(
+        &self,
+        worker: usize,
+        mut client: &TcpStream,
+        mut server: &TcpStream,
+        closed: &AtomicBool,
+    ) {
         // The stream's last bytes, already forwarded, so a request line split over two reads is
         // still seen; shorter than UPLOAD, so no whole upload request line is ever seen twice.
         let mut tail: Vec<u8> = Vec::new();
@@ -308,7 +315,10 @@ impl Api {
             let status = resp.status();
             let body = resp.bytes().await.map_err(|e| format!("GET {path}: {e}"))?;
             if !status.is_success() {
-                return Err(format!("GET {path}: {status}: {}", String::from_utf8_lossy(&body)));
+                return Err(format!(
+                    "GET {path}: {status}: {}",
+                    String::from_utf8_lossy(&body)
+                ));
             }
             Ok(body.to_vec())
         })
@@ -347,14 +357,22 @@ struct Planned {
 fn plan(rng: &mut ChaCha8Rng) -> VecDeque<Planned> {
     let mut uploads = [What::UploadWorker, What::UploadServer];
     uploads.shuffle(rng);
-    let mut pool = [vec![What::Worker; MIN_WORKER_KILLS - 3], vec![What::Server; MIN_SERVER_KILLS - 2]].concat();
+    let mut pool = [
+        vec![What::Worker; MIN_WORKER_KILLS - 3],
+        vec![What::Server; MIN_SERVER_KILLS - 2],
+    ]
+    .concat();
     pool.shuffle(rng);
     let n1 = rng.gen_range(4..=5);
     let n2 = rng.gen_range(2..=3);
     let mut stages = [
         pool[..n1].to_vec(),
         pool[n1..n1 + n2].to_vec(),
-        [&pool[n1 + n2..], &[What::Worker, What::Worker, What::Server][..]].concat(),
+        [
+            &pool[n1 + n2..],
+            &[What::Worker, What::Worker, What::Server][..],
+        ]
+        .concat(),
     ];
     let mut out = VecDeque::new();
     for (stage, kills) in stages.iter_mut().enumerate() {
@@ -419,7 +437,11 @@ impl Drop for Chaos {
         self.server = None;
         if std::thread::panicking() {
             if let Some(tmp) = self.tmp.take() {
-                eprintln!("chaos (seed {}): logs and data kept in {}", self.seed, tmp.keep().display());
+                eprintln!(
+                    "chaos (seed {}): logs and data kept in {}",
+                    self.seed,
+                    tmp.keep().display()
+                );
             }
         }
     }
@@ -441,7 +463,10 @@ fn tail_lines(path: &Path, n: usize) -> String {
 
 impl Chaos {
     fn new(seed: u64) -> Chaos {
-        let tmp = tempfile::Builder::new().prefix("icod-chaos-").tempdir().unwrap();
+        let tmp = tempfile::Builder::new()
+            .prefix("icod-chaos-")
+            .tempdir()
+            .unwrap();
         let dir = tmp.path().to_path_buf();
         let port = free_port();
         let (tx, stalls) = mpsc::channel();
@@ -486,7 +511,12 @@ impl Chaos {
             .append(true)
             .open(self.log_path(name))
             .unwrap();
-        writeln!(f, "==== chaos: {name} start #{start} at {:?} ====", self.started.elapsed()).unwrap();
+        writeln!(
+            f,
+            "==== chaos: {name} start #{start} at {:?} ====",
+            self.started.elapsed()
+        )
+        .unwrap();
         f
     }
 
@@ -553,7 +583,10 @@ impl Chaos {
             }
             std::thread::sleep(Duration::from_millis(250));
         }
-        self.fail(format!("the server did not start on port {} in 20 tries", self.port));
+        self.fail(format!(
+            "the server did not start on port {} in 20 tries",
+            self.port
+        ));
     }
 
     fn start_worker(&mut self, w: usize) {
@@ -562,7 +595,11 @@ impl Chaos {
         let name = format!("w{}", w + 1);
         let log = self.log_for(&name, self.worker_starts[w]);
         let child = icod()
-            .args(["worker", "--server", &format!("http://127.0.0.1:{}", self.proxy_ports[w])])
+            .args([
+                "worker",
+                "--server",
+                &format!("http://127.0.0.1:{}", self.proxy_ports[w]),
+            ])
             .args(["--token", &self.token, "--name", &name])
             .arg("--cache")
             .arg(self.dir.join(&name))
@@ -589,9 +626,18 @@ impl Chaos {
             "SIGKILL w{} in {}{}",
             w + 1,
             STAGES[stage],
-            upload.as_deref().map(|u| format!(" mid-upload: {u}")).unwrap_or_default()
+            upload
+                .as_deref()
+                .map(|u| format!(" mid-upload: {u}"))
+                .unwrap_or_default()
         ));
-        self.kills.push(Kill { server: false, worker: w, stage, upload, at });
+        self.kills.push(Kill {
+            server: false,
+            worker: w,
+            stage,
+            upload,
+            at,
+        });
         std::thread::sleep(Duration::from_millis(self.rng.gen_range(100..1000)));
         self.start_worker(w);
     }
@@ -603,16 +649,28 @@ impl Chaos {
         self.note(format!(
             "SIGKILL server in {}{}",
             STAGES[stage],
-            upload.as_deref().map(|u| format!(" mid-upload: {u}")).unwrap_or_default()
+            upload
+                .as_deref()
+                .map(|u| format!(" mid-upload: {u}"))
+                .unwrap_or_default()
         ));
-        self.kills.push(Kill { server: true, worker: 0, stage, upload, at });
+        self.kills.push(Kill {
+            server: true,
+            worker: 0,
+            stage,
+            upload,
+            at,
+        });
         std::thread::sleep(Duration::from_millis(self.rng.gen_range(200..1500)));
         self.start_server();
         self.note("server back".into());
     }
 
     fn progress(&self, stage_id: &str) -> Option<Progress> {
-        let cps = self.api.get(&format!("/api/v1/stages/{stage_id}/checkpoints")).ok()?;
+        let cps = self
+            .api
+            .get(&format!("/api/v1/stages/{stage_id}/checkpoints"))
+            .ok()?;
         let resume_checkpoints = cps
             .as_array()?
             .iter()
@@ -620,7 +678,9 @@ impl Chaos {
             .count();
         let m = self
             .api
-            .get(&format!("/api/v1/stages/{stage_id}/metrics?keys=loss&max_points=100000"))
+            .get(&format!(
+                "/api/v1/stages/{stage_id}/metrics?keys=loss&max_points=100000"
+            ))
             .ok()?;
         let last_loss = m["series"]["loss"]["iterations"]
             .as_array()
@@ -665,7 +725,9 @@ fn iterations_of(series: &Value) -> Vec<i64> {
 /// What is wrong with stage `k`'s `loss` series, if anything: it must hold each iteration
 /// 1..=N once, and `total` must be N; until the stage is `complete`, only repeats count.
 fn series_problem(c: &Chaos, k: usize, sid: &str, complete: bool) -> Option<String> {
-    let m = match c.api.get(&format!("/api/v1/stages/{sid}/metrics?keys=loss&max_points=100000")) {
+    let m = match c.api.get(&format!(
+        "/api/v1/stages/{sid}/metrics?keys=loss&max_points=100000"
+    )) {
         Ok(m) => m,
         Err(e) => return Some(e),
     };
@@ -679,7 +741,11 @@ fn series_problem(c: &Chaos, k: usize, sid: &str, complete: bool) -> Option<Stri
     for i in &its {
         *count.entry(*i).or_default() += 1;
     }
-    let twice: Vec<_> = count.iter().filter(|(_, &n)| n > 1).map(|(i, _)| *i).collect();
+    let twice: Vec<_> = count
+        .iter()
+        .filter(|(_, &n)| n > 1)
+        .map(|(i, _)| *i)
+        .collect();
     let missing: Vec<_> = want.iter().filter(|i| !count.contains_key(i)).collect();
     if !complete && twice.is_empty() {
         return None;
@@ -697,7 +763,11 @@ fn series_problem(c: &Chaos, k: usize, sid: &str, complete: bool) -> Option<Stri
 fn the_chain_survives_seeded_kills_of_workers_and_the_server() {
     let seed = std::env::var("ICOD_CHAOS_SEED")
         .ok()
-        .map(|s| s.trim().parse::<u64>().expect("ICOD_CHAOS_SEED is an unsigned integer"))
+        .map(|s| {
+            s.trim()
+                .parse::<u64>()
+                .expect("ICOD_CHAOS_SEED is an unsigned integer")
+        })
         .unwrap_or(DEFAULT_SEED);
     eprintln!("chaos: seed {seed} (set ICOD_CHAOS_SEED to change it)");
     let mut c = Chaos::new(seed);
@@ -722,7 +792,14 @@ fn the_chain_survives_seeded_kills_of_workers_and_the_server() {
     std::fs::write(&spec_file, spec()).unwrap();
     let url = format!("http://127.0.0.1:{}", c.port);
     let id = ok(
-        common::run(&["submit", spec_file.to_str().unwrap(), "--server", &url, "--token", ADMIN]),
+        common::run(&[
+            "submit",
+            spec_file.to_str().unwrap(),
+            "--server",
+            &url,
+            "--token",
+            ADMIN,
+        ]),
         "icod submit",
     )
     .trim()
@@ -744,17 +821,26 @@ fn the_chain_survives_seeded_kills_of_workers_and_the_server() {
     let mut armed = false;
     loop {
         if c.started.elapsed() > CHAIN_DEADLINE {
-            c.fail(format!("the chain did not finish within {CHAIN_DEADLINE:?}"));
+            c.fail(format!(
+                "the chain did not finish within {CHAIN_DEADLINE:?}"
+            ));
         }
         // A stalled upload: the kill it was armed for, right now.
         if let Ok(stall) = c.stalls.try_recv() {
-            let front = queue.pop_front().filter(|p| matches!(p.what, What::UploadWorker | What::UploadServer));
+            let front = queue
+                .pop_front()
+                .filter(|p| matches!(p.what, What::UploadWorker | What::UploadServer));
             let Some(planned) = front else {
-                c.fail(format!("an upload stalled with no kill armed for it: {stall:?}"));
+                c.fail(format!(
+                    "an upload stalled with no kill armed for it: {stall:?}"
+                ));
             };
             armed = false;
             let stage = current.min(2);
-            let what = format!("{} ({} of {} body bytes sent)", stall.request, stall.sent, stall.length);
+            let what = format!(
+                "{} ({} of {} body bytes sent)",
+                stall.request, stall.sent, stall.length
+            );
             std::thread::sleep(Duration::from_millis(c.rng.gen_range(0..300)));
             if planned.what == What::UploadWorker {
                 c.kill_worker(stall.worker, stage, Some(what));
@@ -768,10 +854,15 @@ fn the_chain_survives_seeded_kills_of_workers_and_the_server() {
             std::thread::sleep(Duration::from_millis(200));
             continue;
         };
-        let statuses: Vec<&str> = stages.iter().map(|s| s["status"].as_str().unwrap_or("?")).collect();
+        let statuses: Vec<&str> = stages
+            .iter()
+            .map(|s| s["status"].as_str().unwrap_or("?"))
+            .collect();
         // N.B. a killed worker or server must cost no attempt: any failure is a finding.
         if let Some(s) = stages.iter().find(|s| {
-            s["status"] == "failed" || s["status"] == "canceled" || s["failures"].as_i64() != Some(0)
+            s["status"] == "failed"
+                || s["status"] == "canceled"
+                || s["failures"].as_i64() != Some(0)
         }) {
             let series: Vec<String> = (0..3)
                 .filter_map(|k| series_problem(&c, k, &stage_ids[k], false))
@@ -783,7 +874,11 @@ fn the_chain_survives_seeded_kills_of_workers_and_the_server() {
                 s["failures"],
                 s["attempt"],
                 s["last_error"],
-                if series.is_empty() { "no duplicates".to_string() } else { series.join("; ") }
+                if series.is_empty() {
+                    "no duplicates".to_string()
+                } else {
+                    series.join("; ")
+                }
             ));
         }
         if statuses.iter().all(|s| *s == "succeeded") {
@@ -795,7 +890,10 @@ fn the_chain_survives_seeded_kills_of_workers_and_the_server() {
             current = now_stage;
             at_last_kill = Progress::default();
             fire_at = None;
-            c.note(format!("{} ({}) is next", STAGES[current], stages[current]["name"]));
+            c.note(format!(
+                "{} ({}) is next",
+                STAGES[current], stages[current]["name"]
+            ));
         }
         let running = statuses[current] == "running";
         let Some(next) = queue.front().copied() else {
@@ -822,7 +920,8 @@ fn the_chain_survives_seeded_kills_of_workers_and_the_server() {
                 if !Chaos::gates_hold(next.what, now, at_last_kill) {
                     fire_at = None;
                 } else if fire_at.is_none() {
-                    fire_at = Some(Instant::now() + Duration::from_millis(c.rng.gen_range(0..2500)));
+                    fire_at =
+                        Some(Instant::now() + Duration::from_millis(c.rng.gen_range(0..2500)));
                 } else if fire_at.is_some_and(|t| Instant::now() >= t) {
                     queue.pop_front();
                     fire_at = None;
@@ -877,13 +976,19 @@ fn the_chain_survives_seeded_kills_of_workers_and_the_server() {
         let cps = get_ok(&c, &format!("/api/v1/stages/{sid}/checkpoints"));
         let cps = cps.as_array().cloned().unwrap_or_default();
         if !cps.iter().any(|cp| cp["kind"] == "best") {
-            c.fail(format!("{} succeeded without a best checkpoint: {cps:?}", STAGES[k]));
+            c.fail(format!(
+                "{} succeeded without a best checkpoint: {cps:?}",
+                STAGES[k]
+            ));
         }
         for cp in &cps {
             let want = cp["sha256"].as_str().unwrap();
             let served = c
                 .api
-                .get_bytes(&format!("/api/v1/checkpoints/{}/blob", cp["id"].as_str().unwrap()))
+                .get_bytes(&format!(
+                    "/api/v1/checkpoints/{}/blob",
+                    cp["id"].as_str().unwrap()
+                ))
                 .unwrap_or_else(|e| c.fail(format!("downloading {cp}: {e}")));
             let stored = std::fs::read(c.data.join("blobs").join(&want[..2]).join(&want[2..]))
                 .unwrap_or_else(|e| c.fail(format!("reading the stored blob of {cp}: {e}")));
@@ -906,15 +1011,23 @@ fn the_chain_survives_seeded_kills_of_workers_and_the_server() {
     for (k, sid) in stage_ids.iter().enumerate() {
         let leases = get_ok(&c, &format!("/api/v1/stages/{sid}/leases"));
         let leases = leases.as_array().cloned().unwrap_or_default();
-        let order: Vec<i64> = leases.iter().filter_map(|l| l["attempt"].as_i64()).collect();
+        let order: Vec<i64> = leases
+            .iter()
+            .filter_map(|l| l["attempt"].as_i64())
+            .collect();
         if order.is_empty() || order.windows(2).any(|w| w[0] >= w[1]) {
-            c.fail(format!("{}'s leases are not ordered by attempt: {leases:?}", STAGES[k]));
+            c.fail(format!(
+                "{}'s leases are not ordered by attempt: {leases:?}",
+                STAGES[k]
+            ));
         }
         attempts.push(leases.len());
         // (resumed from, the lease's loss iterations) per attempt.
         let mut runs: Vec<(Option<i64>, Vec<i64>)> = Vec::new();
         for lease in &leases {
-            let lid = lease["id"].as_str().unwrap_or_else(|| c.fail(format!("a lease without an id: {lease}")));
+            let lid = lease["id"]
+                .as_str()
+                .unwrap_or_else(|| c.fail(format!("a lease without an id: {lease}")));
             let resumed = lease["resumed_from"].as_i64();
             let m = get_ok(
                 &c,
@@ -959,7 +1072,19 @@ fn the_chain_survives_seeded_kills_of_workers_and_the_server() {
     let in_uploads: Vec<String> = c
         .kills
         .iter()
-        .filter_map(|k| k.upload.as_ref().map(|u| format!("{} at {:.1}s: {u}", if k.server { "server".into() } else { format!("w{}", k.worker + 1) }, k.at.as_secs_f64())))
+        .filter_map(|k| {
+            k.upload.as_ref().map(|u| {
+                format!(
+                    "{} at {:.1}s: {u}",
+                    if k.server {
+                        "server".into()
+                    } else {
+                        format!("w{}", k.worker + 1)
+                    },
+                    k.at.as_secs_f64()
+                )
+            })
+        })
         .collect();
     eprintln!(
         "chaos summary: seed {seed}; {quotas}; attempts per stage {attempts:?}; redone iterations per lost attempt [{}] (max {max_redone}, allowed {RESUME_EVERY}); {blobs} blobs verified; chain {:.1} s, total {:.1} s\nchaos mid-upload kills: {in_uploads:#?}",
