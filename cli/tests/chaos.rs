@@ -1008,6 +1008,8 @@ fn the_chain_survives_seeded_kills_of_workers_and_the_server() {
     // Every attempt starts at its resume step + 1; no kill costs more than a resume interval.
     let mut attempts = Vec::new();
     let mut redone = Vec::new();
+    // Per attempt: how it ended, where it continued from and which loss iterations it ran.
+    let mut history = Vec::new();
     for (k, sid) in stage_ids.iter().enumerate() {
         let leases = get_ok(&c, &format!("/api/v1/stages/{sid}/leases"));
         let leases = leases.as_array().cloned().unwrap_or_default();
@@ -1048,6 +1050,17 @@ fn the_chain_survives_seeded_kills_of_workers_and_the_server() {
                     ));
                 }
             }
+            history.push(format!(
+                "{}#{} {} from {} ran {}",
+                STAGES[k],
+                lease["attempt"],
+                lease["status"].as_str().unwrap_or("?"),
+                resumed.unwrap_or(0),
+                match (its.first(), its.last()) {
+                    (Some(a), Some(b)) => format!("{a}..={b}"),
+                    _ => "nothing".into(),
+                }
+            ));
             runs.push((resumed, its));
         }
         for (i, pair) in runs.windows(2).enumerate() {
@@ -1087,9 +1100,10 @@ fn the_chain_survives_seeded_kills_of_workers_and_the_server() {
         })
         .collect();
     eprintln!(
-        "chaos summary: seed {seed}; {quotas}; attempts per stage {attempts:?}; redone iterations per lost attempt [{}] (max {max_redone}, allowed {RESUME_EVERY}); {blobs} blobs verified; chain {:.1} s, total {:.1} s\nchaos mid-upload kills: {in_uploads:#?}",
+        "chaos summary: seed {seed}; {quotas}; attempts per stage {attempts:?}; redone iterations per lost attempt [{}] (max {max_redone}, allowed {RESUME_EVERY}); {blobs} blobs verified; chain {:.1} s, total {:.1} s\nchaos attempts: {}\nchaos mid-upload kills: {in_uploads:#?}",
         redone_list.join(", "),
         chain_time.as_secs_f64(),
-        c.started.elapsed().as_secs_f64()
+        c.started.elapsed().as_secs_f64(),
+        history.join("; ")
     );
 }
