@@ -1,5 +1,5 @@
-//! `icod eval` end to end on the real R2R val_unseen annotations and Matterport graphs in
-//! `../shared/data/r2r`, cross-checked against an independent re-implementation of R2R's
+//! `icod eval` end to end on the real R2R val_unseen annotations and Matterport graphs vendored
+//! in `data/r2r-val-unseen`, cross-checked against an independent re-implementation of R2R's
 //! evaluation in plain Python (`scripts/r2r_eval_reference.py`).
 
 use std::collections::BTreeMap;
@@ -12,20 +12,16 @@ use icod_distill::env::NavGraph;
 use icod_distill::eval::{references, to_json, Pose, Reference, TrajectoryRecord};
 use serde_json::Value;
 
+/// The workspace's one lookup of the real R2R data, shared with icod-distill's tests.
+#[path = "../../distill/tests/common/r2r_data.rs"]
+mod r2r_data;
+
+use r2r_data::vendored_r2r as real_r2r;
+
 const KEYS: [&str; 7] = ["ne", "sr", "osr", "spl", "tl", "ndtw", "sdtw"];
 
 fn workspace() -> PathBuf {
     Path::new(env!("CARGO_MANIFEST_DIR")).join("..")
-}
-
-fn real_r2r() -> PathBuf {
-    let dir = Path::new(env!("CARGO_MANIFEST_DIR")).join("../../shared/data/r2r");
-    assert!(
-        dir.join("R2R_val_unseen.json").is_file(),
-        "the real R2R data must be at {} (shared/ beside the workspace)",
-        dir.display()
-    );
-    dir
 }
 
 fn annotations() -> PathBuf {

@@ -1,5 +1,9 @@
-//! The R2R-format loader against a tiny fixture written by h5py (`fixtures/make_tiny.py`) and
-//! against the real R2R annotations and Matterport graphs in `../shared/data/r2r`.
+//! The R2R-format loader against a tiny fixture written by h5py (`fixtures/make_tiny.py`),
+//! against the real R2R val_unseen annotations and Matterport graphs vendored in
+//! `data/r2r-val-unseen`, and — when `ICOD_R2R_DIR` names a full R2R folder — against all three
+//! splits and all 90 graphs.
+
+mod common;
 
 use std::collections::{BTreeMap, BTreeSet};
 use std::path::{Path, PathBuf};
@@ -11,9 +15,7 @@ fn fixture() -> PathBuf {
     Path::new(env!("CARGO_MANIFEST_DIR")).join("tests/fixtures/tiny")
 }
 
-fn real_r2r() -> PathBuf {
-    Path::new(env!("CARGO_MANIFEST_DIR")).join("../../shared/data/r2r")
-}
+use common::r2r_data::{full_r2r, vendored_r2r};
 
 /// Copies the fixture to a temporary directory so a test can damage it.
 fn copy_fixture() -> tempfile::TempDir {
@@ -233,28 +235,31 @@ fn instr_encodings_replace_the_vocabulary_when_present() {
     assert_eq!(ds.vocab_size(), 103);
 }
 
-#[test]
-fn real_r2r_splits_have_the_published_sizes() {
-    let ds = Dataset::load(&real_r2r()).unwrap();
-    let stats = ds.stats();
-    let by_name: BTreeMap<&str, (usize, usize, usize)> = stats
+/// `(paths, episodes, scans)` of each split.
+fn split_sizes(ds: &Dataset) -> BTreeMap<String, (usize, usize, usize)> {
+    ds.stats()
         .splits
         .iter()
-        .map(|s| (s.name.as_str(), (s.paths, s.episodes, s.scans)))
-        .collect();
-    assert_eq!(by_name["train"], (4675, 14039, 61));
-    assert_eq!(by_name["val_seen"], (340, 1021, 56));
-    assert_eq!(by_name["val_unseen"], (783, 2349, 11));
-    assert_eq!(stats.feature_dim, None);
-    // val_unseen scans never occur in train.
-    let scans = |split| -> BTreeSet<String> {
-        ds.records(split)
-            .unwrap()
-            .iter()
-            .map(|r| r.scan.clone())
-            .collect()
-    };
-    assert!(scans("train").is_disjoint(&scans("val_unseen")));
+        .map(|s| (s.name.clone(), (s.paths, s.episodes, s.scans)))
+        .collect()
+}
+
+fn scans_of(ds: &Dataset, split: &str) -> BTreeSet<String> {
+    ds.records(split)
+        .unwrap()
+        .iter()
+        .map(|r| r.scan.clone())
+        .collect()
+}
+
+#[test]
+fn vendored_val_unseen_has_the_published_size_and_distances() {
+    let ds = Dataset::load(&vendored_r2r()).unwrap();
+    let sizes = split_sizes(&ds);
+    assert_eq!(sizes.len(), 1, "only val_unseen is vendored: {sizes:?}");
+    assert_eq!(sizes["val_unseen"], (783, 2349, 11));
+    assert_eq!(ds.graphs().len(), 11);
+    assert_eq!(ds.stats().feature_dim, None);
     // R2R's `distance` field is the length of the reference path along its edges (rounded to
     // cm), and never shorter than the shortest path between its ends.
     for r in ds.records("val_unseen").unwrap() {
@@ -272,15 +277,38 @@ fn real_r2r_splits_have_the_published_sizes() {
 }
 
 #[test]
-fn every_real_matterport_graph_is_undirected_with_consistent_shortest_paths() {
-    let dir = real_r2r().join("connectivity");
-    let scans: Vec<String> = std::fs::read_to_string(dir.join("scans.txt"))
-        .unwrap()
-        .split_whitespace()
-        .map(String::from)
-        .collect();
-    assert_eq!(scans.len(), 90);
-    let graphs = load_graphs(&dir, scans.iter().map(String::as_str)).unwrap();
+fn full_r2r_splits_have_the_published_sizes() {
+    let Some(dir) = full_r2r("full_r2r_splits_have_the_published_sizes") else {
+        return;
+    };
+    let ds = Dataset::load(&dir).unwrap();
+    let sizes = split_sizes(&ds);
+    assert_eq!(sizes["train"], (4675, 14039, 61));
+    assert_eq!(sizes["val_seen"], (340, 1021, 56));
+    assert_eq!(sizes["val_unseen"], (783, 2349, 11));
+    // val_unseen scans never occur in train, and val_seen's all do.
+    let (train, seen, unseen) = (
+        scans_of(&ds, "train"),
+        scans_of(&ds, "val_seen"),
+        scans_of(&ds, "val_unseen"),
+    );
+    assert!(train.is_disjoint(&unseen));
+    assert!(seen.is_subset(&train));
+    // The vendored val_unseen is the full release's, byte for byte.
+    let vendored = vendored_r2r().join("R2R_val_unseen.json");
+    assert_eq!(
+        std::fs::read(&vendored).unwrap(),
+        std::fs::read(dir.join("R2R_val_unseen.json")).unwrap(),
+        "{} differs from the full release's",
+        vendored.display()
+    );
+}
+
+/// Every edge has its reverse with the same length, no edge is shorter than the shortest path
+/// it stands for, and following next hops walks exactly the shortest distance.
+fn assert_graphs_consistent(dir: &Path, scans: &[String]) {
+    let graphs = load_graphs(dir, scans.iter().map(String::as_str)).unwrap();
+    assert_eq!(graphs.len(), scans.len());
     for (scan, g) in &graphs {
         let g: &NavGraph = g;
         for a in 0..g.len() {
@@ -294,7 +322,7 @@ fn every_real_matterport_graph_is_undirected_with_consistent_shortest_paths() {
                 assert!(g.distance(a, nb.node) <= nb.length + 1e-12);
             }
         }
-        // Following next hops walks exactly the shortest distance (checked from one source).
+        // Checked from one source.
         for b in 0..g.len() {
             if let Some(path) = g.shortest_path(0, b) {
                 let walked: f64 = path.windows(2).map(|w| g.distance(w[0], w[1])).sum();
@@ -302,4 +330,42 @@ fn every_real_matterport_graph_is_undirected_with_consistent_shortest_paths() {
             }
         }
     }
+}
+
+#[test]
+fn vendored_matterport_graphs_are_undirected_with_consistent_shortest_paths() {
+    let dir = vendored_r2r();
+    let records = read_annotations(&dir.join("R2R_val_unseen.json")).unwrap();
+    let scans: BTreeSet<String> = records.iter().map(|r| r.scan.clone()).collect();
+    let scans: Vec<String> = scans.into_iter().collect();
+    assert_eq!(scans.len(), 11);
+    // Exactly the graphs val_unseen uses are vendored, no more.
+    let mut files: Vec<String> = std::fs::read_dir(dir.join("connectivity"))
+        .unwrap()
+        .map(|e| e.unwrap().file_name().to_string_lossy().into_owned())
+        .collect();
+    files.sort();
+    let expected: Vec<String> = scans
+        .iter()
+        .map(|s| format!("{s}_connectivity.json"))
+        .collect();
+    assert_eq!(files, expected);
+    assert_graphs_consistent(&dir.join("connectivity"), &scans);
+}
+
+#[test]
+fn every_full_matterport_graph_is_undirected_with_consistent_shortest_paths() {
+    let Some(dir) =
+        full_r2r("every_full_matterport_graph_is_undirected_with_consistent_shortest_paths")
+    else {
+        return;
+    };
+    let dir = dir.join("connectivity");
+    let scans: Vec<String> = std::fs::read_to_string(dir.join("scans.txt"))
+        .unwrap()
+        .split_whitespace()
+        .map(String::from)
+        .collect();
+    assert_eq!(scans.len(), 90);
+    assert_graphs_consistent(&dir, &scans);
 }

@@ -155,20 +155,9 @@ pub enum EvalError {
 
 #[cfg(test)]
 mod tests {
-    use std::path::{Path, PathBuf};
-
     use super::*;
     use crate::env::dataset::{load_graphs, read_annotations};
-
-    fn real_r2r() -> PathBuf {
-        let dir = Path::new(env!("CARGO_MANIFEST_DIR")).join("../../shared/data/r2r");
-        assert!(
-            dir.join("R2R_val_unseen.json").is_file(),
-            "the real R2R data must be at {}",
-            dir.display()
-        );
-        dir
-    }
+    use crate::r2r_data::vendored_r2r as real_r2r;
 
     #[test]
     fn references_follow_instructions() {

@@ -1,0 +1,1 @@
+pub mod r2r_data;
