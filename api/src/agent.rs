@@ -38,7 +38,7 @@ fn invalid(field: &'static str, reason: impl Into<String>) -> ConfigError {
 }
 
 /// Feed-forward non-linearity. Both have cheap backward passes on CPU; tanh-GELU is deliberately
-/// absent (its backward is slow in candle, see DESIGN.md "candle on CPU").
+/// absent (its backward is slow in candle 0.11 on CPU).
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize, Default)]
 #[serde(rename_all = "lowercase")]
 pub enum Activation {

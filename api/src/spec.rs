@@ -482,8 +482,8 @@ pub struct StagePlan {
     pub depends_on: Vec<String>,
 }
 
-/// DESIGN.md's expansion: `[L, B, M, S]` → s1:L, s2:L>B, s3:L<>B, s4:B>M, s3:B<>M, s4:M>S,
-/// s3:M<>S. A one-model chain is just S1.
+/// The chain's expansion (docs/architecture.md, "The stage plan"): `[L, B, M, S]` → s1:L,
+/// s2:L>B, s3:L<>B, s4:B>M, s3:B<>M, s4:M>S, s3:M<>S. A one-model chain is just S1.
 pub fn plan(chain: &[String]) -> Vec<StagePlan> {
     let Some(first) = chain.first() else {
         return vec![];

@@ -7,7 +7,7 @@ use std::time::Duration;
 
 #[derive(Debug, Clone)]
 pub struct Config {
-    /// Where to listen. DESIGN.md: loopback unless told otherwise.
+    /// Where to listen: loopback unless told otherwise, so a server is never exposed by accident.
     pub bind: SocketAddr,
     /// Root for blobs (`blobs/ab/cdef…`) and upload temp files (`tmp/`).
     pub data_dir: PathBuf,

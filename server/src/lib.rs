@@ -1,6 +1,6 @@
 //! icod-server: the orchestrator. It keeps chains, their stages, leases, checkpoints and
-//! metrics in SQLite, and hands stages to pulling workers under leases (DESIGN.md,
-//! "Orchestration").
+//! metrics in SQLite, and hands stages to pulling workers under leases (docs/architecture.md,
+//! "Leases, attempts and fencing").
 //!
 //! Layout: [`routes`] (thin handlers) → [`store`] (every SQL statement) and [`blobs`]
 //! (checkpoint bytes on disk); [`error`] renders every failure as one JSON shape; [`auth`]
