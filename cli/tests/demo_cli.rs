@@ -180,3 +180,66 @@ fn bench_orchestrator_measures_grants_and_ingestion() {
     assert!(p50 > 0.0 && p50 <= p99, "{r}");
     assert!(r["ingest_points_per_second"].as_f64().unwrap() > 0.0, "{r}");
 }
+
+/// Where `icod demo` puts its data without `--data-dir`, found cheaply: a file where its
+/// `server/` directory must go stops it at once, and the error names the full path.
+fn demo_dir_refused(home: &Path, cwd: &Path, xdg_data_home: &str, spec: &Path) -> String {
+    let out = icod()
+        .current_dir(cwd)
+        .env("HOME", home)
+        .env("XDG_DATA_HOME", xdg_data_home)
+        .args(["demo", "--spec"])
+        .arg(spec)
+        .output()
+        .unwrap();
+    let err = String::from_utf8_lossy(&out.stderr).into_owned();
+    assert!(!out.status.success(), "demo went on: {err}");
+    err
+}
+
+#[test]
+fn demo_keeps_its_data_in_the_xdg_data_dir_with_empty_meaning_unset() {
+    let tmp = tempfile::tempdir().unwrap();
+    let (home, cwd) = (tmp.path().join("home"), tmp.path().join("cwd"));
+    std::fs::create_dir_all(&cwd).unwrap();
+    let spec = tmp.path().join("tiny.toml");
+    std::fs::write(&spec, TINY).unwrap();
+    let blocker = |dir: &Path| {
+        std::fs::create_dir_all(dir).unwrap();
+        std::fs::write(dir.join("server"), "in the way").unwrap();
+        dir.join("server")
+    };
+
+    // Empty and relative values are unset: ~/.local/share/icod/demo, not ./icod/demo.
+    let expected = blocker(&home.join(".local/share/icod/demo"));
+    for value in ["", "relative"] {
+        let err = demo_dir_refused(&home, &cwd, value, &spec);
+        assert!(
+            err.contains(&format!("creating {}", expected.display())),
+            "XDG_DATA_HOME={value:?}: {err}"
+        );
+        assert!(!cwd.join("icod").exists() && !cwd.join("relative").exists());
+    }
+
+    let xdg = tmp.path().join("xdg");
+    let expected = blocker(&xdg.join("icod/demo"));
+    let err = demo_dir_refused(&home, &cwd, xdg.to_str().unwrap(), &spec);
+    assert!(
+        err.contains(&format!("creating {}", expected.display())),
+        "{err}"
+    );
+
+    // A relative --data-dir is made absolute before anything is printed or created.
+    blocker(&cwd.join("mine"));
+    let out = icod()
+        .current_dir(&cwd)
+        .args(["demo", "--data-dir", "mine", "--spec"])
+        .arg(&spec)
+        .output()
+        .unwrap();
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert!(
+        err.contains(&format!("creating {}", cwd.join("mine/server").display())),
+        "{err}"
+    );
+}

@@ -77,7 +77,7 @@ impl Clock {
 pub fn train(args: TrainArgs) -> anyhow::Result<()> {
     anyhow::ensure!(args.iterations >= 1, "--iterations must be at least 1");
     let spec = read_spec(&args.spec)?;
-    let dataset = open_dataset(&spec.dataset, &cache_dir(), Path::new("."))?;
+    let dataset = open_dataset(&spec.dataset, &cache_dir()?, Path::new("."))?;
     let feat_dim = dataset
         .features()
         .map(|f| f.dim())

@@ -24,7 +24,7 @@ use icod_worker::wire::ChainDetail;
 use icod_worker::Client;
 use rand::RngCore;
 
-use super::common::read_spec;
+use super::common::{absolute, data_dir, read_spec};
 use super::remote_report::{self, Format};
 use super::watch::{self, Ending};
 
@@ -51,14 +51,12 @@ const EXIT_INTERRUPTED: i32 = 130;
 const WORKER_DRAIN: Duration = Duration::from_secs(60);
 const SERVER_DRAIN: Duration = Duration::from_secs(15);
 
-/// `$XDG_DATA_HOME/icod/demo`, else `~/.local/share/icod/demo`.
-fn default_data_dir() -> PathBuf {
-    if let Some(dir) = std::env::var_os("XDG_DATA_HOME") {
-        return PathBuf::from(dir).join("icod/demo");
-    }
-    match std::env::var_os("HOME") {
-        Some(home) => PathBuf::from(home).join(".local/share/icod/demo"),
-        None => std::env::temp_dir().join("icod-demo"),
+/// Where the demo keeps its state: `--data-dir` made absolute, else `demo/` in icod's data
+/// directory ([`data_dir`]: `$XDG_DATA_HOME/icod/demo`, else `~/.local/share/icod/demo`).
+pub fn demo_dir(given: Option<&Path>) -> anyhow::Result<PathBuf> {
+    match given {
+        Some(dir) => absolute(dir),
+        None => Ok(data_dir()?.join("demo")),
     }
 }
 
@@ -234,7 +232,7 @@ enum Outcome {
 pub fn run(args: DemoArgs) -> anyhow::Result<()> {
     anyhow::ensure!(args.workers >= 1, "--workers must be at least 1");
     let spec = read_spec(&args.spec)?;
-    let dir = args.data_dir.clone().unwrap_or_else(default_data_dir);
+    let dir = demo_dir(args.data_dir.as_deref())?;
     for sub in ["server", "logs", "workers"] {
         std::fs::create_dir_all(dir.join(sub))
             .with_context(|| format!("creating {}", dir.join(sub).display()))?;

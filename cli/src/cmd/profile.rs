@@ -43,7 +43,7 @@ pub fn chain_configs(spec: &ChainSpec) -> anyhow::Result<Vec<(String, AgentConfi
         DatasetSpec::Synthetic(_) => {
             let ds = icod_distill::train::data::open_dataset(
                 &spec.dataset,
-                &cache_dir(),
+                &cache_dir()?,
                 Path::new("."),
             )?;
             Some((ds.vocab_size(), ds.features().map(|f| f.dim())))

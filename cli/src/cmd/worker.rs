@@ -51,9 +51,10 @@ pub fn run(args: WorkerArgs) -> anyhow::Result<()> {
         server: args.server,
         token: args.token,
         name: args.name.unwrap_or_else(host_name),
-        cache: args
-            .cache
-            .unwrap_or_else(|| super::common::cache_dir().join("worker")),
+        cache: match args.cache {
+            Some(dir) => super::common::absolute(&dir)?,
+            None => super::common::cache_dir()?.join("worker"),
+        },
         data_root: args.data_root,
         once: args.once,
         poll_wait: Duration::from_secs(20),
