@@ -4,6 +4,11 @@
 //! iteration, loss, val_unseen SR) are read from the API. The stream is opened before the
 //! chain is read, so no change between the two is missed; and since the server's event ids
 //! are no resume cursor, a reconnect (or a `lagged` event) reads the chain again.
+//!
+//! On a terminal every stage has a progress bar. Without one (`icod demo 2>log`, CI) a log
+//! must stay readable: a stage gets a line when its status changes, one per validation (its
+//! val_unseen SR and SPL), and while it runs at most one progress line every
+//! [`PROGRESS_EVERY`] ([`LinePolicy`]).
 
 use std::collections::BTreeMap;
 use std::io::IsTerminal;
@@ -62,8 +67,16 @@ const METRICS_EVERY: Duration = Duration::from_secs(1);
 /// The chain is read again this often even without events: a safety net for a stream that
 /// went quiet (a server restarted under us).
 const REFRESH_EVERY: Duration = Duration::from_secs(5);
-/// Without a terminal, a running stage's line is printed again at most this often.
-const LINE_EVERY: Duration = Duration::from_secs(2);
+/// Without a terminal, a running stage's progress line is printed at most this often.
+const PROGRESS_EVERY: Duration = Duration::from_secs(30);
+
+/// A stage's newest validation on val_unseen: the iteration it ran at, SR and SPL.
+#[derive(Debug, Clone, Copy, PartialEq)]
+struct Validation {
+    iteration: i64,
+    sr: f64,
+    spl: Option<f64>,
+}
 
 /// What is shown for one stage.
 struct StageView {
@@ -73,12 +86,11 @@ struct StageView {
     total: Option<u64>,
     iteration: Option<i64>,
     loss: Option<f64>,
-    sr: Option<f64>,
+    validation: Option<Validation>,
     /// The first iteration seen in this watch and when: the ETA's rate is measured from it.
     first: Option<(i64, Instant)>,
     metrics_read: Option<Instant>,
-    printed: Option<Instant>,
-    printed_line: String,
+    lines: LinePolicy,
     bar: Option<ProgressBar>,
 }
 
@@ -96,20 +108,20 @@ impl StageView {
             total,
             iteration: None,
             loss: None,
-            sr: None,
+            validation: None,
             first: None,
             metrics_read: None,
-            printed: None,
-            printed_line: String::new(),
+            lines: LinePolicy::default(),
             bar: None,
         }
     }
 
-    /// The model whose val_unseen SR is shown: the student (the one being made), else S1's.
-    fn sr_key(&self) -> String {
+    /// The val_unseen metric `name` of the model shown: the student (the one being made),
+    /// else S1's.
+    fn val_key(&self, name: &str) -> String {
         match &self.student {
-            Some(m) => format!("{m}/val_unseen/sr"),
-            None => "val_unseen/sr".to_string(),
+            Some(m) => format!("{m}/val_unseen/{name}"),
+            None => format!("val_unseen/{name}"),
         }
     }
 
@@ -130,8 +142,8 @@ impl StageView {
         if let Some(l) = self.loss {
             msg.push_str(&format!("  loss {l:.3}"));
         }
-        if let Some(sr) = self.sr {
-            msg.push_str(&format!("  val_unseen SR {:.1}%", sr * 100.0));
+        if let Some(v) = self.validation {
+            msg.push_str(&format!("  val_unseen SR {:.1}%", v.sr * 100.0));
         }
         msg
     }
@@ -153,10 +165,70 @@ impl StageView {
         if let Some(l) = self.loss {
             line.push_str(&format!(" loss {l:.3}"));
         }
-        if let Some(sr) = self.sr {
-            line.push_str(&format!(" val_unseen SR {:.1}%", sr * 100.0));
+        if let Some(v) = self.validation {
+            line.push_str(&format!(" val_unseen SR {:.1}%", v.sr * 100.0));
         }
         line
+    }
+
+    fn validation_line(&self, v: &Validation) -> String {
+        let model = self
+            .student
+            .as_deref()
+            .map_or(String::new(), |m| format!(" {m}"));
+        let spl = v
+            .spl
+            .map_or(String::new(), |spl| format!(" SPL {:.1}%", spl * 100.0));
+        format!(
+            "{:<12} validation at it {}:{model} val_unseen SR {:.1}%{spl}",
+            self.name,
+            v.iteration,
+            v.sr * 100.0
+        )
+    }
+}
+
+/// Which lines a stage gets without a terminal: its status whenever it changes, each new
+/// validation once, and while it runs a progress line at most every [`PROGRESS_EVERY`] (a
+/// status line counts as one). The clock is passed in, so the policy is tested without
+/// waiting.
+#[derive(Debug, Default)]
+struct LinePolicy {
+    status: Option<String>,
+    validation: Option<i64>,
+    progress_at: Option<Instant>,
+    progress_line: String,
+}
+
+impl LinePolicy {
+    /// The lines due for `sv` at `now`, in the order to print them.
+    fn due(&mut self, sv: &StageView, now: Instant) -> Vec<String> {
+        let mut out = Vec::new();
+        if let Some(v) = sv
+            .validation
+            .filter(|v| self.validation != Some(v.iteration))
+        {
+            self.validation = Some(v.iteration);
+            out.push(sv.validation_line(&v));
+        }
+        let line = sv.line();
+        if self.status.as_deref() != Some(sv.status.as_str()) {
+            self.status = Some(sv.status.clone());
+            self.progress_at = Some(now);
+            out.push(line.clone());
+        } else if sv.status == "running"
+            && line != self.progress_line
+            && self
+                .progress_at
+                .is_none_or(|t| now.duration_since(t) >= PROGRESS_EVERY)
+        {
+            self.progress_at = Some(now);
+            out.push(line.clone());
+        }
+        if out.last() == Some(&line) {
+            self.progress_line = line;
+        }
+        out
     }
 }
 
@@ -206,7 +278,7 @@ impl View {
         }
     }
 
-    fn show(&mut self, stage_id: &str, force: bool) {
+    fn show(&mut self, stage_id: &str) {
         let Some(sv) = self.stages.get_mut(stage_id) else {
             return;
         };
@@ -223,18 +295,16 @@ impl View {
             }
             return;
         }
-        let line = sv.line();
-        let due = sv.printed.is_none_or(|t| t.elapsed() >= LINE_EVERY);
-        if line != sv.printed_line && (force || due) {
+        let mut lines = std::mem::take(&mut sv.lines);
+        for line in lines.due(sv, Instant::now()) {
             eprintln!("{line}");
-            sv.printed = Some(Instant::now());
-            sv.printed_line = line;
         }
+        sv.lines = lines;
     }
 
-    fn show_all(&mut self, force: bool) {
+    fn show_all(&mut self) {
         for id in self.order.clone() {
-            self.show(&id, force);
+            self.show(&id);
         }
     }
 
@@ -267,8 +337,11 @@ async fn read_metrics(
         return Ok(());
     }
     sv.metrics_read = Some(Instant::now());
-    let sr_key = sv.sr_key();
-    let reply = match client.stage_metrics(stage_id, &["loss", &sr_key], 2).await {
+    let (sr_key, spl_key) = (sv.val_key("sr"), sv.val_key("spl"));
+    let reply = match client
+        .stage_metrics(stage_id, &["loss", &sr_key, &spl_key], 2)
+        .await
+    {
         Ok(r) => r,
         // A metric read is cosmetic: a hiccup must not end the watch.
         Err(e) if e.is_transient() => return Ok(()),
@@ -277,8 +350,17 @@ async fn read_metrics(
     if let Some(v) = reply.series.get("loss").and_then(|s| s.values.last()) {
         sv.loss = Some(*v);
     }
-    if let Some(v) = reply.series.get(&sr_key).and_then(|s| s.values.last()) {
-        sv.sr = Some(*v);
+    // N.B. SR and SPL are stored in one batch per validation, so their newest points belong
+    // to the same iteration; SPL is shown only when it does.
+    let last = |key: &str| {
+        let s = reply.series.get(key)?;
+        Some((*s.iterations.last()?, *s.values.last()?))
+    };
+    if let Some((iteration, sr)) = last(&sr_key) {
+        let spl = last(&spl_key)
+            .filter(|(i, _)| *i == iteration)
+            .map(|(_, v)| v);
+        sv.validation = Some(Validation { iteration, sr, spl });
     }
     Ok(())
 }
@@ -315,7 +397,7 @@ async fn handle_event(
         "lagged" => {
             let chain = client.chain(id).await?;
             view.update_chain(&chain);
-            view.show_all(true);
+            view.show_all();
             return Ok(Ending::of(&chain.chain.status));
         }
         _ => return Ok(None),
@@ -339,7 +421,7 @@ async fn handle_event(
                     read_metrics(client, &stage_id, sv, it).await?;
                 }
             }
-            view.show(&stage_id, true);
+            view.show(&stage_id);
         }
         _ => {
             let stage_id = body["stage_id"].as_str().unwrap_or_default().to_string();
@@ -350,7 +432,7 @@ async fn handle_event(
                 }
                 read_metrics(client, &stage_id, sv, iteration).await?;
             }
-            view.show(&stage_id, false);
+            view.show(&stage_id);
         }
     }
     Ok(None)
@@ -366,7 +448,7 @@ pub async fn watch(client: &Client, id: &str) -> anyhow::Result<Ending> {
         let chain = client.chain(id).await?;
         let v = view.get_or_insert_with(|| View::new(&chain));
         v.update_chain(&chain);
-        v.show_all(true);
+        v.show_all();
         if let Some(end) = Ending::of(&chain.chain.status) {
             v.finish();
             eprintln!("chain {} {}", chain.chain.id, chain.chain.status);
@@ -406,7 +488,7 @@ pub async fn watch(client: &Client, id: &str) -> anyhow::Result<Ending> {
                 _ = refresh.tick() => {
                     let chain = client.chain(id).await?;
                     v.update_chain(&chain);
-                    v.show_all(false);
+                    v.show_all();
                     if let Some(end) = Ending::of(&chain.chain.status) {
                         break 'stream Some(end);
                     }
@@ -416,10 +498,135 @@ pub async fn watch(client: &Client, id: &str) -> anyhow::Result<Ending> {
         if let Some(end) = ended {
             let chain = client.chain(id).await?;
             v.update_chain(&chain);
-            v.show_all(true);
+            v.show_all();
             v.finish();
             eprintln!("chain {} {}", chain.chain.id, chain.chain.status);
             return Ok(end);
         }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn stage(name: &str, student: Option<&str>) -> StageView {
+        StageView {
+            name: name.into(),
+            status: "queued".into(),
+            student: student.map(String::from),
+            total: Some(350),
+            iteration: None,
+            loss: None,
+            validation: None,
+            first: None,
+            metrics_read: None,
+            lines: LinePolicy::default(),
+            bar: None,
+        }
+    }
+
+    /// Runs a stage through a whole life at one progress read per second with a fake clock:
+    /// what a log without a terminal gets.
+    #[test]
+    fn without_a_terminal_a_stage_logs_status_changes_validations_and_sparse_progress() {
+        let t0 = Instant::now();
+        let mut sv = stage("s2:L>B", Some("B"));
+        let mut policy = LinePolicy::default();
+        let mut log: Vec<(u64, String)> = Vec::new();
+        let mut at = |sv: &StageView, policy: &mut LinePolicy, s: u64| {
+            for line in policy.due(sv, t0 + Duration::from_secs(s)) {
+                log.push((s, line));
+            }
+        };
+        at(&sv, &mut policy, 0);
+        // Seen again (a refresh, a reconnect): nothing new, nothing printed.
+        at(&sv, &mut policy, 1);
+        sv.status = "running".into();
+        // 350 iterations, one a second, validation every 100.
+        for s in 2..=351u64 {
+            let it = (s - 1) as i64;
+            sv.iteration = Some(it);
+            sv.loss = Some(1.0 / s as f64);
+            if it % 100 == 0 {
+                sv.validation = Some(Validation {
+                    iteration: it,
+                    sr: it as f64 / 1000.0,
+                    spl: Some(it as f64 / 2000.0),
+                });
+            }
+            at(&sv, &mut policy, s);
+        }
+        sv.status = "succeeded".into();
+        sv.validation = Some(Validation {
+            iteration: 350,
+            sr: 0.39,
+            spl: Some(0.3),
+        });
+        at(&sv, &mut policy, 352);
+        at(&sv, &mut policy, 400);
+
+        let lines: Vec<&str> = log.iter().map(|(_, l)| l.as_str()).collect();
+        let text = lines.join("\n");
+        let with = |needle: &str| lines.iter().filter(|l| l.contains(needle)).count();
+        assert!(lines[0].starts_with("s2:L>B       queued"), "{text}");
+        assert!(lines[1].starts_with("s2:L>B       running"), "{text}");
+        assert_eq!(with("queued"), 1, "{text}");
+        assert_eq!(with(" succeeded "), 1, "{text}");
+        assert!(lines.last().unwrap().contains("succeeded"), "{text}");
+        assert!(lines.last().unwrap().contains("it 350/350"), "{text}");
+        // Every validation once, the final one before the stage's end.
+        let validations: Vec<&str> = lines
+            .iter()
+            .copied()
+            .filter(|l| l.contains("validation at"))
+            .collect();
+        assert_eq!(validations.len(), 4, "{text}");
+        assert_eq!(
+            validations[0],
+            "s2:L>B       validation at it 100: B val_unseen SR 10.0% SPL 5.0%"
+        );
+        assert!(validations[3].contains("it 350: B val_unseen SR 39.0% SPL 30.0%"));
+        assert!(
+            lines[lines.len() - 2].contains("validation at it 350"),
+            "{text}"
+        );
+        // Progress: at most one line per 30 s, and some while it ran.
+        let progress: Vec<u64> = log
+            .iter()
+            .filter(|(_, l)| l.contains(" running ") && !l.contains("validation"))
+            .map(|(s, _)| *s)
+            .collect();
+        assert!(
+            progress.windows(2).all(|w| w[1] - w[0] >= 30),
+            "{progress:?}"
+        );
+        assert_eq!(progress.len(), 1 + 349 / 30, "{progress:?}\n{text}");
+        assert!(lines.len() < 20, "{text}");
+    }
+
+    #[test]
+    fn a_stalled_stage_prints_no_repeated_progress() {
+        let t0 = Instant::now();
+        let mut sv = stage("s1:L", None);
+        sv.status = "running".into();
+        sv.iteration = Some(5);
+        let mut policy = LinePolicy::default();
+        assert_eq!(policy.due(&sv, t0).len(), 1);
+        for s in [31, 61, 600] {
+            assert!(policy.due(&sv, t0 + Duration::from_secs(s)).is_empty());
+        }
+        sv.iteration = Some(6);
+        assert_eq!(policy.due(&sv, t0 + Duration::from_secs(601)).len(), 1);
+        // S1's validation names no model.
+        sv.validation = Some(Validation {
+            iteration: 6,
+            sr: 0.5,
+            spl: None,
+        });
+        assert_eq!(
+            policy.due(&sv, t0 + Duration::from_secs(602)),
+            ["s1:L         validation at it 6: val_unseen SR 50.0%"]
+        );
     }
 }
