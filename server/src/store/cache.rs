@@ -1,6 +1,6 @@
 //! The stage cache: a ready stage whose cache key matches a stage that already succeeded is
-//! completed at once, without a lease, reusing that stage's output checkpoints (DESIGN.md, "The
-//! chain": chains that share a prefix share work).
+//! completed at once, without a lease, reusing that stage's output checkpoints (docs/architecture.md:
+//! chains that share a prefix share work).
 //!
 //! The key is a sha256 over the stage's kind and model names, its resolved config exactly as
 //! stored, its input checkpoints' sha256, the dataset fingerprint and [`CODE_VERSION`]. It can
