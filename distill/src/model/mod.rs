@@ -23,6 +23,7 @@
 //! the five module prefixes `text.`, `visual.`, `local.`, `global.`, `decision.`.
 
 mod agent;
+pub mod fused;
 
 mod init;
 mod knowledge;
@@ -39,7 +40,7 @@ pub use icod_api::agent::{
 pub use icod_api::flops::{flops_per_step, StepShape, PAPER_SETTING};
 pub use init::{init_kind, init_varmap, param_count, param_count_under, InitKind};
 pub use knowledge::{Ability, AbilityKnowledge, DecisionKnowledge, MetaKnowledge};
-pub use timing::{steps_per_second, time_steps};
+pub use timing::{steps_per_second, time_steps, StepInputs};
 
 /// The logit of an invalid candidate. Finite on purpose: `exp` underflows to exactly 0 in f32,
 /// so its probability is exactly 0, yet `0 · log p` and teacher−student logit differences stay
