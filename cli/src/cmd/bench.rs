@@ -17,6 +17,9 @@ pub enum BenchCommand {
     Infer(InferArgs),
     /// Training iterations and episodes per second of every stage of a chain.
     Train(super::bench_train::TrainArgs),
+    /// One training iteration (forward, loss, backward, AdamW) of a preset on a fixed
+    /// synthetic walk: ms per iteration, GFLOP/s and the share of this CPU's sgemm rate.
+    Step(StepArgs),
     /// Ready → grant latency and metric ingestion of a server with simulated workers.
     Orchestrator(super::bench_orchestrator::OrchestratorArgs),
     /// Server time of the dashboard's pages with thousands of chains and many metric points.
@@ -38,6 +41,29 @@ pub struct InferArgs {
     json: bool,
 }
 
+#[derive(Debug, Args)]
+pub struct StepArgs {
+    /// A model preset (`tiny-l` … `tiny-s`, `paper-l` … `paper-s`).
+    #[arg(long)]
+    preset: String,
+    /// Episodes per iteration.
+    #[arg(long, default_value_t = 8)]
+    batch: usize,
+    /// Decisions per episode.
+    #[arg(long, default_value_t = 6)]
+    decisions: usize,
+    /// Threads for tensor operations (sets RAYON_NUM_THREADS; default: what it is set to, else
+    /// every core).
+    #[arg(long)]
+    threads: Option<usize>,
+    /// Seconds to measure for (after one warm-up iteration; at least 3 iterations).
+    #[arg(long, default_value_t = 5.0)]
+    seconds: f64,
+    /// Print JSON instead of a table.
+    #[arg(long)]
+    json: bool,
+}
+
 #[derive(Debug, Serialize)]
 pub struct InferResult {
     pub model: String,
@@ -53,6 +79,7 @@ pub fn run(cmd: BenchCommand) -> anyhow::Result<()> {
     match cmd {
         BenchCommand::Infer(args) => infer(args),
         BenchCommand::Train(args) => super::bench_train::train(args),
+        BenchCommand::Step(args) => step(args),
         BenchCommand::Orchestrator(args) => super::bench_orchestrator::run(args),
         BenchCommand::Dashboard(args) => super::bench_dashboard::run(args),
     }
@@ -95,5 +122,57 @@ fn infer(args: InferArgs) -> anyhow::Result<()> {
             r.model, r.steps, r.fps, r.ms_per_step, r.fps_vs_first
         );
     }
+    Ok(())
+}
+
+fn step(args: StepArgs) -> anyhow::Result<()> {
+    use icod_distill::model::AgentConfig;
+    let Some(cfg) = AgentConfig::preset(&args.preset) else {
+        anyhow::bail!(
+            "--preset: no preset {:?}; the presets are {}",
+            args.preset,
+            icod_distill::model::PRESETS.join(", ")
+        );
+    };
+    if args.batch == 0 || args.decisions == 0 || args.threads == Some(0) {
+        anyhow::bail!("--batch, --decisions and --threads must be at least 1");
+    }
+    if let Some(n) = args.threads {
+        // N.B. before the first tensor operation: candle and rayon read it once.
+        std::env::set_var("RAYON_NUM_THREADS", n.to_string());
+    }
+    let r = icod_distill::train::bench_step::bench_step(
+        &cfg,
+        args.batch,
+        args.decisions,
+        args.seconds,
+    )?;
+    if args.json {
+        let mut v = serde_json::to_value(&r)?;
+        v["preset"] = serde_json::json!(args.preset);
+        v["threads"] = serde_json::json!(candle::utils::get_num_threads());
+        println!("{}", serde_json::to_string_pretty(&v)?);
+        return Ok(());
+    }
+    println!(
+        "{} training iteration at batch {}, {} decisions (threads: {}): {:.1} ms \
+         over {} iterations",
+        args.preset,
+        r.batch,
+        r.decisions,
+        candle::utils::get_num_threads(),
+        r.ms_per_iteration,
+        r.iterations
+    );
+    println!(
+        "{:.2} GFLOP per iteration, {:.1} GFLOP/s achieved = {:.1} % of this CPU's sgemm \
+         ({:.1} GFLOP/s at n = 2048); peak RSS {}",
+        r.gflops_per_iteration,
+        r.achieved_gflops_per_s,
+        100.0 * r.share_of_sgemm,
+        r.sgemm_gflops_per_s,
+        r.peak_rss_mib
+            .map_or("unknown".to_string(), |m| format!("{m:.0} MiB"))
+    );
     Ok(())
 }

@@ -15,16 +15,28 @@ use rand_chacha::ChaCha8Rng;
 use super::{Agent, AgentConfig, GraphInput, PanoInput, PANO_VIEWS, PAPER_SETTING};
 
 /// One decision step's inputs at the paper's measuring shape (instruction length 44, 3
-/// candidates reachable from 3 of the 36 views, 6 visited nodes), random but seeded.
-struct StepInputs {
-    tokens: Tensor,
-    text_mask: Tensor,
-    pano: PanoInput,
-    view_to_node: Tensor,
-    node_mask: Tensor,
-    node_visited: Tensor,
-    node_steps: Tensor,
-    node_dist: Tensor,
+/// candidates reachable from 3 of the 36 views, 6 visited nodes), random but seeded: what
+/// `icod bench infer` and `icod bench step` time.
+pub struct StepInputs {
+    pub tokens: Tensor,
+    pub text_mask: Tensor,
+    pub pano: PanoInput,
+    pub view_to_node: Tensor,
+    pub node_mask: Tensor,
+    pub node_visited: Tensor,
+    pub node_steps: Tensor,
+    pub node_dist: Tensor,
+}
+
+impl StepInputs {
+    pub fn new(agent: &Agent, batch: usize) -> candle::Result<StepInputs> {
+        inputs(agent, batch)
+    }
+
+    /// Candidate (unvisited) nodes per episode; they come after the visited ones.
+    pub fn candidates(&self) -> usize {
+        PAPER_SETTING.cands
+    }
 }
 
 fn inputs(agent: &Agent, batch: usize) -> candle::Result<StepInputs> {

@@ -1,5 +1,6 @@
 //! Training: rollouts with graph memory, the optimizer, checkpoints and the stage runners.
 
+pub mod bench_step;
 pub mod checkpoint;
 pub mod data;
 pub mod distill;

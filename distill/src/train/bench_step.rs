@@ -1,0 +1,185 @@
+//! One training iteration on a fixed synthetic walk, timed: `icod bench step` (issue 15).
+//!
+//! What a training iteration of S1 does to the model, without the environment, the data
+//! loader or validation: encode the instruction, then per decision encode the panorama, run
+//! [`Agent::step`] and add the step's cross-entropy; one backward pass; gradient clipping and
+//! AdamW. The inputs are the seeded random ones of the FPS measurement
+//! ([`crate::model::StepInputs`]) at the paper's shape (instruction 44 tokens, 3 candidates, 6
+//! visited nodes), the same every decision, so the work is fixed and comparable across builds
+//! and machines. Dropout is on, as in training.
+//!
+//! The FLOPs are the analytic ones of [`icod_api::flops`] (matrix products only): forward =
+//! the text encoder once plus `decisions` steps, and a training iteration counts 3× forward
+//! (the backward pass of a matrix product is two products of the same size). Beside it the
+//! machine's own sgemm rate is measured in the same run, with a candle matmul of 2048 × 2048,
+//! so "GFLOP/s achieved" reads against what this CPU can do.
+
+use std::time::Instant;
+
+use candle::{Device, Tensor};
+use rand::SeedableRng;
+use rand_chacha::ChaCha8Rng;
+use serde::Serialize;
+
+use super::optim::{AdamW, AdamWConfig};
+use super::s1::{cross_entropy_sum, named_vars};
+use crate::model::{flops_per_step, Agent, AgentConfig, GraphInput, StepInputs, StepShape};
+
+/// What [`bench_step`] measured.
+#[derive(Debug, Clone, Serialize)]
+pub struct StepBench {
+    pub batch: usize,
+    pub decisions: usize,
+    /// Timed iterations (after one warm-up iteration).
+    pub iterations: usize,
+    pub ms_per_iteration: f64,
+    /// Analytic GFLOPs of one training iteration (3× forward).
+    pub gflops_per_iteration: f64,
+    /// `gflops_per_iteration` over the measured time.
+    pub achieved_gflops_per_s: f64,
+    /// This machine's sgemm rate through candle (n = 2048), measured in the same run.
+    pub sgemm_gflops_per_s: f64,
+    /// `achieved / sgemm`.
+    pub share_of_sgemm: f64,
+    /// The process's peak resident memory so far (Linux `VmHWM`), MiB.
+    pub peak_rss_mib: Option<f64>,
+}
+
+/// Times training iterations of the architecture `cfg` (a fresh agent, seed 0) for at least
+/// `seconds` and at least 3 iterations.
+pub fn bench_step(
+    cfg: &AgentConfig,
+    batch: usize,
+    decisions: usize,
+    seconds: f64,
+) -> anyhow::Result<StepBench> {
+    anyhow::ensure!(batch >= 1, "batch must be at least 1");
+    anyhow::ensure!(decisions >= 1, "decisions must be at least 1");
+    let dev = Device::Cpu;
+    let (agent, varmap) = Agent::build(cfg, 0, &dev)?;
+    let x = StepInputs::new(&agent, batch)?;
+    let mut optimizer = AdamW::new(
+        named_vars(&varmap),
+        AdamWConfig {
+            lr: 1e-4,
+            max_grad_norm: Some(2.0),
+            ..Default::default()
+        },
+    )?;
+    // The first candidate node: logit `visited + 1` (logit 0 is stop, node k is logit k + 1).
+    let visited = x.node_visited.dim(1)? - x.candidates();
+    let target = Tensor::full((visited + 1) as u32, batch, &dev)?;
+    let mut rng = ChaCha8Rng::seed_from_u64(0);
+    let mut iteration = || -> anyhow::Result<()> {
+        let text = agent.encode_text(&x.tokens, &x.text_mask, true, &mut rng)?;
+        let mut mem = agent.initial_mem(batch, &dev)?;
+        let n = x.node_mask.dim(1)?;
+        let mut loss: Option<Tensor> = None;
+        for _ in 0..decisions {
+            let pano = agent.encode_panorama(&x.pano, true, &mut rng)?;
+            let nodes = pano.pooled.unsqueeze(1)?.repeat((1, n, 1))?;
+            let graph = GraphInput {
+                view_to_node: x.view_to_node.clone(),
+                node_embeds: nodes,
+                node_mask: x.node_mask.clone(),
+                node_visited: x.node_visited.clone(),
+                node_steps: x.node_steps.clone(),
+                node_dist: x.node_dist.clone(),
+                mem: mem.clone(),
+            };
+            let out = agent.step(&text, &pano, &graph, true, &mut rng)?;
+            let ce = cross_entropy_sum(&out.logits, &target)?;
+            loss = Some(match loss {
+                Some(l) => (l + ce)?,
+                None => ce,
+            });
+            mem = out.new_mem;
+        }
+        let loss = (loss.expect("decisions ≥ 1") / (batch * decisions) as f64)?;
+        let grads = loss.backward()?;
+        optimizer.step_with(&grads)?;
+        Ok(())
+    };
+    iteration()?;
+    let start = Instant::now();
+    let mut iterations = 0;
+    while iterations < 3 || start.elapsed().as_secs_f64() < seconds {
+        iteration()?;
+        iterations += 1;
+    }
+    let per_iteration = start.elapsed().as_secs_f64() / iterations as f64;
+    let shape = StepShape {
+        batch,
+        ..crate::model::PAPER_SETTING
+    };
+    let counts = flops_per_step(cfg, shape);
+    let forward = counts.text + decisions as u64 * (counts.total() - counts.text);
+    let gflops = 3.0 * forward as f64 / 1e9;
+    let achieved = gflops / per_iteration;
+    let sgemm = sgemm_gflops_per_s(2048)?;
+    Ok(StepBench {
+        batch,
+        decisions,
+        iterations,
+        ms_per_iteration: per_iteration * 1e3,
+        gflops_per_iteration: gflops,
+        achieved_gflops_per_s: achieved,
+        sgemm_gflops_per_s: sgemm,
+        share_of_sgemm: achieved / sgemm,
+        peak_rss_mib: peak_rss_mib(),
+    })
+}
+
+/// GFLOP/s of a candle f32 matmul of two `n × n` matrices on this CPU (best of 3, after a
+/// warm-up).
+pub fn sgemm_gflops_per_s(n: usize) -> candle::Result<f64> {
+    let dev = Device::Cpu;
+    let a = Tensor::randn(0f32, 1., (n, n), &dev)?;
+    let b = Tensor::randn(0f32, 1., (n, n), &dev)?;
+    a.matmul(&b)?;
+    let mut best = f64::INFINITY;
+    for _ in 0..3 {
+        let start = Instant::now();
+        let c = a.matmul(&b)?;
+        // N.B. candle's CPU ops are eager: the product is done when `matmul` returns.
+        drop(c);
+        best = best.min(start.elapsed().as_secs_f64());
+    }
+    Ok(2.0 * (n as f64).powi(3) / best / 1e9)
+}
+
+/// The process's peak resident set size in MiB (`VmHWM` of `/proc/self/status`); `None` where
+/// there is no such file.
+pub fn peak_rss_mib() -> Option<f64> {
+    let status = std::fs::read_to_string("/proc/self/status").ok()?;
+    let line = status.lines().find(|l| l.starts_with("VmHWM:"))?;
+    let kib: f64 = line.split_whitespace().nth(1)?.parse().ok()?;
+    Some(kib / 1024.0)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn a_training_iteration_runs_and_counts_three_times_forward() {
+        let cfg = AgentConfig::preset("tiny-s").unwrap();
+        let r = bench_step(&cfg, 2, 2, 0.0).unwrap();
+        assert!(r.iterations >= 3);
+        assert!(r.ms_per_iteration > 0.0);
+        let c = flops_per_step(
+            &cfg,
+            StepShape {
+                batch: 2,
+                ..crate::model::PAPER_SETTING
+            },
+        );
+        let forward = c.text + 2 * (c.total() - c.text);
+        assert!((r.gflops_per_iteration - 3.0 * forward as f64 / 1e9).abs() < 1e-12);
+        assert!(r.peak_rss_mib.is_some_and(|m| m > 0.0));
+        let dt = std::time::Duration::from_secs_f64(r.ms_per_iteration / 1e3);
+        assert!(
+            (r.achieved_gflops_per_s - r.gflops_per_iteration / dt.as_secs_f64()).abs() < 1e-6
+        );
+    }
+}
