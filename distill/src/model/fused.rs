@@ -243,7 +243,10 @@ mod tests {
         let a = a.flatten_all().unwrap().to_vec1::<f32>().unwrap();
         let b = b.flatten_all().unwrap().to_vec1::<f32>().unwrap();
         assert_eq!(a.len(), b.len());
-        let scale = b.iter().fold(0f32, |m, v| m.max(v.abs())).max(f32::MIN_POSITIVE);
+        let scale = b
+            .iter()
+            .fold(0f32, |m, v| m.max(v.abs()))
+            .max(f32::MIN_POSITIVE);
         a.iter()
             .zip(&b)
             .map(|(a, b)| (a - b).abs() / scale)
@@ -279,7 +282,15 @@ mod tests {
         for v in [&x, &b] {
             let (f, c) = (gf.get(v).unwrap(), gc.get(v).unwrap());
             assert!(rel_diff(f, c) < 1e-5, "{}", rel_diff(f, c));
-            assert!(f.abs().unwrap().sum_all().unwrap().to_scalar::<f32>().unwrap() > 0.0);
+            assert!(
+                f.abs()
+                    .unwrap()
+                    .sum_all()
+                    .unwrap()
+                    .to_scalar::<f32>()
+                    .unwrap()
+                    > 0.0
+            );
         }
     }
 
@@ -293,13 +304,25 @@ mod tests {
             let (xt, wt, bt) = (x.as_tensor(), w.as_tensor(), b.as_tensor());
             let fused = layer_norm(xt, wt, bt, 1e-12).unwrap();
             let composed = candle_nn::ops::layer_norm_slow(xt, wt, bt, 1e-12).unwrap();
-            assert!(rel_diff(&fused, &composed) < 1e-5, "{}", rel_diff(&fused, &composed));
+            assert!(
+                rel_diff(&fused, &composed) < 1e-5,
+                "{}",
+                rel_diff(&fused, &composed)
+            );
             let gf = weighted_sum(&fused).backward().unwrap();
             let gc = weighted_sum(&composed).backward().unwrap();
             for v in [&x, &w, &b] {
                 let (f, c) = (gf.get(v).unwrap(), gc.get(v).unwrap());
                 assert!(rel_diff(f, c) < 1e-5, "{shape:?}: {}", rel_diff(f, c));
-                assert!(f.abs().unwrap().sum_all().unwrap().to_scalar::<f32>().unwrap() > 0.0);
+                assert!(
+                    f.abs()
+                        .unwrap()
+                        .sum_all()
+                        .unwrap()
+                        .to_scalar::<f32>()
+                        .unwrap()
+                        > 0.0
+                );
             }
         }
     }

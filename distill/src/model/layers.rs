@@ -45,7 +45,6 @@ impl Linear {
     pub fn new(weight: Tensor, bias: Option<Tensor>) -> Self {
         Self { weight, bias }
     }
-
 }
 
 impl Module for Linear {

@@ -178,8 +178,6 @@ mod tests {
         assert!((r.gflops_per_iteration - 3.0 * forward as f64 / 1e9).abs() < 1e-12);
         assert!(r.peak_rss_mib.is_some_and(|m| m > 0.0));
         let dt = std::time::Duration::from_secs_f64(r.ms_per_iteration / 1e3);
-        assert!(
-            (r.achieved_gflops_per_s - r.gflops_per_iteration / dt.as_secs_f64()).abs() < 1e-6
-        );
+        assert!((r.achieved_gflops_per_s - r.gflops_per_iteration / dt.as_secs_f64()).abs() < 1e-6);
     }
 }
