@@ -43,7 +43,15 @@ impl Reply {
     }
 }
 
-fn http(server: &Server, method: &str, path: &str, token: &str, body: Option<&[u8]>) -> Reply {
+/// One request; `key` is the worker key the lease protocol wants (`Icod-Worker-Key`).
+fn http(
+    server: &Server,
+    method: &str,
+    path: &str,
+    token: &str,
+    key: Option<&str>,
+    body: Option<&[u8]>,
+) -> Reply {
     let mut s = TcpStream::connect(&server.addr).expect("connects");
     s.set_read_timeout(Some(Duration::from_secs(30))).unwrap();
     let body = body.unwrap_or_default();
@@ -52,9 +60,10 @@ fn http(server: &Server, method: &str, path: &str, token: &str, body: Option<&[u
     } else {
         "application/octet-stream"
     };
+    let key = key.map_or(String::new(), |k| format!("Icod-Worker-Key: {k}\r\n"));
     write!(
         s,
-        "{method} {path} HTTP/1.1\r\nHost: {}\r\nAuthorization: Bearer {token}\r\n\
+        "{method} {path} HTTP/1.1\r\nHost: {}\r\nAuthorization: Bearer {token}\r\n{key}\
          Content-Type: {content_type}\r\nContent-Length: {}\r\nConnection: close\r\n\r\n",
         server.addr,
         body.len()
@@ -81,12 +90,13 @@ fn http(server: &Server, method: &str, path: &str, token: &str, body: Option<&[u
     }
 }
 
-fn post(server: &Server, path: &str, token: &str, body: Value) -> Reply {
+fn post(server: &Server, path: &str, token: &str, key: Option<&str>, body: Value) -> Reply {
     http(
         server,
         "POST",
         path,
         token,
+        key,
         Some(body.to_string().as_bytes()),
     )
 }
@@ -111,6 +121,7 @@ fn a_sigkilled_server_restarts_with_every_row_and_the_lease_goes_on() {
         &server,
         "/api/v1/tokens",
         ADMIN,
+        None,
         json!({"name": "w", "role": "worker"}),
     );
     assert_eq!(r.status, 201, "{:?}", r.json());
@@ -121,22 +132,25 @@ fn a_sigkilled_server_restarts_with_every_row_and_the_lease_goes_on() {
         "models": {"L": {"preset": "tiny-l"}, "B": {"preset": "tiny-b"}},
         "chain": ["L", "B"],
     });
-    let r = post(&server, "/api/v1/chains", ADMIN, spec);
+    let r = post(&server, "/api/v1/chains", ADMIN, None, spec);
     assert_eq!(r.status, 201, "{:?}", r.json());
     let chain_id = r.json()["id"].as_str().unwrap().to_string();
     let r = post(
         &server,
         "/api/v1/workers/register",
         &wt,
+        None,
         json!({"name": "w"}),
     );
     let worker = r.json()["id"].as_str().unwrap().to_string();
+    let key = r.json()["key"].as_str().unwrap().to_string();
     let lease = |server: &Server| {
         let r = http(
             server,
             "POST",
             &format!("/api/v1/workers/{worker}/lease?wait=2"),
             &wt,
+            Some(&key),
             None,
         );
         assert_eq!(r.status, 200, "{:?}", r.json());
@@ -152,6 +166,7 @@ fn a_sigkilled_server_restarts_with_every_row_and_the_lease_goes_on() {
         "PUT",
         &format!("/api/v1/leases/{l1}/checkpoints?kind=best&model=L&sha256={sha}"),
         &wt,
+        Some(&key),
         Some(&weights),
     );
     assert_eq!(r.status, 201, "{:?}", r.json());
@@ -161,6 +176,7 @@ fn a_sigkilled_server_restarts_with_every_row_and_the_lease_goes_on() {
         "POST",
         &format!("/api/v1/leases/{l1}/complete"),
         &wt,
+        Some(&key),
         None,
     );
     assert_eq!(r.status, 200);
@@ -175,6 +191,7 @@ fn a_sigkilled_server_restarts_with_every_row_and_the_lease_goes_on() {
         &server,
         &format!("/api/v1/leases/{l2}/metrics"),
         &wt,
+        Some(&key),
         json!({ "points": points }),
     );
     assert_eq!(r.status, 200);
@@ -183,6 +200,7 @@ fn a_sigkilled_server_restarts_with_every_row_and_the_lease_goes_on() {
         "GET",
         &format!("/api/v1/chains/{chain_id}"),
         ADMIN,
+        None,
         None,
     );
 
@@ -201,6 +219,7 @@ fn a_sigkilled_server_restarts_with_every_row_and_the_lease_goes_on() {
         &format!("/api/v1/chains/{chain_id}"),
         ADMIN,
         None,
+        None,
     );
     assert_eq!(detail.status, 200);
     assert_eq!(
@@ -214,6 +233,7 @@ fn a_sigkilled_server_restarts_with_every_row_and_the_lease_goes_on() {
         &format!("/api/v1/stages/{s2}/metrics"),
         ADMIN,
         None,
+        None,
     )
     .json();
     assert_eq!(metrics["series"]["loss"]["total"], 20, "{metrics}");
@@ -222,6 +242,7 @@ fn a_sigkilled_server_restarts_with_every_row_and_the_lease_goes_on() {
         "GET",
         &format!("/api/v1/checkpoints/{checkpoint}/blob"),
         ADMIN,
+        None,
         None,
     );
     assert_eq!(blob.status, 200);
@@ -233,6 +254,7 @@ fn a_sigkilled_server_restarts_with_every_row_and_the_lease_goes_on() {
         "POST",
         &format!("/api/v1/leases/{l2}/heartbeat"),
         &wt,
+        Some(&key),
         None,
     );
     assert_eq!(r.status, 200, "grace period: {:?}", r.json());
@@ -240,6 +262,7 @@ fn a_sigkilled_server_restarts_with_every_row_and_the_lease_goes_on() {
         &server,
         &format!("/api/v1/leases/{l2}/metrics"),
         &wt,
+        Some(&key),
         json!({"points": [{"iteration": 20, "key": "loss", "value": 0.01}]}),
     );
     assert_eq!(r.status, 200);
@@ -248,6 +271,7 @@ fn a_sigkilled_server_restarts_with_every_row_and_the_lease_goes_on() {
         "POST",
         &format!("/api/v1/leases/{l2}/complete"),
         &wt,
+        Some(&key),
         None,
     );
     assert_eq!(r.status, 200, "{:?}", r.json());
