@@ -23,7 +23,6 @@
 //! the five module prefixes `text.`, `visual.`, `local.`, `global.`, `decision.`.
 
 mod agent;
-pub mod fused;
 
 mod init;
 mod knowledge;
