@@ -12,7 +12,7 @@ use candle::{DType, Device, Tensor};
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 
-use super::{Agent, AgentConfig, GraphInput, PanoInput, PANO_VIEWS, PAPER_SETTING};
+use super::{Agent, AgentConfig, GraphInput, PanoEncoding, PanoInput, PANO_VIEWS, PAPER_SETTING};
 
 /// One decision step's inputs at the paper's measuring shape (instruction length 44, 3
 /// candidates reachable from 3 of the 36 views, 6 visited nodes), random but seeded: what
@@ -31,6 +31,21 @@ pub struct StepInputs {
 impl StepInputs {
     pub fn new(agent: &Agent, batch: usize) -> candle::Result<StepInputs> {
         inputs(agent, batch)
+    }
+
+    /// The graph of one decision: every node embedded as this step's pooled panorama (a
+    /// fixed walk: the work, not the values, is what is timed), [MEM] as given.
+    pub fn graph(&self, pano: &PanoEncoding, mem: &Tensor) -> candle::Result<GraphInput> {
+        let n = self.node_mask.dim(1)?;
+        Ok(GraphInput {
+            view_to_node: self.view_to_node.clone(),
+            node_embeds: pano.pooled.unsqueeze(1)?.repeat((1, n, 1))?,
+            node_mask: self.node_mask.clone(),
+            node_visited: self.node_visited.clone(),
+            node_steps: self.node_steps.clone(),
+            node_dist: self.node_dist.clone(),
+            mem: mem.clone(),
+        })
     }
 
     /// Candidate (unvisited) nodes per episode; they come after the visited ones.
@@ -92,19 +107,9 @@ pub fn time_steps(agent: &Agent, batch: usize, seconds: f64) -> candle::Result<(
     let mut rng = ChaCha8Rng::seed_from_u64(0);
     let text = agent.encode_text(&x.tokens, &x.text_mask, false, &mut rng)?;
     let mut mem = agent.initial_mem(batch, &Device::Cpu)?;
-    let n = x.node_mask.dim(1)?;
     let mut one = |mem: &Tensor| -> candle::Result<Tensor> {
         let pano = agent.encode_panorama(&x.pano, false, &mut rng)?;
-        let nodes = pano.pooled.unsqueeze(1)?.repeat((1, n, 1))?;
-        let graph = GraphInput {
-            view_to_node: x.view_to_node.clone(),
-            node_embeds: nodes,
-            node_mask: x.node_mask.clone(),
-            node_visited: x.node_visited.clone(),
-            node_steps: x.node_steps.clone(),
-            node_dist: x.node_dist.clone(),
-            mem: mem.clone(),
-        };
+        let graph = x.graph(&pano, mem)?;
         let out = agent.step(&text, &pano, &graph, false, &mut rng)?;
         // Reading the logits forces the whole step to be computed.
         out.logits.sum_all()?.to_scalar::<f32>()?;

@@ -23,7 +23,7 @@ use serde::Serialize;
 
 use super::optim::{AdamW, AdamWConfig};
 use super::s1::{cross_entropy_sum, named_vars};
-use crate::model::{flops_per_step, Agent, AgentConfig, GraphInput, StepInputs, StepShape};
+use crate::model::{flops_per_step, Agent, AgentConfig, StepInputs, StepShape};
 
 /// What [`bench_step`] measured.
 #[derive(Debug, Clone, Serialize)]
@@ -73,20 +73,10 @@ pub fn bench_step(
     let mut iteration = || -> anyhow::Result<()> {
         let text = agent.encode_text(&x.tokens, &x.text_mask, true, &mut rng)?;
         let mut mem = agent.initial_mem(batch, &dev)?;
-        let n = x.node_mask.dim(1)?;
         let mut loss: Option<Tensor> = None;
         for _ in 0..decisions {
             let pano = agent.encode_panorama(&x.pano, true, &mut rng)?;
-            let nodes = pano.pooled.unsqueeze(1)?.repeat((1, n, 1))?;
-            let graph = GraphInput {
-                view_to_node: x.view_to_node.clone(),
-                node_embeds: nodes,
-                node_mask: x.node_mask.clone(),
-                node_visited: x.node_visited.clone(),
-                node_steps: x.node_steps.clone(),
-                node_dist: x.node_dist.clone(),
-                mem: mem.clone(),
-            };
+            let graph = x.graph(&pano, &mem)?;
             let out = agent.step(&text, &pano, &graph, true, &mut rng)?;
             let ce = cross_entropy_sum(&out.logits, &target)?;
             loss = Some(match loss {
