@@ -1,12 +1,12 @@
 //! The agent: five meta-ability modules (Sec. 3.2) and their per-step inputs and outputs.
 
 use candle::{bail, DType, Device, Module, Result, Tensor, D};
-use candle_nn::{Linear, VarBuilder, VarMap};
+use candle_nn::{VarBuilder, VarMap};
 use rand::RngCore;
 
 use super::knowledge::{AbilityKnowledge, DecisionKnowledge, MetaKnowledge};
 use super::layers::{
-    dropout, key_bias, linear, CrossLayer, CrossOut, Embedding, LayerNorm, PredictionHead,
+    dropout, key_bias, linear, CrossLayer, CrossOut, Embedding, LayerNorm, Linear, PredictionHead,
     SelfLayer,
 };
 use super::MASKED_LOGIT;

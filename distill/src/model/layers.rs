@@ -2,11 +2,12 @@
 //!
 //! N.B. candle 0.11's fused `LayerNorm::forward`, `ops::layer_norm` and `ops::softmax_last_dim`
 //! have no backward (gradients silently stop), and its CPU dropout draws from an unseedable RNG.
-//! Everything here is composed of differentiable primitives (`ops::layer_norm_slow`,
-//! `ops::softmax`) and draws dropout masks from the caller's RNG.
+//! Everything here is differentiable — LayerNorm and bias addition through icod's own fused
+//! kernels with a backward (`model::fused`), the rest composed of candle primitives
+//! (`ops::softmax`) — and draws dropout masks from the caller's RNG.
 
 use candle::{DType, Module, Result, Tensor, D};
-use candle_nn::{Init, Linear, VarBuilder};
+use candle_nn::{Init, VarBuilder};
 use rand::{Rng, RngCore};
 
 use icod_api::agent::{Activation, AgentConfig};
@@ -28,6 +29,39 @@ pub(crate) fn linear(inp: usize, out: usize, bias: bool, vb: VarBuilder) -> Resu
         None
     };
     Ok(Linear::new(w, b))
+}
+
+/// `x · wᵀ + b` over the last dimension; variables `weight [out, in]` and `bias [out]`, as
+/// `candle_nn::Linear`. Computed as one 2-D product over all rows of `x`: candle_nn's version
+/// broadcasts `w` over the batch for a 3-D `x`, and the backward of that broadcast (and of the
+/// bias's) sums over leading dimensions in candle's slow strided loop.
+#[derive(Debug, Clone)]
+pub struct Linear {
+    weight: Tensor,
+    bias: Option<Tensor>,
+}
+
+impl Linear {
+    pub fn new(weight: Tensor, bias: Option<Tensor>) -> Self {
+        Self { weight, bias }
+    }
+
+}
+
+impl Module for Linear {
+    fn forward(&self, x: &Tensor) -> Result<Tensor> {
+        let dims = x.dims().to_vec();
+        let inp = *dims.last().expect("a tensor with dimensions");
+        let rows = x.elem_count() / inp.max(1);
+        let y = x.reshape((rows, inp))?.matmul(&self.weight.t()?)?;
+        let y = match &self.bias {
+            Some(b) => super::fused::bias_add(&y, b)?,
+            None => y,
+        };
+        let mut out = dims;
+        *out.last_mut().expect("a tensor with dimensions") = self.weight.dim(0)?;
+        y.reshape(out)
+    }
 }
 
 /// Dropout with a mask drawn from `rng` (inverted: kept values are scaled by 1/(1−p)).
@@ -65,7 +99,7 @@ impl LayerNorm {
 
 impl Module for LayerNorm {
     fn forward(&self, x: &Tensor) -> Result<Tensor> {
-        candle_nn::ops::layer_norm_slow(x, &self.weight, &self.bias, self.eps)
+        super::fused::layer_norm(x, &self.weight, &self.bias, self.eps)
     }
 }
 
