@@ -41,8 +41,21 @@ fn demo_runs_a_tiny_chain_to_its_report_and_a_rerun_reports_without_training() {
     let out = String::from_utf8_lossy(&first.stdout);
     let err = String::from_utf8_lossy(&first.stderr);
     assert!(first.status.success(), "{}\n{out}\n{err}", first.status);
-    assert!(err.contains("submitted chain"), "{err}");
-    assert!(err.contains("succeeded"), "{err}");
+    // What the demo says is on stdout (`icod demo >log` keeps it): without a terminal, each
+    // stage's status changes and validations as lines, then the chain's end and the report.
+    assert!(out.contains("submitted chain"), "{out}");
+    let said = |stage: &str, what: &str| {
+        out.lines()
+            .any(|l| l.split_whitespace().next() == Some(stage) && l.contains(what))
+    };
+    assert!(said("s1:L", "succeeded"), "{out}");
+    assert!(said("s1:L", "validation at it 3"), "{out}");
+    assert!(said("s2:L>S", "succeeded"), "{out}");
+    assert!(
+        out.lines()
+            .any(|l| l.starts_with("chain ") && l.ends_with(" succeeded")),
+        "{out}"
+    );
     assert_eq!(model_rows(&out), ["L", "S"], "{out}");
     assert!(out.contains("## Co-training (S3)"), "{out}");
     eprintln!("first demo run: {:?}", started.elapsed());
@@ -53,9 +66,9 @@ fn demo_runs_a_tiny_chain_to_its_report_and_a_rerun_reports_without_training() {
     let out2 = String::from_utf8_lossy(&second.stdout);
     let err2 = String::from_utf8_lossy(&second.stderr);
     assert!(second.status.success(), "{}\n{out2}\n{err2}", second.status);
-    assert!(err2.contains("already finished"), "{err2}");
-    assert!(!err2.contains("submitted chain"), "{err2}");
-    assert!(!err2.contains("started 2 workers"), "{err2}");
+    assert!(out2.contains("already finished"), "{out2}");
+    assert!(!out2.contains("submitted chain"), "{out2}");
+    assert!(!out2.contains("started 2 workers"), "{out2}");
     assert_eq!(model_rows(&out2), ["L", "S"], "{out2}");
     // No worker ran: its log was not even recreated.
     assert_eq!(std::fs::metadata(&worker_log).unwrap().len(), log_len);
@@ -73,7 +86,7 @@ fn demo_runs_a_tiny_chain_to_its_report_and_a_rerun_reports_without_training() {
 
     // The demo's server, started again by hand: `icod watch`, `icod report` and
     // `icod submit --watch` against it.
-    let id = err
+    let id = out
         .lines()
         .find_map(|l| l.strip_prefix("submitted chain "))
         .and_then(|l| l.split_whitespace().next())

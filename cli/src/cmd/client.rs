@@ -90,7 +90,8 @@ pub fn submit(args: SubmitArgs) -> anyhow::Result<()> {
         println!("{}", chain.chain.id);
         eprintln!("dashboard: {}/chains/{}", client.base(), chain.chain.id);
         if args.watch {
-            let ending = super::watch::watch(&client, &chain.chain.id).await?;
+            let ending =
+                super::watch::watch(&client, &chain.chain.id, super::watch::Out::Stderr).await?;
             std::process::exit(ending.exit_code());
         }
         Ok(())

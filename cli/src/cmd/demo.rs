@@ -2,6 +2,9 @@
 //! as child processes of this one (the same binary), the demo chain is submitted and watched,
 //! and its report printed; then everything is stopped.
 //!
+//! What it says goes to stdout, so `icod demo >log` keeps the whole story (without a terminal,
+//! a few lines per stage: see `watch`); warnings and errors go to stderr.
+//!
 //! Everything lives in one data directory (the server's database and blobs, the tokens, each
 //! worker's cache, the logs), so running the command again finds its chain: one still running
 //! is watched again (its stages resume from their last resume checkpoints), one finished is
@@ -253,7 +256,7 @@ pub fn run(args: DemoArgs) -> anyhow::Result<()> {
         Err(_) if port != 0 => start_server(&dir.join("server"), 0, &admin, &log)?,
         Err(e) => return Err(e),
     };
-    eprintln!(
+    println!(
         "icod demo: data in {}; dashboard at {url}/ (open to read; log in with the token in \
          admin-token there to cancel or retry); logs in {}",
         dir.display(),
@@ -265,14 +268,14 @@ pub fn run(args: DemoArgs) -> anyhow::Result<()> {
         let existing = chain_of(&client, &spec).await?;
         let chain = match existing {
             Some(c) if c.chain.status == "succeeded" => {
-                eprintln!(
+                println!(
                     "chain {} of this spec has already finished: its report follows",
                     c.chain.id
                 );
                 c
             }
             Some(c) if !matches!(c.chain.status.as_str(), "failed" | "canceled") => {
-                eprintln!(
+                println!(
                     "resuming chain {} ({}): run again, it resumes",
                     c.chain.id, c.chain.status
                 );
@@ -283,11 +286,11 @@ pub fn run(args: DemoArgs) -> anyhow::Result<()> {
             }
             _ => {
                 let c = client.submit(&spec).await?;
-                eprintln!("submitted chain {} ({} stages)", c.chain.id, c.stages.len());
+                println!("submitted chain {} ({} stages)", c.chain.id, c.stages.len());
                 c
             }
         };
-        eprintln!("dashboard: {url}/chains/{}", chain.chain.id);
+        println!("dashboard: {url}/chains/{}", chain.chain.id);
         if chain.chain.status != "succeeded" {
             let db = icod_server::Config {
                 data_dir: dir.join("server"),
@@ -312,7 +315,7 @@ pub fn run(args: DemoArgs) -> anyhow::Result<()> {
                     &dir,
                 )?);
             }
-            eprintln!(
+            println!(
                 "started {} workers; Ctrl-C stops everything (run again to resume)",
                 args.workers
             );
@@ -322,7 +325,7 @@ pub fn run(args: DemoArgs) -> anyhow::Result<()> {
         let mut term = tokio::signal::unix::signal(tokio::signal::unix::SignalKind::terminate())
             .context("listening for SIGTERM")?;
         let outcome = tokio::select! {
-            end = watch::watch(&client, &chain.chain.id) => Outcome::Ended(end?),
+            end = watch::watch(&client, &chain.chain.id, watch::Out::Stdout) => Outcome::Ended(end?),
             _ = tokio::signal::ctrl_c() => Outcome::Interrupted,
             _ = term.recv() => Outcome::Interrupted,
         };
@@ -358,7 +361,7 @@ pub fn run(args: DemoArgs) -> anyhow::Result<()> {
             std::process::exit(end.exit_code())
         }
         Outcome::Interrupted => {
-            eprintln!("stopped; run the same command again to resume");
+            println!("stopped; run the same command again to resume");
             std::process::exit(EXIT_INTERRUPTED)
         }
     }

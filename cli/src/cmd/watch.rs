@@ -5,7 +5,7 @@
 //! chain is read, so no change between the two is missed; and since the server's event ids
 //! are no resume cursor, a reconnect (or a `lagged` event) reads the chain again.
 //!
-//! On a terminal every stage has a progress bar. Without one (`icod demo 2>log`, CI) a log
+//! On a terminal every stage has a progress bar. Without one (`icod demo >log`, CI) a log
 //! must stay readable: a stage gets a line when its status changes, one per validation (its
 //! val_unseen SR and SPL), and while it runs at most one progress line every
 //! [`PROGRESS_EVERY`] ([`LinePolicy`]).
@@ -58,7 +58,7 @@ impl Ending {
 
 pub fn run(args: WatchArgs) -> anyhow::Result<()> {
     let client = args.server.client()?;
-    let ending = block_on(watch(&client, &args.id))?;
+    let ending = block_on(watch(&client, &args.id, Out::Stderr))?;
     std::process::exit(ending.exit_code());
 }
 
@@ -232,22 +232,57 @@ impl LinePolicy {
     }
 }
 
-/// One bar per stage on a terminal, else plain lines on stderr.
+/// Where a watch writes. `icod demo` talks to its user on stdout (`icod demo >log` keeps the
+/// story); `icod submit --watch` keeps stdout for the chain's id, which scripts read, and
+/// `icod watch` does as it does.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Out {
+    Stdout,
+    Stderr,
+}
+
+impl Out {
+    fn is_terminal(self) -> bool {
+        match self {
+            Out::Stdout => std::io::stdout().is_terminal(),
+            Out::Stderr => std::io::stderr().is_terminal(),
+        }
+    }
+
+    fn draw_target(self) -> ProgressDrawTarget {
+        match self {
+            Out::Stdout => ProgressDrawTarget::stdout(),
+            Out::Stderr => ProgressDrawTarget::stderr(),
+        }
+    }
+
+    /// Writes one line to this stream.
+    pub fn line(self, line: &str) {
+        match self {
+            Out::Stdout => println!("{line}"),
+            Out::Stderr => eprintln!("{line}"),
+        }
+    }
+}
+
+/// One bar per stage when `out` is a terminal, else plain lines on it.
 struct View {
     stages: BTreeMap<String, StageView>,
     order: Vec<String>,
     bars: Option<MultiProgress>,
+    out: Out,
 }
 
 impl View {
-    fn new(chain: &ChainDetail) -> Self {
-        let bars = std::io::stderr()
+    fn new(chain: &ChainDetail, out: Out) -> Self {
+        let bars = out
             .is_terminal()
-            .then(|| MultiProgress::with_draw_target(ProgressDrawTarget::stderr()));
+            .then(|| MultiProgress::with_draw_target(out.draw_target()));
         let mut view = View {
             stages: BTreeMap::new(),
             order: Vec::new(),
             bars,
+            out,
         };
         for s in &chain.stages {
             let mut sv = StageView::new(s);
@@ -297,7 +332,7 @@ impl View {
         }
         let mut lines = std::mem::take(&mut sv.lines);
         for line in lines.due(sv, Instant::now()) {
-            eprintln!("{line}");
+            self.out.line(&line);
         }
         sv.lines = lines;
     }
@@ -438,20 +473,20 @@ async fn handle_event(
     Ok(None)
 }
 
-/// Follows chain `id` until it ends; returns how it ended.
-pub async fn watch(client: &Client, id: &str) -> anyhow::Result<Ending> {
+/// Follows chain `id` until it ends, writing its progress to `out`; returns how it ended.
+pub async fn watch(client: &Client, id: &str, out: Out) -> anyhow::Result<Ending> {
     let mut backoff = Duration::from_millis(200);
     let mut view: Option<View> = None;
     loop {
         // N.B. subscribe first, then read: a change in between is then in the stream.
         let stream = client.events().await;
         let chain = client.chain(id).await?;
-        let v = view.get_or_insert_with(|| View::new(&chain));
+        let v = view.get_or_insert_with(|| View::new(&chain, out));
         v.update_chain(&chain);
         v.show_all();
         if let Some(end) = Ending::of(&chain.chain.status) {
             v.finish();
-            eprintln!("chain {} {}", chain.chain.id, chain.chain.status);
+            out.line(&format!("chain {} {}", chain.chain.id, chain.chain.status));
             return Ok(end);
         }
         let mut resp = match stream {
@@ -500,7 +535,7 @@ pub async fn watch(client: &Client, id: &str) -> anyhow::Result<Ending> {
             v.update_chain(&chain);
             v.show_all();
             v.finish();
-            eprintln!("chain {} {}", chain.chain.id, chain.chain.status);
+            out.line(&format!("chain {} {}", chain.chain.id, chain.chain.status));
             return Ok(end);
         }
     }
