@@ -59,9 +59,28 @@ pub struct StepArgs {
     /// Seconds to measure for (after one warm-up iteration; at least 3 iterations).
     #[arg(long, default_value_t = 5.0)]
     seconds: f64,
+    /// The layers' kernels: icod's fused ones, or candle's composed ops as icod used before
+    /// them (to compare the two in one run).
+    #[arg(long, value_enum, default_value_t = KernelsArg::Fused)]
+    kernels: KernelsArg,
     /// Print JSON instead of a table.
     #[arg(long)]
     json: bool,
+}
+
+#[derive(Debug, Clone, Copy, clap::ValueEnum)]
+enum KernelsArg {
+    Fused,
+    Candle,
+}
+
+impl From<KernelsArg> for icod_distill::model::fused::Kernels {
+    fn from(k: KernelsArg) -> Self {
+        match k {
+            KernelsArg::Fused => Self::Fused,
+            KernelsArg::Candle => Self::Candle,
+        }
+    }
 }
 
 #[derive(Debug, Serialize)]
@@ -146,6 +165,7 @@ fn step(args: StepArgs) -> anyhow::Result<()> {
         args.batch,
         args.decisions,
         args.seconds,
+        args.kernels.into(),
     )?;
     if args.json {
         let mut v = serde_json::to_value(&r)?;
@@ -155,12 +175,13 @@ fn step(args: StepArgs) -> anyhow::Result<()> {
         return Ok(());
     }
     println!(
-        "{} training iteration at batch {}, {} decisions (threads: {}): {:.1} ms \
-         over {} iterations",
+        "{} training iteration at batch {}, {} decisions (threads: {}, kernels: {:?}): \
+         {:.1} ms over {} iterations",
         args.preset,
         r.batch,
         r.decisions,
         candle::utils::get_num_threads(),
+        args.kernels,
         r.ms_per_iteration,
         r.iterations
     );

@@ -276,7 +276,7 @@ impl PanoEncoder {
         }
         let scores = self.gaa.forward(&x)?.squeeze(D::Minus1)?;
         let scores = scores.broadcast_add(&bias.squeeze(1)?.squeeze(1)?)?;
-        let weights = candle_nn::ops::softmax(&scores, D::Minus1)?;
+        let weights = super::fused::softmax_last_dim(&scores)?;
         let pooled = weights.unsqueeze(1)?.matmul(&x)?.squeeze(1)?;
         Ok(PanoEncoding {
             embeds: x,

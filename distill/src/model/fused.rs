@@ -10,7 +10,44 @@
 //! contiguous first. The backward passes are themselves ops without backward: icod never
 //! differentiates twice.
 
+use std::cell::Cell;
+
 use candle::{CpuStorage, CustomOp1, CustomOp2, CustomOp3, DType, Layout, Result, Shape, Tensor};
+
+/// Which implementation the layers use for the ops that have a fused kernel here.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, serde::Serialize)]
+#[serde(rename_all = "lowercase")]
+pub enum Kernels {
+    /// icod's fused kernels (the default).
+    #[default]
+    Fused,
+    /// The same ops composed of candle primitives, as icod computed them before the fused
+    /// kernels: for `icod bench step --kernels` (before and after in one run) and for the
+    /// tests that check the two agree on a whole training step.
+    Candle,
+}
+
+thread_local! {
+    static KERNELS: Cell<Kernels> = const { Cell::new(Kernels::Fused) };
+}
+
+/// The kernels this thread's layers use. Per thread, so a test (or a benchmark) that picks
+/// candle's ops cannot change what a training running beside it computes.
+pub fn kernels() -> Kernels {
+    KERNELS.with(Cell::get)
+}
+
+/// Runs `f` with this thread's layers on `k`, then restores the previous choice.
+pub fn with_kernels<T>(k: Kernels, f: impl FnOnce() -> T) -> T {
+    struct Restore(Kernels);
+    impl Drop for Restore {
+        fn drop(&mut self) {
+            KERNELS.with(|c| c.set(self.0));
+        }
+    }
+    let _restore = Restore(KERNELS.with(|c| c.replace(k)));
+    f()
+}
 
 /// The f32 slice a contiguous layout covers.
 fn slice<'a>(s: &'a CpuStorage, l: &Layout, what: &str) -> Result<&'a [f32]> {
@@ -34,7 +71,7 @@ fn rows_of(shape: &Shape) -> Result<(usize, usize)> {
 
 /// `x [.., H] + b [H]`.
 pub fn bias_add(x: &Tensor, b: &Tensor) -> Result<Tensor> {
-    if x.dtype() != DType::F32 {
+    if x.dtype() != DType::F32 || kernels() == Kernels::Candle {
         return x.broadcast_add(b);
     }
     x.contiguous()?.apply_op2(&b.contiguous()?, BiasAdd)
@@ -43,11 +80,178 @@ pub fn bias_add(x: &Tensor, b: &Tensor) -> Result<Tensor> {
 /// `x [.., H] · w [H] + b [H]` after normalising each row of `x` to zero mean and unit
 /// variance (biased, with `eps`): LayerNorm, as `candle_nn::ops::layer_norm_slow` computes it.
 pub fn layer_norm(x: &Tensor, w: &Tensor, b: &Tensor, eps: f32) -> Result<Tensor> {
-    if x.dtype() != DType::F32 {
+    if x.dtype() != DType::F32 || kernels() == Kernels::Candle {
         return candle_nn::ops::layer_norm_slow(x, w, b, eps);
     }
     x.contiguous()?
         .apply_op3(&w.contiguous()?, &b.contiguous()?, LayerNormOp { eps })
+}
+
+/// Softmax over the last dimension, as `candle_nn::ops::softmax(x, D::Minus1)` computes it
+/// (each row shifted by its maximum, so a masked key's `exp` underflows to exactly 0).
+/// Composed, that is five tensor passes forward and the backward of each; here one pass each
+/// way, the backward from the output alone: dx = y·(dy − Σ dy·y).
+pub fn softmax_last_dim(x: &Tensor) -> Result<Tensor> {
+    if x.dtype() != DType::F32 || kernels() == Kernels::Candle {
+        return candle_nn::ops::softmax(x, candle::D::Minus1);
+    }
+    x.contiguous()?.apply_op1(SoftmaxLastDim)
+}
+
+struct SoftmaxLastDim;
+
+impl CustomOp1 for SoftmaxLastDim {
+    fn name(&self) -> &'static str {
+        "icod-softmax"
+    }
+
+    fn cpu_fwd(&self, s: &CpuStorage, l: &Layout) -> Result<(CpuStorage, Shape)> {
+        let x = slice(s, l, self.name())?;
+        let (_, h) = rows_of(l.shape())?;
+        let mut out = vec![0f32; x.len()];
+        for (row, y) in x.chunks_exact(h).zip(out.chunks_exact_mut(h)) {
+            let max = row.iter().copied().fold(f32::NEG_INFINITY, f32::max);
+            let mut sum = 0f32;
+            for (y, v) in y.iter_mut().zip(row) {
+                *y = (v - max).exp();
+                sum += *y;
+            }
+            let inv = 1.0 / sum;
+            for y in y.iter_mut() {
+                *y *= inv;
+            }
+        }
+        Ok((CpuStorage::F32(out), l.shape().clone()))
+    }
+
+    fn bwd(&self, _x: &Tensor, y: &Tensor, grad: &Tensor) -> Result<Option<Tensor>> {
+        let grad = grad.contiguous()?;
+        Ok(Some(y.apply_op2_no_bwd(&grad, &SoftmaxBackward)?))
+    }
+}
+
+/// `(y, dy) → dx` of [`SoftmaxLastDim`], row by row.
+struct SoftmaxBackward;
+
+impl CustomOp2 for SoftmaxBackward {
+    fn name(&self) -> &'static str {
+        "icod-softmax-backward"
+    }
+
+    fn cpu_fwd(
+        &self,
+        s1: &CpuStorage,
+        l1: &Layout,
+        s2: &CpuStorage,
+        l2: &Layout,
+    ) -> Result<(CpuStorage, Shape)> {
+        let y = slice(s1, l1, self.name())?;
+        let dy = slice(s2, l2, self.name())?;
+        let (_, h) = rows_of(l1.shape())?;
+        if y.len() != dy.len() {
+            candle::bail!("{}: output and gradient differ in size", self.name());
+        }
+        let mut out = vec![0f32; y.len()];
+        for ((y, dy), dx) in y
+            .chunks_exact(h)
+            .zip(dy.chunks_exact(h))
+            .zip(out.chunks_exact_mut(h))
+        {
+            let dot: f32 = y.iter().zip(dy).map(|(y, d)| y * d).sum();
+            for ((dx, y), d) in dx.iter_mut().zip(y).zip(dy) {
+                *dx = y * (d - dot);
+            }
+        }
+        Ok((CpuStorage::F32(out), l1.shape().clone()))
+    }
+}
+
+/// Exact GELU, x·Φ(x) = ½x(1 + erf(x/√2)), as candle's `gelu_erf`. Composed, its backward is
+/// ten tensor passes; here one pass each way, with dGELU/dx = Φ(x) + x·φ(x).
+pub fn gelu_erf(x: &Tensor) -> Result<Tensor> {
+    if x.dtype() != DType::F32 || kernels() == Kernels::Candle {
+        return x.gelu_erf();
+    }
+    x.contiguous()?.apply_op1(GeluErf)
+}
+
+/// erf(x) from erfc's Chebyshev fit of Numerical Recipes (Press et al., 2nd ed., §6.2,
+/// `erfcc`): fractional error below 1.2e-7 for erfc everywhere, so GELU's ½(1 + erf) is off
+/// by at most ~1e-7 absolute. One `exp`, no branch but the sign.
+fn erf(x: f32) -> f32 {
+    let z = x.abs();
+    let t = 1.0 / (1.0 + 0.5 * z);
+    let poly = -1.265_512_2
+        + t * (1.000_023_7
+            + t * (0.374_091_96
+                + t * (0.096_784_18
+                    + t * (-0.186_288_06
+                        + t * (0.278_868_07
+                            + t * (-1.135_204
+                                + t * (1.488_515_9 + t * (-0.822_152_23 + t * 0.170_872_77))))))));
+    let erfc = t * (-z * z + poly).exp();
+    (1.0 - erfc).copysign(x)
+}
+
+const FRAC_1_SQRT_2: f32 = std::f32::consts::FRAC_1_SQRT_2;
+/// 1/√(2π).
+const FRAC_1_SQRT_2PI: f32 = 0.398_942_3;
+
+struct GeluErf;
+
+impl CustomOp1 for GeluErf {
+    fn name(&self) -> &'static str {
+        "icod-gelu-erf"
+    }
+
+    fn cpu_fwd(&self, s: &CpuStorage, l: &Layout) -> Result<(CpuStorage, Shape)> {
+        let x = slice(s, l, self.name())?;
+        let out = x
+            .iter()
+            .map(|&v| 0.5 * v * (1.0 + erf(v * FRAC_1_SQRT_2)))
+            .collect();
+        Ok((CpuStorage::F32(out), l.shape().clone()))
+    }
+
+    fn bwd(&self, x: &Tensor, _y: &Tensor, grad: &Tensor) -> Result<Option<Tensor>> {
+        let grad = grad.contiguous()?;
+        Ok(Some(
+            x.contiguous()?.apply_op2_no_bwd(&grad, &GeluErfBackward)?,
+        ))
+    }
+}
+
+/// `(x, dy) → dx` of [`GeluErf`].
+struct GeluErfBackward;
+
+impl CustomOp2 for GeluErfBackward {
+    fn name(&self) -> &'static str {
+        "icod-gelu-erf-backward"
+    }
+
+    fn cpu_fwd(
+        &self,
+        s1: &CpuStorage,
+        l1: &Layout,
+        s2: &CpuStorage,
+        l2: &Layout,
+    ) -> Result<(CpuStorage, Shape)> {
+        let x = slice(s1, l1, self.name())?;
+        let dy = slice(s2, l2, self.name())?;
+        if x.len() != dy.len() {
+            candle::bail!("{}: input and gradient differ in size", self.name());
+        }
+        let out = x
+            .iter()
+            .zip(dy)
+            .map(|(&v, &d)| {
+                let cdf = 0.5 * (1.0 + erf(v * FRAC_1_SQRT_2));
+                let pdf = FRAC_1_SQRT_2PI * (-0.5 * v * v).exp();
+                d * (cdf + v * pdf)
+            })
+            .collect();
+        Ok((CpuStorage::F32(out), l1.shape().clone()))
+    }
 }
 
 struct BiasAdd;
@@ -243,7 +447,10 @@ mod tests {
         let a = a.flatten_all().unwrap().to_vec1::<f32>().unwrap();
         let b = b.flatten_all().unwrap().to_vec1::<f32>().unwrap();
         assert_eq!(a.len(), b.len());
-        let scale = b.iter().fold(0f32, |m, v| m.max(v.abs())).max(f32::MIN_POSITIVE);
+        let scale = b
+            .iter()
+            .fold(0f32, |m, v| m.max(v.abs()))
+            .max(f32::MIN_POSITIVE);
         a.iter()
             .zip(&b)
             .map(|(a, b)| (a - b).abs() / scale)
@@ -279,7 +486,15 @@ mod tests {
         for v in [&x, &b] {
             let (f, c) = (gf.get(v).unwrap(), gc.get(v).unwrap());
             assert!(rel_diff(f, c) < 1e-5, "{}", rel_diff(f, c));
-            assert!(f.abs().unwrap().sum_all().unwrap().to_scalar::<f32>().unwrap() > 0.0);
+            assert!(
+                f.abs()
+                    .unwrap()
+                    .sum_all()
+                    .unwrap()
+                    .to_scalar::<f32>()
+                    .unwrap()
+                    > 0.0
+            );
         }
     }
 
@@ -293,15 +508,104 @@ mod tests {
             let (xt, wt, bt) = (x.as_tensor(), w.as_tensor(), b.as_tensor());
             let fused = layer_norm(xt, wt, bt, 1e-12).unwrap();
             let composed = candle_nn::ops::layer_norm_slow(xt, wt, bt, 1e-12).unwrap();
-            assert!(rel_diff(&fused, &composed) < 1e-5, "{}", rel_diff(&fused, &composed));
+            assert!(
+                rel_diff(&fused, &composed) < 1e-5,
+                "{}",
+                rel_diff(&fused, &composed)
+            );
             let gf = weighted_sum(&fused).backward().unwrap();
             let gc = weighted_sum(&composed).backward().unwrap();
             for v in [&x, &w, &b] {
                 let (f, c) = (gf.get(v).unwrap(), gc.get(v).unwrap());
                 assert!(rel_diff(f, c) < 1e-5, "{shape:?}: {}", rel_diff(f, c));
-                assert!(f.abs().unwrap().sum_all().unwrap().to_scalar::<f32>().unwrap() > 0.0);
+                assert!(
+                    f.abs()
+                        .unwrap()
+                        .sum_all()
+                        .unwrap()
+                        .to_scalar::<f32>()
+                        .unwrap()
+                        > 0.0
+                );
             }
         }
+    }
+
+    #[test]
+    fn softmax_matches_candles_in_values_and_gradients_with_masked_keys() {
+        let x = var(&[2, 3, 4, 9], 8);
+        // A key masked as the attention masks it (−1e9 added): probability exactly 0.
+        let mask: Vec<f32> = (0..9).map(|j| if j == 7 { -1e9 } else { 0.0 }).collect();
+        let mask = Tensor::from_vec(mask, 9, &Device::Cpu).unwrap();
+        let scores = x.as_tensor().broadcast_add(&mask).unwrap();
+        let fused = softmax_last_dim(&scores).unwrap();
+        let composed = candle_nn::ops::softmax(&scores, candle::D::Minus1).unwrap();
+        assert!(
+            rel_diff(&fused, &composed) < 1e-6,
+            "{}",
+            rel_diff(&fused, &composed)
+        );
+        let masked = fused.narrow(3, 7, 1).unwrap().flatten_all().unwrap();
+        assert!(masked.to_vec1::<f32>().unwrap().iter().all(|p| *p == 0.0));
+        let gf = weighted_sum(&fused).backward().unwrap();
+        let gc = weighted_sum(&composed).backward().unwrap();
+        let (f, c) = (gf.get(&x).unwrap(), gc.get(&x).unwrap());
+        assert!(rel_diff(f, c) < 1e-5, "{}", rel_diff(f, c));
+        assert!(
+            f.abs()
+                .unwrap()
+                .sum_all()
+                .unwrap()
+                .to_scalar::<f32>()
+                .unwrap()
+                > 0.0
+        );
+    }
+
+    #[test]
+    fn erf_is_within_2e_7_of_the_f64_series() {
+        // Independent definition: erf's Maclaurin series in f64 (converges fast for |x| ≤ 3).
+        let series = |x: f64| {
+            let (mut term, mut sum) = (x, x);
+            for n in 1..200 {
+                term *= -x * x / n as f64;
+                sum += term / (2 * n + 1) as f64;
+            }
+            sum * 2.0 / std::f64::consts::PI.sqrt()
+        };
+        for i in -300..=300 {
+            let x = i as f64 / 100.0;
+            let d = (erf(x as f32) as f64 - series(x)).abs();
+            assert!(d < 2e-7, "erf({x}): off by {d}");
+        }
+        assert_eq!(erf(10.0), 1.0);
+        assert_eq!(erf(-10.0), -1.0);
+    }
+
+    #[test]
+    fn gelu_matches_candles_in_values_and_gradients() {
+        let x = var(&[4, 33], 9);
+        let x3 = (x.as_tensor() * 3.0).unwrap();
+        let fused = gelu_erf(&x3).unwrap();
+        let composed = x3.gelu_erf().unwrap();
+        assert!(
+            rel_diff(&fused, &composed) < 1e-6,
+            "{}",
+            rel_diff(&fused, &composed)
+        );
+        let gf = weighted_sum(&fused).backward().unwrap();
+        let gc = weighted_sum(&composed).backward().unwrap();
+        let (f, c) = (gf.get(&x).unwrap(), gc.get(&x).unwrap());
+        assert!(rel_diff(f, c) < 1e-5, "{}", rel_diff(f, c));
+        assert!(
+            f.abs()
+                .unwrap()
+                .sum_all()
+                .unwrap()
+                .to_scalar::<f32>()
+                .unwrap()
+                > 0.0
+        );
     }
 
     #[test]

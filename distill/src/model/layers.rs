@@ -2,9 +2,9 @@
 //!
 //! N.B. candle 0.11's fused `LayerNorm::forward`, `ops::layer_norm` and `ops::softmax_last_dim`
 //! have no backward (gradients silently stop), and its CPU dropout draws from an unseedable RNG.
-//! Everything here is differentiable — LayerNorm and bias addition through icod's own fused
-//! kernels with a backward (`model::fused`), the rest composed of candle primitives
-//! (`ops::softmax`) — and draws dropout masks from the caller's RNG.
+//! Everything here is differentiable — LayerNorm, bias addition, the attention softmax and
+//! exact GELU through icod's own fused kernels with a backward (`model::fused`), the rest composed of
+//! candle primitives — and draws dropout masks from the caller's RNG.
 
 use candle::{DType, Module, Result, Tensor, D};
 use candle_nn::{Init, VarBuilder};
@@ -45,11 +45,13 @@ impl Linear {
     pub fn new(weight: Tensor, bias: Option<Tensor>) -> Self {
         Self { weight, bias }
     }
-
 }
 
 impl Module for Linear {
     fn forward(&self, x: &Tensor) -> Result<Tensor> {
+        if super::fused::kernels() == super::fused::Kernels::Candle {
+            return candle_nn::Linear::new(self.weight.clone(), self.bias.clone()).forward(x);
+        }
         let dims = x.dims().to_vec();
         let inp = *dims.last().expect("a tensor with dimensions");
         let rows = x.elem_count() / inp.max(1);
@@ -200,7 +202,7 @@ impl Attention {
         let k = self.split(&self.key.forward(kv)?)?;
         let v = self.split(&self.value.forward(kv)?)?;
         let scores = (q.matmul(&k.t()?)? / (self.head_dim as f64).sqrt())?.broadcast_add(bias)?;
-        let probs = candle_nn::ops::softmax(&scores, D::Minus1)?;
+        let probs = super::fused::softmax_last_dim(&scores)?;
         let ctx = dropout(&probs, self.attn_dropout, train, rng)?
             .matmul(&v)?
             .transpose(1, 2)?
@@ -274,7 +276,7 @@ impl FeedForward {
     pub(crate) fn forward(&self, x: &Tensor, train: bool, rng: &mut dyn RngCore) -> Result<Tensor> {
         let u = self.up.forward(x)?;
         let u = match self.activation {
-            Activation::Gelu => u.gelu_erf()?,
+            Activation::Gelu => super::fused::gelu_erf(&u)?,
             Activation::Relu => u.relu()?,
         };
         let out = dropout(&self.down.forward(&u)?, self.dropout, train, rng)?;

@@ -23,11 +23,14 @@ use serde::Serialize;
 
 use super::optim::{AdamW, AdamWConfig};
 use super::s1::{cross_entropy_sum, named_vars};
+use crate::model::fused::{with_kernels, Kernels};
 use crate::model::{flops_per_step, Agent, AgentConfig, StepInputs, StepShape};
 
 /// What [`bench_step`] measured.
 #[derive(Debug, Clone, Serialize)]
 pub struct StepBench {
+    /// The kernels the layers ran on.
+    pub kernels: Kernels,
     pub batch: usize,
     pub decisions: usize,
     /// Timed iterations (after one warm-up iteration).
@@ -46,8 +49,18 @@ pub struct StepBench {
 }
 
 /// Times training iterations of the architecture `cfg` (a fresh agent, seed 0) for at least
-/// `seconds` and at least 3 iterations.
+/// `seconds` and at least 3 iterations, its layers on `kernels`.
 pub fn bench_step(
+    cfg: &AgentConfig,
+    batch: usize,
+    decisions: usize,
+    seconds: f64,
+    kernels: Kernels,
+) -> anyhow::Result<StepBench> {
+    with_kernels(kernels, || timed(cfg, batch, decisions, seconds))
+}
+
+fn timed(
     cfg: &AgentConfig,
     batch: usize,
     decisions: usize,
@@ -66,26 +79,9 @@ pub fn bench_step(
             ..Default::default()
         },
     )?;
-    // The first candidate node: logit `visited + 1` (logit 0 is stop, node k is logit k + 1).
-    let visited = x.node_visited.dim(1)? - x.candidates();
-    let target = Tensor::full((visited + 1) as u32, batch, &dev)?;
     let mut rng = ChaCha8Rng::seed_from_u64(0);
     let mut iteration = || -> anyhow::Result<()> {
-        let text = agent.encode_text(&x.tokens, &x.text_mask, true, &mut rng)?;
-        let mut mem = agent.initial_mem(batch, &dev)?;
-        let mut loss: Option<Tensor> = None;
-        for _ in 0..decisions {
-            let pano = agent.encode_panorama(&x.pano, true, &mut rng)?;
-            let graph = x.graph(&pano, &mem)?;
-            let out = agent.step(&text, &pano, &graph, true, &mut rng)?;
-            let ce = cross_entropy_sum(&out.logits, &target)?;
-            loss = Some(match loss {
-                Some(l) => (l + ce)?,
-                None => ce,
-            });
-            mem = out.new_mem;
-        }
-        let loss = (loss.expect("decisions ≥ 1") / (batch * decisions) as f64)?;
+        let loss = iteration_loss(&agent, &x, decisions, &mut rng)?;
         let grads = loss.backward()?;
         optimizer.step_with(&grads)?;
         Ok(())
@@ -108,6 +104,7 @@ pub fn bench_step(
     let achieved = gflops / per_iteration;
     let sgemm = sgemm_gflops_per_s(2048)?;
     Ok(StepBench {
+        kernels: crate::model::fused::kernels(),
         batch,
         decisions,
         iterations,
@@ -118,6 +115,37 @@ pub fn bench_step(
         share_of_sgemm: achieved / sgemm,
         peak_rss_mib: peak_rss_mib(),
     })
+}
+
+/// The loss of one training iteration on the fixed walk `x`: the instruction encoded once,
+/// then per decision the panorama, [`Agent::step`] and the cross-entropy against the first
+/// candidate, averaged over batch and decisions. Dropout is on, drawn from `rng`.
+fn iteration_loss(
+    agent: &Agent,
+    x: &StepInputs,
+    decisions: usize,
+    rng: &mut ChaCha8Rng,
+) -> anyhow::Result<Tensor> {
+    let dev = Device::Cpu;
+    let batch = x.tokens.dim(0)?;
+    // The first candidate node: logit `visited + 1` (logit 0 is stop, node k is logit k + 1).
+    let visited = x.node_visited.dim(1)? - x.candidates();
+    let target = Tensor::full((visited + 1) as u32, batch, &dev)?;
+    let text = agent.encode_text(&x.tokens, &x.text_mask, true, rng)?;
+    let mut mem = agent.initial_mem(batch, &dev)?;
+    let mut loss: Option<Tensor> = None;
+    for _ in 0..decisions {
+        let pano = agent.encode_panorama(&x.pano, true, rng)?;
+        let graph = x.graph(&pano, &mem)?;
+        let out = agent.step(&text, &pano, &graph, true, rng)?;
+        let ce = cross_entropy_sum(&out.logits, &target)?;
+        loss = Some(match loss {
+            Some(l) => (l + ce)?,
+            None => ce,
+        });
+        mem = out.new_mem;
+    }
+    Ok((loss.expect("decisions ≥ 1") / (batch * decisions) as f64)?)
 }
 
 /// GFLOP/s of a candle f32 matmul of two `n × n` matrices on this CPU (best of 3, after a
@@ -154,7 +182,7 @@ mod tests {
     #[test]
     fn a_training_iteration_runs_and_counts_three_times_forward() {
         let cfg = AgentConfig::preset("tiny-s").unwrap();
-        let r = bench_step(&cfg, 2, 2, 0.0).unwrap();
+        let r = bench_step(&cfg, 2, 2, 0.0, Kernels::Fused).unwrap();
         assert!(r.iterations >= 3);
         assert!(r.ms_per_iteration > 0.0);
         let c = flops_per_step(
@@ -169,5 +197,72 @@ mod tests {
         assert!(r.peak_rss_mib.is_some_and(|m| m > 0.0));
         let dt = std::time::Duration::from_secs_f64(r.ms_per_iteration / 1e3);
         assert!((r.achieved_gflops_per_s - r.gflops_per_iteration / dt.as_secs_f64()).abs() < 1e-6);
+    }
+
+    fn max_abs(t: &Tensor) -> f32 {
+        t.abs()
+            .unwrap()
+            .max_all()
+            .unwrap()
+            .to_scalar::<f32>()
+            .unwrap()
+    }
+
+    /// A whole training iteration of the demo teacher's architecture (dropout on, same seed):
+    /// the loss and every variable's gradient are the same, up to float reordering, whether
+    /// the layers run icod's fused kernels or candle's composed ops.
+    #[test]
+    fn a_whole_iteration_has_the_same_loss_and_gradients_on_fused_and_candle_kernels() {
+        let cfg = AgentConfig::preset("tiny-l").unwrap();
+        let (agent, varmap) = Agent::build(&cfg, 0, &Device::Cpu).unwrap();
+        let x = StepInputs::new(&agent, 3).unwrap();
+        let run = |k: Kernels| {
+            with_kernels(k, || {
+                let mut rng = ChaCha8Rng::seed_from_u64(7);
+                let loss = iteration_loss(&agent, &x, 3, &mut rng).unwrap();
+                let grads = loss.backward().unwrap();
+                (loss.to_scalar::<f32>().unwrap(), grads)
+            })
+        };
+        let (loss_f, grads_f) = run(Kernels::Fused);
+        let (loss_c, grads_c) = run(Kernels::Candle);
+        assert!(
+            (loss_f - loss_c).abs() <= 1e-5 * loss_c.abs(),
+            "{loss_f} vs {loss_c}"
+        );
+        let vars = named_vars(&varmap);
+        assert!(vars.len() > 100, "{} variables", vars.len());
+        // N.B. a few biases are invariant under the candidates' softmax (every candidate's
+        // logit shifts alike), so their exact gradient is 0 and what either path computes is
+        // rounding (~1e-10): each gradient is compared at the larger of its own scale and a
+        // ten-thousandth of the largest gradient of the model.
+        let grad = |g: &candle::backprop::GradStore, name: &str, var: &candle::Var, path: &str| {
+            g.get(var.as_tensor())
+                .unwrap_or_else(|| panic!("{name}: no gradient on {path}"))
+                .clone()
+        };
+        let pairs: Vec<(&String, Tensor, Tensor)> = vars
+            .iter()
+            .map(|(name, var)| {
+                let f = grad(&grads_f, name, var, "the fused kernels");
+                let c = grad(&grads_c, name, var, "candle's ops");
+                (name, f, c)
+            })
+            .collect();
+        let largest = pairs
+            .iter()
+            .map(|(_, _, c)| max_abs(c))
+            .fold(0f32, f32::max);
+        assert!(largest > 0.0);
+        let mut bad = Vec::new();
+        for (name, f, c) in &pairs {
+            let scale = max_abs(c).max(1e-4 * largest);
+            let d = max_abs(&(f - c).unwrap()) / scale;
+            if d >= 1e-4 {
+                bad.push(format!("{name}: {d} of its scale {scale:e}"));
+            }
+        }
+        bad.sort();
+        assert!(bad.is_empty(), "gradients differ:\n{}", bad.join("\n"));
     }
 }
