@@ -340,7 +340,16 @@ pub fn rollout(
             agent.config().max_text_len,
             &dev,
         )?;
-        texts_all.push(agent.encode_text(&ids, &mask, train_mode(k), rng)?);
+        let text = agent.encode_text(&ids, &mask, train_mode(k), rng)?;
+        texts_all.push(if train_mode(k) {
+            text
+        } else {
+            TextEncoding {
+                hidden: text.hidden.detach(),
+                attn: text.attn.detach(),
+                mask: text.mask,
+            }
+        });
         memories.push(AgentMemory {
             bank: Vec::new(),
             mem: agent.initial_mem(bsz, &dev)?,
@@ -414,10 +423,15 @@ pub fn rollout(
             let pano = agent.encode_panorama(&pano_in, train_mode(k), rng)?;
             let hidden = agent.config().hidden;
             let memory = &mut memories[k];
-            memory.bank.push(
-                Tensor::cat(&[&pano.embeds, &pano.pooled.unsqueeze(1)?], 1)?
-                    .reshape((a * BANK_ROWS, hidden))?,
-            );
+            let views = Tensor::cat(&[&pano.embeds, &pano.pooled.unsqueeze(1)?], 1)?
+                .reshape((a * BANK_ROWS, hidden))?;
+            // N.B. an agent that does not learn here (validation, a frozen teacher) keeps no
+            // graph across steps: what the bank and [MEM] carry is detached, so each step's
+            // intermediate tensors are freed once the step is done. Attached, the whole
+            // rollout's activations stayed alive until its end (GBs for a validation batch).
+            memory
+                .bank
+                .push(if train_mode(k) { views } else { views.detach() });
             let bank = Tensor::cat(&memory.bank, 0)?;
             let node_embeds = gather.embed(&bank, a, n_max, hidden)?;
             let mem_active = if a == bsz {
@@ -446,13 +460,18 @@ pub fn rollout(
             };
             let out = agent.step(&text, &pano, &graph_in, train_mode(k), rng)?;
             let memory = &mut memories[k];
-            memory.mem = if a == bsz {
+            let new_mem = if a == bsz {
                 out.new_mem.clone()
             } else {
                 // Replace the active rows: mem + scatter(new − old).
                 memory
                     .mem
                     .index_add(&rows, &(&out.new_mem - &mem_active)?, 0)?
+            };
+            memory.mem = if train_mode(k) {
+                new_mem
+            } else {
+                new_mem.detach()
             };
             outputs.push(out);
             texts.push(text);
