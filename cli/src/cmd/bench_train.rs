@@ -1,9 +1,12 @@
 //! `icod bench train SPEC`: training speed of every stage of a chain on this CPU.
 //!
 //! Each stage of the chain's plan runs its real runner (S1, or the S2/S3/S4 runner) for a few
-//! iterations on the spec's dataset, from freshly initialised models of the spec's configs;
-//! validation is cut to one episode and the clock runs between the first and the last
-//! iteration's report, so set-up and validation are not counted.
+//! iterations on the spec's dataset, from freshly initialised models of the spec's configs,
+//! once per phase the stage's settings use: grounding pre-training, teacher forcing alone, and
+//! teacher forcing with a sampling rollout, which differ several-fold in cost. Validation is
+//! cut to one episode and the clock runs from the first iteration's progress report to the one
+//! before the last, so set-up and the final validation are not counted. Each row also gives
+//! the process's peak resident memory during that run (the peak is reset before each).
 
 use std::path::{Path, PathBuf};
 use std::time::Instant;
@@ -34,16 +37,76 @@ pub struct TrainArgs {
     json: bool,
 }
 
+/// A phase of a stage's iterations.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize)]
+#[serde(rename_all = "snake_case")]
+pub enum Phase {
+    Grounding,
+    TeacherForcing,
+    Sampling,
+}
+
+impl Phase {
+    fn as_str(self) -> &'static str {
+        match self {
+            Phase::Grounding => "grounding",
+            Phase::TeacherForcing => "teacher_forcing",
+            Phase::Sampling => "sampling",
+        }
+    }
+
+    /// The phases `s` runs through, in order.
+    fn of(s: &StageSettings) -> Vec<Phase> {
+        let mut phases = Vec::new();
+        if s.grounding_iterations > 0 {
+            phases.push(Phase::Grounding);
+        }
+        if s.teacher_forcing_only > s.grounding_iterations {
+            phases.push(Phase::TeacherForcing);
+        }
+        if s.teacher_forcing_only < s.iterations && s.grounding_iterations < s.iterations {
+            phases.push(Phase::Sampling);
+        }
+        phases
+    }
+
+    /// `s` cut to `iterations` of this phase alone, validating one episode at the end only.
+    fn settings(self, s: &StageSettings, iterations: usize) -> StageSettings {
+        let mut s = StageSettings {
+            iterations,
+            eval_every: usize::MAX,
+            eval_episodes: 1,
+            resume_every: 0,
+            ..s.clone()
+        };
+        match self {
+            Phase::Grounding => s.grounding_iterations = iterations,
+            Phase::TeacherForcing => {
+                s.grounding_iterations = 0;
+                s.teacher_forcing_only = iterations;
+            }
+            Phase::Sampling => {
+                s.grounding_iterations = 0;
+                s.teacher_forcing_only = 0;
+            }
+        }
+        s
+    }
+}
+
 #[derive(Debug, Serialize)]
 pub struct TrainResult {
     pub stage: String,
     pub kind: String,
+    pub phase: Phase,
     /// The models that learn in this stage.
     pub learning: Vec<String>,
     pub batch: usize,
     pub iterations: usize,
     pub iterations_per_s: f64,
     pub episodes_per_s: f64,
+    /// The process's peak resident memory during this run, MiB (Linux).
+    pub peak_rss_mib: Option<f64>,
 }
 
 /// Records when each iteration's report arrives.
@@ -53,11 +116,12 @@ struct Clock {
 }
 
 impl Reporter for Clock {
-    fn metrics(&mut self, points: &[MetricPoint]) -> anyhow::Result<()> {
-        if points.iter().any(|p| p.key == "loss") {
-            self.stamps.push(Instant::now());
-        }
+    fn metrics(&mut self, _: &[MetricPoint]) -> anyhow::Result<()> {
         Ok(())
+    }
+
+    fn progress(&mut self, _done: usize, _total: usize) {
+        self.stamps.push(Instant::now());
     }
 
     fn checkpoint(&mut self, _: &str, _: CheckpointKind, _: usize, _: &Path) -> anyhow::Result<()> {
@@ -66,10 +130,12 @@ impl Reporter for Clock {
 }
 
 impl Clock {
-    /// Iterations per second between the first and the last report.
+    /// Iterations per second from the first report to the one before the last (the last
+    /// iteration validates).
     fn rate(&self) -> Option<f64> {
-        let (first, last) = (self.stamps.first()?, self.stamps.last()?);
-        let n = self.stamps.len().checked_sub(1).filter(|&n| n > 0)?;
+        let timed = self.stamps.get(..self.stamps.len().checked_sub(1)?)?;
+        let (first, last) = (timed.first()?, timed.last()?);
+        let n = timed.len().checked_sub(1).filter(|&n| n > 0)?;
         Some(n as f64 / last.duration_since(*first).as_secs_f64())
     }
 }
@@ -94,67 +160,43 @@ pub fn train(args: TrainArgs) -> anyhow::Result<()> {
     }
     let mut results = Vec::new();
     for stage in spec.stages() {
-        let settings = StageSettings {
-            iterations: args.iterations + 1,
-            eval_every: usize::MAX,
-            eval_episodes: 1,
-            resume_every: 0,
-            ..spec.settings(stage.kind).clone()
-        };
-        let dir = tmp.path().join(stage.id.replace([':', '<', '>'], "-"));
-        let mut clock = Clock::default();
-        let learning = match stage.kind {
-            StageKind::S1 => {
-                let cfg = &checkpoints[&stage.teacher].1;
-                run_s1(
-                    &stage.teacher,
-                    cfg,
-                    &settings,
-                    &dataset,
-                    &dir,
-                    None,
-                    &mut clock,
-                )?;
-                vec![stage.teacher.clone()]
-            }
-            kind => {
-                let student = stage.student.clone().context("a student")?;
-                let (mode, init, learning) = if kind == StageKind::S3 {
-                    (
-                        Mode::CoTrain,
-                        StudentInit::Checkpoint(checkpoints[&student].0.clone()),
-                        vec![stage.teacher.clone(), student.clone()],
-                    )
-                } else {
-                    (
-                        Mode::Distill,
-                        StudentInit::Scratch(checkpoints[&student].1.clone()),
-                        vec![student.clone()],
-                    )
-                };
-                let inputs = DistillInputs {
-                    mode,
-                    teacher_name: stage.teacher.clone(),
-                    teacher: checkpoints[&stage.teacher].0.clone(),
-                    student_name: student,
-                    student: init,
-                };
-                run_distill(
-                    &inputs, &settings, &spec.kd, &dataset, &dir, false, &mut clock,
-                )?;
-                learning
-            }
-        };
-        let rate = clock.rate().context("too few iterations to time")?;
-        results.push(TrainResult {
-            stage: stage.id.clone(),
-            kind: stage.kind.as_str().to_string(),
-            learning,
-            batch: settings.batch_size,
-            iterations: args.iterations,
-            iterations_per_s: rate,
-            episodes_per_s: rate * settings.batch_size as f64,
-        });
+        let stage_settings = spec.settings(stage.kind);
+        for phase in Phase::of(stage_settings) {
+            // One untimed iteration first, one validating at the end.
+            let settings = phase.settings(stage_settings, args.iterations + 2);
+            let dir = tmp.path().join(format!(
+                "{}-{}",
+                stage.id.replace([':', '<', '>'], "-"),
+                phase.as_str()
+            ));
+            let mut clock = Clock::default();
+            reset_peak_rss();
+            let learning = run_stage(
+                &stage,
+                &settings,
+                &spec,
+                &dataset,
+                &checkpoints,
+                &dir,
+                &mut clock,
+            )?;
+            let rate = clock.rate().context("too few iterations to time")?;
+            let batch = match phase {
+                Phase::Grounding => settings.grounding_batch_size,
+                _ => settings.batch_size,
+            };
+            results.push(TrainResult {
+                stage: stage.id.clone(),
+                kind: stage.kind.as_str().to_string(),
+                phase,
+                learning,
+                batch,
+                iterations: args.iterations,
+                iterations_per_s: rate,
+                episodes_per_s: rate * batch as f64,
+                peak_rss_mib: icod_distill::train::bench_step::peak_rss_mib(),
+            });
+        }
     }
     if args.json {
         println!("{}", serde_json::to_string_pretty(&results)?);
@@ -166,19 +208,71 @@ pub fn train(args: TrainArgs) -> anyhow::Result<()> {
         args.iterations
     );
     println!(
-        "{:<10} {:<5} {:<9} {:>6} {:>8} {:>11}",
-        "stage", "kind", "learning", "batch", "it/s", "episodes/s"
+        "{:<10} {:<5} {:<16} {:<9} {:>6} {:>8} {:>11} {:>9}",
+        "stage", "kind", "phase", "learning", "batch", "it/s", "episodes/s", "peak MiB"
     );
     for r in &results {
         println!(
-            "{:<10} {:<5} {:<9} {:>6} {:>8.2} {:>11.1}",
+            "{:<10} {:<5} {:<16} {:<9} {:>6} {:>8.2} {:>11.1} {:>9}",
             r.stage,
             r.kind,
+            r.phase.as_str(),
             r.learning.join("+"),
             r.batch,
             r.iterations_per_s,
-            r.episodes_per_s
+            r.episodes_per_s,
+            r.peak_rss_mib.map_or("-".into(), |m| format!("{m:.0}"))
         );
     }
     Ok(())
+}
+
+/// Resets the process's peak resident memory (`VmHWM`) to the current one, so the next read
+/// is the peak of what runs in between (Linux ≥ 4.0; elsewhere a no-op).
+fn reset_peak_rss() {
+    let _ = std::fs::write("/proc/self/clear_refs", "5");
+}
+
+/// Runs `stage` with `settings` on fresh copies of the chain's models; returns who learned.
+fn run_stage(
+    stage: &icod_api::spec::StagePlan,
+    settings: &StageSettings,
+    spec: &icod_api::spec::ChainSpec,
+    dataset: &icod_distill::env::Dataset,
+    checkpoints: &std::collections::BTreeMap<String, (PathBuf, icod_distill::model::AgentConfig)>,
+    dir: &Path,
+    clock: &mut Clock,
+) -> anyhow::Result<Vec<String>> {
+    Ok(match stage.kind {
+        StageKind::S1 => {
+            let cfg = &checkpoints[&stage.teacher].1;
+            run_s1(&stage.teacher, cfg, settings, dataset, dir, None, clock)?;
+            vec![stage.teacher.clone()]
+        }
+        kind => {
+            let student = stage.student.clone().context("a student")?;
+            let (mode, init, learning) = if kind == StageKind::S3 {
+                (
+                    Mode::CoTrain,
+                    StudentInit::Checkpoint(checkpoints[&student].0.clone()),
+                    vec![stage.teacher.clone(), student.clone()],
+                )
+            } else {
+                (
+                    Mode::Distill,
+                    StudentInit::Scratch(checkpoints[&student].1.clone()),
+                    vec![student.clone()],
+                )
+            };
+            let inputs = DistillInputs {
+                mode,
+                teacher_name: stage.teacher.clone(),
+                teacher: checkpoints[&stage.teacher].0.clone(),
+                student_name: student,
+                student: init,
+            };
+            run_distill(&inputs, settings, &spec.kd, dataset, dir, false, clock)?;
+            learning
+        }
+    })
 }
