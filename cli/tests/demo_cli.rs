@@ -194,6 +194,52 @@ fn bench_orchestrator_measures_grants_and_ingestion() {
     assert!(r["ingest_points_per_second"].as_f64().unwrap() > 0.0, "{r}");
 }
 
+/// `icod bench train` runs every phase of every stage on its own: S1 here has grounding,
+/// teacher forcing alone and sampling; S2 teacher forcing and sampling; S3 sampling.
+#[test]
+fn bench_train_times_every_phase_of_every_stage_with_its_peak_memory() {
+    let tmp = tempfile::tempdir().unwrap();
+    let spec = tmp.path().join("tiny.toml");
+    let text = TINY.replace(
+        "[s1]\niterations = 3\n",
+        "[s1]\niterations = 3\ngrounding_iterations = 1\ngrounding_batch_size = 4\n\
+         teacher_forcing_only = 2\n",
+    );
+    assert_ne!(text, TINY, "the replaced lines are in TINY");
+    std::fs::write(&spec, text).unwrap();
+    let out = icod()
+        .env("XDG_CACHE_HOME", tmp.path().join("cache"))
+        .args(["bench", "train"])
+        .arg(&spec)
+        .args(["--iterations", "2", "--json"])
+        .output()
+        .unwrap();
+    assert!(out.status.success(), "{out:?}");
+    let rows: Vec<serde_json::Value> = serde_json::from_slice(&out.stdout).unwrap();
+    let phases: Vec<(&str, &str)> = rows
+        .iter()
+        .map(|r| (r["stage"].as_str().unwrap(), r["phase"].as_str().unwrap()))
+        .collect();
+    assert_eq!(
+        phases,
+        [
+            ("s1:L", "grounding"),
+            ("s1:L", "teacher_forcing"),
+            ("s1:L", "sampling"),
+            ("s2:L>S", "teacher_forcing"),
+            ("s2:L>S", "sampling"),
+            ("s3:L<>S", "sampling"),
+        ]
+    );
+    for r in &rows {
+        assert_eq!(r["iterations"], 2, "{r}");
+        assert_eq!(r["batch"], 4, "{r}");
+        let rate = r["iterations_per_s"].as_f64().unwrap();
+        assert!(rate > 0.0 && rate.is_finite(), "{r}");
+        assert!(r["peak_rss_mib"].as_f64().unwrap() > 0.0, "{r}");
+    }
+}
+
 /// Where `icod demo` puts its data without `--data-dir`, found cheaply: a file where its
 /// `server/` directory must go stops it at once, and the error names the full path.
 fn demo_dir_refused(home: &Path, cwd: &Path, xdg_data_home: &str, spec: &Path) -> String {

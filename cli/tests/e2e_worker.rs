@@ -150,13 +150,14 @@ fn two_workers_run_all_seven_stages_and_the_fetched_student_scores_as_reported()
     // The last stage's model is where the chain's S comes from.
     assert_eq!(models[3]["stage"], "s3:M<>S");
     // After its runner, the worker timed both models of the last stage and sent their FPS and
-    // size (what the dashboard shows), one point each at the stage's last iteration.
+    // size (what the dashboard shows), and the stage's peak memory, one point each at the
+    // stage's last iteration.
     let last = detail.stages.iter().find(|s| s.name == "s3:M<>S").unwrap();
     let iterations = ChainSpec::from_toml(&spec_text)
         .unwrap()
         .settings(StageKind::S3)
         .iterations as i64;
-    let keys = ["S/fps", "M/fps", "S/params_m", "M/params_m"];
+    let keys = ["S/fps", "M/fps", "S/params_m", "M/params_m", "peak_rss_mib"];
     let costs = rt
         .block_on(client.stage_metrics(&last.id, &keys, 100_000))
         .unwrap();

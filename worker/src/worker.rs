@@ -27,6 +27,7 @@ use icod_distill::model::steps_per_second;
 use icod_distill::train::checkpoint::read_config;
 use icod_distill::train::data::open_dataset;
 use icod_distill::train::distill::{can_resume, run_distill, DistillInputs, Mode, StudentInit};
+use icod_distill::train::memory::{peak_rss_mib, reset_peak_rss};
 use icod_distill::train::s1::run_s1;
 use icod_distill::train::{CheckpointKind, MetricPoint, Reporter};
 use tokio::runtime::Handle;
@@ -457,9 +458,11 @@ async fn prepare_and_run(
         uploaded: HashMap::new(),
     };
     let (outputs, mut reporter) = tokio::task::spawn_blocking(move || {
+        reset_peak_rss();
         let r = run_job(&job, &mut reporter);
         if let Ok(outputs) = &r {
             report_model_costs(outputs, job.config.settings.iterations, &mut reporter);
+            report_peak_rss(job.config.settings.iterations, &mut reporter);
         }
         reporter.flush();
         (r, reporter)
@@ -656,6 +659,23 @@ fn report_model_costs(outputs: &[Output], iteration: usize, reporter: &mut Worke
     }
     if let Err(e) = reporter.metrics(&points) {
         tracing::warn!(error = %e, "sending the models' FPS failed");
+    }
+}
+
+/// After a stage has finished: its `peak_rss_mib`, the worker process's peak resident memory
+/// while the stage ran (the peak is reset when it starts), so a lab sees what a stage needs
+/// before it sizes machines. Informational, like the costs.
+fn report_peak_rss(iteration: usize, reporter: &mut WorkerReporter) {
+    let Some(mib) = peak_rss_mib() else {
+        return;
+    };
+    let point = MetricPoint {
+        iteration,
+        key: "peak_rss_mib".into(),
+        value: mib,
+    };
+    if let Err(e) = reporter.metrics(&[point]) {
+        tracing::warn!(error = %e, "sending the stage's peak memory failed");
     }
 }
 

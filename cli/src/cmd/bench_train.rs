@@ -19,6 +19,7 @@ use icod_distill::model::Agent;
 use icod_distill::train::checkpoint::save_model;
 use icod_distill::train::data::open_dataset;
 use icod_distill::train::distill::{run_distill, DistillInputs, Mode, StudentInit};
+use icod_distill::train::memory::{peak_rss_mib, reset_peak_rss};
 use icod_distill::train::s1::run_s1;
 use icod_distill::train::{CheckpointKind, MetricPoint, Reporter};
 use serde::Serialize;
@@ -194,7 +195,7 @@ pub fn train(args: TrainArgs) -> anyhow::Result<()> {
                 iterations: args.iterations,
                 iterations_per_s: rate,
                 episodes_per_s: rate * batch as f64,
-                peak_rss_mib: icod_distill::train::bench_step::peak_rss_mib(),
+                peak_rss_mib: peak_rss_mib(),
             });
         }
     }
@@ -225,12 +226,6 @@ pub fn train(args: TrainArgs) -> anyhow::Result<()> {
         );
     }
     Ok(())
-}
-
-/// Resets the process's peak resident memory (`VmHWM`) to the current one, so the next read
-/// is the peak of what runs in between (Linux ≥ 4.0; elsewhere a no-op).
-fn reset_peak_rss() {
-    let _ = std::fs::write("/proc/self/clear_refs", "5");
 }
 
 /// Runs `stage` with `settings` on fresh copies of the chain's models; returns who learned.

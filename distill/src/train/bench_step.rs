@@ -21,6 +21,7 @@ use rand::SeedableRng;
 use rand_chacha::ChaCha8Rng;
 use serde::Serialize;
 
+use super::memory::peak_rss_mib;
 use super::optim::{AdamW, AdamWConfig};
 use super::s1::{cross_entropy_sum, named_vars};
 use crate::model::fused::{with_kernels, Kernels};
@@ -164,15 +165,6 @@ pub fn sgemm_gflops_per_s(n: usize) -> candle::Result<f64> {
         best = best.min(start.elapsed().as_secs_f64());
     }
     Ok(2.0 * (n as f64).powi(3) / best / 1e9)
-}
-
-/// The process's peak resident set size in MiB (`VmHWM` of `/proc/self/status`); `None` where
-/// there is no such file.
-pub fn peak_rss_mib() -> Option<f64> {
-    let status = std::fs::read_to_string("/proc/self/status").ok()?;
-    let line = status.lines().find(|l| l.starts_with("VmHWM:"))?;
-    let kib: f64 = line.split_whitespace().nth(1)?.parse().ok()?;
-    Some(kib / 1024.0)
 }
 
 #[cfg(test)]
