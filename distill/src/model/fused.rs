@@ -213,18 +213,22 @@ impl CustomOp1 for GeluErf {
         Ok((CpuStorage::F32(out), l.shape().clone()))
     }
 
-    fn bwd(&self, x: &Tensor, _y: &Tensor, grad: &Tensor) -> Result<Option<Tensor>> {
+    fn bwd(&self, x: &Tensor, y: &Tensor, grad: &Tensor) -> Result<Option<Tensor>> {
         let grad = grad.contiguous()?;
-        Ok(Some(
-            x.contiguous()?.apply_op2_no_bwd(&grad, &GeluErfBackward)?,
-        ))
+        Ok(Some(x.contiguous()?.apply_op3_no_bwd(
+            y,
+            &grad,
+            &GeluErfBackward,
+        )?))
     }
 }
 
-/// `(x, dy) → dx` of [`GeluErf`].
+/// `(x, y, dy) → dx` of [`GeluErf`]. Φ(x) is read back from the output, y/x, instead of a
+/// second erf (an `exp` fewer per element); near 0, where that quotient loses precision, it is
+/// ½ + x·φ(0), off by under 1e-10 for |x| < 1e-3.
 struct GeluErfBackward;
 
-impl CustomOp2 for GeluErfBackward {
+impl CustomOp3 for GeluErfBackward {
     fn name(&self) -> &'static str {
         "icod-gelu-erf-backward"
     }
@@ -235,17 +239,25 @@ impl CustomOp2 for GeluErfBackward {
         l1: &Layout,
         s2: &CpuStorage,
         l2: &Layout,
+        s3: &CpuStorage,
+        l3: &Layout,
     ) -> Result<(CpuStorage, Shape)> {
         let x = slice(s1, l1, self.name())?;
-        let dy = slice(s2, l2, self.name())?;
-        if x.len() != dy.len() {
-            candle::bail!("{}: input and gradient differ in size", self.name());
+        let y = slice(s2, l2, self.name())?;
+        let dy = slice(s3, l3, self.name())?;
+        if x.len() != dy.len() || x.len() != y.len() {
+            candle::bail!("{}: input, output and gradient differ in size", self.name());
         }
         let out = x
             .iter()
+            .zip(y)
             .zip(dy)
-            .map(|(&v, &d)| {
-                let cdf = 0.5 * (1.0 + erf(v * FRAC_1_SQRT_2));
+            .map(|((&v, &y), &d)| {
+                let cdf = if v.abs() > 1e-3 {
+                    y / v
+                } else {
+                    0.5 + v * FRAC_1_SQRT_2PI
+                };
                 let pdf = FRAC_1_SQRT_2PI * (-0.5 * v * v).exp();
                 d * (cdf + v * pdf)
             })
