@@ -486,28 +486,38 @@ mod tests {
         (y * w).unwrap().sum_all().unwrap()
     }
 
+    /// `fused` and `composed` agree in value (to `value_tol` of their scale), and the gradients
+    /// of one weighted loss through each agree for every var in `vars` (to 1e-5), none zero.
+    fn assert_agree(fused: &Tensor, composed: &Tensor, vars: &[&Var], value_tol: f32) {
+        let d = rel_diff(fused, composed);
+        assert!(d < value_tol, "values differ by {d} of their scale");
+        let gf = weighted_sum(fused).backward().unwrap();
+        let gc = weighted_sum(composed).backward().unwrap();
+        for (i, v) in vars.iter().enumerate() {
+            let (f, c) = (gf.get(v).unwrap(), gc.get(v).unwrap());
+            let d = rel_diff(f, c);
+            assert!(
+                d < 1e-5,
+                "input {i}: gradients differ by {d} of their scale"
+            );
+            let size = f
+                .abs()
+                .unwrap()
+                .sum_all()
+                .unwrap()
+                .to_scalar::<f32>()
+                .unwrap();
+            assert!(size > 0.0, "input {i}: no gradient");
+        }
+    }
+
     #[test]
     fn bias_add_matches_broadcast_add_in_values_and_gradients() {
         let x = var(&[3, 5, 7], 1);
         let b = var(&[7], 2);
         let fused = bias_add(x.as_tensor(), b.as_tensor()).unwrap();
         let composed = x.as_tensor().broadcast_add(b.as_tensor()).unwrap();
-        assert!(rel_diff(&fused, &composed) < 1e-6);
-        let gf = weighted_sum(&fused).backward().unwrap();
-        let gc = weighted_sum(&composed).backward().unwrap();
-        for v in [&x, &b] {
-            let (f, c) = (gf.get(v).unwrap(), gc.get(v).unwrap());
-            assert!(rel_diff(f, c) < 1e-5, "{}", rel_diff(f, c));
-            assert!(
-                f.abs()
-                    .unwrap()
-                    .sum_all()
-                    .unwrap()
-                    .to_scalar::<f32>()
-                    .unwrap()
-                    > 0.0
-            );
-        }
+        assert_agree(&fused, &composed, &[&x, &b], 1e-6);
     }
 
     #[test]
@@ -520,26 +530,7 @@ mod tests {
             let (xt, wt, bt) = (x.as_tensor(), w.as_tensor(), b.as_tensor());
             let fused = layer_norm(xt, wt, bt, 1e-12).unwrap();
             let composed = candle_nn::ops::layer_norm_slow(xt, wt, bt, 1e-12).unwrap();
-            assert!(
-                rel_diff(&fused, &composed) < 1e-5,
-                "{}",
-                rel_diff(&fused, &composed)
-            );
-            let gf = weighted_sum(&fused).backward().unwrap();
-            let gc = weighted_sum(&composed).backward().unwrap();
-            for v in [&x, &w, &b] {
-                let (f, c) = (gf.get(v).unwrap(), gc.get(v).unwrap());
-                assert!(rel_diff(f, c) < 1e-5, "{shape:?}: {}", rel_diff(f, c));
-                assert!(
-                    f.abs()
-                        .unwrap()
-                        .sum_all()
-                        .unwrap()
-                        .to_scalar::<f32>()
-                        .unwrap()
-                        > 0.0
-                );
-            }
+            assert_agree(&fused, &composed, &[&x, &w, &b], 1e-5);
         }
     }
 
@@ -552,26 +543,9 @@ mod tests {
         let scores = x.as_tensor().broadcast_add(&mask).unwrap();
         let fused = softmax_last_dim(&scores).unwrap();
         let composed = candle_nn::ops::softmax(&scores, candle::D::Minus1).unwrap();
-        assert!(
-            rel_diff(&fused, &composed) < 1e-6,
-            "{}",
-            rel_diff(&fused, &composed)
-        );
         let masked = fused.narrow(3, 7, 1).unwrap().flatten_all().unwrap();
         assert!(masked.to_vec1::<f32>().unwrap().iter().all(|p| *p == 0.0));
-        let gf = weighted_sum(&fused).backward().unwrap();
-        let gc = weighted_sum(&composed).backward().unwrap();
-        let (f, c) = (gf.get(&x).unwrap(), gc.get(&x).unwrap());
-        assert!(rel_diff(f, c) < 1e-5, "{}", rel_diff(f, c));
-        assert!(
-            f.abs()
-                .unwrap()
-                .sum_all()
-                .unwrap()
-                .to_scalar::<f32>()
-                .unwrap()
-                > 0.0
-        );
+        assert_agree(&fused, &composed, &[&x], 1e-6);
     }
 
     #[test]
@@ -600,24 +574,7 @@ mod tests {
         let x3 = (x.as_tensor() * 3.0).unwrap();
         let fused = gelu_erf(&x3).unwrap();
         let composed = x3.gelu_erf().unwrap();
-        assert!(
-            rel_diff(&fused, &composed) < 1e-6,
-            "{}",
-            rel_diff(&fused, &composed)
-        );
-        let gf = weighted_sum(&fused).backward().unwrap();
-        let gc = weighted_sum(&composed).backward().unwrap();
-        let (f, c) = (gf.get(&x).unwrap(), gc.get(&x).unwrap());
-        assert!(rel_diff(f, c) < 1e-5, "{}", rel_diff(f, c));
-        assert!(
-            f.abs()
-                .unwrap()
-                .sum_all()
-                .unwrap()
-                .to_scalar::<f32>()
-                .unwrap()
-                > 0.0
-        );
+        assert_agree(&fused, &composed, &[&x], 1e-6);
     }
 
     #[test]
