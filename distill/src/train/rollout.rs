@@ -333,6 +333,11 @@ pub fn rollout(
     let mut texts_all = Vec::with_capacity(agents.len());
     let mut memories: Vec<AgentMemory> = Vec::with_capacity(agents.len());
     let train_mode = |k: usize| opts.train && !(opts.frozen_followers && k != leader);
+    // N.B. an agent that does not learn here (validation, a frozen teacher) keeps no graph
+    // across steps: what its text encoding, bank and [MEM] carry is detached, so each step's
+    // intermediate tensors are freed once the step is done. Attached, the whole rollout's
+    // activations stayed alive until its end (GBs for a validation batch).
+    let carried = |k: usize, t: Tensor| if train_mode(k) { t } else { t.detach() };
     for (k, agent) in agents.iter().enumerate() {
         let (ids, mask) = text_batch(
             episodes,
@@ -341,14 +346,10 @@ pub fn rollout(
             &dev,
         )?;
         let text = agent.encode_text(&ids, &mask, train_mode(k), rng)?;
-        texts_all.push(if train_mode(k) {
-            text
-        } else {
-            TextEncoding {
-                hidden: text.hidden.detach(),
-                attn: text.attn.detach(),
-                mask: text.mask,
-            }
+        texts_all.push(TextEncoding {
+            hidden: carried(k, text.hidden),
+            attn: carried(k, text.attn),
+            mask: text.mask,
         });
         memories.push(AgentMemory {
             bank: Vec::new(),
@@ -425,13 +426,7 @@ pub fn rollout(
             let memory = &mut memories[k];
             let views = Tensor::cat(&[&pano.embeds, &pano.pooled.unsqueeze(1)?], 1)?
                 .reshape((a * BANK_ROWS, hidden))?;
-            // N.B. an agent that does not learn here (validation, a frozen teacher) keeps no
-            // graph across steps: what the bank and [MEM] carry is detached, so each step's
-            // intermediate tensors are freed once the step is done. Attached, the whole
-            // rollout's activations stayed alive until its end (GBs for a validation batch).
-            memory
-                .bank
-                .push(if train_mode(k) { views } else { views.detach() });
+            memory.bank.push(carried(k, views));
             let bank = Tensor::cat(&memory.bank, 0)?;
             let node_embeds = gather.embed(&bank, a, n_max, hidden)?;
             let mem_active = if a == bsz {
@@ -468,11 +463,7 @@ pub fn rollout(
                     .mem
                     .index_add(&rows, &(&out.new_mem - &mem_active)?, 0)?
             };
-            memory.mem = if train_mode(k) {
-                new_mem
-            } else {
-                new_mem.detach()
-            };
+            memory.mem = carried(k, new_mem);
             outputs.push(out);
             texts.push(text);
         }
