@@ -240,6 +240,72 @@ fn bench_train_times_every_phase_of_every_stage_with_its_peak_memory() {
     }
 }
 
+/// `icod bench step` on two shards: the batch split in two, each half on its own thread with
+/// one thread for its tensor operations; a split the batch or the threads cannot take is
+/// refused naming the flag.
+#[test]
+fn bench_step_splits_the_batch_into_shards_and_refuses_impossible_splits() {
+    let out = icod()
+        .args([
+            "bench",
+            "step",
+            "--preset",
+            "tiny-s",
+            "--batch",
+            "3",
+            "--decisions",
+            "2",
+        ])
+        .args([
+            "--threads",
+            "2",
+            "--shards",
+            "2",
+            "--seconds",
+            "0",
+            "--json",
+        ])
+        .output()
+        .unwrap();
+    assert!(out.status.success(), "{out:?}");
+    let r: serde_json::Value = serde_json::from_slice(&out.stdout).unwrap();
+    assert_eq!(
+        (r["shards"].clone(), r["threads"].clone()),
+        (2.into(), 2.into()),
+        "{r}"
+    );
+    assert!(r["iterations"].as_u64().unwrap() >= 3, "{r}");
+    assert!(r["sgemm_gflops_per_s"].as_f64().unwrap() > 0.0, "{r}");
+    for (args, says) in [
+        (
+            &["--threads", "3", "--shards", "2"][..],
+            "--threads (3) must be a multiple of --shards (2)",
+        ),
+        (
+            &["--threads", "2", "--shards", "4"][..],
+            "--shards: 4 is more than the batch (3)",
+        ),
+    ] {
+        let out = icod()
+            .args([
+                "bench",
+                "step",
+                "--preset",
+                "tiny-s",
+                "--batch",
+                "3",
+                "--seconds",
+                "0",
+            ])
+            .args(args)
+            .output()
+            .unwrap();
+        assert_eq!(out.status.code(), Some(2), "{out:?}");
+        let stderr = String::from_utf8_lossy(&out.stderr);
+        assert!(stderr.contains(says), "{stderr}");
+    }
+}
+
 /// Where `icod demo` puts its data without `--data-dir`, found cheaply: a file where its
 /// `server/` directory must go stops it at once, and the error names the full path.
 fn demo_dir_refused(home: &Path, cwd: &Path, xdg_data_home: &str, spec: &Path) -> String {

@@ -52,10 +52,14 @@ pub struct StepArgs {
     /// Decisions per episode.
     #[arg(long, default_value_t = 6)]
     decisions: usize,
-    /// Threads for tensor operations (sets RAYON_NUM_THREADS; default: what it is set to, else
-    /// every core).
+    /// Threads in all (default: RAYON_NUM_THREADS if set, else every core). Each shard's tensor
+    /// operations get `threads / shards` of them (RAYON_NUM_THREADS).
     #[arg(long)]
     threads: Option<usize>,
+    /// Parts of the batch rolled out and back-propagated on their own threads, the gradients
+    /// summed (S1's `shards`; default: one per thread, as far as the batch allows).
+    #[arg(long)]
+    shards: Option<usize>,
     /// Seconds to measure for (after one warm-up iteration; at least 3 iterations).
     #[arg(long, default_value_t = 5.0)]
     seconds: f64,
@@ -153,37 +157,38 @@ fn step(args: StepArgs) -> anyhow::Result<()> {
             icod_distill::model::PRESETS.join(", ")
         );
     };
-    if args.batch == 0 || args.decisions == 0 || args.threads == Some(0) {
-        anyhow::bail!("--batch, --decisions and --threads must be at least 1");
+    if args.batch == 0 || args.decisions == 0 || args.threads == Some(0) || args.shards == Some(0) {
+        anyhow::bail!("--batch, --decisions, --threads and --shards must be at least 1");
     }
-    if let Some(n) = args.threads {
-        // N.B. before the first tensor operation: candle and rayon read it once.
-        std::env::set_var("RAYON_NUM_THREADS", n.to_string());
+    let threads = args.threads.unwrap_or_else(candle::utils::get_num_threads);
+    let shards = args.shards.unwrap_or(threads.min(args.batch));
+    if shards > args.batch {
+        anyhow::bail!("--shards: {shards} is more than the batch ({})", args.batch);
     }
+    if !threads.is_multiple_of(shards) {
+        anyhow::bail!("--threads ({threads}) must be a multiple of --shards ({shards})");
+    }
+    // N.B. before the first tensor operation: candle's thread pool is sized once.
+    std::env::set_var("RAYON_NUM_THREADS", (threads / shards).to_string());
     let r = icod_distill::train::bench_step::bench_step(
         &cfg,
         args.batch,
         args.decisions,
+        shards,
         args.seconds,
         args.kernels.into(),
     )?;
     if args.json {
         let mut v = serde_json::to_value(&r)?;
         v["preset"] = serde_json::json!(args.preset);
-        v["threads"] = serde_json::json!(candle::utils::get_num_threads());
+        v["threads"] = serde_json::json!(threads);
         println!("{}", serde_json::to_string_pretty(&v)?);
         return Ok(());
     }
     println!(
-        "{} training iteration at batch {}, {} decisions (threads: {}, kernels: {:?}): \
-         {:.1} ms over {} iterations",
-        args.preset,
-        r.batch,
-        r.decisions,
-        candle::utils::get_num_threads(),
-        args.kernels,
-        r.ms_per_iteration,
-        r.iterations
+        "{} training iteration at batch {}, {} decisions (threads: {threads}, shards: {}, \
+         kernels: {:?}): {:.1} ms over {} iterations",
+        args.preset, r.batch, r.decisions, r.shards, args.kernels, r.ms_per_iteration, r.iterations
     );
     println!(
         "{:.2} GFLOP per iteration, {:.1} GFLOP/s achieved = {:.1} % of this CPU's sgemm \

@@ -13,6 +13,10 @@
 //! (the backward pass of a matrix product is two products of the same size). Beside it the
 //! machine's own sgemm rate is measured in the same run, with a candle matmul of 2048 × 2048,
 //! so "GFLOP/s achieved" reads against what this CPU can do.
+//!
+//! With `shards > 1` the iteration is S1's data parallelism ([`super::shards`]): the batch in
+//! that many parts, each rolled out and back-propagated on its own thread, the gradients
+//! summed before one AdamW step — the same loss and gradient as one part of the whole batch.
 
 use std::time::Instant;
 
@@ -24,6 +28,7 @@ use serde::Serialize;
 use super::memory::peak_rss_mib;
 use super::optim::{AdamW, AdamWConfig};
 use super::s1::{cross_entropy_sum, named_vars};
+use super::shards::{parallel_map, shard_seeds, split, sum_grads};
 use crate::model::fused::{with_kernels, Kernels};
 use crate::model::{flops_per_step, Agent, AgentConfig, StepInputs, StepShape};
 
@@ -34,6 +39,8 @@ pub struct StepBench {
     pub kernels: Kernels,
     pub batch: usize,
     pub decisions: usize,
+    /// Parts of the batch rolled out and back-propagated on their own threads.
+    pub shards: usize,
     /// Timed iterations (after one warm-up iteration).
     pub iterations: usize,
     pub ms_per_iteration: f64,
@@ -41,7 +48,8 @@ pub struct StepBench {
     pub gflops_per_iteration: f64,
     /// `gflops_per_iteration` over the measured time.
     pub achieved_gflops_per_s: f64,
-    /// This machine's sgemm rate through candle (n = 2048), measured in the same run.
+    /// This machine's sgemm rate through candle (n = 2048), measured in the same run (as
+    /// many products at once as there are shards).
     pub sgemm_gflops_per_s: f64,
     /// `achieved / sgemm`.
     pub share_of_sgemm: f64,
@@ -50,28 +58,42 @@ pub struct StepBench {
 }
 
 /// Times training iterations of the architecture `cfg` (a fresh agent, seed 0) for at least
-/// `seconds` and at least 3 iterations, its layers on `kernels`.
+/// `seconds` and at least 3 iterations, its layers on `kernels`, the batch in `shards` parts
+/// on as many threads.
 pub fn bench_step(
     cfg: &AgentConfig,
     batch: usize,
     decisions: usize,
+    shards: usize,
     seconds: f64,
     kernels: Kernels,
 ) -> anyhow::Result<StepBench> {
-    with_kernels(kernels, || timed(cfg, batch, decisions, seconds))
+    anyhow::ensure!(batch >= 1, "batch must be at least 1");
+    anyhow::ensure!(decisions >= 1, "decisions must be at least 1");
+    anyhow::ensure!(
+        (1..=batch).contains(&shards),
+        "shards must be in 1..=batch ({batch})"
+    );
+    timed(cfg, batch, decisions, shards, seconds, kernels)
 }
 
 fn timed(
     cfg: &AgentConfig,
     batch: usize,
     decisions: usize,
+    shards: usize,
     seconds: f64,
+    kernels: Kernels,
 ) -> anyhow::Result<StepBench> {
-    anyhow::ensure!(batch >= 1, "batch must be at least 1");
-    anyhow::ensure!(decisions >= 1, "decisions must be at least 1");
     let dev = Device::Cpu;
     let (agent, varmap) = Agent::build(cfg, 0, &dev)?;
-    let x = StepInputs::new(&agent, batch)?;
+    // One fixed walk per shard, of the shard's share of the batch.
+    let episodes: Vec<usize> = (0..batch).collect();
+    let parts: Vec<StepInputs> = split(&episodes, shards)
+        .iter()
+        .map(|part| StepInputs::new(&agent, part.len()))
+        .collect::<candle::Result<_>>()?;
+    let vars: Vec<candle::Var> = varmap.all_vars();
     let mut optimizer = AdamW::new(
         named_vars(&varmap),
         AdamWConfig {
@@ -82,8 +104,20 @@ fn timed(
     )?;
     let mut rng = ChaCha8Rng::seed_from_u64(0);
     let mut iteration = || -> anyhow::Result<()> {
-        let loss = iteration_loss(&agent, &x, decisions, &mut rng)?;
-        let grads = loss.backward()?;
+        let seeds = shard_seeds(&mut rng, parts.len());
+        // N.B. the kernels switch is per thread: each shard's thread sets it again.
+        let stores = parallel_map(&parts, |i, x| {
+            with_kernels(kernels, || -> anyhow::Result<_> {
+                let mut rng = ChaCha8Rng::seed_from_u64(seeds[i]);
+                let loss = iteration_loss(&agent, x, decisions, &mut rng)?;
+                // Each part's loss is its sum over the whole batch's count.
+                let share = x.tokens.dim(0)? as f64 / batch as f64;
+                Ok((loss * share)?.backward()?)
+            })
+        })
+        .into_iter()
+        .collect::<anyhow::Result<Vec<_>>>()?;
+        let grads = sum_grads(stores, &vars)?;
         optimizer.step_with(&grads)?;
         Ok(())
     };
@@ -103,11 +137,12 @@ fn timed(
     let forward = counts.text + decisions as u64 * (counts.total() - counts.text);
     let gflops = 3.0 * forward as f64 / 1e9;
     let achieved = gflops / per_iteration;
-    let sgemm = sgemm_gflops_per_s(2048)?;
+    let sgemm = sgemm_gflops_per_s(2048, parts.len())?;
     Ok(StepBench {
-        kernels: crate::model::fused::kernels(),
+        kernels,
         batch,
         decisions,
+        shards: parts.len(),
         iterations,
         ms_per_iteration: per_iteration * 1e3,
         gflops_per_iteration: gflops,
@@ -149,22 +184,28 @@ fn iteration_loss(
     Ok((loss.expect("decisions ≥ 1") / (batch * decisions) as f64)?)
 }
 
-/// GFLOP/s of a candle f32 matmul of two `n × n` matrices on this CPU (best of 3, after a
-/// warm-up).
-pub fn sgemm_gflops_per_s(n: usize) -> candle::Result<f64> {
+/// GFLOP/s of candle f32 matmuls of two `n × n` matrices on this CPU (best of 3, after a
+/// warm-up), `copies` of them at once on as many threads: with shards, the machine's rate is
+/// that of every shard's thread multiplying at the same time.
+pub fn sgemm_gflops_per_s(n: usize, copies: usize) -> candle::Result<f64> {
     let dev = Device::Cpu;
     let a = Tensor::randn(0f32, 1., (n, n), &dev)?;
     let b = Tensor::randn(0f32, 1., (n, n), &dev)?;
-    a.matmul(&b)?;
+    let copies: Vec<usize> = (0..copies.max(1)).collect();
+    let multiply = || -> candle::Result<f64> {
+        let start = Instant::now();
+        parallel_map(&copies, |_, _| a.matmul(&b).map(drop))
+            .into_iter()
+            .collect::<candle::Result<Vec<()>>>()?;
+        // N.B. candle's CPU ops are eager: the products are done when `matmul` returns.
+        Ok(start.elapsed().as_secs_f64())
+    };
+    multiply()?;
     let mut best = f64::INFINITY;
     for _ in 0..3 {
-        let start = Instant::now();
-        let c = a.matmul(&b)?;
-        // N.B. candle's CPU ops are eager: the product is done when `matmul` returns.
-        drop(c);
-        best = best.min(start.elapsed().as_secs_f64());
+        best = best.min(multiply()?);
     }
-    Ok(2.0 * (n as f64).powi(3) / best / 1e9)
+    Ok(copies.len() as f64 * 2.0 * (n as f64).powi(3) / best / 1e9)
 }
 
 #[cfg(test)]
@@ -174,7 +215,7 @@ mod tests {
     #[test]
     fn a_training_iteration_runs_and_counts_three_times_forward() {
         let cfg = AgentConfig::preset("tiny-s").unwrap();
-        let r = bench_step(&cfg, 2, 2, 0.0, Kernels::Fused).unwrap();
+        let r = bench_step(&cfg, 2, 2, 1, 0.0, Kernels::Fused).unwrap();
         assert!(r.iterations >= 3);
         assert!(r.ms_per_iteration > 0.0);
         let c = flops_per_step(
