@@ -4,10 +4,16 @@
 //! and drift from an uninterrupted one; this one exposes them as named tensors. Weight decay
 //! is decoupled (Loshchilov & Hutter) and skipped for rank-≤1 variables — biases and norm
 //! gains — as BERT-style training does.
+//!
+//! A step is one pass per variable over its gradient, moments and values, in place
+//! ([`AdamWUpdate`]): composed of candle's ops it made ten temporary tensors per variable and
+//! was 7 % of a paper-s training iteration (issue 15). It computes exactly what those ops did,
+//! in the same order, so the test can hold it to them bit for bit.
 
+use std::cell::RefCell;
 use std::collections::HashMap;
 
-use candle::{backprop::GradStore, DType, Result, Tensor, Var};
+use candle::{backprop::GradStore, CpuStorage, InplaceOp2, Layout, Result, Tensor, Var};
 
 /// Hyperparameters of [`AdamW`].
 #[derive(Debug, Clone, Copy, PartialEq)]
@@ -53,8 +59,9 @@ impl Default for AdamWConfig {
 struct Slot {
     name: String,
     var: Var,
-    m: Tensor,
-    v: Tensor,
+    /// The moments, updated in place; tensors only when a checkpoint asks for them.
+    m: Vec<f32>,
+    v: Vec<f32>,
     decay: bool,
 }
 
@@ -81,11 +88,11 @@ impl AdamW {
         let slots = vars
             .into_iter()
             .map(|(name, var)| {
-                let zeros = var.zeros_like()?;
+                let n = var.elem_count();
                 Ok(Slot {
                     decay: var.rank() > 1,
-                    m: zeros.clone(),
-                    v: zeros,
+                    m: vec![0.0; n],
+                    v: vec![0.0; n],
                     name,
                     var,
                 })
@@ -130,14 +137,13 @@ impl AdamW {
     /// One step from gradients already computed. Variables without a gradient keep their
     /// moments and values (their decay is skipped too, as a frozen variable should be).
     pub fn step_with(&mut self, grads: &GradStore) -> Result<StepInfo> {
+        let mut present = Vec::with_capacity(self.slots.len());
         let mut sq = 0f64;
-        for s in &self.slots {
+        for (i, s) in self.slots.iter().enumerate() {
             if let Some(g) = grads.get(s.var.as_tensor()) {
-                sq += g
-                    .sqr()?
-                    .sum_all()?
-                    .to_dtype(DType::F64)?
-                    .to_scalar::<f64>()?;
+                let g = g.contiguous()?;
+                sq += sum_of_squares(&g)?;
+                present.push((i, g));
             }
         }
         let grad_norm = sq.sqrt();
@@ -149,29 +155,21 @@ impl AdamW {
         self.step += 1;
         let t = self.step as i32;
         let (b1, b2) = (self.cfg.beta1, self.cfg.beta2);
-        let bias1 = 1.0 - b1.powi(t);
-        let bias2 = 1.0 - b2.powi(t);
-        for s in &mut self.slots {
-            let Some(g) = grads.get(s.var.as_tensor()) else {
-                continue;
+        let decay = self.cfg.weight_decay;
+        for (i, g) in present {
+            let s = &mut self.slots[i];
+            let update = AdamWUpdate {
+                scale,
+                beta1: b1,
+                beta2: b2,
+                bias1: 1.0 - b1.powi(t),
+                bias2: 1.0 - b2.powi(t),
+                eps: self.cfg.eps,
+                lr,
+                decay: if s.decay { decay } else { 0.0 },
+                moments: RefCell::new((&mut s.m, &mut s.v)),
             };
-            let g = if scale != 1.0 {
-                (g * scale)?
-            } else {
-                g.clone()
-            };
-            let m = ((&s.m * b1)? + (&g * (1.0 - b1))?)?;
-            let v = ((&s.v * b2)? + (g.sqr()? * (1.0 - b2))?)?;
-            let m_hat = (&m / bias1)?;
-            let v_hat = (&v / bias2)?;
-            let update = (m_hat / (v_hat.sqrt()? + self.cfg.eps)?)?;
-            let mut value = s.var.as_tensor().clone();
-            if s.decay && self.cfg.weight_decay > 0.0 {
-                value = (value * (1.0 - lr * self.cfg.weight_decay))?;
-            }
-            s.var.set(&(value - (update * lr)?)?)?;
-            s.m = m;
-            s.v = v;
+            s.var.as_tensor().inplace_op2(&g, &update)?;
         }
         Ok(StepInfo { grad_norm, lr })
     }
@@ -180,8 +178,11 @@ impl AdamW {
     pub fn state_tensors(&self) -> Vec<(String, Tensor)> {
         let mut out = Vec::with_capacity(self.slots.len() * 2);
         for s in &self.slots {
-            out.push((format!("m.{}", s.name), s.m.clone()));
-            out.push((format!("v.{}", s.name), s.v.clone()));
+            for (prefix, moment) in [("m", &s.m), ("v", &s.v)] {
+                let t = Tensor::from_slice(moment, s.var.dims(), s.var.device())
+                    .expect("a moment has its variable's element count");
+                out.push((format!("{prefix}.{}", s.name), t));
+            }
         }
         out
     }
@@ -201,10 +202,100 @@ impl AdamW {
                         s.var.dims()
                     );
                 }
-                *slot = t.clone();
+                *slot = t.flatten_all()?.to_vec1::<f32>()?;
             }
         }
         self.step = step;
+        Ok(())
+    }
+}
+
+/// Σ g² of a contiguous f32 tensor, accumulated in f64.
+fn sum_of_squares(g: &Tensor) -> Result<f64> {
+    let (storage, layout) = g.storage_and_layout();
+    let candle::Storage::Cpu(CpuStorage::F32(data)) = &*storage else {
+        candle::bail!("AdamW: gradients must be f32 on the CPU");
+    };
+    let Some((start, end)) = layout.contiguous_offsets() else {
+        candle::bail!("AdamW: a gradient is not contiguous");
+    };
+    Ok(data[start..end].iter().map(|&x| f64::from(x * x)).sum())
+}
+
+/// One AdamW step of one variable, in place: the variable is the destination, the gradient
+/// the source, the moments borrowed. Each line is the candle op it replaces — `affine` casts
+/// its factors to f32 and computes `x·mul + add`, `/ f64` multiplies by the reciprocal —
+/// so the values are those of the composed step.
+struct AdamWUpdate<'a> {
+    /// The clipping factor (1 = none).
+    scale: f64,
+    beta1: f64,
+    beta2: f64,
+    /// 1 − β₁ᵗ and 1 − β₂ᵗ.
+    bias1: f64,
+    bias2: f64,
+    eps: f64,
+    lr: f64,
+    /// Decoupled weight decay (0 for biases and norm gains).
+    decay: f64,
+    moments: RefCell<(&'a mut Vec<f32>, &'a mut Vec<f32>)>,
+}
+
+impl InplaceOp2 for AdamWUpdate<'_> {
+    fn name(&self) -> &'static str {
+        "icod-adamw"
+    }
+
+    fn cpu_fwd(
+        &self,
+        dst: &mut CpuStorage,
+        dst_l: &Layout,
+        g: &CpuStorage,
+        g_l: &Layout,
+    ) -> Result<()> {
+        let (CpuStorage::F32(value), CpuStorage::F32(grad)) = (dst, g) else {
+            candle::bail!("AdamW: f32 variables only");
+        };
+        let (Some((v0, v1)), Some((g0, g1))) =
+            (dst_l.contiguous_offsets(), g_l.contiguous_offsets())
+        else {
+            candle::bail!("AdamW: variable and gradient must be contiguous");
+        };
+        let (value, grad) = (&mut value[v0..v1], &grad[g0..g1]);
+        let mut moments = self.moments.borrow_mut();
+        let (m, v) = &mut *moments;
+        if grad.len() != value.len() || m.len() != value.len() {
+            candle::bail!(
+                "AdamW: gradient of {} elements for {}",
+                grad.len(),
+                value.len()
+            );
+        }
+        let f = |x: f64| x as f32;
+        let scale = f(self.scale);
+        let (b1, one_b1) = (f(self.beta1), f(1.0 - self.beta1));
+        let (b2, one_b2) = (f(self.beta2), f(1.0 - self.beta2));
+        let (inv_bias1, inv_bias2) = (f(1.0 / self.bias1), f(1.0 / self.bias2));
+        let eps = f(self.eps);
+        let keep = f(1.0 - self.lr * self.decay);
+        let lr = f(self.lr);
+        let clip = self.scale != 1.0;
+        let decay = self.decay > 0.0;
+        for (((w, &g), m), v) in value
+            .iter_mut()
+            .zip(grad)
+            .zip(m.iter_mut())
+            .zip(v.iter_mut())
+        {
+            let g = if clip { g * scale + 0.0 } else { g };
+            *m = (*m * b1 + 0.0) + (g * one_b1 + 0.0);
+            *v = (*v * b2 + 0.0) + ((g * g) * one_b2 + 0.0);
+            let m_hat = *m * inv_bias1 + 0.0;
+            let v_hat = *v * inv_bias2 + 0.0;
+            let update = m_hat / (v_hat.sqrt() * 1.0 + eps);
+            let kept = if decay { *w * keep + 0.0 } else { *w };
+            *w = kept - (update * lr + 0.0);
+        }
         Ok(())
     }
 }
@@ -244,6 +335,108 @@ mod tests {
         // Biases are not decayed.
         let got: Vec<f32> = b.as_tensor().to_vec1().unwrap();
         assert!((got[0] - 0.9).abs() < 1e-5, "{got:?}");
+    }
+
+    /// The step as candle's ops composed it before the fused kernel (and with the norm summed
+    /// in f32 by candle), for the test that the kernel computes the same.
+    fn composed_step(
+        cfg: &AdamWConfig,
+        t: i32,
+        (w, m, v, decay): &Reference,
+        g: &Tensor,
+        scale: f64,
+    ) -> Reference {
+        let (b1, b2) = (cfg.beta1, cfg.beta2);
+        let g = if scale != 1.0 {
+            (g * scale).unwrap()
+        } else {
+            g.clone()
+        };
+        let m = ((m * b1).unwrap() + (&g * (1.0 - b1)).unwrap()).unwrap();
+        let v = ((v * b2).unwrap() + (g.sqr().unwrap() * (1.0 - b2)).unwrap()).unwrap();
+        let m_hat = (&m / (1.0 - b1.powi(t))).unwrap();
+        let v_hat = (&v / (1.0 - b2.powi(t))).unwrap();
+        let update = (m_hat / (v_hat.sqrt().unwrap() + cfg.eps).unwrap()).unwrap();
+        let mut value = w.clone();
+        if *decay && cfg.weight_decay > 0.0 {
+            value = (value * (1.0 - cfg.lr * cfg.weight_decay)).unwrap();
+        }
+        ((value - (update * cfg.lr).unwrap()).unwrap(), m, v, *decay)
+    }
+
+    /// A variable's value, moments and whether it decays, as the composed step keeps them.
+    type Reference = (Tensor, Tensor, Tensor, bool);
+
+    fn values(t: &Tensor) -> Vec<f32> {
+        t.flatten_all().unwrap().to_vec1().unwrap()
+    }
+
+    #[test]
+    fn the_in_place_step_computes_what_candles_ops_computed() {
+        let dev = Device::Cpu;
+        let w0 = Tensor::randn(0f32, 1., (7, 5), &dev).unwrap();
+        let b0 = Tensor::randn(0f32, 1., 5, &dev).unwrap();
+        for max_grad_norm in [None, Some(0.5)] {
+            let cfg = AdamWConfig {
+                lr: 3e-3,
+                weight_decay: 0.1,
+                max_grad_norm,
+                ..Default::default()
+            };
+            let (w, b) = (
+                Var::from_tensor(&w0).unwrap(),
+                Var::from_tensor(&b0).unwrap(),
+            );
+            let mut opt =
+                AdamW::new(vec![("w".into(), w.clone()), ("b".into(), b.clone())], cfg).unwrap();
+            let mut reference = [(w0.clone(), true), (b0.clone(), false)].map(|(x, decay)| {
+                (
+                    x.clone(),
+                    x.zeros_like().unwrap(),
+                    x.zeros_like().unwrap(),
+                    decay,
+                )
+            });
+            for step in 1..=4 {
+                // A gradient that is not contiguous (a transpose), as matmul gradients can be.
+                let gw = Tensor::randn(0f32, 1., (5, 7), &dev).unwrap().t().unwrap();
+                let gb = Tensor::randn(0f32, 1., 5, &dev).unwrap();
+                let mut grads = (w.as_tensor().sum_all().unwrap()).backward().unwrap();
+                grads.insert(w.as_tensor(), gw.clone());
+                grads.insert(b.as_tensor(), gb.clone());
+                let info = opt.step_with(&grads).unwrap();
+                let sq: f32 = [&gw, &gb]
+                    .iter()
+                    .map(|g| {
+                        g.sqr()
+                            .unwrap()
+                            .sum_all()
+                            .unwrap()
+                            .to_scalar::<f32>()
+                            .unwrap()
+                    })
+                    .sum();
+                let norm = f64::from(sq).sqrt();
+                assert!(
+                    (info.grad_norm - norm).abs() <= 1e-6 * norm,
+                    "{} vs {norm}",
+                    info.grad_norm
+                );
+                let scale = match max_grad_norm {
+                    Some(max) if info.grad_norm > max => max / (info.grad_norm + 1e-6),
+                    _ => 1.0,
+                };
+                for (r, g) in reference.iter_mut().zip([&gw, &gb]) {
+                    *r = composed_step(&cfg, step, r, g, scale);
+                }
+                let state: HashMap<String, Tensor> = opt.state_tensors().into_iter().collect();
+                for ((x, m, v, _), (name, var)) in reference.iter().zip([("w", &w), ("b", &b)]) {
+                    assert_eq!(values(var.as_tensor()), values(x), "{name} at step {step}");
+                    assert_eq!(values(&state[&format!("m.{name}")]), values(m), "m.{name}");
+                    assert_eq!(values(&state[&format!("v.{name}")]), values(v), "v.{name}");
+                }
+            }
+        }
     }
 
     #[test]
