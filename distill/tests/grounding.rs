@@ -7,7 +7,7 @@ use candle::Device;
 use icod_distill::env::synth::{generate, SynthConfig};
 use icod_distill::env::{Dataset, Episode};
 use icod_distill::model::{Agent, AgentConfig};
-use icod_distill::train::grounding::grounding_loss;
+use icod_distill::train::grounding::{grounding_grads, grounding_loss, GROUNDING_CHUNK_VIEWS};
 use icod_distill::train::optim::{AdamW, AdamWConfig};
 use icod_distill::train::s1::{named_vars, run_s1, S1Settings};
 use icod_distill::train::MemoryReporter;
@@ -111,6 +111,86 @@ fn grounding_trains_the_encoders_and_the_first_cross_attention_and_nothing_else(
         }
     }
     assert!(checked > 20, "{checked} variables trained");
+}
+
+/// The gradient `grounding_grads` computes in chunks of views on shards — each chunk through a
+/// detached copy of the instructions' encoding, pushed through the text encoder at the end —
+/// is the gradient of the whole batch's loss at once (dropout off, so both see the same
+/// network).
+#[test]
+fn chunked_and_sharded_grounding_gradients_are_the_whole_batchs() {
+    let tmp = tempfile::tempdir().unwrap();
+    let ds = small_dataset(tmp.path());
+    let mut cfg = tiny(&ds);
+    cfg.dropout = 0.0;
+    cfg.attn_dropout = 0.0;
+    let (agent, varmap) = Agent::build(&cfg, 5, &Device::Cpu).unwrap();
+    let batch: Vec<&Episode> = ds.split("train").unwrap().iter().collect();
+    let views: usize = batch.iter().map(|e| path_steps(&ds, e)).sum();
+    assert!(
+        views > 2 * GROUNDING_CHUNK_VIEWS,
+        "{views} views: more than one chunk per shard"
+    );
+    let whole =
+        grounding_loss(&agent, &ds, &batch, true, &mut ChaCha8Rng::seed_from_u64(0)).unwrap();
+    let want = whole.loss.backward().unwrap();
+    let vars: Vec<_> = named_vars(&varmap);
+    let var_list: Vec<_> = vars.iter().map(|(_, v)| v.clone()).collect();
+    for shards in [1, 2] {
+        let got = grounding_grads(
+            &agent,
+            &var_list,
+            &ds,
+            &batch,
+            shards,
+            &mut ChaCha8Rng::seed_from_u64(0),
+        )
+        .unwrap();
+        let loss = whole.loss.to_scalar::<f32>().unwrap() as f64;
+        assert!(
+            (got.loss - loss).abs() < 1e-5 * loss,
+            "{} vs {loss}",
+            got.loss
+        );
+        assert!((got.accuracy - whole.accuracy).abs() < 1e-12);
+        // N.B. a few gradients are rounding around an exact 0 (a bias every score shifts
+        // alike): each is compared at the larger of its own scale and 1 % of the largest.
+        let max_abs = |t: &candle::Tensor| {
+            t.abs()
+                .unwrap()
+                .max_all()
+                .unwrap()
+                .to_scalar::<f32>()
+                .unwrap()
+        };
+        let largest = vars
+            .iter()
+            .filter_map(|(_, v)| want.get(v.as_tensor()).map(max_abs))
+            .fold(0f32, f32::max);
+        assert!(largest > 0.0);
+        let mut compared = 0;
+        for (name, var) in &vars {
+            let Some(w) = want.get(var.as_tensor()) else {
+                assert!(
+                    got.grads.get(var.as_tensor()).is_none(),
+                    "{name}: a gradient from nowhere"
+                );
+                continue;
+            };
+            let g = got
+                .grads
+                .get(var.as_tensor())
+                .unwrap_or_else(|| panic!("{name}: no gradient"));
+            let scale = max_abs(w).max(1e-2 * largest);
+            let diff = max_abs(&(g - w).unwrap());
+            assert!(
+                diff <= 1e-4 * scale,
+                "{name} on {shards} shards: {diff} of {scale}"
+            );
+            compared += 1;
+        }
+        assert!(compared > 20, "{compared} gradients compared");
+    }
 }
 
 #[test]

@@ -27,7 +27,7 @@ use super::rollout::{features_of, text_batch, view_angles};
 use super::shards::{parallel_map, shard_seeds, split, sum_grads};
 use crate::env::graph::{direction, VIEWS};
 use crate::env::{Dataset, Episode};
-use crate::model::{Agent, PanoInput, MASKED_LOGIT};
+use crate::model::{Agent, PanoInput, TextEncoding, MASKED_LOGIT};
 
 /// One view of a reference path: the episode, the viewpoint and the agent's heading there, and
 /// the view facing the next viewpoint of the path.
@@ -82,44 +82,69 @@ fn info_nce_sum(scores: &Tensor, bias: &Tensor, targets: &Tensor) -> Result<Tens
     super::s1::cross_entropy_sum(&(scores + bias)?, targets)
 }
 
-/// One shard's share of a batch's loss.
+/// One chunk's share of a batch's loss.
 struct Part {
-    /// This shard's views' cross-entropy, divided by the batch's view count.
+    /// This chunk's views' cross-entropy, divided by the batch's view count.
     loss: Tensor,
     hits: usize,
 }
 
-/// The batch's loss in one part per shard of its views: each shard encodes its views'
-/// panoramas on its own thread (the instructions are encoded once, shared), and the parts sum
-/// to the loss.
-fn grounding_parts(
-    agent: &Agent,
-    dataset: &Dataset,
-    episodes: &[&Episode],
-    shards: usize,
-    train: bool,
-    rng: &mut ChaCha8Rng,
-) -> Result<(Vec<Part>, usize)> {
-    let dev = Device::Cpu;
-    let features = features_of(dataset)?;
-    let views = path_views(dataset, episodes)?;
-    if views.is_empty() {
-        candle::bail!("no reference path of the batch has a step");
+/// Views whose panoramas are encoded and back-propagated at once in [`grounding_grads`]. The
+/// activations of a chunk are what a grounding step holds in memory (with all of a demo
+/// batch's ~350 views at once, S1 peaked at 0.84 GB; issue 15), and the result depends on it
+/// (dropout is drawn chunk by chunk), so it is a constant, never a function of the machine.
+pub const GROUNDING_CHUNK_VIEWS: usize = 48;
+
+/// What every chunk of a batch shares: the batch, its views, the dataset's features and the
+/// encoded instructions.
+struct Batch<'a> {
+    agent: &'a Agent,
+    dataset: &'a Dataset,
+    episodes: &'a [&'a Episode],
+    views: Vec<PathView<'a>>,
+    text: TextEncoding,
+}
+
+impl<'a> Batch<'a> {
+    /// The batch's reference-path views, and its instructions encoded (with dropout when
+    /// `train`).
+    fn new(
+        agent: &'a Agent,
+        dataset: &'a Dataset,
+        episodes: &'a [&'a Episode],
+        train: bool,
+        rng: &mut ChaCha8Rng,
+    ) -> Result<Self> {
+        let views = path_views(dataset, episodes)?;
+        if views.is_empty() {
+            candle::bail!("no reference path of the batch has a step");
+        }
+        let (ids, mask) = text_batch(episodes, false, agent.config().max_text_len, &Device::Cpu)?;
+        let text = agent.encode_text(&ids, &mask, train, rng)?;
+        Ok(Batch {
+            agent,
+            dataset,
+            episodes,
+            views,
+            text,
+        })
     }
-    let total = views.len();
-    let b = episodes.len();
-    let feat_dim = features.dim();
-    let hidden = agent.config().hidden;
-    let (ids, mask) = text_batch(episodes, false, agent.config().max_text_len, &dev)?;
-    let text = agent.encode_text(&ids, &mask, train, rng)?;
-    let chunks = split(&views, shards);
-    let jobs: Vec<(&[PathView], u64)> = chunks
-        .iter()
-        .copied()
-        .zip(shard_seeds(rng, chunks.len()))
-        .collect();
-    let parts = parallel_map(&jobs, |_, &(views, seed)| -> Result<Part> {
-        let mut rng = ChaCha8Rng::seed_from_u64(seed);
+
+    /// The loss of `views` (a part of the batch's) against all the batch's instructions in
+    /// `text`, scaled by the batch's view count so the parts sum to the batch's loss.
+    fn part(
+        &self,
+        views: &[PathView],
+        text: &TextEncoding,
+        train: bool,
+        rng: &mut ChaCha8Rng,
+    ) -> Result<Part> {
+        let dev = Device::Cpu;
+        let (agent, episodes) = (self.agent, self.episodes);
+        let features = features_of(self.dataset)?;
+        let (total, b) = (self.views.len(), episodes.len());
+        let feat_dim = features.dim();
+        let hidden = agent.config().hidden;
         let s = views.len();
         let mut feats = Vec::with_capacity(s * VIEWS * feat_dim);
         let mut pano_angles: Vec<f32> = Vec::with_capacity(s * VIEWS * 4);
@@ -150,14 +175,14 @@ fn grounding_parts(
             angles: Tensor::from_vec(pano_angles, (s, VIEWS, 4), &dev)?,
             mask: Tensor::ones((s, VIEWS), DType::U8, &dev)?,
         };
-        let pano = agent.encode_panorama(&pano_in, train, &mut rng)?;
+        let pano = agent.encode_panorama(&pano_in, train, rng)?;
         let picked = pano
             .embeds
             .reshape((s * VIEWS, hidden))?
             .index_select(&Tensor::from_vec(rows, s, &dev)?, 0)?;
         let angles = Tensor::from_vec(picked_angles, (s, 4), &dev)?;
         let steps = Tensor::from_vec(views.iter().map(|v| v.step).collect::<Vec<_>>(), s, &dev)?;
-        let scores = agent.grounding_scores(&text, &picked, &angles, &steps)?;
+        let scores = agent.grounding_scores(text, &picked, &angles, &steps)?;
         let bias = Tensor::from_vec(bias, (s, b), &dev)?;
         let targets_t = Tensor::from_vec(targets.clone(), s, &dev)?;
         // The mean of the two encoders' losses, over all the batch's views.
@@ -167,10 +192,7 @@ fn grounding_parts(
         let best = (&scores.local + &bias)?.argmax(1)?.to_vec1::<u32>()?;
         let hits = best.iter().zip(&targets).filter(|(a, t)| a == t).count();
         Ok(Part { loss, hits })
-    })
-    .into_iter()
-    .collect::<Result<Vec<_>>>()?;
-    Ok((parts, total))
+    }
 }
 
 /// The grounding loss of one batch (the mean of the local and the global encoder's), as one
@@ -182,26 +204,28 @@ pub fn grounding_loss(
     train: bool,
     rng: &mut ChaCha8Rng,
 ) -> Result<GroundingLoss> {
-    let (parts, views) = grounding_parts(agent, dataset, episodes, 1, train, rng)?;
-    let hits: usize = parts.iter().map(|p| p.hits).sum();
-    let mut parts = parts.into_iter().map(|p| p.loss);
-    let first = parts.next().expect("at least one part");
-    let loss = parts.try_fold(first, |acc, p| acc + p)?;
+    let batch = Batch::new(agent, dataset, episodes, train, rng)?;
+    let part = batch.part(&batch.views, &batch.text, train, rng)?;
+    let views = batch.views.len();
     Ok(GroundingLoss {
-        loss,
-        accuracy: hits as f64 / views as f64,
+        loss: part.loss,
+        accuracy: part.hits as f64 / views as f64,
         views,
     })
 }
 
 /// One step's worth of grounding: the gradient of the batch's loss, computed in `shards` parts
-/// on as many threads, with the loss and accuracy to report.
+/// on as many threads, each in chunks of [`GROUNDING_CHUNK_VIEWS`], with the loss and accuracy
+/// to report.
 pub struct GroundingStep {
     pub grads: GradStore,
     pub loss: f64,
     pub accuracy: f64,
 }
 
+/// The instructions are encoded once; each chunk back-propagates to a detached copy of their
+/// encoding (a variable of its own), and the chunks' gradients there are pushed through the
+/// text encoder once at the end, so no chunk's graph outlives its backward pass.
 pub fn grounding_grads(
     agent: &Agent,
     vars: &[Var],
@@ -210,18 +234,53 @@ pub fn grounding_grads(
     shards: usize,
     rng: &mut ChaCha8Rng,
 ) -> Result<GroundingStep> {
-    let (parts, views) = grounding_parts(agent, dataset, episodes, shards, true, rng)?;
-    let hits: usize = parts.iter().map(|p| p.hits).sum();
-    let mut loss = 0f64;
-    for p in &parts {
-        loss += p.loss.to_scalar::<f32>()? as f64;
+    let batch = Batch::new(agent, dataset, episodes, true, rng)?;
+    let text_in = Var::from_tensor(&batch.text.hidden.detach())?;
+    let text = TextEncoding {
+        hidden: text_in.as_tensor().clone(),
+        attn: batch.text.attn.detach(),
+        mask: batch.text.mask.clone(),
+    };
+    let mut accumulated: Vec<Var> = vars.to_vec();
+    accumulated.push(text_in.clone());
+    let shard_views = split(&batch.views, shards);
+    let jobs: Vec<(&[PathView], u64)> = shard_views
+        .iter()
+        .copied()
+        .zip(shard_seeds(rng, shard_views.len()))
+        .collect();
+    let shard_results = parallel_map(
+        &jobs,
+        |_, &(views, seed)| -> Result<(GradStore, f64, usize)> {
+            let mut rng = ChaCha8Rng::seed_from_u64(seed);
+            let (mut grads, mut loss, mut hits) = (None, 0f64, 0);
+            for chunk in views.chunks(GROUNDING_CHUNK_VIEWS) {
+                let part = batch.part(chunk, &text, true, &mut rng)?;
+                loss += part.loss.to_scalar::<f32>()? as f64;
+                hits += part.hits;
+                let g = part.loss.backward()?;
+                grads = Some(match grads {
+                    Some(acc) => sum_grads(vec![acc, g], &accumulated)?,
+                    None => g,
+                });
+            }
+            Ok((grads.expect("a shard has views"), loss, hits))
+        },
+    )
+    .into_iter()
+    .collect::<Result<Vec<_>>>()?;
+    let loss: f64 = shard_results.iter().map(|r| r.1).sum();
+    let hits: usize = shard_results.iter().map(|r| r.2).sum();
+    let stores = shard_results.into_iter().map(|r| r.0).collect();
+    let mut grads = sum_grads(stores, &accumulated)?;
+    if let Some(upstream) = grads.remove(text_in.as_tensor()) {
+        // d(loss)/d(text encoder) = Σ upstream · d(encoding)/d(text encoder).
+        let through_text = (&batch.text.hidden * &upstream)?.sum_all()?.backward()?;
+        grads = sum_grads(vec![grads, through_text], vars)?;
     }
-    let stores = parallel_map(&parts, |_, p| p.loss.backward())
-        .into_iter()
-        .collect::<Result<Vec<_>>>()?;
     Ok(GroundingStep {
-        grads: sum_grads(stores, vars)?,
+        grads,
         loss,
-        accuracy: hits as f64 / views as f64,
+        accuracy: hits as f64 / batch.views.len() as f64,
     })
 }
