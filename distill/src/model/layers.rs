@@ -8,7 +8,7 @@
 
 use candle::{DType, Module, Result, Tensor, D};
 use candle_nn::{Init, VarBuilder};
-use rand::{Rng, RngCore};
+use rand::RngCore;
 
 use icod_api::agent::{Activation, AgentConfig};
 
@@ -68,15 +68,34 @@ impl Module for Linear {
 
 /// Dropout with a mask drawn from `rng` (inverted: kept values are scaled by 1/(1−p)).
 /// Identity, consuming no randomness, when `!train` or `p == 0`.
+///
+/// The uniforms are drawn in blocks (one `fill_bytes` per 256 of them, not one virtual call
+/// each) and made the way `rand`'s `Standard` makes an `f32` — the top 24 bits of a `u32`
+/// times 2⁻²⁴ — from the same words `next_u32` would return, so the masks are those of
+/// drawing `rng.gen::<f32>()` element by element (a test checks it).
 pub(crate) fn dropout(x: &Tensor, p: f32, train: bool, rng: &mut dyn RngCore) -> Result<Tensor> {
     if !train || p <= 0.0 {
         return Ok(x.clone());
     }
     let keep = 1.0 - p;
     let scale = 1.0 / keep;
-    let mask: Vec<f32> = (0..x.elem_count())
-        .map(|_| if rng.gen::<f32>() < keep { scale } else { 0.0 })
-        .collect();
+    const BLOCK: usize = 256;
+    let mut bytes = [0u8; BLOCK * 4];
+    let n = x.elem_count();
+    let mut mask: Vec<f32> = Vec::with_capacity(n);
+    while mask.len() < n {
+        let words = (n - mask.len()).min(BLOCK);
+        rng.fill_bytes(&mut bytes[..words * 4]);
+        mask.extend(bytes[..words * 4].chunks_exact(4).map(|w| {
+            let u = u32::from_le_bytes([w[0], w[1], w[2], w[3]]);
+            let uniform = (u >> 8) as f32 * (1.0 / (1u32 << 24) as f32);
+            if uniform < keep {
+                scale
+            } else {
+                0.0
+            }
+        }));
+    }
     let mask = Tensor::from_vec(mask, x.shape(), x.device())?.to_dtype(x.dtype())?;
     x.mul(&mask)
 }
@@ -394,7 +413,7 @@ impl PredictionHead {
 mod tests {
     use super::*;
     use candle::Device;
-    use rand::SeedableRng;
+    use rand::{Rng, SeedableRng};
     use rand_chacha::ChaCha8Rng;
 
     #[test]
@@ -418,6 +437,31 @@ mod tests {
         let mut rng = ChaCha8Rng::seed_from_u64(0);
         let same = dropout(&x, 0.25, false, &mut rng).unwrap();
         assert_eq!(same.sum_all().unwrap().to_scalar::<f32>().unwrap(), 1024.0);
+    }
+
+    #[test]
+    fn dropout_drawn_in_blocks_is_dropout_drawn_element_by_element() {
+        // 1000 is not a multiple of the block; the draw after it shows the stream continues
+        // where element-by-element drawing would leave it.
+        let x = Tensor::ones(1000, DType::F32, &Device::Cpu).unwrap();
+        let mut blocks = ChaCha8Rng::seed_from_u64(11);
+        let got: Vec<f32> = dropout(&x, 0.3, true, &mut blocks)
+            .unwrap()
+            .to_vec1()
+            .unwrap();
+        let mut one_by_one = ChaCha8Rng::seed_from_u64(11);
+        let keep = 1.0f32 - 0.3;
+        let want: Vec<f32> = (0..1000)
+            .map(|_| {
+                if one_by_one.gen::<f32>() < keep {
+                    1.0 / keep
+                } else {
+                    0.0
+                }
+            })
+            .collect();
+        assert_eq!(got, want);
+        assert_eq!(blocks.next_u32(), one_by_one.next_u32());
     }
 
     #[test]
