@@ -14,6 +14,12 @@ use std::cell::Cell;
 
 use candle::{CpuStorage, CustomOp1, CustomOp2, CustomOp3, DType, Layout, Result, Shape, Tensor};
 
+use super::vector_math::{erf, exp, with_avx2};
+
+with_avx2!(fn softmax_rows_fast(x: &[f32], out: &mut [f32], h: usize) = softmax_rows);
+with_avx2!(fn gelu_fast(x: &[f32], out: &mut [f32]) = gelu);
+with_avx2!(fn gelu_backward_fast(x: &[f32], y: &[f32], dy: &[f32], out: &mut [f32]) = gelu_backward);
+
 /// Which implementation the layers use for the ops that have a fused kernel here.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Default, serde::Serialize)]
 #[serde(rename_all = "lowercase")]
@@ -109,24 +115,30 @@ impl CustomOp1 for SoftmaxLastDim {
         let x = slice(s, l, self.name())?;
         let (_, h) = rows_of(l.shape())?;
         let mut out = vec![0f32; x.len()];
-        for (row, y) in x.chunks_exact(h).zip(out.chunks_exact_mut(h)) {
-            let max = row.iter().copied().fold(f32::NEG_INFINITY, f32::max);
-            let mut sum = 0f32;
-            for (y, v) in y.iter_mut().zip(row) {
-                *y = (v - max).exp();
-                sum += *y;
-            }
-            let inv = 1.0 / sum;
-            for y in y.iter_mut() {
-                *y *= inv;
-            }
-        }
+        softmax_rows_fast(x, &mut out, h);
         Ok((CpuStorage::F32(out), l.shape().clone()))
     }
 
     fn bwd(&self, _x: &Tensor, y: &Tensor, grad: &Tensor) -> Result<Option<Tensor>> {
         let grad = grad.contiguous()?;
         Ok(Some(y.apply_op2_no_bwd(&grad, &SoftmaxBackward)?))
+    }
+}
+
+/// Softmax of each row of `h` values of `x` into `out`. The exponentials are one loop (SIMD),
+/// the sum another (in order, as before).
+#[inline(always)]
+fn softmax_rows(x: &[f32], out: &mut [f32], h: usize) {
+    for (row, y) in x.chunks_exact(h).zip(out.chunks_exact_mut(h)) {
+        let max = row.iter().copied().fold(f32::NEG_INFINITY, f32::max);
+        for (y, v) in y.iter_mut().zip(row) {
+            *y = exp(v - max);
+        }
+        let sum: f32 = y.iter().sum();
+        let inv = 1.0 / sum;
+        for y in y.iter_mut() {
+            *y *= inv;
+        }
     }
 }
 
@@ -175,27 +187,31 @@ pub fn gelu_erf(x: &Tensor) -> Result<Tensor> {
     x.contiguous()?.apply_op1(GeluErf)
 }
 
-/// erf(x) from erfc's Chebyshev fit of Numerical Recipes (Press et al., 2nd ed., §6.2,
-/// `erfcc`): fractional error below 1.2e-7 for erfc everywhere, so GELU's ½(1 + erf) is off
-/// by at most ~1e-7 absolute. One `exp`, no branch but the sign.
-fn erf(x: f32) -> f32 {
-    let z = x.abs();
-    let t = 1.0 / (1.0 + 0.5 * z);
-    let poly = -1.265_512_2
-        + t * (1.000_023_7
-            + t * (0.374_091_96
-                + t * (0.096_784_18
-                    + t * (-0.186_288_06
-                        + t * (0.278_868_07
-                            + t * (-1.135_204
-                                + t * (1.488_515_9 + t * (-0.822_152_23 + t * 0.170_872_77))))))));
-    let erfc = t * (-z * z + poly).exp();
-    (1.0 - erfc).copysign(x)
-}
-
 const FRAC_1_SQRT_2: f32 = std::f32::consts::FRAC_1_SQRT_2;
 /// 1/√(2π).
 const FRAC_1_SQRT_2PI: f32 = 0.398_942_3;
+
+/// GELU of every element of `x` into `out`.
+#[inline(always)]
+fn gelu(x: &[f32], out: &mut [f32]) {
+    for (y, &v) in out.iter_mut().zip(x) {
+        *y = 0.5 * v * (1.0 + erf(v * FRAC_1_SQRT_2));
+    }
+}
+
+/// dGELU/dx · dy into `out`, Φ read back from the output (see [`GeluErfBackward`]).
+#[inline(always)]
+fn gelu_backward(x: &[f32], y: &[f32], dy: &[f32], out: &mut [f32]) {
+    for (((dx, &v), &y), &d) in out.iter_mut().zip(x).zip(y).zip(dy) {
+        let cdf = if v.abs() > 1e-3 {
+            y / v
+        } else {
+            0.5 + v * FRAC_1_SQRT_2PI
+        };
+        let pdf = FRAC_1_SQRT_2PI * exp(-0.5 * v * v);
+        *dx = d * (cdf + v * pdf);
+    }
+}
 
 struct GeluErf;
 
@@ -206,10 +222,8 @@ impl CustomOp1 for GeluErf {
 
     fn cpu_fwd(&self, s: &CpuStorage, l: &Layout) -> Result<(CpuStorage, Shape)> {
         let x = slice(s, l, self.name())?;
-        let out = x
-            .iter()
-            .map(|&v| 0.5 * v * (1.0 + erf(v * FRAC_1_SQRT_2)))
-            .collect();
+        let mut out = vec![0f32; x.len()];
+        gelu_fast(x, &mut out);
         Ok((CpuStorage::F32(out), l.shape().clone()))
     }
 
@@ -248,20 +262,8 @@ impl CustomOp3 for GeluErfBackward {
         if x.len() != dy.len() || x.len() != y.len() {
             candle::bail!("{}: input, output and gradient differ in size", self.name());
         }
-        let out = x
-            .iter()
-            .zip(y)
-            .zip(dy)
-            .map(|((&v, &y), &d)| {
-                let cdf = if v.abs() > 1e-3 {
-                    y / v
-                } else {
-                    0.5 + v * FRAC_1_SQRT_2PI
-                };
-                let pdf = FRAC_1_SQRT_2PI * (-0.5 * v * v).exp();
-                d * (cdf + v * pdf)
-            })
-            .collect();
+        let mut out = vec![0f32; x.len()];
+        gelu_backward_fast(x, y, dy, &mut out);
         Ok((CpuStorage::F32(out), l1.shape().clone()))
     }
 }
@@ -546,26 +548,6 @@ mod tests {
         let masked = fused.narrow(3, 7, 1).unwrap().flatten_all().unwrap();
         assert!(masked.to_vec1::<f32>().unwrap().iter().all(|p| *p == 0.0));
         assert_agree(&fused, &composed, &[&x], 1e-6);
-    }
-
-    #[test]
-    fn erf_is_within_2e_7_of_the_f64_series() {
-        // Independent definition: erf's Maclaurin series in f64 (converges fast for |x| ≤ 3).
-        let series = |x: f64| {
-            let (mut term, mut sum) = (x, x);
-            for n in 1..200 {
-                term *= -x * x / n as f64;
-                sum += term / (2 * n + 1) as f64;
-            }
-            sum * 2.0 / std::f64::consts::PI.sqrt()
-        };
-        for i in -300..=300 {
-            let x = i as f64 / 100.0;
-            let d = (erf(x as f32) as f64 - series(x)).abs();
-            assert!(d < 2e-7, "erf({x}): off by {d}");
-        }
-        assert_eq!(erf(10.0), 1.0);
-        assert_eq!(erf(-10.0), -1.0);
     }
 
     #[test]

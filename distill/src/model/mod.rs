@@ -29,6 +29,7 @@ mod init;
 mod knowledge;
 mod layers;
 mod timing;
+mod vector_math;
 
 pub use agent::{
     Agent, GraphInput, GroundingScores, PanoEncoding, PanoInput, StepOutput, TextEncoding,
