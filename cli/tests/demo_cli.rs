@@ -245,28 +245,15 @@ fn bench_train_times_every_phase_of_every_stage_with_its_peak_memory() {
 /// refused naming the flag.
 #[test]
 fn bench_step_splits_the_batch_into_shards_and_refuses_impossible_splits() {
-    let out = icod()
-        .args([
-            "bench",
-            "step",
-            "--preset",
-            "tiny-s",
-            "--batch",
-            "3",
-            "--decisions",
-            "2",
-        ])
-        .args([
-            "--threads",
-            "2",
-            "--shards",
-            "2",
-            "--seconds",
-            "0",
-            "--json",
-        ])
-        .output()
-        .unwrap();
+    let bench_step = |args: &[&str]| {
+        icod()
+            .args(["bench", "step", "--preset", "tiny-s", "--batch", "3"])
+            .args(["--decisions", "2", "--seconds", "0"])
+            .args(args)
+            .output()
+            .unwrap()
+    };
+    let out = bench_step(&["--threads", "2", "--shards", "2", "--json"]);
     assert!(out.status.success(), "{out:?}");
     let r: serde_json::Value = serde_json::from_slice(&out.stdout).unwrap();
     assert_eq!(
@@ -278,28 +265,15 @@ fn bench_step_splits_the_batch_into_shards_and_refuses_impossible_splits() {
     assert!(r["sgemm_gflops_per_s"].as_f64().unwrap() > 0.0, "{r}");
     for (args, says) in [
         (
-            &["--threads", "3", "--shards", "2"][..],
+            ["--threads", "3", "--shards", "2"],
             "--threads (3) must be a multiple of --shards (2)",
         ),
         (
-            &["--threads", "2", "--shards", "4"][..],
+            ["--threads", "2", "--shards", "4"],
             "--shards: 4 is more than the batch (3)",
         ),
     ] {
-        let out = icod()
-            .args([
-                "bench",
-                "step",
-                "--preset",
-                "tiny-s",
-                "--batch",
-                "3",
-                "--seconds",
-                "0",
-            ])
-            .args(args)
-            .output()
-            .unwrap();
+        let out = bench_step(&args);
         assert_eq!(out.status.code(), Some(2), "{out:?}");
         let stderr = String::from_utf8_lossy(&out.stderr);
         assert!(stderr.contains(says), "{stderr}");
