@@ -16,7 +16,7 @@ use candle::{CpuStorage, CustomOp1, CustomOp2, CustomOp3, DType, Layout, Result,
 
 use super::vector_math::{erf, exp, with_avx2};
 
-with_avx2!(fn softmax_rows_fast(x: &[f32], out: &mut [f32], h: usize) = softmax_rows);
+with_avx2!(pub(super) fn softmax_rows_fast(x: &[f32], out: &mut [f32], h: usize) = softmax_rows);
 with_avx2!(fn gelu_fast(x: &[f32], out: &mut [f32]) = gelu);
 with_avx2!(fn gelu_backward_fast(x: &[f32], y: &[f32], dy: &[f32], out: &mut [f32]) = gelu_backward);
 
@@ -56,7 +56,7 @@ pub fn with_kernels<T>(k: Kernels, f: impl FnOnce() -> T) -> T {
 }
 
 /// The f32 slice a contiguous layout covers.
-fn slice<'a>(s: &'a CpuStorage, l: &Layout, what: &str) -> Result<&'a [f32]> {
+pub(super) fn slice<'a>(s: &'a CpuStorage, l: &Layout, what: &str) -> Result<&'a [f32]> {
     let CpuStorage::F32(v) = s else {
         candle::bail!("{what}: f32 only");
     };
@@ -67,7 +67,7 @@ fn slice<'a>(s: &'a CpuStorage, l: &Layout, what: &str) -> Result<&'a [f32]> {
 }
 
 /// The size of the last dimension, and how many rows of it there are.
-fn rows_of(shape: &Shape) -> Result<(usize, usize)> {
+pub(super) fn rows_of(shape: &Shape) -> Result<(usize, usize)> {
     let h = *shape.dims().last().unwrap_or(&1);
     if h == 0 {
         candle::bail!("an empty last dimension");
@@ -143,7 +143,7 @@ fn softmax_rows(x: &[f32], out: &mut [f32], h: usize) {
 }
 
 /// `(y, dy) → dx` of [`SoftmaxLastDim`], row by row.
-struct SoftmaxBackward;
+pub(super) struct SoftmaxBackward;
 
 impl CustomOp2 for SoftmaxBackward {
     fn name(&self) -> &'static str {

@@ -234,8 +234,12 @@ impl Attention {
         let q = self.split(&self.query.forward(x)?)?;
         let k = self.split(&self.key.forward(kv)?)?;
         let v = self.split(&self.value.forward(kv)?)?;
-        let scores = (q.matmul(&k.t()?)? / (self.head_dim as f64).sqrt())?.broadcast_add(bias)?;
-        let probs = super::fused::softmax_last_dim(&scores)?;
+        let scores = q.matmul(&k.t()?)?;
+        let probs = super::attention_softmax::attention_softmax(
+            &scores,
+            (self.head_dim as f64).sqrt(),
+            bias,
+        )?;
         let ctx = dropout(&probs, self.attn_dropout, train, rng)?
             .matmul(&v)?
             .transpose(1, 2)?

@@ -23,6 +23,7 @@
 //! the five module prefixes `text.`, `visual.`, `local.`, `global.`, `decision.`.
 
 mod agent;
+mod attention_softmax;
 pub mod fused;
 
 mod init;
