@@ -309,7 +309,7 @@ impl CustomOp2 for BiasAdd {
 }
 
 /// `[.., H] → [H]`: the sum over every row.
-struct ColumnSum;
+pub(super) struct ColumnSum;
 
 impl CustomOp1 for ColumnSum {
     fn name(&self) -> &'static str {

@@ -12,6 +12,8 @@ use rand::RngCore;
 
 use icod_api::agent::{Activation, AgentConfig};
 
+pub use super::linear::Linear;
+
 /// Additive attention bias of a masked key. Finite, so a row whose keys are all masked (an
 /// instruction replaced by padding) yields a uniform distribution instead of NaN, and large
 /// enough that `exp` underflows to exactly 0 for a masked key next to a valid one.
@@ -29,55 +31,6 @@ pub(crate) fn linear(inp: usize, out: usize, bias: bool, vb: VarBuilder) -> Resu
         None
     };
     Ok(Linear::new(w, b))
-}
-
-/// Below this many rows, and for at least [`TRANSPOSED_MIN_OUTPUTS`] outputs, `x · wᵀ` is
-/// computed as `(w · xᵀ)ᵀ`. gemm's AVX-512 kernel works on 64 rows at a time, so a product of
-/// a few rows (the global encoder's nodes in a decision step at batch 1) wasted most of it;
-/// transposed, the rows are the weight's outputs and the few inputs the columns. Measured at
-/// batch 1 (issue 15): paper-l (768 outputs) +25–30 % decision steps/s, paper-b (384) +9 %,
-/// paper-m (256) even, paper-s (128) −6 to −15 %; hence both bounds.
-const SMALL_PRODUCT_ROWS: usize = 32;
-const TRANSPOSED_MIN_OUTPUTS: usize = 384;
-
-/// `x · wᵀ + b` over the last dimension; variables `weight [out, in]` and `bias [out]`, as
-/// `candle_nn::Linear`. Computed as one 2-D product over all rows of `x`: candle_nn's version
-/// broadcasts `w` over the batch for a 3-D `x`, and the backward of that broadcast (and of the
-/// bias's) sums over leading dimensions in candle's slow strided loop.
-#[derive(Debug, Clone)]
-pub struct Linear {
-    weight: Tensor,
-    bias: Option<Tensor>,
-}
-
-impl Linear {
-    pub fn new(weight: Tensor, bias: Option<Tensor>) -> Self {
-        Self { weight, bias }
-    }
-}
-
-impl Module for Linear {
-    fn forward(&self, x: &Tensor) -> Result<Tensor> {
-        if super::fused::kernels() == super::fused::Kernels::Candle {
-            return candle_nn::Linear::new(self.weight.clone(), self.bias.clone()).forward(x);
-        }
-        let dims = x.dims().to_vec();
-        let inp = *dims.last().expect("a tensor with dimensions");
-        let rows = x.elem_count() / inp.max(1);
-        let x2 = x.reshape((rows, inp))?;
-        let y = if rows < SMALL_PRODUCT_ROWS && self.weight.dim(0)? >= TRANSPOSED_MIN_OUTPUTS {
-            self.weight.matmul(&x2.t()?)?.t()?
-        } else {
-            x2.matmul(&self.weight.t()?)?
-        };
-        let y = match &self.bias {
-            Some(b) => super::fused::bias_add(&y, b)?,
-            None => y,
-        };
-        let mut out = dims;
-        *out.last_mut().expect("a tensor with dimensions") = self.weight.dim(0)?;
-        y.reshape(out)
-    }
 }
 
 /// Dropout with a mask drawn from `rng` (inverted: kept values are scaled by 1/(1−p)).
@@ -480,59 +433,6 @@ mod tests {
             .collect();
         assert_eq!(got, want);
         assert_eq!(blocks.next_u32(), one_by_one.next_u32());
-    }
-
-    /// Both ways of computing a product — rows × weightᵀ, and (weight × rowsᵀ)ᵀ for a few rows
-    /// of a wide layer — give candle_nn's values and gradients, for every variable.
-    #[test]
-    fn linear_matches_candle_nn_for_few_and_many_rows() {
-        let dev = Device::Cpu;
-        let w = candle::Var::randn(0f32, 0.1, (TRANSPOSED_MIN_OUTPUTS, 24), &dev).unwrap();
-        let b = candle::Var::randn(0f32, 0.1, TRANSPOSED_MIN_OUTPUTS, &dev).unwrap();
-        let ours = Linear::new(w.as_tensor().clone(), Some(b.as_tensor().clone()));
-        let theirs = candle_nn::Linear::new(w.as_tensor().clone(), Some(b.as_tensor().clone()));
-        for rows in [3, SMALL_PRODUCT_ROWS + 5] {
-            let x = candle::Var::randn(0f32, 1.0, (1, rows, 24), &dev).unwrap();
-            let target = Tensor::randn(0f32, 1.0, (1, rows, TRANSPOSED_MIN_OUTPUTS), &dev).unwrap();
-            let run = |m: &dyn Module| {
-                let y = m.forward(x.as_tensor()).unwrap();
-                let g = (&y * &target)
-                    .unwrap()
-                    .sum_all()
-                    .unwrap()
-                    .backward()
-                    .unwrap();
-                let grads =
-                    [&w, &b, &x].map(|v| g.get(v.as_tensor()).unwrap().flatten_all().unwrap());
-                (y.flatten_all().unwrap(), grads)
-            };
-            let ((y1, g1), (y2, g2)) = (run(&ours), run(&theirs));
-            let close = |a: &Tensor, b: &Tensor, what: &str| {
-                let d = (a - b)
-                    .unwrap()
-                    .abs()
-                    .unwrap()
-                    .max_all()
-                    .unwrap()
-                    .to_scalar::<f32>()
-                    .unwrap();
-                let s = b
-                    .abs()
-                    .unwrap()
-                    .max_all()
-                    .unwrap()
-                    .to_scalar::<f32>()
-                    .unwrap();
-                assert!(
-                    s > 0.0 && d <= 1e-5 * s,
-                    "{what} at {rows} rows: {d} of {s}"
-                );
-            };
-            close(&y1, &y2, "output");
-            for ((a, b), what) in g1.iter().zip(&g2).zip(["weight", "bias", "input"]) {
-                close(a, b, what);
-            }
-        }
     }
 
     #[test]

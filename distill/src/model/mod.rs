@@ -29,6 +29,7 @@ pub mod fused;
 mod init;
 mod knowledge;
 mod layers;
+mod linear;
 mod timing;
 mod vector_math;
 
