@@ -490,6 +490,9 @@ pub fn run_distill(
             );
             reporter.metrics(&points)?;
             reporter.progress(step, settings.iterations);
+            if step == settings.grounding_iterations {
+                super::memory::release_free_memory();
+            }
             if settings.resume_every > 0 && step % settings.resume_every == 0 {
                 for l in &learners {
                     l.write_resume(&rng, &cursor, step)?;

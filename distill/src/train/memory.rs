@@ -16,6 +16,20 @@ pub fn reset_peak_rss() {
     let _ = std::fs::write("/proc/self/clear_refs", "5");
 }
 
+/// Hands the heap's free memory back to the operating system (glibc's `malloc_trim`; a no-op
+/// elsewhere). Why: glibc returns freed memory only from the top of each arena, so what the
+/// grounding phase's shard threads freed stayed resident, fragmented, under the imitation
+/// phase that follows: S1 on the demo peaked at 417 MiB where either phase alone peaks at
+/// ~260–300 (issue 15). Called once a phase ends, never in a hot loop: the pages it returns
+/// must be faulted in again by the next allocation that reuses them.
+pub fn release_free_memory() {
+    #[cfg(all(target_os = "linux", target_env = "gnu"))]
+    // SAFETY: malloc_trim only walks glibc's own arenas; any argument is valid.
+    unsafe {
+        libc::malloc_trim(0);
+    }
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;

@@ -405,6 +405,9 @@ pub fn run_s1(
             );
             reporter.metrics(&points)?;
             reporter.progress(step, settings.iterations);
+            if step == settings.grounding_iterations {
+                super::memory::release_free_memory();
+            }
             if settings.resume_every > 0 && step % settings.resume_every == 0 {
                 write_resume(
                     &optimizer, &rng, &cursor, step, best_score, best_step, &best_eval,
