@@ -4,7 +4,7 @@
 //! biased product alive until backward (one more `[rows, out]` tensor per layer), and the
 //! gradient of `w` arrives as the transpose of `(gradᵀ · x)ᵀ`, a strided view that has to be
 //! copied and added element by element every time the layer is used (six times per rollout in
-//! the cross-modal encoders). Here the forward is one gemm call that starts from the bias, and
+//! the cross-modal encoders). Here the forward is one gemm call and a pass adding the bias, and
 //! the backward computes `dw = gradᵀ · x` directly in `w`'s own `[out, in]` layout.
 
 use candle::{CpuStorage, CustomOp2, CustomOp3, DType, Layout, Module, Result, Shape, Tensor};
@@ -74,16 +74,17 @@ impl LinearOp {
         }
         let x = slice(x, lx, "icod-linear")?;
         let w = slice(w, lw, "icod-linear")?;
-        let mut dst = match bias {
+        let bias = match bias {
             Some((b, lb)) => {
                 let b = slice(b, lb, "icod-linear")?;
                 if b.len() != out {
                     candle::bail!("icod-linear: {} biases for {out} outputs", b.len());
                 }
-                b.repeat(rows)
+                Some(b)
             }
-            None => vec![0f32; rows * out],
+            None => None,
         };
+        let mut dst = vec![0f32; rows * out];
         if rows == 0 || out == 0 {
             return Ok((CpuStorage::F32(dst), Shape::from((rows, out))));
         }
@@ -94,7 +95,8 @@ impl LinearOp {
             gemm::Parallelism::None
         };
         let (inp_i, out_i) = (inp as isize, out as isize);
-        // dst = 1·dst + 1·(lhs · rhs), with dst starting as the bias (or zeros).
+        // dst = lhs · rhs (gemm's `read_dst = true`, starting from the bias, measured ~10 %
+        // slower for paper-l's few-row products at batch 1), then + bias row by row.
         // SAFETY: every pointer covers its matrix: x is rows × inp, w is out × inp, dst is
         // rows × out, each contiguous row-major, and the strides below stay inside them.
         unsafe {
@@ -107,7 +109,7 @@ impl LinearOp {
                     dst.as_mut_ptr(),
                     out_i,
                     1,
-                    bias.is_some(),
+                    false,
                     w.as_ptr(),
                     1,
                     inp_i,
@@ -130,7 +132,7 @@ impl LinearOp {
                     dst.as_mut_ptr(),
                     1,
                     out_i,
-                    bias.is_some(),
+                    false,
                     x.as_ptr(),
                     1,
                     inp_i,
@@ -144,6 +146,13 @@ impl LinearOp {
                     false,
                     parallelism,
                 )
+            }
+        }
+        if let Some(b) = bias {
+            for row in dst.chunks_exact_mut(out) {
+                for (y, b) in row.iter_mut().zip(b) {
+                    *y += b;
+                }
             }
         }
         Ok((CpuStorage::F32(dst), Shape::from((rows, out))))
