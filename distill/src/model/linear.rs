@@ -101,14 +101,18 @@ impl LinearOp {
         // rows × out, each contiguous row-major, and the strides below stay inside them.
         unsafe {
             if rows < SMALL_PRODUCT_ROWS && out >= TRANSPOSED_MIN_OUTPUTS {
-                // dstᵀ [out, rows] = w · xᵀ: element (o, r) of dstᵀ is dst[r·out + o].
+                // [out, rows] = w · xᵀ into a row-major scratch, then transposed into dst.
+                // Not straight into dst through strides: gemm picks its kernel by the
+                // destination's layout, and written that way it ran as the slow few-row
+                // product again (paper-l at batch 1: 8.4 against 9.3 decision steps/s).
+                let mut scratch = vec![0f32; out * rows];
                 gemm::gemm(
                     out,
                     rows,
                     inp,
-                    dst.as_mut_ptr(),
-                    out_i,
+                    scratch.as_mut_ptr(),
                     1,
+                    rows as isize,
                     false,
                     w.as_ptr(),
                     1,
@@ -122,7 +126,12 @@ impl LinearOp {
                     false,
                     false,
                     parallelism,
-                )
+                );
+                for (o, column) in scratch.chunks_exact(rows).enumerate() {
+                    for (r, v) in column.iter().enumerate() {
+                        dst[r * out + o] = *v;
+                    }
+                }
             } else {
                 // dst [rows, out] = x · wᵀ: element (k, o) of wᵀ is w[o·inp + k].
                 gemm::gemm(
