@@ -114,6 +114,7 @@ impl CustomOp2 for ScaledBiasedSoftmax {
 #[cfg(test)]
 mod tests {
     use super::*;
+    use crate::model::test_support::{weighted_sum, worst_and_scale};
     use candle::{Device, Var};
 
     fn var(shape: &[usize], seed: u64) -> Var {
@@ -126,15 +127,6 @@ mod tests {
 
     fn values(t: &Tensor) -> Vec<f32> {
         t.flatten_all().unwrap().to_vec1().unwrap()
-    }
-
-    /// A loss weighing every probability differently, so every gradient entry differs.
-    fn weighted_sum(y: &Tensor) -> Tensor {
-        let w: Vec<f32> = (0..y.elem_count())
-            .map(|i| 0.5 + (i % 7) as f32 * 0.25)
-            .collect();
-        let w = Tensor::from_vec(w, y.shape(), y.device()).unwrap();
-        (y * w).unwrap().sum_all().unwrap()
     }
 
     /// softmax(scores / √d + bias) in one op and in three (candle's scaling and bias, then the
@@ -159,12 +151,7 @@ mod tests {
         );
         for (i, v) in vars.iter().enumerate() {
             let (f, c) = (values(gf.get(v).unwrap()), values(gc.get(v).unwrap()));
-            let worst = f
-                .iter()
-                .zip(&c)
-                .map(|(a, b)| (a - b).abs())
-                .fold(0f32, f32::max);
-            let scale = c.iter().fold(0f32, |m, v| m.max(v.abs()));
+            let (worst, scale) = worst_and_scale(&f, &c);
             assert!(
                 worst <= 1e-6 * scale,
                 "var {i}: gradients differ by {worst}"

@@ -453,6 +453,7 @@ impl CustomOp3 for LayerNormBackward {
 #[cfg(test)]
 mod tests {
     use super::*;
+    use crate::model::test_support::{weighted_sum, worst_and_scale};
     use candle::{Device, Var};
 
     /// max |a − b| / max |b|: the difference relative to the tensor's scale (entries near 0
@@ -460,15 +461,8 @@ mod tests {
     fn rel_diff(a: &Tensor, b: &Tensor) -> f32 {
         let a = a.flatten_all().unwrap().to_vec1::<f32>().unwrap();
         let b = b.flatten_all().unwrap().to_vec1::<f32>().unwrap();
-        assert_eq!(a.len(), b.len());
-        let scale = b
-            .iter()
-            .fold(0f32, |m, v| m.max(v.abs()))
-            .max(f32::MIN_POSITIVE);
-        a.iter()
-            .zip(&b)
-            .map(|(a, b)| (a - b).abs() / scale)
-            .fold(0f32, f32::max)
+        let (worst, scale) = worst_and_scale(&a, &b);
+        worst / scale.max(f32::MIN_POSITIVE)
     }
 
     fn var(shape: &[usize], seed: u64) -> Var {
@@ -478,14 +472,6 @@ mod tests {
             .map(|i| (((i as u64 * 2654435761 + seed * 97) % 1000) as f32 / 500.0) - 1.0)
             .collect();
         Var::from_tensor(&Tensor::from_vec(vals, shape, &dev).unwrap()).unwrap()
-    }
-
-    /// A loss that weighs every output differently, so every gradient entry differs.
-    fn weighted_sum(y: &Tensor) -> Tensor {
-        let n = y.elem_count();
-        let w: Vec<f32> = (0..n).map(|i| 0.5 + (i % 7) as f32 * 0.25).collect();
-        let w = Tensor::from_vec(w, y.shape(), y.device()).unwrap();
-        (y * w).unwrap().sum_all().unwrap()
     }
 
     /// `fused` and `composed` agree in value (to `value_tol` of their scale), and the gradients

@@ -235,6 +235,7 @@ impl CustomOp3 for LinearOp {
 #[cfg(test)]
 mod tests {
     use super::*;
+    use crate::model::test_support::worst_and_scale;
     use candle::{Device, Var};
 
     /// Both ways of computing a product — rows × weightᵀ, and (weight × rowsᵀ)ᵀ for a few rows
@@ -275,12 +276,7 @@ mod tests {
                 let ((y1, g1), (y2, g2)) = (run(&ours), run(&theirs));
                 let close = |a: &Tensor, b: &Tensor, what: &str| {
                     let (a, b) = (a.to_vec1::<f32>().unwrap(), b.to_vec1::<f32>().unwrap());
-                    let d = a
-                        .iter()
-                        .zip(&b)
-                        .map(|(a, b)| (a - b).abs())
-                        .fold(0f32, f32::max);
-                    let s = b.iter().fold(0f32, |m, v| m.max(v.abs()));
+                    let (d, s) = worst_and_scale(&a, &b);
                     assert!(
                         s > 0.0 && d <= 1e-5 * s,
                         "{what} at {rows} rows (bias {with_bias}): {d} of {s}"

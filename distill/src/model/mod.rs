@@ -30,6 +30,8 @@ mod init;
 mod knowledge;
 mod layers;
 mod linear;
+#[cfg(test)]
+mod test_support;
 mod timing;
 mod vector_math;
 
