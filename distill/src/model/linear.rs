@@ -12,14 +12,17 @@ use candle::{CpuStorage, CustomOp2, CustomOp3, DType, Layout, Module, Result, Sh
 use super::fused::{kernels, slice, ColumnSum, Kernels};
 
 /// Below this many rows, and for at least [`TRANSPOSED_MIN_OUTPUTS`] outputs, `x · wᵀ` is
-/// computed as `(w · xᵀ)ᵀ`. gemm's AVX-512 kernel works on 64 rows at a time, so a product of
-/// a few rows (the global encoder's nodes in a decision step at batch 1) wasted most of it;
-/// transposed, the rows are the weight's outputs and the few inputs the columns. Measured at
-/// batch 1 (issue 15): paper-l (768 outputs) +25–30 % decision steps/s, paper-b (384) +9 %,
-/// paper-m (256) even, paper-s (128) −6 to −15 %; hence both bounds. gemm writes the result
-/// through strides, so either way it lands as `[rows, out]`.
-const SMALL_PRODUCT_ROWS: usize = 32;
-const TRANSPOSED_MIN_OUTPUTS: usize = 384;
+/// computed as `(w · xᵀ)ᵀ`. Written `[rows, out]` directly, gemm packs the whole weight into
+/// its kernel's layout at every call, which for a few rows costs more than the product (a
+/// third of a paper-l decision step at batch 1); transposed, the weight is read in place and
+/// only the few input rows are packed. The result lands in a scratch `[out, rows]` and is
+/// transposed into place with the bias ([`transpose_adding_bias`]). Measured at batch 1
+/// (issue 15, `icod bench infer`, decision steps/s): raising the bound from 32 to 64 rows, so
+/// that the panorama's 36 views and the local encoder's 38 tokens take this path, gave paper-l
+/// 9.7 → 13.5 and paper-b 36.7 → 41; 128 rows was no better; lowering the width bound from 384
+/// to 128 once the transpose was tiled gave paper-m and paper-s +5–10 %.
+const SMALL_PRODUCT_ROWS: usize = 64;
+const TRANSPOSED_MIN_OUTPUTS: usize = 128;
 
 /// `x · wᵀ + b` over the last dimension; variables `weight [out, in]` and `bias [out]`, as
 /// `candle_nn::Linear` computes them. One 2-D product over all rows of `x`: candle_nn's version
@@ -34,6 +37,11 @@ pub struct Linear {
 impl Linear {
     pub fn new(weight: Tensor, bias: Option<Tensor>) -> Self {
         Self { weight, bias }
+    }
+
+    /// `[out, in]`.
+    pub fn weight(&self) -> &Tensor {
+        &self.weight
     }
 }
 
@@ -58,6 +66,116 @@ impl Module for Linear {
 }
 
 struct LinearOp;
+
+/// `dst [rows, out] = scratchᵀ + bias`, from `scratch [out, rows]`, in 8 × 8 tiles. A plain
+/// element-by-element transpose wrote with a stride of `out` floats and cost as much as the
+/// product itself for paper-s at batch 1 (9 % of a decision step); a full tile is transposed
+/// in registers when the CPU has AVX. Either way each value is one addition, so both paths
+/// compute the same bits.
+fn transpose_adding_bias(
+    scratch: &[f32],
+    rows: usize,
+    out: usize,
+    bias: Option<&[f32]>,
+    dst: &mut [f32],
+) {
+    const T: usize = 8;
+    assert!(scratch.len() >= rows * out && dst.len() >= rows * out);
+    assert!(bias.is_none_or(|b| b.len() >= out));
+    #[cfg(target_arch = "x86_64")]
+    let avx = std::is_x86_feature_detected!("avx");
+    // Tile starts: every 8, the last one moved back to end at `n` when n ≥ 8 (tiles then
+    // overlap, writing the same values twice, so every tile is a full one).
+    let starts = |n: usize| {
+        (0..n)
+            .step_by(T)
+            .map(move |s| if n >= T { s.min(n - T) } else { s })
+    };
+    for o0 in starts(out) {
+        let ow = T.min(out - o0);
+        for r0 in starts(rows) {
+            let rw = T.min(rows - r0);
+            #[cfg(target_arch = "x86_64")]
+            if avx && ow == T && rw == T {
+                // SAFETY: the CPU has AVX; the tile's eight columns of eight floats in
+                // `scratch`, its eight rows in `dst` and `bias[o0..o0 + 8]` are in bounds
+                // (asserted lengths, o0 + 8 ≤ out, r0 + 8 ≤ rows).
+                unsafe {
+                    transpose_tile_avx(
+                        scratch.as_ptr().add(o0 * rows + r0),
+                        rows,
+                        dst.as_mut_ptr().add(r0 * out + o0),
+                        out,
+                        bias.map(|b| b.as_ptr().add(o0)),
+                    )
+                };
+                continue;
+            }
+            for i in 0..rw {
+                let start = (r0 + i) * out + o0;
+                for (j, y) in dst[start..start + ow].iter_mut().enumerate() {
+                    let v = scratch[(o0 + j) * rows + r0 + i];
+                    *y = match bias {
+                        Some(b) => v + b[o0 + j],
+                        None => v,
+                    };
+                }
+            }
+        }
+    }
+}
+
+/// One 8 × 8 tile: `dst[i·dst_stride + j] = src[j·src_stride + i] (+ bias[j])`, by the usual
+/// unpack / shuffle / lane-permute sequence.
+///
+/// # Safety
+/// The CPU has AVX; `src` holds 8 rows of 8 floats `src_stride` apart, `dst` 8 rows of 8 floats
+/// `dst_stride` apart, `bias` (if any) 8 floats.
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx")]
+unsafe fn transpose_tile_avx(
+    src: *const f32,
+    src_stride: usize,
+    dst: *mut f32,
+    dst_stride: usize,
+    bias: Option<*const f32>,
+) {
+    use std::arch::x86_64::*;
+    let r: [__m256; 8] = std::array::from_fn(|j| _mm256_loadu_ps(src.add(j * src_stride)));
+    let t0 = _mm256_unpacklo_ps(r[0], r[1]);
+    let t1 = _mm256_unpackhi_ps(r[0], r[1]);
+    let t2 = _mm256_unpacklo_ps(r[2], r[3]);
+    let t3 = _mm256_unpackhi_ps(r[2], r[3]);
+    let t4 = _mm256_unpacklo_ps(r[4], r[5]);
+    let t5 = _mm256_unpackhi_ps(r[4], r[5]);
+    let t6 = _mm256_unpacklo_ps(r[6], r[7]);
+    let t7 = _mm256_unpackhi_ps(r[6], r[7]);
+    let u0 = _mm256_shuffle_ps::<0x44>(t0, t2);
+    let u1 = _mm256_shuffle_ps::<0xEE>(t0, t2);
+    let u2 = _mm256_shuffle_ps::<0x44>(t1, t3);
+    let u3 = _mm256_shuffle_ps::<0xEE>(t1, t3);
+    let u4 = _mm256_shuffle_ps::<0x44>(t4, t6);
+    let u5 = _mm256_shuffle_ps::<0xEE>(t4, t6);
+    let u6 = _mm256_shuffle_ps::<0x44>(t5, t7);
+    let u7 = _mm256_shuffle_ps::<0xEE>(t5, t7);
+    let rows = [
+        _mm256_permute2f128_ps::<0x20>(u0, u4),
+        _mm256_permute2f128_ps::<0x20>(u1, u5),
+        _mm256_permute2f128_ps::<0x20>(u2, u6),
+        _mm256_permute2f128_ps::<0x20>(u3, u7),
+        _mm256_permute2f128_ps::<0x31>(u0, u4),
+        _mm256_permute2f128_ps::<0x31>(u1, u5),
+        _mm256_permute2f128_ps::<0x31>(u2, u6),
+        _mm256_permute2f128_ps::<0x31>(u3, u7),
+    ];
+    for (i, row) in rows.into_iter().enumerate() {
+        let row = match bias {
+            Some(b) => _mm256_add_ps(row, _mm256_loadu_ps(b)),
+            None => row,
+        };
+        _mm256_storeu_ps(dst.add(i * dst_stride), row);
+    }
+}
 
 impl LinearOp {
     /// `x [rows, inp] · w [out, inp]ᵀ (+ b [out])` as a `[rows, out]` row-major vector.
@@ -127,11 +245,8 @@ impl LinearOp {
                     false,
                     parallelism,
                 );
-                for (o, column) in scratch.chunks_exact(rows).enumerate() {
-                    for (r, v) in column.iter().enumerate() {
-                        dst[r * out + o] = *v;
-                    }
-                }
+                transpose_adding_bias(&scratch, rows, out, bias, &mut dst);
+                return Ok((CpuStorage::F32(dst), Shape::from((rows, out))));
             } else {
                 // dst [rows, out] = x · wᵀ: element (k, o) of wᵀ is w[o·inp + k].
                 gemm::gemm(
@@ -244,14 +359,15 @@ mod tests {
     #[test]
     fn linear_matches_candle_nn_for_few_and_many_rows_with_and_without_bias() {
         let dev = Device::Cpu;
-        let out = TRANSPOSED_MIN_OUTPUTS;
+        // Not a multiple of the transpose's 8 × 8 tiles, so its overlapping last tiles run too.
+        let out = TRANSPOSED_MIN_OUTPUTS + 3;
         let w = Var::randn(0f32, 0.1, (out, 24), &dev).unwrap();
         let b = Var::randn(0f32, 0.1, out, &dev).unwrap();
         for with_bias in [true, false] {
             let bias = with_bias.then(|| b.as_tensor().clone());
             let ours = Linear::new(w.as_tensor().clone(), bias.clone());
             let theirs = candle_nn::Linear::new(w.as_tensor().clone(), bias);
-            for rows in [3, SMALL_PRODUCT_ROWS + 5] {
+            for rows in [3, 13, SMALL_PRODUCT_ROWS + 5] {
                 let x = Var::randn(0f32, 1.0, (1, rows, 24), &dev).unwrap();
                 let target = Tensor::randn(0f32, 1.0, (1, rows, out), &dev).unwrap();
                 let vars: Vec<&Var> = if with_bias {
@@ -285,6 +401,34 @@ mod tests {
                 close(&y1, &y2, "output");
                 for (i, (a, b)) in g1.iter().zip(&g2).enumerate() {
                     close(a, b, &format!("gradient {i}"));
+                }
+            }
+        }
+    }
+
+    /// The tiled transpose (register tiles, overlapping last tiles, the scalar path for fewer
+    /// than 8 rows or outputs) writes exactly `scratch[o, r] (+ bias[o])` at `dst[r, o]`.
+    #[test]
+    fn transpose_adding_bias_is_the_plain_transpose_bit_for_bit() {
+        for rows in [1, 5, 8, 9, 16, 21] {
+            for out in [1, 7, 8, 12, 24, 27] {
+                let scratch: Vec<f32> = (0..rows * out).map(|i| i as f32 * 0.37 - 3.0).collect();
+                let bias: Vec<f32> = (0..out).map(|o| 0.01 * o as f32 - 0.05).collect();
+                for with_bias in [false, true] {
+                    let b = with_bias.then_some(bias.as_slice());
+                    let mut dst = vec![f32::NAN; rows * out];
+                    transpose_adding_bias(&scratch, rows, out, b, &mut dst);
+                    for r in 0..rows {
+                        for o in 0..out {
+                            let v = scratch[o * rows + r];
+                            let want = if with_bias { v + bias[o] } else { v };
+                            assert_eq!(
+                                dst[r * out + o].to_bits(),
+                                want.to_bits(),
+                                "[{r}, {o}] of {rows} × {out} (bias {with_bias})"
+                            );
+                        }
+                    }
                 }
             }
         }
