@@ -1,13 +1,15 @@
 //! The agent: five meta-ability modules (Sec. 3.2) and their per-step inputs and outputs.
 
-use candle::{bail, DType, Device, Module, Result, Tensor, D};
+use std::sync::{Arc, Mutex};
+
+use candle::{bail, DType, Device, Module, Result, Tensor, TensorId, D};
 use candle_nn::{VarBuilder, VarMap};
 use rand::RngCore;
 
 use super::knowledge::{AbilityKnowledge, DecisionKnowledge, MetaKnowledge};
 use super::layers::{
-    dropout, key_bias, linear, CrossLayer, CrossOut, Embedding, LayerNorm, Linear, PredictionHead,
-    SelfLayer,
+    dropout, key_bias, linear, CrossLayer, CrossOut, Embedding, KeyValues, LayerNorm, Linear,
+    PredictionHead, SelfLayer,
 };
 use super::MASKED_LOGIT;
 use icod_api::agent::AgentConfig;
@@ -55,9 +57,72 @@ pub struct TextEncoding {
     pub attn: Tensor,
     /// Real tokens `[B, L]` u8.
     pub mask: Tensor,
+    /// The cross-modal layers' keys and values of `hidden`, filled by the first decision.
+    cross_keys: CrossKeyCache,
+}
+
+/// Keys and values of F_I for each cross-modal layer that has attended to it. The instruction
+/// is fixed for an episode, so projecting it again at every decision (six layers, two
+/// projections each) repeated the same products; at batch 1 they were most of the global
+/// encoder's work. Shared by clones; an entry is used only for the same layer (its key weight)
+/// and the same `hidden` tensor, so a rebuilt encoding never sees stale keys.
+#[derive(Debug, Clone, Default)]
+struct CrossKeyCache(Arc<Mutex<Vec<CachedKeys>>>);
+
+#[derive(Debug, Clone)]
+struct CachedKeys {
+    layer: TensorId,
+    hidden: TensorId,
+    keys: KeyValues,
 }
 
 impl TextEncoding {
+    pub fn new(hidden: Tensor, attn: Tensor, mask: Tensor) -> Self {
+        Self {
+            hidden,
+            attn,
+            mask,
+            cross_keys: CrossKeyCache::default(),
+        }
+    }
+
+    /// The batch elements `rows` (u32/i64 indices), keys already projected included.
+    pub fn select_rows(&self, rows: &Tensor) -> Result<Self> {
+        let selected = Self::new(
+            self.hidden.index_select(rows, 0)?,
+            self.attn.index_select(rows, 0)?,
+            self.mask.index_select(rows, 0)?,
+        );
+        let cached = self.cross_keys.0.lock().expect("cache lock").clone();
+        let mut moved = Vec::with_capacity(cached.len());
+        for entry in cached.iter().filter(|e| e.hidden == self.hidden.id()) {
+            moved.push(CachedKeys {
+                layer: entry.layer,
+                hidden: selected.hidden.id(),
+                keys: entry.keys.select_rows(rows)?,
+            });
+        }
+        *selected.cross_keys.0.lock().expect("cache lock") = moved;
+        Ok(selected)
+    }
+
+    /// This layer's cross-attention keys and values of F_I, projected on first use.
+    fn keys_for(&self, layer: &CrossLayer) -> Result<KeyValues> {
+        let id = layer.cross().key_weight_id();
+        let mut cache = self.cross_keys.0.lock().expect("cache lock");
+        let hidden = self.hidden.id();
+        if let Some(hit) = cache.iter().find(|e| e.layer == id && e.hidden == hidden) {
+            return Ok(hit.keys.clone());
+        }
+        let keys = layer.cross().keys_values(&self.hidden)?;
+        cache.push(CachedKeys {
+            layer: id,
+            hidden,
+            keys: keys.clone(),
+        });
+        Ok(keys)
+    }
+
     pub fn knowledge(&self) -> AbilityKnowledge {
         AbilityKnowledge {
             hidden: self.hidden.clone(),
@@ -199,11 +264,11 @@ impl TextEncoder {
             x = y;
             attn = Some(p);
         }
-        Ok(TextEncoding {
-            hidden: x,
-            attn: attn.expect("validated: text_layers >= 1"),
+        Ok(TextEncoding::new(
+            x,
+            attn.expect("validated: text_layers >= 1"),
             mask,
-        })
+        ))
     }
 }
 
@@ -308,7 +373,8 @@ fn run_cross(
     let text_bias = key_bias(&text.mask)?;
     let mut last = None;
     for layer in layers {
-        let out = layer.forward(&x, &text.hidden, &text_bias, self_bias, train, rng)?;
+        let keys = text.keys_for(layer)?;
+        let out = layer.forward(&x, &keys, &text_bias, self_bias, train, rng)?;
         x = out.hidden.clone();
         last = Some(out);
     }

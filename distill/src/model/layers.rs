@@ -6,7 +6,7 @@
 //! exact GELU through icod's own fused kernels with a backward (`model::fused`), the rest composed of
 //! candle primitives — and draws dropout masks from the caller's RNG.
 
-use candle::{DType, Module, Result, Tensor, D};
+use candle::{DType, Module, Result, Tensor, TensorId, D};
 use candle_nn::{Init, VarBuilder};
 use rand::RngCore;
 
@@ -129,6 +129,25 @@ pub(crate) fn key_bias(mask: &Tensor) -> Result<Tensor> {
     ((m - 1.0)? * -MASK_BIAS)?.unsqueeze(1)?.unsqueeze(1)
 }
 
+/// One layer's keys and values `[B, heads, S, head_dim]`. The cross-attention's come from the
+/// instruction, which does not change during an episode: projected once, they serve every
+/// decision (see [`super::agent::TextEncoding`]).
+#[derive(Debug, Clone)]
+pub(crate) struct KeyValues {
+    pub keys: Tensor,
+    pub values: Tensor,
+}
+
+impl KeyValues {
+    /// The batch elements `rows` (u32/i64 indices) of both.
+    pub(crate) fn select_rows(&self, rows: &Tensor) -> Result<Self> {
+        Ok(Self {
+            keys: self.keys.index_select(rows, 0)?,
+            values: self.values.index_select(rows, 0)?,
+        })
+    }
+}
+
 /// Multi-head attention with residual and LayerNorm (BERT's `BertAttention`, post-LN), the
 /// queries from `x`, keys and values from `kv` (self-attention when `kv` is `x`).
 ///
@@ -172,6 +191,20 @@ impl Attention {
             .contiguous()
     }
 
+    /// The keys and values of `kv [B,S,H]`, split into heads.
+    pub(crate) fn keys_values(&self, kv: &Tensor) -> Result<KeyValues> {
+        Ok(KeyValues {
+            keys: self.split(&self.key.forward(kv)?)?,
+            values: self.split(&self.value.forward(kv)?)?,
+        })
+    }
+
+    /// Identifies this layer's key projection: keys cached for one layer are never handed to
+    /// another (of the same agent or of a teacher).
+    pub(crate) fn key_weight_id(&self) -> TensorId {
+        self.key.weight().id()
+    }
+
     /// `x [B,T,H]`, `kv [B,S,H]`, `bias` broadcastable to `[B,heads,T,S]` (key mask and, for
     /// the global map, the distance bias). Returns the new states `[B,T,H]` and the attention
     /// probabilities `[B,heads,T,S]` (before dropout).
@@ -183,10 +216,21 @@ impl Attention {
         train: bool,
         rng: &mut dyn RngCore,
     ) -> Result<(Tensor, Tensor)> {
+        self.attend(x, &self.keys_values(kv)?, bias, train, rng)
+    }
+
+    /// [`Self::forward`] with the keys and values already projected.
+    pub(crate) fn attend(
+        &self,
+        x: &Tensor,
+        kv: &KeyValues,
+        bias: &Tensor,
+        train: bool,
+        rng: &mut dyn RngCore,
+    ) -> Result<(Tensor, Tensor)> {
         let (b, t, h) = x.dims3()?;
         let q = self.split(&self.query.forward(x)?)?;
-        let k = self.split(&self.key.forward(kv)?)?;
-        let v = self.split(&self.value.forward(kv)?)?;
+        let (k, v) = (&kv.keys, &kv.values);
         let scores = q.matmul(&k.t()?)?;
         let probs = super::attention_softmax::attention_softmax(
             &scores,
@@ -194,7 +238,7 @@ impl Attention {
             bias,
         )?;
         let ctx = dropout(&probs, self.attn_dropout, train, rng)?
-            .matmul(&v)?
+            .matmul(v)?
             .transpose(1, 2)?
             .contiguous()?
             .reshape((b, t, h))?;
@@ -333,17 +377,18 @@ impl CrossLayer {
         &self.cross
     }
 
-    #[allow(clippy::too_many_arguments)]
+    /// `text`: the instruction's keys and values for this layer's cross-attention
+    /// (`self.cross().keys_values(F_I)`).
     pub(crate) fn forward(
         &self,
         x: &Tensor,
-        text: &Tensor,
+        text: &KeyValues,
         text_bias: &Tensor,
         self_bias: &Tensor,
         train: bool,
         rng: &mut dyn RngCore,
     ) -> Result<CrossOut> {
-        let (x, cross_attn) = self.cross.forward(x, text, text_bias, train, rng)?;
+        let (x, cross_attn) = self.cross.attend(x, text, text_bias, train, rng)?;
         let (x, self_attn) = self.attention.forward(&x, &x, self_bias, train, rng)?;
         Ok(CrossOut {
             hidden: self.ffn.forward(&x, train, rng)?,

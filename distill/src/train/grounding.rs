@@ -237,11 +237,11 @@ pub fn grounding_grads(
 ) -> Result<GroundingStep> {
     let batch = Batch::new(agent, dataset, episodes, true, rng)?;
     let text_in = Var::from_tensor(&batch.text.hidden.detach())?;
-    let text = TextEncoding {
-        hidden: text_in.as_tensor().clone(),
-        attn: batch.text.attn.detach(),
-        mask: batch.text.mask.clone(),
-    };
+    let text = TextEncoding::new(
+        text_in.as_tensor().clone(),
+        batch.text.attn.detach(),
+        batch.text.mask.clone(),
+    );
     let mut accumulated: Vec<Var> = vars.to_vec();
     accumulated.push(text_in.clone());
     let shard_views = split(&batch.views, shards);

@@ -276,10 +276,6 @@ pub(crate) fn text_batch(
     ))
 }
 
-fn select_rows(t: &Tensor, rows: &Tensor) -> Result<Tensor> {
-    t.index_select(rows, 0)
-}
-
 /// The dataset's view features, or an error naming the dataset: agents cannot run without.
 pub(crate) fn features_of(dataset: &Dataset) -> Result<&FeatureStore> {
     dataset.features().ok_or_else(|| {
@@ -346,11 +342,11 @@ pub fn rollout(
             &dev,
         )?;
         let text = agent.encode_text(&ids, &mask, train_mode(k), rng)?;
-        texts_all.push(TextEncoding {
-            hidden: carried(k, text.hidden),
-            attn: carried(k, text.attn),
-            mask: text.mask,
-        });
+        texts_all.push(TextEncoding::new(
+            carried(k, text.hidden),
+            carried(k, text.attn),
+            text.mask,
+        ));
         memories.push(AgentMemory {
             bank: Vec::new(),
             mem: agent.initial_mem(bsz, &dev)?,
@@ -447,11 +443,7 @@ pub fn rollout(
             let text = if a == bsz {
                 texts_all[k].clone()
             } else {
-                TextEncoding {
-                    hidden: select_rows(&texts_all[k].hidden, &rows)?,
-                    attn: select_rows(&texts_all[k].attn, &rows)?,
-                    mask: select_rows(&texts_all[k].mask, &rows)?,
-                }
+                texts_all[k].select_rows(&rows)?
             };
             let out = agent.step(&text, &pano, &graph_in, train_mode(k), rng)?;
             let memory = &mut memories[k];
