@@ -1,16 +1,16 @@
 //! The agent: five meta-ability modules (Sec. 3.2) and their per-step inputs and outputs.
 
-use std::sync::{Arc, Mutex};
-
-use candle::{bail, DType, Device, Module, Result, Tensor, TensorId, D};
+use candle::{bail, DType, Device, Module, Result, Tensor, D};
 use candle_nn::{VarBuilder, VarMap};
 use rand::RngCore;
 
 use super::knowledge::{AbilityKnowledge, DecisionKnowledge, MetaKnowledge};
 use super::layers::{
-    dropout, key_bias, linear, CrossLayer, CrossOut, Embedding, KeyValues, LayerNorm, Linear,
-    PredictionHead, SelfLayer,
+    as_mask, check_dims, dropout, key_bias, linear, CrossLayer, CrossOut, Embedding, LayerNorm,
+    Linear, PredictionHead,
 };
+use super::text::{TextEncoder, TextEncoding};
+use super::visual::{PanoEncoder, PanoEncoding, PanoInput};
 use super::MASKED_LOGIT;
 use icod_api::agent::AgentConfig;
 
@@ -23,11 +23,6 @@ const TOKEN_TYPES: usize = 4;
 /// [STOP] and [MEM] precede the views/nodes in both cross-modal encoders.
 const SPECIAL: usize = 2;
 
-/// Normalises a mask of any dtype (u8, u32, i64, f32…) to u8: nonzero = 1.
-fn as_mask(m: &Tensor) -> Result<Tensor> {
-    m.ne(0f64)
-}
-
 fn ones_mask(b: usize, n: usize, dev: &Device) -> Result<Tensor> {
     Tensor::ones((b, n), DType::U8, dev)
 }
@@ -39,126 +34,6 @@ fn drop_mem_score(scores: &Tensor, k: usize) -> Result<Tensor> {
         &[&scores.narrow(1, 0, 1)?, &scores.narrow(1, SPECIAL, k)?],
         1,
     )
-}
-
-fn check_dims(what: &str, t: &Tensor, want: &[usize]) -> Result<()> {
-    if t.dims() != want {
-        bail!("{what}: expected shape {want:?}, got {:?}", t.dims())
-    }
-    Ok(())
-}
-
-/// The instruction's encoding, computed once per episode by [`Agent::encode_text`].
-#[derive(Debug, Clone)]
-pub struct TextEncoding {
-    /// F_I, `[B, L, hidden]`.
-    pub hidden: Tensor,
-    /// Last layer's self-attention `[B, heads, L, L]`.
-    pub attn: Tensor,
-    /// Real tokens `[B, L]` u8.
-    pub mask: Tensor,
-    /// The cross-modal layers' keys and values of `hidden`, filled by the first decision.
-    cross_keys: CrossKeyCache,
-}
-
-/// Keys and values of F_I for each cross-modal layer that has attended to it. The instruction
-/// is fixed for an episode, so projecting it again at every decision (six layers, two
-/// projections each) repeated the same products; at batch 1 they were most of the global
-/// encoder's work. Shared by clones; an entry is used only for the same layer (its key weight)
-/// and the same `hidden` tensor, so a rebuilt encoding never sees stale keys.
-#[derive(Debug, Clone, Default)]
-struct CrossKeyCache(Arc<Mutex<Vec<CachedKeys>>>);
-
-#[derive(Debug, Clone)]
-struct CachedKeys {
-    layer: TensorId,
-    hidden: TensorId,
-    keys: KeyValues,
-}
-
-impl TextEncoding {
-    pub fn new(hidden: Tensor, attn: Tensor, mask: Tensor) -> Self {
-        Self {
-            hidden,
-            attn,
-            mask,
-            cross_keys: CrossKeyCache::default(),
-        }
-    }
-
-    /// The batch elements `rows` (u32/i64 indices), keys already projected included.
-    pub fn select_rows(&self, rows: &Tensor) -> Result<Self> {
-        let selected = Self::new(
-            self.hidden.index_select(rows, 0)?,
-            self.attn.index_select(rows, 0)?,
-            self.mask.index_select(rows, 0)?,
-        );
-        let cached = self.cross_keys.0.lock().expect("cache lock").clone();
-        let mut moved = Vec::with_capacity(cached.len());
-        for entry in cached.iter().filter(|e| e.hidden == self.hidden.id()) {
-            moved.push(CachedKeys {
-                layer: entry.layer,
-                hidden: selected.hidden.id(),
-                keys: entry.keys.select_rows(rows)?,
-            });
-        }
-        *selected.cross_keys.0.lock().expect("cache lock") = moved;
-        Ok(selected)
-    }
-
-    /// This layer's cross-attention keys and values of F_I, projected on first use.
-    fn keys_for(&self, layer: &CrossLayer) -> Result<KeyValues> {
-        let id = layer.cross().key_weight_id();
-        let mut cache = self.cross_keys.0.lock().expect("cache lock");
-        let hidden = self.hidden.id();
-        if let Some(hit) = cache.iter().find(|e| e.layer == id && e.hidden == hidden) {
-            return Ok(hit.keys.clone());
-        }
-        let keys = layer.cross().keys_values(&self.hidden)?;
-        cache.push(CachedKeys {
-            layer: id,
-            hidden,
-            keys: keys.clone(),
-        });
-        Ok(keys)
-    }
-
-    pub fn knowledge(&self) -> AbilityKnowledge {
-        AbilityKnowledge {
-            hidden: self.hidden.clone(),
-            attn: self.attn.clone(),
-            cross_attn: None,
-            mask: self.mask.clone(),
-        }
-    }
-}
-
-/// One panoramic observation per batch element.
-#[derive(Debug, Clone)]
-pub struct PanoInput {
-    /// View features `[B, V, feat_dim]` f32 (R2R: V = 36, 12 headings × 3 elevations).
-    pub feats: Tensor,
-    /// Angle features `[B, V, angle_dim]` f32, relative to the agent's heading, e.g.
-    /// (sin θ, cos θ, sin φ, cos φ).
-    pub angles: Tensor,
-    /// Real views `[B, V]` (nonzero = real; 0 pads a shorter panorama).
-    pub mask: Tensor,
-}
-
-/// The panorama encoder's output (the visual ability).
-#[derive(Debug, Clone)]
-pub struct PanoEncoding {
-    /// F_v, per-view embeddings `[B, V, hidden]`. The caller averages the views that see an
-    /// unvisited node into that node's embedding.
-    pub embeds: Tensor,
-    /// GAA pooling of the views `[B, hidden]`: the current node's embedding once visited.
-    pub pooled: Tensor,
-    /// Last layer's self-attention `[B, heads, V, V]`.
-    pub attn: Tensor,
-    /// Real views `[B, V]` u8.
-    pub mask: Tensor,
-    /// The input angles `[B, V, angle_dim]`, reused by the local encoder.
-    pub angles: Tensor,
 }
 
 /// The topological map and memory of one step, built by the caller from earlier encodings.
@@ -199,158 +74,6 @@ pub struct StepOutput {
     /// [MEM] for the next step `[B, hidden]`.
     pub new_mem: Tensor,
     pub knowledge: MetaKnowledge,
-}
-
-/// Word + position embeddings → LayerNorm → `text_layers` transformer layers (Sec. 3.2, Eq. 4:
-/// F_I = χ_RoBERTa(φ_i(I) + φ_ip(P_I))). Variables under `text.`.
-#[derive(Debug, Clone)]
-struct TextEncoder {
-    words: Embedding,
-    positions: Embedding,
-    norm: LayerNorm,
-    layers: Vec<SelfLayer>,
-    dropout: f32,
-}
-
-impl TextEncoder {
-    fn new(vb: VarBuilder, cfg: &AgentConfig) -> Result<Self> {
-        let e = vb.pp("embeddings");
-        let layers = (0..cfg.text_layers)
-            .map(|i| SelfLayer::new(vb.pp("encoder").pp(format!("layer.{i}")), cfg))
-            .collect::<Result<_>>()?;
-        Ok(Self {
-            words: Embedding::new(cfg.vocab_size, cfg.hidden, e.pp("word_embeddings"))?,
-            positions: Embedding::new(cfg.max_text_len, cfg.hidden, e.pp("position_embeddings"))?,
-            norm: LayerNorm::new(cfg.hidden, cfg.layer_norm_eps, e.pp("LayerNorm"))?,
-            layers,
-            dropout: cfg.dropout,
-        })
-    }
-
-    fn forward(
-        &self,
-        tokens: &Tensor,
-        mask: &Tensor,
-        train: bool,
-        rng: &mut dyn RngCore,
-    ) -> Result<TextEncoding> {
-        let (b, l) = tokens.dims2()?;
-        check_dims("text mask", mask, &[b, l])?;
-        if l == 0 || l > self.positions.rows() {
-            bail!(
-                "instruction length {l} is not in 1..={} (max_text_len)",
-                self.positions.rows()
-            )
-        }
-        let tokens = tokens.to_dtype(DType::U32)?;
-        let top = tokens.flatten_all()?.max(0)?.to_scalar::<u32>()? as usize;
-        if top >= self.words.rows() {
-            bail!(
-                "token id {top} is outside the vocabulary (vocab_size {})",
-                self.words.rows()
-            )
-        }
-        let pos = Tensor::arange(0u32, l as u32, tokens.device())?;
-        let x = self
-            .words
-            .forward(&tokens)?
-            .broadcast_add(&self.positions.forward(&pos)?.unsqueeze(0)?)?;
-        let mut x = dropout(&self.norm.forward(&x)?, self.dropout, train, rng)?;
-        let mask = as_mask(mask)?;
-        let bias = key_bias(&mask)?;
-        let mut attn = None;
-        for layer in &self.layers {
-            let (y, p) = layer.forward(&x, &bias, train, rng)?;
-            x = y;
-            attn = Some(p);
-        }
-        Ok(TextEncoding::new(
-            x,
-            attn.expect("validated: text_layers >= 1"),
-            mask,
-        ))
-    }
-}
-
-/// Views + angles → `pano_layers` transformer layers → F_v, and GAA pooling (Sec. 3.2, Eqs. 2–3
-/// and 8). Input embedding as DUET's `ImageEmbeddings`: LN(φ_v(V)) + LN(φ_vp(γ)) → LN.
-/// Variables under `visual.`.
-#[derive(Debug, Clone)]
-struct PanoEncoder {
-    img: Linear,
-    img_norm: LayerNorm,
-    ang: Linear,
-    ang_norm: LayerNorm,
-    norm: LayerNorm,
-    layers: Vec<SelfLayer>,
-    /// GOAT's Global Adaptive Aggregation: a learned score per view, softmax over real views,
-    /// weighted sum (DUET averages; the score makes the pooling learnable). No bias: it would
-    /// shift every view's score alike.
-    gaa: Linear,
-    dropout: f32,
-    feat_dim: usize,
-    angle_dim: usize,
-}
-
-impl PanoEncoder {
-    fn new(vb: VarBuilder, cfg: &AgentConfig) -> Result<Self> {
-        let (h, eps) = (cfg.hidden, cfg.layer_norm_eps);
-        let e = vb.pp("embeddings");
-        let layers = (0..cfg.pano_layers)
-            .map(|i| SelfLayer::new(vb.pp("encoder").pp(format!("layer.{i}")), cfg))
-            .collect::<Result<_>>()?;
-        Ok(Self {
-            img: linear(cfg.feat_dim, h, true, e.pp("img_linear"))?,
-            img_norm: LayerNorm::new(h, eps, e.pp("img_LayerNorm"))?,
-            ang: linear(cfg.angle_dim, h, true, e.pp("ang_linear"))?,
-            ang_norm: LayerNorm::new(h, eps, e.pp("ang_LayerNorm"))?,
-            norm: LayerNorm::new(h, eps, e.pp("LayerNorm"))?,
-            layers,
-            gaa: linear(h, 1, false, vb.pp("gaa"))?,
-            dropout: cfg.dropout,
-            feat_dim: cfg.feat_dim,
-            angle_dim: cfg.angle_dim,
-        })
-    }
-
-    fn forward(
-        &self,
-        pano: &PanoInput,
-        train: bool,
-        rng: &mut dyn RngCore,
-    ) -> Result<PanoEncoding> {
-        let (b, v, f) = pano.feats.dims3()?;
-        if f != self.feat_dim {
-            bail!(
-                "view features have width {f}, the model expects feat_dim {}",
-                self.feat_dim
-            )
-        }
-        check_dims("view angles", &pano.angles, &[b, v, self.angle_dim])?;
-        check_dims("view mask", &pano.mask, &[b, v])?;
-        let x = (self.img_norm.forward(&self.img.forward(&pano.feats)?)?
-            + self.ang_norm.forward(&self.ang.forward(&pano.angles)?)?)?;
-        let mut x = dropout(&self.norm.forward(&x)?, self.dropout, train, rng)?;
-        let mask = as_mask(&pano.mask)?;
-        let bias = key_bias(&mask)?;
-        let mut attn = None;
-        for layer in &self.layers {
-            let (y, p) = layer.forward(&x, &bias, train, rng)?;
-            x = y;
-            attn = Some(p);
-        }
-        let scores = self.gaa.forward(&x)?.squeeze(D::Minus1)?;
-        let scores = scores.broadcast_add(&bias.squeeze(1)?.squeeze(1)?)?;
-        let weights = super::fused::softmax_last_dim(&scores)?;
-        let pooled = weights.unsqueeze(1)?.matmul(&x)?.squeeze(1)?;
-        Ok(PanoEncoding {
-            embeds: x,
-            pooled,
-            attn: attn.expect("validated: pano_layers >= 1"),
-            mask,
-            angles: pano.angles.clone(),
-        })
-    }
 }
 
 /// The output of a cross-modal encoder before its head.

@@ -23,6 +23,19 @@ pub(crate) const MASK_BIAS: f64 = -1e9;
 // every one of them from a seeded RNG. Loading a checkpoint ignores the hint.
 const ZERO: Init = Init::Const(0.0);
 
+/// Normalises a mask of any dtype (u8, u32, i64, f32…) to u8: nonzero = 1.
+pub(crate) fn as_mask(m: &Tensor) -> Result<Tensor> {
+    m.ne(0f64)
+}
+
+/// An input's shape, or an error naming the input and both shapes.
+pub(crate) fn check_dims(what: &str, t: &Tensor, want: &[usize]) -> Result<()> {
+    if t.dims() != want {
+        candle::bail!("{what}: expected shape {want:?}, got {:?}", t.dims())
+    }
+    Ok(())
+}
+
 pub(crate) fn linear(inp: usize, out: usize, bias: bool, vb: VarBuilder) -> Result<Linear> {
     let w = vb.get_with_hints((out, inp), "weight", ZERO)?;
     let b = if bias {
@@ -131,7 +144,7 @@ pub(crate) fn key_bias(mask: &Tensor) -> Result<Tensor> {
 
 /// One layer's keys and values `[B, heads, S, head_dim]`. The cross-attention's come from the
 /// instruction, which does not change during an episode: projected once, they serve every
-/// decision (see [`super::agent::TextEncoding`]).
+/// decision (see [`super::text::TextEncoding`]).
 #[derive(Debug, Clone)]
 pub(crate) struct KeyValues {
     pub keys: Tensor,

@@ -32,12 +32,12 @@ mod layers;
 mod linear;
 #[cfg(test)]
 mod test_support;
+mod text;
 mod timing;
 mod vector_math;
+mod visual;
 
-pub use agent::{
-    Agent, GraphInput, GroundingScores, PanoEncoding, PanoInput, StepOutput, TextEncoding,
-};
+pub use agent::{Agent, GraphInput, GroundingScores, StepOutput};
 pub use icod_api::agent::{
     Activation, AgentConfig, AgentSpec, ConfigError, ModuleCounts, PANO_VIEWS, PRESETS,
 };
@@ -45,7 +45,9 @@ pub use icod_api::agent::{
 pub use icod_api::flops::{flops_per_step, StepShape, PAPER_SETTING};
 pub use init::{init_kind, init_varmap, param_count, param_count_under, InitKind};
 pub use knowledge::{Ability, AbilityKnowledge, DecisionKnowledge, MetaKnowledge};
+pub use text::TextEncoding;
 pub use timing::{steps_per_second, time_steps, StepInputs};
+pub use visual::{PanoEncoding, PanoInput};
 
 /// The logit of an invalid candidate. Finite on purpose: `exp` underflows to exactly 0 in f32,
 /// so its probability is exactly 0, yet `0 · log p` and teacher−student logit differences stay
