@@ -2,6 +2,7 @@
 //! validation. Nothing here trains or talks to the network.
 
 pub mod agent;
+pub mod checkpoint;
 pub mod flops;
 pub mod kd;
 pub mod spec;

@@ -9,6 +9,7 @@ use std::process::Command;
 use std::time::Duration;
 
 use common::*;
+use icod_api::checkpoint::CheckpointKind;
 use icod_api::spec::{ChainSpec, StageKind};
 use icod_api::stage::StageConfig;
 use icod_worker::wire::MetricsReply;
@@ -278,7 +279,7 @@ fn a_stage_whose_worker_is_killed_resumes_on_another_worker() {
     let completed = detail.stages[0].attempt;
     let handed_on: Vec<_> = checkpoints
         .iter()
-        .filter(|c| c.kind == "best" && c.attempt == completed)
+        .filter(|c| c.kind == CheckpointKind::Best && c.attempt == completed)
         .collect();
     let newest = handed_on.last().unwrap_or_else(|| {
         panic!(
@@ -414,7 +415,7 @@ fn start_long_chain(s1_iterations: usize) -> Running {
         &[&log],
         || {
             let cps = rt.block_on(client.stage_checkpoints(&s1)).unwrap();
-            cps.iter().any(|c| c.kind == "resume")
+            cps.iter().any(|c| c.kind == CheckpointKind::Resume)
         },
     );
     Running {
@@ -456,7 +457,7 @@ fn sigterm_uploads_a_resume_checkpoint_and_exits() {
         r.rt.block_on(r.client.stage_checkpoints(&r.s1))
             .unwrap()
             .iter()
-            .filter(|c| c.kind == "resume")
+            .filter(|c| c.kind == CheckpointKind::Resume)
             .count();
     let pid = r.worker.0.id().to_string();
     assert!(Command::new("kill")
@@ -486,7 +487,12 @@ fn sigterm_uploads_a_resume_checkpoint_and_exits() {
     );
     // The stop wrote one more resume checkpoint, uploaded before the exit.
     let after = r.rt.block_on(r.client.stage_checkpoints(&r.s1)).unwrap();
-    let resumes = after.iter().filter(|c| c.kind == "resume").count();
+    let resumes = after
+        .iter()
+        .filter(|c| c.kind == CheckpointKind::Resume)
+        .count();
     assert!(resumes > before, "{before} → {resumes}\n{log}");
-    assert!(after.iter().all(|c| c.kind == "resume" || c.kind == "best"));
+    assert!(after
+        .iter()
+        .all(|c| c.kind == CheckpointKind::Resume || c.kind == CheckpointKind::Best));
 }

@@ -13,6 +13,8 @@ use serde::{Deserialize, Serialize};
 use sha2::{Digest, Sha256};
 use tokio::io::AsyncWriteExt;
 
+use icod_api::checkpoint::CheckpointKind;
+
 use crate::wire::{
     Chain, ChainDetail, ChainPage, ChainWithReport, Checkpoint, Grant, HeartbeatReply,
     MetricsReply, Point, StageOutcome, Worker, WorkerDetail,
@@ -92,24 +94,6 @@ struct ErrorDetail {
     code: String,
     message: String,
     field: Option<String>,
-}
-
-/// Which file of a stage an upload is.
-#[derive(Debug, Clone, Copy, PartialEq, Eq)]
-pub enum UploadKind {
-    Resume,
-    Best,
-    Last,
-}
-
-impl UploadKind {
-    pub fn as_str(self) -> &'static str {
-        match self {
-            UploadKind::Resume => "resume",
-            UploadKind::Best => "best",
-            UploadKind::Last => "last",
-        }
-    }
 }
 
 /// Cheap to clone: the connection pool is shared.
@@ -266,7 +250,7 @@ impl Client {
     pub async fn upload_checkpoint(
         &self,
         lease_id: &str,
-        kind: UploadKind,
+        kind: CheckpointKind,
         model: &str,
         iteration: usize,
         sha256: &str,

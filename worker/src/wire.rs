@@ -1,6 +1,7 @@
 //! The server's replies as the client reads them. Mirrors of `icod-server`'s types, kept here so
 //! a worker does not link the server; unknown fields are ignored, so the server may add some.
 
+use icod_api::checkpoint::CheckpointKind;
 use serde::{Deserialize, Serialize};
 
 /// A registration's answer: the worker's id and the key it sends with every lease verb.
@@ -18,8 +19,7 @@ pub struct Checkpoint {
     pub stage_id: String,
     pub lease_id: String,
     pub attempt: i64,
-    /// `resume`, `best` or `last`.
-    pub kind: String,
+    pub kind: CheckpointKind,
     pub model: String,
     pub sha256: String,
     pub size: i64,

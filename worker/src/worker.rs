@@ -29,11 +29,11 @@ use icod_distill::train::data::open_dataset;
 use icod_distill::train::distill::{can_resume, run_distill, DistillInputs, Mode, StudentInit};
 use icod_distill::train::memory::{peak_rss_mib, reset_peak_rss};
 use icod_distill::train::s1::run_s1;
-use icod_distill::train::{CheckpointKind, MetricPoint, Reporter};
+use icod_distill::train::{CheckpointKind, MetricPoint, Reporter, StageDir};
 use tokio::runtime::Handle;
 use tokio_util::sync::CancellationToken;
 
-use crate::client::{sha256_file, Client, ClientError, ClientResult, UploadKind};
+use crate::client::{sha256_file, Client, ClientError, ClientResult};
 use crate::wire::{Checkpoint, Grant, Point};
 
 /// How a worker finds its server and where it keeps its files.
@@ -255,7 +255,7 @@ struct Job {
 /// A file to upload once the stage has finished.
 struct Output {
     model: String,
-    kind: UploadKind,
+    kind: CheckpointKind,
     /// The iteration it holds the weights of.
     iteration: usize,
     file: PathBuf,
@@ -369,7 +369,7 @@ async fn report(
 async fn upload(
     client: &Client,
     lease: &str,
-    kind: UploadKind,
+    kind: CheckpointKind,
     model: &str,
     iteration: usize,
     file: &Path,
@@ -421,14 +421,17 @@ async fn prepare_and_run(
         let blob = fetch_blob(client, &opts.cache, c, Instant::now() + lease_period)
             .await
             .map_err(runtime)?;
-        let to = dir.join(format!("{}.{}.safetensors", c.model, c.kind));
+        let to = dir.join(c.kind.file_name(&c.model));
         std::fs::copy(&blob, &to).map_err(|e| {
             StageError::Runtime(anyhow::anyhow!("copying to {}: {e}", to.display()))
         })?;
         tracing::info!(model = %c.model, kind = %c.kind, checkpoint = %c.id, iteration = ?c.iteration,
                        "resuming from a checkpoint of attempt {}", c.attempt);
     }
-    let resumed = grant.resume.iter().any(|c| c.kind == "resume");
+    let resumed = grant
+        .resume
+        .iter()
+        .any(|c| c.kind == CheckpointKind::Resume);
     let job = Job {
         kind,
         config,
@@ -508,8 +511,9 @@ fn run_job(job: &Job, reporter: &mut WorkerReporter) -> Result<Vec<Output>, Stag
     match job.kind {
         StageKind::S1 => {
             let cfg = model_config(&job.config.teacher, &job.teacher)?;
-            let resume = job.dir.join(format!("{}.resume.safetensors", job.teacher));
-            let resume = (job.resumed && resume.is_file()).then_some(resume);
+            let resume = StageDir::new(&job.dir)
+                .existing_resume(&job.teacher)
+                .filter(|_| job.resumed);
             let out = run_s1(
                 &job.teacher,
                 &cfg,
@@ -523,13 +527,13 @@ fn run_job(job: &Job, reporter: &mut WorkerReporter) -> Result<Vec<Output>, Stag
             let iterations = settings.iterations;
             let mut outputs = vec![Output {
                 model: job.teacher.clone(),
-                kind: UploadKind::Best,
+                kind: CheckpointKind::Best,
                 iteration: out.best_step.unwrap_or(iterations),
                 file: out.best.unwrap_or_else(|| out.last.clone()),
             }];
             outputs.push(Output {
                 model: job.teacher.clone(),
-                kind: UploadKind::Last,
+                kind: CheckpointKind::Last,
                 iteration: iterations,
                 file: out.last,
             });
@@ -570,14 +574,14 @@ fn run_job(job: &Job, reporter: &mut WorkerReporter) -> Result<Vec<Output>, Stag
                 // dependencies' outputs, and the S3 after an S2 needs the S2's teacher.
                 outputs.push(Output {
                     model: m.name.clone(),
-                    kind: UploadKind::Best,
+                    kind: CheckpointKind::Best,
                     iteration: m.best_step,
                     file: m.output,
                 });
                 if let Some(last) = m.last {
                     outputs.push(Output {
                         model: m.name,
-                        kind: UploadKind::Last,
+                        kind: CheckpointKind::Last,
                         iteration: settings.iterations,
                         file: last,
                     });
@@ -629,7 +633,7 @@ fn report_model_costs(outputs: &[Output], iteration: usize, reporter: &mut Worke
         return;
     }
     let mut points = Vec::new();
-    for o in outputs.iter().filter(|o| o.kind == UploadKind::Best) {
+    for o in outputs.iter().filter(|o| o.kind == CheckpointKind::Best) {
         let measured = read_config(&o.file)
             .map_err(anyhow::Error::new)
             .and_then(|cfg| {
@@ -792,7 +796,7 @@ impl WorkerReporter {
 impl WorkerReporter {
     /// Whether `o` is a best checkpoint this lease has uploaded already, byte for byte.
     fn uploaded_already(&self, o: &Output) -> bool {
-        o.kind == UploadKind::Best
+        o.kind == CheckpointKind::Best
             && self
                 .uploaded
                 .get(&o.model)
@@ -831,11 +835,9 @@ impl Reporter for WorkerReporter {
         iteration: usize,
         file: &Path,
     ) -> anyhow::Result<()> {
-        let kind = match kind {
-            CheckpointKind::Resume => UploadKind::Resume,
-            CheckpointKind::Best => UploadKind::Best,
-            CheckpointKind::Last => return Ok(()),
-        };
+        if kind == CheckpointKind::Last {
+            return Ok(());
+        }
         if self.flags.lost() || self.flags.canceled() {
             return Ok(());
         }
@@ -853,7 +855,7 @@ impl Reporter for WorkerReporter {
         ));
         match r {
             Ok(c) => {
-                if kind == UploadKind::Best {
+                if kind == CheckpointKind::Best {
                     self.uploaded.insert(model.to_string(), c.sha256.clone());
                 }
                 tracing::info!(model, iteration, checkpoint = %c.id,

@@ -18,7 +18,7 @@ use icod_distill::train::distill::{
     can_resume, run_distill, DistillInputs, Mode, ModelOutcome, StudentInit,
 };
 use icod_distill::train::s1::run_s1;
-use icod_distill::train::{CheckpointKind, MetricPoint, Reporter};
+use icod_distill::train::{CheckpointKind, MetricPoint, Reporter, StageDir};
 use indicatif::{ProgressBar, ProgressStyle};
 use serde::{Deserialize, Serialize};
 
@@ -362,8 +362,7 @@ fn run_s1_stage(
     dir: &Path,
 ) -> anyhow::Result<StageRecord> {
     let cfg = spec.model_config(&stage.teacher, Some(dataset.vocab_size()), Some(feat_dim))?;
-    let resume = dir.join(format!("{}.resume.safetensors", stage.teacher));
-    let resume = resume.is_file().then_some(resume);
+    let resume = StageDir::new(dir).existing_resume(&stage.teacher);
     let bar = progress_bar(&stage.id, spec.s1.iterations);
     if let Some(r) = &resume {
         bar.suspend(|| eprintln!("{}: resuming from {}", stage.id, r.display()));

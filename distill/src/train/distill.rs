@@ -37,6 +37,7 @@ use super::optim::{AdamW, AdamWConfig};
 use super::reporter::{CheckpointKind, MetricPoint, Reporter};
 use super::rollout::{rollout, Policy, RolloutOptions};
 use super::s1::{evaluate_split, named_vars, summary_points, DataCursor, StageSettings};
+use super::stage_dir::StageDir;
 use crate::env::{Dataset, Episode};
 use crate::eval::Summary;
 use crate::kd::{
@@ -275,7 +276,8 @@ fn ability_weights(
 
 /// Whether `out_dir` holds a resume checkpoint of every model that learns in this stage.
 pub fn can_resume(inputs: &DistillInputs, out_dir: &Path) -> bool {
-    let file = |name: &str| out_dir.join(format!("{name}.resume.safetensors")).is_file();
+    let dir = StageDir::new(out_dir);
+    let file = |name: &str| dir.existing_resume(name).is_some();
     file(&inputs.student_name) && (inputs.mode == Mode::Distill || file(&inputs.teacher_name))
 }
 
@@ -293,6 +295,7 @@ pub fn run_distill(
 ) -> anyhow::Result<DistillOutcome> {
     kd.validate().map_err(|e| anyhow::anyhow!("{e}"))?;
     std::fs::create_dir_all(out_dir).with_context(|| format!("creating {}", out_dir.display()))?;
+    let dir = StageDir::new(out_dir);
     let train = dataset.split("train")?;
     anyhow::ensure!(!train.is_empty(), "the train split is empty");
     let dev = Device::Cpu;
@@ -366,7 +369,7 @@ pub fn run_distill(
         let mut vars = named_vars(&varmap);
         vars.extend(named_vars(&aux));
         let optimizer = AdamW::new(vars, AdamWConfig::from_stage(settings))?;
-        let best_path = out_dir.join(format!("{name}.best.safetensors"));
+        let best_path = dir.checkpoint(name, CheckpointKind::Best);
         if !resume {
             save_model(&best_path, &varmap, &cfg, vocab_json.as_deref())?;
         }
@@ -384,8 +387,8 @@ pub fn run_distill(
             best_step: 0,
             best_eval: before.to_vec(),
             best_path,
-            last_path: out_dir.join(format!("{name}.last.safetensors")),
-            resume_path: out_dir.join(format!("{name}.resume.safetensors")),
+            last_path: dir.checkpoint(name, CheckpointKind::Last),
+            resume_path: dir.checkpoint(name, CheckpointKind::Resume),
         })
     };
     let teacher_hidden = teacher.config.hidden;

@@ -12,5 +12,7 @@ pub mod reporter;
 pub mod rollout;
 pub mod s1;
 pub mod shards;
+pub mod stage_dir;
 
 pub use reporter::{CheckpointKind, MemoryReporter, MetricPoint, Reporter};
+pub use stage_dir::StageDir;

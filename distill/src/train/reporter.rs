@@ -4,27 +4,7 @@
 
 use std::path::{Path, PathBuf};
 
-/// Which checkpoint of a stage a file is.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, serde::Serialize, serde::Deserialize)]
-#[serde(rename_all = "snake_case")]
-pub enum CheckpointKind {
-    /// Weights, optimizer moments, step, RNG and data cursor: continues the same run.
-    Resume,
-    /// The best model so far by SR + SPL on val_unseen.
-    Best,
-    /// The model at the end of the stage.
-    Last,
-}
-
-impl CheckpointKind {
-    pub fn as_str(self) -> &'static str {
-        match self {
-            CheckpointKind::Resume => "resume",
-            CheckpointKind::Best => "best",
-            CheckpointKind::Last => "last",
-        }
-    }
-}
+pub use icod_api::checkpoint::CheckpointKind;
 
 /// One scalar measurement at an iteration.
 #[derive(Debug, Clone, PartialEq, serde::Serialize, serde::Deserialize)]

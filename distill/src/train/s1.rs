@@ -21,6 +21,7 @@ use super::optim::{AdamW, AdamWConfig};
 use super::reporter::{CheckpointKind, MetricPoint, Reporter};
 use super::rollout::{rollout, Policy, RolloutOptions, StepRecord, MAX_ACTION_LEN};
 use super::shards::{parallel_map, shard_seeds, split, sum_grads};
+use super::stage_dir::StageDir;
 use crate::env::{Dataset, Episode};
 use crate::eval::{episode_references, evaluate, Coverage, Summary, TrajectoryRecord};
 use crate::model::{Agent, AgentConfig};
@@ -334,7 +335,8 @@ pub fn run_s1(
         start = r.state.step;
     }
     let vocab_json = (!dataset.uses_encodings()).then(|| dataset.vocab().to_json());
-    let best_path = out_dir.join(format!("{name}.best.safetensors"));
+    let dir = StageDir::new(out_dir);
+    let best_path = dir.checkpoint(name, CheckpointKind::Best);
     if best_step.is_some() && !best_path.is_file() {
         // The best checkpoint the resume record names is not here (an upload of it that never
         // got through): forget it rather than hand on a file that does not exist. The next
@@ -344,8 +346,8 @@ pub fn run_s1(
         (best_score, best_step) = (None, None);
         best_eval.clear();
     }
-    let last_path = out_dir.join(format!("{name}.last.safetensors"));
-    let resume_path = out_dir.join(format!("{name}.resume.safetensors"));
+    let last_path = dir.checkpoint(name, CheckpointKind::Last);
+    let resume_path = dir.checkpoint(name, CheckpointKind::Resume);
     let write_resume = |optimizer: &AdamW,
                         rng: &ChaCha8Rng,
                         cursor: &DataCursor,

@@ -5,6 +5,7 @@
 use axum::body::Body;
 use axum::extract::State;
 use axum::http::{HeaderMap, StatusCode};
+use icod_api::checkpoint::CheckpointKind;
 use serde::{Deserialize, Serialize};
 use utoipa_axum::router::OpenApiRouter;
 use utoipa_axum::routes;
@@ -190,24 +191,6 @@ async fn fail(
                    message = %f.message, "stage attempt failed");
     state.ready.notify_waiters();
     Ok(AppJson(outcome))
-}
-
-#[derive(Debug, Clone, Copy, Deserialize, utoipa::ToSchema)]
-#[serde(rename_all = "lowercase")]
-enum CheckpointKind {
-    Resume,
-    Best,
-    Last,
-}
-
-impl CheckpointKind {
-    fn as_str(self) -> &'static str {
-        match self {
-            CheckpointKind::Resume => "resume",
-            CheckpointKind::Best => "best",
-            CheckpointKind::Last => "last",
-        }
-    }
 }
 
 #[derive(Debug, Deserialize, utoipa::IntoParams)]
