@@ -20,6 +20,24 @@ fn uncached(text: &TextEncoding) -> TextEncoding {
     TextEncoding::new(text.hidden.clone(), text.attn.clone(), text.mask.clone())
 }
 
+/// Seeded step inputs for `batch` episodes and `agent`'s encoding of their instructions.
+fn encoded(agent: &Agent, batch: usize) -> (StepInputs, TextEncoding) {
+    let x = StepInputs::new(agent, batch).unwrap();
+    let mut rng = ChaCha8Rng::seed_from_u64(5);
+    let text = agent
+        .encode_text(&x.tokens, &x.text_mask, false, &mut rng)
+        .unwrap();
+    (x, text)
+}
+
+/// Every decision's logits, the same bits in both.
+fn assert_same_logits(a: &[Tensor], b: &[Tensor]) {
+    assert_eq!(a.len(), b.len());
+    for (d, (x, y)) in a.iter().zip(b).enumerate() {
+        assert_eq!(bits(x), bits(y), "decision {d}");
+    }
+}
+
 fn bits(t: &Tensor) -> Vec<u32> {
     let v: Vec<f32> = t.flatten_all().unwrap().to_vec1().unwrap();
     v.into_iter().map(f32::to_bits).collect()
@@ -70,44 +88,28 @@ fn rollout(
 #[test]
 fn cached_keys_give_the_logits_of_projecting_at_every_step() {
     let (a, _vars) = agent(1);
-    let x = StepInputs::new(&a, 3).unwrap();
-    let mut rng = ChaCha8Rng::seed_from_u64(5);
-    let text = a
-        .encode_text(&x.tokens, &x.text_mask, false, &mut rng)
-        .unwrap();
+    let (x, text) = encoded(&a, 3);
     let (cached, _) = rollout(&a, &x, &|_| text.clone(), 3, false);
     let (fresh, _) = rollout(&a, &x, &|_| uncached(&text), 3, false);
-    for (d, (c, f)) in cached.iter().zip(&fresh).enumerate() {
-        assert_eq!(bits(c), bits(f), "decision {d}");
-    }
+    assert_same_logits(&cached, &fresh);
 }
 
 #[test]
 fn keys_cached_by_one_agent_are_not_used_by_another() {
     let (a, _va) = agent(1);
     let (b, _vb) = agent(2);
-    let x = StepInputs::new(&a, 2).unwrap();
-    let mut rng = ChaCha8Rng::seed_from_u64(5);
-    let text = a
-        .encode_text(&x.tokens, &x.text_mask, false, &mut rng)
-        .unwrap();
+    let (x, text) = encoded(&a, 2);
     // `a` fills the cache with its own layers' keys; `b` then steps on the same encoding.
     rollout(&a, &x, &|_| text.clone(), 1, false);
     let (shared, _) = rollout(&b, &x, &|_| text.clone(), 2, false);
     let (own, _) = rollout(&b, &x, &|_| uncached(&text), 2, false);
-    for (d, (s, o)) in shared.iter().zip(&own).enumerate() {
-        assert_eq!(bits(s), bits(o), "decision {d}");
-    }
+    assert_same_logits(&shared, &own);
 }
 
 #[test]
 fn selected_rows_carry_their_own_cached_keys() {
     let (a, _vars) = agent(1);
-    let x = StepInputs::new(&a, 3).unwrap();
-    let mut rng = ChaCha8Rng::seed_from_u64(5);
-    let text = a
-        .encode_text(&x.tokens, &x.text_mask, false, &mut rng)
-        .unwrap();
+    let (x, text) = encoded(&a, 3);
     rollout(&a, &x, &|_| text.clone(), 1, false); // fills the cache for all three rows
     let rows = Tensor::new(&[2u32, 0], &Device::Cpu).unwrap();
     let selected = text.select_rows(&rows).unwrap();

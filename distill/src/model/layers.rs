@@ -358,6 +358,29 @@ impl SelfLayer {
     }
 }
 
+/// A stack of self-attention layers over `x` with one key `bias` (the text and the panorama
+/// encoders). Returns the last states and the last layer's attention, the module's
+/// meta-knowledge; `what` names the stack in the error for an empty one.
+pub(crate) fn run_self_layers(
+    layers: &[SelfLayer],
+    mut x: Tensor,
+    bias: &Tensor,
+    train: bool,
+    rng: &mut dyn RngCore,
+    what: &str,
+) -> Result<(Tensor, Tensor)> {
+    let mut attn = None;
+    for layer in layers {
+        let (y, p) = layer.forward(&x, bias, train, rng)?;
+        x = y;
+        attn = Some(p);
+    }
+    match attn {
+        Some(attn) => Ok((x, attn)),
+        None => candle::bail!("{what}: no layers (the config asks for at least one)"),
+    }
+}
+
 /// A cross-modal layer as DUET's `GraphLXRTXLayer`: cross-attention to the instruction
 /// (Sec. 3.2, χ_co-attn: visual tokens as Q, F_I as K and V), then self-attention among the
 /// visual tokens (with the graph's distance bias in the global encoder), then feed-forward.

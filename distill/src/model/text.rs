@@ -9,7 +9,8 @@ use rand::RngCore;
 
 use super::knowledge::AbilityKnowledge;
 use super::layers::{
-    as_mask, check_dims, dropout, key_bias, CrossLayer, Embedding, KeyValues, LayerNorm, SelfLayer,
+    as_mask, check_dims, dropout, key_bias, run_self_layers, CrossLayer, Embedding, KeyValues,
+    LayerNorm, SelfLayer,
 };
 use icod_api::agent::AgentConfig;
 
@@ -152,19 +153,10 @@ impl TextEncoder {
             .words
             .forward(&tokens)?
             .broadcast_add(&self.positions.forward(&pos)?.unsqueeze(0)?)?;
-        let mut x = dropout(&self.norm.forward(&x)?, self.dropout, train, rng)?;
+        let x = dropout(&self.norm.forward(&x)?, self.dropout, train, rng)?;
         let mask = as_mask(mask)?;
         let bias = key_bias(&mask)?;
-        let mut attn = None;
-        for layer in &self.layers {
-            let (y, p) = layer.forward(&x, &bias, train, rng)?;
-            x = y;
-            attn = Some(p);
-        }
-        Ok(TextEncoding::new(
-            x,
-            attn.expect("validated: text_layers >= 1"),
-            mask,
-        ))
+        let (x, attn) = run_self_layers(&self.layers, x, &bias, train, rng, "text_layers")?;
+        Ok(TextEncoding::new(x, attn, mask))
     }
 }

@@ -5,7 +5,9 @@ use candle::{bail, Module, Result, Tensor, D};
 use candle_nn::VarBuilder;
 use rand::RngCore;
 
-use super::layers::{as_mask, check_dims, dropout, key_bias, linear, LayerNorm, Linear, SelfLayer};
+use super::layers::{
+    as_mask, check_dims, dropout, key_bias, linear, run_self_layers, LayerNorm, Linear, SelfLayer,
+};
 use icod_api::agent::AgentConfig;
 
 /// One panoramic observation per batch element.
@@ -94,15 +96,10 @@ impl PanoEncoder {
         check_dims("view mask", &pano.mask, &[b, v])?;
         let x = (self.img_norm.forward(&self.img.forward(&pano.feats)?)?
             + self.ang_norm.forward(&self.ang.forward(&pano.angles)?)?)?;
-        let mut x = dropout(&self.norm.forward(&x)?, self.dropout, train, rng)?;
+        let x = dropout(&self.norm.forward(&x)?, self.dropout, train, rng)?;
         let mask = as_mask(&pano.mask)?;
         let bias = key_bias(&mask)?;
-        let mut attn = None;
-        for layer in &self.layers {
-            let (y, p) = layer.forward(&x, &bias, train, rng)?;
-            x = y;
-            attn = Some(p);
-        }
+        let (x, attn) = run_self_layers(&self.layers, x, &bias, train, rng, "pano_layers")?;
         let scores = self.gaa.forward(&x)?.squeeze(D::Minus1)?;
         let scores = scores.broadcast_add(&bias.squeeze(1)?.squeeze(1)?)?;
         let weights = super::fused::softmax_last_dim(&scores)?;
@@ -110,7 +107,7 @@ impl PanoEncoder {
         Ok(PanoEncoding {
             embeds: x,
             pooled,
-            attn: attn.expect("validated: pano_layers >= 1"),
+            attn,
             mask,
             angles: pano.angles.clone(),
         })
