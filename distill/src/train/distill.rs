@@ -36,8 +36,9 @@ use super::kd_loss::{KdAccumulator, RolloutLoss};
 use super::optim::{AdamW, AdamWConfig};
 use super::reporter::{CheckpointKind, MetricPoint, Reporter};
 use super::rollout::{rollout, Policy, RolloutOptions};
-use super::s1::{evaluate_split, named_vars, summary_points, DataCursor, StageSettings};
+use super::s1::{named_vars, DataCursor, StageSettings};
 use super::stage_dir::StageDir;
+use super::validation::{selection_score, summary_points, validate_splits};
 use crate::env::{Dataset, Episode};
 use crate::eval::Summary;
 use crate::kd::{
@@ -181,39 +182,6 @@ impl Learner {
     }
 }
 
-const SPLITS: [&str; 2] = ["val_seen", "val_unseen"];
-
-fn validate(
-    agent: &Agent,
-    dataset: &Dataset,
-    settings: &StageSettings,
-) -> anyhow::Result<Vec<(String, Summary)>> {
-    let mut out = Vec::new();
-    for split in SPLITS {
-        if dataset.split(split).is_err() {
-            continue;
-        }
-        let (s, _) = evaluate_split(
-            agent,
-            dataset,
-            split,
-            settings.eval_batch_size,
-            settings.eval_episodes,
-            false,
-        )?;
-        out.push((split.to_string(), s));
-    }
-    Ok(out)
-}
-
-/// SR + SPL on val_unseen (val_seen when there is no unseen split).
-fn score(eval: &[(String, Summary)]) -> f64 {
-    let pick = |name: &str| eval.iter().find(|(s, _)| s == name).map(|(_, s)| s);
-    pick("val_unseen")
-        .or_else(|| pick("val_seen"))
-        .map_or(0.0, |s| s.sr + s.spl)
-}
-
 fn eval_points(model: &str, eval: &[(String, Summary)], iteration: usize) -> Vec<MetricPoint> {
     eval.iter()
         .flat_map(|(split, s)| summary_points(&format!("{model}/{split}"), s, iteration))
@@ -331,8 +299,18 @@ pub fn run_distill(
 
     // Validation of the input models (recomputed on resume: greedy and deterministic, so the
     // same numbers; reported only once).
-    let teacher_before = validate(&teacher.agent, dataset, settings)?;
-    let student_before = validate(&student_agent, dataset, settings)?;
+    let teacher_before = validate_splits(
+        &teacher.agent,
+        dataset,
+        settings.eval_batch_size,
+        settings.eval_episodes,
+    )?;
+    let student_before = validate_splits(
+        &student_agent,
+        dataset,
+        settings.eval_batch_size,
+        settings.eval_episodes,
+    )?;
     if !resume {
         let mut points = eval_points(&inputs.teacher_name, &teacher_before, 0);
         points.extend(eval_points(&inputs.student_name, &student_before, 0));
@@ -383,7 +361,8 @@ pub fn run_distill(
             proj,
             learned,
             optimizer,
-            best_score: score(before),
+            // 0 when nothing is validated: the model before training then stays the best.
+            best_score: selection_score(before).unwrap_or(0.0),
             best_step: 0,
             best_eval: before.to_vec(),
             best_path,
@@ -610,9 +589,14 @@ pub fn run_distill(
         let mut points = MetricPoint::at(step, points);
         if step % settings.eval_every.max(1) == 0 || step == settings.iterations {
             for learner in &mut learners {
-                let eval = validate(&learner.agent, dataset, settings)?;
+                let eval = validate_splits(
+                    &learner.agent,
+                    dataset,
+                    settings.eval_batch_size,
+                    settings.eval_episodes,
+                )?;
                 points.extend(eval_points(&learner.name, &eval, step));
-                let s = score(&eval);
+                let s = selection_score(&eval).unwrap_or(0.0);
                 if s > learner.best_score {
                     learner.best_score = s;
                     learner.best_step = step;

@@ -13,6 +13,7 @@ pub mod rollout;
 pub mod s1;
 pub mod shards;
 pub mod stage_dir;
+pub mod validation;
 
 pub use reporter::{CheckpointKind, MemoryReporter, MetricPoint, Reporter};
 pub use stage_dir::StageDir;

@@ -19,14 +19,17 @@ use super::checkpoint::{load_resume, save_model, save_resume, ResumeState};
 use super::grounding::grounding_grads;
 use super::optim::{AdamW, AdamWConfig};
 use super::reporter::{CheckpointKind, MetricPoint, Reporter};
-use super::rollout::{rollout, Policy, RolloutOptions, StepRecord, MAX_ACTION_LEN};
+use super::rollout::{rollout, Policy, RolloutOptions, StepRecord};
 use super::shards::{parallel_map, shard_seeds, split, sum_grads};
 use super::stage_dir::StageDir;
+use super::validation::{selection_score, validate_splits};
 use crate::env::{Dataset, Episode};
-use crate::eval::{episode_references, evaluate, Coverage, Summary, TrajectoryRecord};
+use crate::eval::Summary;
 use crate::model::{Agent, AgentConfig};
 
 pub use icod_api::spec::{S1Settings, StageSettings};
+// Where they were first written; `train::validation` is their home.
+pub use super::validation::{evaluate_split, summary_points};
 
 /// What S1 produced.
 #[derive(Debug, Clone)]
@@ -71,61 +74,6 @@ pub fn cross_entropy_sum(logits: &Tensor, targets: &Tensor) -> candle::Result<Te
     let logp = candle_nn::ops::log_softmax(logits, candle::D::Minus1)?;
     let picked = logp.gather(&targets.unsqueeze(1)?, 1)?;
     picked.sum_all()?.neg()
-}
-
-/// Greedy rollouts over (up to `limit` episodes of) a split, scored with R2R's metrics.
-pub fn evaluate_split(
-    agent: &Agent,
-    dataset: &Dataset,
-    split: &str,
-    batch_size: usize,
-    limit: usize,
-    no_instructions: bool,
-) -> anyhow::Result<(Summary, Vec<TrajectoryRecord>)> {
-    let episodes = dataset.split(split)?;
-    let episodes = if limit > 0 && limit < episodes.len() {
-        &episodes[..limit]
-    } else {
-        episodes
-    };
-    let opts = RolloutOptions {
-        policy: Policy::Greedy,
-        max_action_len: MAX_ACTION_LEN,
-        train: false,
-        frozen_followers: false,
-        no_instructions,
-    };
-    // Greedy rollouts without dropout draw no randomness, so batches are independent and run
-    // on all cores: the metrics are the same whatever the number of threads.
-    let threads = std::thread::available_parallelism().map_or(1, |n| n.get());
-    let chunks: Vec<&[Episode]> = episodes.chunks(batch_size.max(1)).collect();
-    let mut trajectories = Vec::with_capacity(episodes.len());
-    for wave in chunks.chunks(threads) {
-        for result in parallel_map(wave, |_, chunk| {
-            let batch: Vec<&Episode> = chunk.iter().collect();
-            let mut rng = ChaCha8Rng::seed_from_u64(0);
-            rollout(&[agent], 0, dataset, &batch, opts, &mut rng, |_| Ok(()))
-        }) {
-            trajectories.extend(result?);
-        }
-    }
-    let refs = episode_references(episodes);
-    let eval = evaluate(&refs, dataset.graphs(), &trajectories, Coverage::All)?;
-    Ok((eval.summary, trajectories))
-}
-
-/// Validation metrics as points named `{split}/{metric}`.
-pub fn summary_points(split: &str, s: &Summary, iteration: usize) -> Vec<MetricPoint> {
-    let pairs = [
-        ("sr", s.sr),
-        ("spl", s.spl),
-        ("ne", s.ne),
-        ("osr", s.osr),
-        ("tl", s.tl),
-        ("ndtw", s.ndtw),
-        ("sdtw", s.sdtw),
-    ];
-    MetricPoint::at(iteration, pairs.map(|(k, v)| (format!("{split}/{k}"), v)))
 }
 
 /// The training data order: a fresh permutation per epoch, derived from the seed alone, so a
@@ -446,24 +394,17 @@ pub fn run_s1(
         let mut points = MetricPoint::at(step, points);
         let validate = step % settings.eval_every.max(1) == 0 || step == settings.iterations;
         if validate {
-            final_eval.clear();
-            for split in ["val_seen", "val_unseen"] {
-                if dataset.split(split).is_err() {
-                    continue;
-                }
-                let (s, _) = evaluate_split(
-                    &agent,
-                    dataset,
-                    split,
-                    settings.eval_batch_size,
-                    settings.eval_episodes,
-                    false,
-                )?;
-                points.extend(summary_points(split, &s, step));
-                let is_unseen = split == "val_unseen";
-                let score = s.sr + s.spl;
-                final_eval.push((split.to_string(), s));
-                if is_unseen && best_score.is_none_or(|b| score > b) {
+            final_eval = validate_splits(
+                &agent,
+                dataset,
+                settings.eval_batch_size,
+                settings.eval_episodes,
+            )?;
+            for (split, s) in &final_eval {
+                points.extend(summary_points(split, s, step));
+            }
+            if let Some(score) = selection_score(&final_eval) {
+                if best_score.is_none_or(|b| score > b) {
                     best_score = Some(score);
                     best_step = Some(step);
                     best_eval = final_eval.clone();

@@ -1,0 +1,138 @@
+//! Validation during training, and the one rule every stage picks its best checkpoint by
+//! (issue 16: S1 had looked at val_unseen only while S2–S4 fell back to val_seen).
+
+use rand::SeedableRng;
+use rand_chacha::ChaCha8Rng;
+
+use super::reporter::MetricPoint;
+use super::rollout::{rollout, Policy, RolloutOptions, MAX_ACTION_LEN};
+use super::shards::parallel_map;
+use crate::env::{Dataset, Episode};
+use crate::eval::{episode_references, evaluate, Coverage, Summary, TrajectoryRecord};
+use crate::model::Agent;
+
+/// The splits a stage validates on, in this order, those the dataset has.
+pub const VALIDATION_SPLITS: [&str; 2] = ["val_seen", "val_unseen"];
+
+/// One validation: per split the dataset has, its summary.
+pub type Validation = Vec<(String, Summary)>;
+
+/// Greedy rollouts over (up to `limit` episodes of) a split, scored with R2R's metrics.
+pub fn evaluate_split(
+    agent: &Agent,
+    dataset: &Dataset,
+    split: &str,
+    batch_size: usize,
+    limit: usize,
+    no_instructions: bool,
+) -> anyhow::Result<(Summary, Vec<TrajectoryRecord>)> {
+    let episodes = dataset.split(split)?;
+    let episodes = if limit > 0 && limit < episodes.len() {
+        &episodes[..limit]
+    } else {
+        episodes
+    };
+    let opts = RolloutOptions {
+        policy: Policy::Greedy,
+        max_action_len: MAX_ACTION_LEN,
+        train: false,
+        frozen_followers: false,
+        no_instructions,
+    };
+    // Greedy rollouts without dropout draw no randomness, so batches are independent and run
+    // on all cores: the metrics are the same whatever the number of threads.
+    let threads = std::thread::available_parallelism().map_or(1, |n| n.get());
+    let chunks: Vec<&[Episode]> = episodes.chunks(batch_size.max(1)).collect();
+    let mut trajectories = Vec::with_capacity(episodes.len());
+    for wave in chunks.chunks(threads) {
+        for result in parallel_map(wave, |_, chunk| {
+            let batch: Vec<&Episode> = chunk.iter().collect();
+            let mut rng = ChaCha8Rng::seed_from_u64(0);
+            rollout(&[agent], 0, dataset, &batch, opts, &mut rng, |_| Ok(()))
+        }) {
+            trajectories.extend(result?);
+        }
+    }
+    let refs = episode_references(episodes);
+    let eval = evaluate(&refs, dataset.graphs(), &trajectories, Coverage::All)?;
+    Ok((eval.summary, trajectories))
+}
+
+/// Validation metrics as points named `{split}/{metric}`.
+pub fn summary_points(split: &str, s: &Summary, iteration: usize) -> Vec<MetricPoint> {
+    let pairs = [
+        ("sr", s.sr),
+        ("spl", s.spl),
+        ("ne", s.ne),
+        ("osr", s.osr),
+        ("tl", s.tl),
+        ("ndtw", s.ndtw),
+        ("sdtw", s.sdtw),
+    ];
+    MetricPoint::at(iteration, pairs.map(|(k, v)| (format!("{split}/{k}"), v)))
+}
+
+/// Greedy validation of `agent` on each of [`VALIDATION_SPLITS`] the dataset has (up to
+/// `limit` episodes each).
+pub fn validate_splits(
+    agent: &Agent,
+    dataset: &Dataset,
+    batch_size: usize,
+    limit: usize,
+) -> anyhow::Result<Validation> {
+    let mut out = Vec::new();
+    for split in VALIDATION_SPLITS {
+        if dataset.split(split).is_err() {
+            continue;
+        }
+        let (s, _) = evaluate_split(agent, dataset, split, batch_size, limit, false)?;
+        out.push((split.to_string(), s));
+    }
+    Ok(out)
+}
+
+/// What a stage ranks its checkpoints by: SR + SPL on val_unseen, the split R2R results are
+/// reported on (the paper's Sec. 5), or on val_seen when the dataset has no val_unseen;
+/// `None` when neither was validated. The same for S1 and S2–S4.
+pub fn selection_score(eval: &[(String, Summary)]) -> Option<f64> {
+    let pick = |name: &str| eval.iter().find(|(s, _)| s == name).map(|(_, s)| s);
+    pick("val_unseen")
+        .or_else(|| pick("val_seen"))
+        .map(|s| s.sr + s.spl)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn summary(sr: f64, spl: f64) -> Summary {
+        Summary {
+            episodes: 1,
+            ne: 0.0,
+            sr,
+            osr: sr,
+            spl,
+            tl: 0.0,
+            ndtw: 0.0,
+            sdtw: 0.0,
+        }
+    }
+
+    #[test]
+    fn val_unseen_decides_and_val_seen_only_without_it() {
+        let both = vec![
+            ("val_seen".to_string(), summary(0.9, 0.8)),
+            ("val_unseen".to_string(), summary(0.25, 0.5)),
+        ];
+        assert_eq!(selection_score(&both), Some(0.75));
+        let seen_only = vec![("val_seen".to_string(), summary(0.5, 0.125))];
+        assert_eq!(selection_score(&seen_only), Some(0.625));
+        assert_eq!(selection_score(&[]), None);
+        let other = vec![("test".to_string(), summary(1.0, 1.0))];
+        assert_eq!(
+            selection_score(&other),
+            None,
+            "only validation splits count"
+        );
+    }
+}
