@@ -3,6 +3,12 @@
 //! shared with the CLI's operator commands.
 
 pub mod client;
+mod costs;
+mod heartbeat;
+mod job;
+mod reporter;
+mod retry;
+mod transfer;
 pub mod wire;
 pub mod worker;
 
