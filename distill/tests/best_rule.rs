@@ -2,26 +2,20 @@
 //! val_seen when the dataset has none. S1 used to look at val_unseen only, so without it S1
 //! handed on no best checkpoint while S2 picked one by val_seen.
 
+#[path = "common/synth.rs"]
+mod synth;
+
 use std::path::Path;
 
-use icod_distill::env::synth::{generate, SynthConfig};
 use icod_distill::env::Dataset;
 use icod_distill::kd::KdConfig;
-use icod_distill::model::AgentConfig;
 use icod_distill::train::distill::{run_distill, DistillInputs, Mode, StudentInit};
 use icod_distill::train::s1::{run_s1, S1Settings, StageSettings};
 use icod_distill::train::{CheckpointKind, MemoryReporter};
 
 /// A small synthetic dataset whose val_unseen annotations were never written.
 fn dataset_without_val_unseen(dir: &Path) -> Dataset {
-    let cfg = SynthConfig {
-        seed: 3,
-        train_houses: 2,
-        unseen_houses: 1,
-        paths_per_house: 6,
-        ..SynthConfig::default()
-    };
-    generate(&cfg, dir).unwrap();
+    synth::small_dataset(dir, 3, 2, 6);
     std::fs::remove_file(dir.join("R2R_val_unseen.json")).unwrap();
     let ds = Dataset::load(dir).unwrap();
     assert!(ds.split("val_unseen").is_err() && ds.split("val_seen").is_ok());
@@ -47,10 +41,7 @@ fn best_by(rep: &MemoryReporter, prefix: &str) -> usize {
 fn s1_and_s2_pick_their_best_by_val_seen_when_there_is_no_val_unseen() {
     let tmp = tempfile::tempdir().unwrap();
     let ds = dataset_without_val_unseen(&tmp.path().join("data"));
-    let cfg = AgentConfig::preset("tiny-s")
-        .unwrap()
-        .with_vocab(ds.vocab_size())
-        .with_feat_dim(ds.features().unwrap().dim());
+    let cfg = synth::preset_for(&ds, "tiny-s");
 
     let s1 = S1Settings {
         iterations: 4,

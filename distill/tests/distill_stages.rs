@@ -1,12 +1,14 @@
 //! S2/S3/S4 mechanics on a small synthetic dataset: gradient flow through the distillation
 //! rollouts, and the runner's checkpoints, metrics and before/after validation.
 
+#[path = "common/synth.rs"]
+mod synth;
+
 use std::collections::BTreeSet;
 use std::path::Path;
 
 use candle::{DType, Device, Tensor};
 use candle_nn::VarMap;
-use icod_distill::env::synth::{generate, SynthConfig};
 use icod_distill::env::{Dataset, Episode};
 use icod_distill::kd::{combine, mkrw_weights, KdConfig, KdProjections, Weighting};
 use icod_distill::model::{Agent, AgentConfig};
@@ -20,22 +22,11 @@ use rand::SeedableRng;
 use rand_chacha::ChaCha8Rng;
 
 fn small_dataset(dir: &Path) -> Dataset {
-    let cfg = SynthConfig {
-        seed: 4,
-        train_houses: 2,
-        unseen_houses: 1,
-        paths_per_house: 6,
-        ..SynthConfig::default()
-    };
-    generate(&cfg, dir).unwrap();
-    Dataset::load(dir).unwrap()
+    synth::small_dataset(dir, 4, 2, 6)
 }
 
 fn config(ds: &Dataset, preset: &str) -> AgentConfig {
-    AgentConfig::preset(preset)
-        .unwrap()
-        .with_vocab(ds.vocab_size())
-        .with_feat_dim(ds.features().unwrap().dim())
+    synth::preset_for(ds, preset)
 }
 
 fn settings(iterations: usize) -> StageSettings {

@@ -1,10 +1,12 @@
 //! Grounding pre-training (`train::grounding`) on a small synthetic dataset: the loss at
 //! initialisation, which variables it trains, that it learns, and how S1 runs it.
 
+#[path = "common/synth.rs"]
+mod synth;
+
 use std::path::Path;
 
 use candle::Device;
-use icod_distill::env::synth::{generate, SynthConfig};
 use icod_distill::env::{Dataset, Episode};
 use icod_distill::model::{Agent, AgentConfig};
 use icod_distill::train::grounding::{grounding_grads, grounding_loss, GROUNDING_CHUNK_VIEWS};
@@ -15,22 +17,11 @@ use rand::SeedableRng;
 use rand_chacha::ChaCha8Rng;
 
 fn small_dataset(dir: &Path) -> Dataset {
-    let cfg = SynthConfig {
-        seed: 4,
-        train_houses: 2,
-        unseen_houses: 1,
-        paths_per_house: 6,
-        ..SynthConfig::default()
-    };
-    generate(&cfg, dir).unwrap();
-    Dataset::load(dir).unwrap()
+    synth::small_dataset(dir, 4, 2, 6)
 }
 
 fn tiny(ds: &Dataset) -> AgentConfig {
-    AgentConfig::preset("tiny-m")
-        .unwrap()
-        .with_vocab(ds.vocab_size())
-        .with_feat_dim(ds.features().unwrap().dim())
+    synth::preset_for(ds, "tiny-m")
 }
 
 /// Steps of an episode's reference path whose viewpoints are adjacent: the views scored.

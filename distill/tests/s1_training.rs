@@ -1,8 +1,10 @@
 //! S1 mechanics on a small synthetic dataset: a few iterations of real training.
 
+#[path = "common/synth.rs"]
+mod synth;
+
 use std::path::Path;
 
-use icod_distill::env::synth::{generate, SynthConfig};
 use icod_distill::env::Dataset;
 use icod_distill::model::AgentConfig;
 use icod_distill::train::checkpoint::load_model;
@@ -10,22 +12,11 @@ use icod_distill::train::s1::{evaluate_split, run_s1, S1Settings};
 use icod_distill::train::{CheckpointKind, MemoryReporter};
 
 fn small_dataset(dir: &Path) -> Dataset {
-    let cfg = SynthConfig {
-        seed: 3,
-        train_houses: 3,
-        unseen_houses: 1,
-        paths_per_house: 8,
-        ..SynthConfig::default()
-    };
-    generate(&cfg, dir).unwrap();
-    Dataset::load(dir).unwrap()
+    synth::small_dataset(dir, 3, 3, 8)
 }
 
 fn tiny(ds: &Dataset) -> AgentConfig {
-    AgentConfig::preset("tiny-s")
-        .unwrap()
-        .with_vocab(ds.vocab_size())
-        .with_feat_dim(ds.features().unwrap().dim())
+    synth::preset_for(ds, "tiny-s")
 }
 
 fn settings(iterations: usize) -> S1Settings {
