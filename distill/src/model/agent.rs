@@ -6,8 +6,8 @@ use rand::RngCore;
 
 use super::knowledge::{AbilityKnowledge, DecisionKnowledge, MetaKnowledge};
 use super::layers::{
-    as_mask, check_dims, dropout, key_bias, linear, CrossLayer, CrossOut, Embedding, LayerNorm,
-    Linear, PredictionHead,
+    as_mask, check_dims, dropout, encoder_layers, key_bias, linear, CrossLayer, CrossOut,
+    Embedding, LayerNorm, Linear, PredictionHead,
 };
 use super::text::{TextEncoder, TextEncoding};
 use super::visual::{PanoEncoder, PanoEncoding, PanoInput};
@@ -140,9 +140,7 @@ impl LocalEncoder {
     fn new(vb: VarBuilder, cfg: &AgentConfig) -> Result<Self> {
         let (h, eps) = (cfg.hidden, cfg.layer_norm_eps);
         let e = vb.pp("embeddings");
-        let layers = (0..cfg.cross_layers)
-            .map(|i| CrossLayer::new(vb.pp("encoder").pp(format!("layer.{i}")), cfg))
-            .collect::<Result<_>>()?;
+        let layers = encoder_layers(cfg.cross_layers, &vb, |vb| CrossLayer::new(vb, cfg))?;
         Ok(Self {
             view: linear(h, h, true, e.pp("view_linear"))?,
             ang: linear(cfg.angle_dim, h, true, e.pp("ang_linear"))?,
@@ -204,9 +202,7 @@ impl GlobalEncoder {
     fn new(vb: VarBuilder, cfg: &AgentConfig) -> Result<Self> {
         let (h, eps) = (cfg.hidden, cfg.layer_norm_eps);
         let e = vb.pp("embeddings");
-        let layers = (0..cfg.cross_layers)
-            .map(|i| CrossLayer::new(vb.pp("encoder").pp(format!("layer.{i}")), cfg))
-            .collect::<Result<_>>()?;
+        let layers = encoder_layers(cfg.cross_layers, &vb, |vb| CrossLayer::new(vb, cfg))?;
         Ok(Self {
             node: linear(h, h, true, e.pp("node_linear"))?,
             steps: Embedding::new(cfg.max_steps, h, e.pp("step_embeddings"))?,

@@ -36,6 +36,17 @@ pub(crate) fn check_dims(what: &str, t: &Tensor, want: &[usize]) -> Result<()> {
     Ok(())
 }
 
+/// `n` layers built by `make` under `vb`'s `encoder.layer.{i}`, as BERT names them.
+pub(crate) fn encoder_layers<L>(
+    n: usize,
+    vb: &VarBuilder,
+    make: impl Fn(VarBuilder) -> Result<L>,
+) -> Result<Vec<L>> {
+    (0..n)
+        .map(|i| make(vb.pp("encoder").pp(format!("layer.{i}"))))
+        .collect()
+}
+
 pub(crate) fn linear(inp: usize, out: usize, bias: bool, vb: VarBuilder) -> Result<Linear> {
     let w = vb.get_with_hints((out, inp), "weight", ZERO)?;
     let b = if bias {

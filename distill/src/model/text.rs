@@ -9,8 +9,8 @@ use rand::RngCore;
 
 use super::knowledge::AbilityKnowledge;
 use super::layers::{
-    as_mask, check_dims, dropout, key_bias, run_self_layers, CrossLayer, Embedding, KeyValues,
-    LayerNorm, SelfLayer,
+    as_mask, check_dims, dropout, encoder_layers, key_bias, run_self_layers, CrossLayer, Embedding,
+    KeyValues, LayerNorm, SelfLayer,
 };
 use icod_api::agent::AgentConfig;
 
@@ -113,9 +113,7 @@ pub(super) struct TextEncoder {
 impl TextEncoder {
     pub(super) fn new(vb: VarBuilder, cfg: &AgentConfig) -> Result<Self> {
         let e = vb.pp("embeddings");
-        let layers = (0..cfg.text_layers)
-            .map(|i| SelfLayer::new(vb.pp("encoder").pp(format!("layer.{i}")), cfg))
-            .collect::<Result<_>>()?;
+        let layers = encoder_layers(cfg.text_layers, &vb, |vb| SelfLayer::new(vb, cfg))?;
         Ok(Self {
             words: Embedding::new(cfg.vocab_size, cfg.hidden, e.pp("word_embeddings"))?,
             positions: Embedding::new(cfg.max_text_len, cfg.hidden, e.pp("position_embeddings"))?,

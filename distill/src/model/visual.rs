@@ -6,7 +6,8 @@ use candle_nn::VarBuilder;
 use rand::RngCore;
 
 use super::layers::{
-    as_mask, check_dims, dropout, key_bias, linear, run_self_layers, LayerNorm, Linear, SelfLayer,
+    as_mask, check_dims, dropout, encoder_layers, key_bias, linear, run_self_layers, LayerNorm,
+    Linear, SelfLayer,
 };
 use icod_api::agent::AgentConfig;
 
@@ -62,9 +63,7 @@ impl PanoEncoder {
     pub(super) fn new(vb: VarBuilder, cfg: &AgentConfig) -> Result<Self> {
         let (h, eps) = (cfg.hidden, cfg.layer_norm_eps);
         let e = vb.pp("embeddings");
-        let layers = (0..cfg.pano_layers)
-            .map(|i| SelfLayer::new(vb.pp("encoder").pp(format!("layer.{i}")), cfg))
-            .collect::<Result<_>>()?;
+        let layers = encoder_layers(cfg.pano_layers, &vb, |vb| SelfLayer::new(vb, cfg))?;
         Ok(Self {
             img: linear(cfg.feat_dim, h, true, e.pp("img_linear"))?,
             img_norm: LayerNorm::new(h, eps, e.pp("img_LayerNorm"))?,

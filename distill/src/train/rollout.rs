@@ -105,6 +105,25 @@ struct AgentMemory {
 const BANK_ROWS: usize = VIEWS + 1;
 
 impl<'g> EpisodeMap<'g> {
+    /// An episode at node `at` facing `heading`, nothing seen yet; `start` is its first pose.
+    fn new(graph: &'g NavGraph, goal: usize, at: usize, heading: f64, start: Pose) -> Self {
+        Self {
+            graph,
+            goal,
+            at,
+            heading,
+            nodes: vec![],
+            slot: HashMap::new(),
+            visited: vec![],
+            last_step: vec![],
+            visited_row: vec![],
+            seen_rows: vec![],
+            stop_prob: vec![],
+            trajectory: vec![start],
+            done: false,
+        }
+    }
+
     fn slot_of(&mut self, node: usize) -> usize {
         if let Some(&s) = self.slot.get(&node) {
             return s;
@@ -310,21 +329,13 @@ pub fn rollout(
             .ok_or_else(|| candle::Error::Msg(format!("no graph for scan {}", e.scan)))?;
         let start = graph.node(e.start()).expect("validated at load");
         let goal = graph.node(e.goal()).expect("validated at load");
-        maps.push(EpisodeMap {
+        maps.push(EpisodeMap::new(
             graph,
             goal,
-            at: start,
-            heading: e.heading,
-            nodes: vec![],
-            slot: HashMap::new(),
-            visited: vec![],
-            last_step: vec![],
-            visited_row: vec![],
-            seen_rows: vec![],
-            stop_prob: vec![],
-            trajectory: vec![Pose::new(e.start().to_string(), e.heading, 0.0)],
-            done: false,
-        });
+            start,
+            e.heading,
+            Pose::new(e.start().to_string(), e.heading, 0.0),
+        ));
     }
     let mut texts_all = Vec::with_capacity(agents.len());
     let mut memories: Vec<AgentMemory> = Vec::with_capacity(agents.len());
@@ -691,21 +702,7 @@ mod tests {
     }
 
     fn walked_to_d(g: &NavGraph) -> EpisodeMap<'_> {
-        let mut m = EpisodeMap {
-            graph: g,
-            goal: 1,
-            at: 0,
-            heading: 0.0,
-            nodes: vec![],
-            slot: HashMap::new(),
-            visited: vec![],
-            last_step: vec![],
-            visited_row: vec![],
-            seen_rows: vec![],
-            stop_prob: vec![],
-            trajectory: vec![Pose::new("a", 0.0, 0.0)],
-            done: false,
-        };
+        let mut m = EpisodeMap::new(g, 1, 0, 0.0, Pose::new("a", 0.0, 0.0));
         // Visit a, b, c with stop probabilities 0.1, 0.7, 0.2, then move on to d.
         for (node, p) in [(0, 0.1), (1, 0.7), (2, 0.2)] {
             let s = m.slot_of(node);
