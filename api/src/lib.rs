@@ -5,5 +5,6 @@ pub mod agent;
 pub mod checkpoint;
 pub mod flops;
 pub mod kd;
+pub mod lease;
 pub mod spec;
 pub mod stage;

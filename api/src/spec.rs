@@ -494,6 +494,22 @@ pub enum StageKind {
     S4,
 }
 
+/// A stage kind that is none of `s1`–`s4`.
+#[derive(Debug, Clone, PartialEq, Eq, thiserror::Error)]
+#[error("unknown stage kind {0:?}: expected s1, s2, s3 or s4")]
+pub struct UnknownStageKind(pub String);
+
+impl std::str::FromStr for StageKind {
+    type Err = UnknownStageKind;
+
+    fn from_str(s: &str) -> Result<Self, Self::Err> {
+        [StageKind::S1, StageKind::S2, StageKind::S3, StageKind::S4]
+            .into_iter()
+            .find(|k| k.as_str() == s)
+            .ok_or_else(|| UnknownStageKind(s.to_string()))
+    }
+}
+
 impl StageKind {
     pub fn as_str(self) -> &'static str {
         match self {

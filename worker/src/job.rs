@@ -33,16 +33,6 @@ pub(crate) enum StageError {
     Runtime(anyhow::Error),
 }
 
-fn parse_kind(kind: &str) -> Option<StageKind> {
-    Some(match kind {
-        "s1" => StageKind::S1,
-        "s2" => StageKind::S2,
-        "s3" => StageKind::S3,
-        "s4" => StageKind::S4,
-        _ => return None,
-    })
-}
-
 /// Everything the blocking runner needs, owned.
 pub(crate) struct Job {
     kind: StageKind,
@@ -73,8 +63,7 @@ pub(crate) async fn prepare_and_run(
 ) -> Result<Vec<Output>, StageError> {
     let config: StageConfig = serde_json::from_value(grant.config.clone())
         .map_err(|e| StageError::Config(format!("the stage's config does not parse: {e}")))?;
-    let kind = parse_kind(&grant.kind)
-        .ok_or_else(|| StageError::Config(format!("unknown stage kind {:?}", grant.kind)))?;
+    let kind = grant.kind;
     let runtime = |e: ClientError| StageError::Runtime(anyhow::Error::new(e));
     let _ = std::fs::remove_dir_all(dir);
     std::fs::create_dir_all(dir)

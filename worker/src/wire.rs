@@ -1,7 +1,9 @@
-//! The server's replies as the client reads them. Mirrors of `icod-server`'s types, kept here so
-//! a worker does not link the server; unknown fields are ignored, so the server may add some.
+//! The server's replies as the client reads them. The lease protocol (grant, checkpoints,
+//! heartbeat, outcome, metric points) is `icod_api::lease`, compiled by both sides; the rest are
+//! still mirrors of `icod-server`'s types, kept here so a worker does not link the server;
+//! unknown fields are ignored, so the server may add some.
 
-use icod_api::checkpoint::CheckpointKind;
+pub use icod_api::lease::{Checkpoint, Grant, HeartbeatReply, Point, StageOutcome};
 use serde::{Deserialize, Serialize};
 
 /// A registration's answer: the worker's id and the key it sends with every lease verb.
@@ -10,69 +12,6 @@ pub struct Worker {
     pub id: String,
     pub name: String,
     pub key: String,
-}
-
-/// A checkpoint's metadata; its bytes are at `/api/v1/checkpoints/{id}/blob`.
-#[derive(Debug, Clone, Serialize, Deserialize)]
-pub struct Checkpoint {
-    pub id: String,
-    pub stage_id: String,
-    pub lease_id: String,
-    pub attempt: i64,
-    pub kind: CheckpointKind,
-    pub model: String,
-    pub sha256: String,
-    pub size: i64,
-    pub created_at: i64,
-    /// The training iteration it was written at.
-    #[serde(default)]
-    pub iteration: Option<i64>,
-}
-
-/// A granted lease and everything needed to run its stage.
-#[derive(Debug, Clone, Serialize, Deserialize)]
-pub struct Grant {
-    pub lease_id: String,
-    pub stage_id: String,
-    pub chain_id: String,
-    /// The plan's id, e.g. `s2:L>B`.
-    pub stage: String,
-    /// `s1`, `s2`, `s3` or `s4`.
-    pub kind: String,
-    pub teacher: String,
-    pub student: Option<String>,
-    pub attempt: i64,
-    /// Unix milliseconds.
-    pub expires_at: i64,
-    pub heartbeat_ms: i64,
-    /// An `icod_api::stage::StageConfig`, parsed by the worker (a bad one fails the stage).
-    pub config: serde_json::Value,
-    pub inputs: Vec<Checkpoint>,
-    /// The iteration this attempt continues from; `None` when it starts afresh.
-    pub resume_iteration: Option<i64>,
-    /// Per learning model: its resume checkpoint of `resume_iteration` and the best checkpoint
-    /// as of then.
-    pub resume: Vec<Checkpoint>,
-}
-
-#[derive(Debug, Clone, Serialize, Deserialize)]
-pub struct HeartbeatReply {
-    pub cancel: bool,
-    pub expires_at: Option<i64>,
-}
-
-#[derive(Debug, Clone, Serialize, Deserialize)]
-pub struct StageOutcome {
-    pub stage_id: String,
-    pub status: String,
-    pub not_before: Option<i64>,
-}
-
-#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
-pub struct Point {
-    pub iteration: i64,
-    pub key: String,
-    pub value: f64,
 }
 
 #[derive(Debug, Clone, Serialize, Deserialize)]

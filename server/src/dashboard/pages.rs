@@ -8,6 +8,7 @@ use axum::extract::{Path, Query, State};
 use axum::http::header::LOCATION;
 use axum::http::StatusCode;
 use axum::response::{IntoResponse, Response};
+use icod_api::checkpoint::CheckpointKind;
 use minijinja::{context, Value};
 use serde::{Deserialize, Serialize};
 use uuid::Uuid;
@@ -224,13 +225,13 @@ pub async fn chain(
 fn shown_checkpoints(all: Vec<Checkpoint>) -> Vec<Checkpoint> {
     let mut newest_resume: HashMap<String, usize> = HashMap::new();
     for (i, c) in all.iter().enumerate() {
-        if c.kind == "resume" {
+        if c.kind == CheckpointKind::Resume {
             newest_resume.insert(c.model.clone(), i);
         }
     }
     all.into_iter()
         .enumerate()
-        .filter(|(i, c)| c.kind != "resume" || newest_resume.get(&c.model) == Some(i))
+        .filter(|(i, c)| c.kind != CheckpointKind::Resume || newest_resume.get(&c.model) == Some(i))
         .map(|(_, c)| c)
         .collect()
 }

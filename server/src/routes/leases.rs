@@ -289,7 +289,7 @@ async fn checkpoint(
         lease_id: &lease_id,
         worker_id: &worker.worker_id,
         iteration: q.iteration,
-        kind: q.kind.as_str(),
+        kind: q.kind,
         model: &q.model,
         sha256: &sha256,
         size: received.size,

@@ -2,26 +2,45 @@
 //! by their sha256; a row here says which stage and attempt produced them and, through
 //! `checkpoint_consumers`, which stages consumed them.
 
+use icod_api::checkpoint::CheckpointKind;
 use serde::{Deserialize, Serialize};
 
 use super::leases::{fence, Fenced};
 use super::{new_id, now_ms, Store, StoreError, StoreResult};
 
-#[derive(Debug, Clone, Serialize, Deserialize, sqlx::FromRow, utoipa::ToSchema)]
-pub struct Checkpoint {
-    pub id: String,
-    pub stage_id: String,
-    pub lease_id: String,
-    pub attempt: i64,
-    /// `resume` (to continue a stage), `best` (by the stage's validation score), `last`.
-    pub kind: String,
-    pub model: String,
-    pub sha256: String,
-    pub size: i64,
-    pub created_at: i64,
-    /// The training iteration it was written at (0 = before training); `None` for checkpoints
-    /// stored before the server recorded it, or uploaded without it.
-    pub iteration: Option<i64>,
+pub use icod_api::lease::Checkpoint;
+
+/// A `checkpoints` row as stored ([`CHECKPOINT_COLUMNS`]); the API hands out [`Checkpoint`].
+#[derive(Debug, Clone, sqlx::FromRow)]
+pub(crate) struct CheckpointRow {
+    id: String,
+    stage_id: String,
+    lease_id: String,
+    attempt: i64,
+    #[sqlx(try_from = "String")]
+    kind: CheckpointKind,
+    model: String,
+    sha256: String,
+    size: i64,
+    created_at: i64,
+    iteration: Option<i64>,
+}
+
+impl From<CheckpointRow> for Checkpoint {
+    fn from(r: CheckpointRow) -> Self {
+        Checkpoint {
+            id: r.id,
+            stage_id: r.stage_id,
+            lease_id: r.lease_id,
+            attempt: r.attempt,
+            kind: r.kind,
+            model: r.model,
+            sha256: r.sha256,
+            size: r.size,
+            created_at: r.created_at,
+            iteration: r.iteration,
+        }
+    }
 }
 
 pub(crate) const CHECKPOINT_COLUMNS: &str =
@@ -49,7 +68,7 @@ pub struct NewCheckpoint<'a> {
     /// The worker uploading it, which must hold the lease.
     pub worker_id: &'a str,
     pub iteration: Option<i64>,
-    pub kind: &'a str,
+    pub kind: CheckpointKind,
     pub model: &'a str,
     pub sha256: &'a str,
     pub size: u64,
@@ -103,7 +122,7 @@ impl Store {
             stage_id: fenced.stage_id,
             lease_id: new.lease_id.to_string(),
             attempt: fenced.attempt,
-            kind: new.kind.to_string(),
+            kind: new.kind,
             model: new.model.to_string(),
             sha256: new.sha256.to_string(),
             size: new.size as i64,
@@ -118,7 +137,7 @@ impl Store {
         .bind(&checkpoint.stage_id)
         .bind(&checkpoint.lease_id)
         .bind(checkpoint.attempt)
-        .bind(&checkpoint.kind)
+        .bind(checkpoint.kind.as_str())
         .bind(&checkpoint.model)
         .bind(&checkpoint.sha256)
         .bind(checkpoint.size)
@@ -133,12 +152,13 @@ impl Store {
     }
 
     pub async fn checkpoint(&self, id: &str) -> StoreResult<Checkpoint> {
-        sqlx::query_as::<_, Checkpoint>(&format!(
+        sqlx::query_as::<_, CheckpointRow>(&format!(
             "SELECT {CHECKPOINT_COLUMNS} FROM checkpoints WHERE id = ?1"
         ))
         .bind(id)
         .fetch_optional(&self.pool)
         .await?
+        .map(Checkpoint::from)
         .ok_or_else(|| StoreError::not_found("checkpoint", id))
     }
 
@@ -160,14 +180,17 @@ impl Store {
     /// A stage's checkpoints, oldest first. For a stage completed from the cache, those of the
     /// stage it reused (their `stage_id` names that producer).
     pub async fn stage_checkpoints(&self, stage_id: &str) -> StoreResult<Vec<Checkpoint>> {
-        Ok(sqlx::query_as::<_, Checkpoint>(&format!(
+        Ok(sqlx::query_as::<_, CheckpointRow>(&format!(
             "SELECT {CHECKPOINT_COLUMNS} FROM checkpoints
              WHERE stage_id = (SELECT COALESCE(cached_from, id) FROM stages WHERE id = ?1)
              ORDER BY created_at, id"
         ))
         .bind(stage_id)
         .fetch_all(&self.pool)
-        .await?)
+        .await?
+        .into_iter()
+        .map(Checkpoint::from)
+        .collect())
     }
 }
 

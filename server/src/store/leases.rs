@@ -7,12 +7,14 @@
 
 use std::time::Duration;
 
+use icod_api::checkpoint::CheckpointKind;
+pub use icod_api::lease::{Grant, HeartbeatReply, StageOutcome};
 use serde::{Deserialize, Serialize};
 use sqlx::SqliteConnection;
 
 use super::cache::{cache_key, settle};
 use super::chains::{refresh_chain, Changed, CHANGED};
-use super::checkpoints::{Checkpoint, CHECKPOINT_COLUMNS};
+use super::checkpoints::{Checkpoint, CheckpointRow, CHECKPOINT_COLUMNS};
 use super::tokens::{generate_key, hash_secret};
 use super::{ms, new_id, now_ms, Store, StoreError, StoreResult};
 use crate::events::EventBody;
@@ -63,32 +65,6 @@ pub struct WorkerInfo {
     pub version: Option<String>,
 }
 
-/// A granted lease and everything the worker needs to run its stage.
-#[derive(Debug, Clone, Serialize, Deserialize, utoipa::ToSchema)]
-pub struct Grant {
-    pub lease_id: String,
-    pub stage_id: String,
-    pub chain_id: String,
-    /// The plan's id, e.g. `s2:L>B`.
-    pub stage: String,
-    pub kind: String,
-    pub teacher: String,
-    pub student: Option<String>,
-    pub attempt: i64,
-    pub expires_at: i64,
-    pub heartbeat_ms: i64,
-    #[schema(value_type = Object)]
-    pub config: serde_json::Value,
-    /// The dependencies' outputs: per dependency and model, the `best` checkpoint of its
-    /// successful attempt, or its `last` when it kept no best.
-    pub inputs: Vec<Checkpoint>,
-    /// The iteration this attempt continues from; `None` when it starts afresh.
-    pub resume_iteration: Option<i64>,
-    /// What it continues from (see [`resume_set`]): per learning model, its resume checkpoint of
-    /// `resume_iteration` and the newest best checkpoint written up to that iteration.
-    pub resume: Vec<Checkpoint>,
-}
-
 /// One attempt at a stage, for people and tests following a stage's history.
 #[derive(Debug, Clone, Serialize, Deserialize, sqlx::FromRow, utoipa::ToSchema)]
 pub struct LeaseRecord {
@@ -104,23 +80,6 @@ pub struct LeaseRecord {
     pub reason: Option<String>,
     /// The iteration it continued from; `None` when it started afresh.
     pub resumed_from: Option<i64>,
-}
-
-#[derive(Debug, Clone, Serialize, Deserialize, utoipa::ToSchema)]
-pub struct HeartbeatReply {
-    /// Stop now: the chain or stage was canceled. The lease has ended.
-    pub cancel: bool,
-    pub expires_at: Option<i64>,
-}
-
-/// The outcome of the worker's `complete` or `fail`.
-#[derive(Debug, Clone, Serialize, Deserialize, utoipa::ToSchema)]
-pub struct StageOutcome {
-    pub stage_id: String,
-    /// The stage's status afterwards (`succeeded`, `queued` for a retry, `failed`).
-    pub status: String,
-    /// For a retry: not granted before this time.
-    pub not_before: Option<i64>,
 }
 
 /// What a current lease is: the stage it runs and which attempt.
@@ -222,7 +181,7 @@ pub(crate) async fn stage_inputs(
     conn: &mut SqliteConnection,
     stage_id: &str,
 ) -> StoreResult<Vec<Checkpoint>> {
-    let candidates = sqlx::query_as::<_, Checkpoint>(&format!(
+    let candidates = sqlx::query_as::<_, CheckpointRow>(&format!(
         "SELECT {} FROM stage_deps d
          JOIN stages p ON p.id = d.depends_on
          JOIN checkpoints c ON c.stage_id = COALESCE(p.cached_from, p.id)
@@ -237,9 +196,12 @@ pub(crate) async fn stage_inputs(
     ))
     .bind(stage_id)
     .fetch_all(&mut *conn)
-    .await?;
+    .await?
+    .into_iter()
+    .map(Checkpoint::from)
+    .collect::<Vec<_>>();
     let mut inputs: Vec<Checkpoint> = vec![];
-    for kind in ["best", "last"] {
+    for kind in [CheckpointKind::Best, CheckpointKind::Last] {
         for c in candidates.iter().filter(|c| c.kind == kind) {
             if !inputs
                 .iter()
@@ -286,7 +248,7 @@ pub(crate) async fn resume_set(
             "kind = 'best' AND iteration <= ?3 ORDER BY iteration DESC, created_at DESC, id DESC",
         ];
         for pick in picks {
-            let found = sqlx::query_as::<_, Checkpoint>(&format!(
+            let found = sqlx::query_as::<_, CheckpointRow>(&format!(
                 "SELECT {CHECKPOINT_COLUMNS} FROM checkpoints
                  WHERE stage_id = ?1 AND model = ?2 AND {pick} LIMIT 1"
             ))
@@ -295,7 +257,7 @@ pub(crate) async fn resume_set(
             .bind(iteration)
             .fetch_optional(&mut *conn)
             .await?;
-            set.extend(found);
+            set.extend(found.map(Checkpoint::from));
         }
     }
     Ok(Some((iteration, set)))
@@ -553,6 +515,9 @@ impl Store {
         self.commit(tx, events).await?;
         let config = serde_json::from_str(&config)
             .map_err(|e| StoreError::Corrupt(format!("stage {stage_id} config: {e}")))?;
+        let kind = kind
+            .parse()
+            .map_err(|e| StoreError::Corrupt(format!("stage {stage_id}: {e}")))?;
         Ok(Some(Grant {
             lease_id,
             stage_id,

@@ -8,21 +8,7 @@ use super::leases::fence;
 use super::{now_ms, Store, StoreError, StoreResult};
 use crate::events::EventBody;
 
-#[derive(Debug, Clone, Serialize, Deserialize, utoipa::ToSchema)]
-#[serde(deny_unknown_fields)]
-pub struct Point {
-    #[schema(minimum = 0)]
-    pub iteration: i64,
-    /// 1-128 letters, digits or `_ . / - :`.
-    #[schema(
-        min_length = 1,
-        max_length = 128,
-        pattern = "^[A-Za-z0-9_./:-]{1,128}$"
-    )]
-    pub key: String,
-    /// Finite (JSON has no NaN or infinity anyway).
-    pub value: f64,
-}
+pub use icod_api::lease::Point;
 
 /// One key's series: parallel arrays, ordered by iteration.
 #[derive(Debug, Clone, Default, PartialEq, Serialize, Deserialize, utoipa::ToSchema)]

@@ -17,6 +17,7 @@
 use std::collections::BTreeMap;
 
 use icod_api::agent::{AgentConfig, AgentSpec};
+use icod_api::checkpoint::CheckpointKind;
 use serde::{Deserialize, Serialize};
 
 use super::chains::{ChainDetail, Stage};
@@ -212,16 +213,18 @@ impl Store {
                 continue;
             }
             let all = self.stage_checkpoints(&stage.id).await?;
-            let pick = |kind: &str| {
+            let pick = |kind: CheckpointKind| {
                 all.iter()
                     .rfind(|c| c.model == model && c.kind == kind)
                     .cloned()
             };
-            let Some(checkpoint) = pick("best").or_else(|| pick("last")) else {
+            let Some(checkpoint) =
+                pick(CheckpointKind::Best).or_else(|| pick(CheckpointKind::Last))
+            else {
                 continue;
             };
             let p = self.points(stage, model).await?;
-            let at = if checkpoint.kind == "best" {
+            let at = if checkpoint.kind == CheckpointKind::Best {
                 p.best()
             } else {
                 p.last()
