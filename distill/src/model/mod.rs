@@ -24,6 +24,7 @@
 
 mod agent;
 mod attention_softmax;
+mod dropout;
 pub mod fused;
 
 mod init;
