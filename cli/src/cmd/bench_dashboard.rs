@@ -12,9 +12,9 @@ use std::time::{Duration, Instant};
 use anyhow::Context;
 use clap::Args;
 use icod_api::spec::ChainSpec;
-use icod_server::store::leases::WorkerInfo;
 use icod_server::store::metrics::Point;
 use icod_server::store::tokens::Role;
+use icod_server::store::workers::WorkerInfo;
 use icod_server::store::Store;
 use serde::Serialize;
 

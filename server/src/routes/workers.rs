@@ -11,7 +11,8 @@ use uuid::Uuid;
 use crate::auth::{AnyRole, WorkerCaller, WorkerRole};
 use crate::error::{ApiError, ApiResult, AppJson, AppPath, AppQuery};
 use crate::state::AppState;
-use crate::store::leases::{Grant, Registered, Worker, WorkerInfo};
+use crate::store::leases::Grant;
+use crate::store::workers::{Registered, Worker, WorkerInfo};
 
 pub fn router() -> OpenApiRouter<AppState> {
     OpenApiRouter::new()

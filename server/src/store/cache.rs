@@ -21,8 +21,7 @@ use sha2::{Digest, Sha256};
 use sqlx::SqliteConnection;
 
 use super::chains::refresh_chain;
-use super::checkpoints::Checkpoint;
-use super::leases::stage_inputs;
+use super::checkpoints::{stage_inputs, Checkpoint};
 use super::{now_ms, StoreError, StoreResult};
 use crate::events::EventBody;
 

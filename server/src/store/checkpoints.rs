@@ -4,8 +4,9 @@
 
 use icod_api::checkpoint::CheckpointKind;
 use serde::{Deserialize, Serialize};
+use sqlx::SqliteConnection;
 
-use super::leases::{fence, Fenced};
+use super::fence::{fence, Fenced};
 use super::{new_id, now_ms, Store, StoreError, StoreResult};
 
 pub use icod_api::lease::Checkpoint;
@@ -72,6 +73,45 @@ pub struct NewCheckpoint<'a> {
     pub model: &'a str,
     pub sha256: &'a str,
     pub size: u64,
+}
+
+/// The inputs a stage consumes (see [`icod_api::lease::Grant::inputs`]). A dependency completed from the cache
+/// hands on the outputs of the stage it reused (`cached_from`).
+pub(crate) async fn stage_inputs(
+    conn: &mut SqliteConnection,
+    stage_id: &str,
+) -> StoreResult<Vec<Checkpoint>> {
+    let candidates = sqlx::query_as::<_, CheckpointRow>(&format!(
+        "SELECT {} FROM stage_deps d
+         JOIN stages p ON p.id = d.depends_on
+         JOIN checkpoints c ON c.stage_id = COALESCE(p.cached_from, p.id)
+         JOIN leases l ON l.id = c.lease_id AND l.status = 'completed'
+         WHERE d.stage_id = ?1 AND c.kind IN ('best', 'last')
+         ORDER BY c.created_at DESC, c.id DESC",
+        CHECKPOINT_COLUMNS
+            .split(", ")
+            .map(|c| format!("c.{c}"))
+            .collect::<Vec<_>>()
+            .join(", ")
+    ))
+    .bind(stage_id)
+    .fetch_all(&mut *conn)
+    .await?
+    .into_iter()
+    .map(Checkpoint::from)
+    .collect::<Vec<_>>();
+    let mut inputs: Vec<Checkpoint> = vec![];
+    for kind in [CheckpointKind::Best, CheckpointKind::Last] {
+        for c in candidates.iter().filter(|c| c.kind == kind) {
+            if !inputs
+                .iter()
+                .any(|i| i.stage_id == c.stage_id && i.model == c.model)
+            {
+                inputs.push(c.clone());
+            }
+        }
+    }
+    Ok(inputs)
 }
 
 fn check_model(fenced: &Fenced, model: &str) -> StoreResult<()> {

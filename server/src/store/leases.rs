@@ -1,4 +1,5 @@
-//! Workers and leases: the grant, heartbeats, completion, failure, and expiry.
+//! Leases: the grant, heartbeats, completion, failure, and expiry (workers themselves are
+//! `store::workers`).
 //!
 //! Attempt accounting: `stages.attempt` counts leases granted (the n-th lease runs attempt n);
 //! `stages.failures` counts attempts used up. An expired lease (a lost worker) requeues the stage
@@ -7,63 +8,16 @@
 
 use std::time::Duration;
 
-use icod_api::checkpoint::CheckpointKind;
 pub use icod_api::lease::{Grant, HeartbeatReply, StageOutcome};
 use serde::{Deserialize, Serialize};
 use sqlx::SqliteConnection;
 
 use super::cache::{cache_key, settle};
 use super::chains::{refresh_chain, Changed, CHANGED};
-use super::checkpoints::{Checkpoint, CheckpointRow, CHECKPOINT_COLUMNS};
-use super::tokens::{generate_key, hash_secret};
+use super::checkpoints::{stage_inputs, Checkpoint, CheckpointRow, CHECKPOINT_COLUMNS};
+use super::fence::{fence, learners};
 use super::{ms, new_id, now_ms, Store, StoreError, StoreResult};
 use crate::events::EventBody;
-
-#[derive(Debug, Clone, Serialize, Deserialize, sqlx::FromRow, utoipa::ToSchema)]
-pub struct Worker {
-    pub id: String,
-    pub name: String,
-    /// The machine, as the worker described it at registration.
-    pub host: Option<String>,
-    pub cores: Option<i64>,
-    pub memory_mib: Option<i64>,
-    /// The worker's icod version.
-    pub version: Option<String>,
-    pub registered_at: i64,
-    pub last_seen_at: i64,
-}
-
-/// What registration answers: the new worker and its key.
-#[derive(Debug, Clone, Serialize, Deserialize, utoipa::ToSchema)]
-pub struct Registered {
-    #[serde(flatten)]
-    pub worker: Worker,
-    /// The worker's key, sent back as the `Icod-Worker-Key` header with the lease poll and every
-    /// lease verb: a lease answers only to the worker it was granted to, even among workers
-    /// sharing one token. Shown only here; the server keeps its sha256.
-    pub key: String,
-}
-
-/// What a worker says about itself when it registers; everything but the name is optional.
-#[derive(Debug, Clone, Default, Deserialize, utoipa::ToSchema)]
-#[serde(deny_unknown_fields)]
-pub struct WorkerInfo {
-    /// For people: usually the host name. 1-128 characters, trimmed (so not blank).
-    #[schema(min_length = 1, max_length = 128, pattern = r"\S")]
-    pub name: String,
-    #[serde(default)]
-    #[schema(min_length = 1, max_length = 128, pattern = r"\S")]
-    pub host: Option<String>,
-    #[serde(default)]
-    #[schema(minimum = 1, maximum = 65_536)]
-    pub cores: Option<u32>,
-    #[serde(default)]
-    #[schema(minimum = 1, maximum = 1_099_511_627_776_u64)]
-    pub memory_mib: Option<u64>,
-    #[serde(default)]
-    #[schema(min_length = 1, max_length = 128, pattern = r"\S")]
-    pub version: Option<String>,
-}
 
 /// One attempt at a stage, for people and tests following a stage's history.
 #[derive(Debug, Clone, Serialize, Deserialize, sqlx::FromRow, utoipa::ToSchema)]
@@ -82,87 +36,6 @@ pub struct LeaseRecord {
     pub resumed_from: Option<i64>,
 }
 
-/// What a current lease is: the stage it runs and which attempt.
-#[derive(Debug, Clone)]
-pub struct Fenced {
-    pub stage_id: String,
-    pub chain_id: String,
-    pub attempt: i64,
-    pub teacher: String,
-    pub student: Option<String>,
-    /// The models the stage trains (see [`learners`]).
-    pub learners: Vec<String>,
-}
-
-/// Checks that `lease_id` is current and held by `worker_id`; see the module docs of `store`.
-/// 404 for a lease that never existed, 403 for another worker's, 409 for one that is not
-/// current.
-pub(crate) async fn fence(
-    conn: &mut SqliteConnection,
-    lease_id: &str,
-    worker_id: &str,
-    now: i64,
-) -> StoreResult<Fenced> {
-    let row = sqlx::query_as::<_, LeaseState>(
-        "SELECT l.status, l.expires_at, l.stage_id, l.attempt, l.worker_id, s.chain_id,
-                s.status AS stage_status, s.kind, s.teacher, s.student, s.current_lease
-         FROM leases l JOIN stages s ON s.id = l.stage_id WHERE l.id = ?1",
-    )
-    .bind(lease_id)
-    .fetch_optional(&mut *conn)
-    .await?;
-    let row = row.ok_or_else(|| StoreError::not_found("lease", lease_id))?;
-    if row.worker_id != worker_id {
-        return Err(StoreError::NotHolder {
-            lease: lease_id.to_string(),
-        });
-    }
-    if row.status != "active"
-        || row.expires_at <= now
-        || row.stage_status != "running"
-        || row.current_lease.as_deref() != Some(lease_id)
-    {
-        return Err(StoreError::StaleLease(lease_id.to_string()));
-    }
-    let learners = learners(&row.kind, &row.teacher, row.student.as_deref())
-        .into_iter()
-        .map(String::from)
-        .collect();
-    Ok(Fenced {
-        stage_id: row.stage_id,
-        chain_id: row.chain_id,
-        attempt: row.attempt,
-        teacher: row.teacher,
-        student: row.student,
-        learners,
-    })
-}
-
-/// The models a stage trains, which write resume checkpoints: S1's model, S2's and S4's
-/// student, S3's teacher and student.
-pub(crate) fn learners<'a>(kind: &str, teacher: &'a str, student: Option<&'a str>) -> Vec<&'a str> {
-    match (kind, student) {
-        ("s1", _) | (_, None) => vec![teacher],
-        ("s3", Some(s)) => vec![teacher, s],
-        (_, Some(s)) => vec![s],
-    }
-}
-
-#[derive(sqlx::FromRow)]
-struct LeaseState {
-    status: String,
-    expires_at: i64,
-    stage_id: String,
-    attempt: i64,
-    worker_id: String,
-    chain_id: String,
-    stage_status: String,
-    kind: String,
-    teacher: String,
-    student: Option<String>,
-    current_lease: Option<String>,
-}
-
 #[derive(sqlx::FromRow)]
 struct Claimed {
     id: String,
@@ -173,45 +46,6 @@ struct Claimed {
     teacher: String,
     student: Option<String>,
     config: String,
-}
-
-/// The inputs a stage consumes (see [`Grant::inputs`]). A dependency completed from the cache
-/// hands on the outputs of the stage it reused (`cached_from`).
-pub(crate) async fn stage_inputs(
-    conn: &mut SqliteConnection,
-    stage_id: &str,
-) -> StoreResult<Vec<Checkpoint>> {
-    let candidates = sqlx::query_as::<_, CheckpointRow>(&format!(
-        "SELECT {} FROM stage_deps d
-         JOIN stages p ON p.id = d.depends_on
-         JOIN checkpoints c ON c.stage_id = COALESCE(p.cached_from, p.id)
-         JOIN leases l ON l.id = c.lease_id AND l.status = 'completed'
-         WHERE d.stage_id = ?1 AND c.kind IN ('best', 'last')
-         ORDER BY c.created_at DESC, c.id DESC",
-        CHECKPOINT_COLUMNS
-            .split(", ")
-            .map(|c| format!("c.{c}"))
-            .collect::<Vec<_>>()
-            .join(", ")
-    ))
-    .bind(stage_id)
-    .fetch_all(&mut *conn)
-    .await?
-    .into_iter()
-    .map(Checkpoint::from)
-    .collect::<Vec<_>>();
-    let mut inputs: Vec<Checkpoint> = vec![];
-    for kind in [CheckpointKind::Best, CheckpointKind::Last] {
-        for c in candidates.iter().filter(|c| c.kind == kind) {
-            if !inputs
-                .iter()
-                .any(|i| i.stage_id == c.stage_id && i.model == c.model)
-            {
-                inputs.push(c.clone());
-            }
-        }
-    }
-    Ok(inputs)
 }
 
 /// The checkpoints a new attempt of `stage_id` continues from, and their iteration: for every
@@ -296,102 +130,6 @@ async fn discard_redone(
 }
 
 impl Store {
-    /// The worker that holds `key` and the token it registered with; `None` for a key no
-    /// worker holds (a new database: the worker must register again).
-    pub async fn worker_by_key(&self, key: &str) -> StoreResult<Option<(String, String)>> {
-        Ok(
-            sqlx::query_as("SELECT id, token_id FROM workers WHERE key_hash = ?1")
-                .bind(hash_secret(key))
-                .fetch_optional(&self.pool)
-                .await?,
-        )
-    }
-
-    pub async fn register_worker(
-        &self,
-        info: &WorkerInfo,
-        token_id: &str,
-    ) -> StoreResult<Registered> {
-        let text = |field: &str, v: Option<&str>, min: usize| -> StoreResult<Option<String>> {
-            let Some(v) = v.map(str::trim) else {
-                return Ok(None);
-            };
-            if v.chars().count() < min || v.chars().count() > 128 {
-                return Err(StoreError::Invalid {
-                    field: field.into(),
-                    message: format!("must be {min}-128 characters"),
-                });
-            }
-            Ok(Some(v.to_string()))
-        };
-        let name = text("name", Some(&info.name), 1)?.expect("given");
-        let host = text("host", info.host.as_deref(), 1)?;
-        let version = text("version", info.version.as_deref(), 1)?;
-        if let Some(c) = info.cores {
-            if !(1..=65_536).contains(&c) {
-                return Err(StoreError::Invalid {
-                    field: "cores".into(),
-                    message: format!("must be in 1..=65536, got {c}"),
-                });
-            }
-        }
-        if let Some(m) = info.memory_mib {
-            if !(1..=1 << 40).contains(&m) {
-                return Err(StoreError::Invalid {
-                    field: "memory_mib".into(),
-                    message: format!("must be in 1..=2^40, got {m}"),
-                });
-            }
-        }
-        let now = now_ms();
-        let worker = Worker {
-            id: new_id(),
-            name,
-            host,
-            cores: info.cores.map(i64::from),
-            memory_mib: info.memory_mib.map(|m| m as i64),
-            version,
-            registered_at: now,
-            last_seen_at: now,
-        };
-        let key = generate_key("icodw_");
-        sqlx::query(
-            "INSERT INTO workers (id, name, token_id, registered_at, last_seen_at, host, cores,
-                                  memory_mib, version, key_hash)
-             VALUES (?1, ?2, ?3, ?4, ?4, ?5, ?6, ?7, ?8, ?9)",
-        )
-        .bind(&worker.id)
-        .bind(&worker.name)
-        .bind(token_id)
-        .bind(now)
-        .bind(&worker.host)
-        .bind(worker.cores)
-        .bind(worker.memory_mib)
-        .bind(&worker.version)
-        .bind(hash_secret(&key))
-        .execute(&self.pool)
-        .await?;
-        Ok(Registered { worker, key })
-    }
-
-    /// Every registered worker, most recently seen first.
-    pub async fn workers(&self) -> StoreResult<Vec<Worker>> {
-        Ok(sqlx::query_as::<_, Worker>(
-            "SELECT id, name, host, cores, memory_mib, version, registered_at, last_seen_at
-             FROM workers ORDER BY last_seen_at DESC, id",
-        )
-        .fetch_all(&self.pool)
-        .await?)
-    }
-
-    pub async fn worker_exists(&self, id: &str) -> StoreResult<bool> {
-        let row: Option<(i64,)> = sqlx::query_as("SELECT 1 FROM workers WHERE id = ?1")
-            .bind(id)
-            .fetch_optional(&self.pool)
-            .await?;
-        Ok(row.is_some())
-    }
-
     /// Grants the oldest ready stage to `worker_id`, or `None` when no stage is ready.
     ///
     /// A stage is ready when it is queued, past its backoff, in a chain neither paused nor

@@ -4,7 +4,7 @@ use std::collections::BTreeMap;
 
 use serde::{Deserialize, Serialize};
 
-use super::leases::fence;
+use super::fence::fence;
 use super::{now_ms, Store, StoreError, StoreResult};
 use crate::events::EventBody;
 

@@ -14,7 +14,7 @@
 //! # Fencing
 //!
 //! A lease is *current* when it is `active`, not past `expires_at`, and its stage is `running`
-//! with `current_lease` pointing at it ([`leases::fence`]). Every report from a worker checks
+//! with `current_lease` pointing at it ([`fence::fence`]). Every report from a worker checks
 //! that inside the transaction that stores the report, so a worker whose lease expired (and
 //! whose stage may already run elsewhere as a new attempt) can never write a row.
 //!
@@ -28,11 +28,13 @@ pub mod cache;
 pub mod chains;
 pub mod checkpoints;
 pub mod dashboard;
+pub mod fence;
 pub mod leases;
 pub mod metrics;
 pub mod report;
 pub mod stats;
 pub mod tokens;
+pub mod workers;
 
 use std::path::Path;
 use std::str::FromStr;

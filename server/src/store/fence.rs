@@ -1,0 +1,88 @@
+//! The lease fence: whether a lease is current and held by the worker reporting on it, which
+//! every worker report checks before it records anything (see the module docs of `store`). A
+//! leaf of the store: the lease verbs, checkpoints and metrics all build on it.
+
+use sqlx::SqliteConnection;
+
+use super::{StoreError, StoreResult};
+
+/// What a current lease is: the stage it runs and which attempt.
+#[derive(Debug, Clone)]
+pub struct Fenced {
+    pub stage_id: String,
+    pub chain_id: String,
+    pub attempt: i64,
+    pub teacher: String,
+    pub student: Option<String>,
+    /// The models the stage trains (see [`learners`]).
+    pub learners: Vec<String>,
+}
+
+/// Checks that `lease_id` is current and held by `worker_id`; see the module docs of `store`.
+/// 404 for a lease that never existed, 403 for another worker's, 409 for one that is not
+/// current.
+pub(crate) async fn fence(
+    conn: &mut SqliteConnection,
+    lease_id: &str,
+    worker_id: &str,
+    now: i64,
+) -> StoreResult<Fenced> {
+    let row = sqlx::query_as::<_, LeaseState>(
+        "SELECT l.status, l.expires_at, l.stage_id, l.attempt, l.worker_id, s.chain_id,
+                s.status AS stage_status, s.kind, s.teacher, s.student, s.current_lease
+         FROM leases l JOIN stages s ON s.id = l.stage_id WHERE l.id = ?1",
+    )
+    .bind(lease_id)
+    .fetch_optional(&mut *conn)
+    .await?;
+    let row = row.ok_or_else(|| StoreError::not_found("lease", lease_id))?;
+    if row.worker_id != worker_id {
+        return Err(StoreError::NotHolder {
+            lease: lease_id.to_string(),
+        });
+    }
+    if row.status != "active"
+        || row.expires_at <= now
+        || row.stage_status != "running"
+        || row.current_lease.as_deref() != Some(lease_id)
+    {
+        return Err(StoreError::StaleLease(lease_id.to_string()));
+    }
+    let learners = learners(&row.kind, &row.teacher, row.student.as_deref())
+        .into_iter()
+        .map(String::from)
+        .collect();
+    Ok(Fenced {
+        stage_id: row.stage_id,
+        chain_id: row.chain_id,
+        attempt: row.attempt,
+        teacher: row.teacher,
+        student: row.student,
+        learners,
+    })
+}
+
+/// The models a stage trains, which write resume checkpoints: S1's model, S2's and S4's
+/// student, S3's teacher and student.
+pub(crate) fn learners<'a>(kind: &str, teacher: &'a str, student: Option<&'a str>) -> Vec<&'a str> {
+    match (kind, student) {
+        ("s1", _) | (_, None) => vec![teacher],
+        ("s3", Some(s)) => vec![teacher, s],
+        (_, Some(s)) => vec![s],
+    }
+}
+
+#[derive(sqlx::FromRow)]
+struct LeaseState {
+    status: String,
+    expires_at: i64,
+    stage_id: String,
+    attempt: i64,
+    worker_id: String,
+    chain_id: String,
+    stage_status: String,
+    kind: String,
+    teacher: String,
+    student: Option<String>,
+    current_lease: Option<String>,
+}

@@ -1,0 +1,150 @@
+//! Registered workers: registration (each worker gets its own key), lookup by key, the list.
+
+use serde::{Deserialize, Serialize};
+
+use super::tokens::{generate_key, hash_secret};
+use super::{new_id, now_ms, Store, StoreError, StoreResult};
+
+#[derive(Debug, Clone, Serialize, Deserialize, sqlx::FromRow, utoipa::ToSchema)]
+pub struct Worker {
+    pub id: String,
+    pub name: String,
+    /// The machine, as the worker described it at registration.
+    pub host: Option<String>,
+    pub cores: Option<i64>,
+    pub memory_mib: Option<i64>,
+    /// The worker's icod version.
+    pub version: Option<String>,
+    pub registered_at: i64,
+    pub last_seen_at: i64,
+}
+
+/// What registration answers: the new worker and its key.
+#[derive(Debug, Clone, Serialize, Deserialize, utoipa::ToSchema)]
+pub struct Registered {
+    #[serde(flatten)]
+    pub worker: Worker,
+    /// The worker's key, sent back as the `Icod-Worker-Key` header with the lease poll and every
+    /// lease verb: a lease answers only to the worker it was granted to, even among workers
+    /// sharing one token. Shown only here; the server keeps its sha256.
+    pub key: String,
+}
+
+/// What a worker says about itself when it registers; everything but the name is optional.
+#[derive(Debug, Clone, Default, Deserialize, utoipa::ToSchema)]
+#[serde(deny_unknown_fields)]
+pub struct WorkerInfo {
+    /// For people: usually the host name. 1-128 characters, trimmed (so not blank).
+    #[schema(min_length = 1, max_length = 128, pattern = r"\S")]
+    pub name: String,
+    #[serde(default)]
+    #[schema(min_length = 1, max_length = 128, pattern = r"\S")]
+    pub host: Option<String>,
+    #[serde(default)]
+    #[schema(minimum = 1, maximum = 65_536)]
+    pub cores: Option<u32>,
+    #[serde(default)]
+    #[schema(minimum = 1, maximum = 1_099_511_627_776_u64)]
+    pub memory_mib: Option<u64>,
+    #[serde(default)]
+    #[schema(min_length = 1, max_length = 128, pattern = r"\S")]
+    pub version: Option<String>,
+}
+
+impl Store {
+    /// The worker that holds `key` and the token it registered with; `None` for a key no
+    /// worker holds (a new database: the worker must register again).
+    pub async fn worker_by_key(&self, key: &str) -> StoreResult<Option<(String, String)>> {
+        Ok(
+            sqlx::query_as("SELECT id, token_id FROM workers WHERE key_hash = ?1")
+                .bind(hash_secret(key))
+                .fetch_optional(&self.pool)
+                .await?,
+        )
+    }
+
+    pub async fn register_worker(
+        &self,
+        info: &WorkerInfo,
+        token_id: &str,
+    ) -> StoreResult<Registered> {
+        let text = |field: &str, v: Option<&str>, min: usize| -> StoreResult<Option<String>> {
+            let Some(v) = v.map(str::trim) else {
+                return Ok(None);
+            };
+            if v.chars().count() < min || v.chars().count() > 128 {
+                return Err(StoreError::Invalid {
+                    field: field.into(),
+                    message: format!("must be {min}-128 characters"),
+                });
+            }
+            Ok(Some(v.to_string()))
+        };
+        let name = text("name", Some(&info.name), 1)?.expect("given");
+        let host = text("host", info.host.as_deref(), 1)?;
+        let version = text("version", info.version.as_deref(), 1)?;
+        if let Some(c) = info.cores {
+            if !(1..=65_536).contains(&c) {
+                return Err(StoreError::Invalid {
+                    field: "cores".into(),
+                    message: format!("must be in 1..=65536, got {c}"),
+                });
+            }
+        }
+        if let Some(m) = info.memory_mib {
+            if !(1..=1 << 40).contains(&m) {
+                return Err(StoreError::Invalid {
+                    field: "memory_mib".into(),
+                    message: format!("must be in 1..=2^40, got {m}"),
+                });
+            }
+        }
+        let now = now_ms();
+        let worker = Worker {
+            id: new_id(),
+            name,
+            host,
+            cores: info.cores.map(i64::from),
+            memory_mib: info.memory_mib.map(|m| m as i64),
+            version,
+            registered_at: now,
+            last_seen_at: now,
+        };
+        let key = generate_key("icodw_");
+        sqlx::query(
+            "INSERT INTO workers (id, name, token_id, registered_at, last_seen_at, host, cores,
+                                  memory_mib, version, key_hash)
+             VALUES (?1, ?2, ?3, ?4, ?4, ?5, ?6, ?7, ?8, ?9)",
+        )
+        .bind(&worker.id)
+        .bind(&worker.name)
+        .bind(token_id)
+        .bind(now)
+        .bind(&worker.host)
+        .bind(worker.cores)
+        .bind(worker.memory_mib)
+        .bind(&worker.version)
+        .bind(hash_secret(&key))
+        .execute(&self.pool)
+        .await?;
+        Ok(Registered { worker, key })
+    }
+
+    /// Every registered worker, most recently seen first.
+    pub async fn workers(&self) -> StoreResult<Vec<Worker>> {
+        Ok(sqlx::query_as::<_, Worker>(
+            "SELECT id, name, host, cores, memory_mib, version, registered_at, last_seen_at
+             FROM workers ORDER BY last_seen_at DESC, id",
+        )
+        .fetch_all(&self.pool)
+        .await?)
+    }
+
+    pub async fn worker_exists(&self, id: &str) -> StoreResult<bool> {
+        let row: Option<(i64,)> = sqlx::query_as("SELECT 1 FROM workers WHERE id = ?1")
+            .bind(id)
+            .fetch_optional(&self.pool)
+            .await?;
+        Ok(row.is_some())
+    }
+}
