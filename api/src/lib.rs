@@ -8,3 +8,4 @@ pub mod kd;
 pub mod lease;
 pub mod spec;
 pub mod stage;
+pub mod views;

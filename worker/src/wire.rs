@@ -4,6 +4,7 @@
 //! unknown fields are ignored, so the server may add some.
 
 pub use icod_api::lease::{Checkpoint, Grant, HeartbeatReply, Point, StageOutcome};
+pub use icod_api::views::{MetricsReply, Series, Worker as WorkerDetail};
 use serde::{Deserialize, Serialize};
 
 /// A registration's answer: the worker's id and the key it sends with every lease verb.
@@ -119,33 +120,4 @@ pub struct ReportBeforeAfter {
     pub before_unseen: Option<Scores>,
     pub after_seen: Option<Scores>,
     pub after_unseen: Option<Scores>,
-}
-
-/// One metric key of a stage: iterations and values, in iteration order.
-#[derive(Debug, Clone, Default, Serialize, Deserialize)]
-pub struct Series {
-    pub iterations: Vec<i64>,
-    pub values: Vec<f64>,
-    /// Points stored for this key, before downsampling.
-    pub total: usize,
-}
-
-#[derive(Debug, Clone, Serialize, Deserialize)]
-pub struct MetricsReply {
-    pub stage_id: String,
-    pub series: std::collections::BTreeMap<String, Series>,
-}
-
-/// A registered worker as `GET /api/v1/workers` lists it.
-#[derive(Debug, Clone, Serialize, Deserialize)]
-pub struct WorkerDetail {
-    pub id: String,
-    pub name: String,
-    pub host: Option<String>,
-    pub cores: Option<i64>,
-    pub memory_mib: Option<i64>,
-    pub version: Option<String>,
-    /// Unix milliseconds.
-    pub registered_at: i64,
-    pub last_seen_at: i64,
 }

@@ -1,7 +1,5 @@
-use std::collections::BTreeMap;
-
 use axum::extract::State;
-use serde::{Deserialize, Serialize};
+use serde::Deserialize;
 use utoipa_axum::router::OpenApiRouter;
 use utoipa_axum::routes;
 use uuid::Uuid;
@@ -11,7 +9,7 @@ use crate::error::{ApiError, ApiResult, AppJson, AppPath, AppQuery};
 use crate::state::AppState;
 use crate::store::checkpoints::Checkpoint;
 use crate::store::leases::LeaseRecord;
-use crate::store::metrics::Series;
+use icod_api::views::MetricsReply;
 
 pub fn router() -> OpenApiRouter<AppState> {
     OpenApiRouter::new()
@@ -69,12 +67,6 @@ struct MetricsQuery {
     /// One lease's own points instead of the stage's series, including those a later attempt
     /// discarded because it redid that work.
     lease: Option<Uuid>,
-}
-
-#[derive(Debug, Serialize, utoipa::ToSchema)]
-struct MetricsReply {
-    stage_id: String,
-    series: BTreeMap<String, Series>,
 }
 
 const DEFAULT_POINTS: usize = 500;

@@ -2,22 +2,13 @@
 
 use std::collections::BTreeMap;
 
-use serde::{Deserialize, Serialize};
-
 use super::fence::fence;
 use super::{now_ms, Store, StoreError, StoreResult};
 use crate::events::EventBody;
 
 pub use icod_api::lease::Point;
 
-/// One key's series: parallel arrays, ordered by iteration.
-#[derive(Debug, Clone, Default, PartialEq, Serialize, Deserialize, utoipa::ToSchema)]
-pub struct Series {
-    pub iterations: Vec<i64>,
-    pub values: Vec<f64>,
-    /// Points stored for this key, before downsampling.
-    pub total: usize,
-}
+pub use icod_api::views::Series;
 
 impl Store {
     pub async fn stage_exists(&self, id: &str) -> StoreResult<bool> {

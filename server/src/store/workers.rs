@@ -5,18 +5,34 @@ use serde::{Deserialize, Serialize};
 use super::tokens::{generate_key, hash_secret};
 use super::{new_id, now_ms, Store, StoreError, StoreResult};
 
-#[derive(Debug, Clone, Serialize, Deserialize, sqlx::FromRow, utoipa::ToSchema)]
-pub struct Worker {
-    pub id: String,
-    pub name: String,
-    /// The machine, as the worker described it at registration.
-    pub host: Option<String>,
-    pub cores: Option<i64>,
-    pub memory_mib: Option<i64>,
-    /// The worker's icod version.
-    pub version: Option<String>,
-    pub registered_at: i64,
-    pub last_seen_at: i64,
+pub use icod_api::views::Worker;
+
+/// A `workers` row as listed; the API hands out [`Worker`].
+#[derive(Debug, Clone, sqlx::FromRow)]
+struct WorkerRow {
+    id: String,
+    name: String,
+    host: Option<String>,
+    cores: Option<i64>,
+    memory_mib: Option<i64>,
+    version: Option<String>,
+    registered_at: i64,
+    last_seen_at: i64,
+}
+
+impl From<WorkerRow> for Worker {
+    fn from(r: WorkerRow) -> Self {
+        Worker {
+            id: r.id,
+            name: r.name,
+            host: r.host,
+            cores: r.cores,
+            memory_mib: r.memory_mib,
+            version: r.version,
+            registered_at: r.registered_at,
+            last_seen_at: r.last_seen_at,
+        }
+    }
 }
 
 /// What registration answers: the new worker and its key.
@@ -132,12 +148,15 @@ impl Store {
 
     /// Every registered worker, most recently seen first.
     pub async fn workers(&self) -> StoreResult<Vec<Worker>> {
-        Ok(sqlx::query_as::<_, Worker>(
+        Ok(sqlx::query_as::<_, WorkerRow>(
             "SELECT id, name, host, cores, memory_mib, version, registered_at, last_seen_at
              FROM workers ORDER BY last_seen_at DESC, id",
         )
         .fetch_all(&self.pool)
-        .await?)
+        .await?
+        .into_iter()
+        .map(Worker::from)
+        .collect())
     }
 
     pub async fn worker_exists(&self, id: &str) -> StoreResult<bool> {
