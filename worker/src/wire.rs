@@ -4,7 +4,9 @@
 //! unknown fields are ignored, so the server may add some.
 
 pub use icod_api::lease::{Checkpoint, Grant, HeartbeatReply, Point, StageOutcome};
-pub use icod_api::views::{MetricsReply, Series, Worker as WorkerDetail};
+pub use icod_api::views::{
+    Chain, ChainDetail, ChainPage, MetricsReply, Series, Stage, Worker as WorkerDetail,
+};
 use serde::{Deserialize, Serialize};
 
 /// A registration's answer: the worker's id and the key it sends with every lease verb.
@@ -13,52 +15,6 @@ pub struct Worker {
     pub id: String,
     pub name: String,
     pub key: String,
-}
-
-#[derive(Debug, Clone, Serialize, Deserialize)]
-pub struct Chain {
-    pub id: String,
-    pub name: String,
-    pub status: String,
-    pub created_at: i64,
-    pub updated_at: i64,
-}
-
-#[derive(Debug, Clone, Serialize, Deserialize)]
-pub struct ChainPage {
-    pub chains: Vec<Chain>,
-    pub next_cursor: Option<String>,
-}
-
-#[derive(Debug, Clone, Serialize, Deserialize)]
-pub struct ChainDetail {
-    #[serde(flatten)]
-    pub chain: Chain,
-    pub spec: serde_json::Value,
-    pub stages: Vec<Stage>,
-}
-
-#[derive(Debug, Clone, Serialize, Deserialize)]
-pub struct Stage {
-    pub id: String,
-    pub chain_id: String,
-    pub name: String,
-    pub position: i64,
-    pub kind: String,
-    pub teacher: String,
-    pub student: Option<String>,
-    #[serde(default)]
-    pub depends_on: Vec<String>,
-    pub config: serde_json::Value,
-    pub status: String,
-    pub attempt: i64,
-    pub failures: i64,
-    pub max_attempts: i64,
-    pub last_error: Option<String>,
-    pub started_at: Option<i64>,
-    pub finished_at: Option<i64>,
-    #[serde(default)]
-    pub cached_from: Option<String>,
 }
 
 /// `GET /api/v1/chains/{id}`: the chain and its report tables, which the server computes from

@@ -5,36 +5,35 @@
 //! `paused` (no new leases; running stages go on) and `canceled` (terminal).
 
 use icod_api::spec::{ChainSpec, StageKind};
-use serde::{Deserialize, Serialize};
+use serde::Serialize;
 use sqlx::SqliteConnection;
 
 use super::cache::settle;
 use super::{new_id, now_ms, Store, StoreError, StoreResult};
 use crate::events::EventBody;
 
-#[derive(Debug, Clone, Serialize, Deserialize, sqlx::FromRow, utoipa::ToSchema)]
-pub struct Chain {
-    pub id: String,
-    pub name: String,
-    pub status: String,
-    pub created_at: i64,
-    pub updated_at: i64,
+pub use icod_api::views::{Chain, ChainDetail, ChainPage, Stage};
+
+/// A `chains` row as listed; the API hands out [`Chain`].
+#[derive(Debug, Clone, sqlx::FromRow)]
+struct ChainRow {
+    id: String,
+    name: String,
+    status: String,
+    created_at: i64,
+    updated_at: i64,
 }
 
-#[derive(Debug, Clone, Serialize, Deserialize, utoipa::ToSchema)]
-pub struct ChainDetail {
-    #[serde(flatten)]
-    pub chain: Chain,
-    #[schema(value_type = Object)]
-    pub spec: serde_json::Value,
-    pub stages: Vec<Stage>,
-}
-
-#[derive(Debug, Clone, Serialize, Deserialize, utoipa::ToSchema)]
-pub struct ChainPage {
-    pub chains: Vec<Chain>,
-    /// Pass as `cursor` to get the next page; absent on the last page.
-    pub next_cursor: Option<String>,
+impl From<ChainRow> for Chain {
+    fn from(r: ChainRow) -> Self {
+        Chain {
+            id: r.id,
+            name: r.name,
+            status: r.status,
+            created_at: r.created_at,
+            updated_at: r.updated_at,
+        }
+    }
 }
 
 #[derive(Debug, Clone, sqlx::FromRow)]
@@ -63,39 +62,6 @@ pub(crate) struct StageRow {
 pub(crate) const STAGE_COLUMNS: &str = "id, chain_id, name, position, kind, teacher, student, \
      config, status, attempt, failures, max_attempts, not_before, current_lease, last_error, \
      started_at, finished_at, cache_key, cached_from";
-
-#[derive(Debug, Clone, Serialize, Deserialize, utoipa::ToSchema)]
-pub struct Stage {
-    pub id: String,
-    pub chain_id: String,
-    /// The plan's id, e.g. `s3:L<>B`.
-    pub name: String,
-    pub position: i64,
-    pub kind: String,
-    pub teacher: String,
-    pub student: Option<String>,
-    /// Names of the stages this one consumes.
-    pub depends_on: Vec<String>,
-    /// The resolved settings and specs the worker runs with.
-    #[schema(value_type = Object)]
-    pub config: serde_json::Value,
-    pub status: String,
-    /// Leases granted so far (the current or last attempt's number).
-    pub attempt: i64,
-    /// Attempts used up by failures.
-    pub failures: i64,
-    pub max_attempts: i64,
-    pub not_before: i64,
-    pub current_lease: Option<String>,
-    pub last_error: Option<String>,
-    pub started_at: Option<i64>,
-    pub finished_at: Option<i64>,
-    /// See `store::cache`; absent until the stage is ready, or when it is not cacheable.
-    pub cache_key: Option<String>,
-    /// Set when the stage succeeded from the cache: the stage that produced the outputs it
-    /// reuses (its checkpoints are this stage's outputs).
-    pub cached_from: Option<String>,
-}
 
 impl StageRow {
     pub(crate) fn into_stage(self, depends_on: Vec<String>) -> StoreResult<Stage> {
@@ -302,7 +268,7 @@ impl Store {
         cursor: Option<&str>,
         limit: u32,
     ) -> StoreResult<ChainPage> {
-        let mut chains = sqlx::query_as::<_, Chain>(
+        let mut chains = sqlx::query_as::<_, ChainRow>(
             "SELECT id, name, status, created_at, updated_at FROM chains
              WHERE (?1 IS NULL OR status = ?1) AND (?2 IS NULL OR id < ?2)
              ORDER BY id DESC LIMIT ?3",
@@ -319,7 +285,7 @@ impl Store {
             None
         };
         Ok(ChainPage {
-            chains,
+            chains: chains.into_iter().map(Chain::from).collect(),
             next_cursor,
         })
     }
