@@ -2,6 +2,8 @@
 //! val_seen when the dataset has none. S1 used to look at val_unseen only, so without it S1
 //! handed on no best checkpoint while S2 picked one by val_seen.
 
+#[path = "common/stages.rs"]
+mod stages;
 #[path = "common/synth.rs"]
 mod synth;
 
@@ -9,8 +11,8 @@ use std::path::Path;
 
 use icod_distill::env::Dataset;
 use icod_distill::kd::KdConfig;
-use icod_distill::train::distill::{run_distill, DistillInputs, Mode, StudentInit};
-use icod_distill::train::s1::{run_s1, S1Settings, StageSettings};
+use icod_distill::train::s1::{S1Settings, StageSettings};
+use icod_distill::train::stage::{DistillInputs, Mode, StudentInit};
 use icod_distill::train::{CheckpointKind, MemoryReporter};
 
 /// A small synthetic dataset whose val_unseen annotations were never written.
@@ -52,18 +54,18 @@ fn s1_and_s2_pick_their_best_by_val_seen_when_there_is_no_val_unseen() {
         ..S1Settings::default()
     };
     let mut rep = MemoryReporter::default();
-    let out = run_s1("L", &cfg, &s1, &ds, &tmp.path().join("s1"), None, &mut rep).unwrap();
+    let out = stages::s1("L", &cfg, &s1, &ds, &tmp.path().join("s1"), false, &mut rep).unwrap();
     assert!(rep.series("val_unseen/sr").is_empty());
     assert_eq!(out.best_step, Some(best_by(&rep, "val_seen")));
-    assert!(out.best.as_ref().is_some_and(|p| p.is_file()));
+    assert!(out.output.ends_with("L.best.safetensors") && out.output.is_file());
     assert!(rep.checkpoints.iter().any(|c| c.1 == CheckpointKind::Best));
-    let splits: Vec<&str> = out.best_eval.iter().map(|(s, _)| s.as_str()).collect();
+    let splits: Vec<&str> = out.after.iter().map(|(s, _)| s.as_str()).collect();
     assert_eq!(splits, ["val_seen"]);
 
     let inputs = DistillInputs {
         mode: Mode::Distill,
         teacher_name: "L".into(),
-        teacher: out.last.clone(),
+        teacher: out.last.clone().unwrap(),
         student_name: "S".into(),
         student: StudentInit::Scratch(cfg.clone()),
     };
@@ -77,7 +79,7 @@ fn s1_and_s2_pick_their_best_by_val_seen_when_there_is_no_val_unseen() {
         ..StageSettings::default()
     };
     let mut rep = MemoryReporter::default();
-    let out = run_distill(
+    let out = stages::distill(
         &inputs,
         &s2,
         &KdConfig::default(),
@@ -89,5 +91,5 @@ fn s1_and_s2_pick_their_best_by_val_seen_when_there_is_no_val_unseen() {
     .unwrap();
     let student = out.models.iter().find(|m| m.name == "S").unwrap();
     assert!(rep.series("S/val_unseen/sr").is_empty());
-    assert_eq!(student.best_step, best_by(&rep, "S/val_seen"));
+    assert_eq!(student.best_step, Some(best_by(&rep, "S/val_seen")));
 }

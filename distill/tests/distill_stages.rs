@@ -1,6 +1,8 @@
 //! S2/S3/S4 mechanics on a small synthetic dataset: gradient flow through the distillation
 //! rollouts, and the runner's checkpoints, metrics and before/after validation.
 
+#[path = "common/stages.rs"]
+mod stages;
 #[path = "common/synth.rs"]
 mod synth;
 
@@ -13,11 +15,11 @@ use icod_distill::env::{Dataset, Episode};
 use icod_distill::kd::{combine, mkrw_weights, KdConfig, KdProjections, Weighting};
 use icod_distill::model::{Agent, AgentConfig};
 use icod_distill::train::checkpoint::{read_tensors, save_model};
-use icod_distill::train::distill::{run_distill, DistillInputs, Mode, StudentInit};
 use icod_distill::train::kd_loss::KdAccumulator;
 use icod_distill::train::rollout::{rollout, Policy, RolloutOptions};
 use icod_distill::train::s1::StageSettings;
-use icod_distill::train::MemoryReporter;
+use icod_distill::train::stage::{DistillInputs, Mode, StudentInit};
+use icod_distill::train::{MemoryReporter, StageInputs};
 use rand::SeedableRng;
 use rand_chacha::ChaCha8Rng;
 
@@ -224,7 +226,7 @@ fn s2_trains_the_student_leaves_the_teacher_and_exports_no_projection() {
         student: StudentInit::Scratch(student_cfg.clone()),
     };
     let mut rep = MemoryReporter::default();
-    let out = run_distill(
+    let out = stages::distill(
         &inputs,
         &settings(3),
         &KdConfig::default(),
@@ -284,7 +286,7 @@ fn s3_changes_both_models_and_keeps_the_better_of_before_and_after() {
         student: StudentInit::Checkpoint(student.clone()),
     };
     let mut rep = MemoryReporter::default();
-    let out = run_distill(
+    let out = stages::distill(
         &inputs,
         &settings(2),
         &KdConfig {
@@ -334,7 +336,7 @@ fn weightings_and_ability_switches_reach_the_reported_lambda() {
             student: StudentInit::Scratch(config(&ds, "tiny-s")),
         };
         let mut rep = MemoryReporter::default();
-        run_distill(
+        stages::distill(
             &inputs,
             &StageSettings {
                 eval_every: 100,
@@ -423,7 +425,7 @@ fn a_stopped_s3_resumes_to_the_uninterrupted_runs_losses() {
         ..settings(4)
     };
     let mut full = MemoryReporter::default();
-    run_distill(
+    stages::distill(
         &inputs,
         &s,
         &kd,
@@ -438,11 +440,11 @@ fn a_stopped_s3_resumes_to_the_uninterrupted_runs_losses() {
         stop_after: Some(2),
         ..Default::default()
     };
-    let err = run_distill(&inputs, &s, &kd, &ds, &dir, false, &mut first).unwrap_err();
+    let err = stages::distill(&inputs, &s, &kd, &ds, &dir, false, &mut first).unwrap_err();
     assert!(err.to_string().contains("stopped at iteration 2"), "{err}");
-    assert!(icod_distill::train::distill::can_resume(&inputs, &dir));
+    assert!(StageInputs::Distill(inputs.clone(), kd.clone()).can_resume(&dir));
     let mut second = MemoryReporter::default();
-    let out = run_distill(&inputs, &s, &kd, &ds, &dir, true, &mut second).unwrap();
+    let out = stages::distill(&inputs, &s, &kd, &ds, &dir, true, &mut second).unwrap();
     for key in ["B/loss", "S/loss", "S/lambda/text", "S/val_unseen/sr"] {
         let a = full.series(key);
         let b: Vec<(usize, f64)> = first
@@ -477,7 +479,7 @@ fn an_s2_student_from_scratch_grounds_first_and_s3_refuses_grounding() {
         ..settings(4)
     };
     let mut rep = MemoryReporter::default();
-    run_distill(
+    stages::distill(
         &inputs,
         &with_grounding,
         &KdConfig::default(),
@@ -507,7 +509,7 @@ fn an_s2_student_from_scratch_grounds_first_and_s3_refuses_grounding() {
         student: StudentInit::Checkpoint(write_teacher(&ds, tmp.path(), "tiny-s", 2)),
         ..inputs
     };
-    let err = run_distill(
+    let err = stages::distill(
         &co_train,
         &with_grounding,
         &KdConfig::default(),

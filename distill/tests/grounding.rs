@@ -1,6 +1,8 @@
 //! Grounding pre-training (`train::grounding`) on a small synthetic dataset: the loss at
 //! initialisation, which variables it trains, that it learns, and how S1 runs it.
 
+#[path = "common/stages.rs"]
+mod stages;
 #[path = "common/synth.rs"]
 mod synth;
 
@@ -11,7 +13,8 @@ use icod_distill::env::{Dataset, Episode};
 use icod_distill::model::{Agent, AgentConfig};
 use icod_distill::train::grounding::{grounding_grads, grounding_loss, GROUNDING_CHUNK_VIEWS};
 use icod_distill::train::optim::{AdamW, AdamWConfig};
-use icod_distill::train::s1::{named_vars, run_s1, S1Settings};
+use icod_distill::train::s1::S1Settings;
+use icod_distill::train::trainer::named_vars;
 use icod_distill::train::MemoryReporter;
 use rand::SeedableRng;
 use rand_chacha::ChaCha8Rng;
@@ -231,13 +234,13 @@ fn s1_grounds_first_then_imitates_and_validates_only_after_grounding() {
     };
     let run = |dir: &str| {
         let mut rep = MemoryReporter::default();
-        run_s1(
+        stages::s1(
             "L",
             &tiny(&ds),
             &settings,
             &ds,
             &tmp.path().join(dir),
-            None,
+            false,
             &mut rep,
         )
         .unwrap();

@@ -1,5 +1,7 @@
 //! S1 mechanics on a small synthetic dataset: a few iterations of real training.
 
+#[path = "common/stages.rs"]
+mod stages;
 #[path = "common/synth.rs"]
 mod synth;
 
@@ -8,7 +10,8 @@ use std::path::Path;
 use icod_distill::env::Dataset;
 use icod_distill::model::AgentConfig;
 use icod_distill::train::checkpoint::load_model;
-use icod_distill::train::s1::{evaluate_split, run_s1, S1Settings};
+use icod_distill::train::s1::S1Settings;
+use icod_distill::train::validation::evaluate_split;
 use icod_distill::train::{CheckpointKind, MemoryReporter};
 
 fn small_dataset(dir: &Path) -> Dataset {
@@ -38,13 +41,13 @@ fn s1_trains_reports_and_checkpoints() {
     let cfg = tiny(&ds);
     let mut rep = MemoryReporter::default();
     let t0 = std::time::Instant::now();
-    let out = run_s1(
+    let out = stages::s1(
         "L",
         &cfg,
         &settings(4),
         &ds,
         &tmp.path().join("out"),
-        None,
+        false,
         &mut rep,
     )
     .unwrap();
@@ -60,7 +63,7 @@ fn s1_trains_reports_and_checkpoints() {
     assert!(kinds.contains(&CheckpointKind::Best) && kinds.contains(&CheckpointKind::Last));
     assert!(kinds.contains(&CheckpointKind::Resume));
     // The last checkpoint loads and evaluates to the numbers S1 reported at its end.
-    let loaded = load_model(&out.last).unwrap();
+    let loaded = load_model(out.last.as_ref().unwrap()).unwrap();
     assert_eq!(loaded.config, cfg);
     let (s, _) = evaluate_split(&loaded.agent, &ds, "val_unseen", 64, 12, false).unwrap();
     let reported = rep.series("val_unseen/sr").last().unwrap().1;
@@ -73,13 +76,13 @@ fn same_seed_same_first_losses_and_resume_continues_the_run() {
     let ds = small_dataset(&tmp.path().join("data"));
     let cfg = tiny(&ds);
     let mut full = MemoryReporter::default();
-    run_s1(
+    stages::s1(
         "L",
         &cfg,
         &settings(4),
         &ds,
         &tmp.path().join("a"),
-        None,
+        false,
         &mut full,
     )
     .unwrap();
@@ -89,19 +92,10 @@ fn same_seed_same_first_losses_and_resume_continues_the_run() {
         ..Default::default()
     };
     let dir = tmp.path().join("b");
-    assert!(run_s1("L", &cfg, &settings(4), &ds, &dir, None, &mut first).is_err());
-    let resume = dir.join("L.resume.safetensors");
+    assert!(stages::s1("L", &cfg, &settings(4), &ds, &dir, false, &mut first).is_err());
+    assert!(dir.join("L.resume.safetensors").is_file());
     let mut second = MemoryReporter::default();
-    run_s1(
-        "L",
-        &cfg,
-        &settings(4),
-        &ds,
-        &dir,
-        Some(&resume),
-        &mut second,
-    )
-    .unwrap();
+    stages::s1("L", &cfg, &settings(4), &ds, &dir, true, &mut second).unwrap();
     let a = full.series("loss");
     let b: Vec<(usize, f64)> = first
         .series("loss")
@@ -130,7 +124,7 @@ fn another_seed_gives_another_first_loss() {
             seed,
             ..settings(1)
         };
-        run_s1("L", &cfg, &s, &ds, &tmp.path().join(dir), None, &mut rep).unwrap();
+        stages::s1("L", &cfg, &s, &ds, &tmp.path().join(dir), false, &mut rep).unwrap();
         rep.series("loss")[0].1
     };
     let a = first_loss(11, "a");
@@ -150,20 +144,20 @@ fn checkpoints_load_in_python_safetensors() {
     let ds = small_dataset(&tmp.path().join("data"));
     let cfg = tiny(&ds);
     let mut rep = MemoryReporter::default();
-    let out = run_s1(
+    let out = stages::s1(
         "L",
         &cfg,
         &settings(1),
         &ds,
         &tmp.path().join("out"),
-        None,
+        false,
         &mut rep,
     )
     .unwrap();
     let script = Path::new(env!("CARGO_MANIFEST_DIR")).join("../scripts/check_checkpoint.py");
     let o = std::process::Command::new("python3")
         .arg(&script)
-        .arg(&out.last)
+        .arg(out.last.as_ref().unwrap())
         .output()
         .expect("python3 runs");
     assert!(
@@ -174,7 +168,7 @@ fn checkpoints_load_in_python_safetensors() {
     let got: serde_json::Value = serde_json::from_slice(&o.stdout).unwrap();
     let back: AgentConfig = serde_json::from_value(got["config"].clone()).unwrap();
     assert_eq!(back, cfg);
-    let loaded = load_model(&out.last).unwrap();
+    let loaded = load_model(out.last.as_ref().unwrap()).unwrap();
     let vars = loaded.varmap.data().lock().unwrap();
     let tensors = got["tensors"].as_object().unwrap();
     assert_eq!(tensors.len(), vars.len());
@@ -194,7 +188,7 @@ fn teacher_forcing_only_phase_skips_the_sampling_rollout() {
         teacher_forcing_only: 2,
         ..settings(3)
     };
-    run_s1("L", &cfg, &s, &ds, &tmp.path().join("out"), None, &mut rep).unwrap();
+    stages::s1("L", &cfg, &s, &ds, &tmp.path().join("out"), false, &mut rep).unwrap();
     let sampled: Vec<usize> = rep.series("loss/sample").iter().map(|p| p.0).collect();
     assert_eq!(sampled, [3], "iterations 1 and 2 are teacher forcing alone");
     // In the warm-up the loss is the teacher-forcing loss itself; afterwards the weighted mix.
@@ -223,7 +217,7 @@ fn shards_compute_the_same_loss_and_step_as_one_batch() {
             resume_every: 0,
             ..settings(3)
         };
-        run_s1("L", &cfg, &s, &ds, &tmp.path().join(dir), None, &mut rep).unwrap();
+        stages::s1("L", &cfg, &s, &ds, &tmp.path().join(dir), false, &mut rep).unwrap();
         rep
     };
     let one = run(1, "one");
@@ -246,7 +240,7 @@ fn shards_compute_the_same_loss_and_step_as_one_batch() {
             shards: 2,
             ..settings(2)
         };
-        run_s1("L", &cfg, &s, &ds, &tmp.path().join(dir), None, &mut rep).unwrap();
+        stages::s1("L", &cfg, &s, &ds, &tmp.path().join(dir), false, &mut rep).unwrap();
         rep.series("loss")
     };
     assert_eq!(with_dropout("d1"), with_dropout("d2"));

@@ -1,5 +1,5 @@
-//! One leased stage on this worker: its inputs fetched, its runner (S1, or S2/S3/S4) run on a
-//! blocking thread, and the checkpoints it hands on.
+//! One leased stage on this worker: its inputs fetched, the stage runner (`train::run_stage`) run
+//! on a blocking thread, and the checkpoints it hands on.
 
 use std::collections::HashMap;
 use std::path::{Path, PathBuf};
@@ -9,10 +9,8 @@ use std::time::{Duration, Instant};
 use icod_api::spec::StageKind;
 use icod_api::stage::{resolve_model_config, StageConfig};
 use icod_distill::train::data::open_dataset;
-use icod_distill::train::distill::{can_resume, run_distill, DistillInputs, Mode, StudentInit};
 use icod_distill::train::memory::reset_peak_rss;
-use icod_distill::train::s1::run_s1;
-use icod_distill::train::{CheckpointKind, StageDir};
+use icod_distill::train::{run_stage, CheckpointKind, StageInputs};
 use tokio_util::sync::CancellationToken;
 
 use crate::client::{Client, ClientError};
@@ -20,7 +18,7 @@ use crate::costs::{report_model_costs, report_peak_rss};
 use crate::heartbeat::Flags;
 use crate::reporter::WorkerReporter;
 use crate::transfer::{fetch_blob, Output};
-use crate::wire::Grant;
+use icod_api::lease::Grant;
 
 /// Why a stage did not produce its outputs; decides what the server is told.
 #[derive(Debug, thiserror::Error)]
@@ -155,95 +153,52 @@ fn run_job(job: &Job, reporter: &mut WorkerReporter) -> Result<Vec<Output>, Stag
             "the dataset has no features: training needs them".into(),
         ));
     }
-    let input = |model: &str| {
-        job.inputs.get(model).cloned().ok_or_else(|| {
-            StageError::Config(format!("the server sent no checkpoint of model {model}"))
-        })
+    let checkpoint = |model: &str| {
+        job.inputs
+            .get(model)
+            .cloned()
+            .ok_or_else(|| anyhow::anyhow!("the server sent no checkpoint of model {model}"))
     };
-    let model_config = |spec, name: &str| {
+    let config = |model: &str| {
+        let spec = if model == job.teacher {
+            Some(&job.config.teacher)
+        } else {
+            job.config.student.as_ref()
+        };
+        let spec = spec.ok_or_else(|| anyhow::anyhow!("no model spec for the student {model}"))?;
         resolve_model_config(spec, vocab, feat_dim)
-            .map_err(|e| StageError::Config(format!("model {name}: {e}")))
+            .map_err(|e| anyhow::anyhow!("model {model}: {e}"))
     };
-    match job.kind {
-        StageKind::S1 => {
-            let cfg = model_config(&job.config.teacher, &job.teacher)?;
-            let resume = StageDir::new(&job.dir)
-                .existing_resume(&job.teacher)
-                .filter(|_| job.resumed);
-            let out = run_s1(
-                &job.teacher,
-                &cfg,
-                settings,
-                &dataset,
-                &job.dir,
-                resume.as_deref(),
-                reporter,
-            )
-            .map_err(StageError::Runtime)?;
-            let iterations = settings.iterations;
-            let mut outputs = vec![Output {
-                model: job.teacher.clone(),
-                kind: CheckpointKind::Best,
-                iteration: out.best_step.unwrap_or(iterations),
-                file: out.best.unwrap_or_else(|| out.last.clone()),
-            }];
+    let inputs = StageInputs::for_kind(
+        job.kind,
+        &job.teacher,
+        job.student.as_deref(),
+        job.config.kd.as_ref(),
+        config,
+        checkpoint,
+    )
+    .map_err(|e| StageError::Config(format!("{e:#}")))?;
+    let resume = job.resumed && inputs.can_resume(&job.dir);
+    let out = run_stage(&inputs, settings, &dataset, &job.dir, resume, reporter)
+        .map_err(StageError::Runtime)?;
+    let mut outputs = Vec::new();
+    for m in out.models {
+        // N.B. a frozen teacher too: the server hands a stage only its direct dependencies'
+        // outputs, and the S3 after an S2 needs the S2's teacher.
+        outputs.push(Output {
+            model: m.name.clone(),
+            kind: CheckpointKind::Best,
+            iteration: m.best_step.unwrap_or(settings.iterations),
+            file: m.output,
+        });
+        if let Some(last) = m.last {
             outputs.push(Output {
-                model: job.teacher.clone(),
+                model: m.name,
                 kind: CheckpointKind::Last,
-                iteration: iterations,
-                file: out.last,
+                iteration: settings.iterations,
+                file: last,
             });
-            Ok(outputs)
-        }
-        StageKind::S2 | StageKind::S3 | StageKind::S4 => {
-            let student = job
-                .student
-                .clone()
-                .ok_or_else(|| StageError::Config("a distillation stage has a student".into()))?;
-            let kd = job.config.kd.as_ref().ok_or_else(|| {
-                StageError::Config("a distillation stage has [kd] settings".into())
-            })?;
-            let (mode, init) = if job.kind == StageKind::S3 {
-                (Mode::CoTrain, StudentInit::Checkpoint(input(&student)?))
-            } else {
-                let spec = job.config.student.as_ref().ok_or_else(|| {
-                    StageError::Config(format!("no model spec for the student {student}"))
-                })?;
-                (
-                    Mode::Distill,
-                    StudentInit::Scratch(model_config(spec, &student)?),
-                )
-            };
-            let inputs = DistillInputs {
-                mode,
-                teacher_name: job.teacher.clone(),
-                teacher: input(&job.teacher)?,
-                student_name: student,
-                student: init,
-            };
-            let resume = job.resumed && can_resume(&inputs, &job.dir);
-            let out = run_distill(&inputs, settings, kd, &dataset, &job.dir, resume, reporter)
-                .map_err(StageError::Runtime)?;
-            let mut outputs = Vec::new();
-            for m in out.models {
-                // N.B. the frozen teacher too: the server hands a stage only its direct
-                // dependencies' outputs, and the S3 after an S2 needs the S2's teacher.
-                outputs.push(Output {
-                    model: m.name.clone(),
-                    kind: CheckpointKind::Best,
-                    iteration: m.best_step,
-                    file: m.output,
-                });
-                if let Some(last) = m.last {
-                    outputs.push(Output {
-                        model: m.name,
-                        kind: CheckpointKind::Last,
-                        iteration: settings.iterations,
-                        file: last,
-                    });
-                }
-            }
-            Ok(outputs)
         }
     }
+    Ok(outputs)
 }

@@ -14,14 +14,12 @@ use std::time::Instant;
 use anyhow::Context;
 use candle::Device;
 use clap::Args;
-use icod_api::spec::{StageKind, StageSettings};
+use icod_api::spec::StageSettings;
 use icod_distill::model::Agent;
 use icod_distill::train::checkpoint::save_model;
 use icod_distill::train::data::open_dataset;
-use icod_distill::train::distill::{run_distill, DistillInputs, Mode, StudentInit};
 use icod_distill::train::memory::{peak_rss_mib, reset_peak_rss};
-use icod_distill::train::s1::run_s1;
-use icod_distill::train::{CheckpointKind, MetricPoint, Reporter};
+use icod_distill::train::{run_stage, CheckpointKind, MetricPoint, Reporter, StageInputs};
 use serde::Serialize;
 
 use super::common::{cache_dir, read_spec};
@@ -159,6 +157,11 @@ pub fn train(args: TrainArgs) -> anyhow::Result<()> {
         save_model(&path, &varmap, &cfg, vocab.as_deref())?;
         checkpoints.insert(name.clone(), (path, cfg));
     }
+    let model_of = |name: &str| {
+        checkpoints
+            .get(name)
+            .with_context(|| format!("model {name} is not in the chain"))
+    };
     let mut results = Vec::new();
     for stage in spec.stages() {
         let stage_settings = spec.settings(stage.kind);
@@ -172,15 +175,16 @@ pub fn train(args: TrainArgs) -> anyhow::Result<()> {
             ));
             let mut clock = Clock::default();
             reset_peak_rss();
-            let learning = run_stage(
-                &stage,
-                &settings,
-                &spec,
-                &dataset,
-                &checkpoints,
-                &dir,
-                &mut clock,
+            let inputs = StageInputs::for_kind(
+                stage.kind,
+                &stage.teacher,
+                stage.student.as_deref(),
+                Some(&spec.kd),
+                |model| Ok(model_of(model)?.1.clone()),
+                |model| Ok(model_of(model)?.0.clone()),
             )?;
+            run_stage(&inputs, &settings, &dataset, &dir, false, &mut clock)?;
+            let learning = inputs.learning().into_iter().map(String::from).collect();
             let rate = clock.rate().context("too few iterations to time")?;
             let batch = match phase {
                 Phase::Grounding => settings.grounding_batch_size,
@@ -226,48 +230,4 @@ pub fn train(args: TrainArgs) -> anyhow::Result<()> {
         );
     }
     Ok(())
-}
-
-/// Runs `stage` with `settings` on fresh copies of the chain's models; returns who learned.
-fn run_stage(
-    stage: &icod_api::spec::StagePlan,
-    settings: &StageSettings,
-    spec: &icod_api::spec::ChainSpec,
-    dataset: &icod_distill::env::Dataset,
-    checkpoints: &std::collections::BTreeMap<String, (PathBuf, icod_distill::model::AgentConfig)>,
-    dir: &Path,
-    clock: &mut Clock,
-) -> anyhow::Result<Vec<String>> {
-    Ok(match stage.kind {
-        StageKind::S1 => {
-            let cfg = &checkpoints[&stage.teacher].1;
-            run_s1(&stage.teacher, cfg, settings, dataset, dir, None, clock)?;
-            vec![stage.teacher.clone()]
-        }
-        kind => {
-            let student = stage.student.clone().context("a student")?;
-            let (mode, init, learning) = if kind == StageKind::S3 {
-                (
-                    Mode::CoTrain,
-                    StudentInit::Checkpoint(checkpoints[&student].0.clone()),
-                    vec![stage.teacher.clone(), student.clone()],
-                )
-            } else {
-                (
-                    Mode::Distill,
-                    StudentInit::Scratch(checkpoints[&student].1.clone()),
-                    vec![student.clone()],
-                )
-            };
-            let inputs = DistillInputs {
-                mode,
-                teacher_name: stage.teacher.clone(),
-                teacher: checkpoints[&stage.teacher].0.clone(),
-                student_name: student,
-                student: init,
-            };
-            run_distill(&inputs, settings, &spec.kd, dataset, dir, false, clock)?;
-            learning
-        }
-    })
 }

@@ -156,7 +156,7 @@ fn baseline(args: BaselineArgs) -> anyhow::Result<()> {
 fn checkpoint(args: CheckpointArgs) -> anyhow::Result<()> {
     use icod_distill::env::Vocab;
     use icod_distill::train::checkpoint::load_model;
-    use icod_distill::train::s1::evaluate_split;
+    use icod_distill::train::validation::evaluate_split;
     let model = load_model(&args.checkpoint)?;
     let mut dataset = super::common::dataset_from_arg(&args.dataset)?;
     // Read instructions with the vocabulary the model was trained with.

@@ -12,13 +12,12 @@ use std::time::Instant;
 
 use anyhow::{bail, Context};
 use clap::Args;
+use icod_api::metric::MetricKey;
 use icod_api::spec::{ChainSpec, StageKind, StagePlan};
 use icod_distill::train::data::open_dataset;
-use icod_distill::train::distill::{
-    can_resume, run_distill, DistillInputs, Mode, ModelOutcome, StudentInit,
+use icod_distill::train::{
+    run_stage, CheckpointKind, MetricPoint, ModelOutcome, Reporter, StageInputs,
 };
-use icod_distill::train::s1::run_s1;
-use icod_distill::train::{CheckpointKind, MetricPoint, Reporter, StageDir};
 use indicatif::{ProgressBar, ProgressStyle};
 use serde::{Deserialize, Serialize};
 
@@ -87,7 +86,11 @@ impl Reporter for LocalReporter {
             self.metrics.write_all(b"\n")?;
             if p.key == "loss" {
                 self.last_loss = Some(p.value);
-            } else if p.key == "val_unseen/sr" || p.key.ends_with("/val_unseen/sr") {
+            } else if p
+                .key
+                .parse::<MetricKey>()
+                .is_ok_and(|k| k.as_validation() == Some(("val_unseen", "sr")))
+            {
                 self.last_sr = Some(p.value);
             }
         }
@@ -200,12 +203,7 @@ pub fn run(args: RunArgs) -> anyhow::Result<()> {
         }
         std::fs::create_dir_all(&dir)?;
         let started = Instant::now();
-        let result = match stage.kind {
-            StageKind::S1 => run_s1_stage(&spec, stage, &dataset, feat_dim, &dir),
-            StageKind::S2 | StageKind::S3 | StageKind::S4 => {
-                run_distill_stage(&spec, stage, &dataset, feat_dim, &args.out, &records, &dir)
-            }
-        };
+        let result = run_one_stage(&spec, stage, &dataset, feat_dim, &args.out, &records, &dir);
         if INTERRUPTED.load(Ordering::SeqCst) {
             eprintln!(
                 "{}: stopped; its resume checkpoint is in {}. Run the same command again to \
@@ -280,7 +278,8 @@ fn local_reporter(dir: &Path, bar: &ProgressBar) -> anyhow::Result<LocalReporter
     })
 }
 
-fn run_distill_stage(
+/// Runs `stage` in `dir` with the stage runner, from the models the finished stages produced.
+fn run_one_stage(
     spec: &ChainSpec,
     stage: &StagePlan,
     dataset: &icod_distill::env::Dataset,
@@ -289,34 +288,17 @@ fn run_distill_stage(
     records: &[StageRecord],
     dir: &Path,
 ) -> anyhow::Result<StageRecord> {
-    let student = stage
-        .student
-        .clone()
-        .context("distillation stages have a student")?;
+    let inputs = StageInputs::for_kind(
+        stage.kind,
+        &stage.teacher,
+        stage.student.as_deref(),
+        Some(&spec.kd),
+        |model| Ok(spec.model_config(model, Some(dataset.vocab_size()), Some(feat_dim))?),
+        |model| checkpoint_of(model, records, out),
+    )?;
     let settings = spec.settings(stage.kind);
-    let (mode, student_init) = match stage.kind {
-        StageKind::S3 => (
-            Mode::CoTrain,
-            StudentInit::Checkpoint(checkpoint_of(&student, records, out)?),
-        ),
-        _ => (
-            Mode::Distill,
-            StudentInit::Scratch(spec.model_config(
-                &student,
-                Some(dataset.vocab_size()),
-                Some(feat_dim),
-            )?),
-        ),
-    };
-    let inputs = DistillInputs {
-        mode,
-        teacher_name: stage.teacher.clone(),
-        teacher: checkpoint_of(&stage.teacher, records, out)?,
-        student_name: student,
-        student: student_init,
-    };
     let bar = progress_bar(&stage.id, settings.iterations);
-    let resume = can_resume(&inputs, dir);
+    let resume = inputs.can_resume(dir);
     if resume {
         bar.suspend(|| {
             eprintln!(
@@ -325,79 +307,25 @@ fn run_distill_stage(
                 dir.display()
             )
         });
-    } else {
+    } else if stage.kind != StageKind::S1 {
         bar.suspend(|| eprintln!("{}: validating the models before training", stage.id));
     }
     let mut reporter = local_reporter(dir, &bar)?;
-    let outcome = run_distill(
-        &inputs,
-        settings,
-        &spec.kd,
-        dataset,
-        dir,
-        resume,
-        &mut reporter,
-    )?;
+    let outcome = run_stage(&inputs, settings, dataset, dir, resume, &mut reporter)?;
     bar.finish();
-    let best_step = outcome
+    let final_eval = outcome
         .models
         .iter()
         .rfind(|m| m.trained)
-        .map(|m| m.best_step);
+        .map(|m| m.final_eval.clone())
+        .unwrap_or_default();
     Ok(StageRecord {
         id: stage.id.clone(),
         status: "done".into(),
         seconds: 0.0,
-        best_step,
-        final_eval: vec![],
+        best_step: outcome.best_step(),
+        final_eval,
         models: outcome.models,
-    })
-}
-
-fn run_s1_stage(
-    spec: &ChainSpec,
-    stage: &StagePlan,
-    dataset: &icod_distill::env::Dataset,
-    feat_dim: usize,
-    dir: &Path,
-) -> anyhow::Result<StageRecord> {
-    let cfg = spec.model_config(&stage.teacher, Some(dataset.vocab_size()), Some(feat_dim))?;
-    let resume = StageDir::new(dir).existing_resume(&stage.teacher);
-    let bar = progress_bar(&stage.id, spec.s1.iterations);
-    if let Some(r) = &resume {
-        bar.suspend(|| eprintln!("{}: resuming from {}", stage.id, r.display()));
-    }
-    let mut reporter = local_reporter(dir, &bar)?;
-    let outcome = run_s1(
-        &stage.teacher,
-        &cfg,
-        &spec.s1,
-        dataset,
-        dir,
-        resume.as_deref(),
-        &mut reporter,
-    )?;
-    bar.finish();
-    let after = if outcome.best_eval.is_empty() {
-        outcome.final_eval.clone()
-    } else {
-        outcome.best_eval.clone()
-    };
-    Ok(StageRecord {
-        id: stage.id.clone(),
-        status: "done".into(),
-        seconds: 0.0,
-        best_step: outcome.best_step,
-        models: vec![ModelOutcome {
-            name: stage.teacher.clone(),
-            trained: true,
-            output: outcome.best.clone().unwrap_or_else(|| outcome.last.clone()),
-            last: Some(outcome.last.clone()),
-            best_step: outcome.best_step.unwrap_or(0),
-            before: vec![],
-            after,
-        }],
-        final_eval: outcome.final_eval,
     })
 }
 

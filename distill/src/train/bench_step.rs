@@ -27,8 +27,9 @@ use serde::Serialize;
 
 use super::memory::peak_rss_mib;
 use super::optim::{AdamW, AdamWConfig};
-use super::s1::{cross_entropy_sum, named_vars};
+use super::s1::cross_entropy_sum;
 use super::shards::{parallel_map, shard_seeds, split, sum_grads};
+use super::trainer::named_vars;
 use crate::model::fused::{with_kernels, Kernels};
 use crate::model::{flops_per_step, Agent, AgentConfig, StepInputs, StepShape};
 

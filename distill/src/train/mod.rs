@@ -12,8 +12,11 @@ pub mod reporter;
 pub mod rollout;
 pub mod s1;
 pub mod shards;
+pub mod stage;
 pub mod stage_dir;
+pub mod trainer;
 pub mod validation;
 
 pub use reporter::{CheckpointKind, MemoryReporter, MetricPoint, Reporter};
+pub use stage::{run_stage, ModelOutcome, StageInputs, StageOutcome};
 pub use stage_dir::StageDir;

@@ -1,6 +1,7 @@
 //! Validation during training, and the one rule every stage picks its best checkpoint by
 //! (issue 16: S1 had looked at val_unseen only while S2–S4 fell back to val_seen).
 
+use icod_api::metric::MetricKey;
 use rand::SeedableRng;
 use rand_chacha::ChaCha8Rng;
 
@@ -12,7 +13,7 @@ use crate::eval::{episode_references, evaluate, Coverage, Summary, TrajectoryRec
 use crate::model::Agent;
 
 /// The splits a stage validates on, in this order, those the dataset has.
-pub const VALIDATION_SPLITS: [&str; 2] = ["val_seen", "val_unseen"];
+pub const VALIDATION_SPLITS: [&str; 2] = icod_api::metric::SPLITS;
 
 /// One validation: per split the dataset has, its summary.
 pub type Validation = Vec<(String, Summary)>;
@@ -58,8 +59,14 @@ pub fn evaluate_split(
     Ok((eval.summary, trajectories))
 }
 
-/// Validation metrics as points named `{split}/{metric}`.
-pub fn summary_points(split: &str, s: &Summary, iteration: usize) -> Vec<MetricPoint> {
+/// Validation metrics of `model` (`None` for S1's one model) on `split` as points, keyed
+/// [`MetricKey::validation`]: `[{model}/]{split}/{metric}`.
+pub fn summary_points(
+    model: Option<&str>,
+    split: &str,
+    s: &Summary,
+    iteration: usize,
+) -> Vec<MetricPoint> {
     let pairs = [
         ("sr", s.sr),
         ("spl", s.spl),
@@ -69,7 +76,12 @@ pub fn summary_points(split: &str, s: &Summary, iteration: usize) -> Vec<MetricP
         ("ndtw", s.ndtw),
         ("sdtw", s.sdtw),
     ];
-    MetricPoint::at(iteration, pairs.map(|(k, v)| (format!("{split}/{k}"), v)))
+    let key = |metric: &str| match MetricKey::validation(model, split, metric) {
+        Some(k) => k.to_string(),
+        // Not one of R2R's splits (a dataset's own): the same shape, as a training series.
+        None => MetricKey::training(model, format!("{split}/{metric}")).to_string(),
+    };
+    MetricPoint::at(iteration, pairs.map(|(k, v)| (key(k), v)))
 }
 
 /// Greedy validation of `agent` on each of [`VALIDATION_SPLITS`] the dataset has (up to
@@ -102,10 +114,11 @@ pub fn selection_score(eval: &[(String, Summary)]) -> Option<f64> {
 }
 
 #[cfg(test)]
-mod tests {
+pub(crate) mod tests {
     use super::*;
 
-    fn summary(sr: f64, spl: f64) -> Summary {
+    /// A one-episode summary with these SR and SPL, the rest zero.
+    pub(crate) fn summary(sr: f64, spl: f64) -> Summary {
         Summary {
             episodes: 1,
             ne: 0.0,
