@@ -5,6 +5,8 @@
 
 use serde::{Deserialize, Serialize};
 
+use crate::status::StageStatus;
+
 use crate::checkpoint::CheckpointKind;
 use crate::spec::StageKind;
 
@@ -72,7 +74,7 @@ pub struct HeartbeatReply {
 pub struct StageOutcome {
     pub stage_id: String,
     /// The stage's status afterwards (`succeeded`, `queued` for a retry, `failed`).
-    pub status: String,
+    pub status: StageStatus,
     /// For a retry: not granted before this time.
     pub not_before: Option<i64>,
 }

@@ -6,6 +6,8 @@ pub mod checkpoint;
 pub mod flops;
 pub mod kd;
 pub mod lease;
+pub mod metric;
 pub mod spec;
 pub mod stage;
+pub mod status;
 pub mod views;

@@ -8,7 +8,7 @@ use serde::{Deserialize, Serialize};
 
 use crate::agent::{AgentConfig, AgentSpec, ConfigError};
 use crate::kd::KdConfig;
-use crate::spec::{DatasetSpec, StageSettings};
+use crate::spec::{ChainSpec, DatasetSpec, StageKind, StagePlan, StageSettings};
 
 /// One stage's configuration, exactly as the server stores it per stage.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
@@ -22,6 +22,29 @@ pub struct StageConfig {
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub student: Option<AgentSpec>,
     pub dataset: DatasetSpec,
+}
+
+impl StageConfig {
+    /// The configuration of `stage` of a validated `spec`: its kind's settings, the chain's
+    /// KD knobs (not for S1) and its models' specs.
+    ///
+    /// # Errors
+    /// A model of the stage is not in `spec.models` (the spec was not validated).
+    pub fn for_stage(spec: &ChainSpec, stage: &StagePlan) -> Result<Self, String> {
+        let model = |name: &str| {
+            spec.models
+                .get(name)
+                .cloned()
+                .ok_or_else(|| format!("models.{name}: no such model in the spec"))
+        };
+        Ok(StageConfig {
+            settings: spec.settings(stage.kind).clone(),
+            kd: (stage.kind != StageKind::S1).then(|| spec.kd.clone()),
+            teacher: model(&stage.teacher)?,
+            student: stage.student.as_deref().map(model).transpose()?,
+            dataset: spec.dataset.clone(),
+        })
+    }
 }
 
 /// A model's config for a dataset: what the spec says, with the vocabulary size and feature

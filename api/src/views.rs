@@ -5,6 +5,10 @@ use std::collections::BTreeMap;
 
 use serde::{Deserialize, Serialize};
 
+use crate::lease::Checkpoint;
+use crate::spec::StageKind;
+use crate::status::{ChainStatus, StageStatus};
+
 /// One metric key's series: parallel arrays, ordered by iteration.
 #[derive(Debug, Clone, Default, PartialEq, Serialize, Deserialize)]
 #[cfg_attr(feature = "openapi", derive(utoipa::ToSchema))]
@@ -46,7 +50,7 @@ pub struct Worker {
 pub struct Chain {
     pub id: String,
     pub name: String,
-    pub status: String,
+    pub status: ChainStatus,
     pub created_at: i64,
     pub updated_at: i64,
 }
@@ -78,7 +82,7 @@ pub struct Stage {
     /// The plan's id, e.g. `s3:L<>B`.
     pub name: String,
     pub position: i64,
-    pub kind: String,
+    pub kind: StageKind,
     pub teacher: String,
     pub student: Option<String>,
     /// Names of the stages this one consumes.
@@ -86,7 +90,7 @@ pub struct Stage {
     /// The resolved settings and specs the worker runs with.
     #[cfg_attr(feature = "openapi", schema(value_type = Object))]
     pub config: serde_json::Value,
-    pub status: String,
+    pub status: StageStatus,
     /// Leases granted so far (the current or last attempt's number).
     pub attempt: i64,
     /// Attempts used up by failures.
@@ -102,6 +106,91 @@ pub struct Stage {
     /// Set when the stage succeeded from the cache: the stage that produced the outputs it
     /// reuses (its checkpoints are this stage's outputs).
     pub cached_from: Option<String>,
+}
+
+/// What registration answers: the new worker and its key.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[cfg_attr(feature = "openapi", derive(utoipa::ToSchema))]
+pub struct Registered {
+    #[serde(flatten)]
+    pub worker: Worker,
+    /// The worker's key, sent back as the `Icod-Worker-Key` header with the lease poll and every
+    /// lease verb: a lease answers only to the worker it was granted to, even among workers
+    /// sharing one token. Shown only here; the server keeps its sha256.
+    pub key: String,
+}
+
+/// One validation's scores (fractions, metres).
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+#[cfg_attr(feature = "openapi", derive(utoipa::ToSchema))]
+pub struct Scores {
+    pub sr: f64,
+    pub spl: f64,
+    pub ne: f64,
+    pub osr: f64,
+    pub tl: f64,
+    pub ndtw: f64,
+    pub sdtw: f64,
+}
+
+/// A model's row of a chain's report: the checkpoint the chain hands on for it, its
+/// architecture, what its worker measured, and the validation that checkpoint was picked by.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[cfg_attr(feature = "openapi", derive(utoipa::ToSchema))]
+pub struct ModelRow {
+    pub model: String,
+    /// The stage (plan id) whose output this row describes.
+    pub stage: String,
+    pub checkpoint: Checkpoint,
+    pub text_layers: Option<u64>,
+    pub pano_layers: Option<u64>,
+    pub cross_layers: Option<u64>,
+    pub hidden: Option<u64>,
+    pub heads: Option<u64>,
+    pub params_m: Option<f64>,
+    pub gflops: Option<f64>,
+    /// Decision steps per second at batch 1, on the worker that ran the stage.
+    pub fps: Option<f64>,
+    pub val_seen: Option<Scores>,
+    pub val_unseen: Option<Scores>,
+}
+
+/// One model of an S3, before and after it.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[cfg_attr(feature = "openapi", derive(utoipa::ToSchema))]
+pub struct BeforeAfter {
+    pub model: String,
+    pub before_seen: Option<Scores>,
+    pub before_unseen: Option<Scores>,
+    pub after_seen: Option<Scores>,
+    pub after_unseen: Option<Scores>,
+}
+
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[cfg_attr(feature = "openapi", derive(utoipa::ToSchema))]
+pub struct S3Row {
+    pub stage: String,
+    pub models: Vec<BeforeAfter>,
+}
+
+/// A chain's report tables, computed by the server from its records.
+#[derive(Debug, Clone, Default, PartialEq, Serialize, Deserialize)]
+#[cfg_attr(feature = "openapi", derive(utoipa::ToSchema))]
+pub struct ChainReport {
+    /// In chain order; a model no stage has output yet is absent.
+    pub models: Vec<ModelRow>,
+    /// Succeeded S3 stages, in chain order.
+    pub s3: Vec<S3Row>,
+}
+
+/// `GET /api/v1/chains/{id}`: a chain with its report tables (the models table and each S3's
+/// before and after), as `icod report` and the dashboard show them.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[cfg_attr(feature = "openapi", derive(utoipa::ToSchema))]
+pub struct ChainWithReport {
+    #[serde(flatten)]
+    pub detail: ChainDetail,
+    pub report: ChainReport,
 }
 
 #[cfg(test)]
@@ -134,12 +223,12 @@ mod tests {
             chain_id: "ch".into(),
             name: "s2:L>B".into(),
             position: 1,
-            kind: "s2".into(),
+            kind: StageKind::S2,
             teacher: "L".into(),
             student: Some("B".into()),
             depends_on: vec!["s1:L".into()],
             config: serde_json::json!({"settings": {"iterations": 350}}),
-            status: "queued".into(),
+            status: StageStatus::Queued,
             attempt: 0,
             failures: 0,
             max_attempts: 3,
@@ -155,7 +244,7 @@ mod tests {
             chain: Chain {
                 id: "ch".into(),
                 name: "demo".into(),
-                status: "running".into(),
+                status: ChainStatus::Running,
                 created_at: 1,
                 updated_at: 2,
             },

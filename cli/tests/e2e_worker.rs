@@ -12,7 +12,7 @@ use common::*;
 use icod_api::checkpoint::CheckpointKind;
 use icod_api::spec::{ChainSpec, StageKind};
 use icod_api::stage::StageConfig;
-use icod_worker::wire::MetricsReply;
+use icod_api::views::MetricsReply;
 
 const ADMIN: &str = "e2e-worker-test-admin";
 
@@ -136,7 +136,7 @@ fn two_workers_run_all_seven_stages_and_the_fetched_student_scores_as_reported()
             .iter()
             .find(|s| s.name == m["stage"].as_str().unwrap())
             .unwrap_or_else(|| panic!("{name}: no stage {}", m["stage"]));
-        let prefix = if stage.kind == "s1" {
+        let prefix = if stage.kind == icod_api::spec::StageKind::S1 {
             String::new()
         } else {
             format!("{name}/")

@@ -6,6 +6,7 @@
 //! so they order events but are no resume cursor (`Last-Event-ID` is not honoured: a client that
 //! reconnects reads the current state from the API).
 
+use icod_api::status::{ChainStatus, StageStatus};
 use serde::Serialize;
 use sqlx::{Sqlite, Transaction};
 use tokio::sync::{broadcast, Mutex};
@@ -30,14 +31,14 @@ pub struct Event {
 pub enum EventBody {
     Chain {
         chain_id: String,
-        status: String,
+        status: ChainStatus,
     },
     Stage {
         chain_id: String,
         stage_id: String,
         /// The plan's id, e.g. `s2:L>B`.
         stage: String,
-        status: String,
+        status: StageStatus,
         attempt: i64,
         /// Set when the stage succeeded from the cache: the stage whose outputs it reuses.
         #[serde(skip_serializing_if = "Option::is_none")]
@@ -54,6 +55,21 @@ pub enum EventBody {
 }
 
 impl EventBody {
+    /// Whether the change this announces may let a waiting worker lease a stage: a stage
+    /// queued again or finished (its dependents may be ready), a chain queued or running (a
+    /// submission, a lifted pause).
+    pub fn may_ready_a_stage(&self) -> bool {
+        match self {
+            EventBody::Stage { status, .. } => {
+                matches!(status, StageStatus::Queued | StageStatus::Succeeded)
+            }
+            EventBody::Chain { status, .. } => {
+                matches!(status, ChainStatus::Queued | ChainStatus::Running)
+            }
+            EventBody::Progress { .. } => false,
+        }
+    }
+
     /// The SSE `event:` name.
     pub fn kind(&self) -> &'static str {
         match self {

@@ -15,9 +15,9 @@ use tokio::io::AsyncWriteExt;
 
 use icod_api::checkpoint::CheckpointKind;
 
-use crate::wire::{
-    Chain, ChainDetail, ChainPage, ChainWithReport, Checkpoint, Grant, HeartbeatReply,
-    MetricsReply, Point, StageOutcome, Worker, WorkerDetail,
+use icod_api::lease::{Checkpoint, Grant, HeartbeatReply, Point, StageOutcome};
+use icod_api::views::{
+    Chain, ChainDetail, ChainPage, ChainWithReport, MetricsReply, Registered, Worker,
 };
 
 #[derive(Debug, thiserror::Error)]
@@ -183,7 +183,7 @@ impl Client {
 
     /// Registers as `name`, describing this machine (host, cores, memory, icod version) so
     /// the lab can see where its stages run.
-    pub async fn register(&self, name: &str) -> ClientResult<Worker> {
+    pub async fn register(&self, name: &str) -> ClientResult<Registered> {
         #[derive(Serialize)]
         struct Register<'a> {
             name: &'a str,
@@ -391,7 +391,7 @@ impl Client {
     }
 
     /// The registered workers, most recently seen first.
-    pub async fn workers(&self) -> ClientResult<Vec<WorkerDetail>> {
+    pub async fn workers(&self) -> ClientResult<Vec<Worker>> {
         self.json(self.request(Method::GET, "/api/v1/workers"))
             .await
     }

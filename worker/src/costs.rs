@@ -6,6 +6,7 @@ use std::sync::{LazyLock, Mutex, PoisonError};
 
 use icod_api::agent::AgentConfig;
 use icod_api::flops::{flops_per_step, PAPER_SETTING};
+use icod_api::metric::MetricKey;
 use icod_distill::model::steps_per_second;
 use icod_distill::train::checkpoint::read_config;
 use icod_distill::train::memory::peak_rss_mib;
@@ -80,9 +81,10 @@ pub(crate) fn report_model_costs(
             ("gflops", gflops),
         ];
         for (metric, value) in costs {
+            let key = MetricKey::cost(&o.model, metric).expect("one of icod_api::metric::COSTS");
             points.push(MetricPoint {
                 iteration,
-                key: format!("{}/{metric}", o.model),
+                key: key.to_string(),
                 value,
             });
         }

@@ -9,7 +9,6 @@ mod job;
 mod reporter;
 mod retry;
 mod transfer;
-pub mod wire;
 pub mod worker;
 
 pub use client::{Client, ClientError};

@@ -15,7 +15,7 @@ use crate::client::{sha256_file, Client};
 use crate::heartbeat::Flags;
 use crate::retry::retry;
 use crate::transfer::{upload, Output};
-use crate::wire::Point;
+use icod_api::lease::Point;
 
 /// Points per metrics request; the server takes at most 10 000.
 const BATCH: usize = 500;

@@ -8,7 +8,7 @@ use icod_api::checkpoint::CheckpointKind;
 
 use crate::client::{sha256_file, Client, ClientError, ClientResult};
 use crate::retry::retry;
-use crate::wire::Checkpoint;
+use icod_api::lease::Checkpoint;
 
 /// A file to upload once the stage has finished.
 pub(crate) struct Output {

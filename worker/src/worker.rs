@@ -28,7 +28,7 @@ use crate::heartbeat::{heartbeat, Flags};
 use crate::job::{prepare_and_run, StageError};
 use crate::retry::{retry, MAX_BACKOFF};
 use crate::transfer::{upload, Output};
-use crate::wire::Grant;
+use icod_api::lease::Grant;
 
 /// How a worker finds its server and where it keeps its files.
 #[derive(Debug, Clone)]
@@ -77,18 +77,18 @@ pub async fn run_worker(
         })
         .await
     };
-    let mut worker = match register().await {
+    let mut me = match register().await {
         Ok(w) => w,
         Err(_) if shutdown.is_cancelled() => return Ok(()),
         Err(e) => return Err(e.into()),
     };
     // From here on every request names this worker, so its leases answer to it alone.
-    let mut client = anonymous.as_worker(&worker.key);
-    tracing::info!(id = %worker.id, server = %client.base(), "worker registered");
+    let mut client = anonymous.as_worker(&me.key);
+    tracing::info!(id = %me.worker.id, server = %client.base(), "worker registered");
     let mut backoff = Duration::from_millis(250);
     while !shutdown.is_cancelled() {
         let polled = tokio::select! {
-            r = client.lease(&worker.id, opts.poll_wait) => r,
+            r = client.lease(&me.worker.id, opts.poll_wait) => r,
             _ = shutdown.cancelled() => break,
         };
         match polled {
@@ -103,12 +103,12 @@ pub async fn run_worker(
             Err(e) if e.status() == Some(reqwest::StatusCode::NOT_FOUND) => {
                 // The server forgot us (a new database): introduce ourselves again.
                 tracing::warn!(error = %e, "the server does not know this worker; registering again");
-                worker = match register().await {
+                me = match register().await {
                     Ok(w) => w,
                     Err(_) if shutdown.is_cancelled() => break,
                     Err(e) => return Err(e.into()),
                 };
-                client = anonymous.as_worker(&worker.key);
+                client = anonymous.as_worker(&me.key);
             }
             Err(e) if e.is_transient() => {
                 tracing::warn!(error = %e, retry_in = ?backoff, "polling for a stage failed");

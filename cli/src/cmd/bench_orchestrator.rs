@@ -17,11 +17,11 @@ use std::time::{Duration, Instant};
 
 use anyhow::Context;
 use clap::Args;
+use icod_api::lease::Point;
 use icod_api::spec::ChainSpec;
 use icod_server::store::tokens::Role;
 use icod_server::store::Store;
 use icod_server::{Application, Config};
-use icod_worker::wire::Point;
 use icod_worker::Client;
 use serde::Serialize;
 use tokio::sync::mpsc;
@@ -96,7 +96,7 @@ async fn worker(
     let client = client.as_worker(&me.key);
     loop {
         let grant = tokio::select! {
-            g = client.lease(&me.id, Duration::from_secs(20)) => g?,
+            g = client.lease(&me.worker.id, Duration::from_secs(20)) => g?,
             _ = stop.cancelled() => return Ok(()),
         };
         let Some(grant) = grant else { continue };

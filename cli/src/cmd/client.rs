@@ -5,7 +5,7 @@ use std::path::PathBuf;
 
 use anyhow::Context;
 use clap::Args;
-use icod_worker::wire::ChainDetail;
+use icod_api::views::ChainDetail;
 use icod_worker::Client;
 
 use super::common::read_spec;
@@ -158,7 +158,7 @@ fn print_chain(c: &ChainDetail) {
             (Some(a), Some(b)) => format!("{:.1}", (b - a) as f64 / 1000.0),
             _ => "-".into(),
         };
-        let mut status = s.status.clone();
+        let mut status = s.status.to_string();
         if s.cached_from.is_some() {
             status.push_str(" (cached)");
         }

@@ -21,9 +21,10 @@ use std::time::{Duration, Instant};
 use anyhow::{bail, Context};
 use clap::Args;
 use icod_api::spec::ChainSpec;
+use icod_api::status::ChainStatus;
+use icod_api::views::ChainDetail;
 use icod_server::store::tokens::Role;
 use icod_server::store::Store;
-use icod_worker::wire::ChainDetail;
 use icod_worker::Client;
 use rand::RngCore;
 
@@ -267,19 +268,19 @@ pub fn run(args: DemoArgs) -> anyhow::Result<()> {
     let result = runtime.block_on(async {
         let existing = chain_of(&client, &spec).await?;
         let chain = match existing {
-            Some(c) if c.chain.status == "succeeded" => {
+            Some(c) if c.chain.status == ChainStatus::Succeeded => {
                 println!(
                     "chain {} of this spec has already finished: its report follows",
                     c.chain.id
                 );
                 c
             }
-            Some(c) if !matches!(c.chain.status.as_str(), "failed" | "canceled") => {
+            Some(c) if !c.chain.status.is_final() => {
                 println!(
                     "resuming chain {} ({}): run again, it resumes",
                     c.chain.id, c.chain.status
                 );
-                if c.chain.status == "paused" {
+                if c.chain.status == ChainStatus::Paused {
                     client.resume(&c.chain.id).await?;
                 }
                 c
@@ -291,7 +292,7 @@ pub fn run(args: DemoArgs) -> anyhow::Result<()> {
             }
         };
         println!("dashboard: {url}/chains/{}", chain.chain.id);
-        if chain.chain.status != "succeeded" {
+        if chain.chain.status != ChainStatus::Succeeded {
             let db = icod_server::Config {
                 data_dir: dir.join("server"),
                 ..icod_server::Config::default()

@@ -12,8 +12,9 @@
 use anyhow::Context;
 use clap::{Args, ValueEnum};
 use icod_api::spec::ChainSpec;
+use icod_api::status::StageStatus;
+use icod_api::views::{ChainWithReport, ModelRow as ReportModel, Scores};
 use icod_distill::eval::Summary;
-use icod_worker::wire::{ChainWithReport, ReportModel, Scores};
 
 use super::client::{block_on, ServerOpts};
 use super::report::{markdown, BeforeAfter, ModelRow, Report, S3Row, StageRow};
@@ -69,11 +70,11 @@ fn model_row(m: &ReportModel) -> ModelRow {
         model: m.model.clone(),
         stage: m.stage.clone(),
         checkpoint: format!("{} ({}, sha256 {})", c.id, c.kind, &c.sha256[..12]),
-        text_layers: m.text_layers.unwrap_or_default(),
-        pano_layers: m.pano_layers.unwrap_or_default(),
-        cross_layers: m.cross_layers.unwrap_or_default(),
-        hidden: m.hidden.unwrap_or_default(),
-        heads: m.heads.unwrap_or_default(),
+        text_layers: m.text_layers.unwrap_or_default() as usize,
+        pano_layers: m.pano_layers.unwrap_or_default() as usize,
+        cross_layers: m.cross_layers.unwrap_or_default() as usize,
+        hidden: m.hidden.unwrap_or_default() as usize,
+        heads: m.heads.unwrap_or_default() as usize,
         params_m: m.params_m,
         gflops: m.gflops,
         fps: m.fps,
@@ -92,9 +93,11 @@ pub fn build(chain: &ChainWithReport) -> anyhow::Result<Report> {
         .iter()
         .map(|s| StageRow {
             id: s.name.clone(),
-            finished: s.status == "succeeded",
+            finished: s.status == StageStatus::Succeeded,
             seconds: match (s.started_at, s.finished_at) {
-                (Some(a), Some(b)) if s.status == "succeeded" => Some((b - a) as f64 / 1000.0),
+                (Some(a), Some(b)) if s.status == StageStatus::Succeeded => {
+                    Some((b - a) as f64 / 1000.0)
+                }
                 _ => None,
             },
         })

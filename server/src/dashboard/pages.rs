@@ -17,11 +17,13 @@ use super::session::{AdminViewer, Viewer};
 use super::templates;
 use super::view::{duration, page_error, render};
 use crate::state::AppState;
-use crate::store::chains::{ChainDetail, CHAIN_STATUSES};
+use crate::store::chains::ChainDetail;
 use crate::store::checkpoints::Checkpoint;
 use crate::store::dashboard::StageProgress;
 use crate::store::report::chain_models;
 use crate::store::{ms, StoreError};
+use icod_api::spec::StageKind;
+use icod_api::status::{ChainStatus, StageStatus};
 
 /// Chains per page of the list.
 const PER_PAGE: u32 = 50;
@@ -69,10 +71,13 @@ pub async fn chains(
 ) -> Response {
     let status = q.status.filter(|s| !s.is_empty() && s != "all");
     if let Some(s) = &status {
-        if !CHAIN_STATUSES.contains(&s.as_str()) {
+        if s.parse::<ChainStatus>().is_err() {
             return page_error(
                 StatusCode::UNPROCESSABLE_ENTITY,
-                &format!("status: {s:?} is not one of {}", CHAIN_STATUSES.join(", ")),
+                &format!(
+                    "status: {s:?} is not one of {}",
+                    ChainStatus::names().join(", ")
+                ),
             );
         }
     }
@@ -97,7 +102,7 @@ pub async fn chains(
             listing => listing,
             all_count => all_count,
             status => status,
-            statuses => CHAIN_STATUSES,
+            statuses => ChainStatus::names(),
             page => page,
             pages => pages,
         },
@@ -109,8 +114,8 @@ pub async fn chains(
 struct StageView<'a> {
     id: &'a str,
     name: &'a str,
-    kind: &'a str,
-    status: &'a str,
+    kind: StageKind,
+    status: StageStatus,
     attempt: i64,
     failures: i64,
     max_attempts: i64,
@@ -169,7 +174,7 @@ pub async fn chain(
     };
     let stages = stage_views(&detail, &progress);
     let models = chain_models(&detail.spec);
-    let first: Vec<&StageView> = stages.iter().filter(|s| s.kind == "s1").collect();
+    let first: Vec<&StageView> = stages.iter().filter(|s| s.kind == StageKind::S1).collect();
     let links: Vec<Link> = models
         .windows(2)
         .map(|pair| Link {
@@ -190,16 +195,13 @@ pub async fn chain(
         .stage
         .filter(|s| detail.stages.iter().any(|st| &st.id == s))
         .or_else(|| {
-            let pick = |status: &str| detail.stages.iter().rfind(|s| s.status == status);
-            pick("running")
-                .or_else(|| pick("succeeded"))
+            let pick = |status| detail.stages.iter().rfind(|s| s.status == status);
+            pick(StageStatus::Running)
+                .or_else(|| pick(StageStatus::Succeeded))
                 .or(detail.stages.first())
                 .map(|s| s.id.clone())
         });
-    let finished = matches!(
-        detail.chain.status.as_str(),
-        "succeeded" | "failed" | "canceled"
-    );
+    let finished = detail.chain.status.is_final();
     render_page(
         "chain.html",
         q.fragment.as_deref(),
@@ -255,8 +257,8 @@ fn stage_views<'a>(
             StageView {
                 id: &s.id,
                 name: &s.name,
-                kind: &s.kind,
-                status: &s.status,
+                kind: s.kind,
+                status: s.status,
                 attempt: s.attempt,
                 failures: s.failures,
                 max_attempts: s.max_attempts,
@@ -327,10 +329,6 @@ pub async fn act(
     match done {
         Ok(()) => {
             tracing::info!(%id, ?verb, "chain changed from the dashboard");
-            if matches!(verb, Verb::Resume | Verb::Retry) {
-                // Stages may be ready now: wake the long-polling workers.
-                state.ready.notify_waiters();
-            }
             (StatusCode::SEE_OTHER, [(LOCATION, format!("/chains/{id}"))]).into_response()
         }
         Err(e) => store_error(e),

@@ -1,7 +1,7 @@
 use axum::extract::State;
 use axum::http::StatusCode;
 use icod_api::spec::ChainSpec;
-use serde::{Deserialize, Serialize};
+use serde::Deserialize;
 use utoipa_axum::router::OpenApiRouter;
 use utoipa_axum::routes;
 use uuid::Uuid;
@@ -9,8 +9,9 @@ use uuid::Uuid;
 use crate::auth::{Admin, AnyRole};
 use crate::error::{ApiError, ApiResult, AppJson, AppPath, AppQuery};
 use crate::state::AppState;
-use crate::store::chains::{ChainDetail, ChainPage, CHAIN_STATUSES};
-use crate::store::report::ChainReport;
+use crate::store::chains::{ChainDetail, ChainPage};
+use icod_api::status::ChainStatus;
+use icod_api::views::ChainWithReport;
 
 pub fn router() -> OpenApiRouter<AppState> {
     OpenApiRouter::new()
@@ -43,7 +44,6 @@ async fn create(
         .create_chain(&spec, state.config.max_attempts)
         .await?;
     tracing::info!(%id, name = %spec.name, "chain submitted");
-    state.ready.notify_waiters();
     Ok((
         StatusCode::CREATED,
         AppJson(state.store.chain_detail(&id).await?),
@@ -64,19 +64,6 @@ struct ListQuery {
     limit: Option<u32>,
 }
 
-/// The statuses of `CHAIN_STATUSES`, as the document's enum. Only a schema; never built.
-#[derive(utoipa::ToSchema)]
-#[schema(rename_all = "lowercase")]
-#[allow(dead_code)]
-enum ChainStatus {
-    Queued,
-    Running,
-    Paused,
-    Succeeded,
-    Failed,
-    Canceled,
-}
-
 const MAX_PAGE: u32 = 200;
 
 #[utoipa::path(
@@ -92,10 +79,10 @@ async fn list(
     AppQuery(q): AppQuery<ListQuery>,
 ) -> ApiResult<AppJson<ChainPage>> {
     if let Some(s) = &q.status {
-        if !CHAIN_STATUSES.contains(&s.as_str()) {
+        if s.parse::<ChainStatus>().is_err() {
             return Err(ApiError::invalid(
                 "status",
-                format!("must be one of {}", CHAIN_STATUSES.join(", ")),
+                format!("must be one of {}", ChainStatus::names().join(", ")),
             ));
         }
     }
@@ -130,15 +117,6 @@ async fn detail(
     let detail = state.store.chain_detail(&id.to_string()).await?;
     let report = state.store.chain_report(&detail).await?;
     Ok(AppJson(ChainWithReport { detail, report }))
-}
-
-/// A chain with its report tables (the models table and each S3's before and after), as
-/// `icod report` and the dashboard show them.
-#[derive(Debug, Serialize, utoipa::ToSchema)]
-pub struct ChainWithReport {
-    #[serde(flatten)]
-    pub detail: ChainDetail,
-    pub report: ChainReport,
 }
 
 #[utoipa::path(
@@ -190,7 +168,6 @@ async fn resume(
 ) -> ApiResult<AppJson<ChainDetail>> {
     let id = id.to_string();
     state.store.resume_chain(&id).await?;
-    state.ready.notify_waiters();
     Ok(AppJson(state.store.chain_detail(&id).await?))
 }
 
@@ -209,6 +186,5 @@ async fn retry(
     let id = id.to_string();
     let n = state.store.retry_chain(&id).await?;
     tracing::info!(%id, stages = n, "failed stages requeued");
-    state.ready.notify_waiters();
     Ok(AppJson(state.store.chain_detail(&id).await?))
 }

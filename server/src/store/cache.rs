@@ -16,7 +16,8 @@
 //!
 //! [`Store::grant`]: super::Store::grant
 
-use icod_api::spec::DatasetSpec;
+use icod_api::spec::{DatasetSpec, StageKind};
+use icod_api::status::StageStatus;
 use sha2::{Digest, Sha256};
 use sqlx::SqliteConnection;
 
@@ -51,7 +52,7 @@ fn dataset_fingerprint(config: &str) -> StoreResult<Option<String>> {
 
 /// The stage's cache key, or `None` when it is not cacheable (see [`dataset_fingerprint`]).
 pub(crate) fn cache_key(
-    kind: &str,
+    kind: StageKind,
     teacher: &str,
     student: Option<&str>,
     config: &str,
@@ -86,7 +87,7 @@ struct Ready {
     id: String,
     chain_id: String,
     name: String,
-    kind: String,
+    kind: StageKind,
     teacher: String,
     student: Option<String>,
     config: String,
@@ -128,7 +129,7 @@ pub(crate) async fn settle(
         for stage in ready {
             let inputs = stage_inputs(conn, &stage.id).await?;
             let key = cache_key(
-                &stage.kind,
+                stage.kind,
                 &stage.teacher,
                 stage.student.as_deref(),
                 &stage.config,
@@ -173,7 +174,7 @@ pub(crate) async fn settle(
                 chain_id: stage.chain_id.clone(),
                 stage_id: stage.id,
                 stage: stage.name,
-                status: "succeeded".into(),
+                status: StageStatus::Succeeded,
                 attempt: stage.attempt,
                 cached_from: Some(source),
             });

@@ -5,7 +5,8 @@
 //! `paused` (no new leases; running stages go on) and `canceled` (terminal).
 
 use icod_api::spec::{ChainSpec, StageKind};
-use serde::Serialize;
+use icod_api::stage::StageConfig;
+use icod_api::status::{ChainStatus, StageStatus};
 use sqlx::SqliteConnection;
 
 use super::cache::settle;
@@ -19,7 +20,7 @@ pub use icod_api::views::{Chain, ChainDetail, ChainPage, Stage};
 struct ChainRow {
     id: String,
     name: String,
-    status: String,
+    status: ChainStatus,
     created_at: i64,
     updated_at: i64,
 }
@@ -42,11 +43,11 @@ pub(crate) struct StageRow {
     pub chain_id: String,
     pub name: String,
     pub position: i64,
-    pub kind: String,
+    pub kind: StageKind,
     pub teacher: String,
     pub student: Option<String>,
     pub config: String,
-    pub status: String,
+    pub status: StageStatus,
     pub attempt: i64,
     pub failures: i64,
     pub max_attempts: i64,
@@ -92,30 +93,6 @@ impl StageRow {
     }
 }
 
-/// What a worker needs to run one stage, stored with it so a later edit of nothing can change
-/// a stage already submitted.
-#[derive(Serialize)]
-struct StageConfig<'a> {
-    settings: &'a icod_api::spec::StageSettings,
-    /// The distillation knobs; absent for S1, which has no teacher to distil from.
-    #[serde(skip_serializing_if = "Option::is_none")]
-    kd: Option<&'a icod_api::kd::KdConfig>,
-    teacher: &'a icod_api::agent::AgentSpec,
-    #[serde(skip_serializing_if = "Option::is_none")]
-    student: Option<&'a icod_api::agent::AgentSpec>,
-    dataset: &'a icod_api::spec::DatasetSpec,
-}
-
-/// Chain statuses a listing may filter on.
-pub const CHAIN_STATUSES: [&str; 6] = [
-    "queued",
-    "running",
-    "paused",
-    "succeeded",
-    "failed",
-    "canceled",
-];
-
 /// Recomputes a chain's status from its stages. `paused` and `canceled` are kept: an operator
 /// set them. Returns the event to announce when the status changed.
 pub(crate) async fn refresh_chain(
@@ -123,7 +100,7 @@ pub(crate) async fn refresh_chain(
     chain_id: &str,
 ) -> StoreResult<Option<EventBody>> {
     let before = chain_status(conn, chain_id).await?;
-    let (after,): (String,) = sqlx::query_as(
+    let (after,): (ChainStatus,) = sqlx::query_as(
         "UPDATE chains SET updated_at = ?2, status = CASE
             WHEN status IN ('paused', 'canceled') THEN status
             WHEN EXISTS (SELECT 1 FROM stages WHERE chain_id = ?1 AND status = 'failed')
@@ -143,10 +120,10 @@ pub(crate) async fn refresh_chain(
     Ok((after != before).then(|| chain_event(chain_id, after)))
 }
 
-fn chain_event(chain_id: &str, status: impl Into<String>) -> EventBody {
+fn chain_event(chain_id: &str, status: ChainStatus) -> EventBody {
     EventBody::Chain {
         chain_id: chain_id.to_string(),
-        status: status.into(),
+        status,
     }
 }
 
@@ -155,7 +132,7 @@ pub(crate) struct Changed {
     id: String,
     pub(crate) chain_id: String,
     name: String,
-    status: String,
+    status: StageStatus,
     attempt: i64,
 }
 
@@ -175,8 +152,8 @@ impl From<Changed> for EventBody {
     }
 }
 
-async fn chain_status(conn: &mut SqliteConnection, id: &str) -> StoreResult<String> {
-    let row: Option<(String,)> = sqlx::query_as("SELECT status FROM chains WHERE id = ?1")
+async fn chain_status(conn: &mut SqliteConnection, id: &str) -> StoreResult<ChainStatus> {
+    let row: Option<(ChainStatus,)> = sqlx::query_as("SELECT status FROM chains WHERE id = ?1")
         .bind(id)
         .fetch_optional(conn)
         .await?;
@@ -216,13 +193,9 @@ impl Store {
         let mut ids = std::collections::HashMap::new();
         for (position, stage) in plan.iter().enumerate() {
             let id = new_id();
-            let config = StageConfig {
-                settings: spec.settings(stage.kind),
-                kd: (stage.kind != StageKind::S1).then_some(&spec.kd),
-                teacher: &spec.models[&stage.teacher],
-                student: stage.student.as_ref().map(|s| &spec.models[s]),
-                dataset: &spec.dataset,
-            };
+            // What a worker needs to run the stage, stored with it so that nothing edited
+            // later can change a stage already submitted.
+            let config = StageConfig::for_stage(spec, stage).map_err(StoreError::Corrupt)?;
             let config = serde_json::to_string(&config)
                 .map_err(|e| StoreError::Corrupt(format!("stage config: {e}")))?;
             sqlx::query(
@@ -255,7 +228,7 @@ impl Store {
             }
             ids.insert(stage.id.clone(), id);
         }
-        let mut events = vec![chain_event(&chain_id, "queued")];
+        let mut events = vec![chain_event(&chain_id, ChainStatus::Queued)];
         settle(&mut tx, &mut events).await?;
         self.commit(tx, events).await?;
         Ok(chain_id)
@@ -292,7 +265,7 @@ impl Store {
 
     pub async fn chain_detail(&self, id: &str) -> StoreResult<ChainDetail> {
         let mut conn = self.pool.acquire().await?;
-        let row: Option<(String, String, String, String, i64, i64)> = sqlx::query_as(
+        let row: Option<(String, String, ChainStatus, String, i64, i64)> = sqlx::query_as(
             "SELECT id, name, status, spec, created_at, updated_at FROM chains WHERE id = ?1",
         )
         .bind(id)
@@ -343,9 +316,9 @@ impl Store {
     /// told to stop at its next heartbeat. Cancelling twice is not an error.
     pub async fn cancel_chain(&self, id: &str) -> StoreResult<()> {
         let mut tx = self.write().await?;
-        match chain_status(&mut tx, id).await?.as_str() {
-            "canceled" => return Ok(()),
-            "succeeded" => {
+        match chain_status(&mut tx, id).await? {
+            ChainStatus::Canceled => return Ok(()),
+            ChainStatus::Succeeded => {
                 return Err(StoreError::Conflict(format!(
                     "chain {id} has succeeded; there is nothing to cancel"
                 )))
@@ -367,7 +340,7 @@ impl Store {
             .execute(&mut *tx)
             .await?;
         let mut events: Vec<EventBody> = stages.into_iter().map(EventBody::from).collect();
-        events.push(chain_event(id, "canceled"));
+        events.push(chain_event(id, ChainStatus::Canceled));
         self.commit(tx, events).await?;
         Ok(())
     }
@@ -375,9 +348,9 @@ impl Store {
     /// Stops granting the chain's stages; running ones go on. Idempotent.
     pub async fn pause_chain(&self, id: &str) -> StoreResult<()> {
         let mut tx = self.write().await?;
-        match chain_status(&mut tx, id).await?.as_str() {
-            "paused" => return Ok(()),
-            "queued" | "running" => {}
+        match chain_status(&mut tx, id).await? {
+            ChainStatus::Paused => return Ok(()),
+            ChainStatus::Queued | ChainStatus::Running => {}
             other => {
                 return Err(StoreError::Conflict(format!(
                     "chain {id} is {other}; only a queued or running chain can be paused"
@@ -389,16 +362,17 @@ impl Store {
             .bind(now_ms())
             .execute(&mut *tx)
             .await?;
-        self.commit(tx, vec![chain_event(id, "paused")]).await?;
+        self.commit(tx, vec![chain_event(id, ChainStatus::Paused)])
+            .await?;
         Ok(())
     }
 
     /// Lifts a pause. Resuming a chain that is not paused but still live is not an error.
     pub async fn resume_chain(&self, id: &str) -> StoreResult<()> {
         let mut tx = self.write().await?;
-        match chain_status(&mut tx, id).await?.as_str() {
-            "paused" => {}
-            "queued" | "running" => return Ok(()),
+        match chain_status(&mut tx, id).await? {
+            ChainStatus::Paused => {}
+            ChainStatus::Queued | ChainStatus::Running => return Ok(()),
             other => {
                 return Err(StoreError::Conflict(format!(
                     "chain {id} is {other}; only a paused chain can be resumed"
@@ -413,7 +387,7 @@ impl Store {
         // N.B. announced as it ends up, not as the intermediate `queued`.
         let mut events: Vec<EventBody> = refresh_chain(&mut tx, id).await?.into_iter().collect();
         if events.is_empty() {
-            events.push(chain_event(id, "queued"));
+            events.push(chain_event(id, ChainStatus::Queued));
         }
         settle(&mut tx, &mut events).await?;
         self.commit(tx, events).await?;
@@ -424,7 +398,7 @@ impl Store {
     pub async fn retry_chain(&self, id: &str) -> StoreResult<u64> {
         let mut tx = self.write().await?;
         let status = chain_status(&mut tx, id).await?;
-        if status == "canceled" {
+        if status == ChainStatus::Canceled {
             return Err(StoreError::Conflict(format!(
                 "chain {id} is canceled; submit it again instead"
             )));

@@ -9,6 +9,8 @@
 
 use std::collections::{BTreeMap, HashMap};
 
+use icod_api::metric::MetricKey;
+use icod_api::status::StageStatus;
 use serde::Serialize;
 
 use super::chains::{ChainDetail, Stage};
@@ -138,9 +140,9 @@ impl Store {
         .await?;
         let mut best: HashMap<(&str, String), f64> = HashMap::new();
         for (chain, teacher, key, value) in &scores {
-            let model = match key.strip_suffix("/val_unseen/sr") {
-                Some(m) => m.to_string(),
-                None => teacher.clone(),
+            let model = match key.parse::<MetricKey>() {
+                Ok(MetricKey { model: Some(m), .. }) => m,
+                _ => teacher.clone(),
             };
             if let Some(v) = value {
                 let e = best.entry((chain.as_str(), model)).or_insert(*v);
@@ -205,9 +207,9 @@ impl Store {
                 .await?;
                 p.worker = worker.map(|w| w.0);
             }
-            match (stage.status.as_str(), &stage.current_lease) {
-                ("succeeded", _) => p.iteration = total,
-                ("running", Some(lease)) => {
+            match (stage.status, &stage.current_lease) {
+                (StageStatus::Succeeded, _) => p.iteration = total,
+                (StageStatus::Running, Some(lease)) => {
                     let newest: Option<(i64,)> = sqlx::query_as(
                         "SELECT iteration FROM metrics WHERE lease_id = ?1
                          ORDER BY received_at DESC, iteration DESC LIMIT 1",

@@ -2,6 +2,8 @@
 //! every worker report checks before it records anything (see the module docs of `store`). A
 //! leaf of the store: the lease verbs, checkpoints and metrics all build on it.
 
+use icod_api::spec::StageKind;
+use icod_api::status::{LeaseStatus, StageStatus};
 use sqlx::SqliteConnection;
 
 use super::{StoreError, StoreResult};
@@ -14,7 +16,7 @@ pub struct Fenced {
     pub attempt: i64,
     pub teacher: String,
     pub student: Option<String>,
-    /// The models the stage trains (see [`learners`]).
+    /// The models the stage trains ([`StageKind::learners`]).
     pub learners: Vec<String>,
 }
 
@@ -41,14 +43,16 @@ pub(crate) async fn fence(
             lease: lease_id.to_string(),
         });
     }
-    if row.status != "active"
+    if row.status != LeaseStatus::Active
         || row.expires_at <= now
-        || row.stage_status != "running"
+        || row.stage_status != StageStatus::Running
         || row.current_lease.as_deref() != Some(lease_id)
     {
         return Err(StoreError::StaleLease(lease_id.to_string()));
     }
-    let learners = learners(&row.kind, &row.teacher, row.student.as_deref())
+    let learners = row
+        .kind
+        .learners(&row.teacher, row.student.as_deref())
         .into_iter()
         .map(String::from)
         .collect();
@@ -62,26 +66,16 @@ pub(crate) async fn fence(
     })
 }
 
-/// The models a stage trains, which write resume checkpoints: S1's model, S2's and S4's
-/// student, S3's teacher and student.
-pub(crate) fn learners<'a>(kind: &str, teacher: &'a str, student: Option<&'a str>) -> Vec<&'a str> {
-    match (kind, student) {
-        ("s1", _) | (_, None) => vec![teacher],
-        ("s3", Some(s)) => vec![teacher, s],
-        (_, Some(s)) => vec![s],
-    }
-}
-
 #[derive(sqlx::FromRow)]
 struct LeaseState {
-    status: String,
+    status: LeaseStatus,
     expires_at: i64,
     stage_id: String,
     attempt: i64,
     worker_id: String,
     chain_id: String,
-    stage_status: String,
-    kind: String,
+    stage_status: StageStatus,
+    kind: StageKind,
     teacher: String,
     student: Option<String>,
     current_lease: Option<String>,

@@ -9,13 +9,15 @@
 use std::time::Duration;
 
 pub use icod_api::lease::{Grant, HeartbeatReply, StageOutcome};
+use icod_api::spec::StageKind;
+use icod_api::status::{ChainStatus, LeaseStatus, StageStatus};
 use serde::{Deserialize, Serialize};
 use sqlx::SqliteConnection;
 
 use super::cache::{cache_key, settle};
 use super::chains::{refresh_chain, Changed, CHANGED};
 use super::checkpoints::{stage_inputs, Checkpoint, CheckpointRow, CHECKPOINT_COLUMNS};
-use super::fence::{fence, learners};
+use super::fence::fence;
 use super::{ms, new_id, now_ms, Store, StoreError, StoreResult};
 use crate::events::EventBody;
 
@@ -25,8 +27,7 @@ pub struct LeaseRecord {
     pub id: String,
     pub attempt: i64,
     pub worker_id: String,
-    /// `active`, `completed`, `failed`, `expired` or `canceled`.
-    pub status: String,
+    pub status: LeaseStatus,
     pub granted_at: i64,
     pub expires_at: i64,
     pub ended_at: Option<i64>,
@@ -42,7 +43,7 @@ struct Claimed {
     chain_id: String,
     attempt: i64,
     name: String,
-    kind: String,
+    kind: StageKind,
     teacher: String,
     student: Option<String>,
     config: String,
@@ -200,13 +201,14 @@ impl Store {
         let inputs = stage_inputs(&mut tx, &stage_id).await?;
         // N.B. normally `settle` stored it already when the stage became ready; computing it
         // here too makes sure every stage a worker runs can serve the cache once it succeeds.
-        let key = cache_key(&kind, &teacher, student.as_deref(), &config, &inputs)?;
+        let key = cache_key(kind, &teacher, student.as_deref(), &config, &inputs)?;
         sqlx::query("UPDATE stages SET cache_key = ?2 WHERE id = ?1")
             .bind(&stage_id)
             .bind(&key)
             .execute(&mut *tx)
             .await?;
-        let learning: Vec<String> = learners(&kind, &teacher, student.as_deref())
+        let learning: Vec<String> = kind
+            .learners(&teacher, student.as_deref())
             .into_iter()
             .map(String::from)
             .collect();
@@ -245,7 +247,7 @@ impl Store {
             chain_id: chain_id.clone(),
             stage_id: stage_id.clone(),
             stage: name.clone(),
-            status: "running".into(),
+            status: StageStatus::Running,
             attempt,
             cached_from: None,
         }];
@@ -253,9 +255,6 @@ impl Store {
         self.commit(tx, events).await?;
         let config = serde_json::from_str(&config)
             .map_err(|e| StoreError::Corrupt(format!("stage {stage_id} config: {e}")))?;
-        let kind = kind
-            .parse()
-            .map_err(|e| StoreError::Corrupt(format!("stage {stage_id}: {e}")))?;
         Ok(Some(Grant {
             lease_id,
             stage_id,
@@ -283,7 +282,15 @@ impl Store {
     ) -> StoreResult<HeartbeatReply> {
         let now = now_ms();
         let mut tx = self.write().await?;
-        let row: Option<(String, i64, String, String, Option<String>, String)> = sqlx::query_as(
+        #[allow(clippy::type_complexity)]
+        let row: Option<(
+            LeaseStatus,
+            i64,
+            String,
+            StageStatus,
+            Option<String>,
+            ChainStatus,
+        )> = sqlx::query_as(
             "SELECT l.status, l.expires_at, l.worker_id, s.status, s.current_lease, c.status
              FROM leases l JOIN stages s ON s.id = l.stage_id JOIN chains c ON c.id = s.chain_id
              WHERE l.id = ?1",
@@ -298,7 +305,10 @@ impl Store {
                 lease: lease_id.to_string(),
             });
         }
-        if status != "active" || expires_at <= now || current.as_deref() != Some(lease_id) {
+        if status != LeaseStatus::Active
+            || expires_at <= now
+            || current.as_deref() != Some(lease_id)
+        {
             return Err(StoreError::StaleLease(lease_id.to_string()));
         }
         sqlx::query("UPDATE workers SET last_seen_at = ?2 WHERE id = ?1")
@@ -306,7 +316,7 @@ impl Store {
             .bind(now)
             .execute(&mut *tx)
             .await?;
-        if stage_status == "canceled" || chain_status == "canceled" {
+        if stage_status == StageStatus::Canceled || chain_status == ChainStatus::Canceled {
             sqlx::query(
                 "UPDATE leases SET status = 'canceled', ended_at = ?2, reason = 'chain canceled'
                  WHERE id = ?1",
@@ -321,7 +331,7 @@ impl Store {
                 expires_at: None,
             });
         }
-        if stage_status != "running" {
+        if stage_status != StageStatus::Running {
             return Err(StoreError::StaleLease(lease_id.to_string()));
         }
         let expires_at = now + ms(lease_duration);
@@ -341,16 +351,16 @@ impl Store {
     pub async fn complete(&self, lease_id: &str, worker_id: &str) -> StoreResult<StageOutcome> {
         let now = now_ms();
         let mut tx = self.write().await?;
-        let row: Option<(String, String, String)> =
+        let row: Option<(LeaseStatus, String, String)> =
             sqlx::query_as("SELECT status, stage_id, worker_id FROM leases WHERE id = ?1")
                 .bind(lease_id)
                 .fetch_optional(&mut *tx)
                 .await?;
         if let Some((status, stage_id, holder)) = &row {
-            if holder == worker_id && status == "completed" {
+            if holder == worker_id && *status == LeaseStatus::Completed {
                 return Ok(StageOutcome {
                     stage_id: stage_id.clone(),
-                    status: "succeeded".into(),
+                    status: StageStatus::Succeeded,
                     not_before: None,
                 });
             }
@@ -377,7 +387,7 @@ impl Store {
         self.commit(tx, events).await?;
         Ok(StageOutcome {
             stage_id: fenced.stage_id,
-            status: "succeeded".into(),
+            status: StageStatus::Succeeded,
             not_before: None,
         })
     }
@@ -428,7 +438,7 @@ impl Store {
             events.push(changed.into());
             StageOutcome {
                 stage_id: fenced.stage_id.clone(),
-                status: "queued".into(),
+                status: StageStatus::Queued,
                 not_before: Some(not_before),
             }
         } else {
@@ -442,7 +452,7 @@ impl Store {
             events.push(changed.into());
             StageOutcome {
                 stage_id: fenced.stage_id.clone(),
-                status: "failed".into(),
+                status: StageStatus::Failed,
                 not_before: None,
             }
         };

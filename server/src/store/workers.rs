@@ -1,11 +1,11 @@
 //! Registered workers: registration (each worker gets its own key), lookup by key, the list.
 
-use serde::{Deserialize, Serialize};
+use serde::Deserialize;
 
 use super::tokens::{generate_key, hash_secret};
 use super::{new_id, now_ms, Store, StoreError, StoreResult};
 
-pub use icod_api::views::Worker;
+pub use icod_api::views::{Registered, Worker};
 
 /// A `workers` row as listed; the API hands out [`Worker`].
 #[derive(Debug, Clone, sqlx::FromRow)]
@@ -33,17 +33,6 @@ impl From<WorkerRow> for Worker {
             last_seen_at: r.last_seen_at,
         }
     }
-}
-
-/// What registration answers: the new worker and its key.
-#[derive(Debug, Clone, Serialize, Deserialize, utoipa::ToSchema)]
-pub struct Registered {
-    #[serde(flatten)]
-    pub worker: Worker,
-    /// The worker's key, sent back as the `Icod-Worker-Key` header with the lease poll and every
-    /// lease verb: a lease answers only to the worker it was granted to, even among workers
-    /// sharing one token. Shown only here; the server keeps its sha256.
-    pub key: String,
 }
 
 /// What a worker says about itself when it registers; everything but the name is optional.

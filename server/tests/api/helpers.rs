@@ -255,12 +255,17 @@ impl TestApp {
         assert_eq!(r.status, StatusCode::CREATED, "{:?}", r.body);
         let id = r.body["id"].as_str().unwrap().to_string();
         let key = r.body["key"].as_str().expect("registration returns a key");
+        self.remember_key(&id, key);
+        id
+    }
+
+    /// Acts for worker `id` with `key` from now on (what [`TestApp::register`] does).
+    pub fn remember_key(&self, id: &str, key: &str) {
         self.keys
             .lock()
             .unwrap()
-            .insert(id.clone(), key.to_string());
+            .insert(id.to_string(), key.to_string());
         *self.last_key.lock().unwrap() = Some(key.to_string());
-        id
     }
 
     /// Long-polls for at most `wait` seconds: the grant, or `None` on 204.

@@ -5,6 +5,7 @@ mod bad_input;
 mod cache;
 mod chains;
 mod checkpoints;
+mod contract;
 mod dashboard;
 mod helpers;
 mod holders;

@@ -223,9 +223,7 @@ async fn the_document_states_the_limits_the_server_enforces() {
         .collect();
     assert_eq!(
         statuses,
-        icod_server::store::chains::CHAIN_STATUSES
-            .into_iter()
-            .collect(),
+        icod_api::status::ChainStatus::names().into_iter().collect(),
         "{status}"
     );
     let sha = param("put", "/api/v1/leases/{id}/checkpoints", "sha256");
