@@ -6,7 +6,6 @@ use std::net::SocketAddr;
 use std::sync::Arc;
 
 use tokio::net::TcpListener;
-use tokio::sync::Notify;
 use tokio_util::sync::CancellationToken;
 
 use crate::blobs::Blobs;
@@ -74,7 +73,6 @@ impl Application {
             store,
             config: Arc::new(config),
             blobs: Arc::new(blobs),
-            ready: Arc::new(Notify::new()),
             shutdown: CancellationToken::new(),
         };
         Ok(Application {

@@ -2,7 +2,6 @@
 
 use std::sync::Arc;
 
-use tokio::sync::Notify;
 use tokio_util::sync::CancellationToken;
 
 use crate::blobs::Blobs;
@@ -14,9 +13,6 @@ pub struct AppState {
     pub store: Store,
     pub config: Arc<Config>,
     pub blobs: Arc<Blobs>,
-    /// Woken whenever a stage may have become ready (chain submitted, stage finished, lease
-    /// expired, chain resumed or retried): long-polling workers try again at once.
-    pub ready: Arc<Notify>,
     /// Cancelled when the server shuts down, so long polls answer instead of holding it up.
     pub shutdown: CancellationToken,
 }

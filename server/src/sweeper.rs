@@ -12,10 +12,9 @@ pub async fn run(state: AppState) {
             _ = tick.tick() => {}
             _ = state.shutdown.cancelled() => return,
         }
-        match state.store.expire_leases().await {
-            Ok(0) => {}
-            Ok(_) => state.ready.notify_waiters(),
-            Err(e) => tracing::error!(error = %e, "lease sweep failed"),
+        // N.B. the store wakes the lease waiters when the sweep requeues a stage.
+        if let Err(e) = state.store.expire_leases().await {
+            tracing::error!(error = %e, "lease sweep failed");
         }
     }
 }

@@ -140,7 +140,6 @@ async fn complete(
         .complete(&id.to_string(), &worker.worker_id)
         .await?;
     tracing::info!(lease = %id, stage = %outcome.stage_id, "stage succeeded");
-    state.ready.notify_waiters();
     Ok(AppJson(outcome))
 }
 
@@ -189,7 +188,6 @@ async fn fail(
         .await?;
     tracing::warn!(lease = %id, stage = %outcome.stage_id, status = %outcome.status,
                    message = %f.message, "stage attempt failed");
-    state.ready.notify_waiters();
     Ok(AppJson(outcome))
 }
 

@@ -94,7 +94,7 @@ async fn lease(
     loop {
         // N.B. register interest before looking, so a wake-up between the look and the wait
         // is not lost.
-        let notified = state.ready.notified();
+        let notified = state.store.ready.notified();
         tokio::pin!(notified);
         notified.as_mut().enable();
         if let Some(grant) = state

@@ -44,6 +44,7 @@ use std::time::{Duration, SystemTime, UNIX_EPOCH};
 use axum::http::StatusCode;
 use sqlx::sqlite::{SqliteConnectOptions, SqliteJournalMode, SqlitePoolOptions, SqliteSynchronous};
 use sqlx::{Sqlite, SqlitePool, Transaction};
+use tokio::sync::Notify;
 
 use crate::events::{EventBody, EventBus};
 
@@ -131,11 +132,14 @@ pub(crate) fn new_id() -> String {
     uuid::Uuid::now_v7().to_string()
 }
 
-/// The pool, and the bus its writes announce themselves on.
+/// The pool, the bus its writes announce themselves on, and the lease waiters' wake-up.
 #[derive(Debug, Clone)]
 pub struct Store {
     pub pool: SqlitePool,
     pub events: Arc<EventBus>,
+    /// Woken after every commit that may have made a stage ready (see [`Store::commit`]):
+    /// long-polling workers look again at once.
+    pub ready: Arc<Notify>,
 }
 
 impl Store {
@@ -164,6 +168,7 @@ impl Store {
         Ok(Store {
             pool,
             events: Arc::new(EventBus::default()),
+            ready: Arc::new(Notify::new()),
         })
     }
 
@@ -172,12 +177,20 @@ impl Store {
         Ok(self.pool.begin_with("BEGIN IMMEDIATE").await?)
     }
 
-    /// Commits a write transaction and then announces what it changed (see [`crate::events`]).
+    /// Commits a write transaction and then announces what it changed (see [`crate::events`]);
+    /// when that may have made a stage ready, wakes the lease waiters. The one place they are
+    /// woken: every write that queues, requeues or finishes a stage, or lifts a pause, commits
+    /// here.
     pub(crate) async fn commit(
         &self,
         tx: Transaction<'static, Sqlite>,
         events: Vec<EventBody>,
     ) -> StoreResult<()> {
-        Ok(self.events.commit(tx, events).await?)
+        let wake = events.iter().any(EventBody::may_ready_a_stage);
+        self.events.commit(tx, events).await?;
+        if wake {
+            self.ready.notify_waiters();
+        }
+        Ok(())
     }
 }
