@@ -6,8 +6,9 @@
 //! - a model's row is the checkpoint the chain hands on for it: the best (else last) one of the
 //!   last succeeded stage that touched the model;
 //! - its scores are the points its stage reported (`{model}/{split}/{metric}`, or
-//!   `{split}/{metric}` for S1) at that checkpoint's validation: for `best` the first validation
-//!   with the highest SR + SPL on val_unseen, for `last` the last one;
+//!   `{split}/{metric}` for S1) at that checkpoint's iteration, which the stage runner recorded
+//!   with it: for `best` the validation its one best rule chose (`train::validation` in
+//!   icod-distill; not re-derived here), for `last` the final one;
 //! - parameters, GFLOPs and FPS are what the worker measured and reported when the stage ended
 //!   (`{model}/params_m`, `{model}/gflops`, `{model}/fps`); layers and widths come from the
 //!   stage's resolved config.
@@ -18,74 +19,18 @@ use std::collections::BTreeMap;
 
 use icod_api::agent::{AgentConfig, AgentSpec};
 use icod_api::checkpoint::CheckpointKind;
-use serde::{Deserialize, Serialize};
+use icod_api::metric::{MetricKey, COSTS, SPLITS, VALIDATION_METRICS};
+use icod_api::spec::StageKind;
+use icod_api::status::StageStatus;
+pub use icod_api::views::{BeforeAfter, ChainReport, ModelRow, S3Row, Scores};
 
 use super::chains::{ChainDetail, Stage};
-use super::checkpoints::Checkpoint;
 use super::{Store, StoreResult};
-
-const METRICS: [&str; 7] = ["sr", "spl", "ne", "osr", "tl", "ndtw", "sdtw"];
-const SPLITS: [&str; 2] = ["val_seen", "val_unseen"];
-/// What a worker measures of each model it outputs (see icod-worker).
-const COSTS: [&str; 3] = ["params_m", "gflops", "fps"];
-
-/// One validation's scores (fractions, metres).
-#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize, utoipa::ToSchema)]
-pub struct Scores {
-    pub sr: f64,
-    pub spl: f64,
-    pub ne: f64,
-    pub osr: f64,
-    pub tl: f64,
-    pub ndtw: f64,
-    pub sdtw: f64,
-}
-
-#[derive(Debug, Clone, Serialize, Deserialize, utoipa::ToSchema)]
-pub struct ModelRow {
-    pub model: String,
-    /// The stage (plan id) whose output this row describes.
-    pub stage: String,
-    pub checkpoint: Checkpoint,
-    pub text_layers: Option<u64>,
-    pub pano_layers: Option<u64>,
-    pub cross_layers: Option<u64>,
-    pub hidden: Option<u64>,
-    pub heads: Option<u64>,
-    pub params_m: Option<f64>,
-    pub gflops: Option<f64>,
-    /// Decision steps per second at batch 1, on the worker that ran the stage.
-    pub fps: Option<f64>,
-    pub val_seen: Option<Scores>,
-    pub val_unseen: Option<Scores>,
-}
-
-#[derive(Debug, Clone, PartialEq, Serialize, Deserialize, utoipa::ToSchema)]
-pub struct BeforeAfter {
-    pub model: String,
-    pub before_seen: Option<Scores>,
-    pub before_unseen: Option<Scores>,
-    pub after_seen: Option<Scores>,
-    pub after_unseen: Option<Scores>,
-}
-
-#[derive(Debug, Clone, PartialEq, Serialize, Deserialize, utoipa::ToSchema)]
-pub struct S3Row {
-    pub stage: String,
-    pub models: Vec<BeforeAfter>,
-}
-
-#[derive(Debug, Clone, Default, Serialize, Deserialize, utoipa::ToSchema)]
-pub struct ChainReport {
-    /// In chain order; a model no stage has output yet is absent.
-    pub models: Vec<ModelRow>,
-    /// Succeeded S3 stages, in chain order.
-    pub s3: Vec<S3Row>,
-}
 
 /// One model's points in one stage: `series[key] = [(iteration, value)]`, ascending.
 struct Points {
-    prefix: String,
+    /// The model the stage's keys name (`None` in S1, which names none).
+    model: Option<String>,
     series: BTreeMap<String, Vec<(i64, f64)>>,
 }
 
@@ -93,39 +38,8 @@ impl Points {
     fn value(&self, split: &str, metric: &str, iteration: i64) -> Option<f64> {
         let s = self
             .series
-            .get(&format!("{}{split}/{metric}", self.prefix))?;
+            .get(&MetricKey::validation(self.model.as_deref(), split, metric)?.to_string())?;
         s.iter().find(|(it, _)| *it == iteration).map(|(_, v)| *v)
-    }
-
-    fn validations(&self, split: &str) -> Vec<i64> {
-        self.series
-            .get(&format!("{}{split}/sr", self.prefix))
-            .map(|s| s.iter().map(|(it, _)| *it).collect())
-            .unwrap_or_default()
-    }
-
-    /// The first validation with the highest SR + SPL on val_unseen (else val_seen).
-    fn best(&self) -> Option<i64> {
-        let split = if self.validations("val_unseen").is_empty() {
-            "val_seen"
-        } else {
-            "val_unseen"
-        };
-        let mut best: Option<(i64, f64)> = None;
-        for it in self.validations(split) {
-            let score = self.value(split, "sr", it)? + self.value(split, "spl", it)?;
-            if best.is_none_or(|(_, b)| score > b) {
-                best = Some((it, score));
-            }
-        }
-        best.map(|(it, _)| it)
-    }
-
-    fn last(&self) -> Option<i64> {
-        SPLITS
-            .iter()
-            .filter_map(|s| self.validations(s).last().copied())
-            .max()
     }
 
     fn scores(&self, split: &str, iteration: Option<i64>) -> Option<Scores> {
@@ -145,7 +59,7 @@ impl Points {
     /// The newest value of a per-model cost point (`{model}/fps`, …).
     fn cost(&self, model: &str, what: &str) -> Option<f64> {
         self.series
-            .get(&format!("{model}/{what}"))?
+            .get(&MetricKey::cost(model, what)?.to_string())?
             .last()
             .map(|(_, v)| *v)
     }
@@ -185,12 +99,16 @@ impl Store {
         for stage in chain
             .stages
             .iter()
-            .filter(|s| s.kind == "s3" && s.status == "succeeded")
+            .filter(|s| s.kind == StageKind::S3 && s.status == StageStatus::Succeeded)
         {
             let mut rows = Vec::new();
+            let checkpoints = self.stage_checkpoints(&stage.id).await?;
             for model in std::iter::once(&stage.teacher).chain(stage.student.as_ref()) {
                 let p = self.points(stage, model).await?;
-                let best = p.best();
+                let best = checkpoints
+                    .iter()
+                    .rfind(|c| &c.model == model && c.kind == CheckpointKind::Best)
+                    .and_then(|c| c.iteration);
                 rows.push(BeforeAfter {
                     model: model.clone(),
                     before_seen: p.scores("val_seen", Some(0)),
@@ -209,7 +127,7 @@ impl Store {
 
     async fn model_row(&self, chain: &ChainDetail, model: &str) -> StoreResult<Option<ModelRow>> {
         for stage in chain.stages.iter().rev() {
-            if !touches(stage, model) || stage.status != "succeeded" {
+            if !touches(stage, model) || stage.status != StageStatus::Succeeded {
                 continue;
             }
             let all = self.stage_checkpoints(&stage.id).await?;
@@ -224,11 +142,9 @@ impl Store {
                 continue;
             };
             let p = self.points(stage, model).await?;
-            let at = if checkpoint.kind == CheckpointKind::Best {
-                p.best()
-            } else {
-                p.last()
-            };
+            // The iteration the stage runner chose the checkpoint at (its one best rule);
+            // the server does not re-derive it.
+            let at = checkpoint.iteration;
             let role = if stage.teacher == model {
                 "teacher"
             } else {
@@ -260,20 +176,21 @@ impl Store {
 
     /// `model`'s validation and cost points in `stage`, read by exact key (the series index).
     async fn points(&self, stage: &Stage, model: &str) -> StoreResult<Points> {
-        // S1 trains one model and names its points without a model prefix.
-        let prefix = if stage.kind == "s1" {
-            String::new()
-        } else {
-            format!("{model}/")
-        };
+        // S1 trains one model and names its points without the model.
+        let named = (stage.kind != StageKind::S1).then(|| model.to_string());
         let mut keys: Vec<String> = SPLITS
             .iter()
-            .flat_map(|s| {
-                let prefix = &prefix;
-                METRICS.iter().map(move |m| format!("{prefix}{s}/{m}"))
+            .flat_map(|split| {
+                VALIDATION_METRICS.iter().filter_map(|metric| {
+                    MetricKey::validation(named.as_deref(), split, metric).map(|k| k.to_string())
+                })
             })
             .collect();
-        keys.extend(COSTS.iter().map(|c| format!("{model}/{c}")));
+        keys.extend(
+            COSTS
+                .iter()
+                .filter_map(|c| MetricKey::cost(model, c).map(|k| k.to_string())),
+        );
         let marks = vec!["?"; keys.len()].join(", ");
         let sql = format!(
             "SELECT key, iteration, value FROM metrics WHERE stage_id = ? AND key IN ({marks})
@@ -287,6 +204,9 @@ impl Store {
         for (key, it, v) in q.fetch_all(&self.pool).await? {
             series.entry(key).or_default().push((it, v));
         }
-        Ok(Points { prefix, series })
+        Ok(Points {
+            model: named,
+            series,
+        })
     }
 }

@@ -32,7 +32,7 @@ async fn html(app: &TestApp, path: &str, cookie: Option<&str>) -> (StatusCode, S
 }
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
-async fn the_report_scores_the_first_best_validation_and_shows_the_workers_costs() {
+async fn the_report_scores_the_best_checkpoint_at_its_iteration_and_shows_the_workers_costs() {
     let app = spawn_app().await;
     let wt = app.token("worker").await;
     let w = app.register(&wt, "w").await;
@@ -40,8 +40,9 @@ async fn the_report_scores_the_first_best_validation_and_shows_the_workers_costs
     let id = chain["id"].as_str().unwrap();
     let g = app.lease(&wt, &w, 1).await.unwrap();
     let lease = g["lease_id"].as_str().unwrap();
-    // SR + SPL on val_unseen: 0.30 at 10, 0.55 at 20, 0.55 at 30 (SR 0.35): the first
-    // best is 20, though 30 has the highest SR.
+    // SR + SPL on val_unseen: 0.30 at 10, 0.55 at 20, 0.55 at 30 (SR 0.35): the runner's
+    // rule keeps the first best, 20, though 30 has the highest SR, and uploads its best
+    // checkpoint at 20. The report scores the checkpoint at that iteration, as recorded.
     let mut points = Vec::new();
     for (it, sr, spl) in [(10, 0.2, 0.1), (20, 0.3, 0.25), (30, 0.35, 0.2)] {
         points.extend(validation("", "val_unseen", it, sr, spl));
@@ -59,8 +60,14 @@ async fn the_report_scores_the_first_best_validation_and_shows_the_workers_costs
         .await;
     assert_eq!(r.status, StatusCode::OK, "{:?}", r.body);
     let weights = b"best weights".to_vec();
+    let key = app.key_for(&format!("/api/v1/leases/{lease}"));
+    let at = Upload {
+        key: key.as_deref(),
+        iteration: 20,
+        sha256: None,
+    };
     let r = app
-        .put_checkpoint(&wt, lease, "best", "L", &sha256_hex(&weights), weights)
+        .put_checkpoint_as(&wt, at, lease, "best", "L", weights)
         .await;
     assert_eq!(r.status, StatusCode::CREATED, "{:?}", r.body);
     let r = app
