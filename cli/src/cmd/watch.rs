@@ -16,7 +16,9 @@ use std::time::{Duration, Instant};
 
 use anyhow::Context;
 use clap::Args;
-use icod_worker::wire::{ChainDetail, Stage};
+use icod_api::metric::MetricKey;
+use icod_api::status::{ChainStatus, StageStatus};
+use icod_api::views::{ChainDetail, Stage};
 use icod_worker::Client;
 use indicatif::{MultiProgress, ProgressBar, ProgressDrawTarget, ProgressStyle};
 
@@ -39,10 +41,12 @@ pub enum Ending {
 }
 
 impl Ending {
-    fn of(status: &str) -> Option<Ending> {
+    fn of(status: ChainStatus) -> Option<Ending> {
         match status {
-            "succeeded" => Some(Ending::Succeeded),
-            "failed" | "canceled" => Some(Ending::Unsuccessful(status.to_string())),
+            ChainStatus::Succeeded => Some(Ending::Succeeded),
+            ChainStatus::Failed | ChainStatus::Canceled => {
+                Some(Ending::Unsuccessful(status.to_string()))
+            }
             _ => None,
         }
     }
@@ -81,7 +85,7 @@ struct Validation {
 /// What is shown for one stage.
 struct StageView {
     name: String,
-    status: String,
+    status: StageStatus,
     student: Option<String>,
     total: Option<u64>,
     iteration: Option<i64>,
@@ -103,7 +107,7 @@ impl StageView {
             .and_then(|v| v.as_u64());
         StageView {
             name: s.name.clone(),
-            status: s.status.clone(),
+            status: s.status,
             student: s.student.clone(),
             total,
             iteration: None,
@@ -119,10 +123,8 @@ impl StageView {
     /// The val_unseen metric `name` of the model shown: the student (the one being made),
     /// else S1's.
     fn val_key(&self, name: &str) -> String {
-        match &self.student {
-            Some(m) => format!("{m}/val_unseen/{name}"),
-            None => format!("val_unseen/{name}"),
-        }
+        MetricKey::validation(self.student.as_deref(), "val_unseen", name)
+            .map_or_else(|| format!("val_unseen/{name}"), |k| k.to_string())
     }
 
     fn eta(&self) -> Option<Duration> {
@@ -138,7 +140,7 @@ impl StageView {
     }
 
     fn message(&self) -> String {
-        let mut msg = self.status.clone();
+        let mut msg = self.status.to_string();
         if let Some(l) = self.loss {
             msg.push_str(&format!("  loss {l:.3}"));
         }
@@ -194,7 +196,7 @@ impl StageView {
 /// waiting.
 #[derive(Debug, Default)]
 struct LinePolicy {
-    status: Option<String>,
+    status: Option<StageStatus>,
     validation: Option<i64>,
     progress_at: Option<Instant>,
     progress_line: String,
@@ -212,11 +214,11 @@ impl LinePolicy {
             out.push(sv.validation_line(&v));
         }
         let line = sv.line();
-        if self.status.as_deref() != Some(sv.status.as_str()) {
-            self.status = Some(sv.status.clone());
+        if self.status != Some(sv.status) {
+            self.status = Some(sv.status);
             self.progress_at = Some(now);
             out.push(line.clone());
-        } else if sv.status == "running"
+        } else if sv.status == StageStatus::Running
             && line != self.progress_line
             && self
                 .progress_at
@@ -308,7 +310,7 @@ impl View {
     fn update_chain(&mut self, chain: &ChainDetail) {
         for s in &chain.stages {
             if let Some(sv) = self.stages.get_mut(&s.id) {
-                sv.status = s.status.clone();
+                sv.status = s.status;
             }
         }
     }
@@ -321,11 +323,11 @@ impl View {
             if let Some(i) = sv.iteration {
                 bar.set_position(i.max(0) as u64);
             }
-            if sv.status == "succeeded" {
+            if sv.status == StageStatus::Succeeded {
                 bar.set_position(sv.total.unwrap_or(0));
             }
             bar.set_message(sv.message());
-            if matches!(sv.status.as_str(), "succeeded" | "failed" | "canceled") {
+            if sv.status.is_final() {
                 bar.finish();
             }
             return;
@@ -433,7 +435,7 @@ async fn handle_event(
             let chain = client.chain(id).await?;
             view.update_chain(&chain);
             view.show_all();
-            return Ok(Ending::of(&chain.chain.status));
+            return Ok(Ending::of(chain.chain.status));
         }
         _ => return Ok(None),
     };
@@ -442,14 +444,16 @@ async fn handle_event(
     }
     match event {
         "chain" => {
-            let status = body["status"].as_str().unwrap_or_default();
-            return Ok(Ending::of(status));
+            let status = body["status"].as_str().and_then(|s| s.parse().ok());
+            return Ok(status.and_then(Ending::of));
         }
         "stage" => {
             let stage_id = body["stage_id"].as_str().unwrap_or_default().to_string();
             if let Some(sv) = view.stages.get_mut(&stage_id) {
-                sv.status = body["status"].as_str().unwrap_or_default().to_string();
-                if sv.status == "succeeded" {
+                if let Some(status) = body["status"].as_str().and_then(|s| s.parse().ok()) {
+                    sv.status = status;
+                }
+                if sv.status == StageStatus::Succeeded {
                     // The final numbers, whatever the rate limit skipped.
                     sv.metrics_read = None;
                     let it = sv.iteration.unwrap_or(0);
@@ -462,9 +466,7 @@ async fn handle_event(
             let stage_id = body["stage_id"].as_str().unwrap_or_default().to_string();
             let iteration = body["iteration"].as_i64().unwrap_or(0);
             if let Some(sv) = view.stages.get_mut(&stage_id) {
-                if sv.status != "running" {
-                    sv.status = "running".into();
-                }
+                sv.status = StageStatus::Running;
                 read_metrics(client, &stage_id, sv, iteration).await?;
             }
             view.show(&stage_id);
@@ -484,7 +486,7 @@ pub async fn watch(client: &Client, id: &str, out: Out) -> anyhow::Result<Ending
         let v = view.get_or_insert_with(|| View::new(&chain, out));
         v.update_chain(&chain);
         v.show_all();
-        if let Some(end) = Ending::of(&chain.chain.status) {
+        if let Some(end) = Ending::of(chain.chain.status) {
             v.finish();
             out.line(&format!("chain {} {}", chain.chain.id, chain.chain.status));
             return Ok(end);
@@ -524,7 +526,7 @@ pub async fn watch(client: &Client, id: &str, out: Out) -> anyhow::Result<Ending
                     let chain = client.chain(id).await?;
                     v.update_chain(&chain);
                     v.show_all();
-                    if let Some(end) = Ending::of(&chain.chain.status) {
+                    if let Some(end) = Ending::of(chain.chain.status) {
                         break 'stream Some(end);
                     }
                 }
@@ -542,126 +544,4 @@ pub async fn watch(client: &Client, id: &str, out: Out) -> anyhow::Result<Ending
 }
 
 #[cfg(test)]
-mod tests {
-    use super::*;
-
-    fn stage(name: &str, student: Option<&str>) -> StageView {
-        StageView {
-            name: name.into(),
-            status: "queued".into(),
-            student: student.map(String::from),
-            total: Some(350),
-            iteration: None,
-            loss: None,
-            validation: None,
-            first: None,
-            metrics_read: None,
-            lines: LinePolicy::default(),
-            bar: None,
-        }
-    }
-
-    /// Runs a stage through a whole life at one progress read per second with a fake clock:
-    /// what a log without a terminal gets.
-    #[test]
-    fn without_a_terminal_a_stage_logs_status_changes_validations_and_sparse_progress() {
-        let t0 = Instant::now();
-        let mut sv = stage("s2:L>B", Some("B"));
-        let mut policy = LinePolicy::default();
-        let mut log: Vec<(u64, String)> = Vec::new();
-        let mut at = |sv: &StageView, policy: &mut LinePolicy, s: u64| {
-            for line in policy.due(sv, t0 + Duration::from_secs(s)) {
-                log.push((s, line));
-            }
-        };
-        at(&sv, &mut policy, 0);
-        // Seen again (a refresh, a reconnect): nothing new, nothing printed.
-        at(&sv, &mut policy, 1);
-        sv.status = "running".into();
-        // 350 iterations, one a second, validation every 100.
-        for s in 2..=351u64 {
-            let it = (s - 1) as i64;
-            sv.iteration = Some(it);
-            sv.loss = Some(1.0 / s as f64);
-            if it % 100 == 0 {
-                sv.validation = Some(Validation {
-                    iteration: it,
-                    sr: it as f64 / 1000.0,
-                    spl: Some(it as f64 / 2000.0),
-                });
-            }
-            at(&sv, &mut policy, s);
-        }
-        sv.status = "succeeded".into();
-        sv.validation = Some(Validation {
-            iteration: 350,
-            sr: 0.39,
-            spl: Some(0.3),
-        });
-        at(&sv, &mut policy, 352);
-        at(&sv, &mut policy, 400);
-
-        let lines: Vec<&str> = log.iter().map(|(_, l)| l.as_str()).collect();
-        let text = lines.join("\n");
-        let with = |needle: &str| lines.iter().filter(|l| l.contains(needle)).count();
-        assert!(lines[0].starts_with("s2:L>B       queued"), "{text}");
-        assert!(lines[1].starts_with("s2:L>B       running"), "{text}");
-        assert_eq!(with("queued"), 1, "{text}");
-        assert_eq!(with(" succeeded "), 1, "{text}");
-        assert!(lines.last().unwrap().contains("succeeded"), "{text}");
-        assert!(lines.last().unwrap().contains("it 350/350"), "{text}");
-        // Every validation once, the final one before the stage's end.
-        let validations: Vec<&str> = lines
-            .iter()
-            .copied()
-            .filter(|l| l.contains("validation at"))
-            .collect();
-        assert_eq!(validations.len(), 4, "{text}");
-        assert_eq!(
-            validations[0],
-            "s2:L>B       validation at it 100: B val_unseen SR 10.0% SPL 5.0%"
-        );
-        assert!(validations[3].contains("it 350: B val_unseen SR 39.0% SPL 30.0%"));
-        assert!(
-            lines[lines.len() - 2].contains("validation at it 350"),
-            "{text}"
-        );
-        // Progress: at most one line per 30 s, and some while it ran.
-        let progress: Vec<u64> = log
-            .iter()
-            .filter(|(_, l)| l.contains(" running ") && !l.contains("validation"))
-            .map(|(s, _)| *s)
-            .collect();
-        assert!(
-            progress.windows(2).all(|w| w[1] - w[0] >= 30),
-            "{progress:?}"
-        );
-        assert_eq!(progress.len(), 1 + 349 / 30, "{progress:?}\n{text}");
-        assert!(lines.len() < 20, "{text}");
-    }
-
-    #[test]
-    fn a_stalled_stage_prints_no_repeated_progress() {
-        let t0 = Instant::now();
-        let mut sv = stage("s1:L", None);
-        sv.status = "running".into();
-        sv.iteration = Some(5);
-        let mut policy = LinePolicy::default();
-        assert_eq!(policy.due(&sv, t0).len(), 1);
-        for s in [31, 61, 600] {
-            assert!(policy.due(&sv, t0 + Duration::from_secs(s)).is_empty());
-        }
-        sv.iteration = Some(6);
-        assert_eq!(policy.due(&sv, t0 + Duration::from_secs(601)).len(), 1);
-        // S1's validation names no model.
-        sv.validation = Some(Validation {
-            iteration: 6,
-            sr: 0.5,
-            spl: None,
-        });
-        assert_eq!(
-            policy.due(&sv, t0 + Duration::from_secs(602)),
-            ["s1:L         validation at it 6: val_unseen SR 50.0%"]
-        );
-    }
-}
+mod tests;

@@ -1,0 +1,193 @@
+use super::*;
+
+const DEMO: &str = r#"
+name = "demo"
+chain = ["L", "B", "M", "S"]
+
+[dataset.synthetic]
+seed = 1
+
+[models.L]
+preset = "tiny-l"
+[models.B]
+preset = "tiny-b"
+[models.M]
+preset = "tiny-m"
+[models.S]
+preset = "tiny-s"
+
+[s1]
+iterations = 10
+"#;
+
+fn with(edit: &str) -> Result<ChainSpec, SpecError> {
+    ChainSpec::from_toml(&format!("{DEMO}\n{edit}"))
+}
+
+#[test]
+fn four_models_expand_to_the_seven_stages_of_design_md() {
+    let spec = ChainSpec::from_toml(DEMO).unwrap();
+    let ids: Vec<String> = spec.stages().into_iter().map(|s| s.id).collect();
+    assert_eq!(
+        ids,
+        ["s1:L", "s2:L>B", "s3:L<>B", "s4:B>M", "s3:B<>M", "s4:M>S", "s3:M<>S"]
+    );
+    let stages = spec.stages();
+    assert_eq!(
+        stages[3].depends_on,
+        ["s3:L<>B"],
+        "S4 takes the refined student of S3"
+    );
+    assert_eq!(stages[3].teacher, "B");
+    assert_eq!(plan(&["X".to_string()]).len(), 1);
+    assert!(plan(&[]).is_empty());
+}
+
+#[test]
+fn defaults_fill_what_the_spec_leaves_out() {
+    let spec = ChainSpec::from_toml(DEMO).unwrap();
+    assert_eq!(spec.s1.iterations, 10);
+    assert_eq!(spec.s1.teacher_forcing_weight, 0.2);
+    assert_eq!(spec.s1.max_grad_norm, 40.0);
+    let cfg = spec.model_config("B", Some(136), Some(64)).unwrap();
+    assert_eq!((cfg.vocab_size, cfg.feat_dim, cfg.hidden), (136, 64, 48));
+}
+
+#[test]
+fn s4_defaults_to_s2_and_kd_to_the_papers_values() {
+    let spec = ChainSpec::from_toml(&format!("{DEMO}\n[s2]\niterations = 7\n")).unwrap();
+    assert_eq!(spec.settings(StageKind::S4).iterations, 7);
+    assert_eq!(spec.settings(StageKind::S3).iterations, 300);
+    let spec = ChainSpec::from_toml(&format!(
+        "{DEMO}\n[s2]\niterations = 7\n[s4]\niterations = 9\n"
+    ))
+    .unwrap();
+    assert_eq!(spec.settings(StageKind::S4).iterations, 9);
+    let kd = &spec.kd;
+    assert_eq!(
+        (kd.alpha, kd.tau, kd.mkrw_k, kd.mkrw_temperature, kd.beta),
+        (0.5, 2.0, 5.0, 4.0, 0.7)
+    );
+}
+
+#[test]
+fn every_config_in_the_repository_is_a_valid_spec() {
+    let root = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("../configs");
+    let mut files = vec![];
+    for dir in [root.clone(), root.join("ablations")] {
+        for entry in std::fs::read_dir(&dir).unwrap() {
+            let path = entry.unwrap().path();
+            if path.extension().is_some_and(|e| e == "toml") {
+                files.push(path);
+            }
+        }
+    }
+    assert!(files.len() >= 22, "{files:?}");
+    for f in &files {
+        let text = std::fs::read_to_string(f).unwrap();
+        if let Err(e) = ChainSpec::from_toml(&text) {
+            panic!("{}: {e}", f.display());
+        }
+    }
+}
+
+#[test]
+fn the_stage_cache_is_on_unless_the_spec_turns_it_off() {
+    assert!(ChainSpec::from_toml(DEMO).unwrap().cache);
+    let off =
+        ChainSpec::from_toml(&DEMO.replace("name = \"demo\"", "name = \"demo\"\ncache = false"))
+            .unwrap();
+    assert!(!off.cache);
+    let text = DEMO.replace("name = \"demo\"", "name = \"demo\"\ncache = \"yes\"");
+    assert!(ChainSpec::from_toml(&text).is_err(), "a flag, not a string");
+}
+
+#[test]
+fn toml_json_round_trip() {
+    let spec = ChainSpec::from_toml(DEMO).unwrap();
+    let json = serde_json::to_string(&spec).unwrap();
+    let back: ChainSpec = serde_json::from_str(&json).unwrap();
+    assert_eq!(back, spec);
+}
+
+#[test]
+fn errors_name_the_field() {
+    let cases: &[(&str, &str, &str)] = &[
+        (
+            "[models.X]\npreset = \"huge\"",
+            "models.X.preset",
+            "unknown preset",
+        ),
+        ("[kd]\nbeta = -1.0", "kd.beta", "not >= 0"),
+        ("[s3]\nlr = 2.0", "s3.lr", "must be in"),
+        (
+            "[models.Y]\npreset = \"tiny-l\"\nhidden = 62",
+            "models.Y.heads",
+            "not divisible",
+        ),
+        (
+            "[models.Z]\npreset = \"tiny-l\"\ntext_layers = 0",
+            "models.Z.text_layers",
+            "",
+        ),
+    ];
+    for (edit, field, words) in cases {
+        let e = with(edit).unwrap_err();
+        assert_eq!(&e.field, field, "{edit}: {e}");
+        assert!(e.message.contains(words), "{edit}: {e}");
+    }
+    let e = ChainSpec::from_toml(&DEMO.replace(
+        "iterations = 10",
+        "iterations = 10\ngrounding_iterations = 10",
+    ))
+    .unwrap_err();
+    assert_eq!(e.field, "s1.grounding_iterations");
+    assert!(e.message.contains("less than iterations (10)"), "{e}");
+    let e = ChainSpec::from_toml(&DEMO.replace(
+        "iterations = 10",
+        "iterations = 10\ngrounding_iterations = 2\ngrounding_batch_size = 1",
+    ))
+    .unwrap_err();
+    assert_eq!(e.field, "s1.grounding_batch_size");
+    let e = with("[s3]\ngrounding_iterations = 5").unwrap_err();
+    assert_eq!(e.field, "s3.grounding_iterations");
+    assert!(e.message.contains("from scratch"), "{e}");
+    assert!(with("[s2]\ngrounding_iterations = 5").is_ok());
+    let ok = ChainSpec::from_toml(&DEMO.replace(
+        "iterations = 10",
+        "iterations = 10\ngrounding_iterations = 9\ngrounding_batch_size = 2",
+    ))
+    .unwrap();
+    assert_eq!(ok.s1.grounding_iterations, 9);
+    for (path, words) in [
+        ("../../../../etc", "no '..' component"),
+        ("r2r/../..", "no '..' component"),
+        ("/etc", "not absolute"),
+        ("", "must not be empty"),
+    ] {
+        let e = ChainSpec::from_toml(&DEMO.replace(
+            "[dataset.synthetic]\nseed = 1",
+            &format!("[dataset.r2r]\npath = {path:?}"),
+        ))
+        .unwrap_err();
+        assert_eq!(e.field, "dataset.r2r.path", "{path:?}: {e}");
+        assert!(e.message.contains(words), "{path:?}: {e}");
+    }
+    let e = ChainSpec::from_toml(&DEMO.replace("seed = 1", "seed = 1\nnoise = -0.5")).unwrap_err();
+    assert_eq!(e.field, "dataset.synthetic.noise");
+    let e = ChainSpec::from_toml(&DEMO.replace("iterations = 10", "lr = -0.1")).unwrap_err();
+    assert_eq!(e.field, "s1.lr");
+    let e = ChainSpec::from_toml(&DEMO.replace("\"M\", \"S\"]", "\"M\", \"Q\"]")).unwrap_err();
+    assert_eq!(e.field, "chain[3]");
+    assert!(e.message.contains("\"Q\""), "{e}");
+    let e = ChainSpec::from_toml(&DEMO.replace("[\"L\", \"B\", \"M\", \"S\"]", "[]")).unwrap_err();
+    assert_eq!(e.field, "chain");
+    let e = ChainSpec::from_toml(&DEMO.replace("iterations = 10", "iterations = 10\nbogus = 1"))
+        .unwrap_err();
+    assert!(e.field.starts_with("line "), "{e}");
+    assert!(e.message.contains("bogus"), "{e}");
+    let bad = DEMO.replace("iterations = 10", "iterations = \"ten\"");
+    let line = 1 + bad.lines().position(|l| l.contains("\"ten\"")).unwrap();
+    let e = ChainSpec::from_toml(&bad).unwrap_err();
+    assert_eq!(e.field, format!("line {line}"), "{e}");
+}
