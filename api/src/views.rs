@@ -6,7 +6,8 @@ use std::collections::BTreeMap;
 use serde::{Deserialize, Serialize};
 
 use crate::lease::Checkpoint;
-use crate::spec::StageKind;
+use crate::spec::{ChainSpec, StageKind};
+use crate::stage::StageConfig;
 use crate::status::{ChainStatus, StageStatus};
 
 /// One metric key's series: parallel arrays, ordered by iteration.
@@ -106,6 +107,20 @@ pub struct Stage {
     /// Set when the stage succeeded from the cache: the stage that produced the outputs it
     /// reuses (its checkpoints are this stage's outputs).
     pub cached_from: Option<String>,
+}
+
+impl ChainDetail {
+    /// The chain's stored spec, typed.
+    pub fn chain_spec(&self) -> Result<ChainSpec, serde_json::Error> {
+        serde_json::from_value(self.spec.clone())
+    }
+}
+
+impl Stage {
+    /// The stage's stored config, typed: what its worker runs with.
+    pub fn stage_config(&self) -> Result<StageConfig, serde_json::Error> {
+        serde_json::from_value(self.config.clone())
+    }
 }
 
 /// What registration answers: the new worker and its key.

@@ -100,11 +100,7 @@ struct StageView {
 
 impl StageView {
     fn new(s: &Stage) -> Self {
-        let total = s
-            .config
-            .get("settings")
-            .and_then(|v| v.get("iterations"))
-            .and_then(|v| v.as_u64());
+        let total = s.stage_config().ok().map(|c| c.settings.iterations as u64);
         StageView {
             name: s.name.clone(),
             status: s.status,

@@ -173,7 +173,7 @@ pub async fn chain(
         Err(e) => return store_error(e),
     };
     let stages = stage_views(&detail, &progress);
-    let models = chain_models(&detail.spec);
+    let models = chain_models(&detail);
     let first: Vec<&StageView> = stages.iter().filter(|s| s.kind == StageKind::S1).collect();
     let links: Vec<Link> = models
         .windows(2)

@@ -17,6 +17,7 @@
 //! [`Store::grant`]: super::Store::grant
 
 use icod_api::spec::{DatasetSpec, StageKind};
+use icod_api::stage::StageConfig;
 use icod_api::status::StageStatus;
 use sha2::{Digest, Sha256};
 use sqlx::SqliteConnection;
@@ -34,12 +35,8 @@ pub const CODE_VERSION: &str = env!("CARGO_PKG_VERSION");
 /// without a declared `fingerprint` may change on disk under the same path, so its stages are
 /// never cached. A synthetic dataset is fully described by its spec (its canonical JSON).
 fn dataset_fingerprint(config: &str) -> StoreResult<Option<String>> {
-    #[derive(serde::Deserialize)]
-    struct WithDataset {
-        dataset: DatasetSpec,
-    }
-    let parsed: WithDataset = serde_json::from_str(config)
-        .map_err(|e| StoreError::Corrupt(format!("stage config without a dataset: {e}")))?;
+    let parsed: StageConfig = serde_json::from_str(config)
+        .map_err(|e| StoreError::Corrupt(format!("stage config does not read: {e}")))?;
     Ok(match parsed.dataset {
         DatasetSpec::Synthetic(s) => Some(format!(
             "synthetic:{}",

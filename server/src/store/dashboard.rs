@@ -10,11 +10,11 @@
 use std::collections::{BTreeMap, HashMap};
 
 use icod_api::metric::MetricKey;
+use icod_api::spec::ChainSpec;
 use icod_api::status::StageStatus;
 use serde::Serialize;
 
 use super::chains::{ChainDetail, Stage};
-use super::report::chain_models;
 use super::{now_ms, Store, StoreResult};
 
 /// How far back the iteration rate looks.
@@ -76,7 +76,9 @@ pub struct WorkerRow {
 
 /// A stage's iteration count from its stored config.
 fn total_iterations(stage: &Stage) -> i64 {
-    stage.config["settings"]["iterations"].as_i64().unwrap_or(0)
+    stage
+        .stage_config()
+        .map_or(0, |c| c.settings.iterations as i64)
 }
 
 impl Store {
@@ -117,7 +119,7 @@ impl Store {
         let ids = serde_json::to_string(&chains.iter().map(|c| &c.0).collect::<Vec<_>>())
             .expect("strings serialize");
         // N.B. `json_each` binds the page's ids as one parameter.
-        let stages: Vec<(String, String, String, Option<String>)> = sqlx::query_as(
+        let stages: Vec<(String, String, StageStatus, Option<String>)> = sqlx::query_as(
             "SELECT s.chain_id, s.name, s.status, w.name FROM stages s
              LEFT JOIN leases l ON l.id = s.current_lease AND l.status = 'active'
              LEFT JOIN workers w ON w.id = l.worker_id
@@ -153,16 +155,19 @@ impl Store {
             .iter()
             .map(|(id, name, status, created_at, spec)| {
                 let mine: Vec<_> = stages.iter().filter(|s| &s.0 == id).collect();
-                let running = mine.iter().find(|s| s.2 == "running");
-                let models = serde_json::from_str::<serde_json::Value>(spec)
-                    .map(|v| chain_models(&v))
+                let running = mine.iter().find(|s| s.2 == StageStatus::Running);
+                let models = serde_json::from_str::<ChainSpec>(spec)
+                    .map(|s| s.chain)
                     .unwrap_or_default();
                 ChainRow {
                     id: id.clone(),
                     name: name.clone(),
                     status: status.clone(),
                     created_at: *created_at,
-                    stages_done: mine.iter().filter(|s| s.2 == "succeeded").count() as i64,
+                    stages_done: mine
+                        .iter()
+                        .filter(|s| s.2 == StageStatus::Succeeded)
+                        .count() as i64,
                     stages_total: mine.len() as i64,
                     current_stage: running.map(|s| s.1.clone()),
                     current_worker: running.and_then(|s| s.3.clone()),

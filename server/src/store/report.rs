@@ -65,16 +65,9 @@ impl Points {
     }
 }
 
-/// The model names of a stored spec, in chain order (empty for a spec without a chain).
-pub(crate) fn chain_models(spec: &serde_json::Value) -> Vec<String> {
-    spec["chain"]
-        .as_array()
-        .map(|a| {
-            a.iter()
-                .filter_map(|m| m.as_str().map(String::from))
-                .collect()
-        })
-        .unwrap_or_default()
+/// The model names of a chain, in chain order (none when its stored spec does not read).
+pub(crate) fn chain_models(chain: &ChainDetail) -> Vec<String> {
+    chain.chain_spec().map(|s| s.chain).unwrap_or_default()
 }
 
 /// The stage whose rows (checkpoints, points) stand for `stage`'s.
@@ -89,7 +82,7 @@ fn touches(stage: &Stage, model: &str) -> bool {
 impl Store {
     /// The report tables of a chain (see the module docs for the rules).
     pub async fn chain_report(&self, chain: &ChainDetail) -> StoreResult<ChainReport> {
-        let models = chain_models(&chain.spec);
+        let models = chain_models(chain);
         let mut report = ChainReport::default();
         for model in &models {
             if let Some(row) = self.model_row(chain, model).await? {
