@@ -10,9 +10,11 @@ use crate::status::StageStatus;
 use crate::checkpoint::CheckpointKind;
 use crate::spec::StageKind;
 
-/// A checkpoint's metadata; its bytes are at `/api/v1/checkpoints/{id}/blob`.
+/// A checkpoint's metadata; its bytes are at `/api/v1/checkpoints/{id}/blob`. The server reads
+/// it straight from its `checkpoints` rows (`sqlx::FromRow` behind the `sqlx` feature).
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[cfg_attr(feature = "openapi", derive(utoipa::ToSchema))]
+#[cfg_attr(feature = "sqlx", derive(sqlx::FromRow))]
 pub struct Checkpoint {
     pub id: String,
     pub stage_id: String,

@@ -28,9 +28,10 @@ pub struct MetricsReply {
     pub series: BTreeMap<String, Series>,
 }
 
-/// A registered worker, as `GET /api/v1/workers` lists it.
+/// A registered worker, as `GET /api/v1/workers` lists it (read straight from its row).
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[cfg_attr(feature = "openapi", derive(utoipa::ToSchema))]
+#[cfg_attr(feature = "sqlx", derive(sqlx::FromRow))]
 pub struct Worker {
     pub id: String,
     pub name: String,
@@ -45,9 +46,10 @@ pub struct Worker {
     pub last_seen_at: i64,
 }
 
-/// A chain as listed.
+/// A chain as listed (read straight from its row).
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[cfg_attr(feature = "openapi", derive(utoipa::ToSchema))]
+#[cfg_attr(feature = "sqlx", derive(sqlx::FromRow))]
 pub struct Chain {
     pub id: String,
     pub name: String,

@@ -11,7 +11,7 @@ use serde::Serialize;
 use sqlx::{Sqlite, Transaction};
 use tokio::sync::{broadcast, Mutex};
 
-use crate::store::now_ms;
+use crate::clock::now_ms;
 
 /// Events buffered for slow subscribers; one that falls further behind is told how many it
 /// missed and goes on with the newest.

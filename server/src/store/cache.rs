@@ -22,7 +22,7 @@ use icod_api::status::StageStatus;
 use sha2::{Digest, Sha256};
 use sqlx::SqliteConnection;
 
-use super::chains::refresh_chain;
+use super::chain_state::refresh_chain;
 use super::checkpoints::{stage_inputs, Checkpoint};
 use super::{now_ms, StoreError, StoreResult};
 use crate::events::EventBody;

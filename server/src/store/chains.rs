@@ -7,35 +7,13 @@
 use icod_api::spec::{ChainSpec, StageKind};
 use icod_api::stage::StageConfig;
 use icod_api::status::{ChainStatus, StageStatus};
-use sqlx::SqliteConnection;
 
 use super::cache::settle;
+use super::chain_state::{chain_event, chain_status, refresh_chain, Changed, CHANGED};
 use super::{new_id, now_ms, Store, StoreError, StoreResult};
 use crate::events::EventBody;
 
 pub use icod_api::views::{Chain, ChainDetail, ChainPage, Stage};
-
-/// A `chains` row as listed; the API hands out [`Chain`].
-#[derive(Debug, Clone, sqlx::FromRow)]
-struct ChainRow {
-    id: String,
-    name: String,
-    status: ChainStatus,
-    created_at: i64,
-    updated_at: i64,
-}
-
-impl From<ChainRow> for Chain {
-    fn from(r: ChainRow) -> Self {
-        Chain {
-            id: r.id,
-            name: r.name,
-            status: r.status,
-            created_at: r.created_at,
-            updated_at: r.updated_at,
-        }
-    }
-}
 
 #[derive(Debug, Clone, sqlx::FromRow)]
 pub(crate) struct StageRow {
@@ -91,74 +69,6 @@ impl StageRow {
             cached_from: self.cached_from,
         })
     }
-}
-
-/// Recomputes a chain's status from its stages. `paused` and `canceled` are kept: an operator
-/// set them. Returns the event to announce when the status changed.
-pub(crate) async fn refresh_chain(
-    conn: &mut SqliteConnection,
-    chain_id: &str,
-) -> StoreResult<Option<EventBody>> {
-    let before = chain_status(conn, chain_id).await?;
-    let (after,): (ChainStatus,) = sqlx::query_as(
-        "UPDATE chains SET updated_at = ?2, status = CASE
-            WHEN status IN ('paused', 'canceled') THEN status
-            WHEN EXISTS (SELECT 1 FROM stages WHERE chain_id = ?1 AND status = 'failed')
-                THEN 'failed'
-            WHEN NOT EXISTS (SELECT 1 FROM stages WHERE chain_id = ?1 AND status != 'succeeded')
-                THEN 'succeeded'
-            WHEN EXISTS (SELECT 1 FROM stages
-                         WHERE chain_id = ?1 AND status IN ('running', 'succeeded'))
-                THEN 'running'
-            ELSE 'queued' END
-         WHERE id = ?1 RETURNING status",
-    )
-    .bind(chain_id)
-    .bind(now_ms())
-    .fetch_one(conn)
-    .await?;
-    Ok((after != before).then(|| chain_event(chain_id, after)))
-}
-
-fn chain_event(chain_id: &str, status: ChainStatus) -> EventBody {
-    EventBody::Chain {
-        chain_id: chain_id.to_string(),
-        status,
-    }
-}
-
-#[derive(sqlx::FromRow)]
-pub(crate) struct Changed {
-    id: String,
-    pub(crate) chain_id: String,
-    name: String,
-    status: StageStatus,
-    attempt: i64,
-}
-
-/// `RETURNING` columns for stage updates that announce themselves.
-pub(crate) const CHANGED: &str = "RETURNING id, chain_id, name, status, attempt";
-
-impl From<Changed> for EventBody {
-    fn from(c: Changed) -> Self {
-        EventBody::Stage {
-            chain_id: c.chain_id,
-            stage_id: c.id,
-            stage: c.name,
-            status: c.status,
-            attempt: c.attempt,
-            cached_from: None,
-        }
-    }
-}
-
-async fn chain_status(conn: &mut SqliteConnection, id: &str) -> StoreResult<ChainStatus> {
-    let row: Option<(ChainStatus,)> = sqlx::query_as("SELECT status FROM chains WHERE id = ?1")
-        .bind(id)
-        .fetch_optional(conn)
-        .await?;
-    row.map(|r| r.0)
-        .ok_or_else(|| StoreError::not_found("chain", id))
 }
 
 impl Store {
@@ -241,7 +151,7 @@ impl Store {
         cursor: Option<&str>,
         limit: u32,
     ) -> StoreResult<ChainPage> {
-        let mut chains = sqlx::query_as::<_, ChainRow>(
+        let mut chains = sqlx::query_as::<_, Chain>(
             "SELECT id, name, status, created_at, updated_at FROM chains
              WHERE (?1 IS NULL OR status = ?1) AND (?2 IS NULL OR id < ?2)
              ORDER BY id DESC LIMIT ?3",
@@ -258,7 +168,7 @@ impl Store {
             None
         };
         Ok(ChainPage {
-            chains: chains.into_iter().map(Chain::from).collect(),
+            chains,
             next_cursor,
         })
     }

@@ -11,39 +11,7 @@ use super::{new_id, now_ms, Store, StoreError, StoreResult};
 
 pub use icod_api::lease::Checkpoint;
 
-/// A `checkpoints` row as stored ([`CHECKPOINT_COLUMNS`]); the API hands out [`Checkpoint`].
-#[derive(Debug, Clone, sqlx::FromRow)]
-pub(crate) struct CheckpointRow {
-    id: String,
-    stage_id: String,
-    lease_id: String,
-    attempt: i64,
-    #[sqlx(try_from = "String")]
-    kind: CheckpointKind,
-    model: String,
-    sha256: String,
-    size: i64,
-    created_at: i64,
-    iteration: Option<i64>,
-}
-
-impl From<CheckpointRow> for Checkpoint {
-    fn from(r: CheckpointRow) -> Self {
-        Checkpoint {
-            id: r.id,
-            stage_id: r.stage_id,
-            lease_id: r.lease_id,
-            attempt: r.attempt,
-            kind: r.kind,
-            model: r.model,
-            sha256: r.sha256,
-            size: r.size,
-            created_at: r.created_at,
-            iteration: r.iteration,
-        }
-    }
-}
-
+/// The columns a [`Checkpoint`] is read from.
 pub(crate) const CHECKPOINT_COLUMNS: &str =
     "id, stage_id, lease_id, attempt, kind, model, sha256, size, created_at, iteration";
 
@@ -81,7 +49,7 @@ pub(crate) async fn stage_inputs(
     conn: &mut SqliteConnection,
     stage_id: &str,
 ) -> StoreResult<Vec<Checkpoint>> {
-    let candidates = sqlx::query_as::<_, CheckpointRow>(&format!(
+    let candidates = sqlx::query_as::<_, Checkpoint>(&format!(
         "SELECT {} FROM stage_deps d
          JOIN stages p ON p.id = d.depends_on
          JOIN checkpoints c ON c.stage_id = COALESCE(p.cached_from, p.id)
@@ -96,10 +64,7 @@ pub(crate) async fn stage_inputs(
     ))
     .bind(stage_id)
     .fetch_all(&mut *conn)
-    .await?
-    .into_iter()
-    .map(Checkpoint::from)
-    .collect::<Vec<_>>();
+    .await?;
     let mut inputs: Vec<Checkpoint> = vec![];
     for kind in [CheckpointKind::Best, CheckpointKind::Last] {
         for c in candidates.iter().filter(|c| c.kind == kind) {
@@ -192,13 +157,12 @@ impl Store {
     }
 
     pub async fn checkpoint(&self, id: &str) -> StoreResult<Checkpoint> {
-        sqlx::query_as::<_, CheckpointRow>(&format!(
+        sqlx::query_as::<_, Checkpoint>(&format!(
             "SELECT {CHECKPOINT_COLUMNS} FROM checkpoints WHERE id = ?1"
         ))
         .bind(id)
         .fetch_optional(&self.pool)
         .await?
-        .map(Checkpoint::from)
         .ok_or_else(|| StoreError::not_found("checkpoint", id))
     }
 
@@ -220,17 +184,14 @@ impl Store {
     /// A stage's checkpoints, oldest first. For a stage completed from the cache, those of the
     /// stage it reused (their `stage_id` names that producer).
     pub async fn stage_checkpoints(&self, stage_id: &str) -> StoreResult<Vec<Checkpoint>> {
-        Ok(sqlx::query_as::<_, CheckpointRow>(&format!(
+        Ok(sqlx::query_as::<_, Checkpoint>(&format!(
             "SELECT {CHECKPOINT_COLUMNS} FROM checkpoints
              WHERE stage_id = (SELECT COALESCE(cached_from, id) FROM stages WHERE id = ?1)
              ORDER BY created_at, id"
         ))
         .bind(stage_id)
         .fetch_all(&self.pool)
-        .await?
-        .into_iter()
-        .map(Checkpoint::from)
-        .collect())
+        .await?)
     }
 }
 

@@ -10,14 +10,14 @@ use std::time::Duration;
 
 pub use icod_api::lease::{Grant, HeartbeatReply, StageOutcome};
 use icod_api::spec::StageKind;
-use icod_api::status::{ChainStatus, LeaseStatus, StageStatus};
+use icod_api::status::{LeaseStatus, StageStatus};
 use serde::{Deserialize, Serialize};
 use sqlx::SqliteConnection;
 
 use super::cache::{cache_key, settle};
-use super::chains::{refresh_chain, Changed, CHANGED};
-use super::checkpoints::{stage_inputs, Checkpoint, CheckpointRow, CHECKPOINT_COLUMNS};
-use super::fence::fence;
+use super::chain_state::{refresh_chain, Changed, CHANGED};
+use super::checkpoints::{stage_inputs, Checkpoint, CHECKPOINT_COLUMNS};
+use super::fence::{fence, standing, Standing};
 use super::{ms, new_id, now_ms, Store, StoreError, StoreResult};
 use crate::events::EventBody;
 
@@ -83,7 +83,7 @@ pub(crate) async fn resume_set(
             "kind = 'best' AND iteration <= ?3 ORDER BY iteration DESC, created_at DESC, id DESC",
         ];
         for pick in picks {
-            let found = sqlx::query_as::<_, CheckpointRow>(&format!(
+            let found = sqlx::query_as::<_, Checkpoint>(&format!(
                 "SELECT {CHECKPOINT_COLUMNS} FROM checkpoints
                  WHERE stage_id = ?1 AND model = ?2 AND {pick} LIMIT 1"
             ))
@@ -92,7 +92,7 @@ pub(crate) async fn resume_set(
             .bind(iteration)
             .fetch_optional(&mut *conn)
             .await?;
-            set.extend(found.map(Checkpoint::from));
+            set.extend(found);
         }
     }
     Ok(Some((iteration, set)))
@@ -282,41 +282,13 @@ impl Store {
     ) -> StoreResult<HeartbeatReply> {
         let now = now_ms();
         let mut tx = self.write().await?;
-        #[allow(clippy::type_complexity)]
-        let row: Option<(
-            LeaseStatus,
-            i64,
-            String,
-            StageStatus,
-            Option<String>,
-            ChainStatus,
-        )> = sqlx::query_as(
-            "SELECT l.status, l.expires_at, l.worker_id, s.status, s.current_lease, c.status
-             FROM leases l JOIN stages s ON s.id = l.stage_id JOIN chains c ON c.id = s.chain_id
-             WHERE l.id = ?1",
-        )
-        .bind(lease_id)
-        .fetch_optional(&mut *tx)
-        .await?;
-        let (status, expires_at, worker_id, stage_status, current, chain_status) =
-            row.ok_or_else(|| StoreError::not_found("lease", lease_id))?;
-        if worker_id != caller_worker {
-            return Err(StoreError::NotHolder {
-                lease: lease_id.to_string(),
-            });
-        }
-        if status != LeaseStatus::Active
-            || expires_at <= now
-            || current.as_deref() != Some(lease_id)
-        {
-            return Err(StoreError::StaleLease(lease_id.to_string()));
-        }
+        let standing = standing(&mut tx, lease_id, caller_worker, now).await?;
         sqlx::query("UPDATE workers SET last_seen_at = ?2 WHERE id = ?1")
-            .bind(&worker_id)
+            .bind(caller_worker)
             .bind(now)
             .execute(&mut *tx)
             .await?;
-        if stage_status == StageStatus::Canceled || chain_status == ChainStatus::Canceled {
+        if let Standing::Canceled = standing {
             sqlx::query(
                 "UPDATE leases SET status = 'canceled', ended_at = ?2, reason = 'chain canceled'
                  WHERE id = ?1",
@@ -330,9 +302,6 @@ impl Store {
                 cancel: true,
                 expires_at: None,
             });
-        }
-        if stage_status != StageStatus::Running {
-            return Err(StoreError::StaleLease(lease_id.to_string()));
         }
         let expires_at = now + ms(lease_duration);
         sqlx::query("UPDATE leases SET expires_at = ?2 WHERE id = ?1")

@@ -14,9 +14,10 @@
 //! # Fencing
 //!
 //! A lease is *current* when it is `active`, not past `expires_at`, and its stage is `running`
-//! with `current_lease` pointing at it ([`fence::fence`]). Every report from a worker checks
-//! that inside the transaction that stores the report, so a worker whose lease expired (and
-//! whose stage may already run elsewhere as a new attempt) can never write a row.
+//! with `current_lease` pointing at it ([`fence::fence`]; the heartbeat asks the function it is
+//! built on, [`fence::standing`], which also tells a canceled stage apart). Every report from a
+//! worker checks that inside the transaction that stores the report, so a worker whose lease
+//! expired (and whose stage may already run elsewhere as a new attempt) can never write a row.
 //!
 //! A lease is also bound to the worker it was granted to: every lease verb names the calling
 //! worker (resolved from the key it got at registration), and a verb from any other worker is
@@ -25,6 +26,7 @@
 //! disturbed; a worker reads 409 as "my lease is gone, stop".
 
 pub mod cache;
+pub mod chain_state;
 pub mod chains;
 pub mod checkpoints;
 pub mod dashboard;
@@ -39,7 +41,7 @@ pub mod workers;
 use std::path::Path;
 use std::str::FromStr;
 use std::sync::Arc;
-use std::time::{Duration, SystemTime, UNIX_EPOCH};
+use std::time::Duration;
 
 use axum::http::StatusCode;
 use sqlx::sqlite::{SqliteConnectOptions, SqliteJournalMode, SqlitePoolOptions, SqliteSynchronous};
@@ -115,17 +117,8 @@ impl StoreError {
 
 pub type StoreResult<T> = Result<T, StoreError>;
 
-/// Milliseconds since the Unix epoch: the unit of every time column.
-pub fn now_ms() -> i64 {
-    SystemTime::now()
-        .duration_since(UNIX_EPOCH)
-        .map(|d| d.as_millis() as i64)
-        .unwrap_or(0)
-}
-
-pub(crate) fn ms(d: Duration) -> i64 {
-    d.as_millis().min(i64::MAX as u128) as i64
-}
+pub(crate) use crate::clock::ms;
+pub use crate::clock::now_ms;
 
 /// A new time-ordered id.
 pub(crate) fn new_id() -> String {

@@ -7,34 +7,6 @@ use super::{new_id, now_ms, Store, StoreError, StoreResult};
 
 pub use icod_api::views::{Registered, Worker};
 
-/// A `workers` row as listed; the API hands out [`Worker`].
-#[derive(Debug, Clone, sqlx::FromRow)]
-struct WorkerRow {
-    id: String,
-    name: String,
-    host: Option<String>,
-    cores: Option<i64>,
-    memory_mib: Option<i64>,
-    version: Option<String>,
-    registered_at: i64,
-    last_seen_at: i64,
-}
-
-impl From<WorkerRow> for Worker {
-    fn from(r: WorkerRow) -> Self {
-        Worker {
-            id: r.id,
-            name: r.name,
-            host: r.host,
-            cores: r.cores,
-            memory_mib: r.memory_mib,
-            version: r.version,
-            registered_at: r.registered_at,
-            last_seen_at: r.last_seen_at,
-        }
-    }
-}
-
 /// What a worker says about itself when it registers; everything but the name is optional.
 #[derive(Debug, Clone, Default, Deserialize, utoipa::ToSchema)]
 #[serde(deny_unknown_fields)]
@@ -137,15 +109,12 @@ impl Store {
 
     /// Every registered worker, most recently seen first.
     pub async fn workers(&self) -> StoreResult<Vec<Worker>> {
-        Ok(sqlx::query_as::<_, WorkerRow>(
+        Ok(sqlx::query_as::<_, Worker>(
             "SELECT id, name, host, cores, memory_mib, version, registered_at, last_seen_at
              FROM workers ORDER BY last_seen_at DESC, id",
         )
         .fetch_all(&self.pool)
-        .await?
-        .into_iter()
-        .map(Worker::from)
-        .collect())
+        .await?)
     }
 
     pub async fn worker_exists(&self, id: &str) -> StoreResult<bool> {
