@@ -379,7 +379,7 @@ impl ChainSpec {
             .models
             .get(name)
             .ok_or_else(|| err("chain", format!("no model {name:?}")))?;
-        crate::stage::resolve_model_config(spec, dataset_vocab, dataset_feat_dim)
+        crate::agent::resolve_model_config(spec, dataset_vocab, dataset_feat_dim)
             .map_err(|e| err(format!("models.{name}.{}", e.field()), e.to_string()))
     }
 

@@ -6,7 +6,7 @@
 
 use serde::{Deserialize, Serialize};
 
-use crate::agent::{AgentConfig, AgentSpec, ConfigError};
+use crate::agent::AgentSpec;
 use crate::kd::KdConfig;
 use crate::spec::{ChainSpec, DatasetSpec, StageKind, StagePlan, StageSettings};
 
@@ -47,28 +47,57 @@ impl StageConfig {
     }
 }
 
-/// A model's config for a dataset: what the spec says, with the vocabulary size and feature
-/// width taken from the dataset when the spec leaves them open. One rule for `icod run` and
-/// the workers, so the same spec builds the same model wherever it runs.
-///
-/// # Errors
-/// The spec does not resolve to a valid config (unknown preset, missing or bad fields).
-pub fn resolve_model_config(
-    spec: &AgentSpec,
-    dataset_vocab: Option<usize>,
-    dataset_feat_dim: Option<usize>,
-) -> Result<AgentConfig, ConfigError> {
-    let mut cfg = spec.clone().into_config()?;
-    if spec.vocab_size.is_none() {
-        if let Some(v) = dataset_vocab {
-            cfg.vocab_size = v;
-        }
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    const SPEC: &str = r#"
+name = "t"
+chain = ["L", "B"]
+
+[dataset.synthetic]
+seed = 1
+
+[models.L]
+preset = "tiny-l"
+
+[models.B]
+preset = "tiny-b"
+
+[s2]
+iterations = 7
+"#;
+
+    #[test]
+    fn a_stage_s_config_carries_its_kind_s_settings_and_models_and_round_trips() {
+        let spec = ChainSpec::from_toml(SPEC).unwrap();
+        let plan = spec.stages();
+        let s1 = StageConfig::for_stage(&spec, &plan[0]).unwrap();
+        assert!(
+            s1.kd.is_none() && s1.student.is_none(),
+            "S1 distils nothing"
+        );
+        assert_eq!(s1.teacher, spec.models["L"]);
+        let s2 = StageConfig::for_stage(&spec, &plan[1]).unwrap();
+        assert_eq!(s2.settings.iterations, 7);
+        assert_eq!(s2.kd.as_ref(), Some(&spec.kd));
+        assert_eq!(s2.student.as_ref(), Some(&spec.models["B"]));
+        // What the server stores is what the worker parses, field for field.
+        let json = serde_json::to_string(&s2).unwrap();
+        assert_eq!(serde_json::from_str::<StageConfig>(&json).unwrap(), s2);
+        let mut extra: serde_json::Value = serde_json::from_str(&json).unwrap();
+        extra["unknown"] = serde_json::json!(1);
+        assert!(serde_json::from_value::<StageConfig>(extra).is_err());
     }
-    if spec.feat_dim.is_none() {
-        if let Some(d) = dataset_feat_dim {
-            cfg.feat_dim = d;
-        }
+
+    #[test]
+    fn a_stage_naming_a_model_the_spec_lacks_is_an_error_naming_it() {
+        let spec = ChainSpec::from_toml(SPEC).unwrap();
+        let mut stage = spec.stages()[1].clone();
+        stage.student = Some("X".into());
+        assert_eq!(
+            StageConfig::for_stage(&spec, &stage).unwrap_err(),
+            "models.X: no such model in the spec"
+        );
     }
-    cfg.validate()?;
-    Ok(cfg)
 }

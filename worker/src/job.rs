@@ -6,8 +6,9 @@ use std::path::{Path, PathBuf};
 use std::sync::Arc;
 use std::time::{Duration, Instant};
 
+use icod_api::agent::resolve_model_config;
 use icod_api::spec::StageKind;
-use icod_api::stage::{resolve_model_config, StageConfig};
+use icod_api::stage::StageConfig;
 use icod_distill::train::data::open_dataset;
 use icod_distill::train::memory::reset_peak_rss;
 use icod_distill::train::{run_stage, CheckpointKind, StageInputs};

@@ -6,25 +6,8 @@ use std::path::PathBuf;
 use anyhow::Context;
 use clap::Args;
 use icod_api::views::ChainDetail;
-use icod_worker::Client;
 
-use super::common::read_spec;
-
-#[derive(Debug, Args)]
-pub struct ServerOpts {
-    /// The server's URL.
-    #[arg(long, env = "ICOD_SERVER", default_value = "http://127.0.0.1:8080")]
-    pub server: String,
-    /// An API token (admin to submit, cancel or retry; any role to read).
-    #[arg(long, env = "ICOD_TOKEN", hide_env_values = true)]
-    pub token: String,
-}
-
-impl ServerOpts {
-    pub fn client(&self) -> anyhow::Result<Client> {
-        Ok(Client::new(&self.server, &self.token)?)
-    }
-}
+use super::common::{block_on, read_spec, ServerOpts};
 
 #[derive(Debug, Args)]
 pub struct SubmitArgs {
@@ -66,14 +49,6 @@ pub struct FetchArgs {
     output: PathBuf,
     #[command(flatten)]
     server: ServerOpts,
-}
-
-pub fn block_on<T>(f: impl std::future::Future<Output = anyhow::Result<T>>) -> anyhow::Result<T> {
-    tokio::runtime::Builder::new_current_thread()
-        .enable_all()
-        .build()
-        .context("starting the async runtime")?
-        .block_on(f)
 }
 
 pub fn submit(args: SubmitArgs) -> anyhow::Result<()> {

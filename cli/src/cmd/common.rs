@@ -1,10 +1,13 @@
-//! Helpers shared by subcommands: reading specs, finding datasets, the cache directory.
+//! Helpers shared by subcommands: reading specs, finding datasets, the cache directory, the
+//! server options of the client commands and their async runtime.
 
 use std::path::{Path, PathBuf};
 
 use anyhow::Context;
+use clap::Args;
 use icod_api::spec::ChainSpec;
 use icod_distill::env::Dataset;
+use icod_worker::Client;
 
 /// Reads and validates a chain spec file (TOML).
 pub fn read_spec(path: &Path) -> anyhow::Result<ChainSpec> {
@@ -128,4 +131,29 @@ mod tests {
         assert!(got.is_absolute(), "{}", got.display());
         assert_eq!(got, std::env::current_dir().unwrap().join("some/cache"));
     }
+}
+
+#[derive(Debug, Args)]
+pub struct ServerOpts {
+    /// The server's URL.
+    #[arg(long, env = "ICOD_SERVER", default_value = "http://127.0.0.1:8080")]
+    pub server: String,
+    /// An API token (admin to submit, cancel or retry; any role to read).
+    #[arg(long, env = "ICOD_TOKEN", hide_env_values = true)]
+    pub token: String,
+}
+
+impl ServerOpts {
+    pub fn client(&self) -> anyhow::Result<Client> {
+        Ok(Client::new(&self.server, &self.token)?)
+    }
+}
+
+/// Runs a client command's future to completion on a runtime of its own.
+pub fn block_on<T>(f: impl std::future::Future<Output = anyhow::Result<T>>) -> anyhow::Result<T> {
+    tokio::runtime::Builder::new_current_thread()
+        .enable_all()
+        .build()
+        .context("starting the async runtime")?
+        .block_on(f)
 }

@@ -16,7 +16,7 @@ use icod_api::status::StageStatus;
 use icod_api::views::{ChainWithReport, ModelRow as ReportModel, Scores};
 use icod_distill::eval::Summary;
 
-use super::client::{block_on, ServerOpts};
+use super::common::{block_on, ServerOpts};
 use super::report::{markdown, BeforeAfter, ModelRow, Report, S3Row, StageRow};
 
 #[derive(Debug, Clone, Copy, ValueEnum)]

@@ -13,9 +13,30 @@ use icod_api::spec::{ChainSpec, StageKind, StagePlan};
 use icod_distill::eval::Summary;
 use icod_distill::model::{flops_per_step, time_steps, PAPER_SETTING};
 use icod_distill::train::checkpoint::load_model;
+use icod_distill::train::ModelOutcome;
 use serde::{Deserialize, Serialize};
 
-use super::run::StageRecord;
+/// What a finished stage leaves in `stage.json`.
+#[derive(Debug, Clone, Serialize, Deserialize)]
+pub struct StageRecord {
+    pub id: String,
+    pub status: String,
+    pub seconds: f64,
+    pub best_step: Option<usize>,
+    /// `[split, metrics]` of the final validation of the model the stage trained last.
+    pub final_eval: Vec<(String, Summary)>,
+    /// Each model of the stage: before, after, and the checkpoint it hands on (paths relative
+    /// to the run directory).
+    #[serde(default)]
+    pub models: Vec<ModelOutcome>,
+}
+
+impl StageRecord {
+    /// The checkpoint this stage hands on for `model`, if it touched it.
+    pub fn output_of(&self, model: &str) -> Option<&ModelOutcome> {
+        self.models.iter().find(|m| m.name == model)
+    }
+}
 
 /// How long each model's FPS is measured, in seconds.
 const FPS_SECONDS: f64 = 1.0;

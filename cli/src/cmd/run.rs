@@ -15,13 +15,11 @@ use clap::Args;
 use icod_api::metric::MetricKey;
 use icod_api::spec::{ChainSpec, StageKind, StagePlan};
 use icod_distill::train::data::open_dataset;
-use icod_distill::train::{
-    run_stage, CheckpointKind, MetricPoint, ModelOutcome, Reporter, StageInputs,
-};
+use icod_distill::train::{run_stage, CheckpointKind, MetricPoint, Reporter, StageInputs};
 use indicatif::{ProgressBar, ProgressStyle};
-use serde::{Deserialize, Serialize};
 
 use super::common::read_spec;
+use super::report::StageRecord;
 
 #[derive(Debug, Args)]
 pub struct RunArgs {
@@ -37,28 +35,6 @@ pub struct RunArgs {
     /// more than it saves at their sizes); raise it for paper-sized ones.
     #[arg(long, env = "RAYON_NUM_THREADS", default_value_t = 1)]
     threads: usize,
-}
-
-/// What a finished stage leaves in `stage.json`.
-#[derive(Debug, Clone, Serialize, Deserialize)]
-pub struct StageRecord {
-    pub id: String,
-    pub status: String,
-    pub seconds: f64,
-    pub best_step: Option<usize>,
-    /// `[split, metrics]` of the final validation (S1).
-    pub final_eval: Vec<(String, icod_distill::eval::Summary)>,
-    /// Each model of the stage: before, after, and the checkpoint it hands on (paths relative
-    /// to the run directory).
-    #[serde(default)]
-    pub models: Vec<ModelOutcome>,
-}
-
-impl StageRecord {
-    /// The checkpoint this stage hands on for `model`, if it touched it.
-    pub fn output_of(&self, model: &str) -> Option<&ModelOutcome> {
-        self.models.iter().find(|m| m.name == model)
-    }
 }
 
 /// A stage's directory name: `s1:L` → `s1-L`, `s3:L<>B` → `s3-L-B`.

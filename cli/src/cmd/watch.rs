@@ -22,7 +22,7 @@ use icod_api::views::{ChainDetail, Stage};
 use icod_worker::Client;
 use indicatif::{MultiProgress, ProgressBar, ProgressDrawTarget, ProgressStyle};
 
-use super::client::{block_on, ServerOpts};
+use super::common::{block_on, ServerOpts};
 
 #[derive(Debug, Args)]
 pub struct WatchArgs {

@@ -25,9 +25,9 @@ use rand::SeedableRng;
 use rand_chacha::ChaCha8Rng;
 use serde::Serialize;
 
+use super::loss::cross_entropy_sum;
 use super::memory::peak_rss_mib;
 use super::optim::{AdamW, AdamWConfig};
-use super::s1::cross_entropy_sum;
 use super::shards::{parallel_map, shard_seeds, split, sum_grads};
 use super::trainer::named_vars;
 use crate::model::fused::{with_kernels, Kernels};

@@ -79,7 +79,7 @@ fn path_views<'a>(dataset: &'a Dataset, episodes: &[&'a Episode]) -> Result<Vec<
 /// Summed cross-entropy of `scores [S, B]` against `targets`, with `bias [S, B]` removing the
 /// other instructions of each view's path.
 fn info_nce_sum(scores: &Tensor, bias: &Tensor, targets: &Tensor) -> Result<Tensor> {
-    super::s1::cross_entropy_sum(&(scores + bias)?, targets)
+    super::loss::cross_entropy_sum(&(scores + bias)?, targets)
 }
 
 /// One chunk's share of a batch's loss.

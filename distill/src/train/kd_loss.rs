@@ -8,7 +8,7 @@
 
 use candle::{Result, Tensor};
 
-use super::s1::cross_entropy_sum;
+use super::loss::cross_entropy_sum;
 use crate::kd::{makd_losses, mktd_gamma, KdConfig, KdProjections};
 use crate::model::{Ability, StepOutput};
 

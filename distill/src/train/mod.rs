@@ -6,6 +6,7 @@ pub mod data;
 pub mod distill;
 pub mod grounding;
 pub mod kd_loss;
+pub mod loss;
 pub mod memory;
 pub mod optim;
 pub mod reporter;

@@ -11,6 +11,7 @@ use candle::{Tensor, Var};
 use rand::SeedableRng;
 use rand_chacha::ChaCha8Rng;
 
+use super::loss::cross_entropy_sum;
 use super::rollout::{rollout, Policy, RolloutOptions, StepRecord};
 use super::shards::{parallel_map, shard_seeds, split, sum_grads};
 use super::trainer::{Learner, StageStep};
@@ -42,14 +43,6 @@ impl CeAccumulator {
         self.count += rec.active.len();
         Ok(())
     }
-}
-
-/// Σ_rows −log softmax(logits)[target]. Masked logits (−1e9) get probability 0, so this is
-/// cross-entropy over valid candidates only.
-pub fn cross_entropy_sum(logits: &Tensor, targets: &Tensor) -> candle::Result<Tensor> {
-    let logp = candle_nn::ops::log_softmax(logits, candle::D::Minus1)?;
-    let picked = logp.gather(&targets.unsqueeze(1)?, 1)?;
-    picked.sum_all()?.neg()
 }
 
 /// One iteration's imitation learning: gradients and the losses reported.
