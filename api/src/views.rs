@@ -76,9 +76,11 @@ pub struct ChainPage {
     pub next_cursor: Option<String>,
 }
 
-/// A stage of a chain, as the chain's detail lists it.
+/// A stage of a chain, as the chain's detail lists it (read from its row; `depends_on` from
+/// the stage's dependencies).
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[cfg_attr(feature = "openapi", derive(utoipa::ToSchema))]
+#[cfg_attr(feature = "sqlx", derive(sqlx::FromRow))]
 pub struct Stage {
     pub id: String,
     pub chain_id: String,
@@ -89,9 +91,11 @@ pub struct Stage {
     pub teacher: String,
     pub student: Option<String>,
     /// Names of the stages this one consumes.
+    #[cfg_attr(feature = "sqlx", sqlx(skip))]
     pub depends_on: Vec<String>,
     /// The resolved settings and specs the worker runs with.
     #[cfg_attr(feature = "openapi", schema(value_type = Object))]
+    #[cfg_attr(feature = "sqlx", sqlx(json))]
     pub config: serde_json::Value,
     pub status: StageStatus,
     /// Leases granted so far (the current or last attempt's number).

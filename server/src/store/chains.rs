@@ -4,9 +4,9 @@
 //! A chain's status follows its stages ([`refresh_chain`]) except for the two an operator sets:
 //! `paused` (no new leases; running stages go on) and `canceled` (terminal).
 
-use icod_api::spec::{ChainSpec, StageKind};
+use icod_api::spec::ChainSpec;
 use icod_api::stage::StageConfig;
-use icod_api::status::{ChainStatus, StageStatus};
+use icod_api::status::ChainStatus;
 
 use super::cache::settle;
 use super::chain_state::{chain_event, chain_status, refresh_chain, Changed, CHANGED};
@@ -15,61 +15,10 @@ use crate::events::EventBody;
 
 pub use icod_api::views::{Chain, ChainDetail, ChainPage, Stage};
 
-#[derive(Debug, Clone, sqlx::FromRow)]
-pub(crate) struct StageRow {
-    pub id: String,
-    pub chain_id: String,
-    pub name: String,
-    pub position: i64,
-    pub kind: StageKind,
-    pub teacher: String,
-    pub student: Option<String>,
-    pub config: String,
-    pub status: StageStatus,
-    pub attempt: i64,
-    pub failures: i64,
-    pub max_attempts: i64,
-    pub not_before: i64,
-    pub current_lease: Option<String>,
-    pub last_error: Option<String>,
-    pub started_at: Option<i64>,
-    pub finished_at: Option<i64>,
-    pub cache_key: Option<String>,
-    pub cached_from: Option<String>,
-}
-
+/// The columns a [`Stage`] is read from (all but `depends_on`).
 pub(crate) const STAGE_COLUMNS: &str = "id, chain_id, name, position, kind, teacher, student, \
      config, status, attempt, failures, max_attempts, not_before, current_lease, last_error, \
      started_at, finished_at, cache_key, cached_from";
-
-impl StageRow {
-    pub(crate) fn into_stage(self, depends_on: Vec<String>) -> StoreResult<Stage> {
-        let config = serde_json::from_str(&self.config)
-            .map_err(|e| StoreError::Corrupt(format!("stage {} config: {e}", self.id)))?;
-        Ok(Stage {
-            id: self.id,
-            chain_id: self.chain_id,
-            name: self.name,
-            position: self.position,
-            kind: self.kind,
-            teacher: self.teacher,
-            student: self.student,
-            depends_on,
-            config,
-            status: self.status,
-            attempt: self.attempt,
-            failures: self.failures,
-            max_attempts: self.max_attempts,
-            not_before: self.not_before,
-            current_lease: self.current_lease,
-            last_error: self.last_error,
-            started_at: self.started_at,
-            finished_at: self.finished_at,
-            cache_key: self.cache_key,
-            cached_from: self.cached_from,
-        })
-    }
-}
 
 impl Store {
     /// Stores a validated spec as a chain and its stages, in one transaction.
@@ -185,7 +134,7 @@ impl Store {
             row.ok_or_else(|| StoreError::not_found("chain", id))?;
         let spec = serde_json::from_str(&spec)
             .map_err(|e| StoreError::Corrupt(format!("chain {id} spec: {e}")))?;
-        let rows = sqlx::query_as::<_, StageRow>(&format!(
+        let mut stages = sqlx::query_as::<_, Stage>(&format!(
             "SELECT {STAGE_COLUMNS} FROM stages WHERE chain_id = ?1 ORDER BY position"
         ))
         .bind(&id)
@@ -198,17 +147,13 @@ impl Store {
         .bind(&id)
         .fetch_all(&mut *conn)
         .await?;
-        let stages = rows
-            .into_iter()
-            .map(|row| {
-                let mine = deps
-                    .iter()
-                    .filter(|(s, _)| *s == row.id)
-                    .map(|(_, n)| n.clone())
-                    .collect();
-                row.into_stage(mine)
-            })
-            .collect::<StoreResult<Vec<_>>>()?;
+        for stage in &mut stages {
+            stage.depends_on = deps
+                .iter()
+                .filter(|(s, _)| *s == stage.id)
+                .map(|(_, n)| n.clone())
+                .collect();
+        }
         Ok(ChainDetail {
             chain: Chain {
                 id,
