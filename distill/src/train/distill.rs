@@ -29,8 +29,9 @@ use super::checkpoint::load_model;
 use super::kd_loss::{KdAccumulator, RolloutLoss};
 use super::reporter::Reporter;
 use super::rollout::{rollout, Policy, RolloutOptions};
-use super::stage_dir::StageDir;
-use super::trainer::{train, validation_points, Learner, LearnerInit, ModelOutcome, StageStep};
+use super::trainer::{
+    train, validation_points, Learner, LearnerInit, ModelOutcome, StageRun, StageStep,
+};
 use super::validation::validate_splits;
 use crate::env::{Dataset, Episode};
 use crate::kd::{
@@ -263,12 +264,15 @@ impl StageStep for KdStep<'_> {
 pub(crate) fn run(
     inputs: &DistillInputs,
     kd: &KdConfig,
-    settings: &StageSettings,
-    dataset: &Dataset,
-    dir: &StageDir,
-    resume: bool,
+    run: StageRun<'_>,
     reporter: &mut dyn Reporter,
 ) -> anyhow::Result<Vec<ModelOutcome>> {
+    let StageRun {
+        settings,
+        dataset,
+        dir,
+        resume,
+    } = run;
     kd.validate().map_err(|e| anyhow::anyhow!("{e}"))?;
     let dev = Device::Cpu;
     let teacher = load_model(&inputs.teacher)?;
@@ -389,9 +393,7 @@ pub(crate) fn run(
         proj,
         learned,
     };
-    let trained = train(
-        learners, &mut step, settings, dataset, dir, resume, reporter,
-    )?;
+    let trained = train(learners, &mut step, run, reporter)?;
     let mut models = Vec::with_capacity(2);
     if frozen_teacher {
         models.push(ModelOutcome {

@@ -9,7 +9,7 @@ use candle::Device;
 use super::reporter::Reporter;
 use super::s1::Imitation;
 use super::stage_dir::StageDir;
-use super::trainer::{train, Learner, LearnerInit};
+use super::trainer::{train, Learner, LearnerInit, StageRun};
 use crate::env::Dataset;
 use crate::kd::KdConfig;
 use crate::model::{Agent, AgentConfig};
@@ -123,6 +123,12 @@ pub fn run_stage(
         "{}: no resume checkpoint for every learning model",
         dir.display()
     );
+    let run = StageRun {
+        settings,
+        dataset,
+        dir: &stage_dir,
+        resume,
+    };
     let models = match inputs {
         StageInputs::S1 { name, config } => {
             let (agent, varmap) = Agent::build(config, settings.seed, &Device::Cpu)?;
@@ -142,19 +148,9 @@ pub fn run_stage(
                 &stage_dir,
             )?;
             let mut step = Imitation { settings, dataset };
-            train(
-                vec![learner],
-                &mut step,
-                settings,
-                dataset,
-                &stage_dir,
-                resume,
-                reporter,
-            )?
+            train(vec![learner], &mut step, run, reporter)?
         }
-        StageInputs::Distill(d, kd) => {
-            super::distill::run(d, kd, settings, dataset, &stage_dir, resume, reporter)?
-        }
+        StageInputs::Distill(d, kd) => super::distill::run(d, kd, run, reporter)?,
     };
     Ok(StageOutcome { models })
 }

@@ -334,18 +334,31 @@ pub(crate) fn validation_points(
         .collect()
 }
 
+/// Where and how a stage runs: its settings and data, its directory, and whether it continues
+/// from the resume checkpoints there.
+#[derive(Clone, Copy)]
+pub(crate) struct StageRun<'a> {
+    pub settings: &'a StageSettings,
+    pub dataset: &'a Dataset,
+    pub dir: &'a StageDir,
+    pub resume: bool,
+}
+
 /// Runs `settings.iterations` iterations of `step` over `learners`, from the resume
 /// checkpoints in `dir` when `resume`; writes every learner's last checkpoint and returns
 /// their outcomes.
 pub(crate) fn train(
     mut learners: Vec<Learner>,
     step: &mut dyn StageStep,
-    settings: &StageSettings,
-    dataset: &Dataset,
-    dir: &StageDir,
-    resume: bool,
+    run: StageRun<'_>,
     reporter: &mut dyn Reporter,
 ) -> anyhow::Result<Vec<ModelOutcome>> {
+    let StageRun {
+        settings,
+        dataset,
+        dir,
+        resume,
+    } = run;
     let train = dataset.split("train")?;
     anyhow::ensure!(!train.is_empty(), "the train split is empty");
     anyhow::ensure!(!learners.is_empty(), "a stage trains at least one model");
