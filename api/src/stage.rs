@@ -51,26 +51,21 @@ impl StageConfig {
 mod tests {
     use super::*;
 
-    const SPEC: &str = r#"
-name = "t"
-chain = ["L", "B"]
-
-[dataset.synthetic]
-seed = 1
-
-[models.L]
-preset = "tiny-l"
-
-[models.B]
-preset = "tiny-b"
-
-[s2]
-iterations = 7
-"#;
+    /// A two-model chain with its own S2 iterations.
+    fn spec() -> ChainSpec {
+        serde_json::from_value(serde_json::json!({
+            "name": "t",
+            "chain": ["L", "B"],
+            "dataset": {"synthetic": {"seed": 1}},
+            "models": {"L": {"preset": "tiny-l"}, "B": {"preset": "tiny-b"}},
+            "s2": {"iterations": 7},
+        }))
+        .unwrap()
+    }
 
     #[test]
     fn a_stage_s_config_carries_its_kind_s_settings_and_models_and_round_trips() {
-        let spec = ChainSpec::from_toml(SPEC).unwrap();
+        let spec = spec();
         let plan = spec.stages();
         let s1 = StageConfig::for_stage(&spec, &plan[0]).unwrap();
         assert!(
@@ -92,7 +87,7 @@ iterations = 7
 
     #[test]
     fn a_stage_naming_a_model_the_spec_lacks_is_an_error_naming_it() {
-        let spec = ChainSpec::from_toml(SPEC).unwrap();
+        let spec = spec();
         let mut stage = spec.stages()[1].clone();
         stage.student = Some("X".into());
         assert_eq!(

@@ -54,14 +54,7 @@ fn vars_of(varmap: &VarMap) -> Vec<(String, Tensor)> {
 }
 
 fn grad_abs_sum(grads: &candle::backprop::GradStore, t: &Tensor) -> Option<f32> {
-    grads.get(t).map(|g| {
-        g.abs()
-            .unwrap()
-            .sum_all()
-            .unwrap()
-            .to_scalar::<f32>()
-            .unwrap()
-    })
+    icod_distill::kd::grad_abs_sum(grads, t).unwrap()
 }
 
 /// The variables of `varmap` whose gradient is missing or zero.

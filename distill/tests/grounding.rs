@@ -86,16 +86,8 @@ fn grounding_trains_the_encoders_and_the_first_cross_attention_and_nothing_else(
     };
     let mut checked = 0;
     for (name, var) in named_vars(&varmap) {
-        let norm = grads
-            .get(var.as_tensor())
-            .map(|g| {
-                g.abs()
-                    .unwrap()
-                    .sum_all()
-                    .unwrap()
-                    .to_scalar::<f32>()
-                    .unwrap()
-            })
+        let norm = icod_distill::kd::grad_abs_sum(&grads, var.as_tensor())
+            .unwrap()
             .unwrap_or(0.0);
         if trained(&name) {
             assert!(norm > 0.0, "{name} gets no gradient from grounding");

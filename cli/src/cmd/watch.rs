@@ -101,10 +101,15 @@ struct StageView {
 impl StageView {
     fn new(s: &Stage) -> Self {
         let total = s.stage_config().ok().map(|c| c.settings.iterations as u64);
+        Self::unread(&s.name, s.status, s.student.as_deref(), total)
+    }
+
+    /// A stage of which nothing has been read yet but its status and iteration count.
+    fn unread(name: &str, status: StageStatus, student: Option<&str>, total: Option<u64>) -> Self {
         StageView {
-            name: s.name.clone(),
-            status: s.status,
-            student: s.student.clone(),
+            name: name.to_string(),
+            status,
+            student: student.map(String::from),
             total,
             iteration: None,
             loss: None,

@@ -23,7 +23,9 @@ pub use losses::{
     attention_mse, behaviour_kl, feature_mse, makd_losses, KdProjections, PROJECTION_PREFIX,
 };
 pub use mktd::mktd_gamma;
-pub use weighting::{equal_weights, grad_adjust_weights, grad_norm, mkrw_weights, LearnedWeights};
+pub use weighting::{
+    equal_weights, grad_abs_sum, grad_adjust_weights, grad_norm, mkrw_weights, LearnedWeights,
+};
 
 use candle::{Result, Tensor};
 

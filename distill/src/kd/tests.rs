@@ -333,16 +333,8 @@ fn gradients_reach_student_and_projections_not_teacher() {
                 "teacher var got a gradient"
             );
         }
-        let nonzero = |t: &Tensor| {
-            let g = grads.get(t).expect("missing gradient");
-            g.abs()
-                .unwrap()
-                .sum_all()
-                .unwrap()
-                .to_scalar::<f32>()
-                .unwrap()
-                > 0.0
-        };
+        let nonzero =
+            |t: &Tensor| grad_abs_sum(&grads, t).unwrap().expect("missing gradient") > 0.0;
         for v in &s_vars {
             assert!(nonzero(v.as_tensor()), "student var without gradient");
         }
@@ -356,17 +348,8 @@ fn gradients_reach_student_and_projections_not_teacher() {
     // Only the learned-weights pass reaches θ; do it once more to check.
     let out = combine(&per, &learned.weights().unwrap(), &gamma, &ce, 0.5).unwrap();
     let grads = out.total.backward().unwrap();
-    assert!(grads.get(learned.logits()).is_some());
-    let g = grads.get(learned.logits()).unwrap();
-    assert!(
-        g.abs()
-            .unwrap()
-            .sum_all()
-            .unwrap()
-            .to_scalar::<f32>()
-            .unwrap()
-            > 0.0
-    );
+    let g = grad_abs_sum(&grads, learned.logits()).unwrap();
+    assert!(g.is_some_and(|g| g > 0.0), "{g:?}");
     let lw = vec1(&learned.weights().unwrap());
     for w in lw {
         close(w, 1.0, 1e-6);

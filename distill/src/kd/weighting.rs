@@ -72,6 +72,15 @@ pub fn grad_norm(grads: &GradStore, tensors: &[Tensor]) -> Result<f32> {
     Ok(sq.sqrt() as f32)
 }
 
+/// Σ|g| over `t`'s gradient in `grads`, `None` when `t` got none: what the checks that every
+/// trainable variable learns (issue 2's rule for every model test) look at.
+pub fn grad_abs_sum(grads: &GradStore, t: &Tensor) -> Result<Option<f32>> {
+    grads
+        .get(t)
+        .map(|g| g.abs()?.sum_all()?.to_scalar::<f32>())
+        .transpose()
+}
+
 /// `learned`: λ = K·softmax(θ) with trainable logits θ `[M]` (initialised to 0, so λ starts at
 /// K/M). θ is created in `vb` as `kd_weights.logits`; like the projections it is a training-only
 /// parameter (use the KD `VarMap`, not the student's) and must be given to the optimizer. Note

@@ -7,6 +7,7 @@ use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 
 use super::*;
+use crate::kd::grad_abs_sum;
 
 const B: usize = 2;
 const V: usize = PANO_VIEWS;
@@ -290,16 +291,9 @@ fn every_variable_gets_a_gradient() {
         let grads = loss.backward().unwrap();
         let mut missing = Vec::new();
         for (var_name, var) in sorted_vars(&varmap) {
-            match grads.get(var.as_tensor()) {
+            match grad_abs_sum(&grads, var.as_tensor()).unwrap() {
                 None => missing.push(format!("{var_name} (no gradient)")),
-                Some(g) => {
-                    let norm = g
-                        .abs()
-                        .unwrap()
-                        .sum_all()
-                        .unwrap()
-                        .to_scalar::<f32>()
-                        .unwrap();
+                Some(norm) => {
                     if !(norm > 0.0 && norm.is_finite()) {
                         missing.push(format!("{var_name} (|grad| = {norm})"));
                     }
@@ -333,15 +327,9 @@ fn logits_alone_reach_every_variable() {
     let silent: Vec<String> = sorted_vars(&varmap)
         .into_iter()
         .filter(|(_, v)| {
-            grads.get(v.as_tensor()).is_none_or(|g| {
-                g.abs()
-                    .unwrap()
-                    .sum_all()
-                    .unwrap()
-                    .to_scalar::<f32>()
-                    .unwrap()
-                    == 0.0
-            })
+            grad_abs_sum(&grads, v.as_tensor())
+                .unwrap()
+                .is_none_or(|g| g == 0.0)
         })
         .map(|(k, _)| k)
         .collect();

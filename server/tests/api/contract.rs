@@ -30,16 +30,10 @@ fn round_trip<T: DeserializeOwned + Serialize>(what: &str, body: &Value) -> T {
 async fn every_reply_of_a_stage_s_life_round_trips_through_the_contract_types() {
     let app = spawn_app().await;
     let wt = app.token("worker").await;
-    let r = app
-        .post(
-            "/api/v1/workers/register",
-            &wt,
-            json!({"name": "w1", "host": "lab-1", "cores": 2, "memory_mib": 24576}),
-        )
-        .await;
+    let body = json!({"name": "w1", "host": "lab-1", "cores": 2, "memory_mib": 24576});
+    let r = app.register_as(&wt, body).await;
     assert_eq!(r.status, StatusCode::CREATED, "{:?}", r.body);
     let me: Registered = round_trip("the registration", &r.body);
-    app.remember_key(&me.worker.id, &me.key);
 
     app.submit(spec("contract", &["L", "B"])).await;
     let grant = app.lease(&wt, &me.worker.id, 1).await.expect("a grant");

@@ -246,17 +246,22 @@ impl TestApp {
 
     pub async fn register(&self, worker_token: &str, name: &str) -> String {
         let r = self
-            .post(
-                "/api/v1/workers/register",
-                worker_token,
-                json!({ "name": name }),
-            )
+            .register_as(worker_token, json!({ "name": name }))
             .await;
         assert_eq!(r.status, StatusCode::CREATED, "{:?}", r.body);
-        let id = r.body["id"].as_str().unwrap().to_string();
-        let key = r.body["key"].as_str().expect("registration returns a key");
-        self.remember_key(&id, key);
-        id
+        r.body["id"].as_str().unwrap().to_string()
+    }
+
+    /// Registers a worker describing itself with `body`; acts for it from now on when the
+    /// server accepts it.
+    pub async fn register_as(&self, worker_token: &str, body: Value) -> Reply {
+        let r = self
+            .post("/api/v1/workers/register", worker_token, body)
+            .await;
+        if let (Some(id), Some(key)) = (r.body["id"].as_str(), r.body["key"].as_str()) {
+            self.remember_key(id, key);
+        }
+        r
     }
 
     /// Acts for worker `id` with `key` from now on (what [`TestApp::register`] does).

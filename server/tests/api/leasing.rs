@@ -203,8 +203,7 @@ async fn registration_records_the_machine_and_workers_are_listed() {
     let app = spawn_app().await;
     let wt = app.token("worker").await;
     let r = app
-        .post(
-            "/api/v1/workers/register",
+        .register_as(
             &wt,
             json!({"name": "w1", "host": "lab-3", "cores": 2, "memory_mib": 24576, "version": "0.1.0"}),
         )

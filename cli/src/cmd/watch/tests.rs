@@ -1,19 +1,7 @@
 use super::*;
 
 fn stage(name: &str, student: Option<&str>) -> StageView {
-    StageView {
-        name: name.into(),
-        status: StageStatus::Queued,
-        student: student.map(String::from),
-        total: Some(350),
-        iteration: None,
-        loss: None,
-        validation: None,
-        first: None,
-        metrics_read: None,
-        lines: LinePolicy::default(),
-        bar: None,
-    }
+    StageView::unread(name, StageStatus::Queued, student, Some(350))
 }
 
 /// Runs a stage through a whole life at one progress read per second with a fake clock:
