@@ -40,6 +40,47 @@ pub struct MetricKey {
     pub name: MetricName,
 }
 
+/// The dashboard chart a series is drawn in, decided here so the page does not parse keys.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, serde::Serialize, serde::Deserialize)]
+#[serde(rename_all = "snake_case")]
+#[cfg_attr(feature = "openapi", derive(utoipa::ToSchema))]
+pub enum Chart {
+    /// val_unseen's SR, SPL and nDTW.
+    Validation,
+    /// The loss and its parts (`loss`, `loss/…`, `ce`, the KD total `kd`).
+    Loss,
+    /// The per-ability KD losses (`kd/{ability}`).
+    Kd,
+    /// MKRW's ability weights (`lambda/{ability}`).
+    Lambda,
+    /// MKTD's trajectory weight.
+    Gamma,
+}
+
+/// The chart of the series named `key`, if the dashboard draws it: by the key's last parts,
+/// whatever model prefixes it.
+pub fn chart_of(key: &str) -> Option<Chart> {
+    let parts: Vec<&str> = key.split('/').collect();
+    let (last, inner) = parts.split_last()?;
+    if let [.., split, _] = parts.as_slice() {
+        if *split == "val_unseen" && ["sr", "spl", "ndtw"].contains(last) {
+            return Some(Chart::Validation);
+        }
+    }
+    let has = |part: &str| inner.contains(&part);
+    if has("lambda") {
+        Some(Chart::Lambda)
+    } else if has("kd") {
+        Some(Chart::Kd)
+    } else if *last == "gamma" {
+        Some(Chart::Gamma)
+    } else if ["loss", "ce", "kd"].contains(last) || has("loss") {
+        Some(Chart::Loss)
+    } else {
+        None
+    }
+}
+
 /// A key that is not well formed.
 #[derive(Debug, Clone, PartialEq, Eq, thiserror::Error)]
 pub enum MetricKeyError {
@@ -190,6 +231,30 @@ mod tests {
             "x/a/val_unseen/sr".parse::<MetricKey>().unwrap().name,
             MetricName::Training(_)
         ));
+    }
+
+    #[test]
+    fn every_series_the_runners_report_lands_in_its_chart() {
+        let cases = [
+            ("val_unseen/sr", Some(Chart::Validation)),
+            ("B/val_unseen/ndtw", Some(Chart::Validation)),
+            ("B/val_seen/sr", None),
+            ("val_unseen/ne", None),
+            ("loss", Some(Chart::Loss)),
+            ("loss/grounding", Some(Chart::Loss)),
+            ("B/loss", Some(Chart::Loss)),
+            ("B/ce", Some(Chart::Loss)),
+            ("B/kd", Some(Chart::Loss)),
+            ("B/kd/visual", Some(Chart::Kd)),
+            ("B/lambda/text", Some(Chart::Lambda)),
+            ("B/gamma", Some(Chart::Gamma)),
+            ("lr", None),
+            ("B/fps", None),
+            ("grounding/accuracy", None),
+        ];
+        for (key, chart) in cases {
+            assert_eq!(chart_of(key), chart, "{key}");
+        }
     }
 
     #[test]

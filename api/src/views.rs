@@ -6,6 +6,7 @@ use std::collections::BTreeMap;
 use serde::{Deserialize, Serialize};
 
 use crate::lease::Checkpoint;
+use crate::metric::Chart;
 use crate::spec::{ChainSpec, StageKind};
 use crate::stage::StageConfig;
 use crate::status::{ChainStatus, StageStatus};
@@ -18,6 +19,9 @@ pub struct Series {
     pub values: Vec<f64>,
     /// Points stored for this key, before downsampling.
     pub total: usize,
+    /// The dashboard chart it is drawn in, if any ([`crate::metric::chart_of`]).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub chart: Option<Chart>,
 }
 
 /// `GET /api/v1/stages/{id}/metrics`: the stage's series by key.
@@ -227,6 +231,7 @@ mod tests {
                 iterations: vec![0, 50, 100],
                 values: vec![0.0, 0.25, 0.5],
                 total: 3,
+                chart: Some(Chart::Validation),
             },
         );
         let reply = MetricsReply {

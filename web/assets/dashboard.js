@@ -49,16 +49,6 @@ const icod = (() => {
     return es;
   }
 
-  // Which chart a series belongs to, by its key (see the stage runners' metric names).
-  function groupOf(key) {
-    if (/(^|\/)val_unseen\/(sr|spl|ndtw)$/.test(key)) return "validation";
-    if (/(^|\/)lambda\//.test(key)) return "lambda";
-    if (/(^|\/)kd\//.test(key)) return "kd";
-    if (/(^|\/)gamma$/.test(key)) return "gamma";
-    if (/(^|\/)(loss|ce|kd)$/.test(key) || /(^|\/)loss\//.test(key)) return "loss";
-    return null;
-  }
-
   const COLOURS = ["#1f77b4", "#d62728", "#2ca02c", "#ff7f0e", "#9467bd", "#8c564b",
                    "#e377c2", "#17becf", "#bcbd22", "#7f7f7f"];
 
@@ -115,9 +105,9 @@ const icod = (() => {
     // Another stage was picked while this one loaded: its own load draws.
     if (document.getElementById("curves").dataset.stageId !== stageId) return;
     const groups = { loss: {}, kd: {}, lambda: {}, gamma: {}, validation: {} };
+    // The server says which chart each series is drawn in (icod_api::metric::chart_of).
     for (const [key, s] of Object.entries(body.series)) {
-      const g = groupOf(key);
-      if (g) groups[g][key] = s;
+      if (s.chart) groups[s.chart][key] = s;
     }
     for (const [g, series] of Object.entries(groups)) draw(g, series);
     const curves = document.getElementById("curves");
@@ -167,5 +157,5 @@ const icod = (() => {
     });
   }
 
-  return { live, refresh, chainPage, groupOf };
+  return { live, refresh, chainPage };
 })();

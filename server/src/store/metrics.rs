@@ -2,6 +2,8 @@
 
 use std::collections::BTreeMap;
 
+use icod_api::metric::chart_of;
+
 use super::fence::fence;
 use super::{now_ms, Store, StoreError, StoreResult};
 use crate::events::EventBody;
@@ -125,6 +127,7 @@ impl Store {
                 iterations: picked.iter().map(|&i| rows[i].0).collect(),
                 values: picked.iter().map(|&i| rows[i].1).collect(),
                 total: rows.len(),
+                chart: chart_of(&key),
             };
             out.insert(key, series);
         }
