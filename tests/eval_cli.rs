@@ -13,7 +13,7 @@ use icod_distill::eval::{references, to_json, Pose, Reference, TrajectoryRecord}
 use serde_json::Value;
 
 /// The workspace's one lookup of the real R2R data, shared with icod-distill's tests.
-#[path = "../../distill/tests/common/r2r_data.rs"]
+#[path = "../distill/tests/common/r2r_data.rs"]
 mod r2r_data;
 
 use r2r_data::vendored_r2r as real_r2r;
