@@ -128,16 +128,20 @@ impl Store {
         .bind(&ids)
         .fetch_all(&self.pool)
         .await?;
-        // Best val_unseen SR per stage and model key: S1 names its points without a model.
+        // Best val_unseen SR per stage and model key: S1 names its points without a model
+        // (`?2`), S2–S4 with it (`{model}/?2`).
+        let sr = MetricKey::validation(None, "val_unseen", "sr")
+            .expect("R2R's split and metric")
+            .to_string();
         let scores: Vec<(String, String, String, Option<f64>)> = sqlx::query_as(
             "SELECT s.chain_id, s.teacher, m.key, MAX(m.value) FROM stages s
              JOIN metrics m ON m.stage_id = COALESCE(s.cached_from, s.id)
-                 AND m.key IN ('val_unseen/sr', s.teacher || '/val_unseen/sr',
-                               s.student || '/val_unseen/sr')
+                 AND m.key IN (?2, s.teacher || '/' || ?2, s.student || '/' || ?2)
              WHERE s.chain_id IN (SELECT value FROM json_each(?1))
              GROUP BY s.id, m.key",
         )
         .bind(&ids)
+        .bind(&sr)
         .fetch_all(&self.pool)
         .await?;
         let mut best: HashMap<(&str, String), f64> = HashMap::new();
