@@ -133,11 +133,13 @@ pub(crate) async fn settle(
                 &inputs,
             )?;
             if key != stage.cache_key {
-                sqlx::query("UPDATE stages SET cache_key = ?2 WHERE id = ?1")
-                    .bind(&stage.id)
-                    .bind(&key)
-                    .execute(&mut *conn)
-                    .await?;
+                sqlx::query!(
+                    "UPDATE stages SET cache_key = ?2 WHERE id = ?1",
+                    stage.id,
+                    key
+                )
+                .execute(&mut *conn)
+                .await?;
             }
             let (Some(key), true) = (key, stage.cache) else {
                 continue;
@@ -155,14 +157,14 @@ pub(crate) async fn settle(
                 continue;
             };
             let now = now_ms();
-            sqlx::query(
+            sqlx::query!(
                 "UPDATE stages SET status = 'succeeded', cached_from = ?2, started_at = ?3,
                                    finished_at = ?3, not_before = 0, last_error = NULL
                  WHERE id = ?1",
+                stage.id,
+                source,
+                now
             )
-            .bind(&stage.id)
-            .bind(&source)
-            .bind(now)
             .execute(&mut *conn)
             .await?;
             tracing::info!(stage = %stage.id, name = %stage.name, from = %source,

@@ -37,15 +37,15 @@ impl Store {
         let spec_json = serde_json::to_string(spec)
             .map_err(|e| StoreError::Corrupt(format!("spec does not serialize: {e}")))?;
         let mut tx = self.write().await?;
-        sqlx::query(
+        sqlx::query!(
             "INSERT INTO chains (id, name, spec, status, created_at, updated_at, cache)
              VALUES (?1, ?2, ?3, 'queued', ?4, ?4, ?5)",
+            chain_id,
+            spec.name,
+            spec_json,
+            now,
+            spec.cache
         )
-        .bind(&chain_id)
-        .bind(&spec.name)
-        .bind(&spec_json)
-        .bind(now)
-        .bind(spec.cache)
         .execute(&mut *tx)
         .await?;
         let plan = spec.stages();
@@ -57,33 +57,37 @@ impl Store {
             let config = StageConfig::for_stage(spec, stage).map_err(StoreError::Corrupt)?;
             let config = serde_json::to_string(&config)
                 .map_err(|e| StoreError::Corrupt(format!("stage config: {e}")))?;
-            sqlx::query(
+            let (position, kind) = (position as i64, stage.kind.as_str());
+            let max_attempts = i64::from(max_attempts);
+            sqlx::query!(
                 "INSERT INTO stages (id, chain_id, name, position, kind, teacher, student, config,
                                      status, max_attempts, created_at, backoff_ms)
                  VALUES (?1, ?2, ?3, ?4, ?5, ?6, ?7, ?8, 'queued', ?9, ?10, ?11)",
+                id,
+                chain_id,
+                stage.id,
+                position,
+                kind,
+                stage.teacher,
+                stage.student,
+                config,
+                max_attempts,
+                now,
+                backoff_ms
             )
-            .bind(&id)
-            .bind(&chain_id)
-            .bind(&stage.id)
-            .bind(position as i64)
-            .bind(stage.kind.as_str())
-            .bind(&stage.teacher)
-            .bind(&stage.student)
-            .bind(&config)
-            .bind(i64::from(max_attempts))
-            .bind(now)
-            .bind(backoff_ms)
             .execute(&mut *tx)
             .await?;
             for dep in &stage.depends_on {
                 let dep_id: &String = ids.get(dep).ok_or_else(|| {
                     StoreError::Corrupt(format!("plan: {} depends on unknown {dep}", stage.id))
                 })?;
-                sqlx::query("INSERT INTO stage_deps (stage_id, depends_on) VALUES (?1, ?2)")
-                    .bind(&id)
-                    .bind(dep_id)
-                    .execute(&mut *tx)
-                    .await?;
+                sqlx::query!(
+                    "INSERT INTO stage_deps (stage_id, depends_on) VALUES (?1, ?2)",
+                    id,
+                    dep_id
+                )
+                .execute(&mut *tx)
+                .await?;
             }
             ids.insert(stage.id.clone(), id);
         }
@@ -189,11 +193,13 @@ impl Store {
         .bind(now)
         .fetch_all(&mut *tx)
         .await?;
-        sqlx::query("UPDATE chains SET status = 'canceled', updated_at = ?2 WHERE id = ?1")
-            .bind(id)
-            .bind(now)
-            .execute(&mut *tx)
-            .await?;
+        sqlx::query!(
+            "UPDATE chains SET status = 'canceled', updated_at = ?2 WHERE id = ?1",
+            id,
+            now
+        )
+        .execute(&mut *tx)
+        .await?;
         let mut events: Vec<EventBody> = stages.into_iter().map(EventBody::from).collect();
         events.push(chain_event(id, ChainStatus::Canceled));
         self.commit(tx, events).await?;
@@ -212,11 +218,14 @@ impl Store {
                 )))
             }
         }
-        sqlx::query("UPDATE chains SET status = 'paused', updated_at = ?2 WHERE id = ?1")
-            .bind(id)
-            .bind(now_ms())
-            .execute(&mut *tx)
-            .await?;
+        let now = now_ms();
+        sqlx::query!(
+            "UPDATE chains SET status = 'paused', updated_at = ?2 WHERE id = ?1",
+            id,
+            now
+        )
+        .execute(&mut *tx)
+        .await?;
         self.commit(tx, vec![chain_event(id, ChainStatus::Paused)])
             .await?;
         Ok(())
@@ -235,8 +244,7 @@ impl Store {
             }
         }
         // Leave `paused` first, or refresh_chain keeps it.
-        sqlx::query("UPDATE chains SET status = 'queued' WHERE id = ?1")
-            .bind(id)
+        sqlx::query!("UPDATE chains SET status = 'queued' WHERE id = ?1", id)
             .execute(&mut *tx)
             .await?;
         // N.B. announced as it ends up, not as the intermediate `queued`.

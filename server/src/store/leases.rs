@@ -109,24 +109,26 @@ async fn discard_redone(
     from: Option<i64>,
 ) -> StoreResult<u64> {
     let past = from.unwrap_or(-1);
-    let moved = sqlx::query(
+    let moved = sqlx::query!(
         "INSERT INTO discarded_metrics (stage_id, lease_id, attempt, iteration, key, value,
                                         received_at, discarded_by)
          SELECT stage_id, lease_id, attempt, iteration, key, value, received_at, ?3
          FROM metrics WHERE stage_id = ?1 AND iteration > ?2 AND lease_id != ?3",
+        stage_id,
+        past,
+        lease_id
     )
-    .bind(stage_id)
-    .bind(past)
-    .bind(lease_id)
     .execute(&mut *conn)
     .await?
     .rows_affected();
-    sqlx::query("DELETE FROM metrics WHERE stage_id = ?1 AND iteration > ?2 AND lease_id != ?3")
-        .bind(stage_id)
-        .bind(past)
-        .bind(lease_id)
-        .execute(&mut *conn)
-        .await?;
+    sqlx::query!(
+        "DELETE FROM metrics WHERE stage_id = ?1 AND iteration > ?2 AND lease_id != ?3",
+        stage_id,
+        past,
+        lease_id
+    )
+    .execute(&mut *conn)
+    .await?;
     Ok(moved)
 }
 
@@ -186,27 +188,29 @@ impl Store {
             return Ok(None);
         };
         let expires_at = now + ms(lease_duration);
-        sqlx::query(
+        sqlx::query!(
             "INSERT INTO leases (id, stage_id, worker_id, attempt, status, granted_at, expires_at)
              VALUES (?1, ?2, ?3, ?4, 'active', ?5, ?6)",
+            lease_id,
+            stage_id,
+            worker_id,
+            attempt,
+            now,
+            expires_at
         )
-        .bind(&lease_id)
-        .bind(&stage_id)
-        .bind(worker_id)
-        .bind(attempt)
-        .bind(now)
-        .bind(expires_at)
         .execute(&mut *tx)
         .await?;
         let inputs = stage_inputs(&mut tx, &stage_id).await?;
         // N.B. normally `settle` stored it already when the stage became ready; computing it
         // here too makes sure every stage a worker runs can serve the cache once it succeeds.
         let key = cache_key(kind, &teacher, student.as_deref(), &config, &inputs)?;
-        sqlx::query("UPDATE stages SET cache_key = ?2 WHERE id = ?1")
-            .bind(&stage_id)
-            .bind(&key)
-            .execute(&mut *tx)
-            .await?;
+        sqlx::query!(
+            "UPDATE stages SET cache_key = ?2 WHERE id = ?1",
+            stage_id,
+            key
+        )
+        .execute(&mut *tx)
+        .await?;
         let learning: Vec<String> = kind
             .learners(&teacher, student.as_deref())
             .into_iter()
@@ -216,11 +220,13 @@ impl Store {
             Some((iteration, set)) => (Some(iteration), set),
             None => (None, Vec::new()),
         };
-        sqlx::query("UPDATE leases SET resumed_from = ?2 WHERE id = ?1")
-            .bind(&lease_id)
-            .bind(resume_iteration)
-            .execute(&mut *tx)
-            .await?;
+        sqlx::query!(
+            "UPDATE leases SET resumed_from = ?2 WHERE id = ?1",
+            lease_id,
+            resume_iteration
+        )
+        .execute(&mut *tx)
+        .await?;
         let discarded = discard_redone(&mut tx, &stage_id, &lease_id, resume_iteration).await?;
         if discarded > 0 {
             tracing::info!(stage = %stage_id, discarded, from = ?resume_iteration,
@@ -228,21 +234,23 @@ impl Store {
         }
         // N.B. lineage names exactly what the worker is told to use.
         for c in inputs.iter().chain(&resume) {
-            sqlx::query(
+            sqlx::query!(
                 "INSERT INTO checkpoint_consumers (checkpoint_id, stage_id, lease_id)
                  VALUES (?1, ?2, ?3)",
+                c.id,
+                stage_id,
+                lease_id
             )
-            .bind(&c.id)
-            .bind(&stage_id)
-            .bind(&lease_id)
             .execute(&mut *tx)
             .await?;
         }
-        sqlx::query("UPDATE workers SET last_seen_at = ?2 WHERE id = ?1")
-            .bind(worker_id)
-            .bind(now)
-            .execute(&mut *tx)
-            .await?;
+        sqlx::query!(
+            "UPDATE workers SET last_seen_at = ?2 WHERE id = ?1",
+            worker_id,
+            now
+        )
+        .execute(&mut *tx)
+        .await?;
         let mut events = vec![EventBody::Stage {
             chain_id: chain_id.clone(),
             stage_id: stage_id.clone(),
@@ -283,18 +291,20 @@ impl Store {
         let now = now_ms();
         let mut tx = self.write().await?;
         let standing = standing(&mut tx, lease_id, caller_worker, now).await?;
-        sqlx::query("UPDATE workers SET last_seen_at = ?2 WHERE id = ?1")
-            .bind(caller_worker)
-            .bind(now)
-            .execute(&mut *tx)
-            .await?;
+        sqlx::query!(
+            "UPDATE workers SET last_seen_at = ?2 WHERE id = ?1",
+            caller_worker,
+            now
+        )
+        .execute(&mut *tx)
+        .await?;
         if let Standing::Canceled = standing {
-            sqlx::query(
+            sqlx::query!(
                 "UPDATE leases SET status = 'canceled', ended_at = ?2, reason = 'chain canceled'
                  WHERE id = ?1",
+                lease_id,
+                now
             )
-            .bind(lease_id)
-            .bind(now)
             .execute(&mut *tx)
             .await?;
             tx.commit().await?;
@@ -304,11 +314,13 @@ impl Store {
             });
         }
         let expires_at = now + ms(lease_duration);
-        sqlx::query("UPDATE leases SET expires_at = ?2 WHERE id = ?1")
-            .bind(lease_id)
-            .bind(expires_at)
-            .execute(&mut *tx)
-            .await?;
+        sqlx::query!(
+            "UPDATE leases SET expires_at = ?2 WHERE id = ?1",
+            lease_id,
+            expires_at
+        )
+        .execute(&mut *tx)
+        .await?;
         tx.commit().await?;
         Ok(HeartbeatReply {
             cancel: false,
@@ -335,11 +347,13 @@ impl Store {
             }
         }
         let fenced = fence(&mut tx, lease_id, worker_id, now).await?;
-        sqlx::query("UPDATE leases SET status = 'completed', ended_at = ?2 WHERE id = ?1")
-            .bind(lease_id)
-            .bind(now)
-            .execute(&mut *tx)
-            .await?;
+        sqlx::query!(
+            "UPDATE leases SET status = 'completed', ended_at = ?2 WHERE id = ?1",
+            lease_id,
+            now
+        )
+        .execute(&mut *tx)
+        .await?;
         let changed = sqlx::query_as::<_, Changed>(&format!(
             "UPDATE stages SET status = 'succeeded', finished_at = ?2, current_lease = NULL
              WHERE id = ?1 {CHANGED}"
@@ -373,12 +387,12 @@ impl Store {
         let now = now_ms();
         let mut tx = self.write().await?;
         let fenced = fence(&mut tx, lease_id, worker_id, now).await?;
-        sqlx::query(
+        sqlx::query!(
             "UPDATE leases SET status = 'failed', ended_at = ?2, reason = ?3 WHERE id = ?1",
+            lease_id,
+            now,
+            message
         )
-        .bind(lease_id)
-        .bind(now)
-        .bind(message)
         .execute(&mut *tx)
         .await?;
         let (failures, max_attempts, backoff_ms): (i64, i64, Option<i64>) = sqlx::query_as(
@@ -488,11 +502,14 @@ impl Store {
     /// At start-up: every live lease gets one full lease period from now, so workers that kept
     /// training while the server was down can reconnect before their stage is requeued.
     pub async fn grant_grace(&self, lease_duration: Duration) -> StoreResult<u64> {
-        let done = sqlx::query("UPDATE leases SET expires_at = ?1 WHERE status = 'active'")
-            .bind(now_ms() + ms(lease_duration))
-            .execute(&self.pool)
-            .await?
-            .rows_affected();
+        let expires_at = now_ms() + ms(lease_duration);
+        let done = sqlx::query!(
+            "UPDATE leases SET expires_at = ?1 WHERE status = 'active'",
+            expires_at
+        )
+        .execute(&self.pool)
+        .await?
+        .rows_affected();
         Ok(done)
     }
 }

@@ -35,18 +35,9 @@ impl Store {
         let fenced = fence(&mut tx, lease_id, worker_id, now).await?;
         let mut stored = 0;
         for p in points {
-            stored += sqlx::query(
-                "INSERT INTO metrics (stage_id, lease_id, attempt, iteration, key, value, received_at)
+            stored += sqlx::query!("INSERT INTO metrics (stage_id, lease_id, attempt, iteration, key, value, received_at)
                  VALUES (?1, ?2, ?3, ?4, ?5, ?6, ?7)
-                 ON CONFLICT (lease_id, key, iteration) DO NOTHING",
-            )
-            .bind(&fenced.stage_id)
-            .bind(lease_id)
-            .bind(fenced.attempt)
-            .bind(p.iteration)
-            .bind(&p.key)
-            .bind(p.value)
-            .bind(now)
+                 ON CONFLICT (lease_id, key, iteration) DO NOTHING", fenced.stage_id, lease_id, fenced.attempt, p.iteration, p.key, p.value, now)
             .execute(&mut *tx)
             .await?
             .rows_affected() as usize;

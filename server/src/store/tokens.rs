@@ -103,14 +103,15 @@ impl Store {
             created_at: now_ms(),
             revoked_at: None,
         };
-        sqlx::query(
+        let hash = hash_secret(secret);
+        sqlx::query!(
             "INSERT INTO tokens (id, name, role, hash, created_at) VALUES (?1, ?2, ?3, ?4, ?5)",
+            info.id,
+            info.name,
+            info.role,
+            hash,
+            info.created_at
         )
-        .bind(&info.id)
-        .bind(&info.name)
-        .bind(&info.role)
-        .bind(hash_secret(secret))
-        .bind(info.created_at)
         .execute(&self.pool)
         .await?;
         Ok(info)

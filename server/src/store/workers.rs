@@ -88,20 +88,21 @@ impl Store {
             last_seen_at: now,
         };
         let key = generate_key("icodw_");
-        sqlx::query(
+        let key_hash = hash_secret(&key);
+        sqlx::query!(
             "INSERT INTO workers (id, name, token_id, registered_at, last_seen_at, host, cores,
                                   memory_mib, version, key_hash)
              VALUES (?1, ?2, ?3, ?4, ?4, ?5, ?6, ?7, ?8, ?9)",
+            worker.id,
+            worker.name,
+            token_id,
+            now,
+            worker.host,
+            worker.cores,
+            worker.memory_mib,
+            worker.version,
+            key_hash
         )
-        .bind(&worker.id)
-        .bind(&worker.name)
-        .bind(token_id)
-        .bind(now)
-        .bind(&worker.host)
-        .bind(worker.cores)
-        .bind(worker.memory_mib)
-        .bind(&worker.version)
-        .bind(hash_secret(&key))
         .execute(&self.pool)
         .await?;
         Ok(Registered { worker, key })
