@@ -67,15 +67,6 @@ impl FromStr for CheckpointKind {
     }
 }
 
-/// For stores that keep the kind as text (the server's `checkpoints.kind` column).
-impl TryFrom<String> for CheckpointKind {
-    type Error = UnknownCheckpointKind;
-
-    fn try_from(s: String) -> Result<Self, Self::Error> {
-        s.parse()
-    }
-}
-
 #[cfg(test)]
 mod tests {
     use super::*;

@@ -60,13 +60,12 @@ pub enum Chart {
 /// The chart of the series named `key`, if the dashboard draws it: by the key's last parts,
 /// whatever model prefixes it.
 pub fn chart_of(key: &str) -> Option<Chart> {
+    if let Some((split, metric)) = key.parse::<MetricKey>().ok()?.as_validation() {
+        return (split == "val_unseen" && ["sr", "spl", "ndtw"].contains(&metric))
+            .then_some(Chart::Validation);
+    }
     let parts: Vec<&str> = key.split('/').collect();
     let (last, inner) = parts.split_last()?;
-    if let [.., split, _] = parts.as_slice() {
-        if *split == "val_unseen" && ["sr", "spl", "ndtw"].contains(last) {
-            return Some(Chart::Validation);
-        }
-    }
     let has = |part: &str| inner.contains(&part);
     if has("lambda") {
         Some(Chart::Lambda)

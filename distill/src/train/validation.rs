@@ -76,10 +76,10 @@ pub fn summary_points(
         ("ndtw", s.ndtw),
         ("sdtw", s.sdtw),
     ];
-    let key = |metric: &str| match MetricKey::validation(model, split, metric) {
-        Some(k) => k.to_string(),
-        // Not one of R2R's splits (a dataset's own): the same shape, as a training series.
-        None => MetricKey::training(model, format!("{split}/{metric}")).to_string(),
+    let key = |metric: &str| {
+        MetricKey::validation(model, split, metric)
+            .expect("a stage validates on R2R's splits only (VALIDATION_SPLITS)")
+            .to_string()
     };
     MetricPoint::at(iteration, pairs.map(|(k, v)| (key(k), v)))
 }

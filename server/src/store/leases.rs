@@ -18,6 +18,7 @@ use super::cache::{cache_key, settle};
 use super::chain_state::{refresh_chain, Changed, CHANGED};
 use super::checkpoints::{stage_inputs, Checkpoint, CHECKPOINT_COLUMNS};
 use super::fence::{fence, standing, Standing};
+use super::workers::mark_seen;
 use super::{ms, new_id, now_ms, Store, StoreError, StoreResult};
 use crate::events::EventBody;
 
@@ -244,13 +245,7 @@ impl Store {
             .execute(&mut *tx)
             .await?;
         }
-        sqlx::query!(
-            "UPDATE workers SET last_seen_at = ?2 WHERE id = ?1",
-            worker_id,
-            now
-        )
-        .execute(&mut *tx)
-        .await?;
+        mark_seen(&mut tx, worker_id, now).await?;
         let mut events = vec![EventBody::Stage {
             chain_id: chain_id.clone(),
             stage_id: stage_id.clone(),
@@ -291,13 +286,7 @@ impl Store {
         let now = now_ms();
         let mut tx = self.write().await?;
         let standing = standing(&mut tx, lease_id, caller_worker, now).await?;
-        sqlx::query!(
-            "UPDATE workers SET last_seen_at = ?2 WHERE id = ?1",
-            caller_worker,
-            now
-        )
-        .execute(&mut *tx)
-        .await?;
+        mark_seen(&mut tx, caller_worker, now).await?;
         if let Standing::Canceled = standing {
             sqlx::query!(
                 "UPDATE leases SET status = 'canceled', ended_at = ?2, reason = 'chain canceled'

@@ -1,6 +1,7 @@
 //! Registered workers: registration (each worker gets its own key), lookup by key, the list.
 
 use serde::Deserialize;
+use sqlx::SqliteConnection;
 
 use super::tokens::{generate_key, hash_secret};
 use super::{new_id, now_ms, Store, StoreError, StoreResult};
@@ -26,6 +27,18 @@ pub struct WorkerInfo {
     #[serde(default)]
     #[schema(min_length = 1, max_length = 128, pattern = r"\S")]
     pub version: Option<String>,
+}
+
+/// Records that worker `id` was heard from at `now` (a grant, a heartbeat).
+pub(crate) async fn mark_seen(conn: &mut SqliteConnection, id: &str, now: i64) -> StoreResult<()> {
+    sqlx::query!(
+        "UPDATE workers SET last_seen_at = ?2 WHERE id = ?1",
+        id,
+        now
+    )
+    .execute(conn)
+    .await?;
+    Ok(())
 }
 
 impl Store {

@@ -4,8 +4,9 @@ fn stage(name: &str, student: Option<&str>) -> StageView {
     StageView::unread(name, StageStatus::Queued, student, Some(350))
 }
 
-/// Runs a stage through a whole life at one progress read per second with a fake clock:
-/// what a log without a terminal gets.
+/// Runs a stage through a whole life at one progress read per second, the instants handed to
+/// the policy as `t0 + s` seconds rather than read from the clock: what a log without a
+/// terminal gets.
 #[test]
 fn without_a_terminal_a_stage_logs_status_changes_validations_and_sparse_progress() {
     let t0 = Instant::now();
