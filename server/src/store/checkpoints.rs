@@ -6,8 +6,8 @@ use icod_api::checkpoint::CheckpointKind;
 use serde::{Deserialize, Serialize};
 use sqlx::SqliteConnection;
 
-use super::fence::{fence, Fenced};
-use super::{new_id, now_ms, Store, StoreError, StoreResult};
+use super::fence::{fence, NewRow};
+use super::{now_ms, Store, StoreError, StoreResult};
 
 pub use icod_api::lease::Checkpoint;
 
@@ -79,23 +79,6 @@ pub(crate) async fn stage_inputs(
     Ok(inputs)
 }
 
-fn check_model(fenced: &Fenced, model: &str) -> StoreResult<()> {
-    if fenced.teacher == model || fenced.student.as_deref() == Some(model) {
-        Ok(())
-    } else {
-        Err(StoreError::Invalid {
-            field: "model".into(),
-            message: format!(
-                "the stage trains {}, not {model:?}",
-                std::iter::once(fenced.teacher.as_str())
-                    .chain(fenced.student.as_deref())
-                    .collect::<Vec<_>>()
-                    .join(" and ")
-            ),
-        })
-    }
-}
-
 impl Store {
     /// Fails early (before any byte is read) for a stale lease or a model the stage does not
     /// train.
@@ -106,8 +89,9 @@ impl Store {
         model: &str,
     ) -> StoreResult<()> {
         let mut conn = self.pool.acquire().await?;
-        let fenced = fence(&mut conn, lease_id, worker_id, now_ms()).await?;
-        check_model(&fenced, model)
+        fence(&mut conn, lease_id, worker_id, now_ms())
+            .await?
+            .check_model(model)
     }
 
     /// Writes the checkpoint's row if the lease is still current. `publish` (which moves the
@@ -120,37 +104,15 @@ impl Store {
     ) -> Result<Checkpoint, RecordError> {
         let now = now_ms();
         let mut tx = self.write().await?;
-        let fenced = fence(&mut tx, new.lease_id, new.worker_id, now).await?;
-        check_model(&fenced, new.model)?;
-        let checkpoint = Checkpoint {
-            id: new_id(),
-            stage_id: fenced.stage_id,
-            lease_id: new.lease_id.to_string(),
-            attempt: fenced.attempt,
+        let lease = fence(&mut tx, new.lease_id, new.worker_id, now).await?;
+        let row = NewRow {
             kind: new.kind,
-            model: new.model.to_string(),
-            sha256: new.sha256.to_string(),
-            size: new.size as i64,
-            created_at: now,
+            model: new.model,
+            sha256: new.sha256,
+            size: new.size,
             iteration: new.iteration,
         };
-        sqlx::query(&format!(
-            "INSERT INTO checkpoints ({CHECKPOINT_COLUMNS})
-             VALUES (?1, ?2, ?3, ?4, ?5, ?6, ?7, ?8, ?9, ?10)"
-        ))
-        .bind(&checkpoint.id)
-        .bind(&checkpoint.stage_id)
-        .bind(&checkpoint.lease_id)
-        .bind(checkpoint.attempt)
-        .bind(checkpoint.kind.as_str())
-        .bind(&checkpoint.model)
-        .bind(&checkpoint.sha256)
-        .bind(checkpoint.size)
-        .bind(checkpoint.created_at)
-        .bind(checkpoint.iteration)
-        .execute(&mut *tx)
-        .await
-        .map_err(StoreError::from)?;
+        let checkpoint = lease.record_checkpoint(&mut tx, row, now).await?;
         publish().map_err(RecordError::Publish)?;
         tx.commit().await.map_err(StoreError::from)?;
         Ok(checkpoint)

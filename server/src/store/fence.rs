@@ -1,32 +1,45 @@
 //! The lease fence: whether a lease is current and held by the worker reporting on it, which
-//! every worker report checks before it records anything (see the module docs of `store`). A
-//! leaf of the store: the lease verbs, checkpoints and metrics all build on it.
+//! every worker report checks before it records anything (see the module docs of `store`).
+//!
+//! [`standing`] and [`fence`] are the only constructors of [`CurrentLease`], and its methods are
+//! the only statements that record on, extend, complete or fail a lease: a verb cannot write for
+//! a lease it has not fenced inside the same transaction. A leaf of the store (it builds on
+//! `chain_state` only): the lease verbs, checkpoints and metrics all build on it.
 
-use icod_api::spec::StageKind;
+use icod_api::checkpoint::CheckpointKind;
+use icod_api::lease::{Checkpoint, Point};
 use icod_api::status::{ChainStatus, LeaseStatus, StageStatus};
 use sqlx::SqliteConnection;
 
-use super::{StoreError, StoreResult};
+use super::chain_state::{Changed, CHANGED};
+use super::{new_id, StoreError, StoreResult};
 
-/// What a current lease is: the stage it runs and which attempt.
-#[derive(Debug, Clone)]
-pub struct Fenced {
-    pub stage_id: String,
-    pub chain_id: String,
-    pub attempt: i64,
-    pub teacher: String,
-    pub student: Option<String>,
-    /// The models the stage trains ([`StageKind::learners`]).
-    pub learners: Vec<String>,
+/// A lease found current under the write lock: the stage it runs, which attempt, and the verbs
+/// that may write for it.
+#[derive(Debug)]
+pub(crate) struct CurrentLease {
+    lease_id: String,
+    stage_id: String,
+    chain_id: String,
+    attempt: i64,
+    teacher: String,
+    student: Option<String>,
+}
+
+/// A stage's lease whose stage or chain was canceled: the worker is to stop, and ending the lease
+/// is all that may be written for it.
+#[derive(Debug)]
+pub(crate) struct CanceledLease {
+    lease_id: String,
 }
 
 /// Where a lease stands, for a verb of the worker holding it.
-#[derive(Debug, Clone)]
+#[derive(Debug)]
 pub(crate) enum Standing {
     /// Current: the worker may record, complete or fail it.
-    Current(Fenced),
-    /// Still the stage's lease, but the stage or its chain was canceled: the worker is to stop.
-    Canceled,
+    Current(CurrentLease),
+    /// Still the stage's lease, but the stage or its chain was canceled.
+    Canceled(CanceledLease),
 }
 
 /// Where `lease_id` stands for `worker_id`; see the module docs of `store`. 404 for a lease
@@ -40,8 +53,8 @@ pub(crate) async fn standing(
 ) -> StoreResult<Standing> {
     let row = sqlx::query_as::<_, LeaseState>(
         "SELECT l.status, l.expires_at, l.stage_id, l.attempt, l.worker_id, s.chain_id,
-                s.status AS stage_status, c.status AS chain_status, s.kind, s.teacher,
-                s.student, s.current_lease
+                s.status AS stage_status, c.status AS chain_status, s.teacher, s.student,
+                s.current_lease
          FROM leases l JOIN stages s ON s.id = l.stage_id JOIN chains c ON c.id = s.chain_id
          WHERE l.id = ?1",
     )
@@ -62,24 +75,20 @@ pub(crate) async fn standing(
         return Err(stale());
     }
     if row.stage_status == StageStatus::Canceled || row.chain_status == ChainStatus::Canceled {
-        return Ok(Standing::Canceled);
+        return Ok(Standing::Canceled(CanceledLease {
+            lease_id: lease_id.to_string(),
+        }));
     }
     if row.stage_status != StageStatus::Running {
         return Err(stale());
     }
-    let learners = row
-        .kind
-        .learners(&row.teacher, row.student.as_deref())
-        .into_iter()
-        .map(String::from)
-        .collect();
-    Ok(Standing::Current(Fenced {
+    Ok(Standing::Current(CurrentLease {
+        lease_id: lease_id.to_string(),
         stage_id: row.stage_id,
         chain_id: row.chain_id,
         attempt: row.attempt,
         teacher: row.teacher,
         student: row.student,
-        learners,
     }))
 }
 
@@ -90,11 +99,198 @@ pub(crate) async fn fence(
     lease_id: &str,
     worker_id: &str,
     now: i64,
-) -> StoreResult<Fenced> {
+) -> StoreResult<CurrentLease> {
     match standing(conn, lease_id, worker_id, now).await? {
-        Standing::Current(fenced) => Ok(fenced),
-        Standing::Canceled => Err(StoreError::StaleLease(lease_id.to_string())),
+        Standing::Current(lease) => Ok(lease),
+        Standing::Canceled(_) => Err(StoreError::StaleLease(lease_id.to_string())),
     }
+}
+
+/// What [`CurrentLease::fail`] left for the retry policy to decide on.
+#[derive(Debug, sqlx::FromRow)]
+pub(crate) struct Failure {
+    /// Attempts used up, this one included.
+    pub failures: i64,
+    pub max_attempts: i64,
+    /// The chain's own `[retry] backoff_seconds`, in ms, when it set one.
+    pub backoff_ms: Option<i64>,
+}
+
+impl CurrentLease {
+    pub fn stage_id(&self) -> &str {
+        &self.stage_id
+    }
+
+    pub fn chain_id(&self) -> &str {
+        &self.chain_id
+    }
+
+    /// Refuses a model the stage does not train (checkpoints are per model).
+    pub fn check_model(&self, model: &str) -> StoreResult<()> {
+        if self.teacher == model || self.student.as_deref() == Some(model) {
+            return Ok(());
+        }
+        let trains: Vec<&str> = std::iter::once(self.teacher.as_str())
+            .chain(self.student.as_deref())
+            .collect();
+        Err(StoreError::Invalid {
+            field: "model".into(),
+            message: format!("the stage trains {}, not {model:?}", trains.join(" and ")),
+        })
+    }
+
+    /// Stores metric points under this attempt; a point it already stored (same key and
+    /// iteration: a resent batch) is not stored again. Returns how many were new.
+    pub async fn record_points(
+        &self,
+        conn: &mut SqliteConnection,
+        points: &[Point],
+        now: i64,
+    ) -> StoreResult<usize> {
+        let mut stored = 0;
+        for p in points {
+            stored += sqlx::query!(
+                "INSERT INTO metrics (stage_id, lease_id, attempt, iteration, key, value,
+                                      received_at)
+                 VALUES (?1, ?2, ?3, ?4, ?5, ?6, ?7)
+                 ON CONFLICT (lease_id, key, iteration) DO NOTHING",
+                self.stage_id,
+                self.lease_id,
+                self.attempt,
+                p.iteration,
+                p.key,
+                p.value,
+                now
+            )
+            .execute(&mut *conn)
+            .await?
+            .rows_affected() as usize;
+        }
+        Ok(stored)
+    }
+
+    /// Writes the row of a checkpoint this attempt produced (its blob is the caller's).
+    pub async fn record_checkpoint(
+        &self,
+        conn: &mut SqliteConnection,
+        checkpoint: NewRow<'_>,
+        now: i64,
+    ) -> StoreResult<Checkpoint> {
+        self.check_model(checkpoint.model)?;
+        let row = Checkpoint {
+            id: new_id(),
+            stage_id: self.stage_id.clone(),
+            lease_id: self.lease_id.clone(),
+            attempt: self.attempt,
+            kind: checkpoint.kind,
+            model: checkpoint.model.to_string(),
+            sha256: checkpoint.sha256.to_string(),
+            size: checkpoint.size as i64,
+            created_at: now,
+            iteration: checkpoint.iteration,
+        };
+        let kind = row.kind.as_str();
+        sqlx::query!(
+            "INSERT INTO checkpoints (id, stage_id, lease_id, attempt, kind, model, sha256, size,
+                                      created_at, iteration)
+             VALUES (?1, ?2, ?3, ?4, ?5, ?6, ?7, ?8, ?9, ?10)",
+            row.id,
+            row.stage_id,
+            row.lease_id,
+            row.attempt,
+            kind,
+            row.model,
+            row.sha256,
+            row.size,
+            row.created_at,
+            row.iteration
+        )
+        .execute(&mut *conn)
+        .await?;
+        Ok(row)
+    }
+
+    /// Moves the lease's expiry to `expires_at` (a heartbeat).
+    pub async fn extend(&self, conn: &mut SqliteConnection, expires_at: i64) -> StoreResult<()> {
+        sqlx::query!(
+            "UPDATE leases SET expires_at = ?2 WHERE id = ?1",
+            self.lease_id,
+            expires_at
+        )
+        .execute(&mut *conn)
+        .await?;
+        Ok(())
+    }
+
+    /// Ends the lease as completed and its stage as succeeded; returns the stage's change.
+    pub async fn complete(self, conn: &mut SqliteConnection, now: i64) -> StoreResult<Changed> {
+        sqlx::query!(
+            "UPDATE leases SET status = 'completed', ended_at = ?2 WHERE id = ?1",
+            self.lease_id,
+            now
+        )
+        .execute(&mut *conn)
+        .await?;
+        Ok(sqlx::query_as::<_, Changed>(&format!(
+            "UPDATE stages SET status = 'succeeded', finished_at = ?2, current_lease = NULL
+             WHERE id = ?1 {CHANGED}"
+        ))
+        .bind(&self.stage_id)
+        .bind(now)
+        .fetch_one(&mut *conn)
+        .await?)
+    }
+
+    /// Ends the lease as failed with `message` and counts the attempt as used up on its stage,
+    /// which is left without a lease for the retry policy to queue again or fail.
+    pub async fn fail(
+        &self,
+        conn: &mut SqliteConnection,
+        message: &str,
+        now: i64,
+    ) -> StoreResult<Failure> {
+        sqlx::query!(
+            "UPDATE leases SET status = 'failed', ended_at = ?2, reason = ?3 WHERE id = ?1",
+            self.lease_id,
+            now,
+            message
+        )
+        .execute(&mut *conn)
+        .await?;
+        Ok(sqlx::query_as::<_, Failure>(
+            "UPDATE stages SET failures = failures + 1, current_lease = NULL, last_error = ?2
+             WHERE id = ?1 RETURNING failures, max_attempts, backoff_ms",
+        )
+        .bind(&self.stage_id)
+        .bind(format!("attempt {}: {message}", self.attempt))
+        .fetch_one(&mut *conn)
+        .await?)
+    }
+}
+
+impl CanceledLease {
+    /// Ends the lease: its worker was told to stop.
+    pub async fn end(self, conn: &mut SqliteConnection, now: i64) -> StoreResult<()> {
+        sqlx::query!(
+            "UPDATE leases SET status = 'canceled', ended_at = ?2, reason = 'chain canceled'
+             WHERE id = ?1",
+            self.lease_id,
+            now
+        )
+        .execute(&mut *conn)
+        .await?;
+        Ok(())
+    }
+}
+
+/// The columns of a checkpoint row that its producer chooses.
+#[derive(Debug, Clone, Copy)]
+pub(crate) struct NewRow<'a> {
+    pub kind: CheckpointKind,
+    pub model: &'a str,
+    pub sha256: &'a str,
+    pub size: u64,
+    pub iteration: Option<i64>,
 }
 
 #[derive(sqlx::FromRow)]
@@ -107,7 +303,6 @@ struct LeaseState {
     chain_id: String,
     stage_status: StageStatus,
     chain_status: ChainStatus,
-    kind: StageKind,
     teacher: String,
     student: Option<String>,
     current_lease: Option<String>,

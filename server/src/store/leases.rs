@@ -17,7 +17,7 @@ use sqlx::SqliteConnection;
 use super::cache::{cache_key, settle};
 use super::chain_state::{refresh_chain, Changed, CHANGED};
 use super::checkpoints::{stage_inputs, Checkpoint, CHECKPOINT_COLUMNS};
-use super::fence::{fence, standing, Standing};
+use super::fence::{fence, standing, Failure, Standing};
 use super::workers::mark_seen;
 use super::{ms, new_id, now_ms, Store, StoreError, StoreResult};
 use crate::events::EventBody;
@@ -287,29 +287,19 @@ impl Store {
         let mut tx = self.write().await?;
         let standing = standing(&mut tx, lease_id, caller_worker, now).await?;
         mark_seen(&mut tx, caller_worker, now).await?;
-        if let Standing::Canceled = standing {
-            sqlx::query!(
-                "UPDATE leases SET status = 'canceled', ended_at = ?2, reason = 'chain canceled'
-                 WHERE id = ?1",
-                lease_id,
-                now
-            )
-            .execute(&mut *tx)
-            .await?;
-            tx.commit().await?;
-            return Ok(HeartbeatReply {
-                cancel: true,
-                expires_at: None,
-            });
-        }
+        let lease = match standing {
+            Standing::Current(lease) => lease,
+            Standing::Canceled(lease) => {
+                lease.end(&mut tx, now).await?;
+                tx.commit().await?;
+                return Ok(HeartbeatReply {
+                    cancel: true,
+                    expires_at: None,
+                });
+            }
+        };
         let expires_at = now + ms(lease_duration);
-        sqlx::query!(
-            "UPDATE leases SET expires_at = ?2 WHERE id = ?1",
-            lease_id,
-            expires_at
-        )
-        .execute(&mut *tx)
-        .await?;
+        lease.extend(&mut tx, expires_at).await?;
         tx.commit().await?;
         Ok(HeartbeatReply {
             cancel: false,
@@ -335,30 +325,18 @@ impl Store {
                 });
             }
         }
-        let fenced = fence(&mut tx, lease_id, worker_id, now).await?;
-        sqlx::query!(
-            "UPDATE leases SET status = 'completed', ended_at = ?2 WHERE id = ?1",
-            lease_id,
-            now
-        )
-        .execute(&mut *tx)
-        .await?;
-        let changed = sqlx::query_as::<_, Changed>(&format!(
-            "UPDATE stages SET status = 'succeeded', finished_at = ?2, current_lease = NULL
-             WHERE id = ?1 {CHANGED}"
-        ))
-        .bind(&fenced.stage_id)
-        .bind(now)
-        .fetch_one(&mut *tx)
-        .await?;
+        let lease = fence(&mut tx, lease_id, worker_id, now).await?;
+        let chain_id = lease.chain_id().to_string();
+        let changed = lease.complete(&mut tx, now).await?;
+        let stage_id = changed.stage_id().to_string();
         let mut events = vec![EventBody::from(changed)];
-        events.extend(refresh_chain(&mut tx, &fenced.chain_id).await?);
+        events.extend(refresh_chain(&mut tx, &chain_id).await?);
         // Dependents may now be ready, and stages waiting on this one as their running twin
         // can take its outputs.
         settle(&mut tx, &mut events).await?;
         self.commit(tx, events).await?;
         Ok(StageOutcome {
-            stage_id: fenced.stage_id,
+            stage_id,
             status: StageStatus::Succeeded,
             not_before: None,
         })
@@ -375,23 +353,12 @@ impl Store {
     ) -> StoreResult<StageOutcome> {
         let now = now_ms();
         let mut tx = self.write().await?;
-        let fenced = fence(&mut tx, lease_id, worker_id, now).await?;
-        sqlx::query!(
-            "UPDATE leases SET status = 'failed', ended_at = ?2, reason = ?3 WHERE id = ?1",
-            lease_id,
-            now,
-            message
-        )
-        .execute(&mut *tx)
-        .await?;
-        let (failures, max_attempts, backoff_ms): (i64, i64, Option<i64>) = sqlx::query_as(
-            "UPDATE stages SET failures = failures + 1, current_lease = NULL, last_error = ?2
-             WHERE id = ?1 RETURNING failures, max_attempts, backoff_ms",
-        )
-        .bind(&fenced.stage_id)
-        .bind(format!("attempt {}: {message}", fenced.attempt))
-        .fetch_one(&mut *tx)
-        .await?;
+        let lease = fence(&mut tx, lease_id, worker_id, now).await?;
+        let Failure {
+            failures,
+            max_attempts,
+            backoff_ms,
+        } = lease.fail(&mut tx, message, now).await?;
         let mut events: Vec<EventBody> = vec![];
         let outcome = if retryable && failures < max_attempts {
             // The chain's own `[retry] backoff_seconds` wins over the server's default.
@@ -403,13 +370,13 @@ impl Store {
             let changed = sqlx::query_as::<_, Changed>(&format!(
                 "UPDATE stages SET status = 'queued', not_before = ?2 WHERE id = ?1 {CHANGED}"
             ))
-            .bind(&fenced.stage_id)
+            .bind(lease.stage_id())
             .bind(not_before)
             .fetch_one(&mut *tx)
             .await?;
             events.push(changed.into());
             StageOutcome {
-                stage_id: fenced.stage_id.clone(),
+                stage_id: lease.stage_id().to_string(),
                 status: StageStatus::Queued,
                 not_before: Some(not_before),
             }
@@ -417,18 +384,18 @@ impl Store {
             let changed = sqlx::query_as::<_, Changed>(&format!(
                 "UPDATE stages SET status = 'failed', finished_at = ?2 WHERE id = ?1 {CHANGED}"
             ))
-            .bind(&fenced.stage_id)
+            .bind(lease.stage_id())
             .bind(now)
             .fetch_one(&mut *tx)
             .await?;
             events.push(changed.into());
             StageOutcome {
-                stage_id: fenced.stage_id.clone(),
+                stage_id: lease.stage_id().to_string(),
                 status: StageStatus::Failed,
                 not_before: None,
             }
         };
-        events.extend(refresh_chain(&mut tx, &fenced.chain_id).await?);
+        events.extend(refresh_chain(&mut tx, lease.chain_id()).await?);
         self.commit(tx, events).await?;
         Ok(outcome)
     }

@@ -32,24 +32,16 @@ impl Store {
     ) -> StoreResult<usize> {
         let mut tx = self.write().await?;
         let now = now_ms();
-        let fenced = fence(&mut tx, lease_id, worker_id, now).await?;
-        let mut stored = 0;
-        for p in points {
-            stored += sqlx::query!("INSERT INTO metrics (stage_id, lease_id, attempt, iteration, key, value, received_at)
-                 VALUES (?1, ?2, ?3, ?4, ?5, ?6, ?7)
-                 ON CONFLICT (lease_id, key, iteration) DO NOTHING", fenced.stage_id, lease_id, fenced.attempt, p.iteration, p.key, p.value, now)
-            .execute(&mut *tx)
-            .await?
-            .rows_affected() as usize;
-        }
+        let lease = fence(&mut tx, lease_id, worker_id, now).await?;
+        let stored = lease.record_points(&mut tx, points, now).await?;
         let events =
             points
                 .iter()
                 .map(|p| p.iteration)
                 .max()
                 .map(|iteration| EventBody::Progress {
-                    chain_id: fenced.chain_id.clone(),
-                    stage_id: fenced.stage_id.clone(),
+                    chain_id: lease.chain_id().to_string(),
+                    stage_id: lease.stage_id().to_string(),
                     lease_id: lease_id.to_string(),
                     iteration,
                     points: stored,

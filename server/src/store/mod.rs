@@ -14,9 +14,10 @@
 //! # Fencing
 //!
 //! A lease is *current* when it is `active`, not past `expires_at`, and its stage is `running`
-//! with `current_lease` pointing at it ([`fence::fence`]; the heartbeat asks the function it is
-//! built on, [`fence::standing`], which also tells a canceled stage apart). Every report from a
-//! worker checks that inside the transaction that stores the report, so a worker whose lease
+//! with `current_lease` pointing at it. [`fence::fence`] checks that inside the transaction that
+//! stores a worker's report and returns a [`fence::CurrentLease`], whose methods are the only
+//! statements that record points or checkpoints, extend, complete or fail a lease (the heartbeat
+//! asks [`fence::standing`], which also tells a canceled stage apart). So a worker whose lease
 //! expired (and whose stage may already run elsewhere as a new attempt) can never write a row.
 //!
 //! A lease is also bound to the worker it was granted to: every lease verb names the calling
