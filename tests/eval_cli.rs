@@ -33,7 +33,7 @@ fn connectivity() -> PathBuf {
 }
 
 fn icod(args: &[&str]) -> Output {
-    Command::new(env!("CARGO_BIN_EXE_icod"))
+    Command::new(env!("CARGO_BIN_EXE_icod-under-test"))
         .args(args)
         .output()
         .expect("run icod")

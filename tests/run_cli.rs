@@ -4,7 +4,7 @@ use std::path::{Path, PathBuf};
 use std::process::{Command, Output};
 
 fn icod(args: &[&str], cache: &Path) -> Output {
-    Command::new(env!("CARGO_BIN_EXE_icod"))
+    Command::new(env!("CARGO_BIN_EXE_icod-under-test"))
         .args(args)
         .env("ICOD_CACHE", cache)
         .output()
@@ -355,13 +355,13 @@ fn a_run_directory_refuses_another_spec() {
             "s1:L".into(),
         ]
     };
-    let o = Command::new(env!("CARGO_BIN_EXE_icod"))
+    let o = Command::new(env!("CARGO_BIN_EXE_icod-under-test"))
         .args(args(&a))
         .env("ICOD_CACHE", tmp.path())
         .output()
         .unwrap();
     assert!(o.status.success(), "{}", stderr(&o));
-    let o = Command::new(env!("CARGO_BIN_EXE_icod"))
+    let o = Command::new(env!("CARGO_BIN_EXE_icod-under-test"))
         .args(args(&b))
         .env("ICOD_CACHE", tmp.path())
         .output()
@@ -423,7 +423,7 @@ fn ctrl_c_saves_a_resume_checkpoint_and_the_next_run_continues() {
         "--until",
         "s1:L",
     ];
-    let child = Command::new(env!("CARGO_BIN_EXE_icod"))
+    let child = Command::new(env!("CARGO_BIN_EXE_icod-under-test"))
         .args(args)
         .env("ICOD_CACHE", tmp.path())
         .stderr(std::process::Stdio::piped())

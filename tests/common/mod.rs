@@ -74,7 +74,7 @@ impl Drop for Proc {
 
 /// `icod` without the caller's server settings.
 pub fn icod() -> Command {
-    let mut c = Command::new(env!("CARGO_BIN_EXE_icod"));
+    let mut c = Command::new(env!("CARGO_BIN_EXE_icod-under-test"));
     c.env_remove("ICOD_DATABASE_URL")
         .env_remove("ICOD_SERVER")
         .env_remove("ICOD_TOKEN");
