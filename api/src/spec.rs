@@ -192,7 +192,7 @@ pub struct StageSettings {
     /// Each batch is split into this many shards, rolled out and back-propagated on as many
     /// threads, their gradients summed: data parallelism over a machine's cores. A run's
     /// numbers depend on it (each shard has its own RNG stream), not on the cores there are.
-    /// S1 shards everything; S2 and S4 only their grounding phase; S3 nothing (must be 1).
+    /// Every phase of every stage shards: grounding, imitation (S1) and distillation (S2–S4).
     /// 1 = one thread.
     pub shards: usize,
     /// Decisions per episode at most (R2R: 15).
@@ -439,12 +439,6 @@ impl StageSettings {
         }
         if !(1..=64).contains(&self.shards) {
             return Err(err(f("shards"), "must be in 1..=64"));
-        }
-        if self.shards > 1 && at == "s3" {
-            return Err(err(
-                f("shards"),
-                "S3 does not split its batches into shards; use 1",
-            ));
         }
         if self.grounding_iterations > 0 && at == "s3" {
             return Err(err(

@@ -514,3 +514,108 @@ fn an_s2_student_from_scratch_grounds_first_and_s3_refuses_grounding() {
     .unwrap_err();
     assert!(err.to_string().contains("grounding_iterations"), "{err}");
 }
+
+/// Without dropout, equal weights and teacher forcing alone, a distillation iteration draws no
+/// randomness, so two shards must compute the very losses and update of the whole batch (the
+/// second iteration's losses show the first step was the same), for S2 and for S3; with
+/// dropout the shards' own RNG streams make another, but reproducible, run.
+#[test]
+fn kd_shards_compute_the_same_losses_and_step_as_one_batch() {
+    let tmp = tempfile::tempdir().unwrap();
+    let ds = small_dataset(&tmp.path().join("data"));
+    let no_dropout = |preset: &str| AgentConfig {
+        dropout: 0.0,
+        attn_dropout: 0.0,
+        ..config(&ds, preset)
+    };
+    let teacher_cfg = no_dropout("tiny-b");
+    let (_, varmap) = Agent::build(&teacher_cfg, 1, &Device::Cpu).unwrap();
+    let teacher = tmp.path().join("teacher.safetensors");
+    save_model(&teacher, &varmap, &teacher_cfg, Some(&ds.vocab().to_json())).unwrap();
+    let student_cfg = no_dropout("tiny-s");
+    let (_, varmap) = Agent::build(&student_cfg, 2, &Device::Cpu).unwrap();
+    let student = tmp.path().join("student.safetensors");
+    save_model(&student, &varmap, &student_cfg, Some(&ds.vocab().to_json())).unwrap();
+    let kd = KdConfig {
+        weighting: Weighting::Equal,
+        ..KdConfig::default()
+    };
+    for (mode, init) in [
+        (Mode::Distill, StudentInit::Scratch(student_cfg.clone())),
+        (Mode::CoTrain, StudentInit::Checkpoint(student.clone())),
+    ] {
+        let inputs = DistillInputs {
+            mode,
+            teacher_name: "B".into(),
+            teacher: teacher.clone(),
+            student_name: "S".into(),
+            student: init,
+        };
+        let run = |shards: usize, dir: &str| {
+            let s = StageSettings {
+                shards,
+                teacher_forcing_only: 3,
+                eval_every: 3,
+                resume_every: 0,
+                ..settings(2)
+            };
+            let mut rep = MemoryReporter::default();
+            stages::distill(
+                &inputs,
+                &s,
+                &kd,
+                &ds,
+                &tmp.path().join(dir),
+                false,
+                &mut rep,
+            )
+            .unwrap();
+            rep
+        };
+        let one = run(1, &format!("{mode:?}-one"));
+        let two = run(2, &format!("{mode:?}-two"));
+        let mut keys = vec!["loss", "S/loss", "S/ce", "S/kd", "S/kd/local", "S/gamma"];
+        if mode == Mode::CoTrain {
+            keys.extend(["B/loss", "B/kd/decision"]);
+        }
+        for key in keys {
+            let (a, b) = (one.series(key), two.series(key));
+            assert_eq!(a.len(), 2, "{mode:?} {key}: {a:?}");
+            assert_eq!(a.len(), b.len(), "{mode:?} {key}");
+            for ((i, x), (j, y)) in a.iter().zip(&b) {
+                assert_eq!(i, j);
+                assert!(
+                    (x - y).abs() < 1e-5 * x.abs().max(1.0),
+                    "{mode:?} {key}: {a:?} vs {b:?}"
+                );
+            }
+        }
+    }
+    // With dropout: another run for two shards, the same one each time.
+    let inputs = DistillInputs {
+        mode: Mode::Distill,
+        teacher_name: "B".into(),
+        teacher: write_teacher(&ds, tmp.path(), "tiny-b", 1),
+        student_name: "S".into(),
+        student: StudentInit::Scratch(config(&ds, "tiny-s")),
+    };
+    let with_dropout = |dir: &str| {
+        let s = StageSettings {
+            shards: 2,
+            ..settings(2)
+        };
+        let mut rep = MemoryReporter::default();
+        stages::distill(
+            &inputs,
+            &s,
+            &KdConfig::default(),
+            &ds,
+            &tmp.path().join(dir),
+            false,
+            &mut rep,
+        )
+        .unwrap();
+        rep.series("S/loss")
+    };
+    assert_eq!(with_dropout("d1"), with_dropout("d2"));
+}

@@ -9,8 +9,8 @@
 //!   the states its own mistakes lead to.
 //!
 //! A student from scratch (S2, S4) may start with `grounding_iterations` of grounding
-//! pre-training, as S1's model does (`train::grounding`), split over `shards` threads;
-//! validation waits for them to end. The distillation iterations run on one thread.
+//! pre-training, as S1's model does (`train::grounding`); validation waits for them to end.
+//! Grounding and the distillation iterations alike split each batch over `shards` threads.
 //!
 //! Each iteration rolls out like S1: a teacher-forcing rollout and (after
 //! `teacher_forcing_only` iterations) a sampling rollout, weighted as S1 weighs them. Every
@@ -21,16 +21,18 @@
 use std::path::PathBuf;
 
 use candle::backprop::GradStore;
-use candle::{DType, Device, Tensor};
+use candle::{DType, Device, Tensor, Var};
 use candle_nn::{VarBuilder, VarMap};
+use rand::SeedableRng;
 use rand_chacha::ChaCha8Rng;
 
 use super::checkpoint::load_model;
-use super::kd_loss::{KdAccumulator, RolloutLoss};
+use super::kd_loss::{KdAccumulator, RolloutCounts, RolloutLoss, RolloutSums};
 use super::reporter::Reporter;
 use super::rollout::{rollout, Policy, RolloutOptions};
+use super::shards::{parallel_map, shard_seeds, split, sum_grads};
 use super::trainer::{
-    train, validation_points, Learner, LearnerInit, ModelOutcome, StageRun, StageStep,
+    named_vars, train, validation_points, Learner, LearnerInit, ModelOutcome, StageRun, StageStep,
 };
 use super::validation::validate_splits;
 use crate::env::{Dataset, Episode};
@@ -139,7 +141,64 @@ struct KdStep<'a> {
     learned: Vec<Option<LearnedWeights>>,
 }
 
+/// One rollout of a step's plan: which policy, led by which agent, at what weight.
+#[derive(Debug, Clone, Copy)]
+struct PlannedRollout {
+    policy: Policy,
+    leader: usize,
+    weight: f64,
+}
+
+impl KdStep<'_> {
+    /// The plan's rollouts of `episodes` (one shard of the batch), and per rollout the sums of
+    /// each learner (at `indices` among the agents) over them.
+    fn roll_shard(
+        &self,
+        plan: &[PlannedRollout],
+        indices: &[usize],
+        episodes: &[&Episode],
+        rng: &mut ChaCha8Rng,
+    ) -> candle::Result<Vec<Vec<RolloutSums>>> {
+        let agents = [&self.agents[0], &self.agents[1]];
+        let mut per_rollout = Vec::with_capacity(plan.len());
+        for planned in plan {
+            let opts = RolloutOptions {
+                policy: planned.policy,
+                max_action_len: self.settings.max_action_len,
+                train: true,
+                frozen_followers: self.frozen_teacher,
+                no_instructions: false,
+            };
+            let mut accs: Vec<KdAccumulator> = self
+                .proj
+                .iter()
+                .map(|proj| KdAccumulator::new(self.kd, proj))
+                .collect();
+            rollout(
+                &agents,
+                planned.leader,
+                self.dataset,
+                episodes,
+                opts,
+                rng,
+                |r| {
+                    for (acc, &index) in accs.iter_mut().zip(indices) {
+                        acc.add_step(r.t, &r.outputs[index], &r.outputs[1 - index], r.targets)?;
+                    }
+                    Ok(())
+                },
+            )?;
+            per_rollout.push(accs.into_iter().map(KdAccumulator::into_sums).collect());
+        }
+        Ok(per_rollout)
+    }
+}
+
 impl StageStep for KdStep<'_> {
+    /// The batch is split into `shards` shards, each rolled out on its own thread (one shard
+    /// rolls out on this thread with the run's RNG); each shard's share of every mean is taken
+    /// over the whole batch's counts, so the shards' losses add up to the batch's, and their
+    /// gradients, back-propagated on as many threads, are summed in shard order.
     fn step(
         &mut self,
         learners: &[Learner],
@@ -150,92 +209,147 @@ impl StageStep for KdStep<'_> {
         let (kd, settings) = (self.kd, self.settings);
         let dev = Device::Cpu;
         let sample_phase = it >= settings.teacher_forcing_only;
-        let mut plan = vec![(Policy::Expert, 1usize)];
+        let mut plan = vec![PlannedRollout {
+            policy: Policy::Expert,
+            leader: 1,
+            weight: if sample_phase {
+                settings.teacher_forcing_weight
+            } else {
+                1.0
+            },
+        }];
         if sample_phase {
             let leader = if self.frozen_teacher || it.is_multiple_of(2) {
                 1
             } else {
                 0
             };
-            plan.push((Policy::Sample, leader));
+            plan.push(PlannedRollout {
+                policy: Policy::Sample,
+                leader,
+                weight: settings.sample_weight,
+            });
         }
-        let agents = [&self.agents[0], &self.agents[1]];
-        // Per rollout, per learner: its loss terms.
-        let mut per_rollout: Vec<(f64, Vec<RolloutLoss>)> = Vec::with_capacity(plan.len());
-        for (policy, leader) in plan {
-            let weight = match (policy, sample_phase) {
-                (Policy::Expert, false) => 1.0,
-                (Policy::Expert, true) => settings.teacher_forcing_weight,
-                _ => settings.sample_weight,
-            };
-            let opts = RolloutOptions {
-                policy,
-                max_action_len: settings.max_action_len,
-                train: true,
-                frozen_followers: self.frozen_teacher,
-                no_instructions: false,
-            };
-            let mut accs: Vec<KdAccumulator> = self
-                .proj
+        let indices: Vec<usize> = learners.iter().map(|l| l.index).collect();
+        let parts = split(batch, settings.shards);
+        // Per shard, per rollout, per learner: its sums.
+        let sums: Vec<Vec<Vec<RolloutSums>>> = if let [episodes] = parts[..] {
+            vec![self.roll_shard(&plan, &indices, episodes, rng)?]
+        } else {
+            let jobs: Vec<(&[&Episode], u64)> = parts
                 .iter()
-                .map(|proj| KdAccumulator::new(kd, proj))
+                .copied()
+                .zip(shard_seeds(rng, parts.len()))
                 .collect();
-            rollout(&agents, leader, self.dataset, batch, opts, rng, |r| {
-                for (acc, l) in accs.iter_mut().zip(learners) {
-                    let me = &r.outputs[l.index];
-                    let partner = &r.outputs[1 - l.index];
-                    acc.add_step(r.t, me, partner, r.targets)?;
+            let this = &*self;
+            parallel_map(&jobs, |_, &(episodes, seed)| {
+                let mut rng = ChaCha8Rng::seed_from_u64(seed);
+                this.roll_shard(&plan, &indices, episodes, &mut rng)
+            })
+            .into_iter()
+            .collect::<candle::Result<_>>()?
+        };
+        // Per shard, per rollout, per learner: its share of the batch's means.
+        let mut shares: Vec<Vec<Vec<Option<RolloutLoss>>>> = (0..sums.len())
+            .map(|_| Vec::with_capacity(plan.len()))
+            .collect();
+        let mut wholes: Vec<Vec<RolloutLoss>> = Vec::with_capacity(plan.len());
+        for r in 0..plan.len() {
+            let mut whole_r = Vec::with_capacity(learners.len());
+            let mut shares_r: Vec<Vec<Option<RolloutLoss>>> = vec![vec![]; sums.len()];
+            for k in 0..learners.len() {
+                let counts = RolloutCounts::of(sums.iter().map(|shard| &shard[r][k]));
+                let mut whole: Option<RolloutLoss> = None;
+                for (s, shard) in sums.iter().enumerate() {
+                    let share = shard[r][k].share(&counts)?;
+                    if let Some(share) = &share {
+                        whole = Some(match whole {
+                            Some(w) => w.plus(share)?,
+                            None => share.clone(),
+                        });
+                    }
+                    shares_r[s].push(share);
                 }
-                Ok(())
-            })?;
-            let mut losses = Vec::with_capacity(accs.len());
-            for acc in accs {
-                losses.push(
-                    acc.finish()?
-                        .ok_or_else(|| anyhow::anyhow!("a rollout made no decision"))?,
-                );
+                whole_r.push(whole.ok_or_else(|| anyhow::anyhow!("a rollout made no decision"))?);
             }
-            per_rollout.push((weight, losses));
+            for (s, shard_shares) in shares_r.into_iter().enumerate() {
+                shares[s].push(shard_shares);
+            }
+            wholes.push(whole_r);
         }
 
-        // λ per learner, then the losses.
-        let mut points: Vec<(String, f64)> = Vec::new();
-        let mut total: Option<Tensor> = None;
+        // λ per learner over the whole batch, then each shard's part of the losses.
+        let mut lambdas = Vec::with_capacity(learners.len());
         for (k, learner) in learners.iter().enumerate() {
-            let mine: Vec<(f64, &RolloutLoss)> =
-                per_rollout.iter().map(|(w, ls)| (*w, &ls[k])).collect();
-            let lambda = ability_weights(kd, learner, self.learned[k].as_ref(), &mine, rng)?;
-            let mut loss: Option<Tensor> = None;
-            let (mut kd_sum, mut ce_sum, mut gamma) = (0f64, 0f64, 0f64);
-            let mut components = vec![0f64; lambda.dim(0)?];
-            for (w, r) in &mine {
-                let ones = Tensor::ones(1, DType::F32, &dev)?;
-                let per: Vec<(Ability, Tensor)> = r
-                    .abilities
-                    .iter()
-                    .map(|(a, t)| Ok((*a, t.reshape(1)?)))
-                    .collect::<candle::Result<_>>()?;
-                let c = combine(&per, &lambda, &ones, &r.ce, kd.alpha)?;
-                let term = (&c.total * *w)?;
-                loss = Some(match loss {
-                    Some(l) => (l + term)?,
-                    None => term,
-                });
-                kd_sum += w * c.kd as f64;
-                ce_sum += w * c.ce as f64;
-                gamma += w * r.mean_gamma;
-                for (slot, (_, v)) in components.iter_mut().zip(&c.components) {
-                    *slot += w * *v as f64;
+            let mine: Vec<(f64, &RolloutLoss)> = plan
+                .iter()
+                .zip(&wholes)
+                .map(|(p, whole)| (p.weight, &whole[k]))
+                .collect();
+            lambdas.push(ability_weights(
+                kd,
+                learner,
+                self.learned[k].as_ref(),
+                &mine,
+                rng,
+            )?);
+        }
+        let mut points: Vec<(String, f64)> = Vec::new();
+        let m = lambdas.first().map_or(Ok(0), |l| l.dim(0))?;
+        let mut per_learner = vec![(0f64, 0f64, 0f64, vec![0f64; m]); learners.len()];
+        let mut parts_loss: Vec<Tensor> = Vec::with_capacity(shares.len());
+        for shard in &shares {
+            let mut total: Option<Tensor> = None;
+            for (k, lambda) in lambdas.iter().enumerate() {
+                let (loss_sum, kd_sum, ce_sum, components) = &mut per_learner[k];
+                let mut loss: Option<Tensor> = None;
+                for (planned, of_rollout) in plan.iter().zip(shard) {
+                    let Some(r) = &of_rollout[k] else { continue };
+                    let w = planned.weight;
+                    let ones = Tensor::ones(1, DType::F32, &dev)?;
+                    let per: Vec<(Ability, Tensor)> = r
+                        .abilities
+                        .iter()
+                        .map(|(a, t)| Ok((*a, t.reshape(1)?)))
+                        .collect::<candle::Result<_>>()?;
+                    let c = combine(&per, lambda, &ones, &r.ce, kd.alpha)?;
+                    let term = (&c.total * w)?;
+                    loss = Some(match loss {
+                        Some(l) => (l + term)?,
+                        None => term,
+                    });
+                    *kd_sum += w * c.kd as f64;
+                    *ce_sum += w * c.ce as f64;
+                    for (slot, (_, v)) in components.iter_mut().zip(&c.components) {
+                        *slot += w * *v as f64;
+                    }
                 }
+                let Some(loss) = loss else { continue };
+                *loss_sum += loss.to_scalar::<f32>()? as f64;
+                total = Some(match total {
+                    Some(t) => (t + loss)?,
+                    None => loss,
+                });
             }
-            let loss = loss.expect("at least one rollout");
-            points.push((learner.key("loss"), loss.to_scalar::<f32>()? as f64));
-            points.push((learner.key("ce"), ce_sum));
-            points.push((learner.key("kd"), kd_sum));
-            let weight_sum: f64 = mine.iter().map(|(w, _)| w).sum();
+            parts_loss.extend(total);
+        }
+        let mut total_loss = 0f64;
+        for part in &parts_loss {
+            total_loss += part.to_scalar::<f32>()? as f64;
+        }
+        for (k, learner) in learners.iter().enumerate() {
+            let (loss, kd_sum, ce_sum, components) = &per_learner[k];
+            points.push((learner.key("loss"), *loss));
+            points.push((learner.key("ce"), *ce_sum));
+            points.push((learner.key("kd"), *kd_sum));
+            let (mut gamma, mut weight_sum) = (0f64, 0f64);
+            for (planned, whole) in plan.iter().zip(&wholes) {
+                gamma += planned.weight * whole[k].mean_gamma;
+                weight_sum += planned.weight;
+            }
             points.push((learner.key("gamma"), gamma / weight_sum.max(1e-12)));
-            let lambda = lambda.to_vec1::<f32>()?;
-            for (i, (ability, _)) in mine[0].1.abilities.iter().enumerate() {
+            let lambda = lambdas[k].to_vec1::<f32>()?;
+            for (i, (ability, _)) in wholes[0][k].abilities.iter().enumerate() {
                 points.push((
                     learner.key(&format!("kd/{}", ability.name())),
                     components[i],
@@ -245,16 +359,21 @@ impl StageStep for KdStep<'_> {
                     lambda[i] as f64,
                 ));
             }
-            total = Some(match total {
-                Some(t) => (t + loss)?,
-                None => loss,
-            });
         }
-        let total = total.expect("at least one learner");
-        points.push(("loss".to_string(), total.to_scalar::<f32>()? as f64));
-        // The learners' graphs meet only through detached tensors, so one backward pass gives
-        // each optimizer exactly its own model's gradients.
-        Ok((total.backward()?, points))
+        points.push(("loss".to_string(), total_loss));
+        // The learners' graphs meet only through detached tensors, so one backward pass per
+        // shard gives each optimizer exactly its own model's gradients.
+        let stores = parallel_map(&parts_loss, |_, loss| loss.backward())
+            .into_iter()
+            .collect::<candle::Result<Vec<_>>>()?;
+        let mut vars: Vec<Var> = Vec::new();
+        for learner in learners {
+            vars.extend(learner.vars.iter().cloned());
+            if let Some(aux) = &learner.aux {
+                vars.extend(named_vars(aux).into_iter().map(|(_, v)| v));
+            }
+        }
+        Ok((sum_grads(stores, &vars)?, points))
     }
 }
 

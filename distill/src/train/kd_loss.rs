@@ -24,7 +24,8 @@ pub struct KdAccumulator<'a> {
     gamma_sum: f64,
 }
 
-/// A finished rollout's means.
+/// A finished rollout's means (or one shard's share of them, [`RolloutSums::share`]).
+#[derive(Clone)]
 pub struct RolloutLoss {
     /// Per enabled ability, mean_n(γ_n·L_{i,n}) as a scalar with gradient.
     pub abilities: Vec<(Ability, Tensor)>,
@@ -32,6 +33,23 @@ pub struct RolloutLoss {
     pub ce: Tensor,
     /// Mean γ over decisions.
     pub mean_gamma: f64,
+}
+
+impl RolloutLoss {
+    /// The sum of two shards' shares of one rollout (their `mean_gamma` is the whole's).
+    pub fn plus(&self, other: &RolloutLoss) -> Result<RolloutLoss> {
+        let abilities = self
+            .abilities
+            .iter()
+            .zip(&other.abilities)
+            .map(|((a, x), (_, y))| Ok((*a, (x + y)?)))
+            .collect::<Result<_>>()?;
+        Ok(RolloutLoss {
+            abilities,
+            ce: (&self.ce + &other.ce)?,
+            mean_gamma: self.mean_gamma,
+        })
+    }
 }
 
 fn add(acc: &mut Option<Tensor>, t: Tensor) -> Result<()> {
@@ -94,20 +112,80 @@ impl<'a> KdAccumulator<'a> {
 
     /// The means; `None` when the rollout made no decision.
     pub fn finish(self) -> Result<Option<RolloutLoss>> {
-        let Some(ce) = self.ce else {
+        let sums = self.into_sums();
+        sums.share(&RolloutCounts::of([&sums]))
+    }
+
+    /// The running sums as they stand, to be combined with other shards' of the same rollout.
+    pub fn into_sums(self) -> RolloutSums {
+        RolloutSums {
+            abilities: self.abilities,
+            ce: self.ce,
+            decisions: self.decisions,
+            gamma_sum: self.gamma_sum,
+        }
+    }
+}
+
+/// One shard's sums over its part of a rollout's batch.
+pub struct RolloutSums {
+    abilities: Vec<(Ability, Option<Tensor>, usize)>,
+    ce: Option<Tensor>,
+    decisions: usize,
+    gamma_sum: f64,
+}
+
+/// The counts of a whole rollout over all its shards: what its means divide by.
+pub struct RolloutCounts {
+    abilities: Vec<usize>,
+    decisions: usize,
+    gamma_sum: f64,
+}
+
+impl RolloutCounts {
+    /// The counts of the rollout whose shards are `parts` (all of one learner's accumulators).
+    pub fn of<'s>(parts: impl IntoIterator<Item = &'s RolloutSums>) -> Self {
+        let mut whole = RolloutCounts {
+            abilities: Vec::new(),
+            decisions: 0,
+            gamma_sum: 0.0,
+        };
+        for part in parts {
+            whole.abilities.resize(part.abilities.len(), 0);
+            for (slot, (_, _, n)) in whole.abilities.iter_mut().zip(&part.abilities) {
+                *slot += n;
+            }
+            whole.decisions += part.decisions;
+            whole.gamma_sum += part.gamma_sum;
+        }
+        whole
+    }
+}
+
+impl RolloutSums {
+    /// This shard's share of the whole rollout's means: its sums over the whole's counts, so
+    /// that the shares of all shards add up to the means (every term of the student loss is
+    /// linear in them). `None` when the shard made no decision. `mean_gamma` is the whole's.
+    pub fn share(&self, whole: &RolloutCounts) -> Result<Option<RolloutLoss>> {
+        let Some(ce) = &self.ce else {
             return Ok(None);
         };
-        let n = self.decisions.max(1) as f64;
         let mut abilities = Vec::with_capacity(self.abilities.len());
-        for (ability, sum, count) in self.abilities {
-            if let Some(sum) = sum {
-                abilities.push((ability, (sum / count.max(1) as f64)?));
-            }
+        for ((ability, sum, _), count) in self.abilities.iter().zip(&whole.abilities) {
+            // N.B. a shard without a term another shard has adds nothing to its mean, but
+            // keeps its place, so every share lists the same abilities.
+            let share = match sum {
+                Some(sum) => (sum / (*count).max(1) as f64)?,
+                None if *count > 0 => ce.zeros_like()?,
+                None => continue,
+            };
+            abilities.push((*ability, share));
         }
+        let n = whole.decisions.max(1) as f64;
         Ok(Some(RolloutLoss {
             abilities,
             ce: (ce / n)?,
-            mean_gamma: self.gamma_sum / n,
+            mean_gamma: whole.gamma_sum / n,
         }))
     }
 }
@@ -216,5 +294,59 @@ mod tests {
         }
         // No decision, no loss.
         assert!(KdAccumulator::new(&cfg, &proj).finish().unwrap().is_none());
+    }
+
+    /// Two shards' shares add up to the means of the whole rollout: each term over the whole
+    /// batch's count, γ's mean the whole's.
+    #[test]
+    fn shard_shares_add_up_to_the_whole_means() {
+        let mut cfg = KdConfig::default();
+        cfg.abilities.visual = false;
+        cfg.kinds.feat = false;
+        cfg.beta = 0.7;
+        let proj = KdProjections::new(
+            candle_nn::VarBuilder::zeros(candle::DType::F32, &Device::Cpu),
+            &[],
+            4,
+            4,
+        )
+        .unwrap();
+        let ln3 = 3f32.ln();
+        let (me_a, partner_a) = (
+            output(2, [1.0, 0.0, 0.0, 1.0], [0.0, 0.0]),
+            output(2, [0.5; 4], [ln3, 0.0]),
+        );
+        let (me_b, partner_b) = (
+            output(1, [1.0, 0.0, 1.0, 0.0], [0.2, -0.1]),
+            output(1, [0.0, 1.0, 0.0, 1.0], [0.0, ln3]),
+        );
+        let (targets_a, targets_b) = (
+            Tensor::new(&[0u32, 1], &Device::Cpu).unwrap(),
+            Tensor::new(&[0u32], &Device::Cpu).unwrap(),
+        );
+        let mut whole = KdAccumulator::new(&cfg, &proj);
+        whole.add_step(0, &me_a, &partner_a, &targets_a).unwrap();
+        whole.add_step(0, &me_b, &partner_b, &targets_b).unwrap();
+        let whole = whole.finish().unwrap().unwrap();
+        let mut a = KdAccumulator::new(&cfg, &proj);
+        a.add_step(0, &me_a, &partner_a, &targets_a).unwrap();
+        let mut b = KdAccumulator::new(&cfg, &proj);
+        b.add_step(0, &me_b, &partner_b, &targets_b).unwrap();
+        let (a, b) = (a.into_sums(), b.into_sums());
+        let counts = RolloutCounts::of([&a, &b]);
+        let (a, b) = (
+            a.share(&counts).unwrap().unwrap(),
+            b.share(&counts).unwrap().unwrap(),
+        );
+        assert_eq!(whole.abilities.len(), 4);
+        for ((w, x), y) in whole.abilities.iter().zip(&a.abilities).zip(&b.abilities) {
+            assert_eq!((w.0, x.0), (y.0, y.0));
+            let (w, sum) = (scalar(&w.1), scalar(&x.1) + scalar(&y.1));
+            assert!((w - sum).abs() < 1e-6, "{:?}: {w} vs {sum}", x.0);
+        }
+        let ce = scalar(&a.ce) + scalar(&b.ce);
+        assert!((scalar(&whole.ce) - ce).abs() < 1e-6);
+        assert!((whole.mean_gamma - a.mean_gamma).abs() < 1e-9);
+        assert!((whole.mean_gamma - b.mean_gamma).abs() < 1e-9);
     }
 }
