@@ -51,14 +51,16 @@ pub(crate) async fn standing(
     worker_id: &str,
     now: i64,
 ) -> StoreResult<Standing> {
-    let row = sqlx::query_as::<_, LeaseState>(
-        "SELECT l.status, l.expires_at, l.stage_id, l.attempt, l.worker_id, s.chain_id,
-                s.status AS stage_status, c.status AS chain_status, s.teacher, s.student,
-                s.current_lease
-         FROM leases l JOIN stages s ON s.id = l.stage_id JOIN chains c ON c.id = s.chain_id
-         WHERE l.id = ?1",
+    let row = sqlx::query_as!(
+        LeaseState,
+        r#"SELECT l.status AS "status: LeaseStatus", l.expires_at, l.stage_id, l.attempt,
+                  l.worker_id, s.chain_id, s.status AS "stage_status: StageStatus",
+                  c.status AS "chain_status: ChainStatus", s.teacher, s.student,
+                  s.current_lease
+           FROM leases l JOIN stages s ON s.id = l.stage_id JOIN chains c ON c.id = s.chain_id
+           WHERE l.id = ?1"#,
+        lease_id
     )
-    .bind(lease_id)
     .fetch_optional(&mut *conn)
     .await?;
     let row = row.ok_or_else(|| StoreError::not_found("lease", lease_id))?;
@@ -293,7 +295,6 @@ pub(crate) struct NewRow<'a> {
     pub iteration: Option<i64>,
 }
 
-#[derive(sqlx::FromRow)]
 struct LeaseState {
     status: LeaseStatus,
     expires_at: i64,

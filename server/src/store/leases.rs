@@ -445,12 +445,13 @@ impl Store {
         if !self.stage_exists(stage_id).await? {
             return Err(StoreError::not_found("stage", stage_id));
         }
-        Ok(sqlx::query_as::<_, LeaseRecord>(
-            "SELECT id, attempt, worker_id, status, granted_at, expires_at, ended_at, reason,
-                    resumed_from
-             FROM leases WHERE stage_id = ?1 ORDER BY attempt",
+        Ok(sqlx::query_as!(
+            LeaseRecord,
+            r#"SELECT id, attempt, worker_id, status AS "status: LeaseStatus", granted_at,
+                      expires_at, ended_at, reason, resumed_from
+               FROM leases WHERE stage_id = ?1 ORDER BY attempt"#,
+            stage_id
         )
-        .bind(stage_id)
         .fetch_all(&self.pool)
         .await?)
     }
