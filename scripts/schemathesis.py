@@ -7,7 +7,8 @@ runs `schemathesis run` against `/api/openapi.json` once per token. A run fails 
 status code the document does not list for the operation, or a response that does not match
 its schema. Exits non-zero when any run failed; prints the test cases each token sent.
 
-Builds nothing: pass the `icod` binary (default `target/debug/icod`, what `cargo test` builds).
+Builds nothing: pass the `icod` binary (default `target/debug/icod`, what `cargo build` builds;
+`cargo test --workspace` builds the same program as `target/debug/icod-under-test`).
 
     scripts/schemathesis.py [--icod target/debug/icod] [--max-examples 30] [--seed 1]
 """
