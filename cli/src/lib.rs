@@ -1,4 +1,4 @@
-//! `icod`: one binary, many roles. Every subcommand listed here works; nothing is a placeholder.
+//! `icod`: one binary, many roles, one subcommand each.
 //!
 //! The command line lives in this library so that the binary (`src/main.rs`) and the
 //! process-level tests' copy of it (the `icod-tests` package) run the same program.

@@ -249,33 +249,47 @@ impl StageStep for KdStep<'_> {
             .into_iter()
             .collect::<candle::Result<_>>()?
         };
-        // Per shard, per rollout, per learner: its share of the batch's means.
-        let mut shares: Vec<Vec<Vec<Option<RolloutLoss>>>> = (0..sums.len())
-            .map(|_| Vec::with_capacity(plan.len()))
+        // Per rollout, per learner: the whole batch's counts.
+        let counts: Vec<Vec<RolloutCounts>> = (0..plan.len())
+            .map(|r| {
+                (0..learners.len())
+                    .map(|k| RolloutCounts::of(sums.iter().map(|shard| &shard[r][k])))
+                    .collect()
+            })
             .collect();
+        // Per shard, per rollout, per learner: its share of the batch's means.
+        let shares: Vec<Vec<Vec<Option<RolloutLoss>>>> = sums
+            .iter()
+            .map(|shard| {
+                shard
+                    .iter()
+                    .zip(&counts)
+                    .map(|(of_rollout, whole)| {
+                        of_rollout
+                            .iter()
+                            .zip(whole)
+                            .map(|(part, whole)| part.share(whole))
+                            .collect::<candle::Result<Vec<_>>>()
+                    })
+                    .collect::<candle::Result<Vec<_>>>()
+            })
+            .collect::<candle::Result<_>>()?;
+        // Per rollout, per learner: the batch's means, the shards' shares added in shard order.
         let mut wholes: Vec<Vec<RolloutLoss>> = Vec::with_capacity(plan.len());
         for r in 0..plan.len() {
-            let mut whole_r = Vec::with_capacity(learners.len());
-            let mut shares_r: Vec<Vec<Option<RolloutLoss>>> = vec![vec![]; sums.len()];
+            let mut of_rollout = Vec::with_capacity(learners.len());
             for k in 0..learners.len() {
-                let counts = RolloutCounts::of(sums.iter().map(|shard| &shard[r][k]));
                 let mut whole: Option<RolloutLoss> = None;
-                for (s, shard) in sums.iter().enumerate() {
-                    let share = shard[r][k].share(&counts)?;
-                    if let Some(share) = &share {
-                        whole = Some(match whole {
-                            Some(w) => w.plus(share)?,
-                            None => share.clone(),
-                        });
-                    }
-                    shares_r[s].push(share);
+                for share in shares.iter().filter_map(|shard| shard[r][k].as_ref()) {
+                    whole = Some(match whole {
+                        Some(w) => w.plus(share)?,
+                        None => share.clone(),
+                    });
                 }
-                whole_r.push(whole.ok_or_else(|| anyhow::anyhow!("a rollout made no decision"))?);
+                of_rollout
+                    .push(whole.ok_or_else(|| anyhow::anyhow!("a rollout made no decision"))?);
             }
-            for (s, shard_shares) in shares_r.into_iter().enumerate() {
-                shares[s].push(shard_shares);
-            }
-            wholes.push(whole_r);
+            wholes.push(of_rollout);
         }
 
         // λ per learner over the whole batch, then each shard's part of the losses.
