@@ -168,7 +168,12 @@ pub struct StageSettings {
     pub iterations: usize,
     pub batch_size: usize,
     pub lr: f64,
+    /// Linear warm-up from 0 to `lr` over this many iterations.
     pub warmup_steps: usize,
+    /// After the warm-up: `constant` (GOAT's released R2R run), or `cosine`, a cosine decay to
+    /// lr/10 at the last iteration (VLN-MAGIC's distillation script, with 2000 warm-up steps).
+    #[serde(skip_serializing_if = "LrSchedule::is_default")]
+    pub lr_schedule: LrSchedule,
     pub weight_decay: f64,
     /// Global gradient-norm clip.
     pub max_grad_norm: f64,
@@ -206,6 +211,44 @@ pub struct StageSettings {
     /// Write a resume checkpoint every this many iterations (0 = only when stopped).
     pub resume_every: usize,
     pub seed: u64,
+    /// What a stage picks its best checkpoint by (on val_unseen, else val_seen). The paper
+    /// selects R2R models by SR + SPL and RxR models by SR + sDTW (Table 6); an RxR chain sets
+    /// `select_by = "sr+sdtw"` in each stage's table.
+    #[serde(skip_serializing_if = "SelectionMetric::is_default")]
+    pub select_by: SelectionMetric,
+}
+
+/// The learning rate after the warm-up.
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "kebab-case")]
+pub enum LrSchedule {
+    #[default]
+    Constant,
+    Cosine,
+}
+
+impl LrSchedule {
+    fn is_default(&self) -> bool {
+        *self == Self::default()
+    }
+}
+
+/// The validation score a stage ranks its checkpoints by.
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq, Serialize, Deserialize)]
+pub enum SelectionMetric {
+    /// Success rate plus SPL: R2R's rule (the paper's Sec. 5, DUET's and GOAT's scripts).
+    #[default]
+    #[serde(rename = "sr+spl")]
+    SrSpl,
+    /// Success rate plus sDTW: RxR's rule (Table 6 reports RxR by SR, nDTW and sDTW).
+    #[serde(rename = "sr+sdtw")]
+    SrSdtw,
+}
+
+impl SelectionMetric {
+    fn is_default(&self) -> bool {
+        *self == Self::default()
+    }
 }
 
 impl Default for StageSettings {
@@ -215,6 +258,7 @@ impl Default for StageSettings {
             batch_size: 16,
             lr: 1e-3,
             warmup_steps: 20,
+            lr_schedule: LrSchedule::Constant,
             weight_decay: 0.01,
             max_grad_norm: 40.0,
             teacher_forcing_weight: 0.2,
@@ -229,6 +273,7 @@ impl Default for StageSettings {
             eval_episodes: 0,
             resume_every: 50,
             seed: 0,
+            select_by: SelectionMetric::SrSpl,
         }
     }
 }
@@ -345,6 +390,7 @@ impl ChainSpec {
                 .into_config()
                 .map_err(|e| err(format!("models.{name}.{}", e.field()), e.to_string()))?;
         }
+        self.check_one_text_length()?;
         self.s1.validate("s1")?;
         self.s2.validate("s2")?;
         self.s3.validate("s3")?;
@@ -355,6 +401,37 @@ impl ChainSpec {
         self.kd
             .validate()
             .map_err(|e| err(format!("kd.{}", e.field()), e.reason.clone()))
+    }
+
+    /// Every model of the chain reads the instructions cut to one length: a teacher and its
+    /// student see the same token sequence, and MAKD compares their text attention maps token
+    /// by token (Sec. 4.1), so two lengths fail inside S2 with a shape error. Refused here, with
+    /// the field that differs from the chain's first model.
+    fn check_one_text_length(&self) -> Result<(), SpecError> {
+        let length = |name: &String| {
+            self.models[name]
+                .clone()
+                .into_config()
+                .map(|c| c.max_text_len)
+                .map_err(|e| err(format!("models.{name}.{}", e.field()), e.to_string()))
+        };
+        let Some(first) = self.chain.first() else {
+            return Ok(());
+        };
+        let expected = length(first)?;
+        for name in &self.chain[1..] {
+            let got = length(name)?;
+            if got != expected {
+                return Err(err(
+                    format!("models.{name}.max_text_len"),
+                    format!(
+                        "is {got} but models.{first}.max_text_len is {expected}: the models of a \
+                         chain must read instructions of one length (set max_text_len on both)"
+                    ),
+                ));
+            }
+        }
+        Ok(())
     }
 
     /// The settings a stage of `kind` runs with.

@@ -91,6 +91,122 @@ fn every_config_in_the_repository_is_a_valid_spec() {
     }
 }
 
+fn repository_config(path: &str) -> ChainSpec {
+    let file = std::path::Path::new(env!("CARGO_MANIFEST_DIR"))
+        .join("../configs")
+        .join(path);
+    let text = std::fs::read_to_string(&file).unwrap_or_else(|e| panic!("{path}: {e}"));
+    ChainSpec::from_toml(&text).unwrap_or_else(|e| panic!("{path}: {e}"))
+}
+
+/// MAGIC's Table 4 (tab:MAKD_ablation), copied from the paper: row #i transfers the knowledge of
+/// the ticked abilities, in the paper's column order T, V, L, G, B.
+const PAPER_TABLE4: [(&str, [bool; 5]); 11] = [
+    ("all", [true, true, true, true, true]),
+    ("without-text", [false, true, true, true, true]),
+    ("without-visual", [true, false, true, true, true]),
+    ("without-local", [true, true, false, true, true]),
+    ("without-global", [true, true, true, false, true]),
+    ("without-decision", [true, true, true, true, false]),
+    ("only-text", [true, false, false, false, false]),
+    ("only-visual", [false, true, false, false, false]),
+    ("local-and-global", [false, false, true, true, false]),
+    ("only-decision", [false, false, false, false, true]),
+    ("none", [false, false, false, false, false]),
+];
+
+#[test]
+fn the_table4_files_are_the_papers_eleven_rows() {
+    for (i, (label, row)) in PAPER_TABLE4.iter().enumerate() {
+        let path = format!("ablations/table4-{:02}-{label}.toml", i + 1);
+        let spec = repository_config(&path);
+        let switched = crate::kd::Ability::ALL.map(|a| spec.kd.abilities.get(a));
+        assert_eq!(&switched, row, "{path} is not the paper's row #{}", i + 1);
+        assert_eq!(spec.kd.kinds, crate::kd::KindSwitches::default(), "{path}");
+    }
+    let dir = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("../configs/ablations");
+    let table4_files = std::fs::read_dir(dir)
+        .unwrap()
+        .filter(|e| {
+            let name = e.as_ref().unwrap().file_name();
+            name.to_string_lossy().starts_with("table4-")
+        })
+        .count();
+    assert_eq!(table4_files, 11, "only the paper's rows are named table4-*");
+}
+
+#[test]
+fn every_ablation_is_the_demo_outside_its_name_chain_and_kd() {
+    let demo = repository_config("demo.toml");
+    let dir = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("../configs/ablations");
+    for entry in std::fs::read_dir(dir).unwrap() {
+        let name = entry.unwrap().file_name().to_string_lossy().into_owned();
+        let mut spec = repository_config(&format!("ablations/{name}"));
+        assert_eq!(spec.name, name.trim_end_matches(".toml"));
+        assert_eq!(
+            spec.chain,
+            ["L", "B"],
+            "{name}: an ablation stops at S2's student"
+        );
+        spec.name = demo.name.clone();
+        spec.chain = demo.chain.clone();
+        spec.kd = demo.kd.clone();
+        assert_eq!(
+            spec, demo,
+            "{name} differs from configs/demo.toml outside [kd]: run scripts/ablations.py"
+        );
+    }
+}
+
+#[test]
+fn models_of_one_chain_with_two_text_lengths_are_refused_naming_the_field() {
+    let spec = DEMO.replace(
+        "[models.M]\npreset = \"tiny-m\"",
+        "[models.M]\npreset = \"tiny-m\"\nmax_text_len = 64",
+    );
+    let e = ChainSpec::from_toml(&spec).unwrap_err();
+    assert_eq!(e.field, "models.M.max_text_len", "{e}");
+    assert!(
+        e.message.contains("is 64 but models.L.max_text_len is 128"),
+        "{e}"
+    );
+    let all = DEMO.replace("preset = \"tiny-", "max_text_len = 64\npreset = \"tiny-");
+    let spec = ChainSpec::from_toml(&all).unwrap();
+    assert!(spec
+        .chain
+        .iter()
+        .all(|m| spec.models[m].max_text_len == Some(64)));
+}
+
+#[test]
+fn stages_select_by_sr_plus_spl_unless_told_sr_plus_sdtw() {
+    let spec = ChainSpec::from_toml(DEMO).unwrap();
+    assert_eq!(spec.s1.select_by, SelectionMetric::SrSpl);
+    let json = serde_json::to_string(&spec.s1).unwrap();
+    assert!(
+        !json.contains("select_by"),
+        "the default leaves stored settings as they were"
+    );
+    let rxr = ChainSpec::from_toml(&DEMO.replace(
+        "iterations = 10",
+        "iterations = 10\nselect_by = \"sr+sdtw\"",
+    ))
+    .unwrap();
+    assert_eq!(rxr.s1.select_by, SelectionMetric::SrSdtw);
+    assert_eq!(rxr.s2.select_by, SelectionMetric::SrSpl, "set per stage");
+    let back: StageSettings =
+        serde_json::from_str(&serde_json::to_string(&rxr.s1).unwrap()).unwrap();
+    assert_eq!(back, rxr.s1);
+    let e = ChainSpec::from_toml(
+        &DEMO.replace("iterations = 10", "iterations = 10\nselect_by = \"spl\""),
+    )
+    .unwrap_err();
+    assert!(
+        e.message.contains("sr+spl") && e.message.contains("sr+sdtw"),
+        "{e}"
+    );
+}
+
 #[test]
 fn the_stage_cache_is_on_unless_the_spec_turns_it_off() {
     assert!(ChainSpec::from_toml(DEMO).unwrap().cache);

@@ -14,6 +14,11 @@ use std::cell::RefCell;
 use std::collections::HashMap;
 
 use candle::{backprop::GradStore, CpuStorage, InplaceOp2, Layout, Result, Tensor, Var};
+pub use icod_api::spec::LrSchedule;
+
+/// Where [`LrSchedule::Cosine`] ends, as a share of the peak rate (VLN-MAGIC: `eta_min =
+/// lr * 0.1`).
+const COSINE_FLOOR: f64 = 0.1;
 
 /// Hyperparameters of [`AdamW`].
 #[derive(Debug, Clone, Copy, PartialEq)]
@@ -25,6 +30,10 @@ pub struct AdamWConfig {
     pub weight_decay: f64,
     /// Linear warmup from 0 to `lr` over this many steps (0 = none).
     pub warmup_steps: usize,
+    /// After the warmup: constant, or a cosine decay to a tenth of `lr` at `total_steps`.
+    pub schedule: LrSchedule,
+    /// The run's length, where a decaying schedule ends.
+    pub total_steps: usize,
     /// Global gradient-norm clip (the paper's training clips at 40); `None` = no clipping.
     pub max_grad_norm: Option<f64>,
 }
@@ -36,6 +45,8 @@ impl AdamWConfig {
             lr: settings.lr,
             weight_decay: settings.weight_decay,
             warmup_steps: settings.warmup_steps,
+            schedule: settings.lr_schedule,
+            total_steps: settings.iterations,
             max_grad_norm: Some(settings.max_grad_norm),
             ..Default::default()
         }
@@ -51,6 +62,8 @@ impl Default for AdamWConfig {
             eps: 1e-8,
             weight_decay: 0.01,
             warmup_steps: 0,
+            schedule: LrSchedule::Constant,
+            total_steps: 0,
             max_grad_norm: Some(40.0),
         }
     }
@@ -120,11 +133,20 @@ impl AdamW {
 
     /// The learning rate of the next step.
     pub fn current_lr(&self) -> f64 {
-        let w = self.cfg.warmup_steps;
-        if w == 0 || self.step >= w {
-            self.cfg.lr
-        } else {
-            self.cfg.lr * (self.step + 1) as f64 / w as f64
+        let (lr, w) = (self.cfg.lr, self.cfg.warmup_steps);
+        if self.step < w {
+            return lr * (self.step + 1) as f64 / w as f64;
+        }
+        match self.cfg.schedule {
+            LrSchedule::Constant => lr,
+            LrSchedule::Cosine => {
+                // PyTorch's CosineAnnealingLR after the warmup, as VLN-MAGIC's scripts use it:
+                // η_min + (η − η_min)·(1 + cos(π·t/T))/2 with η_min = η/10, T = total − warmup.
+                let span = self.cfg.total_steps.saturating_sub(w).max(1);
+                let t = (self.step - w).min(span) as f64 / span as f64;
+                let floor = lr * COSINE_FLOOR;
+                floor + (lr - floor) * 0.5 * (1.0 + (std::f64::consts::PI * t).cos())
+            }
         }
     }
 
@@ -477,6 +499,40 @@ mod tests {
             lrs.push(opt.backward_step(&loss).unwrap().lr);
         }
         assert_eq!(lrs, [0.25, 0.5, 0.75, 1.0, 1.0, 1.0]);
+    }
+
+    /// Warmup over 2 steps, then cosine from 1 to 0.1 over the remaining 4: at t/T = 0, ¼, ½,
+    /// ¾ and 1 the rate is 0.1 + 0.45·(1 + cos πt/T).
+    #[test]
+    fn cosine_decays_to_a_tenth_after_the_warmup() {
+        let w = var(&[0.0], &[1]);
+        let cfg = AdamWConfig {
+            lr: 1.0,
+            warmup_steps: 2,
+            schedule: LrSchedule::Cosine,
+            total_steps: 6,
+            ..Default::default()
+        };
+        let mut opt = AdamW::new(vec![("w".into(), w.clone())], cfg).unwrap();
+        let mut lrs = vec![];
+        for _ in 0..8 {
+            let loss = w.as_tensor().sum_all().unwrap();
+            lrs.push(opt.backward_step(&loss).unwrap().lr);
+        }
+        let half_sqrt2 = std::f64::consts::FRAC_1_SQRT_2;
+        let want = [
+            0.5,
+            1.0,
+            1.0,
+            0.1 + 0.45 * (1.0 + half_sqrt2),
+            0.55,
+            0.1 + 0.45 * (1.0 - half_sqrt2),
+            0.1,
+            0.1,
+        ];
+        for (got, want) in lrs.iter().zip(want) {
+            assert!((got - want).abs() < 1e-12, "{lrs:?}");
+        }
     }
 
     /// A loss whose gradient changes in size from step to step, so Adam's moments matter.

@@ -26,7 +26,7 @@ use super::validation::{selection_score, summary_points, validate_splits, Valida
 use crate::env::{Dataset, Episode};
 use crate::model::{Agent, AgentConfig};
 use icod_api::metric::MetricKey;
-use icod_api::spec::StageSettings;
+use icod_api::spec::{SelectionMetric, StageSettings};
 
 /// The variables of a VarMap with their names.
 pub fn named_vars(varmap: &VarMap) -> Vec<(String, Var)> {
@@ -111,22 +111,25 @@ pub(crate) struct Best {
     /// The iteration it was validated at (0 = the model as it entered the stage).
     pub step: Option<usize>,
     pub eval: Validation,
+    /// The stage's `select_by`.
+    pub metric: SelectionMetric,
 }
 
 impl Best {
     /// The model as it entered the stage, validated: a stage never hands on a model worse than
     /// the one it received. 0 when nothing was validated, so that model then stays the best.
-    pub fn entering(before: &Validation) -> Self {
+    pub fn entering(before: &Validation, metric: SelectionMetric) -> Self {
         Best {
-            score: Some(selection_score(before).unwrap_or(0.0)),
+            score: Some(selection_score(before, metric).unwrap_or(0.0)),
             step: Some(0),
             eval: before.clone(),
+            metric,
         }
     }
 
     /// Records `eval` at `step` if it scores higher than the best so far; whether it did.
     fn offer(&mut self, step: usize, eval: &Validation) -> bool {
-        let Some(score) = selection_score(eval) else {
+        let Some(score) = selection_score(eval, self.metric) else {
             return false;
         };
         if self.score.is_some_and(|b| score <= b) {
@@ -136,6 +139,7 @@ impl Best {
             score: Some(score),
             step: Some(step),
             eval: eval.clone(),
+            metric: self.metric,
         };
         true
     }
@@ -198,7 +202,14 @@ impl Learner {
             optimized.extend(named_vars(aux));
         }
         let optimizer = AdamW::new(optimized, AdamWConfig::from_stage(settings))?;
-        let best = init.before.as_ref().map(Best::entering).unwrap_or_default();
+        let metric = settings.select_by;
+        let best = match &init.before {
+            Some(before) => Best::entering(before, metric),
+            None => Best {
+                metric,
+                ..Best::default()
+            },
+        };
         Ok(Learner {
             index: init.index,
             best_path: dir.checkpoint(&init.name, CheckpointKind::Best),
@@ -273,6 +284,7 @@ impl Learner {
             score: r.state.best_score.or(self.best.score),
             step: r.state.best_step,
             eval: r.state.best_eval.clone(),
+            metric: self.best.metric,
         };
         if self.best.step.is_some() && !self.best_path.is_file() {
             // The best checkpoint the resume record names is not here (an upload of it that
@@ -280,7 +292,10 @@ impl Learner {
             // The next validation writes a new best.
             tracing::warn!(file = %self.best_path.display(), step = ?self.best.step,
                            "resuming without the recorded best checkpoint; keeping the next best");
-            self.best = Best::default();
+            self.best = Best {
+                metric: self.best.metric,
+                ..Best::default()
+            };
         }
         Ok(r.state)
     }
@@ -524,12 +539,12 @@ mod tests {
     #[test]
     fn a_model_entering_validated_is_the_best_until_beaten() {
         let before = eval("val_seen", 0.5, 0.25);
-        let mut best = Best::entering(&before);
+        let mut best = Best::entering(&before, SelectionMetric::SrSpl);
         assert_eq!((best.score, best.step), (Some(0.75), Some(0)));
         assert!(!best.offer(1, &eval("val_seen", 0.5, 0.125)));
         assert!(best.offer(2, &eval("val_seen", 0.5, 0.5)));
         // Entering without any validation split: 0, so any later positive score wins.
-        let best = Best::entering(&Vec::new());
+        let best = Best::entering(&Vec::new(), SelectionMetric::SrSpl);
         assert_eq!(best.score, Some(0.0));
     }
 }

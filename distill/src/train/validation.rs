@@ -2,6 +2,7 @@
 //! (issue 16: S1 had looked at val_unseen only while S2–S4 fell back to val_seen).
 
 use icod_api::metric::MetricKey;
+use icod_api::spec::SelectionMetric;
 use rand::SeedableRng;
 use rand_chacha::ChaCha8Rng;
 
@@ -103,14 +104,17 @@ pub fn validate_splits(
     Ok(out)
 }
 
-/// What a stage ranks its checkpoints by: SR + SPL on val_unseen, the split R2R results are
-/// reported on (the paper's Sec. 5), or on val_seen when the dataset has no val_unseen;
-/// `None` when neither was validated. The same for S1 and S2–S4.
-pub fn selection_score(eval: &[(String, Summary)]) -> Option<f64> {
+/// What a stage ranks its checkpoints by: `metric` (SR + SPL for R2R, SR + sDTW for RxR) on
+/// val_unseen, the split results are reported on (the paper's Sec. 5), or on val_seen when the
+/// dataset has no val_unseen; `None` when neither was validated. The same for S1 and S2–S4.
+pub fn selection_score(eval: &[(String, Summary)], metric: SelectionMetric) -> Option<f64> {
     let pick = |name: &str| eval.iter().find(|(s, _)| s == name).map(|(_, s)| s);
     pick("val_unseen")
         .or_else(|| pick("val_seen"))
-        .map(|s| s.sr + s.spl)
+        .map(|s| match metric {
+            SelectionMetric::SrSpl => s.sr + s.spl,
+            SelectionMetric::SrSdtw => s.sr + s.sdtw,
+        })
 }
 
 #[cfg(test)]
@@ -137,15 +141,29 @@ pub(crate) mod tests {
             ("val_seen".to_string(), summary(0.9, 0.8)),
             ("val_unseen".to_string(), summary(0.25, 0.5)),
         ];
-        assert_eq!(selection_score(&both), Some(0.75));
+        let r2r = SelectionMetric::SrSpl;
+        assert_eq!(selection_score(&both, r2r), Some(0.75));
         let seen_only = vec![("val_seen".to_string(), summary(0.5, 0.125))];
-        assert_eq!(selection_score(&seen_only), Some(0.625));
-        assert_eq!(selection_score(&[]), None);
+        assert_eq!(selection_score(&seen_only, r2r), Some(0.625));
+        assert_eq!(selection_score(&[], r2r), None);
         let other = vec![("test".to_string(), summary(1.0, 1.0))];
         assert_eq!(
-            selection_score(&other),
+            selection_score(&other, r2r),
             None,
             "only validation splits count"
         );
+    }
+
+    /// RxR's rule reads sDTW where R2R's reads SPL, on the same split.
+    #[test]
+    fn rxr_selects_by_sr_plus_sdtw() {
+        let mut unseen = summary(0.25, 0.5);
+        unseen.sdtw = 0.125;
+        let eval = vec![
+            ("val_seen".to_string(), summary(0.9, 0.8)),
+            ("val_unseen".to_string(), unseen),
+        ];
+        assert_eq!(selection_score(&eval, SelectionMetric::SrSdtw), Some(0.375));
+        assert_eq!(selection_score(&eval, SelectionMetric::SrSpl), Some(0.75));
     }
 }
