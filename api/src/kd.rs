@@ -93,6 +93,31 @@ impl Default for KindSwitches {
     }
 }
 
+/// Which attention maps L_attn compares for the cross-modal (local, global) encoders.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize, Default)]
+#[serde(rename_all = "kebab-case")]
+pub enum AttentionMaps {
+    /// Self-attention and the cross-attention to the instruction, as one map (the public code
+    /// concatenates them).
+    #[default]
+    SelfAndCross,
+    /// Self-attention only (icod before issue 17).
+    SelfOnly,
+}
+
+/// How L_attn and L_feat are normalised per sample.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize, Default)]
+#[serde(rename_all = "kebab-case")]
+pub enum KdNormalisation {
+    /// The paper's Eqs. attn and feat (and the public S2 script): squared differences summed
+    /// over entries (attention also divided by the heads); samples are averaged later.
+    #[default]
+    Sum,
+    /// Averaged over the entries compared (icod before issue 17): every term is O(1) whatever
+    /// the sequence length and width, which changes what α = 0.5 balances.
+    Mean,
+}
+
 /// How the per-ability losses are weighed (Sec. 4.2 and its ablation alternatives).
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize, Default)]
 #[serde(rename_all = "kebab-case")]
@@ -125,6 +150,15 @@ pub struct KdConfig {
     pub mkrw_temperature: f64,
     /// β of MKTD; 0 turns MKTD off (γ = 1).
     pub beta: f64,
+    /// Which attention maps L_attn compares for the local and global encoders.
+    pub attn_maps: AttentionMaps,
+    /// How L_attn and L_feat are normalised.
+    pub normalisation: KdNormalisation,
+    /// Whether a rollout's weight (`teacher_forcing_weight`, `sample_weight`) also multiplies
+    /// its KD terms. `false`, the paper's L_S2 = α·KD + (1−α)·CE (Sec. 4.4) with the weights on
+    /// the imitation loss only, as the public code (VLN-MAGIC) does; `true` = icod before
+    /// issue 17, which scaled the whole rollout loss.
+    pub kd_takes_rollout_weight: bool,
 }
 
 impl Default for KdConfig {
@@ -138,6 +172,9 @@ impl Default for KdConfig {
             mkrw_k: 5.0,
             mkrw_temperature: 4.0,
             beta: 0.7,
+            attn_maps: AttentionMaps::SelfAndCross,
+            normalisation: KdNormalisation::Sum,
+            kd_takes_rollout_weight: false,
         }
     }
 }

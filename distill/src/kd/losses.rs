@@ -6,40 +6,76 @@ use rand::SeedableRng;
 use rand_chacha::ChaCha8Rng;
 use rand_distr::{Distribution, Normal};
 
-use super::KdConfig;
-use crate::model::{Ability, MetaKnowledge, MASKED_LOGIT};
+use super::{AttentionMaps, KdConfig, KdNormalisation};
+use crate::model::{Ability, AbilityKnowledge, MetaKnowledge, MASKED_LOGIT};
 
 /// Variable-name prefix of the student→teacher projections: `kd_proj.{ability}.weight|bias`.
 pub const PROJECTION_PREFIX: &str = "kd_proj";
 
-/// Per-sample MSE of the last layer's self-attention probabilities.
-///
-/// `student` is `[B, H_s, T, T]`, `teacher` `[B, H_t, T, T]`; both are cut to their first
-/// `h = min(H_s, H_t)` heads. `mask` `[B, T]` (u8, 1 = real) selects the valid query rows and key
-/// columns. Returns `[B]`: Σ_{h,q,k valid} (A_S − A_T)² / (h · n_valid²) — a mean over valid
-/// entries (0 for a sample without valid tokens). The teacher is detached.
-pub fn attention_mse(student: &Tensor, teacher: &Tensor, mask: &Tensor) -> Result<Tensor> {
+/// Per sample `[B]`: Σ over the first `h = min(H_s, H_t)` heads and the valid (query, key)
+/// pairs of (A_S − A_T)², and the number of entries summed (h · n_queries · n_keys), as f32.
+/// `student` is `[B, H_s, Q, K]`, `teacher` `[B, H_t, Q, K]`; `query_mask` `[B, Q]` and
+/// `key_mask` `[B, K]` (u8, 1 = real). The teacher is detached.
+fn attention_squares(
+    student: &Tensor,
+    teacher: &Tensor,
+    query_mask: &Tensor,
+    key_mask: &Tensor,
+) -> Result<(Tensor, Tensor, usize)> {
     let teacher = teacher.detach();
     let h = student.dim(1)?.min(teacher.dim(1)?);
     let s = student.narrow(1, 0, h)?;
     let t = teacher.narrow(1, 0, h)?.to_dtype(s.dtype())?;
-    let m = mask.to_dtype(s.dtype())?;
-    let pair = m.unsqueeze(2)?.broadcast_mul(&m.unsqueeze(1)?)?; // [B, T, T]
-    let sq = (s - t)?.sqr()?.broadcast_mul(&pair.unsqueeze(1)?)?; // [B, h, T, T]
-    let num = sq.flatten_from(1)?.sum(1)?;
-    let den = (pair.flatten_from(1)?.sum(1)? * h as f64)?.maximum(1.0)?;
-    num / den
+    let q = query_mask.to_dtype(s.dtype())?;
+    let k = key_mask.to_dtype(s.dtype())?;
+    let pair = q.unsqueeze(2)?.broadcast_mul(&k.unsqueeze(1)?)?; // [B, Q, K]
+    let sq = (s - t)?.sqr()?.broadcast_mul(&pair.unsqueeze(1)?)?; // [B, h, Q, K]
+    let sum = sq.flatten_from(1)?.sum(1)?;
+    let entries = (pair.flatten_from(1)?.sum(1)? * h as f64)?;
+    Ok((sum, entries, h))
 }
 
-/// Per-sample MSE between the projected student features `proj(student)` (`[B, T, d_s]` →
-/// `[B, T, d_t]`, i.e. FT_S·W_s + b_s) and the teacher features `[B, T, d_t]`, over the valid
-/// tokens of `mask` `[B, T]`. Returns `[B]`: Σ_{t valid, d} (·)² / (n_valid · d_t). The teacher
-/// is detached; the gradient reaches both the student features and the projection.
-pub fn feature_mse(
+/// L_attn per sample `[B]` of one encoder's last layer (Eq. attn): the squared differences of
+/// the self-attention probabilities over valid query × key pairs and, for the cross-modal
+/// encoders with [`AttentionMaps::SelfAndCross`], of the cross-attention to the instruction's
+/// valid words too (the public code concatenates the two maps). Heads are cut to
+/// `h = min(H_s, H_t)`. With [`KdNormalisation::Sum`] the squares are summed and divided by `h`
+/// (the paper's 1/(N·H)·Σ_n Σ_h, the mean over samples taken later); with
+/// [`KdNormalisation::Mean`] they are averaged over every entry compared (0 without any).
+pub fn attention_loss(
+    student: &AbilityKnowledge,
+    teacher: &AbilityKnowledge,
+    maps: AttentionMaps,
+    normalisation: KdNormalisation,
+) -> Result<Tensor> {
+    let (mut sum, mut entries, h) =
+        attention_squares(&student.attn, &teacher.attn, &student.mask, &student.mask)?;
+    if maps == AttentionMaps::SelfAndCross {
+        if let (Some(s), Some(t)) = (&student.cross_attn, &teacher.cross_attn) {
+            let (cross, cross_entries, _) =
+                attention_squares(&s.probs, &t.probs, &student.mask, &s.text_mask)?;
+            sum = (sum + cross)?;
+            entries = (entries + cross_entries)?;
+        }
+    }
+    match normalisation {
+        KdNormalisation::Sum => sum / h as f64,
+        KdNormalisation::Mean => sum / entries.maximum(1.0)?,
+    }
+}
+
+/// L_feat per sample `[B]` (Eq. feat): the squared differences between the projected student
+/// features `proj(student)` (`[B, T, d_s]` → `[B, T, d_t]`, i.e. FT_S·W_s + b_s) and the teacher
+/// features `[B, T, d_t]` over the valid tokens of `mask` `[B, T]`, summed
+/// ([`KdNormalisation::Sum`], the paper's) or averaged over the n_valid · d_t entries
+/// ([`KdNormalisation::Mean`]). The teacher is detached; the gradient reaches both the
+/// student features and the projection.
+pub fn feature_loss(
     student: &Tensor,
     teacher: &Tensor,
     mask: &Tensor,
     proj: &Linear,
+    normalisation: KdNormalisation,
 ) -> Result<Tensor> {
     let teacher = teacher.detach();
     let p = proj.forward(student)?;
@@ -48,8 +84,10 @@ pub fn feature_mse(
     let m = mask.to_dtype(p.dtype())?;
     let sq = (p - t)?.sqr()?.sum(D::Minus1)?; // [B, T]
     let num = (sq * &m)?.sum(1)?;
-    let den = (m.sum(1)? * d_t as f64)?.maximum(1.0)?;
-    num / den
+    match normalisation {
+        KdNormalisation::Sum => Ok(num),
+        KdNormalisation::Mean => num / (m.sum(1)? * d_t as f64)?.maximum(1.0)?,
+    }
 }
 
 /// Per-sample behaviour distillation KL(softmax(T/τ) ‖ softmax(S/τ))·τ² over the valid
@@ -147,7 +185,7 @@ impl KdProjections {
 }
 
 /// The MAKD loss of every enabled ability of `cfg`, per sample: for an encoder ability the sum
-/// of its enabled kinds ([`attention_mse`], [`feature_mse`]), for the decision ability
+/// of its enabled kinds ([`attention_loss`], [`feature_loss`]), for the decision ability
 /// [`behaviour_kl`] with `cfg.tau`. Masks are the student's (same trajectory as the teacher's).
 /// The order is [`KdConfig::enabled_abilities`], the order λ must follow.
 pub fn makd_losses(
@@ -162,13 +200,13 @@ pub fn makd_losses(
             (Some(s), Some(t)) => {
                 let mut loss: Option<Tensor> = None;
                 if cfg.kinds.attn {
-                    loss = Some(attention_mse(&s.attn, &t.attn, &s.mask)?);
+                    loss = Some(attention_loss(s, t, cfg.attn_maps, cfg.normalisation)?);
                 }
                 if cfg.kinds.feat {
                     let p = proj.get(ability).ok_or_else(|| {
                         candle::Error::Msg(format!("no kd projection for {}", ability.name()))
                     })?;
-                    let f = feature_mse(&s.hidden, &t.hidden, &s.mask, p)?;
+                    let f = feature_loss(&s.hidden, &t.hidden, &s.mask, p, cfg.normalisation)?;
                     loss = Some(match loss {
                         Some(l) => (l + f)?,
                         None => f,

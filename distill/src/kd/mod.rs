@@ -18,9 +18,12 @@ mod weighting;
 #[cfg(test)]
 mod tests;
 
-pub use icod_api::kd::{AbilitySwitches, KdConfig, KdConfigError, KindSwitches, Weighting};
+pub use icod_api::kd::{
+    AbilitySwitches, AttentionMaps, KdConfig, KdConfigError, KdNormalisation, KindSwitches,
+    Weighting,
+};
 pub use losses::{
-    attention_mse, behaviour_kl, feature_mse, makd_losses, KdProjections, PROJECTION_PREFIX,
+    attention_loss, behaviour_kl, feature_loss, makd_losses, KdProjections, PROJECTION_PREFIX,
 };
 pub use mktd::mktd_gamma;
 pub use weighting::{

@@ -6,7 +6,9 @@ use rand::SeedableRng;
 use rand_chacha::ChaCha8Rng;
 
 use super::*;
-use crate::model::{AbilityKnowledge, DecisionKnowledge, MetaKnowledge, MASKED_LOGIT};
+use crate::model::{
+    AbilityKnowledge, CrossAttention, DecisionKnowledge, MetaKnowledge, MASKED_LOGIT,
+};
 
 fn close(a: f32, b: f32, tol: f32) {
     assert!((a - b).abs() <= tol, "{a} vs {b} (tol {tol})");
@@ -24,11 +26,31 @@ fn f32s(v: &[f32], shape: &[usize]) -> Tensor {
     Tensor::from_vec(v.to_vec(), shape, &Device::Cpu).unwrap()
 }
 
-/// Sample 0: T = 3 with the last token padded; valid diffs (−.5, .5, 1, −1) → 2.5 / 4 = 0.625,
-/// the padded row and column hold junk that must be ignored. Sample 1: one diff of 0.3 over
-/// 9 valid entries → 0.09 / 9 = 0.01.
+/// An encoder's knowledge with these attention maps (and zero features).
+fn attn_knowledge(attn: Tensor, mask: Tensor, cross: Option<(Tensor, Tensor)>) -> AbilityKnowledge {
+    let (b, t) = mask.dims2().unwrap();
+    AbilityKnowledge {
+        hidden: Tensor::zeros((b, t, 2), DType::F32, &Device::Cpu).unwrap(),
+        attn,
+        cross_attn: cross.map(|(probs, text_mask)| CrossAttention { probs, text_mask }),
+        mask,
+    }
+}
+
+fn self_attention_loss(s: &Tensor, t: &Tensor, mask: &Tensor, norm: KdNormalisation) -> Vec<f32> {
+    let (s, t) = (
+        attn_knowledge(s.clone(), mask.clone(), None),
+        attn_knowledge(t.clone(), mask.clone(), None),
+    );
+    vec1(&attention_loss(&s, &t, AttentionMaps::SelfAndCross, norm).unwrap())
+}
+
+/// Sample 0: T = 3 with the last token padded; valid diffs (−.5, .5, 1, −1) sum to 2.5 (the
+/// paper's normalisation, one head) or average 2.5 / 4 = 0.625; the padded row and column hold
+/// junk that must be ignored. Sample 1: one diff of 0.3 over 9 valid entries → 0.09, or
+/// 0.09 / 9 = 0.01.
 #[test]
-fn attention_mse_hand_computed_and_masked() {
+fn attention_loss_hand_computed_and_masked() {
     #[rustfmt::skip]
     let s = f32s(&[
         0.5, 0.5, 3.0,
@@ -48,45 +70,103 @@ fn attention_mse_hand_computed_and_masked() {
         0.0, 0.0, 0.0,
     ], &[2, 1, 3, 3]);
     let mask = u8s(&[1, 1, 0, 1, 1, 1], &[2, 3]);
-    let l = vec1(&attention_mse(&s, &t, &mask).unwrap());
-    close(l[0], 0.625, 1e-6);
-    close(l[1], 0.01, 1e-6);
+    let mean = self_attention_loss(&s, &t, &mask, KdNormalisation::Mean);
+    close(mean[0], 0.625, 1e-6);
+    close(mean[1], 0.01, 1e-6);
+    let sum = self_attention_loss(&s, &t, &mask, KdNormalisation::Sum);
+    close(sum[0], 2.5, 1e-6);
+    close(sum[1], 0.09, 1e-6);
 }
 
 /// Student 2 heads vs teacher 1 head (and the reverse): only head 0 is compared, 0.625 both
-/// ways, whatever the extra head holds.
+/// ways, whatever the extra head holds; summed over entries and divided by the one head
+/// compared, 2.5.
 #[test]
 fn attention_heads_truncated_to_smaller_count() {
     let two = f32s(&[0.5, 0.5, 1.0, 0.0, 0.0, 1.0, 0.0, 1.0], &[1, 2, 2, 2]);
     let one = f32s(&[1.0, 0.0, 0.0, 1.0], &[1, 1, 2, 2]);
     let mask = u8s(&[1, 1], &[1, 2]);
+    for (a, b) in [(&two, &one), (&one, &two)] {
+        close(
+            self_attention_loss(a, b, &mask, KdNormalisation::Mean)[0],
+            0.625,
+            1e-6,
+        );
+        close(
+            self_attention_loss(a, b, &mask, KdNormalisation::Sum)[0],
+            2.5,
+            1e-6,
+        );
+    }
+}
+
+/// A cross-modal encoder: self-attention as above (squares 2.5 over 4 entries) and a
+/// cross-attention from its two tokens to three words, the last padded: diffs (.5, −.5) and
+/// (0, 0) on the real words → squares 0.5 over 4 entries; the padded word's column holds junk.
+/// Self and cross as one map: summed 3.0, averaged 3.0 / 8 = 0.375; self only (the old rule):
+/// 2.5 and 0.625. Two heads compared halve the summed form.
+#[test]
+fn attention_loss_covers_the_cross_attention_to_the_instruction() {
+    let s_self = f32s(&[0.5, 0.5, 1.0, 0.0], &[1, 1, 2, 2]);
+    let t_self = f32s(&[1.0, 0.0, 0.0, 1.0], &[1, 1, 2, 2]);
+    let s_cross = f32s(&[0.5, 0.5, 9.0, 0.2, 0.8, 9.0], &[1, 1, 2, 3]);
+    let t_cross = f32s(&[1.0, 0.0, 0.0, 0.2, 0.8, 0.0], &[1, 1, 2, 3]);
+    let mask = u8s(&[1, 1], &[1, 2]);
+    let words = u8s(&[1, 1, 0], &[1, 3]);
+    let s = attn_knowledge(s_self, mask.clone(), Some((s_cross, words.clone())));
+    let t = attn_knowledge(t_self, mask, Some((t_cross, words)));
+    let loss = |maps, norm| vec1(&attention_loss(&s, &t, maps, norm).unwrap())[0];
     close(
-        vec1(&attention_mse(&two, &one, &mask).unwrap())[0],
-        0.625,
+        loss(AttentionMaps::SelfAndCross, KdNormalisation::Sum),
+        3.0,
         1e-6,
     );
     close(
-        vec1(&attention_mse(&one, &two, &mask).unwrap())[0],
+        loss(AttentionMaps::SelfAndCross, KdNormalisation::Mean),
+        0.375,
+        1e-6,
+    );
+    close(
+        loss(AttentionMaps::SelfOnly, KdNormalisation::Sum),
+        2.5,
+        1e-6,
+    );
+    close(
+        loss(AttentionMaps::SelfOnly, KdNormalisation::Mean),
         0.625,
         1e-6,
     );
+    // Both maps with two identical heads: the squares double, and so do the heads.
+    let twice = |k: &AbilityKnowledge| {
+        let cross = k.cross_attn.as_ref().unwrap();
+        attn_knowledge(
+            Tensor::cat(&[&k.attn, &k.attn], 1).unwrap(),
+            k.mask.clone(),
+            Some((
+                Tensor::cat(&[&cross.probs, &cross.probs], 1).unwrap(),
+                cross.text_mask.clone(),
+            )),
+        )
+    };
+    let (s2, t2) = (twice(&s), twice(&t));
+    let sum = attention_loss(&s2, &t2, AttentionMaps::SelfAndCross, KdNormalisation::Sum);
+    close(vec1(&sum.unwrap())[0], 3.0, 1e-6);
 }
 
 /// W = [[2], [−1]], b = [.5, 0]: token 0 (x = 1) → (2.5, −1) vs teacher (2, 1): diffs
-/// (.5, −2) → 4.25 / (1 token · 2 dims) = 2.125; token 1 is padding.
+/// (.5, −2) → squares 4.25 (summed, the paper's) or 4.25 / (1 token · 2 dims) = 2.125
+/// (averaged); token 1 is padding.
 #[test]
-fn feature_mse_hand_computed() {
+fn feature_loss_hand_computed() {
     let w = f32s(&[2.0, -1.0], &[2, 1]);
     let b = f32s(&[0.5, 0.0], &[2]);
     let proj = Linear::new(w, Some(b));
     let s = f32s(&[1.0, 5.0], &[1, 2, 1]);
     let t = f32s(&[2.0, 1.0, -8.0, 9.0], &[1, 2, 2]);
     let mask = u8s(&[1, 0], &[1, 2]);
-    close(
-        vec1(&feature_mse(&s, &t, &mask, &proj).unwrap())[0],
-        2.125,
-        1e-6,
-    );
+    let loss = |norm| vec1(&feature_loss(&s, &t, &mask, &proj, norm).unwrap())[0];
+    close(loss(KdNormalisation::Mean), 2.125, 1e-6);
+    close(loss(KdNormalisation::Sum), 4.25, 1e-6);
 }
 
 /// τ = 2, teacher (2, 0), student (0, 0): p_T = (σ(1), 1 − σ(1)), KL = ln 2 − H(p_T)

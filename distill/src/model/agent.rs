@@ -4,7 +4,7 @@ use candle::{bail, DType, Device, Module, Result, Tensor, D};
 use candle_nn::{VarBuilder, VarMap};
 use rand::RngCore;
 
-use super::knowledge::{AbilityKnowledge, DecisionKnowledge, MetaKnowledge};
+use super::knowledge::{AbilityKnowledge, CrossAttention, DecisionKnowledge, MetaKnowledge};
 use super::layers::{
     as_mask, check_dims, dropout, encoder_layers, key_bias, linear, CrossLayer, CrossOut,
     Embedding, LayerNorm, Linear, PredictionHead,
@@ -81,6 +81,7 @@ struct CrossResult {
     hidden: Tensor,
     last: CrossOut,
     mask: Tensor,
+    text_mask: Tensor,
 }
 
 /// A stack of cross-modal layers over `[STOP], [MEM], tokens…`.
@@ -105,6 +106,7 @@ fn run_cross(
         hidden: x,
         last: last.expect("validated: cross_layers >= 1"),
         mask,
+        text_mask: text.mask.clone(),
     })
 }
 
@@ -113,7 +115,10 @@ impl CrossResult {
         AbilityKnowledge {
             hidden: self.hidden.clone(),
             attn: self.last.self_attn.clone(),
-            cross_attn: Some(self.last.cross_attn.clone()),
+            cross_attn: Some(CrossAttention {
+                probs: self.last.cross_attn.clone(),
+                text_mask: self.text_mask.clone(),
+            }),
             mask: self.mask.clone(),
         }
     }

@@ -16,9 +16,9 @@ pub struct AbilityKnowledge {
     pub hidden: Tensor,
     /// Self-attention probabilities of the last layer `[B, heads, T, T]` (before dropout).
     pub attn: Tensor,
-    /// Cross-attention to the instruction of the last layer `[B, heads, T, L]`; only for the
-    /// cross-modal modules (local, global).
-    pub cross_attn: Option<Tensor>,
+    /// Cross-attention to the instruction of the last layer; only for the cross-modal modules
+    /// (local, global).
+    pub cross_attn: Option<CrossAttention>,
     /// Which of the `T` tokens are real, `[B, T]` u8 (1 = real, 0 = padding). Losses should
     /// ignore padded rows.
     pub mask: Tensor,
@@ -29,8 +29,26 @@ impl AbilityKnowledge {
         Self {
             hidden: self.hidden.detach(),
             attn: self.attn.detach(),
-            cross_attn: self.cross_attn.as_ref().map(Tensor::detach),
+            cross_attn: self.cross_attn.as_ref().map(CrossAttention::detach),
             mask: self.mask.clone(),
+        }
+    }
+}
+
+/// A cross-modal layer's attention from its tokens to the instruction's words.
+#[derive(Debug, Clone)]
+pub struct CrossAttention {
+    /// Probabilities `[B, heads, T, L]` (before dropout).
+    pub probs: Tensor,
+    /// Which of the `L` words are real, `[B, L]` u8.
+    pub text_mask: Tensor,
+}
+
+impl CrossAttention {
+    pub fn detach(&self) -> Self {
+        Self {
+            probs: self.probs.detach(),
+            text_mask: self.text_mask.clone(),
         }
     }
 }
@@ -102,7 +120,7 @@ impl MetaKnowledge {
             out.push(k.hidden.clone());
             out.push(k.attn.clone());
             if let Some(c) = &k.cross_attn {
-                out.push(c.clone());
+                out.push(c.probs.clone());
             }
         }
         out.push(self.decision.logits.clone());

@@ -45,7 +45,7 @@ pub use icod_api::agent::{
 // The analytic FLOPs estimate lives in `icod_api`: the server needs it without candle.
 pub use icod_api::flops::{flops_per_step, StepShape, PAPER_SETTING};
 pub use init::{init_kind, init_varmap, param_count, param_count_under, InitKind};
-pub use knowledge::{Ability, AbilityKnowledge, DecisionKnowledge, MetaKnowledge};
+pub use knowledge::{Ability, AbilityKnowledge, CrossAttention, DecisionKnowledge, MetaKnowledge};
 pub use text::TextEncoding;
 pub use timing::{steps_per_second, time_steps, StepInputs};
 pub use visual::{PanoEncoding, PanoInput};

@@ -184,14 +184,14 @@ fn output_shapes() {
     assert_eq!(k.local.hidden.dims(), [B, 2 + V, h]);
     assert_eq!(k.local.attn.dims(), [B, heads, 2 + V, 2 + V]);
     assert_eq!(
-        k.local.cross_attn.as_ref().unwrap().dims(),
+        k.local.cross_attn.as_ref().unwrap().probs.dims(),
         [B, heads, 2 + V, L]
     );
     assert_eq!(k.local.mask.dims(), [B, 2 + V]);
     assert_eq!(k.global.hidden.dims(), [B, 2 + N, h]);
     assert_eq!(k.global.attn.dims(), [B, heads, 2 + N, 2 + N]);
     assert_eq!(
-        k.global.cross_attn.as_ref().unwrap().dims(),
+        k.global.cross_attn.as_ref().unwrap().probs.dims(),
         [B, heads, 2 + N, L]
     );
     assert_eq!(k.decision.logits.dims(), [B, N + 1]);

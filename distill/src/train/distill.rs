@@ -38,7 +38,7 @@ use super::validation::validate_splits;
 use crate::env::{Dataset, Episode};
 use crate::kd::{
     combine, equal_weights, grad_adjust_weights, grad_norm, mkrw_weights, KdConfig, KdProjections,
-    LearnedWeights, Weighting,
+    KdTotal, LearnedWeights, Weighting,
 };
 use crate::model::{Ability, Agent, AgentConfig};
 use icod_api::spec::StageSettings;
@@ -126,6 +126,36 @@ fn ability_weights(
     Ok(Tensor::from_vec(values, m, &dev)?)
 }
 
+/// What a rollout's weight (S1's 0.2 for teacher forcing, 1 for sampling) multiplies of its KD
+/// terms: nothing, as in the paper's L_S2 (Sec. 4.4), where the weights belong to the
+/// imitation loss, and in the public code; all of them with `kd.kd_takes_rollout_weight`.
+fn kd_rollout_weight(kd: &KdConfig, rollout_weight: f64) -> f64 {
+    if kd.kd_takes_rollout_weight {
+        rollout_weight
+    } else {
+        1.0
+    }
+}
+
+/// One rollout's part of a learner's loss: α·Σ_i λ_i·KD_i + (1−α)·w·CE, with `w` the
+/// rollout's weight on the cross-entropy (and on the KD terms with
+/// `kd.kd_takes_rollout_weight`). The parts it reports are the weighted ones it sums.
+fn rollout_objective(
+    r: &RolloutLoss,
+    lambda: &Tensor,
+    weight: f64,
+    kd: &KdConfig,
+) -> candle::Result<KdTotal> {
+    let kd_weight = kd_rollout_weight(kd, weight);
+    let per: Vec<(Ability, Tensor)> = r
+        .abilities
+        .iter()
+        .map(|(a, t)| Ok((*a, (t.reshape(1)? * kd_weight)?)))
+        .collect::<candle::Result<_>>()?;
+    let ones = Tensor::ones(1, DType::F32, &Device::Cpu)?;
+    combine(&per, lambda, &ones, &(&r.ce * weight)?, kd.alpha)
+}
+
 /// S2–S4's iteration: rollouts led by the student (and, in S3, by the teacher on odd
 /// iterations), each learner's KD and CE losses weighted by its λ, one backward pass.
 struct KdStep<'a> {
@@ -207,7 +237,6 @@ impl StageStep for KdStep<'_> {
         rng: &mut ChaCha8Rng,
     ) -> anyhow::Result<(GradStore, Vec<(String, f64)>)> {
         let (kd, settings) = (self.kd, self.settings);
-        let dev = Device::Cpu;
         let sample_phase = it >= settings.teacher_forcing_only;
         let mut plan = vec![PlannedRollout {
             policy: Policy::Expert,
@@ -298,7 +327,7 @@ impl StageStep for KdStep<'_> {
             let mine: Vec<(f64, &RolloutLoss)> = plan
                 .iter()
                 .zip(&wholes)
-                .map(|(p, whole)| (p.weight, &whole[k]))
+                .map(|(p, whole)| (kd_rollout_weight(kd, p.weight), &whole[k]))
                 .collect();
             lambdas.push(ability_weights(
                 kd,
@@ -319,23 +348,15 @@ impl StageStep for KdStep<'_> {
                 let mut loss: Option<Tensor> = None;
                 for (planned, of_rollout) in plan.iter().zip(shard) {
                     let Some(r) = &of_rollout[k] else { continue };
-                    let w = planned.weight;
-                    let ones = Tensor::ones(1, DType::F32, &dev)?;
-                    let per: Vec<(Ability, Tensor)> = r
-                        .abilities
-                        .iter()
-                        .map(|(a, t)| Ok((*a, t.reshape(1)?)))
-                        .collect::<candle::Result<_>>()?;
-                    let c = combine(&per, lambda, &ones, &r.ce, kd.alpha)?;
-                    let term = (&c.total * w)?;
+                    let c = rollout_objective(r, lambda, planned.weight, kd)?;
                     loss = Some(match loss {
-                        Some(l) => (l + term)?,
-                        None => term,
+                        Some(l) => (l + &c.total)?,
+                        None => c.total,
                     });
-                    *kd_sum += w * c.kd as f64;
-                    *ce_sum += w * c.ce as f64;
+                    *kd_sum += c.kd as f64;
+                    *ce_sum += c.ce as f64;
                     for (slot, (_, v)) in components.iter_mut().zip(&c.components) {
-                        *slot += w * *v as f64;
+                        *slot += *v as f64;
                     }
                 }
                 let Some(loss) = loss else { continue };
@@ -542,4 +563,51 @@ pub(crate) fn run(
     }
     models.extend(trained);
     Ok(models)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn scalar(x: &Tensor) -> f64 {
+        x.to_scalar::<f32>().unwrap() as f64
+    }
+
+    /// A rollout whose text KD term is 0.5, decision KD 2 and cross-entropy 3.
+    fn rollout_loss() -> RolloutLoss {
+        let s = |v: f32| Tensor::new(v, &Device::Cpu).unwrap();
+        RolloutLoss {
+            abilities: vec![(Ability::Text, s(0.5)), (Ability::Decision, s(2.0))],
+            ce: s(3.0),
+            mean_gamma: 1.0,
+        }
+    }
+
+    /// The paper's L_S2 leaves KD unweighted by the rollout's weight: at w = 0.2, α = 0.5 and
+    /// λ = (1, 2): 0.5·(0.5 + 4) + 0.5·0.2·3 = 2.55. The old rule (everything ×w) stays
+    /// reachable: 0.2·(0.5·4.5 + 0.5·3) = 0.75.
+    #[test]
+    fn the_rollout_weight_scales_the_cross_entropy_not_the_kd_terms() {
+        let lambda = Tensor::new(&[1f32, 2.0], &Device::Cpu).unwrap();
+        let mut kd = KdConfig::default();
+        let c = rollout_objective(&rollout_loss(), &lambda, 0.2, &kd).unwrap();
+        assert!(
+            (scalar(&c.total) - 2.55).abs() < 1e-6,
+            "{}",
+            scalar(&c.total)
+        );
+        assert!((c.kd as f64 - 4.5).abs() < 1e-6);
+        assert!((c.ce as f64 - 0.6).abs() < 1e-6);
+        kd.kd_takes_rollout_weight = true;
+        let c = rollout_objective(&rollout_loss(), &lambda, 0.2, &kd).unwrap();
+        assert!(
+            (scalar(&c.total) - 0.75).abs() < 1e-6,
+            "{}",
+            scalar(&c.total)
+        );
+        assert!((c.kd as f64 - 0.9).abs() < 1e-6);
+        // Teacher forcing alone (w = 1): the two rules agree.
+        let c = rollout_objective(&rollout_loss(), &lambda, 1.0, &kd).unwrap();
+        assert!((scalar(&c.total) - 3.75).abs() < 1e-6);
+    }
 }

@@ -272,8 +272,8 @@ mod tests {
             let r = acc.finish().unwrap().unwrap();
             // γ = exp(−β·(−ln 3/4)).
             let gamma = (-beta * -(0.75f64.ln())).exp();
-            // Attention MSE: four squared differences of 1/4 over four pairs and one head.
-            let text = 0.25 * gamma;
+            // L_attn: four squared differences of 1/4, summed, over one head.
+            let text = gamma;
             // KL((3/4, 1/4) ‖ (1/2, 1/2)) = 3/4·ln(3/2) + 1/4·ln(1/2).
             let kl = (0.75 * 1.5f64.ln() + 0.25 * 0.5f64.ln()) * gamma;
             let got: Vec<(Ability, f64)> =
