@@ -93,6 +93,18 @@ impl Default for KindSwitches {
     }
 }
 
+/// When MKRW draws its weights λ.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize, Default)]
+#[serde(rename_all = "kebab-case")]
+pub enum MkrwDraw {
+    /// A new λ at every decision, over all five abilities (a disabled ability's weight is drawn
+    /// and its term absent), one λ for both models of S3: the public code (VLN-MAGIC).
+    #[default]
+    PerDecision,
+    /// One λ per iteration and learner, over the enabled abilities only (icod before issue 17).
+    PerIteration,
+}
+
 /// Which attention maps L_attn compares for the cross-modal (local, global) encoders.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize, Default)]
 #[serde(rename_all = "kebab-case")]
@@ -148,6 +160,8 @@ pub struct KdConfig {
     pub mkrw_k: f64,
     /// τ_w of MKRW.
     pub mkrw_temperature: f64,
+    /// When MKRW draws λ.
+    pub mkrw_draw: MkrwDraw,
     /// β of MKTD; 0 turns MKTD off (γ = 1).
     pub beta: f64,
     /// Which attention maps L_attn compares for the local and global encoders.
@@ -171,6 +185,7 @@ impl Default for KdConfig {
             weighting: Weighting::Mkrw,
             mkrw_k: 5.0,
             mkrw_temperature: 4.0,
+            mkrw_draw: MkrwDraw::PerDecision,
             beta: 0.7,
             attn_maps: AttentionMaps::SelfAndCross,
             normalisation: KdNormalisation::Sum,

@@ -12,7 +12,7 @@ use std::path::Path;
 use candle::{DType, Device, Tensor};
 use candle_nn::VarMap;
 use icod_distill::env::{Dataset, Episode};
-use icod_distill::kd::{combine, mkrw_weights, KdConfig, KdProjections, Weighting};
+use icod_distill::kd::{combine, mkrw_weights, KdConfig, KdProjections, MkrwDraw, Weighting};
 use icod_distill::model::{Agent, AgentConfig};
 use icod_distill::train::checkpoint::{read_tensors, save_model};
 use icod_distill::train::kd_loss::KdAccumulator;
@@ -87,7 +87,7 @@ fn distillation_loss(
     };
     let mut accs: Vec<KdAccumulator> = learners
         .iter()
-        .map(|(_, p)| KdAccumulator::new(kd, p))
+        .map(|(_, p)| KdAccumulator::new(kd, p, None))
         .collect();
     rollout(&agents, 1, ds, batch, opts, &mut rng, |r| {
         for (acc, (k, _)) in accs.iter_mut().zip(learners) {
@@ -310,6 +310,14 @@ fn s3_changes_both_models_and_keeps_the_better_of_before_and_after() {
         assert!(score(&m.after) >= score(&m.before), "{}", m.name);
         assert!(rep.series(&format!("{}/loss", m.name)).len() == 2);
     }
+    // MKRW per decision (the default): teacher and student weigh every decision alike.
+    let student_lambda = rep.series("S/lambda/local");
+    assert_eq!(student_lambda.len(), 2);
+    assert_eq!(
+        rep.series("B/lambda/local"),
+        student_lambda,
+        "one λ for both models"
+    );
     // β = 0 turns MKTD off: γ is exactly 1.
     assert!(rep.series("S/gamma").iter().all(|p| p.1 == 1.0));
     assert!(rep.series("B/gamma").iter().all(|p| p.1 == 1.0));
@@ -390,9 +398,21 @@ fn weightings_and_ability_switches_reach_the_reported_lambda() {
     only.abilities.visual = false;
     only.abilities.local = false;
     only.abilities.global = false;
-    let rep = run(only, "decision-only");
-    let names: Vec<String> = lambdas(&rep, 1).into_iter().map(|(k, _)| k).collect();
+    let rep = run(only.clone(), "decision-only");
+    let reported = lambdas(&rep, 1);
+    let names: Vec<&str> = reported.iter().map(|(k, _)| k.as_str()).collect();
     assert_eq!(names, ["S/lambda/decision"]);
+    // Drawn over all five abilities at every decision (the public code): the decision's share
+    // of K, not all of it. Drawn per iteration over the enabled ones: all of K.
+    assert!(reported[0].1 > 0.0 && reported[0].1 < 4.0, "{reported:?}");
+    let per_iteration = run(
+        KdConfig {
+            mkrw_draw: MkrwDraw::PerIteration,
+            ..only
+        },
+        "decision-only-per-iteration",
+    );
+    assert!((lambdas(&per_iteration, 1)[0].1 - 5.0).abs() < 1e-5);
 }
 
 #[test]

@@ -20,14 +20,15 @@ mod tests;
 
 pub use icod_api::kd::{
     AbilitySwitches, AttentionMaps, KdConfig, KdConfigError, KdNormalisation, KindSwitches,
-    Weighting,
+    MkrwDraw, Weighting,
 };
 pub use losses::{
     attention_loss, behaviour_kl, feature_loss, makd_losses, KdProjections, PROJECTION_PREFIX,
 };
 pub use mktd::mktd_gamma;
 pub use weighting::{
-    equal_weights, grad_abs_sum, grad_adjust_weights, grad_norm, mkrw_weights, LearnedWeights,
+    equal_weights, grad_abs_sum, grad_adjust_weights, grad_norm, mkrw_decision_weights,
+    mkrw_weights, LearnedWeights,
 };
 
 use candle::{Result, Tensor};

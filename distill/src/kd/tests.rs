@@ -492,3 +492,18 @@ fn config_defaults_serde_and_validation_names_field() {
     none.validate().unwrap();
     assert!(none.enabled_abilities().is_empty());
 }
+
+/// MKRW per decision: one row of five weights per decision, each summing to K, the same
+/// draws as five-ability `mkrw_weights` calls in a row.
+#[test]
+fn mkrw_decision_weights_draw_five_per_decision() {
+    let mut rng = ChaCha8Rng::seed_from_u64(4);
+    let rows = mkrw_decision_weights(3, 5.0, 4.0, &mut rng);
+    assert_eq!(rows.len(), 3);
+    let mut again = ChaCha8Rng::seed_from_u64(4);
+    for row in &rows {
+        close(row.iter().sum::<f32>(), 5.0, 1e-5);
+        assert_eq!(row.to_vec(), mkrw_weights(5, 5.0, 4.0, &mut again));
+    }
+    assert_ne!(rows[0], rows[1], "a new draw per decision");
+}

@@ -9,6 +9,8 @@ use candle_nn::{Init, VarBuilder};
 use rand_chacha::ChaCha8Rng;
 use rand_distr::{Distribution, StandardNormal};
 
+use crate::model::Ability;
+
 /// MKRW: λ = K·softmax(λ̃/τ_w) with λ̃ ~ N(0, 1)^M drawn from `rng`. Call once per step. The λ
 /// sum to K and each has expectation K/M.
 pub fn mkrw_weights(m: usize, k: f64, temperature: f64, rng: &mut ChaCha8Rng) -> Vec<f32> {
@@ -20,6 +22,23 @@ pub fn mkrw_weights(m: usize, k: f64, temperature: f64, rng: &mut ChaCha8Rng) ->
     let exps: Vec<f64> = raw.iter().map(|x| (x - max).exp()).collect();
     let sum: f64 = exps.iter().sum();
     exps.iter().map(|e| (k * e / sum) as f32).collect()
+}
+
+/// One λ per decision over all five abilities, each row in [`Ability::ALL`] order: how the
+/// public code (VLN-MAGIC) draws MKRW's weights, a new draw at every decision step whatever
+/// abilities are enabled ([`super::MkrwDraw::PerDecision`]). Rows sum to K.
+pub fn mkrw_decision_weights(
+    decisions: usize,
+    k: f64,
+    temperature: f64,
+    rng: &mut ChaCha8Rng,
+) -> Vec<[f32; 5]> {
+    (0..decisions)
+        .map(|_| {
+            let row = mkrw_weights(Ability::ALL.len(), k, temperature, rng);
+            [row[0], row[1], row[2], row[3], row[4]]
+        })
+        .collect()
 }
 
 /// `equal`: λ = 1 for every ability.

@@ -37,8 +37,8 @@ use super::trainer::{
 use super::validation::validate_splits;
 use crate::env::{Dataset, Episode};
 use crate::kd::{
-    combine, equal_weights, grad_adjust_weights, grad_norm, mkrw_weights, KdConfig, KdProjections,
-    KdTotal, LearnedWeights, Weighting,
+    combine, equal_weights, grad_adjust_weights, grad_norm, mkrw_decision_weights, mkrw_weights,
+    KdConfig, KdProjections, KdTotal, LearnedWeights, MkrwDraw, Weighting,
 };
 use crate::model::{Ability, Agent, AgentConfig};
 use icod_api::spec::StageSettings;
@@ -98,6 +98,8 @@ fn ability_weights(
     let dev = Device::Cpu;
     let m = rollouts.first().map_or(0, |(_, r)| r.abilities.len());
     let values = match kd.weighting {
+        // Drawn per decision and applied as the terms were added (`KdAccumulator`).
+        Weighting::Mkrw if kd.mkrw_draw == MkrwDraw::PerDecision => equal_weights(m),
         Weighting::Mkrw => mkrw_weights(m, kd.mkrw_k, kd.mkrw_temperature, rng),
         Weighting::Equal => equal_weights(m),
         Weighting::Learned => {
@@ -182,16 +184,20 @@ struct PlannedRollout {
 impl KdStep<'_> {
     /// The plan's rollouts of `episodes` (one shard of the batch), and per rollout the sums of
     /// each learner (at `indices` among the agents) over them.
+    /// `decision_lambda`: per planned rollout, MKRW's λ of each decision, shared by every
+    /// learner and shard (drawn once per step, [`MkrwDraw::PerDecision`]).
     fn roll_shard(
         &self,
         plan: &[PlannedRollout],
         indices: &[usize],
         episodes: &[&Episode],
+        decision_lambda: Option<&[Vec<[f32; 5]>]>,
         rng: &mut ChaCha8Rng,
     ) -> candle::Result<Vec<Vec<RolloutSums>>> {
         let agents = [&self.agents[0], &self.agents[1]];
         let mut per_rollout = Vec::with_capacity(plan.len());
-        for planned in plan {
+        for (r, planned) in plan.iter().enumerate() {
+            let lambda = decision_lambda.map(|tables| &tables[r][..]);
             let opts = RolloutOptions {
                 policy: planned.policy,
                 max_action_len: self.settings.max_action_len,
@@ -202,7 +208,7 @@ impl KdStep<'_> {
             let mut accs: Vec<KdAccumulator> = self
                 .proj
                 .iter()
-                .map(|proj| KdAccumulator::new(self.kd, proj))
+                .map(|proj| KdAccumulator::new(self.kd, proj, lambda))
                 .collect();
             rollout(
                 &agents,
@@ -260,10 +266,26 @@ impl StageStep for KdStep<'_> {
             });
         }
         let indices: Vec<usize> = learners.iter().map(|l| l.index).collect();
+        // MKRW per decision: one λ per decision of each rollout, drawn here from the run's RNG
+        // so that every shard and, in S3, both models weigh a decision alike.
+        let decision_lambda: Option<Vec<Vec<[f32; 5]>>> =
+            (kd.weighting == Weighting::Mkrw && kd.mkrw_draw == MkrwDraw::PerDecision).then(|| {
+                plan.iter()
+                    .map(|_| {
+                        mkrw_decision_weights(
+                            settings.max_action_len,
+                            kd.mkrw_k,
+                            kd.mkrw_temperature,
+                            rng,
+                        )
+                    })
+                    .collect()
+            });
+        let decision_lambda = decision_lambda.as_deref();
         let parts = split(batch, settings.shards);
         // Per shard, per rollout, per learner: its sums.
         let sums: Vec<Vec<Vec<RolloutSums>>> = if let [episodes] = parts[..] {
-            vec![self.roll_shard(&plan, &indices, episodes, rng)?]
+            vec![self.roll_shard(&plan, &indices, episodes, decision_lambda, rng)?]
         } else {
             let jobs: Vec<(&[&Episode], u64)> = parts
                 .iter()
@@ -273,7 +295,7 @@ impl StageStep for KdStep<'_> {
             let this = &*self;
             parallel_map(&jobs, |_, &(episodes, seed)| {
                 let mut rng = ChaCha8Rng::seed_from_u64(seed);
-                this.roll_shard(&plan, &indices, episodes, &mut rng)
+                this.roll_shard(&plan, &indices, episodes, decision_lambda, &mut rng)
             })
             .into_iter()
             .collect::<candle::Result<_>>()?
@@ -383,7 +405,23 @@ impl StageStep for KdStep<'_> {
                 weight_sum += planned.weight;
             }
             points.push((learner.key("gamma"), gamma / weight_sum.max(1e-12)));
-            let lambda = lambdas[k].to_vec1::<f32>()?;
+            // λ as reported: per decision, the mean of the first rollout's draws.
+            let lambda: Vec<f64> = match decision_lambda {
+                Some(tables) => wholes[0][k]
+                    .abilities
+                    .iter()
+                    .map(|(ability, _)| {
+                        let i = Ability::ALL.iter().position(|a| a == ability).unwrap_or(0);
+                        let rows = &tables[0];
+                        rows.iter().map(|row| row[i] as f64).sum::<f64>() / rows.len().max(1) as f64
+                    })
+                    .collect(),
+                None => lambdas[k]
+                    .to_vec1::<f32>()?
+                    .into_iter()
+                    .map(f64::from)
+                    .collect(),
+            };
             for (i, (ability, _)) in wholes[0][k].abilities.iter().enumerate() {
                 points.push((
                     learner.key(&format!("kd/{}", ability.name())),
@@ -391,7 +429,7 @@ impl StageStep for KdStep<'_> {
                 ));
                 points.push((
                     learner.key(&format!("lambda/{}", ability.name())),
-                    lambda[i] as f64,
+                    lambda[i],
                 ));
             }
         }

@@ -94,7 +94,7 @@ struct Part {
 /// batch's ~350 views at once, S1 peaked at 0.84 GB; in chunks of 48, 455 MiB; of 24, 336 MiB,
 /// as fast for tiny-l and ~15 % slower for tiny-m/s; issue 15). The result depends on it
 /// (dropout is drawn chunk by chunk), so it is a constant, never a function of the machine.
-pub const GROUNDING_CHUNK_VIEWS: usize = 24;
+pub const GROUNDING_CHUNK_VIEWS: usize = 16;
 
 /// What every chunk of a batch shares: the batch, its views, the dataset's features and the
 /// encoded instructions.

@@ -4,7 +4,9 @@
 //! teacher in S2/S4, the other model in S3), each sample weighted by the partner's MKTD γ, and
 //! its cross-entropy against the expert action. At the end the sums become means over
 //! decisions — the text ability, whose encoding is made once per episode, over episodes — and
-//! [`crate::kd::combine`] weighs them with λ and α.
+//! [`crate::kd::combine`] weighs them with λ and α. With MKRW drawn per decision
+//! ([`crate::kd::MkrwDraw::PerDecision`]) each decision's terms are weighted by that decision's λ
+//! as they are added, and `combine` gets λ = 1.
 
 use candle::{Result, Tensor};
 
@@ -18,6 +20,9 @@ pub struct KdAccumulator<'a> {
     /// The same config without the text ability: text is distilled at the first decision only.
     cfg_after_first: KdConfig,
     proj: &'a KdProjections,
+    /// λ of each decision over all five abilities ([`Ability::ALL`] order), when MKRW draws
+    /// per decision.
+    decision_lambda: Option<&'a [[f32; 5]]>,
     abilities: Vec<(Ability, Option<Tensor>, usize)>,
     ce: Option<Tensor>,
     decisions: usize,
@@ -27,7 +32,8 @@ pub struct KdAccumulator<'a> {
 /// A finished rollout's means (or one shard's share of them, [`RolloutSums::share`]).
 #[derive(Clone)]
 pub struct RolloutLoss {
-    /// Per enabled ability, mean_n(γ_n·L_{i,n}) as a scalar with gradient.
+    /// Per enabled ability, mean_n(γ_n·L_{i,n}) as a scalar with gradient (λ_{t,i}·γ_n·L_{i,n}
+    /// with per-decision weights).
     pub abilities: Vec<(Ability, Tensor)>,
     /// Mean cross-entropy over decisions.
     pub ce: Tensor,
@@ -61,13 +67,20 @@ fn add(acc: &mut Option<Tensor>, t: Tensor) -> Result<()> {
 }
 
 impl<'a> KdAccumulator<'a> {
-    pub fn new(cfg: &'a KdConfig, proj: &'a KdProjections) -> Self {
+    /// `decision_lambda`: per decision t, λ_t over all five abilities (MKRW drawn per
+    /// decision), `None` when λ is applied to the means afterwards.
+    pub fn new(
+        cfg: &'a KdConfig,
+        proj: &'a KdProjections,
+        decision_lambda: Option<&'a [[f32; 5]]>,
+    ) -> Self {
         let mut cfg_after_first = cfg.clone();
         cfg_after_first.abilities.text = false;
         KdAccumulator {
             cfg,
             cfg_after_first,
             proj,
+            decision_lambda,
             abilities: cfg
                 .enabled_abilities()
                 .into_iter()
@@ -95,13 +108,27 @@ impl<'a> KdAccumulator<'a> {
         } else {
             &self.cfg_after_first
         };
+        let lambda = match self.decision_lambda {
+            Some(rows) => Some(rows.get(t).ok_or_else(|| {
+                candle::Error::Msg(format!("no MKRW weights drawn for decision {t}"))
+            })?),
+            None => None,
+        };
         for (ability, loss) in makd_losses(cfg, &me.knowledge, &partner.knowledge, self.proj)? {
             let slot = self
                 .abilities
                 .iter_mut()
                 .find(|(x, _, _)| *x == ability)
                 .expect("makd_losses returns enabled abilities only");
-            add(&mut slot.1, (loss * &gamma)?.sum_all()?)?;
+            let mut term = (loss * &gamma)?.sum_all()?;
+            if let Some(row) = lambda {
+                let i = Ability::ALL
+                    .iter()
+                    .position(|&x| x == ability)
+                    .expect("one of five");
+                term = (term * row[i] as f64)?;
+            }
+            add(&mut slot.1, term)?;
             slot.2 += a;
         }
         add(&mut self.ce, cross_entropy_sum(&me.logits, targets)?)?;
@@ -266,7 +293,7 @@ mod tests {
         let targets1 = Tensor::new(&[0u32], &Device::Cpu).unwrap();
         for beta in [0.0, 0.7] {
             cfg.beta = beta;
-            let mut acc = KdAccumulator::new(&cfg, &proj);
+            let mut acc = KdAccumulator::new(&cfg, &proj, None);
             acc.add_step(0, &me0, &partner0, &targets0).unwrap();
             acc.add_step(1, &me1, &partner1, &targets1).unwrap();
             let r = acc.finish().unwrap().unwrap();
@@ -293,7 +320,60 @@ mod tests {
             assert!((r.mean_gamma - gamma).abs() < 1e-6);
         }
         // No decision, no loss.
-        assert!(KdAccumulator::new(&cfg, &proj).finish().unwrap().is_none());
+        assert!(KdAccumulator::new(&cfg, &proj, None)
+            .finish()
+            .unwrap()
+            .is_none());
+    }
+
+    /// MKRW per decision: each decision's terms take that decision's λ (drawn over all five
+    /// abilities, so a disabled ability's weight is simply unused, never renormalised away).
+    /// Text (first decision only): 2 rows × L_attn 1.0 × λ_0 = 2 → 4 / 2 = 2. Decision: 2 rows
+    /// × KL × 0.5 at t = 0 and 1 row × KL × 3 at t = 1 → 4·KL / 3 rows.
+    #[test]
+    fn per_decision_lambda_weighs_each_decision_before_the_mean() {
+        let mut cfg = KdConfig::default();
+        cfg.abilities.visual = false;
+        cfg.abilities.local = false;
+        cfg.abilities.global = false;
+        cfg.kinds.feat = false;
+        cfg.tau = 1.0;
+        cfg.beta = 0.0;
+        let proj = KdProjections::new(
+            candle_nn::VarBuilder::zeros(candle::DType::F32, &Device::Cpu),
+            &[],
+            4,
+            4,
+        )
+        .unwrap();
+        let ln3 = 3f32.ln();
+        let (me0, partner0) = (
+            output(2, [1.0, 0.0, 0.0, 1.0], [0.0, 0.0]),
+            output(2, [0.5; 4], [ln3, 0.0]),
+        );
+        let (me1, partner1) = (
+            output(1, [1.0, 0.0, 1.0, 0.0], [0.0, 0.0]),
+            output(1, [0.0, 1.0, 0.0, 1.0], [ln3, 0.0]),
+        );
+        let targets0 = Tensor::new(&[0u32, 0], &Device::Cpu).unwrap();
+        let targets1 = Tensor::new(&[0u32], &Device::Cpu).unwrap();
+        let table = [[2.0, 9.0, 9.0, 9.0, 0.5], [7.0, 9.0, 9.0, 9.0, 3.0]];
+        let kl = 0.75 * 1.5f64.ln() + 0.25 * 0.5f64.ln();
+        for (lambda, text, decision) in [(Some(&table[..]), 2.0, 4.0 * kl / 3.0), (None, 1.0, kl)] {
+            let mut acc = KdAccumulator::new(&cfg, &proj, lambda);
+            acc.add_step(0, &me0, &partner0, &targets0).unwrap();
+            acc.add_step(1, &me1, &partner1, &targets1).unwrap();
+            let r = acc.finish().unwrap().unwrap();
+            let got: Vec<f64> = r.abilities.iter().map(|(_, x)| scalar(x)).collect();
+            assert!((got[0] - text).abs() < 1e-6, "{got:?} vs text {text}");
+            assert!(
+                (got[1] - decision).abs() < 1e-6,
+                "{got:?} vs decision {decision}"
+            );
+        }
+        // A decision without drawn weights is an error, not a silent λ = 1.
+        let mut acc = KdAccumulator::new(&cfg, &proj, Some(&table[..1]));
+        assert!(acc.add_step(1, &me1, &partner1, &targets1).is_err());
     }
 
     /// Two shards' shares add up to the means of the whole rollout: each term over the whole
@@ -324,13 +404,13 @@ mod tests {
             Tensor::new(&[0u32, 1], &Device::Cpu).unwrap(),
             Tensor::new(&[0u32], &Device::Cpu).unwrap(),
         );
-        let mut whole = KdAccumulator::new(&cfg, &proj);
+        let mut whole = KdAccumulator::new(&cfg, &proj, None);
         whole.add_step(0, &me_a, &partner_a, &targets_a).unwrap();
         whole.add_step(0, &me_b, &partner_b, &targets_b).unwrap();
         let whole = whole.finish().unwrap().unwrap();
-        let mut a = KdAccumulator::new(&cfg, &proj);
+        let mut a = KdAccumulator::new(&cfg, &proj, None);
         a.add_step(0, &me_a, &partner_a, &targets_a).unwrap();
-        let mut b = KdAccumulator::new(&cfg, &proj);
+        let mut b = KdAccumulator::new(&cfg, &proj, None);
         b.add_step(0, &me_b, &partner_b, &targets_b).unwrap();
         let (a, b) = (a.into_sums(), b.into_sums());
         let counts = RolloutCounts::of([&a, &b]);
