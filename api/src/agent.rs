@@ -87,6 +87,11 @@ pub struct AgentConfig {
     /// Dropout on attention probabilities.
     #[serde(default)]
     pub attn_dropout: f32,
+    /// Dropout on the raw view features before the image embedding, in training only: GOAT's
+    /// environment dropout (`--feat_dropout`, 0.5 in its R2R script). 0 in the tiny presets,
+    /// whose synthetic features are few and already noisy.
+    #[serde(default)]
+    pub feat_dropout: f32,
     pub layer_norm_eps: f64,
     /// Standard deviation of the normal initialisation of weights (BERT's initializer_range).
     #[serde(default = "default_init_std")]
@@ -120,6 +125,7 @@ impl AgentConfig {
             max_steps: 100,
             dropout: 0.1,
             attn_dropout: 0.1,
+            feat_dropout: 0.5,
             layer_norm_eps: 1e-12,
             init_std: 0.02,
             activation: Activation::Gelu,
@@ -138,6 +144,7 @@ impl AgentConfig {
             max_steps: 32,
             dropout: 0.1,
             attn_dropout: 0.0,
+            feat_dropout: 0.0,
             layer_norm_eps: 1e-12,
             init_std: 0.02,
             activation: Activation::Gelu,
@@ -204,6 +211,7 @@ impl AgentConfig {
         for (field, p) in [
             ("dropout", self.dropout),
             ("attn_dropout", self.attn_dropout),
+            ("feat_dropout", self.feat_dropout),
         ] {
             if !(0.0..1.0).contains(&p) {
                 return Err(invalid(field, format!("{p} is not in [0, 1)")));
@@ -317,6 +325,7 @@ pub struct AgentSpec {
     pub max_steps: Option<usize>,
     pub dropout: Option<f32>,
     pub attn_dropout: Option<f32>,
+    pub feat_dropout: Option<f32>,
     pub layer_norm_eps: Option<f64>,
     pub init_std: Option<f64>,
     pub activation: Option<Activation>,
@@ -372,6 +381,7 @@ impl AgentSpec {
             max_steps: pick!(max_steps, 100),
             dropout: pick!(dropout, 0.1),
             attn_dropout: pick!(attn_dropout, 0.1),
+            feat_dropout: pick!(feat_dropout, 0.5),
             layer_norm_eps: pick!(layer_norm_eps, 1e-12),
             init_std: pick!(init_std, default_init_std()),
             activation: pick!(activation, Activation::Gelu),

@@ -93,6 +93,18 @@ impl Default for KindSwitches {
     }
 }
 
+/// Which model leads S3's sampling rollouts.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize, Default)]
+#[serde(rename_all = "kebab-case")]
+pub enum SamplingLeader {
+    /// The student, every iteration (the public code).
+    #[default]
+    Student,
+    /// The student on even iterations and the teacher on odd ones, so each model also sees the
+    /// states its own mistakes lead to (icod before issue 17).
+    Alternate,
+}
+
 /// When MKRW draws its weights λ.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize, Default)]
 #[serde(rename_all = "kebab-case")]
@@ -151,8 +163,14 @@ pub enum Weighting {
 pub struct KdConfig {
     pub abilities: AbilitySwitches,
     pub kinds: KindSwitches,
-    /// α: L = α·KD + (1−α)·CE.
+    /// α: L = α·KD + (1−α)·CE; the student's α_s in S3.
     pub alpha: f64,
+    /// α_t, the teacher's balance when it learns from the student in S3 (Sec. 4.4: L_S3^T);
+    /// absent = `alpha`.
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub alpha_teacher: Option<f64>,
+    /// Which model leads S3's sampling rollouts.
+    pub s3_sampling_leader: SamplingLeader,
     /// τ of the behaviour KL.
     pub tau: f64,
     pub weighting: Weighting,
@@ -168,6 +186,9 @@ pub struct KdConfig {
     pub attn_maps: AttentionMaps,
     /// How L_attn and L_feat are normalised.
     pub normalisation: KdNormalisation,
+    /// Whether the visual ability's L_feat also compares the GAA-pooled panorama, averaged
+    /// with the per-view term (VLN-MAGIC distils both, each halved); `false` = per view only.
+    pub visual_pooled: bool,
     /// Whether a rollout's weight (`teacher_forcing_weight`, `sample_weight`) also multiplies
     /// its KD terms. `false`, the paper's L_S2 = α·KD + (1−α)·CE (Sec. 4.4) with the weights on
     /// the imitation loss only, as the public code (VLN-MAGIC) does; `true` = icod before
@@ -181,6 +202,8 @@ impl Default for KdConfig {
             abilities: AbilitySwitches::default(),
             kinds: KindSwitches::default(),
             alpha: 0.5,
+            alpha_teacher: None,
+            s3_sampling_leader: SamplingLeader::Student,
             tau: 2.0,
             weighting: Weighting::Mkrw,
             mkrw_k: 5.0,
@@ -189,6 +212,7 @@ impl Default for KdConfig {
             beta: 0.7,
             attn_maps: AttentionMaps::SelfAndCross,
             normalisation: KdNormalisation::Sum,
+            visual_pooled: true,
             kd_takes_rollout_weight: false,
         }
     }
@@ -227,6 +251,13 @@ impl KdConfig {
             "alpha",
             format!("{a} is not in [0, 1]"),
         )?;
+        if let Some(a) = self.alpha_teacher {
+            check(
+                a.is_finite() && (0.0..=1.0).contains(&a),
+                "alpha_teacher",
+                format!("{a} is not in [0, 1]"),
+            )?;
+        }
         check(
             self.tau.is_finite() && self.tau > 0.0,
             "tau",

@@ -206,7 +206,19 @@ pub fn makd_losses(
                     let p = proj.get(ability).ok_or_else(|| {
                         candle::Error::Msg(format!("no kd projection for {}", ability.name()))
                     })?;
-                    let f = feature_loss(&s.hidden, &t.hidden, &s.mask, p, cfg.normalisation)?;
+                    let mut f = feature_loss(&s.hidden, &t.hidden, &s.mask, p, cfg.normalisation)?;
+                    if let (true, Some(sp), Some(tp)) = (cfg.visual_pooled, &s.pooled, &t.pooled) {
+                        // The pooled panorama as one more token, and the two terms halved.
+                        let one = Tensor::ones((sp.dim(0)?, 1), DType::U8, sp.device())?;
+                        let pooled = feature_loss(
+                            &sp.unsqueeze(1)?,
+                            &tp.unsqueeze(1)?,
+                            &one,
+                            p,
+                            cfg.normalisation,
+                        )?;
+                        f = ((f + pooled)? * 0.5)?;
+                    }
                     loss = Some(match loss {
                         Some(l) => (l + f)?,
                         None => f,

@@ -20,7 +20,7 @@ mod tests;
 
 pub use icod_api::kd::{
     AbilitySwitches, AttentionMaps, KdConfig, KdConfigError, KdNormalisation, KindSwitches,
-    MkrwDraw, Weighting,
+    MkrwDraw, SamplingLeader, Weighting,
 };
 pub use losses::{
     attention_loss, behaviour_kl, feature_loss, makd_losses, KdProjections, PROJECTION_PREFIX,

@@ -31,6 +31,7 @@ fn attn_knowledge(attn: Tensor, mask: Tensor, cross: Option<(Tensor, Tensor)>) -
     let (b, t) = mask.dims2().unwrap();
     AbilityKnowledge {
         hidden: Tensor::zeros((b, t, 2), DType::F32, &Device::Cpu).unwrap(),
+        pooled: None,
         attn,
         cross_attn: cross.map(|(probs, text_mask)| CrossAttention { probs, text_mask }),
         mask,
@@ -320,6 +321,7 @@ fn knowledge(rng: &mut ChaCha8Rng, heads: usize, hidden: usize) -> (MetaKnowledg
         let a = var(rng, &[b, heads, t, t]);
         let k = AbilityKnowledge {
             hidden: h.as_tensor().clone(),
+            pooled: None,
             attn: candle_nn::ops::softmax(a.as_tensor(), D::Minus1).unwrap(),
             cross_attn: None,
             mask: mask.clone(),
@@ -506,4 +508,48 @@ fn mkrw_decision_weights_draw_five_per_decision() {
         assert_eq!(row.to_vec(), mkrw_weights(5, 5.0, 4.0, &mut again));
     }
     assert_ne!(rows[0], rows[1], "a new draw per decision");
+}
+
+/// The visual ability's L_feat with the GAA-pooled panorama: a zero projection makes each term
+/// the teacher's squares. Per view (sample 0, tokens 0 and 1 real): Σ t² over them; pooled:
+/// 1² + 2²; the two averaged. Without `visual_pooled`, the per-view term alone.
+#[test]
+fn visual_feature_kd_averages_the_views_and_the_pooled_panorama() {
+    let mut rng = ChaCha8Rng::seed_from_u64(8);
+    let (mut student, _) = knowledge(&mut rng, 1, 2);
+    let (mut teacher, _) = knowledge(&mut rng, 1, 2);
+    student.visual.pooled = Some(f32s(&[9.0, 9.0, 9.0, 9.0], &[2, 2]));
+    teacher.visual.pooled = Some(f32s(&[1.0, 2.0, 0.0, 3.0], &[2, 2]));
+    let proj = KdProjections::new(
+        VarBuilder::zeros(DType::F32, &Device::Cpu),
+        &[Ability::Visual],
+        2,
+        2,
+    )
+    .unwrap();
+    let mut cfg = KdConfig::default();
+    (
+        cfg.abilities.text,
+        cfg.abilities.local,
+        cfg.abilities.global,
+    ) = (false, false, false);
+    cfg.abilities.decision = false;
+    cfg.kinds.attn = false;
+    let per_view: Vec<f32> = {
+        let t = teacher.visual.hidden.sqr().unwrap().sum(2).unwrap();
+        let m = teacher.visual.mask.to_dtype(DType::F32).unwrap();
+        vec1(&(t * m).unwrap().sum(1).unwrap())
+    };
+    let visual = |cfg: &KdConfig| {
+        let losses = makd_losses(cfg, &student, &teacher, &proj).unwrap();
+        assert_eq!(losses.len(), 1);
+        vec1(&losses[0].1)
+    };
+    let both = visual(&cfg);
+    close(both[0], (per_view[0] + 5.0) / 2.0, 1e-5);
+    close(both[1], (per_view[1] + 9.0) / 2.0, 1e-5);
+    cfg.visual_pooled = false;
+    let views_only = visual(&cfg);
+    close(views_only[0], per_view[0], 1e-5);
+    close(views_only[1], per_view[1], 1e-5);
 }

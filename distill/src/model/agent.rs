@@ -114,6 +114,7 @@ impl CrossResult {
     fn knowledge(&self) -> AbilityKnowledge {
         AbilityKnowledge {
             hidden: self.hidden.clone(),
+            pooled: None,
             attn: self.last.self_attn.clone(),
             cross_attn: Some(CrossAttention {
                 probs: self.last.cross_attn.clone(),
@@ -458,6 +459,7 @@ impl Agent {
             text: text.knowledge(),
             visual: AbilityKnowledge {
                 hidden: pano.embeds.clone(),
+                pooled: Some(pano.pooled.clone()),
                 attn: pano.attn.clone(),
                 cross_attn: None,
                 mask: pano.mask.clone(),

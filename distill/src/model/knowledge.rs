@@ -14,6 +14,9 @@ pub use icod_api::kd::Ability;
 pub struct AbilityKnowledge {
     /// Output states `[B, T, hidden]`.
     pub hidden: Tensor,
+    /// The GAA-pooled state `[B, hidden]`; only for the visual module (the panorama's pooling,
+    /// which VLN-MAGIC distils beside the per-view features).
+    pub pooled: Option<Tensor>,
     /// Self-attention probabilities of the last layer `[B, heads, T, T]` (before dropout).
     pub attn: Tensor,
     /// Cross-attention to the instruction of the last layer; only for the cross-modal modules
@@ -28,6 +31,7 @@ impl AbilityKnowledge {
     pub fn detach(&self) -> Self {
         Self {
             hidden: self.hidden.detach(),
+            pooled: self.pooled.as_ref().map(Tensor::detach),
             attn: self.attn.detach(),
             cross_attn: self.cross_attn.as_ref().map(CrossAttention::detach),
             mask: self.mask.clone(),
@@ -119,6 +123,7 @@ impl MetaKnowledge {
         for k in [&self.text, &self.visual, &self.local, &self.global] {
             out.push(k.hidden.clone());
             out.push(k.attn.clone());
+            out.extend(k.pooled.clone());
             if let Some(c) = &k.cross_attn {
                 out.push(c.probs.clone());
             }

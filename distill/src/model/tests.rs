@@ -546,3 +546,35 @@ fn grounding_match_scores_are_a_soft_max_over_words_averaged_over_heads() {
 }
 
 const MASK_BIAS_FOR_TESTS: f32 = -1e9;
+
+/// GOAT's environment dropout on the raw view features: drawn only in training, from the
+/// seeded RNG (same seed, same encoding), and at 0 it draws nothing at all.
+#[test]
+fn feature_dropout_is_seeded_trains_only_and_draws_nothing_at_zero() {
+    let dev = Device::Cpu;
+    let b = batch(&dev);
+    let encode = |feat_dropout: f32, train: bool, seed: u64| {
+        let cfg = AgentConfig {
+            feat_dropout,
+            dropout: 0.0,
+            ..tiny("tiny-s")
+        };
+        let (agent, _) = Agent::build(&cfg, 0, &dev).unwrap();
+        let mut rng = ChaCha8Rng::seed_from_u64(seed);
+        let pano = agent.encode_panorama(&b.pano, train, &mut rng).unwrap();
+        (
+            pano.embeds.flatten_all().unwrap().to_vec1::<f32>().unwrap(),
+            rng.get_word_pos(),
+        )
+    };
+    let (eval, _) = encode(0.5, false, 1);
+    let (train, drawn) = encode(0.5, true, 1);
+    assert_ne!(train, eval, "dropped features change the encoding");
+    assert_eq!(encode(0.5, true, 1).0, train, "same seed, same masks");
+    assert_ne!(encode(0.5, true, 2).0, train);
+    let (off, none_drawn) = encode(0.0, true, 1);
+    assert_eq!(off, encode(0.0, false, 1).0);
+    assert_eq!(none_drawn, 0, "p = 0 draws nothing");
+    assert!(drawn > 0);
+    assert_eq!(AgentConfig::preset("paper-l").unwrap().feat_dropout, 0.5);
+}

@@ -92,6 +92,7 @@ impl TextEncoding {
     pub fn knowledge(&self) -> AbilityKnowledge {
         AbilityKnowledge {
             hidden: self.hidden.clone(),
+            pooled: None,
             attn: self.attn.clone(),
             cross_attn: None,
             mask: self.mask.clone(),

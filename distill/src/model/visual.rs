@@ -55,6 +55,7 @@ pub(super) struct PanoEncoder {
     /// shift every view's score alike.
     gaa: Linear,
     dropout: f32,
+    feat_dropout: f32,
     feat_dim: usize,
     angle_dim: usize,
 }
@@ -73,6 +74,7 @@ impl PanoEncoder {
             layers,
             gaa: linear(h, 1, false, vb.pp("gaa"))?,
             dropout: cfg.dropout,
+            feat_dropout: cfg.feat_dropout,
             feat_dim: cfg.feat_dim,
             angle_dim: cfg.angle_dim,
         })
@@ -93,7 +95,8 @@ impl PanoEncoder {
         }
         check_dims("view angles", &pano.angles, &[b, v, self.angle_dim])?;
         check_dims("view mask", &pano.mask, &[b, v])?;
-        let x = (self.img_norm.forward(&self.img.forward(&pano.feats)?)?
+        let feats = dropout(&pano.feats, self.feat_dropout, train, rng)?;
+        let x = (self.img_norm.forward(&self.img.forward(&feats)?)?
             + self.ang_norm.forward(&self.ang.forward(&pano.angles)?)?)?;
         let x = dropout(&self.norm.forward(&x)?, self.dropout, train, rng)?;
         let mask = as_mask(&pano.mask)?;

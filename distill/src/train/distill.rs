@@ -4,9 +4,9 @@
 //!   on the student's own trajectory — same observations, same graph — with its own node
 //!   embeddings and [MEM]; the student learns from L_S2 = α·Σ_i λ_i·γ_n·L_i + (1−α)·CE.
 //! - S3 ([`Mode::CoTrain`]): both learn with two optimizers, each distilled from the other with
-//!   the other's γ (L_S3^T and L_S3^S), both stepping every iteration. The sampling rollout is
-//!   led by the student on even iterations and by the teacher on odd ones, so each model sees
-//!   the states its own mistakes lead to.
+//!   the other's γ (L_S3^T and L_S3^S, with α_t and α_s), both stepping every iteration. The
+//!   student leads the sampling rollout (the public code); `kd.s3_sampling_leader =
+//!   "alternate"` hands it to the teacher on odd iterations.
 //!
 //! A student from scratch (S2, S4) may start with `grounding_iterations` of grounding
 //! pre-training, as S1's model does (`train::grounding`); validation waits for them to end.
@@ -38,7 +38,7 @@ use super::validation::validate_splits;
 use crate::env::{Dataset, Episode};
 use crate::kd::{
     combine, equal_weights, grad_adjust_weights, grad_norm, mkrw_decision_weights, mkrw_weights,
-    KdConfig, KdProjections, KdTotal, LearnedWeights, MkrwDraw, Weighting,
+    KdConfig, KdProjections, KdTotal, LearnedWeights, MkrwDraw, SamplingLeader, Weighting,
 };
 use crate::model::{Ability, Agent, AgentConfig};
 use icod_api::spec::StageSettings;
@@ -141,13 +141,19 @@ fn kd_rollout_weight(kd: &KdConfig, rollout_weight: f64) -> f64 {
 
 /// One rollout's part of a learner's loss: α·Σ_i λ_i·KD_i + (1−α)·w·CE, with `w` the
 /// rollout's weight on the cross-entropy (and on the KD terms with
-/// `kd.kd_takes_rollout_weight`). The parts it reports are the weighted ones it sums.
+/// `kd.kd_takes_rollout_weight`) and α the learner's (`alpha`, or `alpha_teacher` for S3's
+/// teacher, agent index 0). The parts it reports are the weighted ones it sums.
 fn rollout_objective(
     r: &RolloutLoss,
     lambda: &Tensor,
     weight: f64,
     kd: &KdConfig,
+    learner_index: usize,
 ) -> candle::Result<KdTotal> {
+    let alpha = match (learner_index, kd.alpha_teacher) {
+        (0, Some(alpha_teacher)) => alpha_teacher,
+        _ => kd.alpha,
+    };
     let kd_weight = kd_rollout_weight(kd, weight);
     let per: Vec<(Ability, Tensor)> = r
         .abilities
@@ -155,11 +161,23 @@ fn rollout_objective(
         .map(|(a, t)| Ok((*a, (t.reshape(1)? * kd_weight)?)))
         .collect::<candle::Result<_>>()?;
     let ones = Tensor::ones(1, DType::F32, &Device::Cpu)?;
-    combine(&per, lambda, &ones, &(&r.ce * weight)?, kd.alpha)
+    combine(&per, lambda, &ones, &(&r.ce * weight)?, alpha)
 }
 
-/// S2–S4's iteration: rollouts led by the student (and, in S3, by the teacher on odd
-/// iterations), each learner's KD and CE losses weighted by its λ, one backward pass.
+/// Which agent (0 = teacher, 1 = student) leads iteration `it`'s sampling rollout: the
+/// student, unless S3 alternates (`kd.s3_sampling_leader = "alternate"`: the teacher on odd
+/// iterations). A frozen teacher (S2, S4) never leads.
+fn sampling_leader(kd: &KdConfig, frozen_teacher: bool, it: usize) -> usize {
+    let alternate = kd.s3_sampling_leader == SamplingLeader::Alternate;
+    if !frozen_teacher && alternate && !it.is_multiple_of(2) {
+        0
+    } else {
+        1
+    }
+}
+
+/// S2–S4's iteration: rollouts led by the student ([`sampling_leader`]), each learner's KD and
+/// CE losses weighted by its λ, one backward pass.
 struct KdStep<'a> {
     kd: &'a KdConfig,
     settings: &'a StageSettings,
@@ -254,14 +272,9 @@ impl StageStep for KdStep<'_> {
             },
         }];
         if sample_phase {
-            let leader = if self.frozen_teacher || it.is_multiple_of(2) {
-                1
-            } else {
-                0
-            };
             plan.push(PlannedRollout {
                 policy: Policy::Sample,
-                leader,
+                leader: sampling_leader(kd, self.frozen_teacher, it),
                 weight: settings.sample_weight,
             });
         }
@@ -370,7 +383,7 @@ impl StageStep for KdStep<'_> {
                 let mut loss: Option<Tensor> = None;
                 for (planned, of_rollout) in plan.iter().zip(shard) {
                     let Some(r) = &of_rollout[k] else { continue };
-                    let c = rollout_objective(r, lambda, planned.weight, kd)?;
+                    let c = rollout_objective(r, lambda, planned.weight, kd, indices[k])?;
                     loss = Some(match loss {
                         Some(l) => (l + &c.total)?,
                         None => c.total,
@@ -628,7 +641,7 @@ mod tests {
     fn the_rollout_weight_scales_the_cross_entropy_not_the_kd_terms() {
         let lambda = Tensor::new(&[1f32, 2.0], &Device::Cpu).unwrap();
         let mut kd = KdConfig::default();
-        let c = rollout_objective(&rollout_loss(), &lambda, 0.2, &kd).unwrap();
+        let c = rollout_objective(&rollout_loss(), &lambda, 0.2, &kd, 1).unwrap();
         assert!(
             (scalar(&c.total) - 2.55).abs() < 1e-6,
             "{}",
@@ -637,7 +650,7 @@ mod tests {
         assert!((c.kd as f64 - 4.5).abs() < 1e-6);
         assert!((c.ce as f64 - 0.6).abs() < 1e-6);
         kd.kd_takes_rollout_weight = true;
-        let c = rollout_objective(&rollout_loss(), &lambda, 0.2, &kd).unwrap();
+        let c = rollout_objective(&rollout_loss(), &lambda, 0.2, &kd, 1).unwrap();
         assert!(
             (scalar(&c.total) - 0.75).abs() < 1e-6,
             "{}",
@@ -645,7 +658,50 @@ mod tests {
         );
         assert!((c.kd as f64 - 0.9).abs() < 1e-6);
         // Teacher forcing alone (w = 1): the two rules agree.
-        let c = rollout_objective(&rollout_loss(), &lambda, 1.0, &kd).unwrap();
+        let c = rollout_objective(&rollout_loss(), &lambda, 1.0, &kd, 1).unwrap();
         assert!((scalar(&c.total) - 3.75).abs() < 1e-6);
+    }
+
+    /// The student leads every sampling rollout (the public code); alternating is a setting
+    /// and never hands a frozen teacher the lead.
+    #[test]
+    fn the_student_leads_sampling_unless_s3_alternates() {
+        let mut kd = KdConfig::default();
+        let leaders = |kd: &KdConfig, frozen| {
+            (0..4)
+                .map(|it| sampling_leader(kd, frozen, it))
+                .collect::<Vec<_>>()
+        };
+        assert_eq!(leaders(&kd, false), [1, 1, 1, 1]);
+        kd.s3_sampling_leader = SamplingLeader::Alternate;
+        assert_eq!(leaders(&kd, false), [1, 0, 1, 0]);
+        assert_eq!(leaders(&kd, true), [1, 1, 1, 1]);
+    }
+
+    /// S3's two balances: the teacher (agent 0) takes α_t when it is set, the student α;
+    /// at w = 1, λ = (1, 2): α·4.5 + (1 − α)·3.
+    #[test]
+    fn s3_teacher_and_student_take_their_own_alpha() {
+        let lambda = Tensor::new(&[1f32, 2.0], &Device::Cpu).unwrap();
+        let kd = KdConfig {
+            alpha: 0.5,
+            alpha_teacher: Some(0.2),
+            ..KdConfig::default()
+        };
+        let total = |index| {
+            scalar(
+                &rollout_objective(&rollout_loss(), &lambda, 1.0, &kd, index)
+                    .unwrap()
+                    .total,
+            )
+        };
+        assert!((total(1) - 3.75).abs() < 1e-6);
+        assert!((total(0) - (0.2 * 4.5 + 0.8 * 3.0)).abs() < 1e-6);
+        let same = KdConfig {
+            alpha_teacher: None,
+            ..kd
+        };
+        let c = rollout_objective(&rollout_loss(), &lambda, 1.0, &same, 0).unwrap();
+        assert!((scalar(&c.total) - 3.75).abs() < 1e-6, "absent α_t = α");
     }
 }

@@ -233,6 +233,7 @@ mod tests {
     fn output(a: usize, attn: [f32; 4], logits: [f32; 2]) -> StepOutput {
         let attn: Vec<f32> = (0..a).flat_map(|_| attn).collect();
         let enc = AbilityKnowledge {
+            pooled: None,
             hidden: Tensor::zeros((a, 2, 4), candle::DType::F32, &Device::Cpu).unwrap(),
             attn: t(&attn, &[a, 1, 2, 2]),
             cross_attn: None,
