@@ -47,7 +47,14 @@ pub struct ChainSpec {
     /// How the server retries a stage that fails (a lost worker never counts as a failure).
     #[serde(default, skip_serializing_if = "RetrySettings::is_default")]
     pub retry: RetrySettings,
+    /// Labels that group chains into a sweep (`icod submit --tag`, `icod compare --tag`); they
+    /// change nothing a stage computes.
+    #[serde(default, skip_serializing_if = "Vec::is_empty")]
+    pub tags: Vec<String>,
 }
+
+/// At most this many tags per chain.
+pub const MAX_TAGS: usize = 16;
 
 /// `[retry]`: failed attempts a stage may have, and the backoff before the next one (it
 /// doubles after each further failure). Unset fields take the server's defaults.
@@ -177,6 +184,13 @@ pub struct StageSettings {
     pub weight_decay: f64,
     /// Global gradient-norm clip.
     pub max_grad_norm: f64,
+    /// What a rollout's losses are averaged over: `episodes` (the default: summed over each
+    /// episode's decisions and averaged over the batch's episodes, as DUET, GOAT and VLN-MAGIC
+    /// divide `ml_loss` and the KD losses by the batch size) or `decisions` (a mean per decision,
+    /// icod before issue 17). With Adam the scale matters little in S1; in S2–S4 it is the
+    /// balance α strikes between the KD terms and the cross-entropy.
+    #[serde(skip_serializing_if = "LossMean::is_default")]
+    pub loss_mean_over: LossMean,
     /// Weight of the teacher-forcing rollout's loss.
     pub teacher_forcing_weight: f64,
     /// Weight of the sampling rollout's loss.
@@ -216,6 +230,23 @@ pub struct StageSettings {
     /// `select_by = "sr+sdtw"` in each stage's table.
     #[serde(skip_serializing_if = "SelectionMetric::is_default")]
     pub select_by: SelectionMetric,
+}
+
+/// What a rollout's losses are averaged over.
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "kebab-case")]
+pub enum LossMean {
+    /// Summed over an episode's decisions, averaged over episodes.
+    #[default]
+    Episodes,
+    /// Averaged over every decision of the batch.
+    Decisions,
+}
+
+impl LossMean {
+    fn is_default(&self) -> bool {
+        *self == Self::default()
+    }
 }
 
 /// The learning rate after the warm-up.
@@ -261,6 +292,7 @@ impl Default for StageSettings {
             lr_schedule: LrSchedule::Constant,
             weight_decay: 0.01,
             max_grad_norm: 40.0,
+            loss_mean_over: LossMean::Episodes,
             teacher_forcing_weight: 0.2,
             sample_weight: 1.0,
             teacher_forcing_only: 0,
@@ -391,6 +423,20 @@ impl ChainSpec {
                 .map_err(|e| err(format!("models.{name}.{}", e.field()), e.to_string()))?;
         }
         self.check_one_text_length()?;
+        if self.tags.len() > MAX_TAGS {
+            return Err(err(
+                "tags",
+                format!("at most {MAX_TAGS} tags, got {}", self.tags.len()),
+            ));
+        }
+        for (i, tag) in self.tags.iter().enumerate() {
+            if !valid_name(tag) {
+                return Err(err(
+                    format!("tags[{i}]"),
+                    format!("{tag:?}: tags are 1-32 letters, digits, '-' or '_'"),
+                ));
+            }
+        }
         self.s1.validate("s1")?;
         self.s2.validate("s2")?;
         self.s3.validate("s3")?;

@@ -87,7 +87,7 @@ fn distillation_loss(
     };
     let mut accs: Vec<KdAccumulator> = learners
         .iter()
-        .map(|(_, p)| KdAccumulator::new(kd, p, None))
+        .map(|(_, p)| KdAccumulator::new(kd, p, None, Default::default()))
         .collect();
     rollout(&agents, 1, ds, batch, opts, &mut rng, |r| {
         for (acc, (k, _)) in accs.iter_mut().zip(learners) {

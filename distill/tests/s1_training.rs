@@ -245,3 +245,60 @@ fn shards_compute_the_same_loss_and_step_as_one_batch() {
     };
     assert_eq!(with_dropout("d1"), with_dropout("d2"));
 }
+
+/// The cross-entropy is summed over each episode's decisions and averaged over episodes (DUET,
+/// GOAT, VLN-MAGIC), or averaged over decisions: on one batch of the whole split, before any
+/// update, the two reported losses differ by exactly decisions / episodes, which a
+/// teacher-forcing rollout of the same episodes counts.
+#[test]
+fn the_cross_entropy_is_a_sum_per_episode_unless_set_per_decision() {
+    use icod_distill::model::Agent;
+    use icod_distill::train::rollout::{rollout, Policy, RolloutOptions};
+    use icod_distill::train::s1::LossMean;
+    use rand::SeedableRng;
+
+    let tmp = tempfile::tempdir().unwrap();
+    let ds = small_dataset(&tmp.path().join("data"));
+    let cfg = AgentConfig {
+        dropout: 0.0,
+        ..tiny(&ds)
+    };
+    let episodes: Vec<_> = ds.split("train").unwrap().iter().collect();
+    let first_loss = |mean_over: LossMean| {
+        let mut rep = MemoryReporter::default();
+        let s = S1Settings {
+            batch_size: episodes.len(),
+            teacher_forcing_only: 1,
+            loss_mean_over: mean_over,
+            ..settings(1)
+        };
+        let dir = tmp.path().join(format!("{mean_over:?}"));
+        stages::s1("L", &cfg, &s, &ds, &dir, false, &mut rep).unwrap();
+        rep.series("loss/teacher_forcing")[0].1
+    };
+    let per_episode = first_loss(LossMean::Episodes);
+    let per_decision = first_loss(LossMean::Decisions);
+    let (agent, _) = Agent::build(&cfg, 0, &candle::Device::Cpu).unwrap();
+    let opts = RolloutOptions {
+        policy: Policy::Expert,
+        max_action_len: S1Settings::default().max_action_len,
+        train: false,
+        frozen_followers: false,
+        no_instructions: false,
+    };
+    let (mut decisions, mut starts) = (0usize, 0usize);
+    let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(0);
+    rollout(&[&agent], 0, &ds, &episodes, opts, &mut rng, |r| {
+        decisions += r.active.len();
+        if r.t == 0 {
+            starts += r.active.len();
+        }
+        Ok(())
+    })
+    .unwrap();
+    assert_eq!(starts, episodes.len());
+    assert!(decisions > starts, "episodes of more than one decision");
+    let ratio = per_episode / per_decision;
+    let want = decisions as f64 / starts as f64;
+    assert!((ratio - want).abs() < 1e-4 * want, "{ratio} vs {want}");
+}

@@ -226,7 +226,7 @@ impl KdStep<'_> {
             let mut accs: Vec<KdAccumulator> = self
                 .proj
                 .iter()
-                .map(|proj| KdAccumulator::new(self.kd, proj, lambda))
+                .map(|proj| KdAccumulator::new(self.kd, proj, lambda, self.settings.loss_mean_over))
                 .collect();
             rollout(
                 &agents,

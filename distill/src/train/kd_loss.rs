@@ -2,8 +2,10 @@
 //!
 //! Every decision of a rollout adds, for the learner, its MAKD terms against its partner (the
 //! teacher in S2/S4, the other model in S3), each sample weighted by the partner's MKTD γ, and
-//! its cross-entropy against the expert action. At the end the sums become means over
-//! decisions — the text ability, whose encoding is made once per episode, over episodes — and
+//! its cross-entropy against the expert action. At the end the sums become means over the
+//! batch's episodes (`loss_mean_over = "episodes"`, DUET's and VLN-MAGIC's division by the
+//! batch size) or over decisions — the text ability, whose encoding is made once per episode,
+//! over episodes either way — and
 //! [`crate::kd::combine`] weighs them with λ and α. With MKRW drawn per decision
 //! ([`crate::kd::MkrwDraw::PerDecision`]) each decision's terms are weighted by that decision's λ
 //! as they are added, and `combine` gets λ = 1.
@@ -13,6 +15,7 @@ use candle::{Result, Tensor};
 use super::loss::cross_entropy_sum;
 use crate::kd::{makd_losses, mktd_gamma, KdConfig, KdProjections};
 use crate::model::{Ability, StepOutput};
+use icod_api::spec::LossMean;
 
 /// Running sums of one learner over one rollout.
 pub struct KdAccumulator<'a> {
@@ -26,7 +29,9 @@ pub struct KdAccumulator<'a> {
     abilities: Vec<(Ability, Option<Tensor>, usize)>,
     ce: Option<Tensor>,
     decisions: usize,
+    episodes: usize,
     gamma_sum: f64,
+    mean_over: LossMean,
 }
 
 /// A finished rollout's means (or one shard's share of them, [`RolloutSums::share`]).
@@ -35,7 +40,7 @@ pub struct RolloutLoss {
     /// Per enabled ability, mean_n(γ_n·L_{i,n}) as a scalar with gradient (λ_{t,i}·γ_n·L_{i,n}
     /// with per-decision weights).
     pub abilities: Vec<(Ability, Tensor)>,
-    /// Mean cross-entropy over decisions.
+    /// The cross-entropy summed over decisions, over episodes or decisions (`mean_over`).
     pub ce: Tensor,
     /// Mean γ over decisions.
     pub mean_gamma: f64,
@@ -73,6 +78,7 @@ impl<'a> KdAccumulator<'a> {
         cfg: &'a KdConfig,
         proj: &'a KdProjections,
         decision_lambda: Option<&'a [[f32; 5]]>,
+        mean_over: LossMean,
     ) -> Self {
         let mut cfg_after_first = cfg.clone();
         cfg_after_first.abilities.text = false;
@@ -88,7 +94,9 @@ impl<'a> KdAccumulator<'a> {
                 .collect(),
             ce: None,
             decisions: 0,
+            episodes: 0,
             gamma_sum: 0.0,
+            mean_over,
         }
     }
 
@@ -133,6 +141,9 @@ impl<'a> KdAccumulator<'a> {
         }
         add(&mut self.ce, cross_entropy_sum(&me.logits, targets)?)?;
         self.decisions += a;
+        if t == 0 {
+            self.episodes += a;
+        }
         self.gamma_sum += gamma.sum_all()?.to_scalar::<f32>()? as f64;
         Ok(())
     }
@@ -149,7 +160,9 @@ impl<'a> KdAccumulator<'a> {
             abilities: self.abilities,
             ce: self.ce,
             decisions: self.decisions,
+            episodes: self.episodes,
             gamma_sum: self.gamma_sum,
+            mean_over: self.mean_over,
         }
     }
 }
@@ -159,13 +172,16 @@ pub struct RolloutSums {
     abilities: Vec<(Ability, Option<Tensor>, usize)>,
     ce: Option<Tensor>,
     decisions: usize,
+    episodes: usize,
     gamma_sum: f64,
+    mean_over: LossMean,
 }
 
 /// The counts of a whole rollout over all its shards: what its means divide by.
 pub struct RolloutCounts {
     abilities: Vec<usize>,
     decisions: usize,
+    episodes: usize,
     gamma_sum: f64,
 }
 
@@ -175,6 +191,7 @@ impl RolloutCounts {
         let mut whole = RolloutCounts {
             abilities: Vec::new(),
             decisions: 0,
+            episodes: 0,
             gamma_sum: 0.0,
         };
         for part in parts {
@@ -183,6 +200,7 @@ impl RolloutCounts {
                 *slot += n;
             }
             whole.decisions += part.decisions;
+            whole.episodes += part.episodes;
             whole.gamma_sum += part.gamma_sum;
         }
         whole
@@ -197,12 +215,18 @@ impl RolloutSums {
         let Some(ce) = &self.ce else {
             return Ok(None);
         };
+        // Per episode, every term is divided by the batch's episodes; per decision, by the
+        // decisions it was added at (text: the episodes, as it is added once per episode).
+        let divisor = |count: usize| match self.mean_over {
+            LossMean::Episodes => whole.episodes.max(1) as f64,
+            LossMean::Decisions => count.max(1) as f64,
+        };
         let mut abilities = Vec::with_capacity(self.abilities.len());
         for ((ability, sum, _), count) in self.abilities.iter().zip(&whole.abilities) {
             // N.B. a shard without a term another shard has adds nothing to its mean, but
             // keeps its place, so every share lists the same abilities.
             let share = match sum {
-                Some(sum) => (sum / (*count).max(1) as f64)?,
+                Some(sum) => (sum / divisor(*count))?,
                 None if *count > 0 => ce.zeros_like()?,
                 None => continue,
             };
@@ -211,7 +235,7 @@ impl RolloutSums {
         let n = whole.decisions.max(1) as f64;
         Ok(Some(RolloutLoss {
             abilities,
-            ce: (ce / n)?,
+            ce: (ce / divisor(whole.decisions))?,
             mean_gamma: whole.gamma_sum / n,
         }))
     }
@@ -294,7 +318,7 @@ mod tests {
         let targets1 = Tensor::new(&[0u32], &Device::Cpu).unwrap();
         for beta in [0.0, 0.7] {
             cfg.beta = beta;
-            let mut acc = KdAccumulator::new(&cfg, &proj, None);
+            let mut acc = KdAccumulator::new(&cfg, &proj, None, LossMean::Decisions);
             acc.add_step(0, &me0, &partner0, &targets0).unwrap();
             acc.add_step(1, &me1, &partner1, &targets1).unwrap();
             let r = acc.finish().unwrap().unwrap();
@@ -321,10 +345,58 @@ mod tests {
             assert!((r.mean_gamma - gamma).abs() < 1e-6);
         }
         // No decision, no loss.
-        assert!(KdAccumulator::new(&cfg, &proj, None)
+        assert!(KdAccumulator::new(&cfg, &proj, None, LossMean::Decisions)
             .finish()
             .unwrap()
             .is_none());
+    }
+
+    /// Summed over each episode's decisions and averaged over the batch's episodes (2 here,
+    /// with 3 decisions): the decision KL 3·KL/2 and CE 3·ln 2/2 where the per-decision means
+    /// are KL and ln 2; the text term, added once per episode, is the same either way.
+    #[test]
+    fn per_episode_means_divide_the_decisions_sums_by_the_episodes() {
+        let mut cfg = KdConfig::default();
+        cfg.abilities.visual = false;
+        cfg.abilities.local = false;
+        cfg.abilities.global = false;
+        cfg.kinds.feat = false;
+        cfg.tau = 1.0;
+        cfg.beta = 0.0;
+        let proj = KdProjections::new(
+            candle_nn::VarBuilder::zeros(candle::DType::F32, &Device::Cpu),
+            &[],
+            4,
+            4,
+        )
+        .unwrap();
+        let ln3 = 3f32.ln();
+        let (me0, partner0) = (
+            output(2, [1.0, 0.0, 0.0, 1.0], [0.0, 0.0]),
+            output(2, [0.5; 4], [ln3, 0.0]),
+        );
+        let (me1, partner1) = (
+            output(1, [1.0, 0.0, 1.0, 0.0], [0.0, 0.0]),
+            output(1, [0.0, 1.0, 0.0, 1.0], [ln3, 0.0]),
+        );
+        let targets0 = Tensor::new(&[0u32, 0], &Device::Cpu).unwrap();
+        let targets1 = Tensor::new(&[0u32], &Device::Cpu).unwrap();
+        let kl = 0.75 * 1.5f64.ln() + 0.25 * 0.5f64.ln();
+        let ln2 = 2f64.ln();
+        for (mean_over, per) in [(LossMean::Episodes, 1.5), (LossMean::Decisions, 1.0)] {
+            let mut acc = KdAccumulator::new(&cfg, &proj, None, mean_over);
+            acc.add_step(0, &me0, &partner0, &targets0).unwrap();
+            acc.add_step(1, &me1, &partner1, &targets1).unwrap();
+            let r = acc.finish().unwrap().unwrap();
+            let got: Vec<f64> = r.abilities.iter().map(|(_, x)| scalar(x)).collect();
+            assert!((got[0] - 1.0).abs() < 1e-6, "{mean_over:?}: text {got:?}");
+            assert!((got[1] - per * kl).abs() < 1e-6, "{mean_over:?}: {got:?}");
+            assert!((scalar(&r.ce) - per * ln2).abs() < 1e-6, "{mean_over:?}");
+            assert!(
+                (r.mean_gamma - 1.0).abs() < 1e-9,
+                "γ stays a mean per decision"
+            );
+        }
     }
 
     /// MKRW per decision: each decision's terms take that decision's λ (drawn over all five
@@ -361,7 +433,7 @@ mod tests {
         let table = [[2.0, 9.0, 9.0, 9.0, 0.5], [7.0, 9.0, 9.0, 9.0, 3.0]];
         let kl = 0.75 * 1.5f64.ln() + 0.25 * 0.5f64.ln();
         for (lambda, text, decision) in [(Some(&table[..]), 2.0, 4.0 * kl / 3.0), (None, 1.0, kl)] {
-            let mut acc = KdAccumulator::new(&cfg, &proj, lambda);
+            let mut acc = KdAccumulator::new(&cfg, &proj, lambda, LossMean::Decisions);
             acc.add_step(0, &me0, &partner0, &targets0).unwrap();
             acc.add_step(1, &me1, &partner1, &targets1).unwrap();
             let r = acc.finish().unwrap().unwrap();
@@ -373,7 +445,7 @@ mod tests {
             );
         }
         // A decision without drawn weights is an error, not a silent λ = 1.
-        let mut acc = KdAccumulator::new(&cfg, &proj, Some(&table[..1]));
+        let mut acc = KdAccumulator::new(&cfg, &proj, Some(&table[..1]), LossMean::Decisions);
         assert!(acc.add_step(1, &me1, &partner1, &targets1).is_err());
     }
 
@@ -405,13 +477,13 @@ mod tests {
             Tensor::new(&[0u32, 1], &Device::Cpu).unwrap(),
             Tensor::new(&[0u32], &Device::Cpu).unwrap(),
         );
-        let mut whole = KdAccumulator::new(&cfg, &proj, None);
+        let mut whole = KdAccumulator::new(&cfg, &proj, None, LossMean::Decisions);
         whole.add_step(0, &me_a, &partner_a, &targets_a).unwrap();
         whole.add_step(0, &me_b, &partner_b, &targets_b).unwrap();
         let whole = whole.finish().unwrap().unwrap();
-        let mut a = KdAccumulator::new(&cfg, &proj, None);
+        let mut a = KdAccumulator::new(&cfg, &proj, None, LossMean::Decisions);
         a.add_step(0, &me_a, &partner_a, &targets_a).unwrap();
-        let mut b = KdAccumulator::new(&cfg, &proj, None);
+        let mut b = KdAccumulator::new(&cfg, &proj, None, LossMean::Decisions);
         b.add_step(0, &me_b, &partner_b, &targets_b).unwrap();
         let (a, b) = (a.into_sums(), b.into_sums());
         let counts = RolloutCounts::of([&a, &b]);

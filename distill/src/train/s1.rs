@@ -4,7 +4,8 @@
 //! Each iteration runs two rollouts of the same batch, as DUET/GOAT fine-tune: one with teacher
 //! forcing (the expert's actions, weight 0.2) and one sampling from the agent (weight 1.0),
 //! both supervised by the expert action — the next node on the shortest path from wherever the
-//! agent is to the goal. The loss is cross-entropy over valid candidates, averaged over decisions.
+//! agent is to the goal. The loss is cross-entropy over valid candidates, summed over each
+//! episode's decisions and averaged over episodes (or averaged over decisions, `loss_mean_over`).
 
 use candle::backprop::GradStore;
 use candle::{Tensor, Var};
@@ -18,19 +19,29 @@ use super::trainer::{Learner, StageStep};
 use crate::env::{Dataset, Episode};
 use crate::model::Agent;
 
-pub use icod_api::spec::{S1Settings, StageSettings};
+pub use icod_api::spec::{LossMean, S1Settings, StageSettings};
 
-/// Sum of cross-entropy over the decisions of a rollout, and their count.
+/// Sum of cross-entropy over the decisions of a rollout, and their and its episodes' counts.
 struct CeAccumulator {
     sum: Option<Tensor>,
-    count: usize,
+    decisions: usize,
+    episodes: usize,
 }
 
 impl CeAccumulator {
     fn new() -> Self {
         CeAccumulator {
             sum: None,
-            count: 0,
+            decisions: 0,
+            episodes: 0,
+        }
+    }
+
+    /// What the sum is divided by under `mean_over`.
+    fn count(&self, mean_over: LossMean) -> usize {
+        match mean_over {
+            LossMean::Episodes => self.episodes,
+            LossMean::Decisions => self.decisions,
         }
     }
 
@@ -40,7 +51,10 @@ impl CeAccumulator {
             Some(s) => (s + ce)?,
             None => ce,
         });
-        self.count += rec.active.len();
+        self.decisions += rec.active.len();
+        if rec.t == 0 {
+            self.episodes += rec.active.len();
+        }
         Ok(())
     }
 }
@@ -61,7 +75,7 @@ struct ShardLosses {
 
 /// The teacher-forcing rollout (and, in the sampling phase, the sampling rollout) of `batch`,
 /// in `settings.shards` shards on as many threads, and the gradient of the iteration's loss:
-/// each rollout's cross-entropy averaged over all its decisions in the batch, weighted
+/// each rollout's cross-entropy averaged over the batch's episodes (or decisions), weighted
 /// (teacher forcing alone has weight 1). Each shard back-propagates its part of that loss
 /// on its own thread; the parts sum to the whole.
 fn imitation_grads(
@@ -121,11 +135,15 @@ fn imitation_grads(
     } else {
         (1.0, 0.0)
     };
-    let tf_count: usize = shards.iter().map(|s| s.teacher_forcing.count).sum();
+    let mean_over = settings.loss_mean_over;
+    let tf_count: usize = shards
+        .iter()
+        .map(|s| s.teacher_forcing.count(mean_over))
+        .sum();
     let sample_count: usize = shards
         .iter()
         .filter_map(|s| s.sample.as_ref())
-        .map(|s| s.count)
+        .map(|s| s.count(mean_over))
         .sum();
     anyhow::ensure!(
         tf_count > 0 && (!sample_phase || sample_count > 0),
