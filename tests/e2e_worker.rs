@@ -496,3 +496,137 @@ fn sigterm_uploads_a_resume_checkpoint_and_exits() {
         .iter()
         .all(|c| c.kind == CheckpointKind::Resume || c.kind == CheckpointKind::Best));
 }
+
+/// A sweep as a lab runs one: a folder of specs submitted with a tag (one of them twice, with
+/// another seed), run by a worker, then `icod compare --tag`: each configuration's row holds
+/// the mean and sample sd of its chains' student scores as `icod report` shows them, an
+/// untagged chain stays out, and the output comes as Markdown, JSON and CSV.
+#[test]
+fn icod_compare_builds_the_weighting_table_of_a_tagged_sweep_from_the_stored_reports() {
+    let tmp = tempfile::tempdir().unwrap();
+    let data = tmp.path().join("server");
+    let (_server, url) = start_server(&data);
+    let worker_token = worker_token(&data);
+    let (_w1, log1) = start_worker(&url, &worker_token, "w1", tmp.path());
+    let sweep = tmp.path().join("sweep");
+    std::fs::create_dir(&sweep).unwrap();
+    let equal = TINY.replace("[s3]", "[kd]\nweighting = \"equal\"\n\n[s3]");
+    let reseeded = equal.replace(
+        "teacher_forcing_only = 1",
+        "teacher_forcing_only = 1\nseed = 7",
+    );
+    assert_ne!(equal, reseeded);
+    for (file, text) in [
+        ("a-mkrw.toml", TINY.to_string()),
+        ("b-equal.toml", equal.clone()),
+        ("c-equal.toml", reseeded),
+    ] {
+        std::fs::write(
+            sweep.join(file),
+            text.replace(
+                "name = \"tiny\"",
+                &format!("name = \"{}\"", &file[..file.len() - 5]),
+            ),
+        )
+        .unwrap();
+    }
+    std::fs::write(sweep.join("notes.txt"), "not a spec").unwrap();
+    let out = ok(
+        run(&[
+            "submit",
+            sweep.to_str().unwrap(),
+            "--tag",
+            "sweep",
+            "--server",
+            &url,
+            "--token",
+            ADMIN,
+        ]),
+        "icod submit DIR",
+    );
+    let ids: Vec<String> = out.lines().map(str::to_string).collect();
+    assert_eq!(ids.len(), 3, "one chain per spec: {out}");
+    let untagged = tmp.path().join("untagged.toml");
+    std::fs::write(&untagged, &equal).unwrap();
+    let other = submit(&untagged, &url, ADMIN);
+    for id in ids.iter().chain([&other]) {
+        wait_for_chain(&url, ADMIN, id, 3, Duration::from_secs(300), &[&log1]);
+    }
+    // The student's stored scores, as `icod report` reads them.
+    let unseen_sr = |id: &str| -> f64 {
+        let json = ok(
+            run(&[
+                "report", id, "--format", "json", "--server", &url, "--token", ADMIN,
+            ]),
+            "icod report",
+        );
+        let report: serde_json::Value = serde_json::from_str(&json).unwrap();
+        let s = report["models"]
+            .as_array()
+            .unwrap()
+            .iter()
+            .find(|m| m["model"] == "S")
+            .unwrap();
+        s["val_unseen"]["sr"].as_f64().unwrap()
+    };
+    let compare = |format: &str| {
+        ok(
+            run(&[
+                "compare", "--tag", "sweep", "--format", format, "--server", &url, "--token", ADMIN,
+            ]),
+            "icod compare",
+        )
+    };
+    let tables: serde_json::Value = serde_json::from_str(&compare("json")).unwrap();
+    let weighting = tables
+        .as_array()
+        .unwrap()
+        .iter()
+        .find(|t| t["table"] == "weighting")
+        .expect("a weighting table");
+    let rows = weighting["rows"].as_array().unwrap();
+    let labels: Vec<&str> = rows.iter().map(|r| r["label"].as_str().unwrap()).collect();
+    assert_eq!(labels, ["equal", "mkrw"]);
+    let (a, b) = (unseen_sr(&ids[1]), unseen_sr(&ids[2]));
+    let stat = &rows[0]["metrics"]["val_unseen"]["sr"];
+    assert_eq!(
+        rows[0]["chains"].as_array().unwrap().len(),
+        2,
+        "two seeds of one configuration, not the untagged chain"
+    );
+    assert!(
+        (stat["mean"].as_f64().unwrap() - (a + b) / 2.0).abs() < 1e-9,
+        "{stat}"
+    );
+    let sd = ((a - b).powi(2) / 2.0).sqrt();
+    assert!(
+        (stat["sd"].as_f64().unwrap_or(0.0) - sd).abs() < 1e-9,
+        "{stat} vs {sd}"
+    );
+    let mkrw = &rows[1]["metrics"]["val_unseen"]["sr"];
+    assert!((mkrw["mean"].as_f64().unwrap() - unseen_sr(&ids[0])).abs() < 1e-9);
+    assert!(mkrw["sd"].is_null(), "one chain has no sd");
+    // The default configuration is Table 4's row #1 too.
+    assert!(tables
+        .as_array()
+        .unwrap()
+        .iter()
+        .any(|t| t["table"] == "table4"));
+    let md = compare("md");
+    assert!(
+        md.contains("## Weighting of the meta-knowledge losses") && md.contains("| equal | 2 |"),
+        "{md}"
+    );
+    let csv = compare("csv");
+    let line = format!("weighting,mkrw,1,val_unseen,sr,{},", unseen_sr(&ids[0]));
+    assert!(
+        csv.starts_with("table,row,chains,split,metric,mean,sd\n") && csv.contains(&line),
+        "{csv}"
+    );
+    // Nothing to compare is an error that says so.
+    let none = run(&[
+        "compare", "--tag", "nothing", "--server", &url, "--token", ADMIN,
+    ]);
+    assert_eq!(none.status.code(), Some(2));
+    assert!(String::from_utf8_lossy(&none.stderr).contains("no chain to compare"));
+}

@@ -58,6 +58,8 @@ enum Command {
     Watch(cmd::watch::WatchArgs),
     /// The report tables of `icod run` for a chain on a server.
     Report(cmd::remote_report::ReportArgs),
+    /// The paper's ablation tables (Table 4, weightings, β, KD kinds) from chains on a server.
+    Compare(cmd::compare::CompareArgs),
     /// A server and workers on this machine running the demo chain, watched to its report.
     Demo(cmd::demo::DemoArgs),
 }
@@ -90,6 +92,7 @@ pub fn main() -> ExitCode {
         Command::Workers(a) => cmd::client::workers(a),
         Command::Watch(a) => cmd::watch::run(a),
         Command::Report(a) => cmd::remote_report::run(a),
+        Command::Compare(a) => cmd::compare::run(a),
         Command::Demo(a) => cmd::demo::run(a),
     };
     match result {

@@ -369,6 +369,24 @@ impl Client {
         Ok(page.chains)
     }
 
+    /// Every chain, newest first, page by page.
+    pub async fn all_chains(&self) -> ClientResult<Vec<Chain>> {
+        let mut all = Vec::new();
+        let mut cursor: Option<String> = None;
+        loop {
+            let path = match &cursor {
+                Some(c) => format!("/api/v1/chains?limit=200&cursor={c}"),
+                None => "/api/v1/chains?limit=200".to_string(),
+            };
+            let page: ChainPage = self.json(self.request(Method::GET, &path)).await?;
+            all.extend(page.chains);
+            match page.next_cursor {
+                Some(next) => cursor = Some(next),
+                None => return Ok(all),
+            }
+        }
+    }
+
     pub async fn chain(&self, id: &str) -> ClientResult<ChainDetail> {
         self.json(self.request(Method::GET, &format!("/api/v1/chains/{id}")))
             .await

@@ -11,8 +11,11 @@ use super::common::{block_on, read_spec, ServerOpts};
 
 #[derive(Debug, Args)]
 pub struct SubmitArgs {
-    /// The chain spec (TOML).
+    /// The chain spec (TOML), or a folder: every `*.toml` in it, in name order (a sweep).
     spec: PathBuf,
+    /// Tag the chain(s) with this (repeatable), e.g. to `icod compare --tag` them later.
+    #[arg(long = "tag")]
+    tags: Vec<String>,
     /// Then follow the chain like `icod watch` (exit code 0 when it succeeds, 1 when not).
     #[arg(long)]
     watch: bool,
@@ -52,18 +55,55 @@ pub struct FetchArgs {
 }
 
 pub fn submit(args: SubmitArgs) -> anyhow::Result<()> {
-    // Validated here first, so a typo is reported with the file's name before any request.
-    let spec = read_spec(&args.spec)?;
+    // Every spec is read and validated first, so a typo in one file of a folder is reported
+    // with that file's name before any chain is submitted.
+    let files = if args.spec.is_dir() {
+        let mut files: Vec<PathBuf> = std::fs::read_dir(&args.spec)
+            .with_context(|| format!("reading {}", args.spec.display()))?
+            .map(|e| e.map(|e| e.path()))
+            .collect::<Result<_, _>>()?;
+        files.retain(|p| p.extension().is_some_and(|e| e == "toml"));
+        files.sort();
+        anyhow::ensure!(
+            !files.is_empty(),
+            "{}: no *.toml chain spec in it",
+            args.spec.display()
+        );
+        anyhow::ensure!(
+            !args.watch,
+            "--watch follows one chain; submit a folder without it"
+        );
+        files
+    } else {
+        vec![args.spec.clone()]
+    };
+    let mut specs = Vec::with_capacity(files.len());
+    for file in &files {
+        let mut spec = read_spec(file)?;
+        for tag in &args.tags {
+            if !spec.tags.contains(tag) {
+                spec.tags.push(tag.clone());
+            }
+        }
+        spec.validate()
+            .map_err(|e| anyhow::anyhow!("{}: {e}", file.display()))?;
+        specs.push(spec);
+    }
     let client = args.server.client()?;
     block_on(async {
-        let chain = client.submit(&spec).await?;
-        eprintln!(
-            "submitted chain {} ({} stages)",
-            chain.chain.name,
-            chain.stages.len()
-        );
-        println!("{}", chain.chain.id);
-        eprintln!("dashboard: {}/chains/{}", client.base(), chain.chain.id);
+        let mut last = None;
+        for spec in &specs {
+            let chain = client.submit(spec).await?;
+            eprintln!(
+                "submitted chain {} ({} stages)",
+                chain.chain.name,
+                chain.stages.len()
+            );
+            println!("{}", chain.chain.id);
+            eprintln!("dashboard: {}/chains/{}", client.base(), chain.chain.id);
+            last = Some(chain);
+        }
+        let chain = last.expect("at least one spec");
         if args.watch {
             let ending =
                 super::watch::watch(&client, &chain.chain.id, super::watch::Out::Stderr).await?;

@@ -6,6 +6,7 @@ pub mod bench_orchestrator;
 pub mod bench_train;
 pub mod client;
 pub mod common;
+pub mod compare;
 pub mod dataset;
 pub mod demo;
 pub mod eval;
