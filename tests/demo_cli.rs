@@ -58,6 +58,10 @@ fn demo_runs_a_tiny_chain_to_its_report_and_a_rerun_reports_without_training() {
     );
     assert_eq!(model_rows(&out), ["L", "S"], "{out}");
     assert!(out.contains("## Co-training (S3)"), "{out}");
+    assert!(
+        out.contains("| unseen NE | unseen OSR | unseen nDTW | unseen sDTW |"),
+        "the S3 table carries R2R's path metrics: {out}"
+    );
     eprintln!("first demo run: {:?}", started.elapsed());
 
     let worker_log = data.join("logs/demo-w1.log");

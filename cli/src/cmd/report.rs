@@ -257,9 +257,10 @@ pub fn markdown(r: &Report) -> String {
         let _ = writeln!(md, "\n## Co-training (S3): before → after\n");
         let _ = writeln!(
             md,
-            "| stage | model | seen SR | seen SPL | unseen SR | unseen SPL | unseen NE |"
+            "| stage | model | seen SR | seen SPL | unseen SR | unseen SPL | unseen NE | \
+             unseen OSR | unseen nDTW | unseen sDTW |"
         );
-        let _ = writeln!(md, "|---|---|---|---|---|---|---|");
+        let _ = writeln!(md, "|---|---|---|---|---|---|---|---|---|---|");
         for s in &r.s3 {
             for m in &s.models {
                 let arrow = |b: &Option<Summary>, a: &Option<Summary>, f: fn(&Summary) -> f64| {
@@ -270,7 +271,7 @@ pub fn markdown(r: &Report) -> String {
                 };
                 let _ = writeln!(
                     md,
-                    "| {} | {} | {} | {} | {} | {} | {} → {} |",
+                    "| {} | {} | {} | {} | {} | {} | {} → {} | {} | {} | {} |",
                     s.stage,
                     m.model,
                     arrow(&m.before_seen, &m.after_seen, |s| s.sr),
@@ -279,6 +280,9 @@ pub fn markdown(r: &Report) -> String {
                     arrow(&m.before_unseen, &m.after_unseen, |s| s.spl),
                     ne(&m.before_unseen),
                     ne(&m.after_unseen),
+                    arrow(&m.before_unseen, &m.after_unseen, |s| s.osr),
+                    arrow(&m.before_unseen, &m.after_unseen, |s| s.ndtw),
+                    arrow(&m.before_unseen, &m.after_unseen, |s| s.sdtw),
                 );
             }
         }
