@@ -91,9 +91,10 @@ struct Part {
 
 /// Views whose panoramas are encoded and back-propagated at once in [`grounding_grads`]. The
 /// activations of a chunk are what a grounding step holds in memory (with all of a demo
-/// batch's ~350 views at once, S1 peaked at 0.84 GB; in chunks of 48, 455 MiB; of 24, 336 MiB,
-/// as fast for tiny-l and ~15 % slower for tiny-m/s; issue 15). The result depends on it
-/// (dropout is drawn chunk by chunk), so it is a constant, never a function of the machine.
+/// batch's ~350 views at once, S1 peaked at 0.84 GB; in chunks of 48, 455 MiB; of 24, 312 MiB;
+/// of 16, 279 MiB, under issue 15's 300 MB aim, at ~8 % fewer grounding iterations per second
+/// for tiny-l on one thread). The result depends on it (dropout is drawn chunk by chunk), so it
+/// is a constant, never a function of the machine.
 pub const GROUNDING_CHUNK_VIEWS: usize = 16;
 
 /// What every chunk of a batch shares: the batch, its views, the dataset's features and the
