@@ -64,7 +64,10 @@ impl Stat {
 }
 
 /// The metrics a row reports, per validation split.
-const METRICS: [(&str, fn(&Scores) -> f64); 4] = [
+/// A metric's name and how to read it from a summary.
+type Metric = (&'static str, fn(&Scores) -> f64);
+
+const METRICS: [Metric; 4] = [
     ("sr", |s| s.sr),
     ("spl", |s| s.spl),
     ("ndtw", |s| s.ndtw),
@@ -114,8 +117,8 @@ impl StudentResult {
         };
         Ok(Some(StudentResult {
             id: chain.detail.chain.id.clone(),
-            seen: row.val_seen.clone(),
-            unseen: row.val_unseen.clone(),
+            seen: row.val_seen,
+            unseen: row.val_unseen,
             spec,
         }))
     }
@@ -133,7 +136,7 @@ fn configuration(spec: &ChainSpec) -> Result<String, serde_json::Error> {
     if let Some(s4) = &mut spec.s4 {
         s4.seed = 0;
     }
-    Ok(serde_json::to_string(&spec)?)
+    serde_json::to_string(&spec)
 }
 
 /// Which tables a `[kd]` is a row of, and its label there.
@@ -258,7 +261,8 @@ fn row(label: &str, members: &[&StudentResult]) -> Row {
     }
 }
 
-fn title(table: &str) -> &'static str {
+/// A table's heading.
+pub fn title(table: &str) -> &'static str {
     match table {
         "table4" => "Table 4: meta-abilities transferred (T V L G B)",
         "weighting" => "Weighting of the meta-knowledge losses",
@@ -268,7 +272,7 @@ fn title(table: &str) -> &'static str {
 }
 
 /// A row's label as the paper shows it (Table 4 with its ticks).
-fn shown(table: &str, label: &str) -> String {
+pub fn shown(table: &str, label: &str) -> String {
     if table != "table4" {
         return label.to_string();
     }

@@ -26,6 +26,7 @@ pub fn router() -> Router<AppState> {
         .route("/chains/{id}", get(pages::chain))
         .route("/chains/{id}/{verb}", post(pages::act))
         .route("/workers", get(pages::workers))
+        .route("/compare", get(pages::compare))
         .route("/login", get(session::login_form).post(session::login))
         .route("/logout", post(session::logout))
         .route("/assets/{file}", get(assets::asset))
@@ -56,6 +57,10 @@ fn templates() -> &'static Environment<'static> {
             (
                 "workers.html",
                 include_str!("../../../web/templates/workers.html"),
+            ),
+            (
+                "compare.html",
+                include_str!("../../../web/templates/compare.html"),
             ),
         ] {
             env.add_template(name, source)

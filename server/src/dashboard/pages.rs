@@ -22,8 +22,10 @@ use crate::store::checkpoints::Checkpoint;
 use crate::store::dashboard::StageProgress;
 use crate::store::report::chain_models;
 use crate::store::{ms, StoreError};
+use icod_api::compare::{tables, StudentResult, Table};
 use icod_api::spec::StageKind;
 use icod_api::status::{ChainStatus, StageStatus};
+use icod_api::views::ChainWithReport;
 
 /// Chains per page of the list.
 const PER_PAGE: u32 = 50;
@@ -333,4 +335,152 @@ pub async fn act(
         }
         Err(e) => store_error(e),
     }
+}
+
+#[derive(Deserialize)]
+pub struct CompareQuery {
+    /// Every chain carrying this tag.
+    tag: Option<String>,
+    /// Chains by id, comma-separated.
+    ids: Option<String>,
+}
+
+/// A bar chart of one table (β and KD kind, as the paper plots them): per row the student's
+/// val_unseen SR and SPL, geometry computed here so the template only draws.
+#[derive(Serialize)]
+struct Chart {
+    table: String,
+    width: usize,
+    bars: Vec<ChartBar>,
+}
+
+#[derive(Serialize)]
+struct ChartBar {
+    label: String,
+    x: usize,
+    sr: f64,
+    spl: f64,
+    /// Bar heights in pixels (100 % = [`CHART_HEIGHT`]).
+    sr_h: f64,
+    spl_h: f64,
+}
+
+const CHART_HEIGHT: f64 = 160.0;
+const BAR_SLOT: usize = 64;
+
+fn chart(t: &Table) -> Chart {
+    let bars: Vec<ChartBar> = t
+        .rows
+        .iter()
+        .enumerate()
+        .map(|(i, r)| {
+            let unseen = r.metrics.get("val_unseen");
+            let get = |m: &str| unseen.and_then(|s| s.get(m)).map_or(0.0, |s| s.mean);
+            let (sr, spl) = (get("sr"), get("spl"));
+            ChartBar {
+                label: r.label.clone(),
+                x: i * BAR_SLOT,
+                sr,
+                spl,
+                sr_h: sr.clamp(0.0, 1.0) * CHART_HEIGHT,
+                spl_h: spl.clamp(0.0, 1.0) * CHART_HEIGHT,
+            }
+        })
+        .collect();
+    Chart {
+        table: t.table.clone(),
+        width: bars.len().max(1) * BAR_SLOT,
+        bars,
+    }
+}
+
+/// The paper's ablation tables ([`icod_api::compare`]) over the chains of a tag or a list of
+/// ids, as `icod compare` lays them out, with the β and KD-kind tables also drawn as charts.
+pub async fn compare(
+    State(state): State<AppState>,
+    viewer: Viewer,
+    Query(q): Query<CompareQuery>,
+) -> Response {
+    let mut ids: Vec<String> = q
+        .ids
+        .iter()
+        .flat_map(|s| s.split(','))
+        .map(str::trim)
+        .filter(|s| !s.is_empty())
+        .map(str::to_string)
+        .collect();
+    if let Some(bad) = ids.iter().find(|id| Uuid::parse_str(id).is_err()) {
+        return page_error(
+            StatusCode::UNPROCESSABLE_ENTITY,
+            &format!("ids: {bad:?} is not a chain id (a UUID)"),
+        );
+    }
+    let tag = q.tag.filter(|t| !t.trim().is_empty());
+    let loaded = async {
+        if let Some(tag) = &tag {
+            for id in state.store.chains_tagged(tag).await? {
+                if !ids.contains(&id) {
+                    ids.push(id);
+                }
+            }
+        }
+        let mut chains = Vec::with_capacity(ids.len());
+        for id in &ids {
+            let detail = state.store.chain_detail(id).await?;
+            let report = state.store.chain_report(&detail).await?;
+            chains.push(ChainWithReport { detail, report });
+        }
+        Ok::<_, StoreError>(chains)
+    };
+    let chains = match loaded.await {
+        Ok(c) => c,
+        Err(e) => return store_error(e),
+    };
+    let mut results = Vec::new();
+    let mut left_out = Vec::new();
+    for chain in &chains {
+        match StudentResult::of(chain) {
+            Ok(Some(r)) => results.push(r),
+            Ok(None) => left_out.push(&chain.detail.chain),
+            Err(e) => {
+                return page_error(
+                    StatusCode::INTERNAL_SERVER_ERROR,
+                    &format!("chain {}: its stored spec: {e}", chain.detail.chain.id),
+                )
+            }
+        }
+    }
+    let tables = match tables(&results) {
+        Ok(t) => t,
+        Err(e) => return page_error(StatusCode::INTERNAL_SERVER_ERROR, &e.to_string()),
+    };
+    let charts: Vec<Chart> = tables
+        .iter()
+        .filter(|t| t.table == "beta" || t.table == "kd-kind")
+        .map(chart)
+        .collect();
+    render_page(
+        "compare.html",
+        None,
+        context! {
+            title => "Compare",
+            nav => "compare",
+            viewer => viewer_ctx(&viewer),
+            tag => tag,
+            ids => q.ids.unwrap_or_default(),
+            asked => !chains.is_empty(),
+            tables => tables.iter().map(|t| context! {
+                table => &t.table,
+                title => icod_api::compare::title(&t.table),
+                rows => t.rows.iter().map(|r| context! {
+                    label => icod_api::compare::shown(&t.table, &r.label),
+                    chains => r.chains.len(),
+                    metrics => &r.metrics,
+                }).collect::<Vec<_>>(),
+            }).collect::<Vec<_>>(),
+            charts => charts,
+            chart_height => CHART_HEIGHT,
+            left_out => left_out,
+        },
+    )
 }

@@ -126,6 +126,19 @@ impl Store {
         })
     }
 
+    /// The ids of the chains whose spec carries `tag`, oldest first.
+    pub async fn chains_tagged(&self, tag: &str) -> StoreResult<Vec<String>> {
+        let mut conn = self.pool.acquire().await?;
+        let ids: Vec<(String,)> = sqlx::query_as(
+            "SELECT DISTINCT c.id FROM chains c, json_each(c.spec, '$.tags') t \
+             WHERE t.value = ?1 ORDER BY c.id",
+        )
+        .bind(tag)
+        .fetch_all(&mut *conn)
+        .await?;
+        Ok(ids.into_iter().map(|(id,)| id).collect())
+    }
+
     pub async fn chain_detail(&self, id: &str) -> StoreResult<ChainDetail> {
         let mut conn = self.pool.acquire().await?;
         let row: Option<(String, String, ChainStatus, String, i64, i64)> = sqlx::query_as(

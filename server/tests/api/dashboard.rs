@@ -288,3 +288,117 @@ async fn iterations_per_second_and_eta_come_from_when_points_arrived() {
     );
     assert!(workers.contains("<td>0.50</td>"), "{workers}");
 }
+
+/// Finishes the one stage (S1) of the newest chain: validation at iteration 20 with this
+/// val_unseen SR and SPL (val_seen 0.1 higher), and its best checkpoint there.
+async fn finish_s1(app: &TestApp, wt: &str, w: &str, sr: f64, spl: f64) {
+    let g = app.lease(wt, w, 1).await.expect("the chain's S1 is ready");
+    let lease = g["lease_id"].as_str().unwrap();
+    let mut points = validation("", "val_unseen", 20, sr, spl);
+    points.extend(validation("", "val_seen", 20, sr + 0.1, spl + 0.1));
+    let r = app
+        .post(
+            &format!("/api/v1/leases/{lease}/metrics"),
+            wt,
+            json!({ "points": points }),
+        )
+        .await;
+    assert_eq!(r.status, StatusCode::OK, "{:?}", r.body);
+    let key = app.key_for(&format!("/api/v1/leases/{lease}"));
+    let at = Upload {
+        key: key.as_deref(),
+        iteration: 20,
+        sha256: None,
+    };
+    let weights = format!("weights {sr}").into_bytes();
+    let r = app
+        .put_checkpoint_as(wt, at, lease, "best", "L", weights)
+        .await;
+    assert_eq!(r.status, StatusCode::CREATED, "{:?}", r.body);
+    let r = app
+        .post_empty(&format!("/api/v1/leases/{lease}/complete"), wt)
+        .await;
+    assert_eq!(r.status, StatusCode::OK);
+}
+
+/// The compare page: a tag's finished chains as the paper's tables, two seeds of one
+/// configuration averaged (mean ± sample sd), an unfinished or untagged chain left out, the β
+/// table drawn; a bad id is refused.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn the_compare_page_averages_a_tags_seeds_into_the_papers_tables() {
+    let app = spawn_app().await;
+    let wt = app.token("worker").await;
+    let w = app.register(&wt, "w").await;
+    let tagged = |name: &str, seed: u64, kd: Value| {
+        let mut s = spec(name, &["L"]);
+        s["tags"] = json!(["sweep"]);
+        s["s1"]["seed"] = json!(seed);
+        s["kd"] = kd;
+        s
+    };
+    app.submit(tagged("mkrw", 1, json!({}))).await;
+    finish_s1(&app, &wt, &w, 0.5, 0.25).await;
+    app.submit(tagged("equal-a", 2, json!({"weighting": "equal"})))
+        .await;
+    finish_s1(&app, &wt, &w, 0.25, 0.125).await;
+    app.submit(tagged("equal-b", 3, json!({"weighting": "equal"})))
+        .await;
+    finish_s1(&app, &wt, &w, 0.75, 0.375).await;
+    let mut untagged = spec("untagged", &["L"]);
+    untagged["s1"]["seed"] = json!(4);
+    untagged["kd"] = json!({"weighting": "equal"});
+    app.submit(untagged).await;
+    finish_s1(&app, &wt, &w, 0.0, 0.0).await;
+    let running = app.submit(tagged("running", 5, json!({"beta": 0.3}))).await;
+
+    let (status, page) = html(&app, "/compare?tag=sweep", Some(ADMIN)).await;
+    assert_eq!(status, StatusCode::OK, "{page}");
+    let row = |table: &str, label: &str| -> String {
+        let at = page
+            .find(&format!(r#"data-table="{table}""#))
+            .unwrap_or_else(|| panic!("no {table} table:\n{page}"));
+        let rest = &page[at..];
+        let start = rest
+            .find(&format!(r#"data-row="{label}""#))
+            .unwrap_or_else(|| panic!("no row {label} in {table}"));
+        rest[start..rest[start..].find("</tr>").unwrap() + start].to_string()
+    };
+    // equal: SR 25 and 75 → 50 ± 35.4 (√((25² + 25²)/1)); SPL 12.5 and 37.5 → 25.0 ± 17.7.
+    let equal = row("weighting", "equal");
+    assert!(
+        equal.contains(r#"<td data-field="chains">2</td>"#),
+        "{equal}"
+    );
+    assert!(
+        equal.contains(r#"<td data-field="val_unseen/sr">50.0 ± 35.4</td>"#),
+        "{equal}"
+    );
+    assert!(
+        equal.contains(r#"<td data-field="val_unseen/spl">25.0 ± 17.7</td>"#),
+        "{equal}"
+    );
+    assert!(
+        equal.contains(r#"<td data-field="val_seen/sr">60.0 ± 35.4</td>"#),
+        "{equal}"
+    );
+    let mkrw = row("weighting", "mkrw");
+    assert!(
+        mkrw.contains(r#"<td data-field="val_unseen/sr">50.0</td>"#),
+        "{mkrw}"
+    );
+    assert!(row("table4", "#1 T V L G B").contains(r#"<td data-field="chains">1</td>"#));
+    assert!(
+        page.contains(r#"data-chart="beta""#),
+        "the β table is drawn: {page}"
+    );
+    assert!(
+        page.contains(&format!("/chains/{}", running["id"].as_str().unwrap())),
+        "left out, with a link"
+    );
+    assert!(!page.contains("untagged"), "{page}");
+    let (status, _) = html(&app, "/compare?ids=nope", Some(ADMIN)).await;
+    assert_eq!(status, StatusCode::UNPROCESSABLE_ENTITY);
+    let (status, empty) = html(&app, "/compare", Some(ADMIN)).await;
+    assert_eq!(status, StatusCode::OK);
+    assert!(!empty.contains("data-table="), "{empty}");
+}
