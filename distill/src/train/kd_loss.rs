@@ -351,11 +351,14 @@ mod tests {
             .is_none());
     }
 
-    /// Summed over each episode's decisions and averaged over the batch's episodes (2 here,
-    /// with 3 decisions): the decision KL 3·KL/2 and CE 3·ln 2/2 where the per-decision means
-    /// are KL and ln 2; the text term, added once per episode, is the same either way.
-    #[test]
-    fn per_episode_means_divide_the_decisions_sums_by_the_episodes() {
+    /// Text and decision KD only (no features, τ = 1, β = 0 so γ = 1), and two decisions: two
+    /// episodes at t = 0 (student attention the identity against a uniform teacher: L_attn
+    /// 1.0 summed; student logits (0, 0) against the teacher's (ln 3, 0)), one left at t = 1.
+    fn two_decisions() -> (
+        KdConfig,
+        KdProjections,
+        [(StepOutput, StepOutput, Tensor); 2],
+    ) {
         let mut cfg = KdConfig::default();
         cfg.abilities.visual = false;
         cfg.abilities.local = false;
@@ -381,6 +384,19 @@ mod tests {
         );
         let targets0 = Tensor::new(&[0u32, 0], &Device::Cpu).unwrap();
         let targets1 = Tensor::new(&[0u32], &Device::Cpu).unwrap();
+        (
+            cfg,
+            proj,
+            [(me0, partner0, targets0), (me1, partner1, targets1)],
+        )
+    }
+
+    /// Summed over each episode's decisions and averaged over the batch's episodes (2 here,
+    /// with 3 decisions): the decision KL 3·KL/2 and CE 3·ln 2/2 where the per-decision means
+    /// are KL and ln 2; the text term, added once per episode, is the same either way.
+    #[test]
+    fn per_episode_means_divide_the_decisions_sums_by_the_episodes() {
+        let (cfg, proj, [(me0, partner0, targets0), (me1, partner1, targets1)]) = two_decisions();
         let kl = 0.75 * 1.5f64.ln() + 0.25 * 0.5f64.ln();
         let ln2 = 2f64.ln();
         for (mean_over, per) in [(LossMean::Episodes, 1.5), (LossMean::Decisions, 1.0)] {
@@ -405,31 +421,7 @@ mod tests {
     /// × KL × 0.5 at t = 0 and 1 row × KL × 3 at t = 1 → 4·KL / 3 rows.
     #[test]
     fn per_decision_lambda_weighs_each_decision_before_the_mean() {
-        let mut cfg = KdConfig::default();
-        cfg.abilities.visual = false;
-        cfg.abilities.local = false;
-        cfg.abilities.global = false;
-        cfg.kinds.feat = false;
-        cfg.tau = 1.0;
-        cfg.beta = 0.0;
-        let proj = KdProjections::new(
-            candle_nn::VarBuilder::zeros(candle::DType::F32, &Device::Cpu),
-            &[],
-            4,
-            4,
-        )
-        .unwrap();
-        let ln3 = 3f32.ln();
-        let (me0, partner0) = (
-            output(2, [1.0, 0.0, 0.0, 1.0], [0.0, 0.0]),
-            output(2, [0.5; 4], [ln3, 0.0]),
-        );
-        let (me1, partner1) = (
-            output(1, [1.0, 0.0, 1.0, 0.0], [0.0, 0.0]),
-            output(1, [0.0, 1.0, 0.0, 1.0], [ln3, 0.0]),
-        );
-        let targets0 = Tensor::new(&[0u32, 0], &Device::Cpu).unwrap();
-        let targets1 = Tensor::new(&[0u32], &Device::Cpu).unwrap();
+        let (cfg, proj, [(me0, partner0, targets0), (me1, partner1, targets1)]) = two_decisions();
         let table = [[2.0, 9.0, 9.0, 9.0, 0.5], [7.0, 9.0, 9.0, 9.0, 3.0]];
         let kl = 0.75 * 1.5f64.ln() + 0.25 * 0.5f64.ln();
         for (lambda, text, decision) in [(Some(&table[..]), 2.0, 4.0 * kl / 3.0), (None, 1.0, kl)] {
