@@ -105,6 +105,31 @@ pub enum SamplingLeader {
     Alternate,
 }
 
+/// Where S3's student starts its KD projections (its width → the teacher's, Sec. 4.1 W_s, b_s).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize, Default)]
+#[serde(rename_all = "kebab-case")]
+pub enum S3Projections {
+    /// The ones it learned in the S2 (or S4) stage that trained it, which ride along in its
+    /// checkpoint: in the public code they are parameters of the model itself.
+    #[default]
+    Carried,
+    /// New ones from the stage seed (icod before issue 17).
+    Fresh,
+}
+
+/// What S3's teacher compares its features with when it learns from the student (L_S3^T).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize, Default)]
+#[serde(rename_all = "kebab-case")]
+pub enum TeacherFeatures {
+    /// Its own features against the student's mapped up to its width by the student's
+    /// projection, detached: the public code always projects small to large.
+    #[default]
+    StudentProjected,
+    /// Its own features mapped down to the student's width by a projection of its own (icod
+    /// before issue 17).
+    OwnProjection,
+}
+
 /// When MKRW draws its weights λ.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize, Default)]
 #[serde(rename_all = "kebab-case")]
@@ -171,6 +196,10 @@ pub struct KdConfig {
     pub alpha_teacher: Option<f64>,
     /// Which model leads S3's sampling rollouts.
     pub s3_sampling_leader: SamplingLeader,
+    /// Where S3's student starts its KD projections.
+    pub s3_projections: S3Projections,
+    /// What S3's teacher compares its features with.
+    pub s3_teacher_features: TeacherFeatures,
     /// τ of the behaviour KL.
     pub tau: f64,
     pub weighting: Weighting,
@@ -186,6 +215,10 @@ pub struct KdConfig {
     pub attn_maps: AttentionMaps,
     /// How L_attn and L_feat are normalised.
     pub normalisation: KdNormalisation,
+    /// How they are normalised for S3's teacher (L_S3^T); absent = `normalisation`, the
+    /// paper's symmetric L_S3^T and L_S3^S. The public code averages there (`mean`).
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub normalisation_teacher: Option<KdNormalisation>,
     /// Whether the visual ability's L_feat also compares the GAA-pooled panorama, averaged
     /// with the per-view term (VLN-MAGIC distils both, each halved); `false` = per view only.
     pub visual_pooled: bool,
@@ -204,6 +237,8 @@ impl Default for KdConfig {
             alpha: 0.5,
             alpha_teacher: None,
             s3_sampling_leader: SamplingLeader::Student,
+            s3_projections: S3Projections::Carried,
+            s3_teacher_features: TeacherFeatures::StudentProjected,
             tau: 2.0,
             weighting: Weighting::Mkrw,
             mkrw_k: 5.0,
@@ -212,6 +247,7 @@ impl Default for KdConfig {
             beta: 0.7,
             attn_maps: AttentionMaps::SelfAndCross,
             normalisation: KdNormalisation::Sum,
+            normalisation_teacher: None,
             visual_pooled: true,
             kd_takes_rollout_weight: false,
         }

@@ -12,7 +12,10 @@ use std::path::Path;
 use candle::{DType, Device, Tensor};
 use candle_nn::VarMap;
 use icod_distill::env::{Dataset, Episode};
-use icod_distill::kd::{combine, mkrw_weights, KdConfig, KdProjections, MkrwDraw, Weighting};
+use icod_distill::kd::{
+    combine, mkrw_weights, KdConfig, KdProjections, MkrwDraw, ProjectionSide, S3Projections,
+    TeacherFeatures, Weighting,
+};
 use icod_distill::model::{Agent, AgentConfig};
 use icod_distill::train::checkpoint::{read_tensors, save_model};
 use icod_distill::train::kd_loss::KdAccumulator;
@@ -169,26 +172,33 @@ fn s3_reaches_every_variable_of_both_models() {
     let proj_s = projections(&aux_s, &kd, 16, 48);
     let train = ds.split("train").unwrap();
     let batch: Vec<&Episode> = train.iter().take(6).collect();
-    let loss = distillation_loss(
-        [&teacher, &student],
-        &[(0, &proj_t), (1, &proj_s)],
-        false,
-        &ds,
-        &batch,
-        &kd,
-    );
-    let grads = loss.backward().unwrap();
-    for (name, vars) in [
-        ("teacher", &teacher_vars),
-        ("student", &student_vars),
-        ("teacher projections", &aux_t),
-        ("student projections", &aux_s),
-    ] {
-        assert_eq!(
-            without_gradient(&grads, vars),
-            Vec::<String>::new(),
-            "{name}"
+    // The teacher with a projection of its own (`own-projection`), then against the
+    // student's (the default): every variable of both models and of the projections learns.
+    for teacher_proj in [proj_t, proj_s.for_partner()] {
+        let loss = distillation_loss(
+            [&teacher, &student],
+            &[(0, &teacher_proj), (1, &proj_s)],
+            false,
+            &ds,
+            &batch,
+            &kd,
         );
+        let grads = loss.backward().unwrap();
+        let mut groups = vec![
+            ("teacher", &teacher_vars),
+            ("student", &student_vars),
+            ("student projections", &aux_s),
+        ];
+        if teacher_proj.side() == ProjectionSide::Learner {
+            groups.push(("teacher projections", &aux_t));
+        }
+        for (name, vars) in groups {
+            assert_eq!(
+                without_gradient(&grads, vars),
+                Vec::<String>::new(),
+                "{name}"
+            );
+        }
     }
 }
 
@@ -205,7 +215,7 @@ fn tensor_names(path: &Path) -> BTreeSet<String> {
 }
 
 #[test]
-fn s2_trains_the_student_leaves_the_teacher_and_exports_no_projection() {
+fn s2_trains_the_student_and_s3_continues_its_projections() {
     let tmp = tempfile::tempdir().unwrap();
     let ds = small_dataset(&tmp.path().join("data"));
     let teacher = write_teacher(&ds, tmp.path(), "tiny-b", 1);
@@ -257,12 +267,80 @@ fn s2_trains_the_student_leaves_the_teacher_and_exports_no_projection() {
         .series("S/gamma")
         .iter()
         .all(|p| p.1 > 0.0 && p.1 <= 1.0));
-    // The exported student has exactly a fresh student's variables: no kd_proj, no weights.
+    // The exported student has a fresh student's variables and, beside them, the KD
+    // projections it learned with (for S3), but no other training-only variable.
     let (_, fresh) = Agent::build(&student_cfg, 0, &Device::Cpu).unwrap();
-    let want: BTreeSet<String> = vars_of(&fresh).into_iter().map(|(n, _)| n).collect();
+    let mut want: BTreeSet<String> = vars_of(&fresh).into_iter().map(|(n, _)| n).collect();
+    for ability in ["text", "visual", "local", "global"] {
+        for part in ["weight", "bias"] {
+            want.insert(format!("aux.kd_proj.{ability}.{part}"));
+        }
+    }
     for file in [&s.output, s.last.as_ref().unwrap()] {
         assert_eq!(tensor_names(file), want, "{}", file.display());
     }
+
+    // S3 continues them (the public code): after one step at lr 1e-4 they are within 1e-3 of
+    // S2's, where new ones (`s3_projections = "fresh"`, another seed) are N(0, 0.02²) draws.
+    // S3's teacher learns against the student's projection and so saves none of its own,
+    // unless it is to learn its own (`s3_teacher_features = "own-projection"`), B → S.
+    let s3 = |kd: KdConfig, dir: &str| {
+        let inputs = DistillInputs {
+            mode: Mode::CoTrain,
+            teacher_name: "B".into(),
+            teacher: teacher.clone(),
+            student_name: "S".into(),
+            student: StudentInit::Checkpoint(s.output.clone()),
+        };
+        let settings = StageSettings {
+            lr: 1e-4,
+            seed: 6,
+            ..settings(1)
+        };
+        let out = stages::distill(
+            &inputs,
+            &settings,
+            &kd,
+            &ds,
+            &tmp.path().join(dir),
+            false,
+            &mut MemoryReporter::default(),
+        )
+        .unwrap();
+        let last = |i: usize| {
+            read_tensors(out.models[i].last.as_ref().unwrap())
+                .unwrap()
+                .0
+        };
+        (last(0), last(1))
+    };
+    let s2_tensors = read_tensors(&s.output).unwrap().0;
+    let largest_change = |after: &std::collections::HashMap<String, Tensor>| {
+        let key = "aux.kd_proj.local.weight";
+        let d = (&after[key] - &s2_tensors[key]).unwrap().abs().unwrap();
+        d.flatten_all()
+            .unwrap()
+            .max(0)
+            .unwrap()
+            .to_scalar::<f32>()
+            .unwrap()
+    };
+    let (teacher_now, student_now) = s3(KdConfig::default(), "s3");
+    let carried = largest_change(&student_now);
+    assert!(carried < 1e-3, "carried projections moved by {carried}");
+    assert!(!teacher_now.keys().any(|k| k.starts_with("aux.")));
+    let old = KdConfig {
+        s3_projections: S3Projections::Fresh,
+        s3_teacher_features: TeacherFeatures::OwnProjection,
+        ..KdConfig::default()
+    };
+    let (teacher_old, student_old) = s3(old, "s3-old");
+    let fresh = largest_change(&student_old);
+    assert!(fresh > 0.02, "fresh projections are within {fresh} of S2's");
+    assert_eq!(
+        teacher_old["aux.kd_proj.local.weight"].dims(),
+        [student_cfg.hidden, config(&ds, "tiny-b").hidden]
+    );
 }
 
 #[test]

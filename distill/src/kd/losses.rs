@@ -64,29 +64,44 @@ pub fn attention_loss(
     }
 }
 
-/// L_feat per sample `[B]` (Eq. feat): the squared differences between the projected student
-/// features `proj(student)` (`[B, T, d_s]` → `[B, T, d_t]`, i.e. FT_S·W_s + b_s) and the teacher
-/// features `[B, T, d_t]` over the valid tokens of `mask` `[B, T]`, summed
-/// ([`KdNormalisation::Sum`], the paper's) or averaged over the n_valid · d_t entries
-/// ([`KdNormalisation::Mean`]). The teacher is detached; the gradient reaches both the
-/// student features and the projection.
+/// Which side of L_feat a projection maps into the other's width.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum ProjectionSide {
+    /// The learner's own features, FT·W + b, into its partner's width (S2, S4, S3's student
+    /// and, with `kd.s3_teacher_features = "own-projection"`, S3's teacher); the gradient
+    /// reaches the features and the projection.
+    Learner,
+    /// The partner's features into the learner's width, detached: S3's teacher against the
+    /// student's own projection of its features (the public code projects small to large).
+    Partner,
+}
+
+/// L_feat per sample `[B]` (Eq. feat): the squared differences between the learner's and the
+/// partner's features (`[B, T, d]` each), one of them projected into the other's width by
+/// `proj` as `side` says, over the valid tokens of `mask` `[B, T]`, summed
+/// ([`KdNormalisation::Sum`], the paper's) or averaged over the n_valid · d entries
+/// ([`KdNormalisation::Mean`], d the compared width). The partner is detached (its projection
+/// too); the gradient reaches the learner's features and, on its side, the projection.
 pub fn feature_loss(
-    student: &Tensor,
-    teacher: &Tensor,
+    learner: &Tensor,
+    partner: &Tensor,
     mask: &Tensor,
     proj: &Linear,
+    side: ProjectionSide,
     normalisation: KdNormalisation,
 ) -> Result<Tensor> {
-    let teacher = teacher.detach();
-    let p = proj.forward(student)?;
-    let t = teacher.to_dtype(p.dtype())?;
-    let d_t = t.dim(D::Minus1)?;
-    let m = mask.to_dtype(p.dtype())?;
-    let sq = (p - t)?.sqr()?.sum(D::Minus1)?; // [B, T]
+    let (mine, target) = match side {
+        ProjectionSide::Learner => (proj.forward(learner)?, partner.detach()),
+        ProjectionSide::Partner => (learner.clone(), proj.forward(&partner.detach())?.detach()),
+    };
+    let target = target.to_dtype(mine.dtype())?;
+    let d = target.dim(D::Minus1)?;
+    let m = mask.to_dtype(mine.dtype())?;
+    let sq = (mine - target)?.sqr()?.sum(D::Minus1)?; // [B, T]
     let num = (sq * &m)?.sum(1)?;
     match normalisation {
         KdNormalisation::Sum => Ok(num),
-        KdNormalisation::Mean => num / (m.sum(1)? * d_t as f64)?.maximum(1.0)?,
+        KdNormalisation::Mean => num / (m.sum(1)? * d as f64)?.maximum(1.0)?,
     }
 }
 
@@ -109,12 +124,14 @@ pub fn behaviour_kl(student: &Tensor, teacher: &Tensor, mask: &Tensor, tau: f64)
 /// The learned student→teacher projections (W_s, b_s) of the feature loss, one
 /// `candle_nn::Linear` per encoder ability, named `kd_proj.{ability}.{weight,bias}`.
 ///
-/// **Training-only parameters.** Build them in their own `VarMap` (not the student's), give
-/// that map's variables to the optimizer alongside the student's, and never save it with the
-/// student checkpoint: the exported student is the student's `VarMap` alone.
+/// **Training-only parameters.** Build them in their own `VarMap` (not the student's) and give
+/// that map's variables to the optimizer alongside the student's. They are not part of the
+/// model: its checkpoint carries them beside its variables, under `aux.`, only so that S3 can
+/// continue them (`train::checkpoint::save_model_carrying`), and loading the model ignores them.
 #[derive(Debug, Clone)]
 pub struct KdProjections {
     layers: Vec<(Ability, Linear)>,
+    side: ProjectionSide,
 }
 
 impl KdProjections {
@@ -136,7 +153,10 @@ impl KdProjections {
             let lin = candle_nn::linear(student_hidden, teacher_hidden, vb.pp(a.name()))?;
             layers.push((a, lin));
         }
-        Ok(Self { layers })
+        Ok(Self {
+            layers,
+            side: ProjectionSide::Learner,
+        })
     }
 
     /// Like [`Self::new`] in `varmap` (f32 on `device`), then initialises every `kd_proj.*`
@@ -175,6 +195,20 @@ impl KdProjections {
         Ok(this)
     }
 
+    /// The same projections (shared variables) used by the partner of their owner: S3's
+    /// teacher, which compares its features with the student's projected ones.
+    pub fn for_partner(&self) -> Self {
+        Self {
+            layers: self.layers.clone(),
+            side: ProjectionSide::Partner,
+        }
+    }
+
+    /// Which side of L_feat they project.
+    pub fn side(&self) -> ProjectionSide {
+        self.side
+    }
+
     /// The projection of `ability`, if it has one.
     pub fn get(&self, ability: Ability) -> Option<&Linear> {
         self.layers
@@ -206,7 +240,9 @@ pub fn makd_losses(
                     let p = proj.get(ability).ok_or_else(|| {
                         candle::Error::Msg(format!("no kd projection for {}", ability.name()))
                     })?;
-                    let mut f = feature_loss(&s.hidden, &t.hidden, &s.mask, p, cfg.normalisation)?;
+                    let side = proj.side();
+                    let mut f =
+                        feature_loss(&s.hidden, &t.hidden, &s.mask, p, side, cfg.normalisation)?;
                     if let (true, Some(sp), Some(tp)) = (cfg.visual_pooled, &s.pooled, &t.pooled) {
                         // The pooled panorama as one more token, and the two terms halved.
                         let one = Tensor::ones((sp.dim(0)?, 1), DType::U8, sp.device())?;
@@ -215,6 +251,7 @@ pub fn makd_losses(
                             &tp.unsqueeze(1)?,
                             &one,
                             p,
+                            side,
                             cfg.normalisation,
                         )?;
                         f = ((f + pooled)? * 0.5)?;

@@ -8,8 +8,8 @@
 //!
 //! Every loss returns a per-sample vector `[B]` so MKTD can weigh samples. Teacher tensors are
 //! detached inside each function; gradients flow only into the student's tensors and the
-//! training-only projections ([`KdProjections`]), which live in their own `VarMap` and are never
-//! exported with the student.
+//! training-only projections ([`KdProjections`]), which live in their own `VarMap`, outside the
+//! student's variables.
 
 mod losses;
 mod mktd;
@@ -20,10 +20,11 @@ mod tests;
 
 pub use icod_api::kd::{
     AbilitySwitches, AttentionMaps, KdConfig, KdConfigError, KdNormalisation, KindSwitches,
-    MkrwDraw, SamplingLeader, Weighting,
+    MkrwDraw, S3Projections, SamplingLeader, TeacherFeatures, Weighting,
 };
 pub use losses::{
-    attention_loss, behaviour_kl, feature_loss, makd_losses, KdProjections, PROJECTION_PREFIX,
+    attention_loss, behaviour_kl, feature_loss, makd_losses, KdProjections, ProjectionSide,
+    PROJECTION_PREFIX,
 };
 pub use mktd::mktd_gamma;
 pub use weighting::{

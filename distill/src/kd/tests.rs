@@ -165,9 +165,53 @@ fn feature_loss_hand_computed() {
     let s = f32s(&[1.0, 5.0], &[1, 2, 1]);
     let t = f32s(&[2.0, 1.0, -8.0, 9.0], &[1, 2, 2]);
     let mask = u8s(&[1, 0], &[1, 2]);
-    let loss = |norm| vec1(&feature_loss(&s, &t, &mask, &proj, norm).unwrap())[0];
+    let loss =
+        |norm| vec1(&feature_loss(&s, &t, &mask, &proj, ProjectionSide::Learner, norm).unwrap())[0];
     close(loss(KdNormalisation::Mean), 2.125, 1e-6);
     close(loss(KdNormalisation::Sum), 4.25, 1e-6);
+}
+
+/// S3's teacher (the public code): its own features (the test above's teacher, width 2)
+/// against the student's (width 1) projected up by the student's projection, detached. Same
+/// pair, so the same 4.25 summed / 2.125 averaged; the gradient reaches the teacher's features,
+/// 2·(FT_T − proj(FT_S)) = (−1, 4) at the valid token and 0 at the padding, and neither the
+/// projection nor the student's features.
+#[test]
+fn s3_teacher_feature_loss_uses_the_students_projection_detached() {
+    let w = Var::from_tensor(&f32s(&[2.0, -1.0], &[2, 1])).unwrap();
+    let b = f32s(&[0.5, 0.0], &[2]);
+    let proj = Linear::new(w.as_tensor().clone(), Some(b));
+    let student = Var::from_tensor(&f32s(&[1.0, 5.0], &[1, 2, 1])).unwrap();
+    let teacher = Var::from_tensor(&f32s(&[2.0, 1.0, -8.0, 9.0], &[1, 2, 2])).unwrap();
+    let mask = u8s(&[1, 0], &[1, 2]);
+    let loss = |norm| {
+        feature_loss(
+            teacher.as_tensor(),
+            student.as_tensor(),
+            &mask,
+            &proj,
+            ProjectionSide::Partner,
+            norm,
+        )
+        .unwrap()
+    };
+    close(vec1(&loss(KdNormalisation::Mean))[0], 2.125, 1e-6);
+    let sum = loss(KdNormalisation::Sum);
+    close(vec1(&sum)[0], 4.25, 1e-6);
+    let grads = sum.sum_all().unwrap().backward().unwrap();
+    let g = grads.get(teacher.as_tensor()).expect("the teacher learns");
+    assert_eq!(
+        g.flatten_all().unwrap().to_vec1::<f32>().unwrap(),
+        [-1.0, 4.0, 0.0, 0.0]
+    );
+    assert!(
+        grads.get(w.as_tensor()).is_none(),
+        "the projection is the student's"
+    );
+    assert!(
+        grads.get(student.as_tensor()).is_none(),
+        "the student is detached"
+    );
 }
 
 /// τ = 2, teacher (2, 0), student (0, 0): p_T = (σ(1), 1 − σ(1)), KL = ln 2 − H(p_T)

@@ -13,6 +13,7 @@ use candle::{DType, Device, Tensor};
 use candle_nn::VarMap;
 use serde::{Deserialize, Serialize};
 
+use crate::kd::PROJECTION_PREFIX;
 use crate::model::{Agent, AgentConfig};
 
 /// What can go wrong reading or writing a checkpoint; each names the file.
@@ -139,6 +140,23 @@ pub fn save_model(
     cfg: &AgentConfig,
     vocab_json: Option<&str>,
 ) -> Result<(), CheckpointError> {
+    save_model_carrying(path, varmap, None, cfg, vocab_json)
+}
+
+/// Name prefix, in a model checkpoint, of the KD projections the model learned with as a
+/// student: `aux.kd_proj.{ability}.{weight,bias}`, the names of the resume checkpoints.
+pub const CARRIED_PREFIX: &str = "aux.";
+
+/// [`save_model`] plus the KD projections (`kd_proj.*`) among the training-only variables
+/// `aux`, under [`CARRIED_PREFIX`]: S3 continues the student's S2 projections (the public code
+/// keeps them as parameters of the model). Loading the model ignores them.
+pub fn save_model_carrying(
+    path: &Path,
+    varmap: &VarMap,
+    aux: Option<&VarMap>,
+    cfg: &AgentConfig,
+    vocab_json: Option<&str>,
+) -> Result<(), CheckpointError> {
     let mut meta = HashMap::new();
     meta.insert(META_FORMAT.to_string(), FORMAT_MODEL.to_string());
     meta.insert(
@@ -148,7 +166,17 @@ pub fn save_model(
     if let Some(v) = vocab_json {
         meta.insert(META_VOCAB.to_string(), v.to_string());
     }
-    write_tensors(path, &sorted_vars(varmap), meta)
+    let mut tensors = sorted_vars(varmap);
+    if let Some(aux) = aux {
+        let projection = format!("{PROJECTION_PREFIX}.");
+        tensors.extend(
+            sorted_vars(aux)
+                .into_iter()
+                .filter(|(k, _)| k.starts_with(&projection))
+                .map(|(k, t)| (format!("{CARRIED_PREFIX}{k}"), t)),
+        );
+    }
+    write_tensors(path, &tensors, meta)
 }
 
 /// A model loaded from a checkpoint.
@@ -157,6 +185,35 @@ pub struct LoadedModel {
     pub varmap: VarMap,
     pub config: AgentConfig,
     pub vocab_json: Option<String>,
+    /// The KD projections saved with it ([`save_model_carrying`]), by variable name
+    /// (`kd_proj.…`); empty when it was never a student.
+    pub carried: HashMap<String, Tensor>,
+}
+
+/// Sets the KD projections among `aux`'s variables from `carried` ([`LoadedModel::carried`]);
+/// returns how many were set. Refuses, changing nothing, unless every projection variable is
+/// there with its shape: the reason names the first that is not.
+pub fn adopt_projections(aux: &VarMap, carried: &HashMap<String, Tensor>) -> Result<usize, String> {
+    let data = aux.data().lock().expect("varmap lock");
+    let projection = format!("{PROJECTION_PREFIX}.");
+    let mut pairs = Vec::new();
+    for (name, var) in data.iter().filter(|(k, _)| k.starts_with(&projection)) {
+        let t = carried
+            .get(name)
+            .ok_or_else(|| format!("the checkpoint has no {name}"))?;
+        if t.dims() != var.dims() {
+            return Err(format!(
+                "{name} has shape {:?} in the checkpoint, {:?} here",
+                t.dims(),
+                var.dims()
+            ));
+        }
+        pairs.push((var, t));
+    }
+    for (var, t) in &pairs {
+        var.set(t).map_err(|e| e.to_string())?;
+    }
+    Ok(pairs.len())
 }
 
 /// Copies tensors named `{prefix}{var}` into the variables of `varmap`, checking that every
@@ -237,11 +294,20 @@ pub fn load_model(path: &Path) -> Result<LoadedModel, CheckpointError> {
         ""
     };
     assign_vars(path, &varmap, &tensors, prefix)?;
+    let carried = tensors
+        .into_iter()
+        .filter_map(|(k, t)| {
+            let name = k.strip_prefix(CARRIED_PREFIX)?;
+            name.starts_with(&format!("{PROJECTION_PREFIX}."))
+                .then(|| (name.to_string(), t))
+        })
+        .collect();
     Ok(LoadedModel {
         agent,
         varmap,
         config,
         vocab_json: meta.get(META_VOCAB).cloned(),
+        carried,
     })
 }
 
@@ -358,5 +424,55 @@ mod tests {
         assert!(e.contains(META_CONFIG), "{e}");
         std::fs::write(&bare, b"nope").unwrap();
         assert!(read_config(&bare).is_err());
+    }
+
+    /// A student's KD projections ride along in its model checkpoint and are adopted into a
+    /// new stage's projections of the same shapes; its other training-only variables stay
+    /// behind, and projections of another width are refused with the tensor's name.
+    #[test]
+    fn kd_projections_ride_along_in_a_model_checkpoint() {
+        use crate::kd::KdProjections;
+        use crate::model::Ability;
+        let dir = tempfile::tempdir().unwrap();
+        let path = dir.path().join("student.safetensors");
+        let cfg = AgentConfig::preset("tiny-s").unwrap();
+        let (_agent, varmap) = Agent::build(&cfg, 0, &Device::Cpu).unwrap();
+        let abilities = [Ability::Text, Ability::Decision];
+        let aux = VarMap::new();
+        KdProjections::seeded(&aux, &abilities, 4, 6, 1, &Device::Cpu).unwrap();
+        aux.get(
+            3,
+            "learned.theta",
+            candle_nn::Init::Const(0.5),
+            DType::F32,
+            &Device::Cpu,
+        )
+        .unwrap();
+        save_model_carrying(&path, &varmap, Some(&aux), &cfg, None).unwrap();
+        let loaded = load_model(&path).unwrap();
+        let mut names: Vec<&String> = loaded.carried.keys().collect();
+        names.sort();
+        assert_eq!(names, ["kd_proj.text.bias", "kd_proj.text.weight"]);
+
+        let fresh = VarMap::new();
+        KdProjections::seeded(&fresh, &abilities, 4, 6, 2, &Device::Cpu).unwrap();
+        assert_eq!(adopt_projections(&fresh, &loaded.carried), Ok(2));
+        let weight = |m: &VarMap| {
+            m.data().lock().unwrap()["kd_proj.text.weight"]
+                .flatten_all()
+                .unwrap()
+                .to_vec1::<f32>()
+                .unwrap()
+        };
+        assert_eq!(weight(&fresh), weight(&aux));
+
+        let wider = VarMap::new();
+        KdProjections::seeded(&wider, &abilities, 4, 8, 2, &Device::Cpu).unwrap();
+        let before = weight(&wider);
+        let e = adopt_projections(&wider, &loaded.carried).unwrap_err();
+        assert!(e.contains("kd_proj.text."), "{e}");
+        assert_eq!(weight(&wider), before, "nothing changed");
+        assert!(load_model(&path).is_ok() && save_model(&path, &varmap, &cfg, None).is_ok());
+        assert!(load_model(&path).unwrap().carried.is_empty());
     }
 }

@@ -6,7 +6,11 @@
 //! - S3 ([`Mode::CoTrain`]): both learn with two optimizers, each distilled from the other with
 //!   the other's γ (L_S3^T and L_S3^S, with α_t and α_s), both stepping every iteration. The
 //!   student leads the sampling rollout (the public code); `kd.s3_sampling_leader =
-//!   "alternate"` hands it to the teacher on odd iterations.
+//!   "alternate"` hands it to the teacher on odd iterations. As in the public code, the
+//!   student continues the KD projections it learned as S2's student (saved with its
+//!   checkpoint; `kd.s3_projections = "fresh"` draws new ones), and the teacher's L_feat
+//!   compares its own features with the student's projected up by those, detached
+//!   (`kd.s3_teacher_features = "own-projection"` gives it a projection of its own instead).
 //!
 //! A student from scratch (S2, S4) may start with `grounding_iterations` of grounding
 //! pre-training, as S1's model does (`train::grounding`); validation waits for them to end.
@@ -26,7 +30,7 @@ use candle_nn::{VarBuilder, VarMap};
 use rand::SeedableRng;
 use rand_chacha::ChaCha8Rng;
 
-use super::checkpoint::load_model;
+use super::checkpoint::{adopt_projections, load_model};
 use super::kd_loss::{KdAccumulator, RolloutCounts, RolloutLoss, RolloutSums};
 use super::reporter::Reporter;
 use super::rollout::{rollout, Policy, RolloutOptions};
@@ -38,7 +42,8 @@ use super::validation::validate_splits;
 use crate::env::{Dataset, Episode};
 use crate::kd::{
     combine, equal_weights, grad_adjust_weights, grad_norm, mkrw_decision_weights, mkrw_weights,
-    KdConfig, KdProjections, KdTotal, LearnedWeights, MkrwDraw, SamplingLeader, Weighting,
+    KdConfig, KdProjections, KdTotal, LearnedWeights, MkrwDraw, S3Projections, SamplingLeader,
+    TeacherFeatures, Weighting,
 };
 use crate::model::{Ability, Agent, AgentConfig};
 use icod_api::spec::StageSettings;
@@ -164,6 +169,18 @@ fn rollout_objective(
     combine(&per, lambda, &ones, &(&r.ce * weight)?, alpha)
 }
 
+/// The config learner `index` (0 = S3's teacher) accumulates its KD terms with: `kd`, with
+/// `kd.normalisation_teacher` for the teacher when set (the public code averages L_S3^T).
+fn learner_kd(kd: &KdConfig, index: usize) -> KdConfig {
+    KdConfig {
+        normalisation: match (index, kd.normalisation_teacher) {
+            (0, Some(n)) => n,
+            _ => kd.normalisation,
+        },
+        ..kd.clone()
+    }
+}
+
 /// Which agent (0 = teacher, 1 = student) leads iteration `it`'s sampling rollout: the
 /// student, unless S3 alternates (`kd.s3_sampling_leader = "alternate"`: the teacher on odd
 /// iterations). A frozen teacher (S2, S4) never leads.
@@ -180,12 +197,15 @@ fn sampling_leader(kd: &KdConfig, frozen_teacher: bool, it: usize) -> usize {
 /// CE losses weighted by its λ, one backward pass.
 struct KdStep<'a> {
     kd: &'a KdConfig,
+    /// Per learner, `kd` with that learner's normalisation (`kd.normalisation_teacher`).
+    learner_kd: Vec<KdConfig>,
     settings: &'a StageSettings,
     dataset: &'a Dataset,
     /// The rollout's agents: the teacher, the student.
     agents: [Agent; 2],
     frozen_teacher: bool,
-    /// Per learner, in the learners' order: projections into the partner's width and the
+    /// Per learner, in the learners' order: its L_feat projections (its own into the
+    /// partner's width, or for S3's teacher the student's, on the partner's side) and the
     /// learned ability weights (with `Weighting::Learned`).
     proj: Vec<KdProjections>,
     learned: Vec<Option<LearnedWeights>>,
@@ -226,7 +246,10 @@ impl KdStep<'_> {
             let mut accs: Vec<KdAccumulator> = self
                 .proj
                 .iter()
-                .map(|proj| KdAccumulator::new(self.kd, proj, lambda, self.settings.loss_mean_over))
+                .zip(&self.learner_kd)
+                .map(|(proj, kd)| {
+                    KdAccumulator::new(kd, proj, lambda, self.settings.loss_mean_over)
+                })
                 .collect();
             rollout(
                 &agents,
@@ -481,14 +504,14 @@ pub(crate) fn run(
     kd.validate().map_err(|e| anyhow::anyhow!("{e}"))?;
     let dev = Device::Cpu;
     let teacher = load_model(&inputs.teacher)?;
-    let (student_agent, student_varmap, student_cfg) = match &inputs.student {
+    let (student_agent, student_varmap, student_cfg, student_carried) = match &inputs.student {
         StudentInit::Scratch(cfg) => {
             let (agent, varmap) = Agent::build(cfg, settings.seed, &dev)?;
-            (agent, varmap, cfg.clone())
+            (agent, varmap, cfg.clone(), None)
         }
         StudentInit::Checkpoint(path) => {
             let m = load_model(path)?;
-            (m.agent, m.varmap, m.config)
+            (m.agent, m.varmap, m.config, Some(m.carried))
         }
     };
     anyhow::ensure!(
@@ -528,16 +551,33 @@ pub(crate) fn run(
     let frozen_teacher = inputs.mode == Mode::Distill;
     let mut learners = Vec::with_capacity(2);
     let (mut proj, mut learned) = (Vec::with_capacity(2), Vec::with_capacity(2));
+    // S3's teacher compares its features with the student's projected ones (the public code)
+    // unless it is to learn a projection of its own.
+    let teacher_uses_students_projection =
+        !frozen_teacher && kd.s3_teacher_features == TeacherFeatures::StudentProjected;
     let mut add_learner = |init: LearnerInit, partner_hidden: usize| -> anyhow::Result<()> {
         let aux = VarMap::new();
+        let own_projections = init.index == 1 || !teacher_uses_students_projection;
+        let projected: &[Ability] = if own_projections { &abilities } else { &[] };
         proj.push(KdProjections::seeded(
             &aux,
-            &abilities,
+            projected,
             init.cfg.hidden,
             partner_hidden,
             settings.seed ^ (0x6b64_0000 + init.index as u64),
             &dev,
         )?);
+        // S3's student continues the projections it learned as S2's (or S4's) student.
+        if let (1, Some(carried), S3Projections::Carried) =
+            (init.index, &student_carried, kd.s3_projections)
+        {
+            match adopt_projections(&aux, carried) {
+                Ok(n) => tracing::info!(model = %init.name, tensors = n,
+                                        "continuing the KD projections of the student's checkpoint"),
+                Err(reason) => tracing::warn!(model = %init.name, %reason,
+                                              "new KD projections: the checkpoint's do not fit"),
+            }
+        }
         learned.push(
             (kd.weighting == Weighting::Learned)
                 .then(|| {
@@ -589,8 +629,13 @@ pub(crate) fn run(
         },
         teacher.config.hidden,
     )?;
+    if teacher_uses_students_projection {
+        proj[0] = proj[1].for_partner();
+    }
+    let learner_kd: Vec<KdConfig> = learners.iter().map(|l| learner_kd(kd, l.index)).collect();
     let mut step = KdStep {
         kd,
+        learner_kd,
         settings,
         dataset,
         agents: [teacher.agent.clone(), student_agent],
@@ -676,6 +721,33 @@ mod tests {
         kd.s3_sampling_leader = SamplingLeader::Alternate;
         assert_eq!(leaders(&kd, false), [1, 0, 1, 0]);
         assert_eq!(leaders(&kd, true), [1, 1, 1, 1]);
+    }
+
+    /// S3's teacher normalises like the student (the paper's symmetric L_S3^T and L_S3^S)
+    /// unless `normalisation_teacher` says otherwise (the public code's `mean`).
+    #[test]
+    fn s3_teacher_takes_its_own_normalisation_when_set() {
+        use crate::kd::KdNormalisation::{Mean, Sum};
+        let kd = KdConfig::default();
+        assert_eq!(
+            [
+                learner_kd(&kd, 0).normalisation,
+                learner_kd(&kd, 1).normalisation
+            ],
+            [Sum, Sum]
+        );
+        let kd = KdConfig {
+            normalisation_teacher: Some(Mean),
+            ..kd
+        };
+        assert_eq!(
+            [
+                learner_kd(&kd, 0).normalisation,
+                learner_kd(&kd, 1).normalisation
+            ],
+            [Mean, Sum]
+        );
+        assert_eq!(learner_kd(&kd, 0).beta, kd.beta, "nothing else changes");
     }
 
     /// S3's two balances: the teacher (agent 0) takes α_t when it is set, the student α;

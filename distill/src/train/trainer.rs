@@ -17,7 +17,9 @@ use rand::seq::SliceRandom;
 use rand::SeedableRng;
 use rand_chacha::ChaCha8Rng;
 
-use super::checkpoint::{assign_vars, load_resume, save_model, save_resume_with_aux, ResumeState};
+use super::checkpoint::{
+    assign_vars, load_resume, save_model_carrying, save_resume_with_aux, ResumeState,
+};
 use super::grounding::grounding_grads;
 use super::optim::{AdamW, AdamWConfig};
 use super::reporter::{CheckpointKind, MetricPoint, Reporter};
@@ -158,8 +160,8 @@ pub(crate) struct Learner {
     pub varmap: VarMap,
     /// The model's own variables (not `aux`): what grounding trains.
     pub vars: Vec<Var>,
-    /// Training-only variables (KD projections, learned weights): saved in resume checkpoints,
-    /// never exported with the model.
+    /// Training-only variables (KD projections, learned weights): saved in resume checkpoints;
+    /// the KD projections also ride along in the model's best and last checkpoints, for S3.
     pub aux: Option<VarMap>,
     pub optimizer: AdamW,
     /// New in this stage (S1's model, S2/S4's student): only such a model pre-trains grounding.
@@ -301,7 +303,13 @@ impl Learner {
     }
 
     fn save_best(&self, vocab_json: Option<&str>) -> anyhow::Result<()> {
-        save_model(&self.best_path, &self.varmap, &self.cfg, vocab_json)?;
+        save_model_carrying(
+            &self.best_path,
+            &self.varmap,
+            self.aux.as_ref(),
+            &self.cfg,
+            vocab_json,
+        )?;
         Ok(())
     }
 
@@ -502,7 +510,7 @@ pub(crate) fn train(
         }
     }
     for l in &learners {
-        save_model(&l.last_path, &l.varmap, &l.cfg, vocab_json)?;
+        save_model_carrying(&l.last_path, &l.varmap, l.aux.as_ref(), &l.cfg, vocab_json)?;
         reporter.checkpoint(
             &l.name,
             CheckpointKind::Last,
