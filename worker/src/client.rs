@@ -369,16 +369,20 @@ impl Client {
         Ok(page.chains)
     }
 
-    /// Every chain, newest first, page by page.
-    pub async fn all_chains(&self) -> ClientResult<Vec<Chain>> {
+    /// Every chain (with `tag`, every chain whose spec carries it), newest first, page by page.
+    pub async fn all_chains(&self, tag: Option<&str>) -> ClientResult<Vec<Chain>> {
         let mut all = Vec::new();
         let mut cursor: Option<String> = None;
         loop {
-            let path = match &cursor {
-                Some(c) => format!("/api/v1/chains?limit=200&cursor={c}"),
-                None => "/api/v1/chains?limit=200".to_string(),
-            };
-            let page: ChainPage = self.json(self.request(Method::GET, &path)).await?;
+            let mut query: Vec<(&str, &str)> = vec![("limit", "200")];
+            if let Some(tag) = tag {
+                query.push(("tag", tag));
+            }
+            if let Some(c) = &cursor {
+                query.push(("cursor", c));
+            }
+            let request = self.request(Method::GET, "/api/v1/chains").query(&query);
+            let page: ChainPage = self.json(request).await?;
             all.extend(page.chains);
             match page.next_cursor {
                 Some(next) => cursor = Some(next),

@@ -37,13 +37,13 @@ pub fn run(args: CompareArgs) -> anyhow::Result<()> {
     let results = block_on(async {
         let mut ids = args.ids.clone();
         if let Some(tag) = &args.tag {
-            for chain in client.all_chains().await? {
-                let detail = client.chain(&chain.id).await?;
-                let tags = detail.spec.get("tags").and_then(|t| t.as_array());
-                if tags.is_some_and(|t| t.iter().any(|x| x.as_str() == Some(tag))) {
-                    ids.push(chain.id);
-                }
-            }
+            ids.extend(
+                client
+                    .all_chains(Some(tag))
+                    .await?
+                    .into_iter()
+                    .map(|c| c.id),
+            );
         }
         anyhow::ensure!(
             !ids.is_empty(),

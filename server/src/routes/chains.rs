@@ -57,6 +57,8 @@ struct ListQuery {
     /// Only chains in this status.
     #[param(inline, value_type = Option<ChainStatus>)]
     status: Option<String>,
+    /// Only chains whose spec carries this tag (`icod submit --tag`).
+    tag: Option<String>,
     /// A page's `next_cursor`: the chains after it.
     cursor: Option<Uuid>,
     /// Chains per page (default 50).
@@ -86,6 +88,9 @@ async fn list(
             ));
         }
     }
+    if q.tag.as_deref() == Some("") {
+        return Err(ApiError::invalid("tag", "must not be empty"));
+    }
     let limit = q.limit.unwrap_or(50);
     if !(1..=MAX_PAGE).contains(&limit) {
         return Err(ApiError::invalid(
@@ -97,7 +102,12 @@ async fn list(
     Ok(AppJson(
         state
             .store
-            .list_chains(q.status.as_deref(), cursor.as_deref(), limit)
+            .list_chains(
+                q.status.as_deref(),
+                q.tag.as_deref(),
+                cursor.as_deref(),
+                limit,
+            )
             .await?,
     ))
 }

@@ -101,17 +101,21 @@ impl Store {
     pub async fn list_chains(
         &self,
         status: Option<&str>,
+        tag: Option<&str>,
         cursor: Option<&str>,
         limit: u32,
     ) -> StoreResult<ChainPage> {
         let mut chains = sqlx::query_as::<_, Chain>(
             "SELECT id, name, status, created_at, updated_at FROM chains
              WHERE (?1 IS NULL OR status = ?1) AND (?2 IS NULL OR id < ?2)
+               AND (?4 IS NULL OR EXISTS
+                    (SELECT 1 FROM json_each(spec, '$.tags') t WHERE t.value = ?4))
              ORDER BY id DESC LIMIT ?3",
         )
         .bind(status)
         .bind(cursor)
         .bind(i64::from(limit) + 1)
+        .bind(tag)
         .fetch_all(&self.pool)
         .await?;
         let next_cursor = if chains.len() > limit as usize {

@@ -138,6 +138,50 @@ async fn listing_pages_with_a_cursor_and_filters_by_status() {
 }
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn listing_filters_by_tag() {
+    let app = spawn_app().await;
+    let mut tagged = vec![];
+    for (i, tags) in [&["sweep"][..], &[], &["sweep", "beta"], &["sweeps"]]
+        .into_iter()
+        .enumerate()
+    {
+        let mut s = spec(&format!("t{i}"), &["L"]);
+        s["tags"] = serde_json::json!(tags);
+        let id = app.submit(s).await["id"].as_str().unwrap().to_string();
+        if tags.contains(&"sweep") {
+            tagged.push(id);
+        }
+    }
+    let ids = |body: &serde_json::Value| -> Vec<String> {
+        body["chains"]
+            .as_array()
+            .unwrap()
+            .iter()
+            .map(|c| c["id"].as_str().unwrap().to_string())
+            .collect()
+    };
+    tagged.reverse();
+    let page = app.get("/api/v1/chains?tag=sweep", ADMIN).await.body;
+    assert_eq!(ids(&page), tagged, "exactly the chains carrying the tag");
+    let page = app
+        .get("/api/v1/chains?tag=sweep&limit=1", ADMIN)
+        .await
+        .body;
+    assert_eq!(ids(&page), tagged[..1]);
+    let next = page["next_cursor"].as_str().unwrap();
+    let rest = app
+        .get(&format!("/api/v1/chains?tag=sweep&cursor={next}"), ADMIN)
+        .await
+        .body;
+    assert_eq!(ids(&rest), tagged[1..]);
+    let none = app.get("/api/v1/chains?tag=nothing", ADMIN).await.body;
+    assert!(ids(&none).is_empty());
+    let r = app.get("/api/v1/chains?tag=", ADMIN).await;
+    assert_eq!(r.status, StatusCode::UNPROCESSABLE_ENTITY, "{}", r.body);
+    assert_eq!(r.body["error"]["field"], "tag");
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn pause_holds_back_new_grants_and_resume_releases_them() {
     let app = spawn_app().await;
     let wt = app.token("worker").await;
