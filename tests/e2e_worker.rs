@@ -594,6 +594,7 @@ fn icod_compare_builds_the_weighting_table_of_a_tagged_sweep_from_the_stored_rep
         2,
         "two seeds of one configuration, not the untagged chain"
     );
+    assert_eq!(rows[0]["runs"], 2, "two seeds are two runs");
     assert!(
         (stat["mean"].as_f64().unwrap() - (a + b) / 2.0).abs() < 1e-9,
         "{stat}"
@@ -620,7 +621,7 @@ fn icod_compare_builds_the_weighting_table_of_a_tagged_sweep_from_the_stored_rep
     let csv = compare("csv");
     let line = format!("weighting,mkrw,1,val_unseen,sr,{},", unseen_sr(&ids[0]));
     assert!(
-        csv.starts_with("table,row,chains,split,metric,mean,sd\n") && csv.contains(&line),
+        csv.starts_with("table,row,runs,split,metric,mean,sd\n") && csv.contains(&line),
         "{csv}"
     );
     // Nothing to compare is an error that says so.

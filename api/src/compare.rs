@@ -4,7 +4,9 @@
 //! Each chain contributes its student — the last model of its chain — as the server's report
 //! has it (the validation of the checkpoint the chain hands on). Chains whose specs differ only
 //! in names, tags and stage seeds are one configuration: their rows are averaged, with the
-//! sample standard deviation. A configuration lands in a table when its `[kd]` differs from the
+//! sample standard deviation, over its distinct runs — chains that differ in names and tags
+//! alone ran the same seeds and so the same numbers (a stage-cache hit, typically), and count
+//! once. A configuration lands in a table when its `[kd]` differs from the
 //! paper's defaults only in what that table varies:
 //!
 //! - **Table 4** (tab:MAKD_ablation): the abilities, row #1–#11 by the paper's ticks;
@@ -80,9 +82,12 @@ const SPLITS: [&str; 2] = ["val_seen", "val_unseen"];
 pub struct Row {
     /// What the table varies, for this row (e.g. `#9`, `equal`, `0.3`, `feat`).
     pub label: String,
-    /// The chains averaged, by name and id.
+    /// The configuration's chains, by name and id.
     pub chains: Vec<(String, String)>,
-    /// `split → metric → stat`, over the chains that reported that split.
+    /// How many distinct runs they are (chains differing only in name and tags are one run):
+    /// what the statistics are over.
+    pub runs: usize,
+    /// `split → metric → stat`, over the distinct runs that reported that split.
     pub metrics: BTreeMap<String, BTreeMap<String, Stat>>,
 }
 
@@ -124,12 +129,18 @@ impl StudentResult {
     }
 }
 
-/// The spec as a configuration: without what does not change a result's distribution (name,
-/// tags, stage seeds), so chains of several seeds group.
-fn configuration(spec: &ChainSpec) -> Result<String, serde_json::Error> {
+/// The spec as a run: without what does not change its result (name, tags).
+fn run(spec: &ChainSpec) -> ChainSpec {
     let mut spec = spec.clone();
     spec.name = String::new();
     spec.tags.clear();
+    spec
+}
+
+/// The spec as a configuration: a [`run`] without its stage seeds, so chains of several seeds
+/// group.
+fn configuration(spec: &ChainSpec) -> Result<String, serde_json::Error> {
+    let mut spec = run(spec);
     for s in [&mut spec.s1, &mut spec.s2, &mut spec.s3] {
         s.seed = 0;
     }
@@ -206,7 +217,7 @@ pub fn tables(results: &[StudentResult]) -> Result<Vec<Table>, serde_json::Error
     let mut tables: BTreeMap<&str, Vec<Row>> = BTreeMap::new();
     for (_, members) in &groups {
         for (table, label) in placements(&members[0].spec.kd) {
-            tables.entry(table).or_default().push(row(&label, members));
+            tables.entry(table).or_default().push(row(&label, members)?);
         }
     }
     let mut out = Vec::new();
@@ -230,11 +241,20 @@ pub fn tables(results: &[StudentResult]) -> Result<Vec<Table>, serde_json::Error
     Ok(out)
 }
 
-fn row(label: &str, members: &[&StudentResult]) -> Row {
+fn row(label: &str, members: &[&StudentResult]) -> Result<Row, serde_json::Error> {
+    // One member per distinct run, first seen first.
+    let mut runs: Vec<(String, &StudentResult)> = Vec::new();
+    for m in members {
+        let key = serde_json::to_string(&run(&m.spec))?;
+        if !runs.iter().any(|(k, _)| *k == key) {
+            runs.push((key, m));
+        }
+    }
     let mut metrics = BTreeMap::new();
     for split in SPLITS {
-        let scores: Vec<&Scores> = members
+        let scores: Vec<&Scores> = runs
             .iter()
+            .map(|(_, m)| m)
             .filter_map(|m| match split {
                 "val_seen" => m.seen.as_ref(),
                 _ => m.unseen.as_ref(),
@@ -251,14 +271,15 @@ fn row(label: &str, members: &[&StudentResult]) -> Row {
             metrics.insert(split.to_string(), of_split);
         }
     }
-    Row {
+    Ok(Row {
         label: label.to_string(),
         chains: members
             .iter()
             .map(|m| (m.spec.name.clone(), m.id.clone()))
             .collect(),
+        runs: runs.len(),
         metrics,
-    }
+    })
 }
 
 /// A table's heading.
@@ -300,7 +321,7 @@ fn pct(stat: Option<&Stat>) -> String {
 }
 
 /// The tables as Markdown: per row the student's SR, SPL, nDTW and sDTW in % on both
-/// validation splits, mean ± sd over the configuration's chains.
+/// validation splits, mean ± sd over the configuration's distinct runs.
 pub fn markdown(tables: &[Table]) -> String {
     let mut md = String::new();
     if tables.is_empty() {
@@ -310,7 +331,7 @@ pub fn markdown(tables: &[Table]) -> String {
         let _ = writeln!(md, "## {}\n", title(&t.table));
         let _ = writeln!(
             md,
-            "| row | chains | seen SR | seen SPL | seen nDTW | seen sDTW | unseen SR | \
+            "| row | runs | seen SR | seen SPL | seen nDTW | seen sDTW | unseen SR | \
              unseen SPL | unseen nDTW | unseen sDTW |"
         );
         let _ = writeln!(md, "|---|---|---|---|---|---|---|---|---|---|");
@@ -320,7 +341,7 @@ pub fn markdown(tables: &[Table]) -> String {
                 md,
                 "| {} | {} | {} | {} | {} | {} | {} | {} | {} | {} |",
                 shown(&t.table, &r.label),
-                r.chains.len(),
+                r.runs,
                 get("val_seen", "sr"),
                 get("val_seen", "spl"),
                 get("val_seen", "ndtw"),
@@ -336,10 +357,10 @@ pub fn markdown(tables: &[Table]) -> String {
     md
 }
 
-/// One line per table, row, split and metric: `table,row,chains,split,metric,mean,sd` (rates
-/// as fractions; `sd` empty for one chain).
+/// One line per table, row, split and metric: `table,row,runs,split,metric,mean,sd` (rates
+/// as fractions; `sd` empty for one run).
 pub fn csv(tables: &[Table]) -> String {
-    let mut out = String::from("table,row,chains,split,metric,mean,sd\n");
+    let mut out = String::from("table,row,runs,split,metric,mean,sd\n");
     for t in tables {
         for r in &t.rows {
             for (split, metrics) in &r.metrics {
@@ -348,10 +369,7 @@ pub fn csv(tables: &[Table]) -> String {
                     let _ = writeln!(
                         out,
                         "{},{},{},{split},{metric},{},{sd}",
-                        t.table,
-                        r.label,
-                        r.chains.len(),
-                        stat.mean
+                        t.table, r.label, r.runs, stat.mean
                     );
                 }
             }
@@ -413,6 +431,58 @@ mod tests {
         assert!(
             placements(&kd(|k| k.alpha = 0.3)).is_empty(),
             "no table varies α"
+        );
+    }
+
+    /// Two chains that differ in name and tags alone ran the same seeds (a stage-cache hit):
+    /// one run, whose numbers count once; another seed is a second run.
+    #[test]
+    fn chains_of_one_run_count_once() {
+        let spec = ChainSpec::from_toml(
+            "name = \"a\"\nchain = [\"L\"]\n[dataset.synthetic]\nseed = 1\n\
+             [models.L]\npreset = \"tiny-l\"\n",
+        )
+        .unwrap();
+        let result = |name: &str, tag: &str, seed: u64, sr: f64| {
+            let mut spec = spec.clone();
+            spec.name = name.to_string();
+            spec.tags = vec![tag.to_string()];
+            spec.s1.seed = seed;
+            let scores = Scores {
+                sr,
+                spl: sr,
+                ne: 0.0,
+                osr: sr,
+                tl: 0.0,
+                ndtw: sr,
+                sdtw: sr,
+            };
+            StudentResult {
+                id: name.to_string(),
+                spec,
+                seen: Some(scores),
+                unseen: Some(scores),
+            }
+        };
+        let same = [result("a", "x", 1, 0.5), result("b", "y", 1, 0.5)];
+        let t = tables(&same).unwrap();
+        let row = &t[0].rows[0];
+        assert_eq!((row.chains.len(), row.runs), (2, 1));
+        assert_eq!(
+            row.metrics["val_unseen"]["sr"].sd, None,
+            "one run has no sd"
+        );
+        let seeds = [
+            result("a", "x", 1, 0.5),
+            result("b", "y", 1, 0.5),
+            result("c", "x", 2, 0.25),
+        ];
+        let row = &tables(&seeds).unwrap()[0].rows[0];
+        assert_eq!((row.chains.len(), row.runs), (3, 2));
+        let sr = row.metrics["val_unseen"]["sr"];
+        assert!(
+            (sr.mean - 0.375).abs() < 1e-12,
+            "(0.5 + 0.25) / 2, not (0.5 + 0.5 + 0.25) / 3"
         );
     }
 

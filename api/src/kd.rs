@@ -215,10 +215,10 @@ pub struct KdConfig {
     pub attn_maps: AttentionMaps,
     /// How L_attn and L_feat are normalised.
     pub normalisation: KdNormalisation,
-    /// How they are normalised for S3's teacher (L_S3^T); absent = `normalisation`, the
-    /// paper's symmetric L_S3^T and L_S3^S. The public code averages there (`mean`).
+    /// How they are normalised in S3 (L_S3^T and L_S3^S); absent = `normalisation`, as the
+    /// paper writes both. The public ICoD script averages there (`mean`).
     #[serde(skip_serializing_if = "Option::is_none")]
-    pub normalisation_teacher: Option<KdNormalisation>,
+    pub s3_normalisation: Option<KdNormalisation>,
     /// Whether the visual ability's L_feat also compares the GAA-pooled panorama, averaged
     /// with the per-view term (VLN-MAGIC distils both, each halved); `false` = per view only.
     pub visual_pooled: bool,
@@ -247,7 +247,7 @@ impl Default for KdConfig {
             beta: 0.7,
             attn_maps: AttentionMaps::SelfAndCross,
             normalisation: KdNormalisation::Sum,
-            normalisation_teacher: None,
+            s3_normalisation: None,
             visual_pooled: true,
             kd_takes_rollout_weight: false,
         }

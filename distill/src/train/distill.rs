@@ -169,12 +169,13 @@ fn rollout_objective(
     combine(&per, lambda, &ones, &(&r.ce * weight)?, alpha)
 }
 
-/// The config learner `index` (0 = S3's teacher) accumulates its KD terms with: `kd`, with
-/// `kd.normalisation_teacher` for the teacher when set (the public code averages L_S3^T).
-fn learner_kd(kd: &KdConfig, index: usize) -> KdConfig {
+/// The `[kd]` a stage of `mode` computes its losses with: S3 normalises by
+/// `kd.s3_normalisation` when it is set (the public ICoD script averages), S2 and S4 by
+/// `kd.normalisation`.
+fn stage_kd(kd: &KdConfig, mode: Mode) -> KdConfig {
     KdConfig {
-        normalisation: match (index, kd.normalisation_teacher) {
-            (0, Some(n)) => n,
+        normalisation: match (mode, kd.s3_normalisation) {
+            (Mode::CoTrain, Some(n)) => n,
             _ => kd.normalisation,
         },
         ..kd.clone()
@@ -197,8 +198,6 @@ fn sampling_leader(kd: &KdConfig, frozen_teacher: bool, it: usize) -> usize {
 /// CE losses weighted by its λ, one backward pass.
 struct KdStep<'a> {
     kd: &'a KdConfig,
-    /// Per learner, `kd` with that learner's normalisation (`kd.normalisation_teacher`).
-    learner_kd: Vec<KdConfig>,
     settings: &'a StageSettings,
     dataset: &'a Dataset,
     /// The rollout's agents: the teacher, the student.
@@ -246,10 +245,7 @@ impl KdStep<'_> {
             let mut accs: Vec<KdAccumulator> = self
                 .proj
                 .iter()
-                .zip(&self.learner_kd)
-                .map(|(proj, kd)| {
-                    KdAccumulator::new(kd, proj, lambda, self.settings.loss_mean_over)
-                })
+                .map(|proj| KdAccumulator::new(self.kd, proj, lambda, self.settings.loss_mean_over))
                 .collect();
             rollout(
                 &agents,
@@ -502,6 +498,7 @@ pub(crate) fn run(
         resume,
     } = run;
     kd.validate().map_err(|e| anyhow::anyhow!("{e}"))?;
+    let kd = &stage_kd(kd, inputs.mode);
     let dev = Device::Cpu;
     let teacher = load_model(&inputs.teacher)?;
     let (student_agent, student_varmap, student_cfg, student_carried) = match &inputs.student {
@@ -632,10 +629,8 @@ pub(crate) fn run(
     if teacher_uses_students_projection {
         proj[0] = proj[1].for_partner();
     }
-    let learner_kd: Vec<KdConfig> = learners.iter().map(|l| learner_kd(kd, l.index)).collect();
     let mut step = KdStep {
         kd,
-        learner_kd,
         settings,
         dataset,
         agents: [teacher.agent.clone(), student_agent],
@@ -723,31 +718,27 @@ mod tests {
         assert_eq!(leaders(&kd, true), [1, 1, 1, 1]);
     }
 
-    /// S3's teacher normalises like the student (the paper's symmetric L_S3^T and L_S3^S)
-    /// unless `normalisation_teacher` says otherwise (the public code's `mean`).
+    /// S3 normalises as S2 does (the paper writes L_S3^T and L_S3^S as L_S2) unless
+    /// `s3_normalisation` says otherwise (the public ICoD script's `mean`); S2 and S4 keep
+    /// `normalisation` whatever S3's is.
     #[test]
-    fn s3_teacher_takes_its_own_normalisation_when_set() {
+    fn s3_takes_its_own_normalisation_when_set() {
         use crate::kd::KdNormalisation::{Mean, Sum};
         let kd = KdConfig::default();
-        assert_eq!(
-            [
-                learner_kd(&kd, 0).normalisation,
-                learner_kd(&kd, 1).normalisation
-            ],
-            [Sum, Sum]
-        );
+        let of = |kd: &KdConfig| {
+            [Mode::Distill, Mode::CoTrain].map(|mode| stage_kd(kd, mode).normalisation)
+        };
+        assert_eq!(of(&kd), [Sum, Sum]);
         let kd = KdConfig {
-            normalisation_teacher: Some(Mean),
+            s3_normalisation: Some(Mean),
             ..kd
         };
+        assert_eq!(of(&kd), [Sum, Mean]);
         assert_eq!(
-            [
-                learner_kd(&kd, 0).normalisation,
-                learner_kd(&kd, 1).normalisation
-            ],
-            [Mean, Sum]
+            stage_kd(&kd, Mode::CoTrain).beta,
+            kd.beta,
+            "nothing else changes"
         );
-        assert_eq!(learner_kd(&kd, 0).beta, kd.beta, "nothing else changes");
     }
 
     /// S3's two balances: the teacher (agent 0) takes α_t when it is set, the student α;

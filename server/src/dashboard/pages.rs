@@ -474,7 +474,7 @@ pub async fn compare(
                 title => icod_api::compare::title(&t.table),
                 rows => t.rows.iter().map(|r| context! {
                     label => icod_api::compare::shown(&t.table, &r.label),
-                    chains => r.chains.len(),
+                    runs => r.runs,
                     metrics => &r.metrics,
                 }).collect::<Vec<_>>(),
             }).collect::<Vec<_>>(),

@@ -365,10 +365,7 @@ async fn the_compare_page_averages_a_tags_seeds_into_the_papers_tables() {
     };
     // equal: SR 25 and 75 → 50 ± 35.4 (√((25² + 25²)/1)); SPL 12.5 and 37.5 → 25.0 ± 17.7.
     let equal = row("weighting", "equal");
-    assert!(
-        equal.contains(r#"<td data-field="chains">2</td>"#),
-        "{equal}"
-    );
+    assert!(equal.contains(r#"<td data-field="runs">2</td>"#), "{equal}");
     assert!(
         equal.contains(r#"<td data-field="val_unseen/sr">50.0 ± 35.4</td>"#),
         "{equal}"
@@ -386,7 +383,7 @@ async fn the_compare_page_averages_a_tags_seeds_into_the_papers_tables() {
         mkrw.contains(r#"<td data-field="val_unseen/sr">50.0</td>"#),
         "{mkrw}"
     );
-    assert!(row("table4", "#1 T V L G B").contains(r#"<td data-field="chains">1</td>"#));
+    assert!(row("table4", "#1 T V L G B").contains(r#"<td data-field="runs">1</td>"#));
     assert!(
         page.contains(r#"data-chart="beta""#),
         "the β table is drawn: {page}"
