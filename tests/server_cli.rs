@@ -290,3 +290,34 @@ fn a_sigkilled_server_restarts_with_every_row_and_the_lease_goes_on() {
     let status = server.child.0.wait().unwrap();
     assert!(status.success(), "{status:?}");
 }
+
+/// A database URL of an engine the server cannot use is refused before anything is written
+/// (it used to become a SQLite file named `postgres:` under the working directory).
+#[test]
+fn a_database_url_of_another_engine_is_refused_naming_the_flag() {
+    let cwd = tempfile::tempdir().unwrap();
+    for args in [
+        &[
+            "server",
+            "--database-url",
+            "postgres://postgres@127.0.0.1:5432/postgres",
+        ][..],
+        &["token", "list", "--database-url", "mysql://root@db/icod"][..],
+    ] {
+        let o = common::icod()
+            .args(args)
+            .arg("--data-dir")
+            .arg(cwd.path().join("data"))
+            .current_dir(cwd.path())
+            .output()
+            .unwrap();
+        let stderr = String::from_utf8_lossy(&o.stderr);
+        assert_eq!(o.status.code(), Some(2), "{args:?}: {stderr}");
+        assert!(
+            stderr.contains("--database-url") && stderr.contains("supports SQLite"),
+            "{args:?}: {stderr}"
+        );
+        let left: Vec<_> = std::fs::read_dir(cwd.path()).unwrap().collect();
+        assert!(left.is_empty(), "{args:?} wrote {left:?}");
+    }
+}

@@ -21,8 +21,13 @@ pub struct StoreArgs {
     #[arg(long, env = "ICOD_DATA_DIR", default_value = "icod-data")]
     data_dir: PathBuf,
     /// SQLite database, e.g. sqlite:///var/lib/icod/icod.sqlite (default: DATA_DIR/icod.sqlite).
-    #[arg(long, env = "ICOD_DATABASE_URL")]
+    #[arg(long, env = "ICOD_DATABASE_URL", value_parser = database_url)]
     database_url: Option<String>,
+}
+
+/// `--database-url`: refused at parse time (exit 2) unless the store can use it.
+fn database_url(url: &str) -> Result<String, String> {
+    icod_server::store::check_database_url(url).map(|()| url.to_string())
 }
 
 impl StoreArgs {

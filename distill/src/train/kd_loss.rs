@@ -246,6 +246,17 @@ mod tests {
     use candle::{Device, Tensor};
 
     use super::*;
+
+    /// The projections of a config without feature KD: none.
+    fn no_projections() -> KdProjections {
+        KdProjections::new(
+            candle_nn::VarBuilder::zeros(candle::DType::F32, &Device::Cpu),
+            &[],
+            4,
+            4,
+        )
+        .unwrap()
+    }
     use crate::model::{AbilityKnowledge, DecisionKnowledge, MetaKnowledge};
 
     fn t(v: &[f32], shape: &[usize]) -> Tensor {
@@ -298,13 +309,7 @@ mod tests {
         cfg.abilities.global = false;
         cfg.kinds.feat = false;
         cfg.tau = 1.0;
-        let proj = KdProjections::new(
-            candle_nn::VarBuilder::zeros(candle::DType::F32, &Device::Cpu),
-            &[],
-            4,
-            4,
-        )
-        .unwrap();
+        let proj = no_projections();
         let eye = [1.0, 0.0, 0.0, 1.0];
         let half = [0.5; 4];
         let ln3 = 3f32.ln();
@@ -366,13 +371,7 @@ mod tests {
         cfg.kinds.feat = false;
         cfg.tau = 1.0;
         cfg.beta = 0.0;
-        let proj = KdProjections::new(
-            candle_nn::VarBuilder::zeros(candle::DType::F32, &Device::Cpu),
-            &[],
-            4,
-            4,
-        )
-        .unwrap();
+        let proj = no_projections();
         let ln3 = 3f32.ln();
         let (me0, partner0) = (
             output(2, [1.0, 0.0, 0.0, 1.0], [0.0, 0.0]),
@@ -449,13 +448,7 @@ mod tests {
         cfg.abilities.visual = false;
         cfg.kinds.feat = false;
         cfg.beta = 0.7;
-        let proj = KdProjections::new(
-            candle_nn::VarBuilder::zeros(candle::DType::F32, &Device::Cpu),
-            &[],
-            4,
-            4,
-        )
-        .unwrap();
+        let proj = no_projections();
         let ln3 = 3f32.ln();
         let (me_a, partner_a) = (
             output(2, [1.0, 0.0, 0.0, 1.0], [0.0, 0.0]),

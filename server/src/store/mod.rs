@@ -54,6 +54,27 @@ use crate::events::{EventBody, EventBus};
 /// The migrations in the workspace's `migrations/`, embedded in the binary.
 pub static MIGRATOR: sqlx::migrate::Migrator = sqlx::migrate!("../migrations");
 
+/// Whether the store can use the database at `url`: SQLite only (`sqlite://PATH`,
+/// `sqlite::memory:`). sqlx's SQLite driver would take any other URL for a file name, so a
+/// `postgres://…` URL used to become a new SQLite file named after it; this refuses it instead,
+/// with a message naming the engines there are.
+pub fn check_database_url(url: &str) -> Result<(), String> {
+    if url
+        .get(..7)
+        .is_some_and(|s| s.eq_ignore_ascii_case("sqlite:"))
+    {
+        return Ok(());
+    }
+    let engine = match url.split_once("://") {
+        Some((scheme, _)) => format!("`{scheme}://`"),
+        None => format!("`{url}`"),
+    };
+    Err(format!(
+        "{engine} is not a database this server can use: it supports SQLite \
+         (sqlite://PATH, e.g. sqlite:///var/lib/icod/icod.sqlite)"
+    ))
+}
+
 #[derive(Debug, thiserror::Error)]
 pub enum StoreError {
     #[error("no {what} with id {id}")]
@@ -140,6 +161,10 @@ impl Store {
     /// Opens (creating if missing) the database at `url` with WAL, a busy timeout and foreign
     /// keys on, and applies the migrations.
     pub async fn open(url: &str) -> StoreResult<Store> {
+        check_database_url(url).map_err(|message| StoreError::Invalid {
+            field: "database_url".into(),
+            message,
+        })?;
         let options = SqliteConnectOptions::from_str(url)?
             .create_if_missing(true)
             .journal_mode(SqliteJournalMode::Wal)
@@ -186,5 +211,37 @@ impl Store {
             self.ready.notify_waiters();
         }
         Ok(())
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn only_sqlite_urls_are_databases_the_store_can_use() {
+        for ok in [
+            "sqlite:///var/lib/icod.sqlite",
+            "SQLITE://x.db",
+            "sqlite::memory:",
+        ] {
+            assert_eq!(check_database_url(ok), Ok(()), "{ok}");
+        }
+        let e = check_database_url("postgres://postgres@127.0.0.1:5432/postgres").unwrap_err();
+        assert!(
+            e.starts_with("`postgres://` is not") && e.contains("SQLite"),
+            "{e}"
+        );
+        let e = check_database_url("icod.sqlite").unwrap_err();
+        assert!(e.contains("sqlite://PATH"), "{e}");
+    }
+
+    #[tokio::test]
+    async fn open_refuses_another_engine_before_touching_the_disk() {
+        let dir = tempfile::tempdir().unwrap();
+        let url = format!("postgres://{}/db", dir.path().display());
+        let e = Store::open(&url).await.err().expect("refused");
+        assert!(matches!(e, StoreError::Invalid { ref field, .. } if field == "database_url"));
+        assert_eq!(std::fs::read_dir(dir.path()).unwrap().count(), 0);
     }
 }
