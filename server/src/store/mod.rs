@@ -240,7 +240,9 @@ mod tests {
     async fn open_refuses_another_engine_before_touching_the_disk() {
         let dir = tempfile::tempdir().unwrap();
         let url = format!("postgres://{}/db", dir.path().display());
-        let e = Store::open(&url).await.err().expect("refused");
+        let Err(e) = Store::open(&url).await else {
+            panic!("{url} was opened");
+        };
         assert!(matches!(e, StoreError::Invalid { ref field, .. } if field == "database_url"));
         assert_eq!(std::fs::read_dir(dir.path()).unwrap().count(), 0);
     }
