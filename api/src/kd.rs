@@ -33,6 +33,11 @@ impl Ability {
         }
     }
 
+    /// Its position in [`Ability::ALL`] (the order of per-decision λ rows).
+    pub fn index(self) -> usize {
+        self as usize
+    }
+
     pub fn from_name(name: &str) -> Option<Self> {
         Self::ALL.into_iter().find(|a| a.name() == name)
     }

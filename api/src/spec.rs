@@ -45,7 +45,7 @@ pub struct ChainSpec {
     #[serde(default = "default_cache")]
     pub cache: bool,
     /// How the server retries a stage that fails (a lost worker never counts as a failure).
-    #[serde(default, skip_serializing_if = "RetrySettings::is_default")]
+    #[serde(default, skip_serializing_if = "is_default")]
     pub retry: RetrySettings,
     /// Labels that group chains into a sweep (`icod submit --tag`, `icod compare --tag`); they
     /// change nothing a stage computes.
@@ -66,10 +66,6 @@ pub struct RetrySettings {
 }
 
 impl RetrySettings {
-    fn is_default(&self) -> bool {
-        self == &RetrySettings::default()
-    }
-
     fn validate(&self) -> Result<(), SpecError> {
         if let Some(n) = self.max_attempts {
             if !(1..=100).contains(&n) {
@@ -179,7 +175,7 @@ pub struct StageSettings {
     pub warmup_steps: usize,
     /// After the warm-up: `constant` (GOAT's released R2R run), or `cosine`, a cosine decay to
     /// lr/10 at the last iteration (VLN-MAGIC's distillation script, with 2000 warm-up steps).
-    #[serde(skip_serializing_if = "LrSchedule::is_default")]
+    #[serde(skip_serializing_if = "is_default")]
     pub lr_schedule: LrSchedule,
     pub weight_decay: f64,
     /// Global gradient-norm clip.
@@ -189,7 +185,7 @@ pub struct StageSettings {
     /// divide `ml_loss` and the KD losses by the batch size) or `decisions` (a mean per decision,
     /// icod before issue 17). With Adam the scale matters little in S1; in S2–S4 it is the
     /// balance α strikes between the KD terms and the cross-entropy.
-    #[serde(skip_serializing_if = "LossMean::is_default")]
+    #[serde(skip_serializing_if = "is_default")]
     pub loss_mean_over: LossMean,
     /// Weight of the teacher-forcing rollout's loss.
     pub teacher_forcing_weight: f64,
@@ -228,7 +224,7 @@ pub struct StageSettings {
     /// What a stage picks its best checkpoint by (on val_unseen, else val_seen). The paper
     /// selects R2R models by SR + SPL and RxR models by SR + sDTW (Table 6); an RxR chain sets
     /// `select_by = "sr+sdtw"` in each stage's table.
-    #[serde(skip_serializing_if = "SelectionMetric::is_default")]
+    #[serde(skip_serializing_if = "is_default")]
     pub select_by: SelectionMetric,
 }
 
@@ -243,12 +239,6 @@ pub enum LossMean {
     Decisions,
 }
 
-impl LossMean {
-    fn is_default(&self) -> bool {
-        *self == Self::default()
-    }
-}
-
 /// The learning rate after the warm-up.
 #[derive(Debug, Clone, Copy, Default, PartialEq, Eq, Serialize, Deserialize)]
 #[serde(rename_all = "kebab-case")]
@@ -256,12 +246,6 @@ pub enum LrSchedule {
     #[default]
     Constant,
     Cosine,
-}
-
-impl LrSchedule {
-    fn is_default(&self) -> bool {
-        *self == Self::default()
-    }
 }
 
 /// The validation score a stage ranks its checkpoints by.
@@ -274,12 +258,6 @@ pub enum SelectionMetric {
     /// Success rate plus sDTW: RxR's rule (Table 6 reports RxR by SR, nDTW and sDTW).
     #[serde(rename = "sr+sdtw")]
     SrSdtw,
-}
-
-impl SelectionMetric {
-    fn is_default(&self) -> bool {
-        *self == Self::default()
-    }
 }
 
 impl Default for StageSettings {
@@ -510,6 +488,12 @@ impl ChainSpec {
     pub fn stages(&self) -> Vec<StagePlan> {
         plan(&self.chain)
     }
+}
+
+/// Whether a field holds its default, so the stored spec leaves it out (serde's
+/// `skip_serializing_if`): specs written before a setting existed keep their form.
+fn is_default<T: Default + PartialEq>(value: &T) -> bool {
+    *value == T::default()
 }
 
 fn valid_name(name: &str) -> bool {

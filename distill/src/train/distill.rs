@@ -443,9 +443,9 @@ impl StageStep for KdStep<'_> {
                     .abilities
                     .iter()
                     .map(|(ability, _)| {
-                        let i = Ability::ALL.iter().position(|a| a == ability).unwrap_or(0);
                         let rows = &tables[0];
-                        rows.iter().map(|row| row[i] as f64).sum::<f64>() / rows.len().max(1) as f64
+                        let sum: f64 = rows.iter().map(|row| row[ability.index()] as f64).sum();
+                        sum / rows.len().max(1) as f64
                     })
                     .collect(),
                 None => lambdas[k]

@@ -130,11 +130,7 @@ impl<'a> KdAccumulator<'a> {
                 .expect("makd_losses returns enabled abilities only");
             let mut term = (loss * &gamma)?.sum_all()?;
             if let Some(row) = lambda {
-                let i = Ability::ALL
-                    .iter()
-                    .position(|&x| x == ability)
-                    .expect("one of five");
-                term = (term * row[i] as f64)?;
+                term = (term * row[ability.index()] as f64)?;
             }
             add(&mut slot.1, term)?;
             slot.2 += a;
@@ -246,6 +242,7 @@ mod tests {
     use candle::{Device, Tensor};
 
     use super::*;
+    use crate::model::{AbilityKnowledge, DecisionKnowledge, MetaKnowledge};
 
     /// The projections of a config without feature KD: none.
     fn no_projections() -> KdProjections {
@@ -257,7 +254,6 @@ mod tests {
         )
         .unwrap()
     }
-    use crate::model::{AbilityKnowledge, DecisionKnowledge, MetaKnowledge};
 
     fn t(v: &[f32], shape: &[usize]) -> Tensor {
         Tensor::from_vec(v.to_vec(), shape, &Device::Cpu).unwrap()

@@ -129,6 +129,14 @@ impl Best {
         }
     }
 
+    /// Nothing validated yet: the first validation becomes the best.
+    pub fn unscored(metric: SelectionMetric) -> Self {
+        Best {
+            metric,
+            ..Best::default()
+        }
+    }
+
     /// Records `eval` at `step` if it scores higher than the best so far; whether it did.
     fn offer(&mut self, step: usize, eval: &Validation) -> bool {
         let Some(score) = selection_score(eval, self.metric) else {
@@ -207,10 +215,7 @@ impl Learner {
         let metric = settings.select_by;
         let best = match &init.before {
             Some(before) => Best::entering(before, metric),
-            None => Best {
-                metric,
-                ..Best::default()
-            },
+            None => Best::unscored(metric),
         };
         Ok(Learner {
             index: init.index,
@@ -294,10 +299,7 @@ impl Learner {
             // The next validation writes a new best.
             tracing::warn!(file = %self.best_path.display(), step = ?self.best.step,
                            "resuming without the recorded best checkpoint; keeping the next best");
-            self.best = Best {
-                metric: self.best.metric,
-                ..Best::default()
-            };
+            self.best = Best::unscored(self.best.metric);
         }
         Ok(r.state)
     }

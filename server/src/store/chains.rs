@@ -20,6 +20,11 @@ pub(crate) const STAGE_COLUMNS: &str = "id, chain_id, name, position, kind, teac
      config, status, attempt, failures, max_attempts, not_before, current_lease, last_error, \
      started_at, finished_at, cache_key, cached_from";
 
+/// SQL: the chain row's spec carries the tag bound as `?{param}` (`icod submit --tag`).
+fn carries_tag(param: u8) -> String {
+    format!("EXISTS (SELECT 1 FROM json_each(spec, '$.tags') t WHERE t.value = ?{param})")
+}
+
 impl Store {
     /// Stores a validated spec as a chain and its stages, in one transaction.
     ///
@@ -105,13 +110,13 @@ impl Store {
         cursor: Option<&str>,
         limit: u32,
     ) -> StoreResult<ChainPage> {
-        let mut chains = sqlx::query_as::<_, Chain>(
+        let mut chains = sqlx::query_as::<_, Chain>(&format!(
             "SELECT id, name, status, created_at, updated_at FROM chains
              WHERE (?1 IS NULL OR status = ?1) AND (?2 IS NULL OR id < ?2)
-               AND (?4 IS NULL OR EXISTS
-                    (SELECT 1 FROM json_each(spec, '$.tags') t WHERE t.value = ?4))
+               AND (?4 IS NULL OR {})
              ORDER BY id DESC LIMIT ?3",
-        )
+            carries_tag(4)
+        ))
         .bind(status)
         .bind(cursor)
         .bind(i64::from(limit) + 1)
@@ -133,10 +138,10 @@ impl Store {
     /// The ids of the chains whose spec carries `tag`, oldest first.
     pub async fn chains_tagged(&self, tag: &str) -> StoreResult<Vec<String>> {
         let mut conn = self.pool.acquire().await?;
-        let ids: Vec<(String,)> = sqlx::query_as(
-            "SELECT DISTINCT c.id FROM chains c, json_each(c.spec, '$.tags') t \
-             WHERE t.value = ?1 ORDER BY c.id",
-        )
+        let ids: Vec<(String,)> = sqlx::query_as(&format!(
+            "SELECT id FROM chains WHERE {} ORDER BY id",
+            carries_tag(1)
+        ))
         .bind(tag)
         .fetch_all(&mut *conn)
         .await?;
