@@ -329,9 +329,25 @@ pub struct AgentSpec {
     pub layer_norm_eps: Option<f64>,
     pub init_std: Option<f64>,
     pub activation: Option<Activation>,
+    /// The weights the model starts from instead of a random initialisation (issue 18): in
+    /// `icod run`, the path of an icod model checkpoint (safetensors, any stage's best or last);
+    /// on a server, the id of a checkpoint it stores or of weights uploaded to it (`icod submit`
+    /// uploads a local path and puts the id here). Applies where the model is new in the chain:
+    /// S1 for the first model, S2/S4 for a student. Not part of the architecture.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub init: Option<String>,
+    /// With `init`: refuse weights that leave any variable of the model unset, naming it
+    /// (`true`, the default), or initialise those from the seed and list them (`false`).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub init_strict: Option<bool>,
 }
 
 impl AgentSpec {
+    /// `init_strict`, default `true`: a file that leaves a variable unset is refused.
+    pub fn init_is_strict(&self) -> bool {
+        self.init_strict.unwrap_or(true)
+    }
+
     /// Resolves the preset, applies the explicit fields and validates. Without a preset every
     /// size field must be given (rates default to the paper's: dropout 0.1, eps 1e-12, std 0.02).
     /// N.B. `heads` is never derived: overriding `hidden` keeps the preset's heads, and

@@ -60,6 +60,37 @@ pub struct Grant {
     /// What it continues from: per learning model, its resume checkpoint of
     /// `resume_iteration` and the newest best checkpoint written up to that iteration.
     pub resume: Vec<Checkpoint>,
+    /// The weights the models new in this stage start from (`models.X.init`): S1's model,
+    /// S2/S4's student. Empty when they start from their seed.
+    #[serde(default, skip_serializing_if = "Vec::is_empty")]
+    pub init: Vec<InitWeights>,
+}
+
+/// Weights a model starts from, as the server resolved a spec's `init` id: a checkpoint it
+/// stores (of an earlier chain, say) or weights uploaded to `POST /api/v1/weights`.
+#[derive(Debug, Clone, PartialEq, Eq, Serialize, Deserialize)]
+#[cfg_attr(feature = "openapi", derive(utoipa::ToSchema))]
+pub struct InitWeights {
+    pub model: String,
+    /// The checkpoint's or the upload's id (the spec's `init`).
+    pub id: String,
+    pub sha256: String,
+    pub size: i64,
+    /// Where the bytes are: `/api/v1/checkpoints/{id}/blob` or `/api/v1/weights/{id}/blob`.
+    pub blob: String,
+}
+
+/// Weights uploaded to the server to start a model from (`POST /api/v1/weights`).
+#[derive(Debug, Clone, PartialEq, Eq, Serialize, Deserialize)]
+#[cfg_attr(feature = "openapi", derive(utoipa::ToSchema))]
+#[cfg_attr(feature = "sqlx", derive(sqlx::FromRow))]
+pub struct Weights {
+    pub id: String,
+    /// The file name it was uploaded under, for people.
+    pub name: String,
+    pub sha256: String,
+    pub size: i64,
+    pub created_at: i64,
 }
 
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
@@ -140,6 +171,13 @@ mod tests {
                 checkpoint(CheckpointKind::Resume, "B"),
                 checkpoint(CheckpointKind::Best, "B"),
             ],
+            init: vec![InitWeights {
+                model: "B".into(),
+                id: "w".into(),
+                sha256: "cd".repeat(32),
+                size: 99,
+                blob: "/api/v1/weights/w/blob".into(),
+            }],
         };
         let json = serde_json::to_value(&grant).unwrap();
         assert_eq!(json["kind"], "s2");
@@ -150,6 +188,18 @@ mod tests {
         assert_eq!(back.resume, grant.resume);
         assert_eq!(back.config, grant.config);
         assert_eq!(back.resume_iteration, Some(40));
+        assert_eq!(back.init, grant.init);
+        // A grant without initial weights leaves the field out, and reads back empty.
+        let plain = Grant {
+            init: Vec::new(),
+            ..grant
+        };
+        let json = serde_json::to_value(&plain).unwrap();
+        assert!(json.get("init").is_none());
+        assert!(serde_json::from_value::<Grant>(json)
+            .unwrap()
+            .init
+            .is_empty());
     }
 
     #[test]

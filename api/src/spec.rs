@@ -121,6 +121,12 @@ pub struct R2rSpec {
     pub path: PathBuf,
     /// When given, the dataset read must have this fingerprint (`icod dataset check` prints it).
     pub fingerprint: Option<String>,
+    /// A subword tokenizer for the instructions, relative to the dataset directory: a
+    /// Hugging Face `tokenizer.json` (WordPiece, BPE, …) or a BERT `vocab.txt`. Absent = the
+    /// word vocabulary built from the train split; annotations with `instr_encodings` use
+    /// those ids as given and take none.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub tokenizer: Option<PathBuf>,
 }
 
 impl R2rSpec {
@@ -129,36 +135,45 @@ impl R2rSpec {
     /// no `..` component. A chain spec comes from whoever may submit one, and the worker that
     /// reads it must not be pointed at the rest of its machine (`../../../../etc`).
     pub fn check_path(&self) -> Result<(), SpecError> {
-        use std::path::Component;
-        const FIELD: &str = "dataset.r2r.path";
-        if self.path.as_os_str().is_empty() {
-            return Err(err(FIELD, "must not be empty"));
-        }
-        for c in self.path.components() {
-            match c {
-                Component::Prefix(_) | Component::RootDir => {
-                    return Err(err(
-                        FIELD,
-                        format!(
-                            "must be relative to the data root, not absolute: {}",
-                            self.path.display()
-                        ),
-                    ))
-                }
-                Component::ParentDir => {
-                    return Err(err(
-                        FIELD,
-                        format!(
-                            "must stay inside the data root: no '..' component, got {}",
-                            self.path.display()
-                        ),
-                    ))
-                }
-                Component::CurDir | Component::Normal(_) => {}
-            }
+        check_relative("dataset.r2r.path", &self.path, "the data root")?;
+        if let Some(t) = &self.tokenizer {
+            check_relative("dataset.r2r.tokenizer", t, "the dataset directory")?;
         }
         Ok(())
     }
+}
+
+/// `path` names something inside the directory `within` describes: not empty, not absolute,
+/// no `..` component.
+fn check_relative(field: &str, path: &std::path::Path, within: &str) -> Result<(), SpecError> {
+    use std::path::Component;
+    if path.as_os_str().is_empty() {
+        return Err(err(field, "must not be empty"));
+    }
+    for c in path.components() {
+        match c {
+            Component::Prefix(_) | Component::RootDir => {
+                return Err(err(
+                    field,
+                    format!(
+                        "must be relative to {within}, not absolute: {}",
+                        path.display()
+                    ),
+                ))
+            }
+            Component::ParentDir => {
+                return Err(err(
+                    field,
+                    format!(
+                        "must stay inside {within}: no '..' component, got {}",
+                        path.display()
+                    ),
+                ))
+            }
+            Component::CurDir | Component::Normal(_) => {}
+        }
+    }
+    Ok(())
 }
 
 /// The knobs of S1, with the defaults the demo uses.
@@ -399,6 +414,7 @@ impl ChainSpec {
                 .clone()
                 .into_config()
                 .map_err(|e| err(format!("models.{name}.{}", e.field()), e.to_string()))?;
+            check_init(name, model)?;
         }
         self.check_one_text_length()?;
         if self.tags.len() > MAX_TAGS {
@@ -415,6 +431,7 @@ impl ChainSpec {
                 ));
             }
         }
+        self.check_s1_iterations()?;
         self.s1.validate("s1")?;
         self.s2.validate("s2")?;
         self.s3.validate("s3")?;
@@ -458,6 +475,32 @@ impl ChainSpec {
         Ok(())
     }
 
+    /// `s1.iterations = 0` trains nothing: S1 only validates the weights the first model is
+    /// given (`init`), so the chain starts at S2 from a trained teacher (issue 18). Without
+    /// `init` there would be nothing to start from.
+    fn check_s1_iterations(&self) -> Result<(), SpecError> {
+        if self.s1.iterations > 0 {
+            return Ok(());
+        }
+        let first = self.chain.first().expect("checked: the chain is not empty");
+        if self.models[first].init.is_none() {
+            return Err(err(
+                "s1.iterations",
+                format!(
+                    "0 skips S1's training, which needs weights to start from: set models.{first}.init \
+                     (or give S1 at least 1 iteration)"
+                ),
+            ));
+        }
+        if self.s1.grounding_iterations > 0 {
+            return Err(err(
+                "s1.grounding_iterations",
+                "must be 0 when s1.iterations is 0",
+            ));
+        }
+        Ok(())
+    }
+
     /// The settings a stage of `kind` runs with.
     pub fn settings(&self, kind: StageKind) -> &StageSettings {
         match kind {
@@ -496,6 +539,29 @@ fn is_default<T: Default + PartialEq>(value: &T) -> bool {
     *value == T::default()
 }
 
+/// The longest `init` accepted: a path or an id, not a document.
+const MAX_INIT_LEN: usize = 1024;
+
+/// `models.X.init` names something (a path or an id; what it names is checked where it is
+/// resolved: by `icod run` on disk, by the server among its checkpoints), and `init_strict`
+/// comes with it.
+fn check_init(name: &str, model: &AgentSpec) -> Result<(), SpecError> {
+    match &model.init {
+        None if model.init_strict.is_some() => Err(err(
+            format!("models.{name}.init_strict"),
+            format!("only means something with models.{name}.init"),
+        )),
+        Some(init) if init.trim().is_empty() => {
+            Err(err(format!("models.{name}.init"), "must not be empty"))
+        }
+        Some(init) if init.len() > MAX_INIT_LEN || init.contains('\0') => Err(err(
+            format!("models.{name}.init"),
+            format!("must be a path or an id of at most {MAX_INIT_LEN} bytes, without NUL"),
+        )),
+        _ => Ok(()),
+    }
+}
+
 fn valid_name(name: &str) -> bool {
     (1..=32).contains(&name.len())
         && name
@@ -506,8 +572,10 @@ fn valid_name(name: &str) -> bool {
 impl StageSettings {
     fn validate(&self, at: &str) -> Result<(), SpecError> {
         let f = |name: &str| format!("{at}.{name}");
+        // S1 may train nothing (`check_s1_iterations` says when).
+        let min_iterations = usize::from(at != "s1");
         for (name, v, min) in [
-            ("iterations", self.iterations, 1),
+            ("iterations", self.iterations, min_iterations),
             ("batch_size", self.batch_size, 1),
             ("max_action_len", self.max_action_len, 1),
             ("eval_every", self.eval_every, 1),
@@ -553,7 +621,7 @@ impl StageSettings {
                 "S3 co-trains models that are already trained; grounding pre-training is for a model from scratch (s1, s2, s4)",
             ));
         }
-        if self.grounding_iterations >= self.iterations {
+        if self.grounding_iterations > 0 && self.grounding_iterations >= self.iterations {
             return Err(err(
                 f("grounding_iterations"),
                 format!(

@@ -307,3 +307,56 @@ fn errors_name_the_field() {
     let e = ChainSpec::from_toml(&bad).unwrap_err();
     assert_eq!(e.field, format!("line {line}"), "{e}");
 }
+
+/// DEMO with its first model's table and S1's replaced.
+fn with_l_and_s1(l_extra: &str, s1: &str) -> Result<ChainSpec, SpecError> {
+    let text = DEMO
+        .replace(
+            "preset = \"tiny-l\"",
+            &format!("preset = \"tiny-l\"\n{l_extra}"),
+        )
+        .replace("[s1]\niterations = 10", &format!("[s1]\n{s1}"));
+    ChainSpec::from_toml(&text)
+}
+
+#[test]
+fn s1_may_train_nothing_only_when_the_first_model_has_weights_to_start_from() {
+    let e = with_l_and_s1("", "iterations = 0").unwrap_err();
+    assert_eq!(e.field, "s1.iterations");
+    assert!(e.message.contains("models.L.init"), "{e}");
+    let spec = with_l_and_s1("init = \"l.safetensors\"", "iterations = 0").unwrap();
+    assert_eq!(spec.models["L"].init.as_deref(), Some("l.safetensors"));
+    assert_eq!(spec.s1.iterations, 0);
+    let e = with_l_and_s1(
+        "init = \"l.safetensors\"",
+        "iterations = 0\ngrounding_iterations = 5",
+    )
+    .unwrap_err();
+    assert_eq!(e.field, "s1.grounding_iterations");
+    // Every other stage still needs an iteration.
+    let e = with("[s2]\niterations = 0").unwrap_err();
+    assert_eq!(e.field, "s2.iterations");
+}
+
+#[test]
+fn init_must_name_something_and_init_strict_needs_it() {
+    let e = with_l_and_s1("init = \" \"", "iterations = 1").unwrap_err();
+    assert_eq!(e.field, "models.L.init");
+    let e = with_l_and_s1("init_strict = false", "iterations = 1").unwrap_err();
+    assert_eq!(e.field, "models.L.init_strict");
+    let long = "x".repeat(2000);
+    let e = with_l_and_s1(&format!("init = \"{long}\""), "iterations = 1").unwrap_err();
+    assert_eq!(e.field, "models.L.init");
+}
+
+#[test]
+fn a_spec_without_init_serialises_as_before() {
+    // Stored specs and stage configs (and so cache keys) of chains without `init` keep their
+    // bytes: the new fields are left out when unset.
+    let spec = ChainSpec::from_toml(DEMO).unwrap();
+    let json = serde_json::to_string(&spec).unwrap();
+    assert!(
+        !json.contains("\"init\"") && !json.contains("init_strict"),
+        "{json}"
+    );
+}

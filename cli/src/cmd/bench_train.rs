@@ -181,6 +181,9 @@ pub fn train(args: TrainArgs) -> anyhow::Result<()> {
                 stage.student.as_deref(),
                 Some(&spec.kd),
                 |model| Ok(model_of(model)?.1.clone()),
+                // N.B. timed from the seed: the weights a model starts from do not change
+                // what an iteration costs.
+                |_| Ok(None),
                 |model| Ok(model_of(model)?.0.clone()),
             )?;
             run_stage(&inputs, &settings, &dataset, &dir, false, &mut clock)?;

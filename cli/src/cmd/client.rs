@@ -1,11 +1,14 @@
 //! The operator's commands against a server: submit, list, inspect, cancel, retry, fetch.
 //! Errors from the server are shown as its message (the caller exits with code 2).
 
-use std::path::PathBuf;
+use std::collections::HashMap;
+use std::path::{Path, PathBuf};
 
 use anyhow::Context;
 use clap::Args;
+use icod_api::spec::ChainSpec;
 use icod_api::views::ChainDetail;
+use icod_worker::Client;
 
 use super::common::{block_on, read_spec, ServerOpts};
 
@@ -54,6 +57,78 @@ pub struct FetchArgs {
     server: ServerOpts,
 }
 
+/// What a spec's `init` is to `icod submit`: a local file to upload, or the id of something
+/// the server stores already.
+enum InitRef<'a> {
+    File(&'a Path),
+    Id,
+}
+
+fn init_ref(init: &str) -> Option<InitRef<'_>> {
+    let path = Path::new(init);
+    if path.is_file() {
+        Some(InitRef::File(path))
+    } else if uuid::Uuid::parse_str(init).is_ok() {
+        Some(InitRef::Id)
+    } else {
+        None
+    }
+}
+
+/// Every `init` names a file here (relative to the current directory) or an id: checked
+/// before anything is uploaded or submitted.
+fn check_local_inits(spec: &ChainSpec) -> anyhow::Result<()> {
+    for (name, model) in &spec.models {
+        if let Some(init) = &model.init {
+            anyhow::ensure!(
+                init_ref(init).is_some(),
+                "models.{name}.init: {init:?} is neither a file here nor the id of a checkpoint \
+                 or of weights on the server"
+            );
+        }
+    }
+    Ok(())
+}
+
+/// Uploads each local `init` file (once per submission, however many specs name it) and puts
+/// the id the server returns in its place.
+async fn upload_local_inits(
+    client: &Client,
+    spec: &mut ChainSpec,
+    uploaded: &mut HashMap<PathBuf, String>,
+) -> anyhow::Result<()> {
+    for (name, model) in spec.models.iter_mut() {
+        let Some(init) = model.init.clone() else {
+            continue;
+        };
+        let Some(InitRef::File(path)) = init_ref(&init) else {
+            continue;
+        };
+        let id = match uploaded.get(path) {
+            Some(id) => id.clone(),
+            None => {
+                let file = path.to_path_buf();
+                let sha =
+                    tokio::task::spawn_blocking(move || icod_worker::client::sha256_file(&file))
+                        .await?
+                        .with_context(|| format!("models.{name}.init: reading {init}"))?;
+                let weights = client
+                    .upload_weights(path, &sha)
+                    .await
+                    .with_context(|| format!("models.{name}.init: uploading {init}"))?;
+                eprintln!(
+                    "models.{name}.init: uploaded {init} as weights {} ({} bytes)",
+                    weights.id, weights.size
+                );
+                uploaded.insert(path.to_path_buf(), weights.id.clone());
+                weights.id
+            }
+        };
+        model.init = Some(id);
+    }
+    Ok(())
+}
+
 pub fn submit(args: SubmitArgs) -> anyhow::Result<()> {
     // Every spec is read and validated first, so a typo in one file of a folder is reported
     // with that file's name before any chain is submitted.
@@ -87,13 +162,16 @@ pub fn submit(args: SubmitArgs) -> anyhow::Result<()> {
         }
         spec.validate()
             .map_err(|e| anyhow::anyhow!("{}: {e}", file.display()))?;
+        check_local_inits(&spec).map_err(|e| anyhow::anyhow!("{}: {e}", file.display()))?;
         specs.push(spec);
     }
     let client = args.server.client()?;
     block_on(async {
         let mut last = None;
-        for spec in &specs {
-            let chain = client.submit(spec).await?;
+        let mut uploaded = HashMap::new();
+        for spec in &mut specs {
+            upload_local_inits(&client, spec, &mut uploaded).await?;
+            let chain = client.submit(&*spec).await?;
             eprintln!(
                 "submitted chain {} ({} stages)",
                 chain.chain.name,

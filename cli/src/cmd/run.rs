@@ -15,6 +15,7 @@ use clap::Args;
 use icod_api::metric::MetricKey;
 use icod_api::spec::{ChainSpec, StageKind, StagePlan};
 use icod_distill::train::data::open_dataset;
+use icod_distill::train::init_weights::WeightsFile;
 use icod_distill::train::{run_stage, CheckpointKind, MetricPoint, Reporter, StageInputs};
 use indicatif::{ProgressBar, ProgressStyle};
 
@@ -138,6 +139,7 @@ pub fn run(args: RunArgs) -> anyhow::Result<()> {
     // N.B. candle sizes its thread pool from this variable on first use, which is after this.
     std::env::set_var("RAYON_NUM_THREADS", args.threads.to_string());
     let spec = read_spec(&args.spec)?;
+    check_inits_exist(&spec)?;
     let stages = spec.stages();
     let last = match &args.until {
         Some(id) => stages.iter().position(|s| &s.id == id).with_context(|| {
@@ -218,6 +220,31 @@ fn relativise(path: &mut PathBuf, out: &Path) {
     }
 }
 
+/// The weights file `model` starts from in a local run: its `init`, a path relative to the
+/// current directory.
+fn local_init(spec: &ChainSpec, model: &str) -> Option<WeightsFile> {
+    let m = spec.models.get(model)?;
+    Some(WeightsFile {
+        path: PathBuf::from(m.init.as_ref()?),
+        strict: m.init_is_strict(),
+    })
+}
+
+/// Every `init` is a file: checked before the first stage, not when a student's turn comes
+/// after hours of training.
+fn check_inits_exist(spec: &ChainSpec) -> anyhow::Result<()> {
+    for (name, model) in &spec.models {
+        if let Some(init) = &model.init {
+            anyhow::ensure!(
+                Path::new(init).is_file(),
+                "models.{name}.init: {init}: no such file (a local run reads init from a file; \
+                 a checkpoint id is for `icod submit`)"
+            );
+        }
+    }
+    Ok(())
+}
+
 /// The newest checkpoint of `model` among the finished stages.
 fn checkpoint_of(model: &str, records: &[StageRecord], out: &Path) -> anyhow::Result<PathBuf> {
     records
@@ -270,6 +297,7 @@ fn run_one_stage(
         stage.student.as_deref(),
         Some(&spec.kd),
         |model| Ok(spec.model_config(model, Some(dataset.vocab_size()), Some(feat_dim))?),
+        |model| Ok(local_init(spec, model)),
         |model| checkpoint_of(model, records, out),
     )?;
     let settings = spec.settings(stage.kind);

@@ -48,7 +48,7 @@ pub const META_CONFIG: &str = "icod.agent_config";
 pub const META_VOCAB: &str = "icod.vocab";
 pub const META_RESUME: &str = "icod.resume";
 const FORMAT_MODEL: &str = "icod-model-1";
-const FORMAT_RESUME: &str = "icod-resume-1";
+pub(crate) const FORMAT_RESUME: &str = "icod-resume-1";
 
 /// Everything a resumed run needs besides the weights and moments.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]

@@ -31,6 +31,7 @@ use rand::SeedableRng;
 use rand_chacha::ChaCha8Rng;
 
 use super::checkpoint::{adopt_projections, load_model};
+use super::init_weights::{init_points, new_model, WeightsFile};
 use super::kd_loss::{KdAccumulator, RolloutCounts, RolloutLoss, RolloutSums};
 use super::reporter::Reporter;
 use super::rollout::{rollout, Policy, RolloutOptions};
@@ -62,6 +63,8 @@ pub enum Mode {
 pub enum StudentInit {
     /// A new model of this config, initialised from the stage seed (S2, S4).
     Scratch(AgentConfig),
+    /// A new model of this config that starts from the given weights (`models.X.init`).
+    Initialised(AgentConfig, WeightsFile),
     /// An existing checkpoint (S3).
     Checkpoint(PathBuf),
 }
@@ -503,7 +506,14 @@ pub(crate) fn run(
     let teacher = load_model(&inputs.teacher)?;
     let (student_agent, student_varmap, student_cfg, student_carried) = match &inputs.student {
         StudentInit::Scratch(cfg) => {
-            let (agent, varmap) = Agent::build(cfg, settings.seed, &dev)?;
+            let (agent, varmap, _) = new_model(cfg, settings.seed, None, dataset)?;
+            (agent, varmap, cfg.clone(), None)
+        }
+        StudentInit::Initialised(cfg, weights) => {
+            let (agent, varmap, report) = new_model(cfg, settings.seed, Some(weights), dataset)?;
+            if let (Some(report), false) = (&report, resume) {
+                reporter.metrics(&init_points(Some(&inputs.student_name), report))?;
+            }
             (agent, varmap, cfg.clone(), None)
         }
         StudentInit::Checkpoint(path) => {
@@ -621,7 +631,7 @@ pub(crate) fn run(
             agent: student_agent.clone(),
             varmap: student_varmap,
             aux: None,
-            from_scratch: matches!(inputs.student, StudentInit::Scratch(_)),
+            from_scratch: !matches!(inputs.student, StudentInit::Checkpoint(_)),
             before: Some(student_before),
         },
         teacher.config.hidden,

@@ -5,6 +5,7 @@ pub mod checkpoint;
 pub mod data;
 pub mod distill;
 pub mod grounding;
+pub mod init_weights;
 pub mod kd_loss;
 pub mod loss;
 pub mod memory;

@@ -4,15 +4,16 @@
 use std::path::Path;
 
 use anyhow::Context;
-use candle::Device;
 
+use super::init_weights::{init_points, new_model, WeightsFile};
 use super::reporter::Reporter;
 use super::s1::Imitation;
 use super::stage_dir::StageDir;
-use super::trainer::{train, Learner, LearnerInit, StageRun};
+use super::trainer::{train, validation_points, Learner, LearnerInit, StageRun};
+use super::validation::validate_splits;
 use crate::env::Dataset;
 use crate::kd::KdConfig;
-use crate::model::{Agent, AgentConfig};
+use crate::model::AgentConfig;
 use icod_api::spec::{StageKind, StageSettings};
 
 pub use super::distill::{DistillInputs, Mode, StudentInit};
@@ -21,28 +22,35 @@ pub use super::trainer::ModelOutcome;
 /// The models a stage starts from.
 #[derive(Debug, Clone)]
 pub enum StageInputs {
-    /// S1: a new model of this config.
-    S1 { name: String, config: AgentConfig },
+    /// S1: a new model of this config, from the seed or from `init`'s weights.
+    S1 {
+        name: String,
+        config: AgentConfig,
+        init: Option<WeightsFile>,
+    },
     /// S2, S3, S4: a teacher and a student, and how the student learns from it.
     Distill(DistillInputs, KdConfig),
 }
 
 impl StageInputs {
     /// A stage of `kind` over `teacher` and `student`, built from where each model comes from:
-    /// `config` for a model the stage creates (S1's, S2/S4's student), `checkpoint` for one an
-    /// earlier stage produced. The errors name what is missing.
+    /// `config` (and `init`, the weights it starts from, if any) for a model the stage creates
+    /// (S1's, S2/S4's student), `checkpoint` for one an earlier stage produced. The errors
+    /// name what is missing.
     pub fn for_kind(
         kind: StageKind,
         teacher: &str,
         student: Option<&str>,
         kd: Option<&KdConfig>,
         config: impl Fn(&str) -> anyhow::Result<AgentConfig>,
+        init: impl Fn(&str) -> anyhow::Result<Option<WeightsFile>>,
         checkpoint: impl Fn(&str) -> anyhow::Result<std::path::PathBuf>,
     ) -> anyhow::Result<Self> {
         if kind == StageKind::S1 {
             return Ok(StageInputs::S1 {
                 name: teacher.to_string(),
                 config: config(teacher)?,
+                init: init(teacher)?,
             });
         }
         let student = student.context("a distillation stage has a student")?;
@@ -50,7 +58,11 @@ impl StageInputs {
         let (mode, init) = if kind == StageKind::S3 {
             (Mode::CoTrain, StudentInit::Checkpoint(checkpoint(student)?))
         } else {
-            (Mode::Distill, StudentInit::Scratch(config(student)?))
+            let config = config(student)?;
+            match init(student)? {
+                Some(weights) => (Mode::Distill, StudentInit::Initialised(config, weights)),
+                None => (Mode::Distill, StudentInit::Scratch(config)),
+            }
         };
         let inputs = DistillInputs {
             mode,
@@ -130,8 +142,27 @@ pub fn run_stage(
         resume,
     };
     let models = match inputs {
-        StageInputs::S1 { name, config } => {
-            let (agent, varmap) = Agent::build(config, settings.seed, &Device::Cpu)?;
+        StageInputs::S1 { name, config, init } => {
+            let (agent, varmap, report) = new_model(config, settings.seed, init.as_ref(), dataset)?;
+            // A model given trained weights enters validated, as S2–S4's models do: the
+            // report shows what it starts from, and the stage never hands on a worse one.
+            let before = match &report {
+                Some(report) => {
+                    let before = validate_splits(
+                        &agent,
+                        dataset,
+                        settings.eval_batch_size,
+                        settings.eval_episodes,
+                    )?;
+                    if !resume {
+                        let mut points = init_points(None, report);
+                        points.extend(validation_points(None, &before, 0));
+                        reporter.metrics(&points)?;
+                    }
+                    Some(before)
+                }
+                None => None,
+            };
             let learner = Learner::new(
                 LearnerInit {
                     index: 0,
@@ -142,7 +173,7 @@ pub fn run_stage(
                     varmap,
                     aux: None,
                     from_scratch: true,
-                    before: None,
+                    before,
                 },
                 settings,
                 &stage_dir,

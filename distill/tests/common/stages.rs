@@ -22,6 +22,7 @@ pub fn s1(
     reporter: &mut dyn Reporter,
 ) -> anyhow::Result<ModelOutcome> {
     let inputs = StageInputs::S1 {
+        init: None,
         name: name.to_string(),
         config: config.clone(),
     };

@@ -39,6 +39,7 @@ async fn create(
 ) -> ApiResult<(StatusCode, AppJson<ChainDetail>)> {
     spec.validate()
         .map_err(|e| ApiError::invalid(e.field, e.message))?;
+    state.store.check_inits(&spec).await?;
     let id = state
         .store
         .create_chain(&spec, state.config.max_attempts)

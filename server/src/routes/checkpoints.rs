@@ -1,12 +1,13 @@
 use axum::body::Body;
 use axum::extract::State;
-use axum::http::header;
+use axum::http::{header, HeaderMap};
 use axum::response::{IntoResponse, Response};
 use utoipa_axum::router::OpenApiRouter;
 use utoipa_axum::routes;
 use uuid::Uuid;
 
 use crate::auth::AnyRole;
+use crate::blobs::{ReceiveError, Received};
 use crate::error::{ApiError, ApiResult, AppJson, AppPath};
 use crate::state::AppState;
 use crate::store::checkpoints::CheckpointDetail;
@@ -49,9 +50,15 @@ async fn blob(
     AppPath(id): AppPath<Uuid>,
 ) -> ApiResult<Response> {
     let checkpoint = state.store.checkpoint(&id.to_string()).await?;
+    blob_response(&state, &checkpoint.sha256).await
+}
+
+/// The bytes of the blob `sha256`, streamed and hashed on the way (a blob that no longer
+/// matches its hash cuts the response short), with `x-icod-sha256` for the client to verify.
+pub(super) async fn blob_response(state: &AppState, sha256: &str) -> ApiResult<Response> {
     let (len, stream) = state
         .blobs
-        .read_verified(&checkpoint.sha256)
+        .read_verified(sha256)
         .await
         .map_err(ApiError::Io)?;
     Ok((
@@ -60,10 +67,63 @@ async fn blob(
             (header::CONTENT_LENGTH, len.to_string()),
             (
                 header::HeaderName::from_static("x-icod-sha256"),
-                checkpoint.sha256.clone(),
+                sha256.to_string(),
             ),
         ],
         Body::from_stream(stream),
     )
         .into_response())
+}
+
+/// Refuses an upload whose announced length is over the server's limit before reading it.
+pub(super) fn refuse_announced_too_large(
+    state: &AppState,
+    headers: &HeaderMap,
+    what: &str,
+) -> ApiResult<()> {
+    let limit = state.config.max_checkpoint_bytes;
+    let announced = headers
+        .get(header::CONTENT_LENGTH)
+        .and_then(|v| v.to_str().ok())
+        .and_then(|v| v.parse::<u64>().ok());
+    if announced.is_some_and(|n| n > limit) {
+        return Err(ApiError::TooLarge(format!(
+            "{what} larger than the limit of {limit} bytes"
+        )));
+    }
+    Ok(())
+}
+
+/// Streams an upload's body into the blob store's temp directory while hashing it, and keeps
+/// it (unpublished) only when it hashes to the announced `sha256`.
+pub(super) async fn receive_verified(
+    state: &AppState,
+    body: Body,
+    sha256: &str,
+    what: &str,
+) -> ApiResult<Received> {
+    let received = state
+        .blobs
+        .receive(body, state.config.max_checkpoint_bytes)
+        .await
+        .map_err(|e| match e {
+            ReceiveError::TooLarge(n) => {
+                ApiError::TooLarge(format!("{what} larger than the limit of {n} bytes"))
+            }
+            ReceiveError::Body(e) => ApiError::BadRequest {
+                message: format!("upload interrupted: {e}"),
+                field: Some("body".into()),
+            },
+            ReceiveError::Io(e) => ApiError::Io(e),
+        })?;
+    if received.sha256 != sha256 {
+        return Err(ApiError::invalid(
+            "sha256",
+            format!(
+                "the body hashes to {}, not the announced {sha256}; nothing stored",
+                received.sha256
+            ),
+        ));
+    }
+    Ok(received)
 }

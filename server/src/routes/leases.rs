@@ -12,8 +12,9 @@ use utoipa_axum::routes;
 use uuid::Uuid;
 
 use crate::auth::WorkerCaller;
-use crate::blobs::{is_sha256, ReceiveError};
+use crate::blobs::is_sha256;
 use crate::error::{ApiError, ApiResult, AppJson, AppPath, AppQuery};
+use crate::routes::checkpoints::{receive_verified, refuse_announced_too_large};
 use crate::state::AppState;
 use crate::store::checkpoints::{Checkpoint, NewCheckpoint, RecordError};
 use crate::store::leases::{HeartbeatReply, StageOutcome};
@@ -245,43 +246,12 @@ async fn checkpoint(
             "a resume checkpoint needs the iteration it was written at",
         ));
     }
-    let limit = state.config.max_checkpoint_bytes;
-    let announced = headers
-        .get(axum::http::header::CONTENT_LENGTH)
-        .and_then(|v| v.to_str().ok())
-        .and_then(|v| v.parse::<u64>().ok());
-    if announced.is_some_and(|n| n > limit) {
-        return Err(ApiError::TooLarge(format!(
-            "checkpoint larger than the limit of {limit} bytes"
-        )));
-    }
+    refuse_announced_too_large(&state, &headers, "checkpoint")?;
     state
         .store
         .check_upload(&lease_id, &worker.worker_id, &q.model)
         .await?;
-    let mut received = state
-        .blobs
-        .receive(body, limit)
-        .await
-        .map_err(|e| match e {
-            ReceiveError::TooLarge(n) => {
-                ApiError::TooLarge(format!("checkpoint larger than the limit of {n} bytes"))
-            }
-            ReceiveError::Body(e) => ApiError::BadRequest {
-                message: format!("upload interrupted: {e}"),
-                field: Some("body".into()),
-            },
-            ReceiveError::Io(e) => ApiError::Io(e),
-        })?;
-    if received.sha256 != q.sha256 {
-        return Err(ApiError::invalid(
-            "sha256",
-            format!(
-                "the body hashes to {}, not the announced {}; nothing stored",
-                received.sha256, q.sha256
-            ),
-        ));
-    }
+    let mut received = receive_verified(&state, body, &q.sha256, "checkpoint").await?;
     let sha256 = received.sha256.clone();
     let new = NewCheckpoint {
         lease_id: &lease_id,

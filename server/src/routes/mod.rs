@@ -10,6 +10,7 @@ mod openapi;
 mod prometheus;
 mod stages;
 mod tokens;
+mod weights;
 mod workers;
 
 use std::sync::atomic::{AtomicBool, Ordering};
@@ -40,6 +41,7 @@ fn api() -> OpenApiRouter<AppState> {
         .merge(workers::router())
         .merge(leases::router())
         .merge(checkpoints::router())
+        .merge(weights::router())
         .merge(stages::router())
         .merge(events::router())
         .merge(prometheus::router())

@@ -18,6 +18,7 @@ use super::cache::{cache_key, settle};
 use super::chain_state::{refresh_chain, Changed, CHANGED};
 use super::checkpoints::{stage_inputs, Checkpoint, CHECKPOINT_COLUMNS};
 use super::fence::{fence, standing, Failure, Standing};
+use super::weights::stage_init;
 use super::workers::mark_seen;
 use super::{ms, new_id, now_ms, Store, StoreError, StoreResult};
 use crate::events::EventBody;
@@ -233,12 +234,26 @@ impl Store {
             tracing::info!(stage = %stage_id, discarded, from = ?resume_iteration,
                            "points of redone work left the stage's series");
         }
-        // N.B. lineage names exactly what the worker is told to use.
-        for c in inputs.iter().chain(&resume) {
+        let stage_config: icod_api::stage::StageConfig = serde_json::from_str(&config)
+            .map_err(|e| StoreError::Corrupt(format!("stage {stage_id} config: {e}")))?;
+        let init = stage_init(&mut tx, kind, &teacher, student.as_deref(), &stage_config).await?;
+        // N.B. lineage names exactly what the worker is told to use, a checkpoint it starts a
+        // model from included.
+        let init_checkpoints = init
+            .iter()
+            .filter(|w| w.blob.starts_with("/api/v1/checkpoints/"))
+            .map(|w| w.id.as_str());
+        let consumed: Vec<&str> = inputs
+            .iter()
+            .chain(&resume)
+            .map(|c| c.id.as_str())
+            .chain(init_checkpoints)
+            .collect();
+        for c in consumed {
             sqlx::query!(
                 "INSERT INTO checkpoint_consumers (checkpoint_id, stage_id, lease_id)
                  VALUES (?1, ?2, ?3)",
-                c.id,
+                c,
                 stage_id,
                 lease_id
             )
@@ -273,6 +288,7 @@ impl Store {
             inputs,
             resume_iteration,
             resume,
+            init,
         }))
     }
 

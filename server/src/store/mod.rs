@@ -37,6 +37,7 @@ pub mod metrics;
 pub mod report;
 pub mod stats;
 pub mod tokens;
+pub mod weights;
 pub mod workers;
 
 use std::path::Path;

@@ -350,6 +350,7 @@ impl TestApp {
             "checkpoint_consumers",
             "metrics",
             "discarded_metrics",
+            "weights",
         ] {
             let (n,): (i64,) = sqlx::query_as(&format!("SELECT COUNT(*) FROM {table}"))
                 .fetch_one(&pool)

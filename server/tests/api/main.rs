@@ -14,3 +14,4 @@ mod metrics;
 mod observability;
 mod openapi;
 mod restart;
+mod weights;
