@@ -52,7 +52,9 @@ fn tiny_fixture_loads_with_episodes_per_instruction() {
     assert_eq!(unseen[0].start(), "vpd");
     assert_eq!(unseen[0].goal(), "vpc");
     // Words of val come from the train vocabulary; unknown ones map to [UNK] = 1.
-    let vocab = ds.vocab();
+    let icod_distill::env::TextTokenizer::Words(vocab) = ds.vocab() else {
+        panic!("plain R2R text without a tokenizer reads with the word vocabulary")
+    };
     let kitchen = &unseen[0].tokens;
     assert_eq!(kitchen[0], 2, "[CLS] first");
     assert_eq!(*kitchen.last().unwrap(), 3, "[SEP] last");

@@ -15,7 +15,7 @@ use tokio::io::AsyncWriteExt;
 
 use icod_api::checkpoint::CheckpointKind;
 
-use icod_api::lease::{Checkpoint, Grant, HeartbeatReply, Point, StageOutcome};
+use icod_api::lease::{Checkpoint, Grant, HeartbeatReply, Point, StageOutcome, Weights};
 use icod_api::views::{
     Chain, ChainDetail, ChainPage, ChainWithReport, MetricsReply, Registered, Worker,
 };
@@ -276,6 +276,25 @@ impl Client {
         Ok(self.send(req).await?.json().await?)
     }
 
+    /// Uploads a weights file for a model to start from (`models.X.init`), streaming it; the
+    /// server keeps it only if it hashes to `sha256`. Returns the id to put in the spec.
+    pub async fn upload_weights(&self, file: &Path, sha256: &str) -> ClientResult<Weights> {
+        let f = tokio::fs::File::open(file).await.map_err(io_err(file))?;
+        let len = f.metadata().await.map_err(io_err(file))?.len();
+        let name = file
+            .file_name()
+            .map(|n| n.to_string_lossy().into_owned())
+            .unwrap_or_else(|| "weights".into());
+        let body = reqwest::Body::wrap_stream(tokio_util::io::ReaderStream::new(f));
+        let req = self
+            .request(Method::POST, "/api/v1/weights")
+            .query(&[("name", name.as_str()), ("sha256", sha256)])
+            .header(reqwest::header::CONTENT_LENGTH, len)
+            .header(reqwest::header::CONTENT_TYPE, "application/octet-stream")
+            .body(body);
+        Ok(self.send(req).await?.json().await?)
+    }
+
     pub async fn complete(&self, lease_id: &str) -> ClientResult<StageOutcome> {
         self.json(self.request(Method::POST, &format!("/api/v1/leases/{lease_id}/complete")))
             .await
@@ -315,9 +334,20 @@ impl Client {
         sha256: &str,
         dest: &Path,
     ) -> ClientResult<()> {
-        let mut resp = self
-            .send(self.request(Method::GET, &format!("/api/v1/checkpoints/{id}/blob")))
-            .await?;
+        self.download_blob(&format!("/api/v1/checkpoints/{id}/blob"), id, sha256, dest)
+            .await
+    }
+
+    /// Downloads the bytes at `path` (a checkpoint's or uploaded weights' blob, `id`) to
+    /// `dest`, verifying they hash to `sha256`; nothing is left at `dest` if they do not.
+    pub async fn download_blob(
+        &self,
+        path: &str,
+        id: &str,
+        sha256: &str,
+        dest: &Path,
+    ) -> ClientResult<()> {
+        let mut resp = self.send(self.request(Method::GET, path)).await?;
         let tmp = dest.with_extension(format!("partial-{}", std::process::id()));
         let mut out = tokio::fs::File::create(&tmp).await.map_err(io_err(&tmp))?;
         let mut hasher = Sha256::new();

@@ -10,6 +10,7 @@ use icod_api::agent::resolve_model_config;
 use icod_api::spec::StageKind;
 use icod_api::stage::StageConfig;
 use icod_distill::train::data::open_dataset;
+use icod_distill::train::init_weights::WeightsFile;
 use icod_distill::train::memory::reset_peak_rss;
 use icod_distill::train::{run_stage, CheckpointKind, StageInputs};
 use tokio_util::sync::CancellationToken;
@@ -18,7 +19,7 @@ use crate::client::{Client, ClientError};
 use crate::costs::{report_model_costs, report_peak_rss};
 use crate::heartbeat::Flags;
 use crate::reporter::WorkerReporter;
-use crate::transfer::{fetch_blob, Output};
+use crate::transfer::{fetch_blob, fetch_init, Output};
 use icod_api::lease::Grant;
 
 /// Why a stage did not produce its outputs; decides what the server is told.
@@ -40,6 +41,8 @@ pub(crate) struct Job {
     student: Option<String>,
     /// Input checkpoints by model.
     inputs: HashMap<String, PathBuf>,
+    /// The weights files new models start from, by model.
+    init: HashMap<String, PathBuf>,
     dir: PathBuf,
     cache: PathBuf,
     data_root: PathBuf,
@@ -74,6 +77,14 @@ pub(crate) async fn prepare_and_run(
             .map_err(runtime)?;
         inputs.insert(c.model.clone(), path);
     }
+    let mut init = HashMap::new();
+    for w in &grant.init {
+        let path = fetch_init(client, cache, w, Instant::now() + lease_period)
+            .await
+            .map_err(runtime)?;
+        tracing::info!(model = %w.model, weights = %w.id, "starting the model from given weights");
+        init.insert(w.model.clone(), path);
+    }
     // The server names what this attempt continues from: per learning model its resume
     // checkpoint and the best checkpoint as of that iteration, which the runner hands on if
     // nothing better comes (an earlier attempt's stage directory is gone).
@@ -98,6 +109,7 @@ pub(crate) async fn prepare_and_run(
         teacher: grant.teacher.clone(),
         student: grant.student.clone(),
         inputs,
+        init,
         dir: dir.to_path_buf(),
         cache: cache.to_path_buf(),
         data_root: data_root.to_path_buf(),
@@ -160,15 +172,32 @@ fn run_job(job: &Job, reporter: &mut WorkerReporter) -> Result<Vec<Output>, Stag
             .cloned()
             .ok_or_else(|| anyhow::anyhow!("the server sent no checkpoint of model {model}"))
     };
-    let config = |model: &str| {
+    let spec_of = |model: &str| {
         let spec = if model == job.teacher {
             Some(&job.config.teacher)
         } else {
             job.config.student.as_ref()
         };
-        let spec = spec.ok_or_else(|| anyhow::anyhow!("no model spec for the student {model}"))?;
-        resolve_model_config(spec, vocab, feat_dim)
+        spec.ok_or_else(|| anyhow::anyhow!("no model spec for the student {model}"))
+    };
+    let config = |model: &str| {
+        resolve_model_config(spec_of(model)?, vocab, feat_dim)
             .map_err(|e| anyhow::anyhow!("model {model}: {e}"))
+    };
+    // N.B. a spec with `init` whose weights the server did not send is refused rather than
+    // trained from the seed.
+    let init = |model: &str| {
+        let spec = spec_of(model)?;
+        match (&spec.init, job.init.get(model)) {
+            (None, _) => Ok(None),
+            (Some(_), Some(path)) => Ok(Some(WeightsFile {
+                path: path.clone(),
+                strict: spec.init_is_strict(),
+            })),
+            (Some(id), None) => Err(anyhow::anyhow!(
+                "models.{model}.init is {id}, but the server sent no weights for it"
+            )),
+        }
     };
     let inputs = StageInputs::for_kind(
         job.kind,
@@ -176,6 +205,7 @@ fn run_job(job: &Job, reporter: &mut WorkerReporter) -> Result<Vec<Output>, Stag
         job.student.as_deref(),
         job.config.kd.as_ref(),
         config,
+        init,
         checkpoint,
     )
     .map_err(|e| StageError::Config(format!("{e:#}")))?;

@@ -8,7 +8,7 @@ use icod_api::checkpoint::CheckpointKind;
 
 use crate::client::{sha256_file, Client, ClientError, ClientResult};
 use crate::retry::retry;
-use icod_api::lease::Checkpoint;
+use icod_api::lease::{Checkpoint, InitWeights};
 
 /// A file to upload once the stage has finished.
 pub(crate) struct Output {
@@ -27,9 +27,30 @@ pub(crate) async fn fetch_blob(
     c: &Checkpoint,
     deadline: Instant,
 ) -> ClientResult<PathBuf> {
-    let path = cache
-        .join("blobs")
-        .join(format!("{}.safetensors", c.sha256));
+    let blob = format!("/api/v1/checkpoints/{}/blob", c.id);
+    fetch_into_cache(client, cache, &blob, &c.id, &c.sha256, deadline).await
+}
+
+/// [`fetch_blob`] for the weights a model starts from (a checkpoint's or an upload's).
+pub(crate) async fn fetch_init(
+    client: &Client,
+    cache: &Path,
+    w: &InitWeights,
+    deadline: Instant,
+) -> ClientResult<PathBuf> {
+    fetch_into_cache(client, cache, &w.blob, &w.id, &w.sha256, deadline).await
+}
+
+/// The blob at the server's `blob` path, cached by its sha256.
+async fn fetch_into_cache(
+    client: &Client,
+    cache: &Path,
+    blob: &str,
+    id: &str,
+    sha256: &str,
+    deadline: Instant,
+) -> ClientResult<PathBuf> {
+    let path = cache.join("blobs").join(format!("{sha256}.safetensors"));
     if path.is_file() {
         let p = path.clone();
         let sha = tokio::task::spawn_blocking(move || sha256_file(&p))
@@ -38,13 +59,13 @@ pub(crate) async fn fetch_blob(
                 path: path.clone(),
                 source: std::io::Error::other(e),
             })?;
-        if sha.as_deref().ok() == Some(c.sha256.as_str()) {
+        if sha.as_deref().ok() == Some(sha256) {
             return Ok(path);
         }
         tracing::warn!(file = %path.display(), "cached checkpoint does not match its hash; fetching again");
     }
     retry("downloading a checkpoint", Some(deadline), None, || {
-        client.download_checkpoint(&c.id, &c.sha256, &path)
+        client.download_blob(blob, id, sha256, &path)
     })
     .await?;
     Ok(path)

@@ -154,21 +154,14 @@ fn baseline(args: BaselineArgs) -> anyhow::Result<()> {
 }
 
 fn checkpoint(args: CheckpointArgs) -> anyhow::Result<()> {
-    use icod_distill::env::Vocab;
     use icod_distill::train::checkpoint::load_model;
     use icod_distill::train::validation::evaluate_split;
     let model = load_model(&args.checkpoint)?;
-    let mut dataset = super::common::dataset_from_arg(&args.dataset)?;
-    // Read instructions with the vocabulary the model was trained with.
-    if let Some(v) = &model.vocab_json {
-        let vocab = Vocab::from_json(v).map_err(|e| {
-            anyhow::anyhow!(
-                "{}: vocabulary in the metadata: {e}",
-                args.checkpoint.display()
-            )
-        })?;
-        dataset = dataset.with_vocab(vocab);
-    }
+    let dataset = super::common::dataset_from_arg(&args.dataset)?;
+    // Read instructions with the tokenizer the model was trained with.
+    let dataset = dataset
+        .for_model(model.vocab_json.as_deref())
+        .map_err(|e| anyhow::anyhow!("{}: {e}", args.checkpoint.display()))?;
     if let Some(f) = dataset.features() {
         anyhow::ensure!(
             f.dim() == model.config.feat_dim,

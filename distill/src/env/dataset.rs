@@ -21,6 +21,8 @@ use sha2::{Digest, Sha256};
 use super::error::{EnvError, Result};
 use super::features::FeatureStore;
 use super::graph::NavGraph;
+use super::subwords::Subwords;
+use super::text_tokenizer::TextTokenizer;
 use super::tokenizer::{split_words, Vocab};
 
 /// Splits in the order they are reported.
@@ -146,7 +148,7 @@ pub struct Dataset {
     records: BTreeMap<String, Vec<PathRecord>>,
     splits: BTreeMap<String, Vec<Episode>>,
     features: Option<FeatureStore>,
-    vocab: Vocab,
+    vocab: TextTokenizer,
     uses_encodings: bool,
     fingerprint: String,
 }
@@ -154,6 +156,14 @@ pub struct Dataset {
 impl Dataset {
     /// Loads and validates the dataset at `root` (see the module docs for the layout).
     pub fn load(root: &Path) -> Result<Self> {
+        Self::load_with_tokenizer(root, None)
+    }
+
+    /// [`Dataset::load`], encoding instructions with the subword tokenizer at `tokenizer` (a
+    /// `tokenizer.json` or a BERT `vocab.txt`) instead of the word vocabulary. The file counts
+    /// in the fingerprint: other ids, another dataset. Annotations that carry
+    /// `instr_encodings` use those as given, so a tokenizer beside them is refused.
+    pub fn load_with_tokenizer(root: &Path, tokenizer: Option<&Path>) -> Result<Self> {
         let mut hashed_files: Vec<PathBuf> = Vec::new();
         let mut records = BTreeMap::new();
         for (split, file) in annotation_files(root)? {
@@ -208,28 +218,42 @@ impl Dataset {
             }
         }
 
-        let vocab_file = root.join("vocab.json");
-        let vocab = if vocab_file.is_file() {
-            hashed_files.push(vocab_file.clone());
-            Vocab::load(&vocab_file)?
-        } else {
-            let train = records.get("train").map(Vec::as_slice).unwrap_or(&[]);
-            Vocab::build(
-                train
-                    .iter()
-                    .flat_map(|r| r.instructions.iter().map(String::as_str)),
-                1,
-            )
-        };
-
         let uses_encodings = records
             .values()
             .flatten()
             .all(|r| r.instr_encodings.is_some());
+        let vocab_file = root.join("vocab.json");
+        let vocab = match tokenizer {
+            Some(file) if uses_encodings => {
+                return Err(EnvError::invalid(
+                    file,
+                    "the annotations carry instr_encodings, which are used as given: \
+                     a tokenizer beside them would go unused (remove it from the spec)",
+                ))
+            }
+            Some(file) => {
+                hashed_files.push(file.to_path_buf());
+                TextTokenizer::Subwords(Box::new(Subwords::load(file)?))
+            }
+            None if vocab_file.is_file() => {
+                hashed_files.push(vocab_file.clone());
+                Vocab::load(&vocab_file)?.into()
+            }
+            None => {
+                let train = records.get("train").map(Vec::as_slice).unwrap_or(&[]);
+                Vocab::build(
+                    train
+                        .iter()
+                        .flat_map(|r| r.instructions.iter().map(String::as_str)),
+                    1,
+                )
+                .into()
+            }
+        };
         let splits = records
             .iter()
-            .map(|(name, recs)| (name.clone(), episodes(recs, &vocab, uses_encodings)))
-            .collect();
+            .map(|(name, recs)| Ok((name.clone(), episodes(recs, &vocab, uses_encodings)?)))
+            .collect::<Result<_>>()?;
         let fingerprint = fingerprint(root, &hashed_files)?;
         Ok(Dataset {
             root: root.to_path_buf(),
@@ -264,7 +288,7 @@ impl Dataset {
         self.features.as_ref()
     }
 
-    pub fn vocab(&self) -> &Vocab {
+    pub fn vocab(&self) -> &TextTokenizer {
         &self.vocab
     }
 
@@ -273,19 +297,48 @@ impl Dataset {
         self.uses_encodings
     }
 
-    /// Re-encodes every instruction with another vocabulary — the one a checkpoint was trained
+    /// Re-encodes every instruction with another tokenizer — the one a checkpoint was trained
     /// with — so a model reads instructions with the ids it learned. Datasets that ship
     /// `instr_encodings` keep them.
-    pub fn with_vocab(mut self, vocab: Vocab) -> Self {
+    pub fn with_tokenizer(mut self, tokenizer: TextTokenizer) -> Result<Self> {
         if !self.uses_encodings {
             self.splits = self
                 .records
                 .iter()
-                .map(|(name, recs)| (name.clone(), episodes(recs, &vocab, false)))
-                .collect();
-            self.vocab = vocab;
+                .map(|(name, recs)| Ok((name.clone(), episodes(recs, &tokenizer, false)?)))
+                .collect::<Result<_>>()?;
+            self.vocab = tokenizer;
         }
-        self
+        Ok(self)
+    }
+
+    /// The dataset as a model whose checkpoint recorded `recorded` (its tokenizer,
+    /// [`TextTokenizer::to_json`]) must read it: re-encoded with that tokenizer when the
+    /// dataset is plain text without one of its own, as it is when it names the same one.
+    /// Refused, saying which is which, when the ids would mean other tokens: the dataset names
+    /// another subword tokenizer, or gives `instr_encodings` to a model that learned with a
+    /// tokenizer. A checkpoint that recorded none (trained on `instr_encodings`) takes the
+    /// dataset as it is.
+    pub fn for_model(self, recorded: Option<&str>) -> std::result::Result<Self, String> {
+        let Some(recorded) = recorded else {
+            return Ok(self);
+        };
+        let theirs = TextTokenizer::from_json(recorded)
+            .map_err(|e| format!("the tokenizer in the checkpoint's metadata: {e}"))?;
+        if self.uses_encodings {
+            return Err(format!(
+                "the model learned with {}, but this dataset's ids are its instr_encodings",
+                theirs.describe()
+            ));
+        }
+        if let (TextTokenizer::Subwords(_), false) = (&self.vocab, self.vocab == theirs) {
+            return Err(format!(
+                "the model learned with {}, but the dataset names {}",
+                theirs.describe(),
+                self.vocab.describe()
+            ));
+        }
+        self.with_tokenizer(theirs).map_err(|e| e.to_string())
     }
 
     /// The size of the token id space the model's embedding must cover.
@@ -427,13 +480,22 @@ fn annotation_files(root: &Path) -> Result<Vec<(String, PathBuf)>> {
 }
 
 /// One episode per instruction, `instr_id = "{path_id}_{j}"`.
-pub fn episodes(records: &[PathRecord], vocab: &Vocab, use_encodings: bool) -> Vec<Episode> {
+pub fn episodes(
+    records: &[PathRecord],
+    tokenizer: &TextTokenizer,
+    use_encodings: bool,
+) -> Result<Vec<Episode>> {
     let mut out = Vec::new();
     for r in records {
         for (j, instruction) in r.instructions.iter().enumerate() {
             let tokens = match (&r.instr_encodings, use_encodings) {
                 (Some(enc), true) => enc[j].iter().map(|&t| t as u32).collect(),
-                _ => vocab.encode(instruction, MAX_INSTRUCTION_TOKENS),
+                _ => tokenizer
+                    .encode(instruction, MAX_INSTRUCTION_TOKENS)
+                    .map_err(|e| EnvError::Invalid {
+                        path: PathBuf::from(format!("path {}", r.path_id)),
+                        message: format!("instruction {j} does not tokenize: {e}"),
+                    })?,
             };
             out.push(Episode {
                 instr_id: format!("{}_{j}", r.path_id),
@@ -446,7 +508,7 @@ pub fn episodes(records: &[PathRecord], vocab: &Vocab, use_encodings: bool) -> V
             });
         }
     }
-    out
+    Ok(out)
 }
 
 /// sha256 over (relative path, length, contents) of each file, sorted by relative path, so the

@@ -58,7 +58,8 @@ pub fn open_dataset(spec: &DatasetSpec, cache: &Path, data_root: &Path) -> anyho
             // stored before that check (or built by hand) from reading outside `data_root`.
             r.check_path()?;
             let dir: PathBuf = data_root.join(&r.path);
-            let ds = Dataset::load(&dir)?;
+            let tokenizer = r.tokenizer.as_ref().map(|t| dir.join(t));
+            let ds = Dataset::load_with_tokenizer(&dir, tokenizer.as_deref())?;
             if let Some(want) = &r.fingerprint {
                 anyhow::ensure!(
                     ds.fingerprint() == want,
@@ -91,12 +92,26 @@ mod tests {
             let spec = DatasetSpec::R2r(R2rSpec {
                 path: path.into(),
                 fingerprint: None,
+                tokenizer: None,
             });
             let e = open_dataset(&spec, root.path(), &inner)
                 .unwrap_err()
                 .to_string();
             assert!(e.starts_with("dataset.r2r.path: "), "{path:?}: {e}");
             assert!(e.contains(words), "{path:?}: {e}");
+            // A tokenizer file is held to the same rule, inside the dataset directory.
+            if !path.is_empty() {
+                let spec = DatasetSpec::R2r(R2rSpec {
+                    path: "data".into(),
+                    fingerprint: None,
+                    tokenizer: Some(path.into()),
+                });
+                let e = open_dataset(&spec, root.path(), &inner)
+                    .unwrap_err()
+                    .to_string();
+                assert!(e.starts_with("dataset.r2r.tokenizer: "), "{path:?}: {e}");
+                assert!(e.contains(words), "{path:?}: {e}");
+            }
         }
     }
 }
