@@ -115,6 +115,21 @@ fn a_chain_from_an_earlier_chains_teacher_skips_s1_and_distils_from_the_same_tea
     );
     assert_eq!(series(&s1, "init/variables_missing"), [(0, 0.0)]);
     assert!(series(&s1, "init/variables_set")[0].1 > 0.0);
+    // The report's row of L is that validation.
+    let report = ok(
+        run(&[
+            "report", &from_id, "--format", "json", "--server", &url, "--token", ADMIN,
+        ]),
+        "icod report",
+    );
+    let report: serde_json::Value = serde_json::from_str(&report).unwrap();
+    let l_row = report["models"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .find(|m| m["model"] == "L")
+        .unwrap_or_else(|| panic!("{report}"));
+    assert_eq!(l_row["val_unseen"]["sr"].as_f64(), Some(sr), "{l_row}");
     // S2's student starts from the same teacher SR the earlier run reached.
     let s2 = metrics(&stage_id(&from_id, "s2:L>S"));
     assert_eq!(series(&s2, "L/val_unseen/sr"), [(0, sr)]);

@@ -130,6 +130,7 @@ fn bert_from_vocab(path: &Path) -> std::result::Result<Tokenizer, String> {
     let mut tokenizer = Tokenizer::new(model);
     tokenizer
         .with_normalizer(Some(BertNormalizer::new(true, true, None, true)))
+        .map_err(|e| e.to_string())?
         .with_pre_tokenizer(Some(BertPreTokenizer))
         .with_post_processor(Some(BertProcessing::new(
             ("[SEP]".into(), sep),
