@@ -155,7 +155,8 @@ fn a_chain_from_an_earlier_chains_teacher_skips_s1_and_distils_from_the_same_tea
         "{detail}"
     );
 
-    // The same teacher as a local file: `icod submit` uploads it and submits its id.
+    // The same teacher as a local file (here exported under DUET's names): `icod submit`
+    // uploads it and submits its id.
     let file = tmp.path().join("teacher.safetensors");
     ok(
         run(&[
@@ -172,6 +173,35 @@ fn a_chain_from_an_earlier_chains_teacher_skips_s1_and_distils_from_the_same_tea
         ]),
         "icod fetch",
     );
+    // `icod export` writes it under DUET's names, which read back as the same model.
+    let exported = tmp.path().join("teacher-duet.safetensors");
+    let out = run(&[
+        "export",
+        file.to_str().unwrap(),
+        "--to",
+        "pytorch",
+        "-o",
+        exported.to_str().unwrap(),
+    ]);
+    let said = String::from_utf8_lossy(&out.stderr).to_string();
+    assert!(out.status.success(), "{said}");
+    assert!(said.contains("under VLN-DUET's names"), "{said}");
+    let (names, _) = icod_distill::train::checkpoint::read_tensors(&exported).unwrap();
+    assert!(names.contains_key("lang_encoder.layer.0.attention.self.query.weight"));
+    assert!(
+        !names.keys().any(|k| k.starts_with("text.")),
+        "{:?}",
+        names.keys()
+    );
+    let not_a_model = run(&[
+        "export",
+        exported.to_str().unwrap(),
+        "--to",
+        "pytorch",
+        "-o",
+        "x",
+    ]);
+    assert_eq!(not_a_model.status.code(), Some(2));
     let local = write(
         tmp.path(),
         "from-file.toml",

@@ -340,12 +340,29 @@ pub struct AgentSpec {
     /// (`true`, the default), or initialise those from the seed and list them (`false`).
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub init_strict: Option<bool>,
+    /// With `init`: the file's name prefixes → icod's (or DUET's) prefixes, tried before the
+    /// built-in DUET/GOAT map, for a checkpoint whose modules are named otherwise, e.g.
+    /// `{ "bert." = "lang_encoder." }`.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub init_names: Option<std::collections::BTreeMap<String, String>>,
 }
 
 impl AgentSpec {
     /// `init_strict`, default `true`: a file that leaves a variable unset is refused.
     pub fn init_is_strict(&self) -> bool {
         self.init_strict.unwrap_or(true)
+    }
+
+    /// `init_names` as (file prefix, new prefix) pairs, longest file prefix first.
+    pub fn init_renames(&self) -> Vec<(String, String)> {
+        let mut pairs: Vec<(String, String)> = self
+            .init_names
+            .iter()
+            .flatten()
+            .map(|(a, b)| (a.clone(), b.clone()))
+            .collect();
+        pairs.sort_by(|a, b| b.0.len().cmp(&a.0.len()).then_with(|| a.0.cmp(&b.0)));
+        pairs
     }
 
     /// Resolves the preset, applies the explicit fields and validates. Without a preset every

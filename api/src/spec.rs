@@ -546,6 +546,32 @@ const MAX_INIT_LEN: usize = 1024;
 /// resolved: by `icod run` on disk, by the server among its checkpoints), and `init_strict`
 /// comes with it.
 fn check_init(name: &str, model: &AgentSpec) -> Result<(), SpecError> {
+    if let Some(names) = &model.init_names {
+        let field = format!("models.{name}.init_names");
+        if model.init.is_none() {
+            return Err(err(
+                field,
+                format!("only means something with models.{name}.init"),
+            ));
+        }
+        if names.len() > 256 {
+            return Err(err(
+                field,
+                format!("at most 256 renames, got {}", names.len()),
+            ));
+        }
+        if let Some((from, _)) = names
+            .iter()
+            .find(|(k, v)| k.is_empty() || k.len() > 256 || v.len() > 256)
+        {
+            return Err(err(
+                field,
+                format!(
+                    "{from:?}: a prefix to rename is 1-256 bytes, and so at most is its new name"
+                ),
+            ));
+        }
+    }
     match &model.init {
         None if model.init_strict.is_some() => Err(err(
             format!("models.{name}.init_strict"),

@@ -30,6 +30,8 @@ enum Command {
     Run(cmd::run::RunArgs),
     /// Layers, width, parameters and GFLOPs of every model of a chain.
     Profile(cmd::profile::ProfileArgs),
+    /// Write a trained model for other code: `--to pytorch`, a state_dict under VLN-DUET's names.
+    Export(cmd::export::ExportArgs),
     /// Measure speed on this CPU.
     #[command(subcommand)]
     Bench(cmd::bench::BenchCommand),
@@ -79,6 +81,7 @@ pub fn main() -> ExitCode {
         Command::Eval(c) => cmd::eval::run(c),
         Command::Run(a) => cmd::run::run(a),
         Command::Profile(a) => cmd::profile::run(a),
+        Command::Export(a) => cmd::export::run(a),
         Command::Bench(c) => cmd::bench::run(c),
         Command::Server(a) => cmd::server::run_server(a),
         Command::Token(c) => cmd::server::run_token(c),

@@ -62,6 +62,7 @@ fn s1_of_zero_iterations_validates_the_given_weights_and_hands_them_on() {
         init: Some(WeightsFile {
             path: given.clone(),
             strict: true,
+            renames: Vec::new(),
         }),
     };
     let mut rep = MemoryReporter::default();
@@ -137,6 +138,7 @@ fn an_s2_student_with_weights_starts_from_them_not_from_its_seed() {
             WeightsFile {
                 path: student.clone(),
                 strict: true,
+                renames: Vec::new(),
             },
         ),
         "given",

@@ -190,10 +190,7 @@ fn run_job(job: &Job, reporter: &mut WorkerReporter) -> Result<Vec<Output>, Stag
         let spec = spec_of(model)?;
         match (&spec.init, job.init.get(model)) {
             (None, _) => Ok(None),
-            (Some(_), Some(path)) => Ok(Some(WeightsFile {
-                path: path.clone(),
-                strict: spec.init_is_strict(),
-            })),
+            (Some(_), Some(path)) => Ok(Some(WeightsFile::for_spec(path.clone(), spec))),
             (Some(id), None) => Err(anyhow::anyhow!(
                 "models.{model}.init is {id}, but the server sent no weights for it"
             )),

@@ -360,3 +360,27 @@ fn a_spec_without_init_serialises_as_before() {
         "{json}"
     );
 }
+
+#[test]
+fn init_names_come_with_init_and_read_longest_prefix_first() {
+    let e = with_l_and_s1("init_names = { \"a.\" = \"b.\" }", "iterations = 1").unwrap_err();
+    assert_eq!(e.field, "models.L.init_names");
+    let e = with_l_and_s1(
+        "init = \"x\"\ninit_names = { \"\" = \"b.\" }",
+        "iterations = 1",
+    )
+    .unwrap_err();
+    assert_eq!(e.field, "models.L.init_names");
+    let spec = with_l_and_s1(
+        "init = \"x\"\ninit_names = { \"bert.\" = \"lang_encoder.\", \"bert.embeddings.\" = \"embeddings.\" }",
+        "iterations = 1",
+    )
+    .unwrap();
+    assert_eq!(
+        spec.models["L"].init_renames(),
+        [
+            ("bert.embeddings.".to_string(), "embeddings.".to_string()),
+            ("bert.".to_string(), "lang_encoder.".to_string()),
+        ]
+    );
+}

@@ -10,6 +10,7 @@ pub mod compare;
 pub mod dataset;
 pub mod demo;
 pub mod eval;
+pub mod export;
 pub mod profile;
 pub mod remote_report;
 pub mod report;

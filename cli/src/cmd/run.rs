@@ -224,10 +224,7 @@ fn relativise(path: &mut PathBuf, out: &Path) {
 /// current directory.
 fn local_init(spec: &ChainSpec, model: &str) -> Option<WeightsFile> {
     let m = spec.models.get(model)?;
-    Some(WeightsFile {
-        path: PathBuf::from(m.init.as_ref()?),
-        strict: m.init_is_strict(),
-    })
+    Some(WeightsFile::for_spec(PathBuf::from(m.init.as_ref()?), m))
 }
 
 /// Every `init` is a file: checked before the first stage, not when a student's turn comes

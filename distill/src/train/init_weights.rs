@@ -8,8 +8,9 @@
 //! refused, naming it, so a renamed module never trains silently from random weights.
 //!
 //! Read here: icod model checkpoints (any stage's best or last), icod resume checkpoints (their
-//! model part), and any safetensors file whose tensors carry icod's variable names. A PyTorch
-//! pickle is recognised and refused as not implemented yet.
+//! model part), safetensors files, and PyTorch checkpoints (`torch.save`'s zip archive, the
+//! state_dict found under the keys DUET and GOAT nest it in, `train::torch_file`). Names that
+//! are not icod's go through the DUET/GOAT name map (`train::torch_names`).
 
 use std::collections::{BTreeSet, HashMap};
 use std::path::{Path, PathBuf};
@@ -22,6 +23,8 @@ use super::checkpoint::{
     read_tensors, CARRIED_PREFIX, FORMAT_RESUME, META_CONFIG, META_FORMAT, META_VOCAB,
 };
 use super::reporter::MetricPoint;
+use super::torch_file::read_state_dict;
+use super::torch_names::to_icod;
 use crate::env::Dataset;
 use crate::model::{Agent, AgentConfig};
 
@@ -31,6 +34,19 @@ pub struct WeightsFile {
     pub path: PathBuf,
     /// Refuse weights that leave a variable of the model unset.
     pub strict: bool,
+    /// (file prefix, new prefix) renames tried before the DUET/GOAT map (`init_names`).
+    pub renames: Vec<(String, String)>,
+}
+
+impl WeightsFile {
+    /// The weights `spec` (a model of a chain spec) names, found at `path`.
+    pub fn for_spec(path: PathBuf, spec: &icod_api::agent::AgentSpec) -> Self {
+        WeightsFile {
+            path,
+            strict: spec.init_is_strict(),
+            renames: spec.init_renames(),
+        }
+    }
 }
 
 /// What loading a weights file did to a model.
@@ -95,7 +111,7 @@ pub enum InitError {
          dataset's: token ids would mean other words"
     )]
     Vocabulary { path: String },
-    #[error("{path}: {what} is not implemented yet: give an icod or safetensors checkpoint")]
+    #[error("{path}: {what} is not implemented: save it again with a current torch.save, or as safetensors")]
     NotImplemented { path: String, what: &'static str },
 }
 
@@ -127,14 +143,23 @@ pub fn load_initial_weights(
 ) -> Result<InitReport, InitError> {
     let path = &weights.path;
     let shown = path.display().to_string();
-    check_not_pickle(path)?;
-    let (tensors, meta) = read_tensors(path).map_err(|e| InitError::Unreadable {
+    let unreadable = |message: String| InitError::Unreadable {
         path: shown.clone(),
-        message: match e {
-            super::checkpoint::CheckpointError::Invalid { message, .. } => message,
-            other => other.to_string(),
-        },
-    })?;
+        message,
+    };
+    let (tensors, meta) = match format_of(path)? {
+        Format::TorchZip => {
+            let dict = read_state_dict(path).map_err(unreadable)?;
+            tracing::info!(path = %path.display(), nested = ?dict.keys, "a PyTorch state_dict");
+            (dict.tensors.into_iter().collect(), HashMap::new())
+        }
+        Format::Safetensors => read_tensors(path).map_err(|e| {
+            unreadable(match e {
+                super::checkpoint::CheckpointError::Invalid { message, .. } => message,
+                other => other.to_string(),
+            })
+        })?,
+    };
     if let Some(file_cfg) = meta.get(META_CONFIG) {
         check_config(&shown, file_cfg, cfg)?;
     }
@@ -147,7 +172,7 @@ pub fn load_initial_weights(
     }
     // A resume checkpoint keeps the model under `model.`, beside optimizer moments.
     let resume = meta.get(META_FORMAT).map(String::as_str) == Some(FORMAT_RESUME);
-    let tensors: HashMap<String, Tensor> = if resume {
+    let tensors: Vec<(String, Tensor)> = if resume {
         tensors
             .into_iter()
             .filter_map(|(k, t)| Some((k.strip_prefix("model.")?.to_string(), t)))
@@ -158,31 +183,66 @@ pub fn load_initial_weights(
             .filter(|(k, _)| !k.starts_with(CARRIED_PREFIX))
             .collect()
     };
+    // icod's own names are taken as they are; any other through the DUET/GOAT map.
+    let known_vars: BTreeSet<String> = varmap
+        .data()
+        .lock()
+        .expect("varmap lock")
+        .keys()
+        .cloned()
+        .collect();
+    let renamed = tensors.into_iter().map(|(k, t)| {
+        let k = match weights
+            .renames
+            .iter()
+            .find(|(from, _)| k.starts_with(from.as_str()))
+        {
+            Some((from, to)) => format!("{to}{}", &k[from.len()..]),
+            None => k,
+        };
+        (k, t)
+    });
+    let (own, foreign): (Vec<_>, Vec<_>) = renamed.partition(|(k, _)| known_vars.contains(k));
+    let mapped = to_icod(foreign).map_err(|e| unreadable(e.to_string()))?;
+    let mut origin = mapped.origin;
+    let mut tensors = mapped.tensors;
+    for (k, t) in own {
+        origin.insert(k.clone(), k.clone());
+        tensors.insert(k, t);
+    }
     let data = varmap.data().lock().expect("varmap lock");
     let mut report = InitReport::default();
     let mut pairs = Vec::new();
-    for (name, var) in data.iter() {
+    // N.B. in name order, so the error names the same tensor every time.
+    let mut vars: Vec<_> = data.iter().collect();
+    vars.sort_by(|a, b| a.0.cmp(b.0));
+    for (name, var) in vars {
         match tensors.get(name) {
             Some(t) if t.dims() != var.dims() => {
+                let name = match origin.get(name) {
+                    Some(o) if o != name => format!("{name} ({o} in the file)"),
+                    _ => name.clone(),
+                };
                 return Err(InitError::Shape {
                     path: shown,
-                    name: name.clone(),
+                    name,
                     file: t.dims().to_vec(),
                     model: var.dims().to_vec(),
-                })
+                });
             }
             Some(t) => pairs.push((var, t)),
             None => report.missing.push(name.clone()),
         }
     }
     report.missing.sort();
-    let known: BTreeSet<&String> = data.keys().collect();
     report.unused = tensors
         .keys()
-        .filter(|k| !known.contains(k))
-        .cloned()
+        .filter(|k| !known_vars.contains(*k))
+        .map(|k| origin[k].clone())
+        .chain(mapped.unmapped)
         .collect();
     report.unused.sort();
+    report.unused.dedup();
     if weights.strict && !report.missing.is_empty() {
         return Err(InitError::Unmapped {
             path: shown,
@@ -235,8 +295,14 @@ pub fn init_points(model: Option<&str>, report: &InitReport) -> Vec<MetricPoint>
     )
 }
 
-/// A PyTorch checkpoint is a zip archive (`torch.save` since 1.6) or a bare pickle.
-fn check_not_pickle(path: &Path) -> Result<(), InitError> {
+/// What a weights file is, by its first bytes.
+enum Format {
+    /// `torch.save` since PyTorch 1.6: a zip archive.
+    TorchZip,
+    Safetensors,
+}
+
+fn format_of(path: &Path) -> Result<Format, InitError> {
     use std::io::Read;
     let mut head = [0u8; 4];
     let n = std::fs::File::open(path)
@@ -245,13 +311,14 @@ fn check_not_pickle(path: &Path) -> Result<(), InitError> {
             path: path.display().to_string(),
             message: e.to_string(),
         })?;
-    if head[..n].starts_with(b"PK\x03\x04") || head[..n].first() == Some(&0x80) {
-        return Err(InitError::NotImplemented {
+    match &head[..n] {
+        [b'P', b'K', 3, 4] => Ok(Format::TorchZip),
+        [0x80, ..] => Err(InitError::NotImplemented {
             path: path.display().to_string(),
-            what: "reading a PyTorch checkpoint",
-        });
+            what: "reading a PyTorch checkpoint of the legacy (before 1.6) format",
+        }),
+        _ => Ok(Format::Safetensors),
     }
-    Ok(())
 }
 
 /// The architecture fields no tensor shape reveals must agree: a model with other heads or

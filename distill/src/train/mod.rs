@@ -16,6 +16,8 @@ pub mod s1;
 pub mod shards;
 pub mod stage;
 pub mod stage_dir;
+pub mod torch_file;
+pub mod torch_names;
 pub mod trainer;
 pub mod validation;
 

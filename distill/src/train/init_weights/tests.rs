@@ -55,6 +55,7 @@ fn strict(path: &Path) -> WeightsFile {
     WeightsFile {
         path: path.to_path_buf(),
         strict: true,
+        renames: Vec::new(),
     }
 }
 
@@ -101,6 +102,7 @@ fn strict_refuses_weights_missing_one_tensor_by_its_name_and_sets_nothing() {
     let lenient = WeightsFile {
         path: partial,
         strict: false,
+        renames: Vec::new(),
     };
     let report = load_initial_weights(&varmap, &config(), WORDS, &lenient).unwrap();
     assert_eq!(report.missing, [dropped]);
@@ -150,9 +152,9 @@ fn a_truncated_or_foreign_file_is_an_error_naming_it_not_a_panic() {
     let missing = dir.path().join("absent.safetensors");
     let e = load_initial_weights(&varmap, &config(), WORDS, &strict(&missing)).unwrap_err();
     assert!(matches!(e, InitError::Unreadable { .. }), "{e}");
-    // A PyTorch zip archive is recognised, and refused as not implemented.
+    // A PyTorch pickle of the legacy format is recognised, and refused as not implemented.
     let pt = dir.path().join("teacher.pt");
-    std::fs::write(&pt, b"PK\x03\x04rest of a zip").unwrap();
+    std::fs::write(&pt, [0x80u8, 0x02, b'c']).unwrap();
     let e = load_initial_weights(&varmap, &config(), WORDS, &strict(&pt)).unwrap_err();
     assert!(matches!(e, InitError::NotImplemented { .. }), "{e}");
 }
