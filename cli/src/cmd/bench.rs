@@ -24,6 +24,8 @@ pub enum BenchCommand {
     Orchestrator(super::bench_orchestrator::OrchestratorArgs),
     /// Server time of the dashboard's pages with thousands of chains and many metric points.
     Dashboard(super::bench_dashboard::DashboardArgs),
+    /// What one chain submission costs through the API with many chains stored.
+    Submit(super::bench_submit::SubmitArgs),
 }
 
 #[derive(Debug, Args)]
@@ -105,6 +107,7 @@ pub fn run(cmd: BenchCommand) -> anyhow::Result<()> {
         BenchCommand::Step(args) => step(args),
         BenchCommand::Orchestrator(args) => super::bench_orchestrator::run(args),
         BenchCommand::Dashboard(args) => super::bench_dashboard::run(args),
+        BenchCommand::Submit(args) => super::bench_submit::run(args),
     }
 }
 

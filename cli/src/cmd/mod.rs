@@ -3,6 +3,7 @@
 pub mod bench;
 pub mod bench_dashboard;
 pub mod bench_orchestrator;
+pub mod bench_submit;
 pub mod bench_train;
 pub mod client;
 pub mod common;

@@ -93,35 +93,82 @@ struct Ready {
     cache: bool,
 }
 
-/// Computes and stores the cache key of every ready stage and completes from the cache those
-/// whose chain allows it and whose key matches a succeeded stage; repeats while that makes more
-/// stages ready. Runs inside the caller's write transaction; pushes the status changes onto
-/// `events`. Returns how many stages were completed from the cache.
+/// Which stages a write can have made ready or completable: the stages of the chains it
+/// touched, and the queued stages elsewhere whose key is that of a stage it saw succeed.
+#[derive(Debug, Clone, Default)]
+pub(crate) struct Scope {
+    pub chains: Vec<String>,
+    pub cache_key: Option<String>,
+}
+
+impl Scope {
+    /// The stages of one chain (a submission, a retry, a resume).
+    pub fn chain(id: &str) -> Self {
+        Scope {
+            chains: vec![id.to_string()],
+            cache_key: None,
+        }
+    }
+}
+
+/// The queued, ready stages of running or queued chains that `filter` (on `s`, binding `?1` to
+/// `value`) selects and that are worth a look: keyless, or with a finished twin.
+async fn ready_stages(
+    conn: &mut SqliteConnection,
+    filter: &str,
+    value: &str,
+) -> StoreResult<Vec<Ready>> {
+    Ok(sqlx::query_as::<_, Ready>(&format!(
+        "SELECT s.id, s.chain_id, s.name, s.kind, s.teacher, s.student, s.config, s.attempt,
+                s.cache_key, c.cache
+         FROM stages s JOIN chains c ON c.id = s.chain_id
+         WHERE {filter} AND s.status = 'queued' AND c.status IN ('queued', 'running')
+           AND NOT EXISTS (
+               SELECT 1 FROM stage_deps d JOIN stages p ON p.id = d.depends_on
+               WHERE d.stage_id = s.id AND p.status != 'succeeded')
+           -- N.B. a stage's key never changes once computed (its inputs are finished stages'
+           -- outputs), so only keyless stages and those with a finished twin are worth a look.
+           AND (s.cache_key IS NULL OR (c.cache AND EXISTS (
+               SELECT 1 FROM stages t
+               WHERE t.cache_key = s.cache_key AND t.status = 'succeeded' AND t.id != s.id)))
+         ORDER BY c.id, s.position"
+    ))
+    .bind(value)
+    .fetch_all(&mut *conn)
+    .await?)
+}
+
+/// Computes and stores the cache key of every ready stage in `scope` and completes from the
+/// cache those whose chain allows it and whose key matches a succeeded stage; repeats while
+/// that makes more stages ready (in the chains of the stages it completed). Runs inside the
+/// caller's write transaction; pushes the status changes onto `events`. Returns how many
+/// stages were completed from the cache.
+///
+/// N.B. scoped, not over every queued stage of the server: a submission used to look at all
+/// of them, so its cost grew with the chains waiting (issue 19: 8 ms per submit at 250 chains,
+/// 42 ms at 1,500).
 pub(crate) async fn settle(
     conn: &mut SqliteConnection,
     events: &mut Vec<EventBody>,
+    scope: Scope,
 ) -> StoreResult<u64> {
     let mut completed = 0;
+    let mut chains = scope.chains;
+    let key = scope.cache_key;
     loop {
-        let ready = sqlx::query_as::<_, Ready>(
-            "SELECT s.id, s.chain_id, s.name, s.kind, s.teacher, s.student, s.config, s.attempt,
-                    s.cache_key, c.cache
-             FROM stages s JOIN chains c ON c.id = s.chain_id
-             WHERE s.status = 'queued' AND c.status IN ('queued', 'running')
-               AND NOT EXISTS (
-                   SELECT 1 FROM stage_deps d JOIN stages p ON p.id = d.depends_on
-                   WHERE d.stage_id = s.id AND p.status != 'succeeded')
-               -- N.B. a stage's key never changes once computed (its inputs are finished
-               -- stages' outputs), so only keyless stages and those with a finished twin are
-               -- worth a look: with thousands of waiting chains, every write would otherwise
-               -- hash every ready stage's config again.
-               AND (s.cache_key IS NULL OR (c.cache AND EXISTS (
-                   SELECT 1 FROM stages t
-                   WHERE t.cache_key = s.cache_key AND t.status = 'succeeded' AND t.id != s.id)))
-             ORDER BY c.id, s.position",
-        )
-        .fetch_all(&mut *conn)
-        .await?;
+        // N.B. one indexed query per chain (`stages_by_chain`) and one for the key's twins
+        // (`stages_by_cache_key`): an OR of the two would scan every queued stage.
+        let mut ready = Vec::new();
+        for chain in &chains {
+            ready.extend(ready_stages(conn, "s.chain_id = ?1", chain).await?);
+        }
+        if let Some(key) = &key {
+            for stage in ready_stages(conn, "s.cache_key = ?1", key).await? {
+                if !ready.iter().any(|r: &Ready| r.id == stage.id) {
+                    ready.push(stage);
+                }
+            }
+        }
         let mut progressed = false;
         for stage in ready {
             let inputs = stage_inputs(conn, &stage.id).await?;
@@ -178,6 +225,9 @@ pub(crate) async fn settle(
                 cached_from: Some(source),
             });
             events.extend(refresh_chain(conn, &stage.chain_id).await?);
+            if !chains.contains(&stage.chain_id) {
+                chains.push(stage.chain_id.clone());
+            }
             completed += 1;
             progressed = true;
         }

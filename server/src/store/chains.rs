@@ -8,7 +8,7 @@ use icod_api::spec::ChainSpec;
 use icod_api::stage::StageConfig;
 use icod_api::status::ChainStatus;
 
-use super::cache::settle;
+use super::cache::{settle, Scope};
 use super::chain_state::{chain_event, chain_status, refresh_chain, Changed, CHANGED};
 use super::{new_id, now_ms, Store, StoreError, StoreResult};
 use crate::events::EventBody;
@@ -97,7 +97,7 @@ impl Store {
             ids.insert(stage.id.clone(), id);
         }
         let mut events = vec![chain_event(&chain_id, ChainStatus::Queued)];
-        settle(&mut tx, &mut events).await?;
+        settle(&mut tx, &mut events, Scope::chain(&chain_id)).await?;
         self.commit(tx, events).await?;
         Ok(chain_id)
     }
@@ -167,8 +167,13 @@ impl Store {
         .fetch_all(&mut *conn)
         .await?;
         let deps: Vec<(String, String)> = sqlx::query_as(
-            "SELECT d.stage_id, p.name FROM stage_deps d JOIN stages p ON p.id = d.depends_on
-             WHERE p.chain_id = ?1 ORDER BY p.position",
+            // N.B. from the chain's own stages (`stages_by_chain`) to their dependencies (the
+            // primary key of stage_deps): filtering on the dependency's chain scanned every
+            // row of stage_deps, which made each submission cost more than the one before.
+            "SELECT d.stage_id, p.name FROM stages s
+             JOIN stage_deps d ON d.stage_id = s.id
+             JOIN stages p ON p.id = d.depends_on
+             WHERE s.chain_id = ?1 ORDER BY p.position",
         )
         .bind(&id)
         .fetch_all(&mut *conn)
@@ -274,7 +279,7 @@ impl Store {
         if events.is_empty() {
             events.push(chain_event(id, ChainStatus::Queued));
         }
-        settle(&mut tx, &mut events).await?;
+        settle(&mut tx, &mut events, Scope::chain(id)).await?;
         self.commit(tx, events).await?;
         Ok(())
     }
@@ -304,7 +309,7 @@ impl Store {
         }
         let mut events: Vec<EventBody> = stages.into_iter().map(EventBody::from).collect();
         events.extend(refresh_chain(&mut tx, id).await?);
-        settle(&mut tx, &mut events).await?;
+        settle(&mut tx, &mut events, Scope::chain(id)).await?;
         self.commit(tx, events).await?;
         Ok(done)
     }

@@ -14,7 +14,7 @@ use icod_api::status::{LeaseStatus, StageStatus};
 use serde::{Deserialize, Serialize};
 use sqlx::SqliteConnection;
 
-use super::cache::{cache_key, settle};
+use super::cache::{cache_key, settle, Scope};
 use super::chain_state::{refresh_chain, Changed, CHANGED};
 use super::checkpoints::{stage_inputs, Checkpoint, CHECKPOINT_COLUMNS};
 use super::fence::{fence, standing, Failure, Standing};
@@ -349,7 +349,16 @@ impl Store {
         events.extend(refresh_chain(&mut tx, &chain_id).await?);
         // Dependents may now be ready, and stages waiting on this one as their running twin
         // can take its outputs.
-        settle(&mut tx, &mut events).await?;
+        let cache_key: Option<String> =
+            sqlx::query_scalar("SELECT cache_key FROM stages WHERE id = ?1")
+                .bind(&stage_id)
+                .fetch_one(&mut *tx)
+                .await?;
+        let scope = Scope {
+            chains: vec![chain_id.clone()],
+            cache_key,
+        };
+        settle(&mut tx, &mut events, scope).await?;
         self.commit(tx, events).await?;
         Ok(StageOutcome {
             stage_id,
