@@ -173,7 +173,12 @@ impl Store {
             // drop the last transactions.
             .synchronous(SqliteSynchronous::Normal)
             .busy_timeout(Duration::from_secs(10))
-            .foreign_keys(true);
+            .foreign_keys(true)
+            // N.B. the sweeper checkpoints the WAL every second ([`Store::checkpoint_wal`]), off
+            // the request path; left to SQLite, every ~1000 pages the commit that crossed the
+            // line copied them back and synced the file itself (issue 19: 17 ms for 1-2 % of
+            // submissions). This bound only matters if the sweeper falls behind.
+            .pragma("wal_autocheckpoint", "16384");
         if let Some(parent) = options.get_filename().parent() {
             if !parent.as_os_str().is_empty() && !Path::new(parent).exists() {
                 std::fs::create_dir_all(parent).map_err(|e| StoreError::Db(sqlx::Error::Io(e)))?;
@@ -193,6 +198,15 @@ impl Store {
     }
 
     /// A write transaction holding SQLite's write lock from its first statement.
+    /// Copies the write-ahead log back into the database without blocking readers or writers
+    /// (`PRAGMA wal_checkpoint(PASSIVE)`): the sweeper's job every tick.
+    pub async fn checkpoint_wal(&self) -> StoreResult<()> {
+        sqlx::query("PRAGMA wal_checkpoint(PASSIVE)")
+            .execute(&self.pool)
+            .await?;
+        Ok(())
+    }
+
     pub async fn write(&self) -> StoreResult<Transaction<'static, Sqlite>> {
         Ok(self.pool.begin_with("BEGIN IMMEDIATE").await?)
     }
@@ -246,5 +260,26 @@ mod tests {
         };
         assert!(matches!(e, StoreError::Invalid { ref field, .. } if field == "database_url"));
         assert_eq!(std::fs::read_dir(dir.path()).unwrap().count(), 0);
+    }
+
+    #[tokio::test]
+    async fn the_wal_is_checkpointed_by_the_store_not_by_whichever_commit_crosses_a_line() {
+        let dir = tempfile::tempdir().unwrap();
+        let url = format!("sqlite://{}", dir.path().join("icod.sqlite").display());
+        let store = Store::open(&url).await.unwrap();
+        let every: i64 = sqlx::query_scalar("PRAGMA wal_autocheckpoint")
+            .fetch_one(&store.pool)
+            .await
+            .unwrap();
+        assert_eq!(every, 16384);
+        store.create_token("t", tokens::Role::Reader).await.unwrap();
+        store.checkpoint_wal().await.unwrap();
+        // (busy, frames in the log, frames checkpointed): all of the log is in the database.
+        let (busy, log, done): (i64, i64, i64) = sqlx::query_as("PRAGMA wal_checkpoint(PASSIVE)")
+            .fetch_one(&store.pool)
+            .await
+            .unwrap();
+        assert_eq!((busy, log), (0, done), "nothing left to copy");
+        assert!(log > 0, "the writes went through the log");
     }
 }
