@@ -35,15 +35,7 @@ fn config(ds: &Dataset, preset: &str) -> AgentConfig {
 }
 
 fn settings(iterations: usize) -> StageSettings {
-    StageSettings {
-        iterations,
-        batch_size: 4,
-        eval_every: 2,
-        eval_episodes: 8,
-        teacher_forcing_only: 1,
-        seed: 5,
-        ..StageSettings::default()
-    }
+    stages::small_settings(iterations)
 }
 
 fn vars_of(varmap: &VarMap) -> Vec<(String, Tensor)> {

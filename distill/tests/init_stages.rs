@@ -19,15 +19,7 @@ use icod_distill::train::stage::{DistillInputs, Mode, StudentInit};
 use icod_distill::train::{run_stage, MemoryReporter, StageInputs};
 
 fn settings(iterations: usize) -> StageSettings {
-    StageSettings {
-        iterations,
-        batch_size: 4,
-        eval_every: 2,
-        eval_episodes: 8,
-        teacher_forcing_only: 1,
-        seed: 5,
-        ..StageSettings::default()
-    }
+    stages::small_settings(iterations)
 }
 
 /// A tiny-s model of `seed`, saved as `dir/name` with the dataset's vocabulary.

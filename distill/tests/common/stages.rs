@@ -11,6 +11,20 @@ use icod_distill::model::AgentConfig;
 use icod_distill::train::stage::DistillInputs;
 use icod_distill::train::{run_stage, ModelOutcome, Reporter, StageInputs, StageOutcome};
 
+/// Settings of a few iterations that validate every second one on 8 episodes, with one
+/// teacher-forcing-only iteration first: what the stage tests train with.
+pub fn small_settings(iterations: usize) -> StageSettings {
+    StageSettings {
+        iterations,
+        batch_size: 4,
+        eval_every: 2,
+        eval_episodes: 8,
+        teacher_forcing_only: 1,
+        seed: 5,
+        ..StageSettings::default()
+    }
+}
+
 /// S1 of the model `name` in `dir`, resumed from its resume checkpoint there when `resume`.
 pub fn s1(
     name: &str,
