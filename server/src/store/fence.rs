@@ -14,6 +14,9 @@ use sqlx::SqliteConnection;
 use super::chain_state::{Changed, CHANGED};
 use super::{new_id, StoreError, StoreResult};
 
+/// Metric points written by one INSERT (3 bound parameters each).
+const POINTS_PER_STATEMENT: usize = 1000;
+
 /// A lease found current under the write lock: the stage it runs, which attempt, and the verbs
 /// that may write for it.
 #[derive(Debug)]
@@ -150,23 +153,30 @@ impl CurrentLease {
         now: i64,
     ) -> StoreResult<usize> {
         let mut stored = 0;
-        for p in points {
-            stored += sqlx::query!(
+        // N.B. many rows per statement (issue 19): one INSERT per point spent most of a batch
+        // on statement overhead. Three parameters a row keep a chunk far below SQLite's limit
+        // of 32766; the constants are bound once.
+        for chunk in points.chunks(POINTS_PER_STATEMENT) {
+            let mut q = sqlx::QueryBuilder::<sqlx::Sqlite>::new(
                 "INSERT INTO metrics (stage_id, lease_id, attempt, iteration, key, value,
-                                      received_at)
-                 VALUES (?1, ?2, ?3, ?4, ?5, ?6, ?7)
-                 ON CONFLICT (lease_id, key, iteration) DO NOTHING",
-                self.stage_id,
-                self.lease_id,
-                self.attempt,
-                p.iteration,
-                p.key,
-                p.value,
-                now
-            )
-            .execute(&mut *conn)
-            .await?
-            .rows_affected() as usize;
+                                      received_at) SELECT ",
+            );
+            q.push_bind(&self.stage_id)
+                .push(", ")
+                .push_bind(&self.lease_id)
+                .push(", ")
+                .push_bind(self.attempt)
+                .push(", column1, column2, column3, ")
+                .push_bind(now)
+                .push(" FROM (");
+            q.push_values(chunk, |mut row, p| {
+                row.push_bind(p.iteration)
+                    .push_bind(&p.key)
+                    .push_bind(p.value);
+            });
+            // `WHERE true` tells SQLite's parser the ON CONFLICT is the upsert's, not a join's.
+            q.push(") WHERE true ON CONFLICT (lease_id, key, iteration) DO NOTHING");
+            stored += q.build().execute(&mut *conn).await?.rows_affected() as usize;
         }
         Ok(stored)
     }

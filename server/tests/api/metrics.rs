@@ -118,3 +118,46 @@ async fn a_resent_batch_is_not_stored_twice() {
     assert_eq!(r.body["stored"], 5);
     assert_eq!(app.counts().await["metrics"], 15);
 }
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_batch_larger_than_one_statement_is_stored_whole_and_once() {
+    // More points than one INSERT writes (1000), some of them already stored and some twice
+    // in the batch itself: each is stored once, with its own value.
+    let app = spawn_app().await;
+    let wt = app.token("worker").await;
+    let w = app.register(&wt, "w").await;
+    app.submit(spec("big batch", &["L"])).await;
+    let g = app.lease(&wt, &w, 1).await.unwrap();
+    let l = g["lease_id"].as_str().unwrap();
+    let sid = g["stage_id"].as_str().unwrap();
+    let path = format!("/api/v1/leases/{l}/metrics");
+    let point = |it: i64| json!({"iteration": it, "key": "loss", "value": 0.5 + it as f64 / 3.0});
+    let first: Vec<_> = (0..100).map(point).collect();
+    assert_eq!(
+        app.post(&path, &wt, json!({ "points": first })).await.body["stored"],
+        100
+    );
+    let mut big: Vec<_> = (50..2550).map(point).collect();
+    big.push(point(2000));
+    let r = app.post(&path, &wt, json!({ "points": big })).await;
+    assert_eq!(r.status, StatusCode::OK, "{:?}", r.body);
+    assert_eq!(
+        r.body["stored"], 2450,
+        "2550 − 100 already there − 1 repeated"
+    );
+    assert_eq!(app.counts().await["metrics"], 2550);
+    let series = app
+        .get(
+            &format!("/api/v1/stages/{sid}/metrics?keys=loss&max_points=5000"),
+            ADMIN,
+        )
+        .await
+        .body;
+    let values = series["series"]["loss"]["values"].as_array().unwrap();
+    let iterations = series["series"]["loss"]["iterations"].as_array().unwrap();
+    assert_eq!(values.len(), 2550);
+    for (it, v) in iterations.iter().zip(values) {
+        let it = it.as_i64().unwrap();
+        assert_eq!(v.as_f64().unwrap(), 0.5 + it as f64 / 3.0, "iteration {it}");
+    }
+}
