@@ -89,15 +89,25 @@ impl Store {
         page: u32,
         per_page: u32,
     ) -> StoreResult<ChainListing> {
-        let chains: Vec<(String, String, String, i64, String)> = sqlx::query_as(
-            "SELECT id, name, status, created_at, spec FROM chains
-             WHERE (?1 IS NULL OR status = ?1) ORDER BY id DESC LIMIT ?2 OFFSET ?3",
-        )
-        .bind(status)
-        .bind(i64::from(per_page))
-        .bind(i64::from(page) * i64::from(per_page))
-        .fetch_all(&self.pool)
-        .await?;
+        // N.B. two statements, not `(?1 IS NULL OR status = ?1)`: with the OR, SQLite walked
+        // every chain (and read its spec) to filter a status page; by itself the filter pages
+        // along `chains_by_status (status, id)`.
+        let query = match status {
+            Some(_) => {
+                "SELECT id, name, status, created_at, spec FROM chains
+                 WHERE status = ?1 ORDER BY id DESC LIMIT ?2 OFFSET ?3"
+            }
+            None => {
+                "SELECT id, name, status, created_at, spec FROM chains
+                 WHERE ?1 IS NULL ORDER BY id DESC LIMIT ?2 OFFSET ?3"
+            }
+        };
+        let chains: Vec<(String, String, String, i64, String)> = sqlx::query_as(query)
+            .bind(status)
+            .bind(i64::from(per_page))
+            .bind(i64::from(page) * i64::from(per_page))
+            .fetch_all(&self.pool)
+            .await?;
         let by_status: BTreeMap<String, i64> = sqlx::query_as::<_, (String, i64)>(
             "SELECT status, COUNT(*) FROM chains GROUP BY status",
         )
