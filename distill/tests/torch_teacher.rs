@@ -8,7 +8,7 @@ use std::path::{Path, PathBuf};
 
 use candle::{DType, Device, Tensor};
 use icod_distill::model::{Activation, Agent, AgentConfig, GraphInput, PanoInput};
-use icod_distill::train::checkpoint::write_tensors;
+use icod_distill::train::checkpoint::{sorted_vars, write_tensors};
 use icod_distill::train::init_weights::{load_initial_weights, InitError, WeightsFile};
 use icod_distill::train::torch_file::read_state_dict;
 use icod_distill::train::torch_names::from_icod;
@@ -176,15 +176,7 @@ fn the_export_under_duet_names_reads_back_to_the_same_logits_and_strictness_name
     let step = step_json();
     let cfg = config(&step);
     let (agent, varmap) = Agent::build(&cfg, 3, &Device::Cpu).unwrap();
-    let vars: Vec<(String, Tensor)> = {
-        let data = varmap.data().lock().unwrap();
-        let mut v: Vec<_> = data
-            .iter()
-            .map(|(k, v)| (k.clone(), v.as_tensor().clone()))
-            .collect();
-        v.sort_by(|a, b| a.0.cmp(&b.0));
-        v
-    };
+    let vars = sorted_vars(&varmap);
     let exported = from_icod(&vars).unwrap();
     let names: Vec<&str> = exported.iter().map(|(k, _)| k.as_str()).collect();
     assert!(names.contains(&"img_embeddings.pano_encoder.layers.0.self_attn.in_proj_weight"));

@@ -148,7 +148,7 @@ pub fn train(args: TrainArgs) -> anyhow::Result<()> {
         .map(|f| f.dim())
         .context("the dataset has no features: training needs them")?;
     let tmp = tempfile::tempdir()?;
-    let vocab = (!dataset.uses_encodings()).then(|| dataset.vocab().to_json());
+    let vocab = dataset.tokenizer_record();
     let mut checkpoints = std::collections::BTreeMap::new();
     for name in &spec.chain {
         let cfg = spec.model_config(name, Some(dataset.vocab_size()), Some(feat_dim))?;

@@ -5,7 +5,9 @@ use std::path::PathBuf;
 
 use anyhow::Context;
 use clap::{Args, ValueEnum};
-use icod_distill::train::checkpoint::{load_model, write_tensors, META_CONFIG, META_VOCAB};
+use icod_distill::train::checkpoint::{
+    load_model, sorted_vars, write_tensors, META_CONFIG, META_VOCAB,
+};
 use icod_distill::train::torch_names::from_icod;
 
 #[derive(Debug, Args)]
@@ -33,15 +35,7 @@ enum ExportFormat {
 pub fn run(args: ExportArgs) -> anyhow::Result<()> {
     let ExportFormat::Pytorch = args.to;
     let model = load_model(&args.checkpoint)?;
-    let vars: Vec<_> = {
-        let data = model.varmap.data().lock().expect("varmap lock");
-        let mut v: Vec<_> = data
-            .iter()
-            .map(|(k, var)| (k.clone(), var.as_tensor().clone()))
-            .collect();
-        v.sort_by(|a, b| a.0.cmp(&b.0));
-        v
-    };
+    let vars = sorted_vars(&model.varmap);
     let tensors: Vec<_> = from_icod(&vars)
         .map_err(|e| anyhow::anyhow!("{}: {e}", args.checkpoint.display()))?
         .into_iter()

@@ -292,6 +292,12 @@ impl Dataset {
         &self.vocab
     }
 
+    /// What a checkpoint of a model trained on this dataset records as its tokenizer
+    /// ([`TextTokenizer::to_json`]); `None` when the ids are the annotations' `instr_encodings`.
+    pub fn tokenizer_record(&self) -> Option<String> {
+        (!self.uses_encodings).then(|| self.vocab.to_json())
+    }
+
     /// Whether token ids come from the annotations' `instr_encodings` rather than [`Vocab`].
     pub fn uses_encodings(&self) -> bool {
         self.uses_encodings

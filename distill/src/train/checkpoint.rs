@@ -75,7 +75,8 @@ pub struct ResumeState {
     pub best_eval: Vec<(String, crate::eval::Summary)>,
 }
 
-fn sorted_vars(varmap: &VarMap) -> Vec<(String, Tensor)> {
+/// A varmap's variables by name, sorted: the order checkpoints and exports write them in.
+pub fn sorted_vars(varmap: &VarMap) -> Vec<(String, Tensor)> {
     let data = varmap.data().lock().expect("varmap lock");
     let mut vars: Vec<(String, Tensor)> = data
         .iter()

@@ -274,7 +274,7 @@ pub fn new_model(
     let Some(init) = init else {
         return Ok((agent, varmap, None));
     };
-    let vocab_json = (!dataset.uses_encodings()).then(|| dataset.vocab().to_json());
+    let vocab_json = dataset.tokenizer_record();
     let report = load_initial_weights(&varmap, cfg, vocab_json.as_deref(), init)?;
     tracing::info!(path = %init.path.display(), "initial weights: {report}");
     Ok((agent, varmap, Some(report)))

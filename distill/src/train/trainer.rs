@@ -391,7 +391,7 @@ pub(crate) fn train(
         settings.grounding_iterations == 0 || learners.last().is_some_and(|l| l.from_scratch),
         "grounding_iterations: only a student trained from scratch (S2, S4) pre-trains grounding"
     );
-    let vocab_json = (!dataset.uses_encodings()).then(|| dataset.vocab().to_json());
+    let vocab_json = dataset.tokenizer_record();
     let vocab_json = vocab_json.as_deref();
     let mut rng = ChaCha8Rng::seed_from_u64(settings.seed);
     let mut cursor = DataCursor::new(settings.seed, train.len(), 0, 0);

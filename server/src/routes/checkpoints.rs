@@ -75,6 +75,18 @@ pub(super) async fn blob_response(state: &AppState, sha256: &str) -> ApiResult<R
         .into_response())
 }
 
+/// Refuses an upload whose announced `sha256` (a query parameter) is not one, before its body
+/// is read.
+pub(super) fn check_announced_sha256(sha256: &str) -> ApiResult<()> {
+    if !crate::blobs::is_sha256(sha256) {
+        return Err(ApiError::invalid(
+            "sha256",
+            "must be 64 lowercase hex digits",
+        ));
+    }
+    Ok(())
+}
+
 /// Refuses an upload whose announced length is over the server's limit before reading it.
 pub(super) fn refuse_announced_too_large(
     state: &AppState,

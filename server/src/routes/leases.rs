@@ -12,9 +12,10 @@ use utoipa_axum::routes;
 use uuid::Uuid;
 
 use crate::auth::WorkerCaller;
-use crate::blobs::is_sha256;
 use crate::error::{ApiError, ApiResult, AppJson, AppPath, AppQuery};
-use crate::routes::checkpoints::{receive_verified, refuse_announced_too_large};
+use crate::routes::checkpoints::{
+    check_announced_sha256, receive_verified, refuse_announced_too_large,
+};
 use crate::state::AppState;
 use crate::store::checkpoints::{Checkpoint, NewCheckpoint, RecordError};
 use crate::store::leases::{HeartbeatReply, StageOutcome};
@@ -231,12 +232,7 @@ async fn checkpoint(
     body: Body,
 ) -> ApiResult<(StatusCode, AppJson<Checkpoint>)> {
     let lease_id = id.to_string();
-    if !is_sha256(&q.sha256) {
-        return Err(ApiError::invalid(
-            "sha256",
-            "must be 64 lowercase hex digits",
-        ));
-    }
+    check_announced_sha256(&q.sha256)?;
     if q.iteration.is_some_and(|i| i < 0) {
         return Err(ApiError::invalid("iteration", "must be ≥ 0"));
     }

@@ -13,9 +13,10 @@ use utoipa_axum::routes;
 use uuid::Uuid;
 
 use crate::auth::{Admin, AnyRole};
-use crate::blobs::is_sha256;
 use crate::error::{ApiError, ApiResult, AppJson, AppPath, AppQuery};
-use crate::routes::checkpoints::{blob_response, receive_verified, refuse_announced_too_large};
+use crate::routes::checkpoints::{
+    blob_response, check_announced_sha256, receive_verified, refuse_announced_too_large,
+};
 use crate::state::AppState;
 use crate::store::checkpoints::RecordError;
 
@@ -62,12 +63,7 @@ async fn upload(
             "must be 1-255 bytes without '/' or NUL",
         ));
     }
-    if !is_sha256(&q.sha256) {
-        return Err(ApiError::invalid(
-            "sha256",
-            "must be 64 lowercase hex digits",
-        ));
-    }
+    check_announced_sha256(&q.sha256)?;
     refuse_announced_too_large(&state, &headers, "weights file")?;
     let mut received = receive_verified(&state, body, &q.sha256, "weights file").await?;
     let blobs = state.blobs.clone();
