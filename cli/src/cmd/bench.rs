@@ -69,6 +69,10 @@ pub struct StepArgs {
     /// them (to compare the two in one run).
     #[arg(long, value_enum, default_value_t = KernelsArg::Fused)]
     kernels: KernelsArg,
+    /// Instead of timing, write into DIR what `scripts/pytorch_twin.py DIR` checks its PyTorch
+    /// twin of this iteration against (weights, the fixed walk, loss and gradients).
+    #[arg(long, value_name = "DIR")]
+    write_twin: Option<std::path::PathBuf>,
     /// Print JSON instead of a table.
     #[arg(long)]
     json: bool,
@@ -162,6 +166,25 @@ fn step(args: StepArgs) -> anyhow::Result<()> {
     };
     if args.batch == 0 || args.decisions == 0 || args.threads == Some(0) || args.shards == Some(0) {
         anyhow::bail!("--batch, --decisions, --threads and --shards must be at least 1");
+    }
+    if let Some(dir) = &args.write_twin {
+        let r = icod_distill::train::step_twin::write_twin_reference(
+            &cfg,
+            args.batch,
+            args.decisions,
+            dir,
+        )?;
+        println!(
+            "{}: {} parameters in {} variables, loss {} (dropout off), written to {}; \
+             check and time PyTorch with: python3 scripts/pytorch_twin.py {}",
+            args.preset,
+            r.parameters,
+            r.variables,
+            r.loss,
+            dir.display(),
+            dir.display()
+        );
+        return Ok(());
     }
     let threads = args.threads.unwrap_or_else(candle::utils::get_num_threads);
     let shards = args.shards.unwrap_or(threads.min(args.batch));

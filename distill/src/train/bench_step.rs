@@ -95,14 +95,7 @@ fn timed(
         .map(|part| StepInputs::new(&agent, part.len()))
         .collect::<candle::Result<_>>()?;
     let vars: Vec<candle::Var> = varmap.all_vars();
-    let mut optimizer = AdamW::new(
-        named_vars(&varmap),
-        AdamWConfig {
-            lr: 1e-4,
-            max_grad_norm: Some(2.0),
-            ..Default::default()
-        },
-    )?;
+    let mut optimizer = AdamW::new(named_vars(&varmap), optimizer_config())?;
     let mut rng = ChaCha8Rng::seed_from_u64(0);
     let mut iteration = || -> anyhow::Result<()> {
         let seeds = shard_seeds(&mut rng, parts.len());
@@ -110,7 +103,7 @@ fn timed(
         let stores = parallel_map(&parts, |i, x| {
             with_kernels(kernels, || -> anyhow::Result<_> {
                 let mut rng = ChaCha8Rng::seed_from_u64(seeds[i]);
-                let loss = iteration_loss(&agent, x, decisions, &mut rng)?;
+                let loss = iteration_loss(&agent, x, decisions, true, &mut rng)?;
                 // Each part's loss is its sum over the whole batch's count.
                 let share = x.tokens.dim(0)? as f64 / batch as f64;
                 Ok((loss * share)?.backward()?)
@@ -154,13 +147,24 @@ fn timed(
     })
 }
 
+/// The optimizer of the timed iterations: AdamW at lr 1e-4 with its default betas, ε and
+/// weight decay (on matrices only), the gradients clipped to a global norm of 2.
+pub(super) fn optimizer_config() -> AdamWConfig {
+    AdamWConfig {
+        lr: 1e-4,
+        max_grad_norm: Some(2.0),
+        ..Default::default()
+    }
+}
+
 /// The loss of one training iteration on the fixed walk `x`: the instruction encoded once,
 /// then per decision the panorama, [`Agent::step`] and the cross-entropy against the first
-/// candidate, averaged over batch and decisions. Dropout is on, drawn from `rng`.
-fn iteration_loss(
+/// candidate, averaged over batch and decisions. With `train`, dropout is on, drawn from `rng`.
+pub(super) fn iteration_loss(
     agent: &Agent,
     x: &StepInputs,
     decisions: usize,
+    train: bool,
     rng: &mut ChaCha8Rng,
 ) -> anyhow::Result<Tensor> {
     let dev = Device::Cpu;
@@ -168,13 +172,13 @@ fn iteration_loss(
     // The first candidate node: logit `visited + 1` (logit 0 is stop, node k is logit k + 1).
     let visited = x.node_visited.dim(1)? - x.candidates();
     let target = Tensor::full((visited + 1) as u32, batch, &dev)?;
-    let text = agent.encode_text(&x.tokens, &x.text_mask, true, rng)?;
+    let text = agent.encode_text(&x.tokens, &x.text_mask, train, rng)?;
     let mut mem = agent.initial_mem(batch, &dev)?;
     let mut loss: Option<Tensor> = None;
     for _ in 0..decisions {
-        let pano = agent.encode_panorama(&x.pano, true, rng)?;
+        let pano = agent.encode_panorama(&x.pano, train, rng)?;
         let graph = x.graph(&pano, &mem)?;
-        let out = agent.step(&text, &pano, &graph, true, rng)?;
+        let out = agent.step(&text, &pano, &graph, train, rng)?;
         let ce = cross_entropy_sum(&out.logits, &target)?;
         loss = Some(match loss {
             Some(l) => (l + ce)?,
@@ -253,7 +257,7 @@ mod tests {
         let run = |k: Kernels| {
             with_kernels(k, || {
                 let mut rng = ChaCha8Rng::seed_from_u64(7);
-                let loss = iteration_loss(&agent, &x, 3, &mut rng).unwrap();
+                let loss = iteration_loss(&agent, &x, 3, true, &mut rng).unwrap();
                 let grads = loss.backward().unwrap();
                 (loss.to_scalar::<f32>().unwrap(), grads)
             })

@@ -16,6 +16,7 @@ pub mod s1;
 pub mod shards;
 pub mod stage;
 pub mod stage_dir;
+pub mod step_twin;
 pub mod torch_file;
 pub mod torch_names;
 pub mod trainer;
