@@ -631,3 +631,64 @@ fn icod_compare_builds_the_weighting_table_of_a_tagged_sweep_from_the_stored_rep
     assert_eq!(none.status.code(), Some(2));
     assert!(String::from_utf8_lossy(&none.stderr).contains("no chain to compare"));
 }
+
+/// Placement (issue 19): S1 needs a label the first worker lacks. It stays queued while
+/// `icod chain` says why; a worker started with `--label` takes it, and the chain completes
+/// with every stage on a worker that meets its requirements.
+#[test]
+fn a_stage_needing_a_label_waits_until_a_worker_with_it_joins() {
+    let tmp = tempfile::tempdir().unwrap();
+    let data = tmp.path().join("server");
+    let (_server, url) = start_server(&data);
+    let token = worker_token(&data);
+    let spec_file = tmp.path().join("placed.toml");
+    std::fs::write(
+        &spec_file,
+        format!("{TINY}\n[placement]\nmodels.L = {{ label = \"big\" }}\n"),
+    )
+    .unwrap();
+    let (_plain, plain_log) = start_worker(&url, &token, "plain", tmp.path());
+    wait_for_log(&plain_log, "worker registered", Duration::from_secs(30));
+    let id = submit(&spec_file, &url, ADMIN);
+    std::thread::sleep(Duration::from_secs(2));
+    let out = ok(
+        run(&["chain", &id, "--server", &url, "--token", ADMIN]),
+        "icod chain",
+    );
+    assert!(
+        out.contains("waiting for a worker with label big: no registered worker matches (plain lacks label big)"),
+        "{out}"
+    );
+    assert!(out.contains("s1:L needs a worker with label big"), "{out}");
+    assert!(
+        out.contains("s2:L>S needs a worker with label big"),
+        "{out}"
+    );
+    assert!(!logs(&[&plain_log]).contains("stage leased"));
+
+    // A label a worker cannot claim is refused before it starts.
+    let bad = run(&[
+        "worker", "--server", &url, "--token", &token, "--label", "cores=64",
+    ]);
+    assert_eq!(bad.status.code(), Some(2));
+    let err = String::from_utf8_lossy(&bad.stderr);
+    assert!(err.contains("--label") && err.contains("cores"), "{err}");
+
+    let (_big, big_log) = start_worker_with(&url, &token, "big", tmp.path(), &["--label", "big"]);
+    wait_for_chain(
+        &url,
+        ADMIN,
+        &id,
+        3,
+        Duration::from_secs(180),
+        &[&plain_log, &big_log],
+    );
+    let ran = strip_ansi(&logs(&[&big_log]));
+    for stage in ["s1:L", "s2:L>S", "s3:L<>S"] {
+        assert!(
+            ran.contains(&format!("stage={stage}")),
+            "{stage} ran elsewhere:\n{ran}"
+        );
+    }
+    assert!(!logs(&[&plain_log]).contains("stage leased"));
+}

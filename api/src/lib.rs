@@ -8,6 +8,7 @@ pub mod flops;
 pub mod kd;
 pub mod lease;
 pub mod metric;
+pub mod placement;
 pub mod spec;
 pub mod stage;
 pub mod status;

@@ -11,6 +11,7 @@ use serde::{Deserialize, Serialize};
 
 use crate::agent::{AgentConfig, AgentSpec};
 use crate::kd::KdConfig;
+use crate::placement::Placement;
 
 /// A whole chain request.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
@@ -51,6 +52,10 @@ pub struct ChainSpec {
     /// change nothing a stage computes.
     #[serde(default, skip_serializing_if = "Vec::is_empty")]
     pub tags: Vec<String>,
+    /// What the workers running this chain's stages must have, per stage kind and per model
+    /// (`crate::placement`); they change nothing a stage computes.
+    #[serde(default, skip_serializing_if = "Placement::is_empty")]
+    pub placement: Placement,
 }
 
 /// At most this many tags per chain.
@@ -439,6 +444,10 @@ impl ChainSpec {
             s4.validate("s4")?;
         }
         self.retry.validate()?;
+        let models: Vec<&str> = self.models.keys().map(String::as_str).collect();
+        self.placement
+            .validate(&models)
+            .map_err(|e| err(format!("placement.{}", e.key), e.message))?;
         self.kd
             .validate()
             .map_err(|e| err(format!("kd.{}", e.field()), e.reason.clone()))

@@ -7,6 +7,7 @@ use serde::{Deserialize, Serialize};
 
 use crate::lease::Checkpoint;
 use crate::metric::Chart;
+use crate::placement::{Need, WorkerFacts};
 use crate::spec::{ChainSpec, StageKind};
 use crate::stage::StageConfig;
 use crate::status::{ChainStatus, StageStatus};
@@ -45,9 +46,24 @@ pub struct Worker {
     pub memory_mib: Option<i64>,
     /// The worker's icod version.
     pub version: Option<String>,
+    /// Its `icod worker --label`s: key → value, `""` for a bare label.
+    #[serde(default, skip_serializing_if = "BTreeMap::is_empty")]
+    #[cfg_attr(feature = "sqlx", sqlx(json))]
+    pub labels: BTreeMap<String, String>,
     /// Unix milliseconds.
     pub registered_at: i64,
     pub last_seen_at: i64,
+}
+
+impl Worker {
+    /// What placement compares a stage's requirements with.
+    pub fn facts(&self) -> WorkerFacts {
+        WorkerFacts {
+            cores: self.cores.and_then(|c| u64::try_from(c).ok()),
+            memory_mib: self.memory_mib.and_then(|m| u64::try_from(m).ok()),
+            labels: self.labels.clone(),
+        }
+    }
 }
 
 /// A chain as listed (read straight from its row).
@@ -117,6 +133,15 @@ pub struct Stage {
     /// Set when the stage succeeded from the cache: the stage that produced the outputs it
     /// reuses (its checkpoints are this stage's outputs).
     pub cached_from: Option<String>,
+    /// What the worker running it must have (the spec's `[placement]`); empty: any worker.
+    #[serde(default, skip_serializing_if = "Vec::is_empty")]
+    #[cfg_attr(feature = "sqlx", sqlx(json))]
+    pub requires: Vec<Need>,
+    /// Why a queued stage is not granted though it could run: no registered worker meets
+    /// `requires` (says which requirement each worker lacks).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    #[cfg_attr(feature = "sqlx", sqlx(skip))]
+    pub waiting: Option<String>,
 }
 
 impl ChainDetail {
@@ -265,6 +290,8 @@ mod tests {
             finished_at: None,
             cache_key: None,
             cached_from: None,
+            requires: vec![],
+            waiting: None,
         };
         let detail = ChainDetail {
             chain: Chain {

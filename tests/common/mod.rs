@@ -141,9 +141,21 @@ pub fn worker_token(data: &Path) -> String {
 
 /// `icod worker` logging to `dir/NAME.log`; returns it and its log.
 pub fn start_worker(url: &str, token: &str, name: &str, dir: &Path) -> (Proc, PathBuf) {
+    start_worker_with(url, token, name, dir, &[])
+}
+
+/// [`start_worker`] with more arguments, e.g. `--label`.
+pub fn start_worker_with(
+    url: &str,
+    token: &str,
+    name: &str,
+    dir: &Path,
+    args: &[&str],
+) -> (Proc, PathBuf) {
     let log = dir.join(format!("{name}.log"));
     let child = icod()
         .args(["worker", "--server", url, "--token", token, "--name", name])
+        .args(args)
         .arg("--cache")
         .arg(dir.join(name))
         .env("ICOD_LOG", "icod_worker=info")
@@ -216,8 +228,10 @@ pub fn wait_for_chain(
 }
 
 fn stage_table_of(out: &str) -> Vec<(String, String)> {
+    // The table ends at the first blank line (placement requirements follow it).
     out.lines()
         .skip(2)
+        .take_while(|l| !l.trim().is_empty())
         .filter_map(|l| {
             let mut w = l.split_whitespace();
             Some((w.next()?.to_string(), w.next()?.to_string()))

@@ -4,6 +4,7 @@
 //! [`ClientError::Api`] carrying its `{code, message, field}`, so callers can tell a stale
 //! lease (409) from a network fault worth retrying ([`ClientError::is_transient`]).
 
+use std::collections::BTreeMap;
 use std::path::{Path, PathBuf};
 use std::time::Duration;
 
@@ -182,8 +183,12 @@ impl Client {
     // --- the worker's protocol ---
 
     /// Registers as `name`, describing this machine (host, cores, memory, icod version) so
-    /// the lab can see where its stages run.
-    pub async fn register(&self, name: &str) -> ClientResult<Registered> {
+    /// the lab can see where its stages run, with the placement `labels` it offers.
+    pub async fn register(
+        &self,
+        name: &str,
+        labels: &BTreeMap<String, String>,
+    ) -> ClientResult<Registered> {
         #[derive(Serialize)]
         struct Register<'a> {
             name: &'a str,
@@ -194,6 +199,8 @@ impl Client {
             #[serde(skip_serializing_if = "Option::is_none")]
             memory_mib: Option<u64>,
             version: &'static str,
+            #[serde(skip_serializing_if = "BTreeMap::is_empty")]
+            labels: &'a BTreeMap<String, String>,
         }
         let body = Register {
             name,
@@ -201,6 +208,7 @@ impl Client {
             cores: std::thread::available_parallelism().ok().map(|n| n.get()),
             memory_mib: memory_mib(),
             version: env!("CARGO_PKG_VERSION"),
+            labels,
         };
         self.json(
             self.request(Method::POST, "/api/v1/workers/register")

@@ -17,6 +17,7 @@
 //! flags (`heartbeat`), checkpoint downloads and uploads (`transfer`), retrying (`retry`), and
 //! the finished models' measured costs (`costs`).
 
+use std::collections::BTreeMap;
 use std::path::PathBuf;
 use std::sync::Arc;
 use std::time::{Duration, Instant};
@@ -45,6 +46,8 @@ pub struct WorkerOptions {
     pub once: bool,
     /// How long one long poll may wait for a stage.
     pub poll_wait: Duration,
+    /// Placement labels (`icod worker --label`): key → value, `""` for a bare label.
+    pub labels: BTreeMap<String, String>,
 }
 
 #[derive(Debug, thiserror::Error)]
@@ -73,7 +76,7 @@ pub async fn run_worker(
     }
     let register = || async {
         retry("registering", None, Some(&shutdown), || {
-            anonymous.register(&opts.name)
+            anonymous.register(&opts.name, &opts.labels)
         })
         .await
     };

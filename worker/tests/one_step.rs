@@ -59,6 +59,7 @@ async fn one_step_leases_trains_reports_and_completes_a_stage() {
         data_root: dir.path().to_path_buf(),
         once: true,
         poll_wait: Duration::from_secs(5),
+        labels: Default::default(),
     };
     tokio::time::timeout(
         Duration::from_secs(300),

@@ -92,7 +92,7 @@ async fn worker(
     ingest: tokio::sync::watch::Receiver<bool>,
     stop: CancellationToken,
 ) -> anyhow::Result<()> {
-    let me = client.register(&name).await?;
+    let me = client.register(&name, &Default::default()).await?;
     let client = client.as_worker(&me.key);
     loop {
         let grant = tokio::select! {

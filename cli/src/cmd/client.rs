@@ -7,7 +7,7 @@ use std::path::{Path, PathBuf};
 use anyhow::Context;
 use clap::Args;
 use icod_api::spec::ChainSpec;
-use icod_api::views::ChainDetail;
+use icod_api::views::{ChainDetail, Stage};
 use icod_worker::Client;
 
 use super::common::{block_on, read_spec, ServerOpts};
@@ -217,20 +217,32 @@ pub fn workers(args: WorkersArgs) -> anyhow::Result<()> {
             .duration_since(std::time::UNIX_EPOCH)
             .map_or(0, |d| d.as_millis() as i64);
         println!(
-            "{:<36}  {:<16}  {:<16}  {:>5}  {:>9}  {:<8}  LAST SEEN",
-            "ID", "NAME", "HOST", "CORES", "MEMORY", "VERSION"
+            "{:<36}  {:<16}  {:<16}  {:>5}  {:>9}  {:<8}  {:<12}  LABELS",
+            "ID", "NAME", "HOST", "CORES", "MEMORY", "VERSION", "LAST SEEN"
         );
         let dash = || "-".to_string();
         for w in workers {
+            let labels: Vec<String> = w
+                .labels
+                .iter()
+                .map(|(k, v)| {
+                    if v.is_empty() {
+                        k.clone()
+                    } else {
+                        format!("{k}={v}")
+                    }
+                })
+                .collect();
             println!(
-                "{:<36}  {:<16}  {:<16}  {:>5}  {:>9}  {:<8}  {:.0} s ago",
+                "{:<36}  {:<16}  {:<16}  {:>5}  {:>9}  {:<8}  {:<12}  {}",
                 w.id,
                 w.name,
                 w.host.unwrap_or_else(dash),
                 w.cores.map_or_else(dash, |c| c.to_string()),
                 w.memory_mib.map_or_else(dash, |m| format!("{m} MiB")),
                 w.version.unwrap_or_else(dash),
-                (now - w.last_seen_at).max(0) as f64 / 1000.0
+                format!("{:.0} s ago", (now - w.last_seen_at).max(0) as f64 / 1000.0),
+                labels.join(" ")
             );
         }
         Ok(())
@@ -243,7 +255,7 @@ fn print_chain(c: &ChainDetail) {
         c.chain.id, c.chain.name, c.chain.status
     );
     println!(
-        "{:<12}  {:<10}  {:>7}  {:>8}  {:>8}  ERROR",
+        "{:<12}  {:<10}  {:>7}  {:>8}  {:>8}  ERROR / WAITING",
         "STAGE", "STATUS", "ATTEMPT", "FAILURES", "SECONDS"
     );
     for s in &c.stages {
@@ -262,8 +274,20 @@ fn print_chain(c: &ChainDetail) {
             s.attempt,
             s.failures,
             secs,
-            s.last_error.as_deref().unwrap_or("")
+            s.last_error
+                .as_deref()
+                .or(s.waiting.as_deref())
+                .unwrap_or("")
         );
+    }
+    // N.B. after a blank line: scripts read the table up to it.
+    let placed: Vec<&Stage> = c.stages.iter().filter(|s| !s.requires.is_empty()).collect();
+    if !placed.is_empty() {
+        println!();
+        for s in placed {
+            let needs: Vec<String> = s.requires.iter().map(ToString::to_string).collect();
+            println!("{} needs a worker with {}", s.name, needs.join(", "));
+        }
     }
 }
 

@@ -32,6 +32,15 @@ pub struct WorkerArgs {
     /// Run one stage, then exit.
     #[arg(long)]
     once: bool,
+    /// A placement label this worker offers, KEY=VALUE or a bare KEY (repeatable): a spec's
+    /// `[placement]` can require it (`models.L = { label = "big" }`, `s1 = { rack = "b" }`).
+    /// Cores and memory are registered without labels.
+    #[arg(long = "label", value_name = "KEY[=VALUE]", value_parser = parse_label)]
+    labels: Vec<(String, String)>,
+}
+
+fn parse_label(arg: &str) -> Result<(String, String), String> {
+    icod_api::placement::parse_label(arg).map_err(|e| e.to_string())
 }
 
 fn host_name() -> String {
@@ -58,6 +67,7 @@ pub fn run(args: WorkerArgs) -> anyhow::Result<()> {
         data_root: args.data_root,
         once: args.once,
         poll_wait: Duration::from_secs(20),
+        labels: args.labels.into_iter().collect(),
     };
     let runtime = tokio::runtime::Runtime::new().context("starting the async runtime")?;
     runtime.block_on(async move {

@@ -122,6 +122,10 @@ struct StageView<'a> {
     failures: i64,
     max_attempts: i64,
     last_error: Option<&'a str>,
+    /// What its worker must have (`[placement]`), as text; empty: any worker.
+    requires: Vec<String>,
+    /// Why it waits for a worker that meets `requires`.
+    waiting: Option<&'a str>,
     cached: bool,
     progress: &'a StageProgress,
     /// Percent done, 0–100.
@@ -265,6 +269,8 @@ fn stage_views<'a>(
                 failures: s.failures,
                 max_attempts: s.max_attempts,
                 last_error: s.last_error.as_deref(),
+                requires: s.requires.iter().map(ToString::to_string).collect(),
+                waiting: s.waiting.as_deref(),
                 cached: s.cached_from.is_some(),
                 progress: p,
                 percent: if p.total > 0 {

@@ -4,9 +4,10 @@
 //! A chain's status follows its stages ([`refresh_chain`]) except for the two an operator sets:
 //! `paused` (no new leases; running stages go on) and `canceled` (terminal).
 
+use icod_api::placement::{waiting_reason, WorkerFacts};
 use icod_api::spec::ChainSpec;
 use icod_api::stage::StageConfig;
-use icod_api::status::ChainStatus;
+use icod_api::status::{ChainStatus, StageStatus};
 
 use super::cache::{settle, Scope};
 use super::chain_state::{chain_event, chain_status, refresh_chain, Changed, CHANGED};
@@ -18,7 +19,7 @@ pub use icod_api::views::{Chain, ChainDetail, ChainPage, Stage};
 /// The columns a [`Stage`] is read from (all but `depends_on`).
 pub(crate) const STAGE_COLUMNS: &str = "id, chain_id, name, position, kind, teacher, student, \
      config, status, attempt, failures, max_attempts, not_before, current_lease, last_error, \
-     started_at, finished_at, cache_key, cached_from";
+     started_at, finished_at, cache_key, cached_from, COALESCE(requires, '[]') AS requires";
 
 /// SQL: the chain row's spec carries the tag bound as `?{param}` (`icod submit --tag`).
 fn carries_tag(param: u8) -> String {
@@ -62,12 +63,23 @@ impl Store {
             let config = StageConfig::for_stage(spec, stage).map_err(StoreError::Corrupt)?;
             let config = serde_json::to_string(&config)
                 .map_err(|e| StoreError::Corrupt(format!("stage config: {e}")))?;
+            // What its worker must have: kept beside the config, never in it (nor in the cache
+            // key), as placement changes nothing the stage computes.
+            let models: Vec<&str> = std::iter::once(stage.teacher.as_str())
+                .chain(stage.student.as_deref())
+                .collect();
+            let needs = spec
+                .placement
+                .for_stage(stage.kind, &models)
+                .map_err(|e| StoreError::Corrupt(format!("placement of {}: {e}", stage.id)))?;
+            let requires = (!needs.is_empty())
+                .then(|| serde_json::to_string(&needs).expect("requirements serialize"));
             let (position, kind) = (position as i64, stage.kind.as_str());
             let max_attempts = i64::from(max_attempts);
             sqlx::query!(
                 "INSERT INTO stages (id, chain_id, name, position, kind, teacher, student, config,
-                                     status, max_attempts, created_at, backoff_ms)
-                 VALUES (?1, ?2, ?3, ?4, ?5, ?6, ?7, ?8, 'queued', ?9, ?10, ?11)",
+                                     status, max_attempts, created_at, backoff_ms, requires)
+                 VALUES (?1, ?2, ?3, ?4, ?5, ?6, ?7, ?8, 'queued', ?9, ?10, ?11, ?12)",
                 id,
                 chain_id,
                 stage.id,
@@ -78,7 +90,8 @@ impl Store {
                 config,
                 max_attempts,
                 now,
-                backoff_ms
+                backoff_ms,
+                requires
             )
             .execute(&mut *tx)
             .await?;
@@ -185,6 +198,8 @@ impl Store {
                 .map(|(_, n)| n.clone())
                 .collect();
         }
+        drop(conn);
+        self.explain_waiting(status, &mut stages).await?;
         Ok(ChainDetail {
             chain: Chain {
                 id,
@@ -196,6 +211,40 @@ impl Store {
             spec,
             stages,
         })
+    }
+
+    /// Sets [`Stage::waiting`] on the stages of a chain in `status` that could run now but
+    /// need what no registered worker has.
+    async fn explain_waiting(&self, status: ChainStatus, stages: &mut [Stage]) -> StoreResult<()> {
+        if !matches!(status, ChainStatus::Queued | ChainStatus::Running) {
+            return Ok(());
+        }
+        let succeeded = |name: &String| {
+            stages
+                .iter()
+                .any(|s| s.name == *name && s.status == StageStatus::Succeeded)
+        };
+        let blocked: Vec<usize> = (0..stages.len())
+            .filter(|&i| {
+                let s = &stages[i];
+                s.status == StageStatus::Queued
+                    && !s.requires.is_empty()
+                    && s.depends_on.iter().all(succeeded)
+            })
+            .collect();
+        if blocked.is_empty() {
+            return Ok(());
+        }
+        let workers: Vec<(String, WorkerFacts)> = self
+            .workers()
+            .await?
+            .into_iter()
+            .map(|w| (w.name.clone(), w.facts()))
+            .collect();
+        for i in blocked {
+            stages[i].waiting = waiting_reason(&stages[i].requires, &workers);
+        }
+        Ok(())
     }
 
     /// Cancels a chain: stages not yet finished become `canceled`. A worker running one is

@@ -9,6 +9,7 @@
 use std::time::Duration;
 
 pub use icod_api::lease::{Grant, HeartbeatReply, StageOutcome};
+use icod_api::placement::{unmet, Need, WorkerFacts};
 use icod_api::spec::StageKind;
 use icod_api::status::{LeaseStatus, StageStatus};
 use serde::{Deserialize, Serialize};
@@ -19,7 +20,7 @@ use super::chain_state::{refresh_chain, Changed, CHANGED};
 use super::checkpoints::{stage_inputs, Checkpoint, CHECKPOINT_COLUMNS};
 use super::fence::{fence, standing, Failure, Standing};
 use super::weights::stage_init;
-use super::workers::mark_seen;
+use super::workers::{mark_seen, worker_facts};
 use super::{ms, new_id, now_ms, Store, StoreError, StoreResult};
 use crate::events::EventBody;
 
@@ -134,6 +135,49 @@ async fn discard_redone(
     Ok(moved)
 }
 
+/// SQL: stage `s` of chain `c` may be granted at the time bound as `now`: queued, past its
+/// backoff, in a chain neither paused nor canceled, every stage it depends on succeeded, and no
+/// twin with its cache key running (see [`Store::grant`]).
+fn ready(now: &str) -> String {
+    format!(
+        "s.status = 'queued' AND s.not_before <= {now}
+         AND c.status IN ('queued', 'running')
+         AND NOT EXISTS (
+             SELECT 1 FROM stage_deps d JOIN stages p ON p.id = d.depends_on
+             WHERE d.stage_id = s.id AND p.status != 'succeeded')
+         AND NOT (c.cache AND s.cache_key IS NOT NULL AND EXISTS (
+             SELECT 1 FROM stages t
+             WHERE t.cache_key = s.cache_key AND t.status = 'running'))"
+    )
+}
+
+/// The first ready stage, in grant order, whose placement requirements `worker` meets; `None`
+/// when no ready stage with requirements is one it may run. Stages with requirements are few
+/// and kept in their own index (`stages_placed`), so this reads only them.
+async fn first_placed_stage(
+    conn: &mut SqliteConnection,
+    now: i64,
+    worker: &WorkerFacts,
+) -> StoreResult<Option<String>> {
+    let rows: Vec<(String, String)> = sqlx::query_as(&format!(
+        "SELECT s.id, s.requires FROM stages s JOIN chains c ON c.id = s.chain_id
+         WHERE s.requires IS NOT NULL AND {}
+         ORDER BY c.id, s.position",
+        ready("?1")
+    ))
+    .bind(now)
+    .fetch_all(conn)
+    .await?;
+    for (id, requires) in rows {
+        let needs: Vec<Need> = serde_json::from_str(&requires)
+            .map_err(|e| StoreError::Corrupt(format!("stage {id} requires: {e}")))?;
+        if unmet(&needs, worker).is_empty() {
+            return Ok(Some(id));
+        }
+    }
+    Ok(None)
+}
+
 impl Store {
     /// Grants the oldest ready stage to `worker_id`, or `None` when no stage is ready.
     ///
@@ -142,6 +186,9 @@ impl Store {
     /// `UPDATE … WHERE id = (SELECT …) AND status = 'queued' RETURNING` under the write lock,
     /// so two workers can never be granted the same stage; the partial unique index
     /// `one_active_lease_per_stage` backs that up in the schema.
+    ///
+    /// A stage with placement requirements (`[placement]`) goes only to a worker that meets
+    /// them: the one such stage this worker may run, if any, competes in the same order.
     ///
     /// A stage of a caching chain whose cache key equals that of a stage running now waits:
     /// when the twin succeeds, [`settle`] completes it from the cache instead of training it a
@@ -154,26 +201,25 @@ impl Store {
         let now = now_ms();
         let lease_id = new_id();
         let mut tx = self.write().await?;
-        let claimed = sqlx::query_as::<_, Claimed>(
+        // N.B. a worker never registered (impossible behind the API) has no facts: it meets
+        // only stages without requirements.
+        let facts = worker_facts(&mut tx, worker_id).await?.unwrap_or_default();
+        let placed = first_placed_stage(&mut tx, now, &facts).await?;
+        let claimed = sqlx::query_as::<_, Claimed>(&format!(
             "UPDATE stages
                  SET status = 'running', attempt = attempt + 1, current_lease = ?1,
                      started_at = COALESCE(started_at, ?2), last_error = NULL
                  WHERE status = 'queued' AND id = (
                      SELECT s.id FROM stages s JOIN chains c ON c.id = s.chain_id
-                     WHERE s.status = 'queued' AND s.not_before <= ?2
-                       AND c.status IN ('queued', 'running')
-                       AND NOT EXISTS (
-                           SELECT 1 FROM stage_deps d JOIN stages p ON p.id = d.depends_on
-                           WHERE d.stage_id = s.id AND p.status != 'succeeded')
-                       AND NOT (c.cache AND s.cache_key IS NOT NULL AND EXISTS (
-                           SELECT 1 FROM stages t
-                           WHERE t.cache_key = s.cache_key AND t.status = 'running'))
+                     WHERE {} AND (s.requires IS NULL OR s.id = ?3)
                      ORDER BY c.id, s.position
                      LIMIT 1)
                  RETURNING id, chain_id, attempt, name, kind, teacher, student, config",
-        )
+            ready("?2")
+        ))
         .bind(&lease_id)
         .bind(now)
+        .bind(placed)
         .fetch_optional(&mut *tx)
         .await?;
         let Some(Claimed {

@@ -1,11 +1,14 @@
 //! Registered workers: registration (each worker gets its own key), lookup by key, the list.
 
+use std::collections::BTreeMap;
+
 use serde::Deserialize;
 use sqlx::SqliteConnection;
 
 use super::tokens::{generate_key, hash_secret};
 use super::{new_id, now_ms, Store, StoreError, StoreResult};
 
+pub use icod_api::placement::WorkerFacts;
 pub use icod_api::views::{Registered, Worker};
 
 /// What a worker says about itself when it registers; everything but the name is optional.
@@ -27,7 +30,14 @@ pub struct WorkerInfo {
     #[serde(default)]
     #[schema(min_length = 1, max_length = 128, pattern = r"\S")]
     pub version: Option<String>,
+    /// Free-form labels for placement (`icod worker --label`): key → value, `""` for a bare
+    /// label. At most 64.
+    #[serde(default)]
+    pub labels: BTreeMap<String, String>,
 }
+
+/// At most this many labels per worker.
+const MAX_LABELS: usize = 64;
 
 /// Records that worker `id` was heard from at `now` (a grant, a heartbeat).
 pub(crate) async fn mark_seen(conn: &mut SqliteConnection, id: &str, now: i64) -> StoreResult<()> {
@@ -39,6 +49,24 @@ pub(crate) async fn mark_seen(conn: &mut SqliteConnection, id: &str, now: i64) -
     .execute(conn)
     .await?;
     Ok(())
+}
+
+/// The columns a [`Worker`] is read from.
+const WORKER_COLUMNS: &str =
+    "id, name, host, cores, memory_mib, version, labels, registered_at, last_seen_at";
+
+/// What worker `id` registered that placement compares with; `None` for no such worker.
+pub(crate) async fn worker_facts(
+    conn: &mut SqliteConnection,
+    id: &str,
+) -> StoreResult<Option<WorkerFacts>> {
+    let worker = sqlx::query_as::<_, Worker>(&format!(
+        "SELECT {WORKER_COLUMNS} FROM workers WHERE id = ?1"
+    ))
+    .bind(id)
+    .fetch_optional(conn)
+    .await?;
+    Ok(worker.map(|w| w.facts()))
 }
 
 impl Store {
@@ -89,6 +117,19 @@ impl Store {
                 });
             }
         }
+        if info.labels.len() > MAX_LABELS {
+            return Err(StoreError::Invalid {
+                field: "labels".into(),
+                message: format!("at most {MAX_LABELS} labels, got {}", info.labels.len()),
+            });
+        }
+        for (key, value) in &info.labels {
+            icod_api::placement::check_label(key, value).map_err(|e| StoreError::Invalid {
+                field: format!("labels.{}", e.key),
+                message: e.message,
+            })?;
+        }
+        let labels = serde_json::to_string(&info.labels).expect("strings serialize");
         let now = now_ms();
         let worker = Worker {
             id: new_id(),
@@ -97,6 +138,7 @@ impl Store {
             cores: info.cores.map(i64::from),
             memory_mib: info.memory_mib.map(|m| m as i64),
             version,
+            labels: info.labels.clone(),
             registered_at: now,
             last_seen_at: now,
         };
@@ -104,8 +146,8 @@ impl Store {
         let key_hash = hash_secret(&key);
         sqlx::query!(
             "INSERT INTO workers (id, name, token_id, registered_at, last_seen_at, host, cores,
-                                  memory_mib, version, key_hash)
-             VALUES (?1, ?2, ?3, ?4, ?4, ?5, ?6, ?7, ?8, ?9)",
+                                  memory_mib, version, key_hash, labels)
+             VALUES (?1, ?2, ?3, ?4, ?4, ?5, ?6, ?7, ?8, ?9, ?10)",
             worker.id,
             worker.name,
             token_id,
@@ -114,7 +156,8 @@ impl Store {
             worker.cores,
             worker.memory_mib,
             worker.version,
-            key_hash
+            key_hash,
+            labels
         )
         .execute(&self.pool)
         .await?;
@@ -123,10 +166,9 @@ impl Store {
 
     /// Every registered worker, most recently seen first.
     pub async fn workers(&self) -> StoreResult<Vec<Worker>> {
-        Ok(sqlx::query_as::<_, Worker>(
-            "SELECT id, name, host, cores, memory_mib, version, registered_at, last_seen_at
-             FROM workers ORDER BY last_seen_at DESC, id",
-        )
+        Ok(sqlx::query_as::<_, Worker>(&format!(
+            "SELECT {WORKER_COLUMNS} FROM workers ORDER BY last_seen_at DESC, id"
+        ))
         .fetch_all(&self.pool)
         .await?)
     }

@@ -13,5 +13,6 @@ mod leasing;
 mod metrics;
 mod observability;
 mod openapi;
+mod placement;
 mod restart;
 mod weights;
