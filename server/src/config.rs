@@ -34,6 +34,9 @@ pub struct Config {
     /// Reading (the dashboard and the API's GETs) needs no token. Only on a loopback address:
     /// [`crate::startup::Application::build`] refuses it elsewhere.
     pub open_dashboard: bool,
+    /// `s3://bucket/prefix`: checkpoint blobs in that bucket (`crate::blobs::object`);
+    /// `None` = `DATA_DIR/blobs`.
+    pub blobs: Option<String>,
 }
 
 impl Default for Config {
@@ -52,6 +55,7 @@ impl Default for Config {
             max_checkpoint_bytes: 8 << 30,
             admin_token: None,
             open_dashboard: false,
+            blobs: None,
         }
     }
 }

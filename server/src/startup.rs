@@ -30,6 +30,8 @@ pub enum StartError {
     Serve(std::io::Error),
     #[error("--open-dashboard lets anyone read without a token, so it is for loopback addresses only, not {0}")]
     OpenDashboardNotLoopback(SocketAddr),
+    #[error("--blobs: {0}")]
+    Blobs(#[from] crate::blobs::object::ObjectStoreError),
     #[error(transparent)]
     Store(#[from] StoreError),
 }
@@ -52,7 +54,11 @@ impl Application {
             source,
         };
         std::fs::create_dir_all(&config.data_dir).map_err(data_err)?;
-        let blobs = Blobs::open(&config.data_dir).map_err(data_err)?;
+        let blobs = match &config.blobs {
+            None => Blobs::open(&config.data_dir).map_err(data_err)?,
+            Some(url) => Blobs::open_object_store(url).await?,
+        };
+        tracing::info!(blobs = %blobs.location(), "blob store open");
         let store = Store::open(&config.database_url()).await?;
         let bootstrap_token = store.bootstrap_admin(config.admin_token.as_deref()).await?;
         let graced = store.grant_grace(config.lease_duration).await?;
@@ -86,6 +92,19 @@ impl Application {
         self.listener
             .local_addr()
             .expect("a bound TCP listener has an address")
+    }
+
+    pub fn data_dir(&self) -> &std::path::Path {
+        &self.state.config.data_dir
+    }
+
+    /// Where checkpoint blobs live when not under the data directory (`--blobs`).
+    pub fn blobs_location(&self) -> Option<String> {
+        self.state
+            .config
+            .blobs
+            .is_some()
+            .then(|| self.state.blobs.location())
     }
 
     /// The admin secret created at this start, when the database had no token at all; shown

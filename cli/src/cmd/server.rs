@@ -66,6 +66,18 @@ pub struct ServerArgs {
     /// only; acting (cancel, retry) still needs an admin token, given at the login form.
     #[arg(long)]
     open_dashboard: bool,
+    /// Keep checkpoint blobs in an S3-compatible bucket, s3://BUCKET/PREFIX, instead of
+    /// DATA_DIR/blobs. Endpoint and credentials from the environment: AWS_ENDPOINT_URL,
+    /// AWS_ACCESS_KEY_ID, AWS_SECRET_ACCESS_KEY, AWS_REGION.
+    #[arg(long, env = "ICOD_BLOBS", value_parser = blobs_url)]
+    blobs: Option<String>,
+}
+
+/// `--blobs`: refused at parse time (exit 2) unless it names a bucket.
+fn blobs_url(url: &str) -> Result<String, String> {
+    icod_server::blobs::object::parse_url(url)
+        .map(|_| url.to_string())
+        .map_err(|e| e.to_string())
 }
 
 pub fn run_server(args: ServerArgs) -> anyhow::Result<()> {
@@ -82,21 +94,24 @@ pub fn run_server(args: ServerArgs) -> anyhow::Result<()> {
         max_checkpoint_bytes: args.max_checkpoint_mib.saturating_mul(1 << 20),
         admin_token: args.admin_token.clone(),
         open_dashboard: args.open_dashboard,
+        blobs: args.blobs.clone(),
         ..args.store.config()
     };
     let runtime = tokio::runtime::Runtime::new().context("starting the async runtime")?;
     runtime.block_on(async move {
-        let data_dir = config.data_dir.clone();
         let open = config.open_dashboard;
         let app = Application::build(config).await?;
+        let data = match app.blobs_location() {
+            Some(blobs) => format!("{}, blobs in {blobs}", app.data_dir().display()),
+            None => app.data_dir().display().to_string(),
+        };
         if let Some(token) = app.bootstrap_token() {
             eprintln!("first start: created an admin token; it is shown only this once:");
             println!("{token}");
         }
         eprintln!(
-            "icod server listening on http://{} (data in {}); dashboard at http://{}/{}",
+            "icod server listening on http://{} (data in {data}); dashboard at http://{}/{}",
             app.local_addr(),
-            data_dir.display(),
             app.local_addr(),
             if open {
                 " (open: no token needed to read)"

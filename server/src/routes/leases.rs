@@ -261,7 +261,7 @@ async fn checkpoint(
     let blobs = state.blobs.clone();
     let checkpoint = state
         .store
-        .record_checkpoint(new, || blobs.publish(&mut received))
+        .record_checkpoint(new, blobs.publish(&mut received))
         .await
         .map_err(|e| match e {
             RecordError::Store(e) => ApiError::Store(e),

@@ -70,7 +70,7 @@ async fn upload(
     let (sha256, size) = (received.sha256.clone(), received.size);
     let weights = state
         .store
-        .record_weights(&q.name, &sha256, size, || blobs.publish(&mut received))
+        .record_weights(&q.name, &sha256, size, blobs.publish(&mut received))
         .await
         .map_err(|e| match e {
             RecordError::Store(e) => ApiError::Store(e),

@@ -95,13 +95,18 @@ impl Store {
     }
 
     /// Writes the checkpoint's row if the lease is still current. `publish` (which moves the
-    /// verified blob into place) runs inside the transaction, before the commit, so a committed
-    /// row always has its blob; a blob without a row is harmless (content-addressed).
+    /// verified blob to its content address) runs first, so a committed row always has its
+    /// blob. It runs before the transaction, not inside it: in an object store it is a copy
+    /// that may take seconds, and the write lock would hold every other writer that long. The
+    /// route checked the lease before reading the body (`check_upload`); a lease that goes
+    /// stale in between leaves a blob without a row, which is harmless (content-addressed:
+    /// the next identical upload reuses it).
     pub async fn record_checkpoint(
         &self,
         new: NewCheckpoint<'_>,
-        publish: impl FnOnce() -> std::io::Result<()>,
+        publish: impl std::future::Future<Output = std::io::Result<()>>,
     ) -> Result<Checkpoint, RecordError> {
+        publish.await.map_err(RecordError::Publish)?;
         let now = now_ms();
         let mut tx = self.write().await?;
         let lease = fence(&mut tx, new.lease_id, new.worker_id, now).await?;
@@ -113,7 +118,6 @@ impl Store {
             iteration: new.iteration,
         };
         let checkpoint = lease.record_checkpoint(&mut tx, row, now).await?;
-        publish().map_err(RecordError::Publish)?;
         tx.commit().await.map_err(StoreError::from)?;
         Ok(checkpoint)
     }

@@ -75,13 +75,14 @@ pub(crate) async fn stage_init(
 }
 
 impl Store {
-    /// Records weights whose blob `publish` puts in place; the row is written only if it did.
+    /// Records weights whose blob `publish` puts in place; the row is written only if it did
+    /// (see [`Store::record_checkpoint`] for why it runs before the transaction).
     pub async fn record_weights(
         &self,
         name: &str,
         sha256: &str,
         size: u64,
-        publish: impl FnOnce() -> std::io::Result<()>,
+        publish: impl std::future::Future<Output = std::io::Result<()>>,
     ) -> Result<Weights, super::checkpoints::RecordError> {
         let id = new_id();
         let now = now_ms();
@@ -89,6 +90,9 @@ impl Store {
             field: "body".into(),
             message: "larger than a database integer".into(),
         })?;
+        publish
+            .await
+            .map_err(super::checkpoints::RecordError::Publish)?;
         let mut tx = self.write().await?;
         sqlx::query!(
             "INSERT INTO weights (id, name, sha256, size, created_at) VALUES (?1, ?2, ?3, ?4, ?5)",
@@ -101,7 +105,6 @@ impl Store {
         .execute(&mut *tx)
         .await
         .map_err(StoreError::from)?;
-        publish().map_err(super::checkpoints::RecordError::Publish)?;
         tx.commit().await.map_err(StoreError::from)?;
         Ok(Weights {
             id,
