@@ -95,7 +95,8 @@ fn timed(
         .map(|part| StepInputs::new(&agent, part.len()))
         .collect::<candle::Result<_>>()?;
     let vars: Vec<candle::Var> = varmap.all_vars();
-    let mut optimizer = AdamW::new(named_vars(&varmap), optimizer_config())?;
+    let mut optimizer =
+        AdamW::new(named_vars(&varmap), optimizer_config())?.with_threads(parts.len());
     let mut rng = ChaCha8Rng::seed_from_u64(0);
     let mut iteration = || -> anyhow::Result<()> {
         let seeds = shard_seeds(&mut rng, parts.len());

@@ -13,6 +13,7 @@
 use std::cell::RefCell;
 use std::collections::HashMap;
 
+use super::shards::{map_balanced, PARALLEL_ELEMENTS};
 use candle::{backprop::GradStore, CpuStorage, InplaceOp2, Layout, Result, Tensor, Var};
 pub use icod_api::spec::LrSchedule;
 
@@ -83,6 +84,8 @@ pub struct AdamW {
     cfg: AdamWConfig,
     slots: Vec<Slot>,
     step: usize,
+    /// Threads a step may spread its variables over ([`AdamW::with_threads`]).
+    threads: usize,
 }
 
 /// What one [`AdamW::step`] did, for logging.
@@ -115,7 +118,16 @@ impl AdamW {
             cfg,
             slots,
             step: 0,
+            threads: 1,
         })
+    }
+
+    /// Lets a step update its variables on up to `threads` threads when the model is large
+    /// (`shards::PARALLEL_ELEMENTS`): each variable is updated alone and the gradient norm is
+    /// summed in variable order, so the result is the same on any number of threads.
+    pub fn with_threads(mut self, threads: usize) -> Self {
+        self.threads = threads.max(1);
+        self
     }
 
     pub fn config(&self) -> &AdamWConfig {
@@ -159,40 +171,51 @@ impl AdamW {
     /// One step from gradients already computed. Variables without a gradient keep their
     /// moments and values (their decay is skipped too, as a frozen variable should be).
     pub fn step_with(&mut self, grads: &GradStore) -> Result<StepInfo> {
-        let mut present = Vec::with_capacity(self.slots.len());
-        let mut sq = 0f64;
-        for (i, s) in self.slots.iter().enumerate() {
+        let elements: usize = self.slots.iter().map(|s| s.m.len()).sum();
+        let threads = if elements >= PARALLEL_ELEMENTS {
+            self.threads
+        } else {
+            1
+        };
+        let lr = self.current_lr();
+        self.step += 1;
+        let t = self.step as i32;
+        let mut present: Vec<(&mut Slot, Tensor)> = Vec::with_capacity(self.slots.len());
+        for s in self.slots.iter_mut() {
             if let Some(g) = grads.get(s.var.as_tensor()) {
                 let g = g.contiguous()?;
-                sq += sum_of_squares(&g)?;
-                present.push((i, g));
+                present.push((s, g));
             }
+        }
+        let elems = |(s, _): &(&mut Slot, Tensor)| s.m.len();
+        let squares = map_balanced(&mut present, threads, elems, |(_, g)| sum_of_squares(g));
+        // N.B. summed in variable order whatever the threads: the same norm, bit for bit.
+        let mut sq = 0f64;
+        for s in squares {
+            sq += s?;
         }
         let grad_norm = sq.sqrt();
         let scale = match self.cfg.max_grad_norm {
             Some(max) if grad_norm > max => max / (grad_norm + 1e-6),
             _ => 1.0,
         };
-        let lr = self.current_lr();
-        self.step += 1;
-        let t = self.step as i32;
         let (b1, b2) = (self.cfg.beta1, self.cfg.beta2);
-        let decay = self.cfg.weight_decay;
-        for (i, g) in present {
-            let s = &mut self.slots[i];
+        let (decay, eps) = (self.cfg.weight_decay, self.cfg.eps);
+        let updated = map_balanced(&mut present, threads, elems, |(s, g)| {
             let update = AdamWUpdate {
                 scale,
                 beta1: b1,
                 beta2: b2,
                 bias1: 1.0 - b1.powi(t),
                 bias2: 1.0 - b2.powi(t),
-                eps: self.cfg.eps,
+                eps,
                 lr,
                 decay: if s.decay { decay } else { 0.0 },
                 moments: RefCell::new((&mut s.m, &mut s.v)),
             };
-            s.var.as_tensor().inplace_op2(&g, &update)?;
-        }
+            s.var.as_tensor().inplace_op2(g, &update)
+        });
+        updated.into_iter().collect::<Result<Vec<()>>>()?;
         Ok(StepInfo { grad_norm, lr })
     }
 
@@ -584,5 +607,41 @@ mod tests {
                 .unwrap()
         };
         assert_ne!(run(None), fresh_restart);
+    }
+
+    /// A model above `PARALLEL_ELEMENTS` steps on two threads exactly as on one: the same
+    /// gradient norm and the same values, bit for bit.
+    #[test]
+    fn a_large_step_on_two_threads_is_the_step_on_one() {
+        let dev = candle::Device::Cpu;
+        let run = |threads: usize| {
+            let vars: Vec<(String, Var)> = (0..5)
+                .map(|i| {
+                    let n = [1 << 21, 3, 1 << 20, 1 << 21, 7][i];
+                    let init = Tensor::arange(0f32, n as f32, &dev).unwrap() * 1e-6;
+                    (format!("v{i}"), Var::from_tensor(&init.unwrap()).unwrap())
+                })
+                .collect();
+            let loss = vars
+                .iter()
+                .map(|(_, v)| v.as_tensor().sqr().unwrap().sum_all().unwrap())
+                .reduce(|a, b| (a + b).unwrap())
+                .unwrap();
+            let grads = loss.backward().unwrap();
+            let mut opt = AdamW::new(vars.clone(), AdamWConfig::default())
+                .unwrap()
+                .with_threads(threads);
+            let info = opt.step_with(&grads).unwrap();
+            let values: Vec<Vec<f32>> = vars
+                .iter()
+                .map(|(_, v)| v.as_tensor().to_vec1().unwrap())
+                .collect();
+            (info.grad_norm, values)
+        };
+        let (norm1, values1) = run(1);
+        let (norm2, values2) = run(2);
+        assert!(norm1 > 0.0);
+        assert_eq!(norm1.to_bits(), norm2.to_bits());
+        assert!(values1 == values2, "the updates differ");
     }
 }

@@ -8,7 +8,7 @@
 //! seeded from the run's RNG in shard order, and gradients are summed in shard order.
 
 use candle::backprop::GradStore;
-use candle::{Result, Var};
+use candle::{Result, Tensor, Var};
 use rand::Rng;
 use rand_chacha::ChaCha8Rng;
 
@@ -25,6 +25,70 @@ pub fn split<T>(items: &[T], k: usize) -> Vec<&[T]> {
         start += len;
     }
     out
+}
+
+/// Boundaries that cut items of `sizes` into at most `k` contiguous runs of about equal total
+/// size (each run non-empty): `[0, b1, …, len]`.
+pub fn balanced_bounds(sizes: &[usize], k: usize) -> Vec<usize> {
+    let total: usize = sizes.iter().sum();
+    let k = k.clamp(1, sizes.len().max(1));
+    let mut bounds = vec![0];
+    let mut acc = 0usize;
+    for i in 0..sizes.len().saturating_sub(1) {
+        acc += sizes[i];
+        if bounds.len() == k {
+            break;
+        }
+        // Cut after item i once the run reaches its share, or when taking the next item
+        // would overshoot the share by more than stopping here falls short of it.
+        let share = (total * bounds.len()) as i128;
+        let here = (acc * k) as i128 - share;
+        let next = ((acc + sizes[i + 1]) * k) as i128 - share;
+        if here >= 0 || here.abs() <= next.abs() {
+            bounds.push(i + 1);
+        }
+    }
+    bounds.push(sizes.len());
+    bounds.dedup();
+    bounds
+}
+
+/// Element counts from which spreading per-variable work over threads pays: below it, thread
+/// start-up costs more than the work (the tiny presets stay on one thread).
+pub const PARALLEL_ELEMENTS: usize = 1 << 22;
+
+/// Runs `f` on every item of `items`, the items cut into `threads` contiguous runs of about
+/// equal `size` each on its own thread (inline for one), results in item order. `f` sees each
+/// item alone, so the results do not depend on `threads`.
+pub fn map_balanced<T: Send, R: Send>(
+    items: &mut [T],
+    threads: usize,
+    size: impl Fn(&T) -> usize,
+    f: impl Fn(&mut T) -> R + Sync,
+) -> Vec<R> {
+    let sizes: Vec<usize> = items.iter().map(&size).collect();
+    let bounds = balanced_bounds(&sizes, threads);
+    if bounds.len() <= 2 {
+        return items.iter_mut().map(&f).collect();
+    }
+    let mut runs = Vec::with_capacity(bounds.len() - 1);
+    let mut rest = items;
+    for w in bounds.windows(2) {
+        let (run, tail) = rest.split_at_mut(w[1] - w[0]);
+        runs.push(run);
+        rest = tail;
+    }
+    std::thread::scope(|s| {
+        let f = &f;
+        let handles: Vec<_> = runs
+            .into_iter()
+            .map(|run| s.spawn(move || run.iter_mut().map(f).collect::<Vec<R>>()))
+            .collect();
+        handles
+            .into_iter()
+            .flat_map(|h| h.join().unwrap_or_else(|p| std::panic::resume_unwind(p)))
+            .collect()
+    })
 }
 
 /// One seed per shard, drawn from the run's RNG in shard order.
@@ -52,20 +116,44 @@ pub fn parallel_map<T: Sync, R: Send>(items: &[T], f: impl Fn(usize, &T) -> R + 
     })
 }
 
-/// The sum of the shards' gradients for `vars`, in shard order.
+/// The sum of the shards' gradients for `vars`, in shard order. Each variable's sum is its
+/// own, so large models sum on as many threads as there are shards, with the same result.
 pub fn sum_grads(mut stores: Vec<GradStore>, vars: &[Var]) -> Result<GradStore> {
     let Some(mut total) = (!stores.is_empty()).then(|| stores.remove(0)) else {
         candle::bail!("no gradients to sum");
     };
-    for store in &stores {
-        for var in vars {
-            let Some(g) = store.get(var.as_tensor()) else {
-                continue;
-            };
-            let sum = match total.get(var.as_tensor()) {
-                Some(t) => (t + g)?,
-                None => g.clone(),
-            };
+    if stores.is_empty() {
+        return Ok(total);
+    }
+    let elements: usize = vars.iter().map(|v| v.elem_count()).sum();
+    let threads = if elements >= PARALLEL_ELEMENTS {
+        stores.len() + 1
+    } else {
+        1
+    };
+    let mut work: Vec<(&Var, Option<Tensor>)> = vars
+        .iter()
+        .map(|v| (v, total.get(v.as_tensor()).cloned()))
+        .collect();
+    let sums = map_balanced(
+        &mut work,
+        threads,
+        |(v, _)| v.elem_count(),
+        |(var, first)| -> Result<Option<Tensor>> {
+            let mut acc = first.take();
+            for store in &stores {
+                if let Some(g) = store.get(var.as_tensor()) {
+                    acc = Some(match acc {
+                        Some(t) => (t + g)?,
+                        None => g.clone(),
+                    });
+                }
+            }
+            Ok(acc)
+        },
+    );
+    for (var, sum) in vars.iter().zip(sums) {
+        if let Some(sum) = sum? {
             total.insert(var.as_tensor(), sum);
         }
     }
@@ -76,6 +164,29 @@ pub fn sum_grads(mut stores: Vec<GradStore>, vars: &[Var]) -> Result<GradStore> 
 mod tests {
     use super::*;
     use candle::{Device, Tensor};
+
+    #[test]
+    fn balanced_bounds_cut_by_size_and_map_balanced_keeps_order() {
+        assert_eq!(balanced_bounds(&[5, 5, 5, 5], 2), vec![0, 2, 4]);
+        assert_eq!(balanced_bounds(&[100, 1, 1, 1], 2), vec![0, 1, 4]);
+        assert_eq!(balanced_bounds(&[1, 1, 1, 100], 2), vec![0, 3, 4]);
+        assert_eq!(balanced_bounds(&[3], 4), vec![0, 1]);
+        assert_eq!(balanced_bounds(&[], 2), vec![0]);
+        for threads in 1..5 {
+            let mut xs: Vec<usize> = (0..9).collect();
+            let got = map_balanced(
+                &mut xs,
+                threads,
+                |&x| x + 1,
+                |x| {
+                    *x *= 10;
+                    *x + 1
+                },
+            );
+            assert_eq!(got, (0..9).map(|x| x * 10 + 1).collect::<Vec<_>>());
+            assert_eq!(xs, (0..9).map(|x| x * 10).collect::<Vec<_>>());
+        }
+    }
 
     #[test]
     fn split_keeps_order_and_balances() {

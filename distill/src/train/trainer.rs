@@ -211,7 +211,9 @@ impl Learner {
         if let Some(aux) = &init.aux {
             optimized.extend(named_vars(aux));
         }
-        let optimizer = AdamW::new(optimized, AdamWConfig::from_stage(settings))?;
+        // N.B. the shards' threads are idle during the step: the update may use them.
+        let optimizer =
+            AdamW::new(optimized, AdamWConfig::from_stage(settings))?.with_threads(settings.shards);
         let metric = settings.select_by;
         let best = match &init.before {
             Some(before) => Best::entering(before, metric),
