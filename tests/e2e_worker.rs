@@ -174,21 +174,7 @@ fn two_workers_run_all_seven_stages_and_the_fetched_student_scores_as_reported()
 
     // The fetched S, evaluated here on the same split, scores what the report says.
     let student = tmp.path().join("S.safetensors");
-    ok(
-        run(&[
-            "fetch",
-            &id,
-            "--model",
-            "S",
-            "-o",
-            student.to_str().unwrap(),
-            "--server",
-            &url,
-            "--token",
-            ADMIN,
-        ]),
-        "icod fetch",
-    );
+    fetch(&url, ADMIN, &id, "S", &student);
     let eval = ok(
         icod()
             .args(["eval", "checkpoint", "--split", "val_unseen", "--json"])

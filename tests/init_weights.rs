@@ -158,21 +158,7 @@ fn a_chain_from_an_earlier_chains_teacher_skips_s1_and_distils_from_the_same_tea
     // The same teacher as a local file (here exported under DUET's names): `icod submit`
     // uploads it and submits its id.
     let file = tmp.path().join("teacher.safetensors");
-    ok(
-        run(&[
-            "fetch",
-            &earlier,
-            "--model",
-            "L",
-            "-o",
-            file.to_str().unwrap(),
-            "--server",
-            &url,
-            "--token",
-            ADMIN,
-        ]),
-        "icod fetch",
-    );
+    fetch(&url, ADMIN, &earlier, "L", &file);
     // `icod export` writes it under DUET's names, which read back as the same model.
     let exported = tmp.path().join("teacher-duet.safetensors");
     let out = run(&[

@@ -139,21 +139,7 @@ fn a_chain_runs_with_its_blobs_in_the_bucket_and_a_cut_off_upload_publishes_noth
 
     // `icod fetch` downloads the student through the server, verified by its hash.
     let out = tmp.path().join("S.safetensors");
-    ok(
-        run(&[
-            "fetch",
-            &id,
-            "--model",
-            "S",
-            "-o",
-            out.to_str().unwrap(),
-            "--server",
-            &url,
-            "--token",
-            ADMIN,
-        ]),
-        "icod fetch",
-    );
+    fetch(&url, ADMIN, &id, "S", &out);
     use sha2::Digest;
     let fetched = hex::encode(sha2::Sha256::digest(std::fs::read(&out).unwrap()));
     assert!(

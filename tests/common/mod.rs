@@ -185,6 +185,25 @@ pub fn submit(spec: &Path, url: &str, token: &str) -> String {
     id
 }
 
+/// `icod fetch ID --model MODEL -o OUT`: the chain's best checkpoint of that model.
+pub fn fetch(url: &str, token: &str, id: &str, model: &str, out: &Path) {
+    ok(
+        run(&[
+            "fetch",
+            id,
+            "--model",
+            model,
+            "-o",
+            out.to_str().unwrap(),
+            "--server",
+            url,
+            "--token",
+            token,
+        ]),
+        "icod fetch",
+    );
+}
+
 /// `icod chain ID` as (stage, status) rows.
 pub fn stage_table(url: &str, token: &str, id: &str) -> Vec<(String, String)> {
     stage_table_of(&ok(
