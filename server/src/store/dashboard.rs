@@ -15,7 +15,7 @@ use icod_api::status::StageStatus;
 use serde::Serialize;
 
 use super::chains::{ChainDetail, Stage};
-use super::{now_ms, Store, StoreResult};
+use super::{now_ms, Store, StoreError, StoreResult};
 
 /// How far back the iteration rate looks.
 const RATE_WINDOW_MS: i64 = 60_000;
@@ -65,6 +65,8 @@ pub struct WorkerRow {
     pub host: Option<String>,
     pub cores: Option<i64>,
     pub version: Option<String>,
+    /// Its placement labels as `key=value` (a bare `key` alone), in key order.
+    pub labels: Vec<String>,
     pub last_seen_at: i64,
     /// `busy` (holds a lease), `idle` (seen within a lease period) or `offline`.
     pub status: &'static str,
@@ -262,10 +264,11 @@ impl Store {
             Option<String>,
             Option<String>,
             Option<String>,
+            String,
         );
         let rows: Vec<Row> = sqlx::query_as(
             "SELECT w.id, w.name, w.host, w.cores, w.version, w.last_seen_at,
-                    l.id, c.id, c.name, s.name
+                    l.id, c.id, c.name, s.name, w.labels
              FROM workers w
              LEFT JOIN leases l ON l.worker_id = w.id AND l.status = 'active'
              LEFT JOIN stages s ON s.id = l.stage_id
@@ -275,9 +278,26 @@ impl Store {
         .fetch_all(&self.pool)
         .await?;
         let mut out = Vec::with_capacity(rows.len());
-        for (id, name, host, cores, version, last_seen_at, lease, chain_id, chain_name, stage) in
-            rows
+        for (
+            id,
+            name,
+            host,
+            cores,
+            version,
+            last_seen_at,
+            lease,
+            chain_id,
+            chain_name,
+            stage,
+            labels,
+        ) in rows
         {
+            let labels: std::collections::BTreeMap<String, String> = serde_json::from_str(&labels)
+                .map_err(|e| StoreError::Corrupt(format!("worker {id} labels: {e}")))?;
+            let labels = labels
+                .into_iter()
+                .map(|(k, v)| if v.is_empty() { k } else { format!("{k}={v}") })
+                .collect();
             let rate = match &lease {
                 Some(lease) => self.lease_rate(lease, now).await?,
                 None => None,
@@ -295,6 +315,7 @@ impl Store {
                 host,
                 cores,
                 version,
+                labels,
                 last_seen_at,
                 status,
                 chain_id,

@@ -100,6 +100,17 @@ async fn a_stage_needing_a_label_no_worker_has_waits_with_its_reason_until_one_j
         .find(|w| w["name"] == "big")
         .unwrap();
     assert_eq!(listed["labels"], json!({ "big": "", "rack": "b" }));
+    let page = app
+        .client
+        .get(app.url("/workers"))
+        .header("cookie", format!("icod_token={ADMIN}"))
+        .send()
+        .await
+        .unwrap()
+        .text()
+        .await
+        .unwrap();
+    assert!(page.contains("<td>big rack=b</td>"), "{page}");
 }
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
