@@ -128,6 +128,21 @@ fn valid_label_value(s: &str) -> bool {
     s.len() <= 128 && s.trim() == s && !s.chars().any(char::is_control)
 }
 
+/// Labels as people write them (`icod worker --label`): `key=value`, a bare label as `key`, in
+/// key order.
+pub fn label_texts(labels: &BTreeMap<String, String>) -> Vec<String> {
+    labels
+        .iter()
+        .map(|(k, v)| {
+            if v.is_empty() {
+                k.clone()
+            } else {
+                format!("{k}={v}")
+            }
+        })
+        .collect()
+}
+
 /// Parses one `--label` argument: `key=value` or a bare `key`.
 pub fn parse_label(arg: &str) -> Result<(String, String), PlacementError> {
     let (key, value) = arg.split_once('=').unwrap_or((arg, ""));
@@ -485,6 +500,12 @@ mod tests {
         assert!(parse_label("has space=1").is_err());
         assert_eq!(parse_label("big").unwrap(), ("big".into(), "".into()));
         assert_eq!(parse_label("rack=b").unwrap(), ("rack".into(), "b".into()));
+        let labels = ["rack=b", "big"].map(|l| parse_label(l).unwrap()).into();
+        assert_eq!(
+            label_texts(&labels),
+            ["big", "rack=b"],
+            "what was parsed, in key order"
+        );
     }
 
     #[test]

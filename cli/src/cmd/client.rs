@@ -222,17 +222,7 @@ pub fn workers(args: WorkersArgs) -> anyhow::Result<()> {
         );
         let dash = || "-".to_string();
         for w in workers {
-            let labels: Vec<String> = w
-                .labels
-                .iter()
-                .map(|(k, v)| {
-                    if v.is_empty() {
-                        k.clone()
-                    } else {
-                        format!("{k}={v}")
-                    }
-                })
-                .collect();
+            let labels = icod_api::placement::label_texts(&w.labels);
             println!(
                 "{:<36}  {:<16}  {:<16}  {:>5}  {:>9}  {:<8}  {:<12}  {}",
                 w.id,

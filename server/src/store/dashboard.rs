@@ -294,10 +294,7 @@ impl Store {
         {
             let labels: std::collections::BTreeMap<String, String> = serde_json::from_str(&labels)
                 .map_err(|e| StoreError::Corrupt(format!("worker {id} labels: {e}")))?;
-            let labels = labels
-                .into_iter()
-                .map(|(k, v)| if v.is_empty() { k } else { format!("{k}={v}") })
-                .collect();
+            let labels = icod_api::placement::label_texts(&labels);
             let rate = match &lease {
                 Some(lease) => self.lease_rate(lease, now).await?,
                 None => None,

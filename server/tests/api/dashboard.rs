@@ -22,15 +22,6 @@ fn validation(prefix: &str, split: &str, it: i64, sr: f64, spl: f64) -> Vec<Valu
     .collect()
 }
 
-async fn html(app: &TestApp, path: &str, cookie: Option<&str>) -> (StatusCode, String) {
-    let mut req = app.client.get(app.url(path));
-    if let Some(c) = cookie {
-        req = req.header("cookie", format!("icod_token={c}"));
-    }
-    let r = req.send().await.unwrap();
-    (r.status(), r.text().await.unwrap())
-}
-
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn the_report_scores_the_best_checkpoint_at_its_iteration_and_shows_the_workers_costs() {
     let app = spawn_app().await;

@@ -393,6 +393,16 @@ impl TestApp {
     }
 }
 
+/// A dashboard page as the browser gets it, with `cookie` as the session's token.
+pub async fn html(app: &TestApp, path: &str, cookie: Option<&str>) -> (StatusCode, String) {
+    let mut req = app.client.get(app.url(path));
+    if let Some(c) = cookie {
+        req = req.header("cookie", format!("icod_token={c}"));
+    }
+    let r = req.send().await.unwrap();
+    (r.status(), r.text().await.unwrap())
+}
+
 pub async fn reply(r: reqwest::Response) -> Reply {
     let status = r.status();
     let content_type = r

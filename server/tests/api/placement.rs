@@ -47,16 +47,7 @@ async fn a_stage_needing_a_label_no_worker_has_waits_with_its_reason_until_one_j
     assert_eq!(stage_named(&detail, "s1:L")["waiting"], why);
     // S2 is not ready (S1 has not run): it waits on S1, not on a worker.
     assert!(stage_named(&detail, "s2:L>B").get("waiting").is_none());
-    let page = app
-        .client
-        .get(app.url(&format!("/chains/{id}")))
-        .header("cookie", format!("icod_token={ADMIN}"))
-        .send()
-        .await
-        .unwrap()
-        .text()
-        .await
-        .unwrap();
+    let (_, page) = html(&app, &format!("/chains/{id}"), Some(ADMIN)).await;
     assert!(page.contains("needs cores &gt;= 4, label big"), "{page}");
     assert!(
         page.contains("(small lacks cores &gt;= 4, label big)"),
@@ -100,16 +91,7 @@ async fn a_stage_needing_a_label_no_worker_has_waits_with_its_reason_until_one_j
         .find(|w| w["name"] == "big")
         .unwrap();
     assert_eq!(listed["labels"], json!({ "big": "", "rack": "b" }));
-    let page = app
-        .client
-        .get(app.url("/workers"))
-        .header("cookie", format!("icod_token={ADMIN}"))
-        .send()
-        .await
-        .unwrap()
-        .text()
-        .await
-        .unwrap();
+    let (_, page) = html(&app, "/workers", Some(ADMIN)).await;
     assert!(page.contains("<td>big rack=b</td>"), "{page}");
 }
 
