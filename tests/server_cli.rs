@@ -292,16 +292,13 @@ fn a_sigkilled_server_restarts_with_every_row_and_the_lease_goes_on() {
 }
 
 /// A database URL of an engine the server cannot use is refused before anything is written
-/// (it used to become a SQLite file named `postgres:` under the working directory).
+/// (a `postgres://` URL used to become a SQLite file named `postgres:` under the working
+/// directory, before the server could use PostgreSQL).
 #[test]
 fn a_database_url_of_another_engine_is_refused_naming_the_flag() {
     let cwd = tempfile::tempdir().unwrap();
     for args in [
-        &[
-            "server",
-            "--database-url",
-            "postgres://postgres@127.0.0.1:5432/postgres",
-        ][..],
+        &["server", "--database-url", "mongodb://127.0.0.1:27017/icod"][..],
         &["token", "list", "--database-url", "mysql://root@db/icod"][..],
     ] {
         let o = common::icod()
@@ -314,7 +311,9 @@ fn a_database_url_of_another_engine_is_refused_naming_the_flag() {
         let stderr = String::from_utf8_lossy(&o.stderr);
         assert_eq!(o.status.code(), Some(2), "{args:?}: {stderr}");
         assert!(
-            stderr.contains("--database-url") && stderr.contains("supports SQLite"),
+            stderr.contains("--database-url")
+                && stderr.contains("supports SQLite")
+                && stderr.contains("PostgreSQL"),
             "{args:?}: {stderr}"
         );
         let left: Vec<_> = std::fs::read_dir(cwd.path()).unwrap().collect();

@@ -11,8 +11,6 @@ use serde::{Deserialize, Serialize};
 /// `last`.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, Serialize, Deserialize)]
 #[cfg_attr(feature = "openapi", derive(utoipa::ToSchema))]
-#[cfg_attr(feature = "sqlx", derive(sqlx::Type))]
-#[cfg_attr(feature = "sqlx", sqlx(rename_all = "lowercase"))]
 #[serde(rename_all = "lowercase")]
 pub enum CheckpointKind {
     /// Weights, optimizer moments, step, RNG and data cursor: continues the same run.

@@ -10,6 +10,8 @@ pub mod lease;
 pub mod metric;
 pub mod placement;
 pub mod spec;
+#[cfg(feature = "sqlx")]
+pub mod sql;
 pub mod stage;
 pub mod status;
 pub mod views;

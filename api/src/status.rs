@@ -21,8 +21,6 @@ macro_rules! status_enum {
         #[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, Serialize, Deserialize)]
         #[serde(rename_all = "snake_case")]
         #[cfg_attr(feature = "openapi", derive(utoipa::ToSchema))]
-        #[cfg_attr(feature = "sqlx", derive(sqlx::Type))]
-        #[cfg_attr(feature = "sqlx", sqlx(rename_all = "snake_case"))]
         pub enum $name {
             $($(#[$vmeta])* $variant,)+
         }
@@ -157,7 +155,6 @@ mod tests {
 
     #[test]
     fn the_values_are_the_databases_check_constraints() {
-        let sql = include_str!("../../migrations/20260101000000_initial.sql");
         let values = |all: Vec<&str>| {
             all.iter()
                 .map(|v| format!("'{v}'"))
@@ -169,10 +166,15 @@ mod tests {
             values(StageStatus::ALL.iter().map(|s| s.as_str()).collect()),
             values(LeaseStatus::ALL.iter().map(|s| s.as_str()).collect()),
         ] {
-            assert!(
-                sql.contains(&format!("CHECK (status IN ({list}))")),
-                "{list}"
-            );
+            for sql in [
+                include_str!("../../migrations/sqlite/20260101000000_initial.sql"),
+                include_str!("../../migrations/postgres/20260101000000_initial.sql"),
+            ] {
+                assert!(
+                    sql.contains(&format!("CHECK (status IN ({list}))")),
+                    "{list}"
+                );
+            }
         }
     }
 }

@@ -48,7 +48,7 @@ pub struct Worker {
     pub version: Option<String>,
     /// Its `icod worker --label`s: key → value, `""` for a bare label.
     #[serde(default, skip_serializing_if = "BTreeMap::is_empty")]
-    #[cfg_attr(feature = "sqlx", sqlx(json))]
+    #[cfg_attr(feature = "sqlx", sqlx(try_from = "crate::sql::JsonText"))]
     pub labels: BTreeMap<String, String>,
     /// Unix milliseconds.
     pub registered_at: i64,
@@ -115,7 +115,7 @@ pub struct Stage {
     pub depends_on: Vec<String>,
     /// The resolved settings and specs the worker runs with.
     #[cfg_attr(feature = "openapi", schema(value_type = Object))]
-    #[cfg_attr(feature = "sqlx", sqlx(json))]
+    #[cfg_attr(feature = "sqlx", sqlx(try_from = "crate::sql::JsonText"))]
     pub config: serde_json::Value,
     pub status: StageStatus,
     /// Leases granted so far (the current or last attempt's number).
@@ -135,7 +135,7 @@ pub struct Stage {
     pub cached_from: Option<String>,
     /// What the worker running it must have (the spec's `[placement]`); empty: any worker.
     #[serde(default, skip_serializing_if = "Vec::is_empty")]
-    #[cfg_attr(feature = "sqlx", sqlx(json))]
+    #[cfg_attr(feature = "sqlx", sqlx(try_from = "crate::sql::JsonText"))]
     pub requires: Vec<Need>,
     /// Why a queued stage is not granted though it could run: no registered worker meets
     /// `requires` (says which requirement each worker lacks).

@@ -8,7 +8,6 @@
 
 use icod_api::status::{ChainStatus, StageStatus};
 use serde::Serialize;
-use sqlx::{Sqlite, Transaction};
 use tokio::sync::{broadcast, Mutex};
 
 use crate::clock::now_ms;
@@ -103,12 +102,13 @@ impl EventBus {
 
     /// Commits `tx`, then publishes `events` with the next ids.
     ///
-    /// N.B. the id lock is taken *before* the commit: while this transaction holds SQLite's write
-    /// lock no other writer can commit, and once it has committed the next writer waits here
-    /// until these events are out, so event order is commit order.
+    /// N.B. the id lock is taken *before* the commit: while this transaction holds the
+    /// database's write lock no other writer can commit, and once it has committed the next
+    /// writer of this server waits here until these events are out, so event order is commit
+    /// order (of this server's commits: events are per server).
     pub async fn commit(
         &self,
-        tx: Transaction<'static, Sqlite>,
+        tx: crate::store::WriteTx,
         events: Vec<EventBody>,
     ) -> Result<(), sqlx::Error> {
         if events.is_empty() {

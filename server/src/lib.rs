@@ -1,10 +1,11 @@
 //! icod-server: the orchestrator. It keeps chains, their stages, leases, checkpoints and
-//! metrics in SQLite, and hands stages to pulling workers under leases (docs/architecture.md,
+//! metrics in SQLite or PostgreSQL, and hands stages to pulling workers under leases (docs/architecture.md,
 //! "Leases, attempts and fencing").
 //!
 //! Layout: [`routes`] (thin handlers) → [`store`] (every SQL statement) and [`blobs`]
-//! (checkpoint bytes on disk); [`error`] renders every failure as one JSON shape; [`auth`]
-//! checks bearer tokens; [`sweeper`] expires leases; [`events`] carries status changes to SSE
+//! (checkpoint bytes on disk or in a bucket); [`error`] renders every failure as one JSON shape; [`auth`]
+//! checks bearer tokens; [`sweeper`] expires leases; [`wakeups`] relays
+//! other servers' "a stage may be ready" on a shared PostgreSQL; [`events`] carries status changes to SSE
 //! subscribers; [`dashboard`] is the web UI at `/`; [`startup`] wires it together. The stage
 //! cache lives in [`store::cache`].
 
@@ -20,6 +21,7 @@ pub mod startup;
 pub mod state;
 pub mod store;
 pub mod sweeper;
+pub mod wakeups;
 
 pub use config::Config;
 pub use routes::{app, openapi_document};

@@ -94,6 +94,13 @@ impl Application {
             .expect("a bound TCP listener has an address")
     }
 
+    /// The server's store: what a process embedding the server (the benches) writes through,
+    /// so that its writes take turns with the server's own (`store::WriteTx`) instead of
+    /// contending for SQLite's lock from a second pool.
+    pub fn store(&self) -> Store {
+        self.state.store.clone()
+    }
+
     pub fn data_dir(&self) -> &std::path::Path {
         &self.state.config.data_dir
     }
@@ -122,6 +129,13 @@ impl Application {
         let state = self.state;
         tracing::info!(addr = %self.listener.local_addr().map_err(StartError::Serve)?, "serving");
         let sweeper = tokio::spawn(crate::sweeper::run(state.clone()));
+        if state.store.engine == crate::store::Engine::Postgres {
+            tokio::spawn(crate::wakeups::relay(
+                state.store.clone(),
+                state.config.database_url(),
+                state.shutdown.clone(),
+            ));
+        }
         let token = state.shutdown.clone();
         let served = axum::serve(self.listener, app(state.clone()))
             .with_graceful_shutdown(async move {

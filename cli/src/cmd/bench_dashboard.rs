@@ -37,6 +37,8 @@ pub struct DashboardArgs {
     /// Print JSON instead of a table.
     #[arg(long)]
     json: bool,
+    #[command(flatten)]
+    database: super::bench_orchestrator::BenchDatabase,
 }
 
 #[derive(Debug, Serialize)]
@@ -145,7 +147,7 @@ async fn seed(store: &Store, args: &DashboardArgs) -> anyhow::Result<(String, St
 
 async fn bench(args: &DashboardArgs) -> anyhow::Result<Results> {
     let admin = "icod-bench-dashboard-admin".to_string();
-    let server = InProcessServer::start(&admin).await?;
+    let server = InProcessServer::start(&admin, &args.database).await?;
     let (url, store) = (server.url.clone(), &server.store);
     let started = Instant::now();
     let (chain, stage) = seed(store, args).await?;

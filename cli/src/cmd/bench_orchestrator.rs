@@ -41,6 +41,17 @@ pub struct OrchestratorArgs {
     /// Print JSON instead of a table.
     #[arg(long)]
     json: bool,
+    #[command(flatten)]
+    database: BenchDatabase,
+}
+
+/// Which database the benches' server keeps its state in.
+#[derive(Debug, Clone, Args)]
+pub struct BenchDatabase {
+    /// The server's database: a new SQLite file in a temporary folder by default, or an empty
+    /// PostgreSQL database (postgres://…; what the bench stores stays there).
+    #[arg(long = "database-url", value_parser = crate::cmd::server::database_url)]
+    pub url: Option<String>,
 }
 
 const BATCH: usize = 500;
@@ -131,8 +142,8 @@ async fn worker(
     }
 }
 
-/// A real server on a loopback port with a temporary data dir, in this process, and a second
-/// handle on its store for seeding: what the benches measure against.
+/// A real server on a loopback port with a temporary data dir, in this process, and its store
+/// for seeding: what the benches measure against.
 pub(super) struct InProcessServer {
     pub url: String,
     pub store: Store,
@@ -142,23 +153,26 @@ pub(super) struct InProcessServer {
 }
 
 impl InProcessServer {
-    pub async fn start(admin: &str) -> anyhow::Result<Self> {
+    pub async fn start(admin: &str, database: &BenchDatabase) -> anyhow::Result<Self> {
         let dir = tempfile::tempdir().context("creating a data directory")?;
         let config = Config {
             bind: "127.0.0.1:0".parse().expect("a valid address"),
             data_dir: dir.path().to_path_buf(),
+            database_url: database.url.clone(),
             admin_token: Some(admin.to_string()),
             ..Config::default()
         };
-        let db = config.database_url();
         let app = Application::build(config).await?;
         let url = format!("http://{}", app.local_addr());
+        // N.B. the server's own store: a second one, as before, seeded through a pool of its
+        // own, and the server's sweeper starved on SQLite's lock meanwhile ("database is
+        // locked", issue 19).
+        let store = app.store();
         let shutdown = CancellationToken::new();
         let served = {
             let s = shutdown.clone();
             tokio::spawn(async move { app.run_until(async move { s.cancelled().await }).await })
         };
-        let store = Store::open(&db).await?;
         Ok(InProcessServer {
             url,
             store,
@@ -203,7 +217,7 @@ pub fn run(args: OrchestratorArgs) -> anyhow::Result<()> {
 
 async fn bench(args: &OrchestratorArgs) -> anyhow::Result<Results> {
     let admin = "icod-bench-orchestrator-admin".to_string();
-    let server = InProcessServer::start(&admin).await?;
+    let server = InProcessServer::start(&admin, &args.database).await?;
     let (url, store) = (server.url.clone(), &server.store);
     let token = store
         .create_token("bench workers", Role::Worker)

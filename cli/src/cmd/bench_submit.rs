@@ -22,6 +22,8 @@ pub struct SubmitArgs {
     /// Print JSON instead of a table.
     #[arg(long)]
     json: bool,
+    #[command(flatten)]
+    database: super::bench_orchestrator::BenchDatabase,
 }
 
 #[derive(Debug, Serialize)]
@@ -49,7 +51,7 @@ fn spec(seed: usize) -> anyhow::Result<ChainSpec> {
 
 async fn bench(args: &SubmitArgs) -> anyhow::Result<Vec<Level>> {
     let admin = "icod-bench-submit-admin".to_string();
-    let server = InProcessServer::start(&admin).await?;
+    let server = InProcessServer::start(&admin, &args.database).await?;
     let client = reqwest::Client::new();
     let mut stored = 0;
     let mut levels = Vec::new();

@@ -20,13 +20,14 @@ pub struct StoreArgs {
     /// Directory for the database (unless --database-url) and checkpoint blobs.
     #[arg(long, env = "ICOD_DATA_DIR", default_value = "icod-data")]
     data_dir: PathBuf,
-    /// SQLite database, e.g. sqlite:///var/lib/icod/icod.sqlite (default: DATA_DIR/icod.sqlite).
+    /// The database: SQLite (sqlite:///var/lib/icod/icod.sqlite; default DATA_DIR/icod.sqlite)
+    /// or PostgreSQL (postgres://USER:PASSWORD@HOST:PORT/DATABASE; the database must exist).
     #[arg(long, env = "ICOD_DATABASE_URL", value_parser = database_url)]
     database_url: Option<String>,
 }
 
 /// `--database-url`: refused at parse time (exit 2) unless the store can use it.
-fn database_url(url: &str) -> Result<String, String> {
+pub(crate) fn database_url(url: &str) -> Result<String, String> {
     icod_server::store::check_database_url(url).map(|()| url.to_string())
 }
 
@@ -100,11 +101,18 @@ pub fn run_server(args: ServerArgs) -> anyhow::Result<()> {
     let runtime = tokio::runtime::Runtime::new().context("starting the async runtime")?;
     runtime.block_on(async move {
         let open = config.open_dashboard;
+        let database = config
+            .database_url
+            .as_deref()
+            .map(icod_server::store::redacted_url);
         let app = Application::build(config).await?;
-        let data = match app.blobs_location() {
-            Some(blobs) => format!("{}, blobs in {blobs}", app.data_dir().display()),
-            None => app.data_dir().display().to_string(),
-        };
+        let mut data = app.data_dir().display().to_string();
+        if let Some(database) = database {
+            data.push_str(&format!(", database {database}"));
+        }
+        if let Some(blobs) = app.blobs_location() {
+            data.push_str(&format!(", blobs in {blobs}"));
+        }
         if let Some(token) = app.bootstrap_token() {
             eprintln!("first start: created an admin token; it is shown only this once:");
             println!("{token}");

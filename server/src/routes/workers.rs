@@ -108,6 +108,7 @@ async fn lease(
         }
         let now = tokio::time::Instant::now();
         if now >= deadline {
+            state.store.worker_seen(&worker_id).await?;
             return Ok(StatusCode::NO_CONTENT.into_response());
         }
         let nap = (deadline - now).min(RECHECK);

@@ -20,7 +20,7 @@ use icod_api::spec::{DatasetSpec, StageKind};
 use icod_api::stage::StageConfig;
 use icod_api::status::StageStatus;
 use sha2::{Digest, Sha256};
-use sqlx::SqliteConnection;
+use sqlx::AnyConnection;
 
 use super::chain_state::refresh_chain;
 use super::checkpoints::{stage_inputs, Checkpoint};
@@ -90,7 +90,8 @@ struct Ready {
     config: String,
     attempt: i64,
     cache_key: Option<String>,
-    cache: bool,
+    /// The chain's `cache` flag (0 or 1).
+    cache: i64,
 }
 
 /// Which stages a write can have made ready or completable: the stages of the chains it
@@ -111,10 +112,10 @@ impl Scope {
     }
 }
 
-/// The queued, ready stages of running or queued chains that `filter` (on `s`, binding `?1` to
+/// The queued, ready stages of running or queued chains that `filter` (on `s`, binding `$1` to
 /// `value`) selects and that are worth a look: keyless, or with a finished twin.
 async fn ready_stages(
-    conn: &mut SqliteConnection,
+    conn: &mut AnyConnection,
     filter: &str,
     value: &str,
 ) -> StoreResult<Vec<Ready>> {
@@ -128,7 +129,7 @@ async fn ready_stages(
                WHERE d.stage_id = s.id AND p.status != 'succeeded')
            -- N.B. a stage's key never changes once computed (its inputs are finished stages'
            -- outputs), so only keyless stages and those with a finished twin are worth a look.
-           AND (s.cache_key IS NULL OR (c.cache AND EXISTS (
+           AND (s.cache_key IS NULL OR (c.cache = 1 AND EXISTS (
                SELECT 1 FROM stages t
                WHERE t.cache_key = s.cache_key AND t.status = 'succeeded' AND t.id != s.id)))
          ORDER BY c.id, s.position"
@@ -148,7 +149,7 @@ async fn ready_stages(
 /// of them, so its cost grew with the chains waiting (issue 19: 8 ms per submit at 250 chains,
 /// 42 ms at 1,500).
 pub(crate) async fn settle(
-    conn: &mut SqliteConnection,
+    conn: &mut AnyConnection,
     events: &mut Vec<EventBody>,
     scope: Scope,
 ) -> StoreResult<u64> {
@@ -160,10 +161,10 @@ pub(crate) async fn settle(
         // (`stages_by_cache_key`): an OR of the two would scan every queued stage.
         let mut ready = Vec::new();
         for chain in &chains {
-            ready.extend(ready_stages(conn, "s.chain_id = ?1", chain).await?);
+            ready.extend(ready_stages(conn, "s.chain_id = $1", chain).await?);
         }
         if let Some(key) = &key {
-            for stage in ready_stages(conn, "s.cache_key = ?1", key).await? {
+            for stage in ready_stages(conn, "s.cache_key = $1", key).await? {
                 if !ready.iter().any(|r: &Ready| r.id == stage.id) {
                     ready.push(stage);
                 }
@@ -180,20 +181,18 @@ pub(crate) async fn settle(
                 &inputs,
             )?;
             if key != stage.cache_key {
-                sqlx::query!(
-                    "UPDATE stages SET cache_key = ?2 WHERE id = ?1",
-                    stage.id,
-                    key
-                )
-                .execute(&mut *conn)
-                .await?;
+                sqlx::query("UPDATE stages SET cache_key = $2 WHERE id = $1")
+                    .bind(&stage.id)
+                    .bind(&key)
+                    .execute(&mut *conn)
+                    .await?;
             }
-            let (Some(key), true) = (key, stage.cache) else {
+            let (Some(key), 1) = (key, stage.cache) else {
                 continue;
             };
             let source: Option<(String,)> = sqlx::query_as(
                 "SELECT COALESCE(cached_from, id) FROM stages
-                 WHERE cache_key = ?1 AND status = 'succeeded' AND id != ?2
+                 WHERE cache_key = $1 AND status = 'succeeded' AND id != $2
                  ORDER BY finished_at, id LIMIT 1",
             )
             .bind(&key)
@@ -204,14 +203,14 @@ pub(crate) async fn settle(
                 continue;
             };
             let now = now_ms();
-            sqlx::query!(
-                "UPDATE stages SET status = 'succeeded', cached_from = ?2, started_at = ?3,
-                                   finished_at = ?3, not_before = 0, last_error = NULL
-                 WHERE id = ?1",
-                stage.id,
-                source,
-                now
+            sqlx::query(
+                "UPDATE stages SET status = 'succeeded', cached_from = $2, started_at = $3,
+                                   finished_at = $3, not_before = 0, last_error = NULL
+                 WHERE id = $1",
             )
+            .bind(&stage.id)
+            .bind(&source)
+            .bind(now)
             .execute(&mut *conn)
             .await?;
             tracing::info!(stage = %stage.id, name = %stage.name, from = %source,

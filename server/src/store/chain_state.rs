@@ -2,7 +2,7 @@
 //! leaf of the store, which the chain verbs, the lease verbs and the stage cache all build on.
 
 use icod_api::status::{ChainStatus, StageStatus};
-use sqlx::SqliteConnection;
+use sqlx::AnyConnection;
 
 use super::{now_ms, StoreError, StoreResult};
 use crate::events::EventBody;
@@ -10,22 +10,22 @@ use crate::events::EventBody;
 /// Recomputes a chain's status from its stages. `paused` and `canceled` are kept: an operator
 /// set them. Returns the event to announce when the status changed.
 pub(crate) async fn refresh_chain(
-    conn: &mut SqliteConnection,
+    conn: &mut AnyConnection,
     chain_id: &str,
 ) -> StoreResult<Option<EventBody>> {
     let before = chain_status(conn, chain_id).await?;
     let (after,): (ChainStatus,) = sqlx::query_as(
-        "UPDATE chains SET updated_at = ?2, status = CASE
+        "UPDATE chains SET updated_at = $2, status = CASE
             WHEN status IN ('paused', 'canceled') THEN status
-            WHEN EXISTS (SELECT 1 FROM stages WHERE chain_id = ?1 AND status = 'failed')
+            WHEN EXISTS (SELECT 1 FROM stages WHERE chain_id = $1 AND status = 'failed')
                 THEN 'failed'
-            WHEN NOT EXISTS (SELECT 1 FROM stages WHERE chain_id = ?1 AND status != 'succeeded')
+            WHEN NOT EXISTS (SELECT 1 FROM stages WHERE chain_id = $1 AND status != 'succeeded')
                 THEN 'succeeded'
             WHEN EXISTS (SELECT 1 FROM stages
-                         WHERE chain_id = ?1 AND status IN ('running', 'succeeded'))
+                         WHERE chain_id = $1 AND status IN ('running', 'succeeded'))
                 THEN 'running'
             ELSE 'queued' END
-         WHERE id = ?1 RETURNING status",
+         WHERE id = $1 RETURNING status",
     )
     .bind(chain_id)
     .bind(now_ms())
@@ -72,11 +72,8 @@ impl From<Changed> for EventBody {
     }
 }
 
-pub(crate) async fn chain_status(
-    conn: &mut SqliteConnection,
-    id: &str,
-) -> StoreResult<ChainStatus> {
-    let row: Option<(ChainStatus,)> = sqlx::query_as("SELECT status FROM chains WHERE id = ?1")
+pub(crate) async fn chain_status(conn: &mut AnyConnection, id: &str) -> StoreResult<ChainStatus> {
+    let row: Option<(ChainStatus,)> = sqlx::query_as("SELECT status FROM chains WHERE id = $1")
         .bind(id)
         .fetch_optional(conn)
         .await?;

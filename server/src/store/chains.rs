@@ -11,7 +11,7 @@ use icod_api::status::{ChainStatus, StageStatus};
 
 use super::cache::{settle, Scope};
 use super::chain_state::{chain_event, chain_status, refresh_chain, Changed, CHANGED};
-use super::{new_id, now_ms, Store, StoreError, StoreResult};
+use super::{new_id, now_ms, Engine, Store, StoreError, StoreResult};
 use crate::events::EventBody;
 
 pub use icod_api::views::{Chain, ChainDetail, ChainPage, Stage};
@@ -21,9 +21,9 @@ pub(crate) const STAGE_COLUMNS: &str = "id, chain_id, name, position, kind, teac
      config, status, attempt, failures, max_attempts, not_before, current_lease, last_error, \
      started_at, finished_at, cache_key, cached_from, COALESCE(requires, '[]') AS requires";
 
-/// SQL: the chain row's spec carries the tag bound as `?{param}` (`icod submit --tag`).
-fn carries_tag(param: u8) -> String {
-    format!("EXISTS (SELECT 1 FROM json_each(spec, '$.tags') t WHERE t.value = ?{param})")
+/// SQL: the chain row's spec carries the tag bound as `$param` (`icod submit --tag`).
+fn carries_tag(engine: Engine, param: u8) -> String {
+    engine.json_array_has("spec", "tags", &format!("${param}"))
 }
 
 impl Store {
@@ -43,15 +43,15 @@ impl Store {
         let spec_json = serde_json::to_string(spec)
             .map_err(|e| StoreError::Corrupt(format!("spec does not serialize: {e}")))?;
         let mut tx = self.write().await?;
-        sqlx::query!(
+        sqlx::query(
             "INSERT INTO chains (id, name, spec, status, created_at, updated_at, cache)
-             VALUES (?1, ?2, ?3, 'queued', ?4, ?4, ?5)",
-            chain_id,
-            spec.name,
-            spec_json,
-            now,
-            spec.cache
+             VALUES ($1, $2, $3, 'queued', $4, $4, $5)",
         )
+        .bind(&chain_id)
+        .bind(&spec.name)
+        .bind(&spec_json)
+        .bind(now)
+        .bind(i64::from(spec.cache))
         .execute(&mut *tx)
         .await?;
         let plan = spec.stages();
@@ -76,36 +76,34 @@ impl Store {
                 .then(|| serde_json::to_string(&needs).expect("requirements serialize"));
             let (position, kind) = (position as i64, stage.kind.as_str());
             let max_attempts = i64::from(max_attempts);
-            sqlx::query!(
+            sqlx::query(
                 "INSERT INTO stages (id, chain_id, name, position, kind, teacher, student, config,
                                      status, max_attempts, created_at, backoff_ms, requires)
-                 VALUES (?1, ?2, ?3, ?4, ?5, ?6, ?7, ?8, 'queued', ?9, ?10, ?11, ?12)",
-                id,
-                chain_id,
-                stage.id,
-                position,
-                kind,
-                stage.teacher,
-                stage.student,
-                config,
-                max_attempts,
-                now,
-                backoff_ms,
-                requires
+                 VALUES ($1, $2, $3, $4, $5, $6, $7, $8, 'queued', $9, $10, $11, $12)",
             )
+            .bind(&id)
+            .bind(&chain_id)
+            .bind(&stage.id)
+            .bind(position)
+            .bind(kind)
+            .bind(&stage.teacher)
+            .bind(&stage.student)
+            .bind(&config)
+            .bind(max_attempts)
+            .bind(now)
+            .bind(backoff_ms)
+            .bind(&requires)
             .execute(&mut *tx)
             .await?;
             for dep in &stage.depends_on {
                 let dep_id: &String = ids.get(dep).ok_or_else(|| {
                     StoreError::Corrupt(format!("plan: {} depends on unknown {dep}", stage.id))
                 })?;
-                sqlx::query!(
-                    "INSERT INTO stage_deps (stage_id, depends_on) VALUES (?1, ?2)",
-                    id,
-                    dep_id
-                )
-                .execute(&mut *tx)
-                .await?;
+                sqlx::query("INSERT INTO stage_deps (stage_id, depends_on) VALUES ($1, $2)")
+                    .bind(&id)
+                    .bind(dep_id)
+                    .execute(&mut *tx)
+                    .await?;
             }
             ids.insert(stage.id.clone(), id);
         }
@@ -125,10 +123,10 @@ impl Store {
     ) -> StoreResult<ChainPage> {
         let mut chains = sqlx::query_as::<_, Chain>(&format!(
             "SELECT id, name, status, created_at, updated_at FROM chains
-             WHERE (?1 IS NULL OR status = ?1) AND (?2 IS NULL OR id < ?2)
-               AND (?4 IS NULL OR {})
-             ORDER BY id DESC LIMIT ?3",
-            carries_tag(4)
+             WHERE ($1 IS NULL OR status = $1) AND ($2 IS NULL OR id < $2)
+               AND ($4 IS NULL OR {})
+             ORDER BY id DESC LIMIT $3",
+            carries_tag(self.engine, 4)
         ))
         .bind(status)
         .bind(cursor)
@@ -153,7 +151,7 @@ impl Store {
         let mut conn = self.pool.acquire().await?;
         let ids: Vec<(String,)> = sqlx::query_as(&format!(
             "SELECT id FROM chains WHERE {} ORDER BY id",
-            carries_tag(1)
+            carries_tag(self.engine, 1)
         ))
         .bind(tag)
         .fetch_all(&mut *conn)
@@ -164,7 +162,7 @@ impl Store {
     pub async fn chain_detail(&self, id: &str) -> StoreResult<ChainDetail> {
         let mut conn = self.pool.acquire().await?;
         let row: Option<(String, String, ChainStatus, String, i64, i64)> = sqlx::query_as(
-            "SELECT id, name, status, spec, created_at, updated_at FROM chains WHERE id = ?1",
+            "SELECT id, name, status, spec, created_at, updated_at FROM chains WHERE id = $1",
         )
         .bind(id)
         .fetch_optional(&mut *conn)
@@ -174,7 +172,7 @@ impl Store {
         let spec = serde_json::from_str(&spec)
             .map_err(|e| StoreError::Corrupt(format!("chain {id} spec: {e}")))?;
         let mut stages = sqlx::query_as::<_, Stage>(&format!(
-            "SELECT {STAGE_COLUMNS} FROM stages WHERE chain_id = ?1 ORDER BY position"
+            "SELECT {STAGE_COLUMNS} FROM stages WHERE chain_id = $1 ORDER BY position"
         ))
         .bind(&id)
         .fetch_all(&mut *conn)
@@ -186,7 +184,7 @@ impl Store {
             "SELECT d.stage_id, p.name FROM stages s
              JOIN stage_deps d ON d.stage_id = s.id
              JOIN stages p ON p.id = d.depends_on
-             WHERE s.chain_id = ?1 ORDER BY p.position",
+             WHERE s.chain_id = $1 ORDER BY p.position",
         )
         .bind(&id)
         .fetch_all(&mut *conn)
@@ -262,20 +260,18 @@ impl Store {
         }
         let now = now_ms();
         let stages = sqlx::query_as::<_, Changed>(&format!(
-            "UPDATE stages SET status = 'canceled', finished_at = ?2
-             WHERE chain_id = ?1 AND status IN ('queued', 'running') {CHANGED}"
+            "UPDATE stages SET status = 'canceled', finished_at = $2
+             WHERE chain_id = $1 AND status IN ('queued', 'running') {CHANGED}"
         ))
         .bind(id)
         .bind(now)
         .fetch_all(&mut *tx)
         .await?;
-        sqlx::query!(
-            "UPDATE chains SET status = 'canceled', updated_at = ?2 WHERE id = ?1",
-            id,
-            now
-        )
-        .execute(&mut *tx)
-        .await?;
+        sqlx::query("UPDATE chains SET status = 'canceled', updated_at = $2 WHERE id = $1")
+            .bind(id)
+            .bind(now)
+            .execute(&mut *tx)
+            .await?;
         let mut events: Vec<EventBody> = stages.into_iter().map(EventBody::from).collect();
         events.push(chain_event(id, ChainStatus::Canceled));
         self.commit(tx, events).await?;
@@ -295,13 +291,11 @@ impl Store {
             }
         }
         let now = now_ms();
-        sqlx::query!(
-            "UPDATE chains SET status = 'paused', updated_at = ?2 WHERE id = ?1",
-            id,
-            now
-        )
-        .execute(&mut *tx)
-        .await?;
+        sqlx::query("UPDATE chains SET status = 'paused', updated_at = $2 WHERE id = $1")
+            .bind(id)
+            .bind(now)
+            .execute(&mut *tx)
+            .await?;
         self.commit(tx, vec![chain_event(id, ChainStatus::Paused)])
             .await?;
         Ok(())
@@ -320,7 +314,8 @@ impl Store {
             }
         }
         // Leave `paused` first, or refresh_chain keeps it.
-        sqlx::query!("UPDATE chains SET status = 'queued' WHERE id = ?1", id)
+        sqlx::query("UPDATE chains SET status = 'queued' WHERE id = $1")
+            .bind(id)
             .execute(&mut *tx)
             .await?;
         // N.B. announced as it ends up, not as the intermediate `queued`.
@@ -345,7 +340,7 @@ impl Store {
         let stages = sqlx::query_as::<_, Changed>(&format!(
             "UPDATE stages SET status = 'queued', failures = 0, not_before = 0,
                                finished_at = NULL
-             WHERE chain_id = ?1 AND status = 'failed' {CHANGED}"
+             WHERE chain_id = $1 AND status = 'failed' {CHANGED}"
         ))
         .bind(id)
         .fetch_all(&mut *tx)

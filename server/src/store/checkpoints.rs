@@ -4,7 +4,7 @@
 
 use icod_api::checkpoint::CheckpointKind;
 use serde::{Deserialize, Serialize};
-use sqlx::SqliteConnection;
+use sqlx::AnyConnection;
 
 use super::fence::{fence, NewRow};
 use super::{now_ms, Store, StoreError, StoreResult};
@@ -46,7 +46,7 @@ pub struct NewCheckpoint<'a> {
 /// The inputs a stage consumes (see [`icod_api::lease::Grant::inputs`]). A dependency completed from the cache
 /// hands on the outputs of the stage it reused (`cached_from`).
 pub(crate) async fn stage_inputs(
-    conn: &mut SqliteConnection,
+    conn: &mut AnyConnection,
     stage_id: &str,
 ) -> StoreResult<Vec<Checkpoint>> {
     let candidates = sqlx::query_as::<_, Checkpoint>(&format!(
@@ -54,7 +54,7 @@ pub(crate) async fn stage_inputs(
          JOIN stages p ON p.id = d.depends_on
          JOIN checkpoints c ON c.stage_id = COALESCE(p.cached_from, p.id)
          JOIN leases l ON l.id = c.lease_id AND l.status = 'completed'
-         WHERE d.stage_id = ?1 AND c.kind IN ('best', 'last')
+         WHERE d.stage_id = $1 AND c.kind IN ('best', 'last')
          ORDER BY c.created_at DESC, c.id DESC",
         CHECKPOINT_COLUMNS
             .split(", ")
@@ -124,7 +124,7 @@ impl Store {
 
     pub async fn checkpoint(&self, id: &str) -> StoreResult<Checkpoint> {
         sqlx::query_as::<_, Checkpoint>(&format!(
-            "SELECT {CHECKPOINT_COLUMNS} FROM checkpoints WHERE id = ?1"
+            "SELECT {CHECKPOINT_COLUMNS} FROM checkpoints WHERE id = $1"
         ))
         .bind(id)
         .fetch_optional(&self.pool)
@@ -135,7 +135,7 @@ impl Store {
     pub async fn checkpoint_detail(&self, id: &str) -> StoreResult<CheckpointDetail> {
         let checkpoint = self.checkpoint(id).await?;
         let consumers = sqlx::query_as::<_, Consumer>(
-            "SELECT stage_id, lease_id FROM checkpoint_consumers WHERE checkpoint_id = ?1
+            "SELECT stage_id, lease_id FROM checkpoint_consumers WHERE checkpoint_id = $1
              ORDER BY lease_id",
         )
         .bind(id)
@@ -152,7 +152,7 @@ impl Store {
     pub async fn stage_checkpoints(&self, stage_id: &str) -> StoreResult<Vec<Checkpoint>> {
         Ok(sqlx::query_as::<_, Checkpoint>(&format!(
             "SELECT {CHECKPOINT_COLUMNS} FROM checkpoints
-             WHERE stage_id = (SELECT COALESCE(cached_from, id) FROM stages WHERE id = ?1)
+             WHERE stage_id = (SELECT COALESCE(cached_from, id) FROM stages WHERE id = $1)
              ORDER BY created_at, id"
         ))
         .bind(stage_id)

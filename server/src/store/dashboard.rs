@@ -91,17 +91,17 @@ impl Store {
         page: u32,
         per_page: u32,
     ) -> StoreResult<ChainListing> {
-        // N.B. two statements, not `(?1 IS NULL OR status = ?1)`: with the OR, SQLite walked
+        // N.B. two statements, not `($1 IS NULL OR status = $1)`: with the OR, SQLite walked
         // every chain (and read its spec) to filter a status page; by itself the filter pages
         // along `chains_by_status (status, id)`.
         let query = match status {
             Some(_) => {
                 "SELECT id, name, status, created_at, spec FROM chains
-                 WHERE status = ?1 ORDER BY id DESC LIMIT ?2 OFFSET ?3"
+                 WHERE status = $1 ORDER BY id DESC LIMIT $2 OFFSET $3"
             }
             None => {
                 "SELECT id, name, status, created_at, spec FROM chains
-                 WHERE ?1 IS NULL ORDER BY id DESC LIMIT ?2 OFFSET ?3"
+                 WHERE $1 IS NULL ORDER BY id DESC LIMIT $2 OFFSET $3"
             }
         };
         let chains: Vec<(String, String, String, i64, String)> = sqlx::query_as(query)
@@ -130,28 +130,29 @@ impl Store {
         }
         let ids = serde_json::to_string(&chains.iter().map(|c| &c.0).collect::<Vec<_>>())
             .expect("strings serialize");
-        // N.B. `json_each` binds the page's ids as one parameter.
-        let stages: Vec<(String, String, StageStatus, Option<String>)> = sqlx::query_as(
+        // N.B. the page's ids are bound as one parameter, a JSON array.
+        let page_ids = self.engine.json_strings("$1");
+        let stages: Vec<(String, String, StageStatus, Option<String>)> = sqlx::query_as(&format!(
             "SELECT s.chain_id, s.name, s.status, w.name FROM stages s
              LEFT JOIN leases l ON l.id = s.current_lease AND l.status = 'active'
              LEFT JOIN workers w ON w.id = l.worker_id
-             WHERE s.chain_id IN (SELECT value FROM json_each(?1)) ORDER BY s.chain_id, s.position",
-        )
+             WHERE s.chain_id IN ({page_ids}) ORDER BY s.chain_id, s.position"
+        ))
         .bind(&ids)
         .fetch_all(&self.pool)
         .await?;
         // Best val_unseen SR per stage and model key: S1 names its points without a model
-        // (`?2`), S2–S4 with it (`{model}/?2`).
+        // (`$2`), S2–S4 with it (`{model}/$2`).
         let sr = MetricKey::validation(None, "val_unseen", "sr")
             .expect("R2R's split and metric")
             .to_string();
-        let scores: Vec<(String, String, String, Option<f64>)> = sqlx::query_as(
+        let scores: Vec<(String, String, String, Option<f64>)> = sqlx::query_as(&format!(
             "SELECT s.chain_id, s.teacher, m.key, MAX(m.value) FROM stages s
              JOIN metrics m ON m.stage_id = COALESCE(s.cached_from, s.id)
-                 AND m.key IN (?2, s.teacher || '/' || ?2, s.student || '/' || ?2)
-             WHERE s.chain_id IN (SELECT value FROM json_each(?1))
-             GROUP BY s.id, m.key",
-        )
+                 AND m.key IN ($2, s.teacher || '/' || $2, s.student || '/' || $2)
+             WHERE s.chain_id IN ({page_ids})
+             GROUP BY s.id, s.chain_id, s.teacher, m.key"
+        ))
         .bind(&ids)
         .bind(&sr)
         .fetch_all(&self.pool)
@@ -221,7 +222,7 @@ impl Store {
                 // The worker of the newest attempt: running it now, or the one that ran it.
                 let worker: Option<(String,)> = sqlx::query_as(
                     "SELECT w.name FROM leases l JOIN workers w ON w.id = l.worker_id
-                     WHERE l.stage_id = ?1 ORDER BY l.attempt DESC LIMIT 1",
+                     WHERE l.stage_id = $1 ORDER BY l.attempt DESC LIMIT 1",
                 )
                 .bind(&stage.id)
                 .fetch_optional(&self.pool)
@@ -232,7 +233,7 @@ impl Store {
                 (StageStatus::Succeeded, _) => p.iteration = total,
                 (StageStatus::Running, Some(lease)) => {
                     let newest: Option<(i64,)> = sqlx::query_as(
-                        "SELECT iteration FROM metrics WHERE lease_id = ?1
+                        "SELECT iteration FROM metrics WHERE lease_id = $1
                          ORDER BY received_at DESC, iteration DESC LIMIT 1",
                     )
                     .bind(lease)
@@ -329,7 +330,7 @@ impl Store {
     async fn lease_rate(&self, lease: &str, now: i64) -> StoreResult<Option<f64>> {
         let r: (Option<i64>, Option<i64>, Option<i64>, Option<i64>) = sqlx::query_as(
             "SELECT MIN(iteration), MAX(iteration), MIN(received_at), MAX(received_at)
-             FROM metrics WHERE lease_id = ?1 AND received_at >= ?2",
+             FROM metrics WHERE lease_id = $1 AND received_at >= $2",
         )
         .bind(lease)
         .bind(now - RATE_WINDOW_MS)

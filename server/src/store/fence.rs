@@ -9,10 +9,10 @@
 use icod_api::checkpoint::CheckpointKind;
 use icod_api::lease::{Checkpoint, Point};
 use icod_api::status::{ChainStatus, LeaseStatus, StageStatus};
-use sqlx::SqliteConnection;
+use sqlx::AnyConnection;
 
 use super::chain_state::{Changed, CHANGED};
-use super::{new_id, StoreError, StoreResult};
+use super::{new_id, Engine, StoreError, StoreResult};
 
 /// Metric points written by one INSERT (3 bound parameters each).
 const POINTS_PER_STATEMENT: usize = 1000;
@@ -49,21 +49,19 @@ pub(crate) enum Standing {
 /// that never existed, 403 for another worker's, 409 for one that is not current (expired,
 /// ended, replaced, or its stage no longer running for another reason than a cancel).
 pub(crate) async fn standing(
-    conn: &mut SqliteConnection,
+    conn: &mut AnyConnection,
     lease_id: &str,
     worker_id: &str,
     now: i64,
 ) -> StoreResult<Standing> {
-    let row = sqlx::query_as!(
-        LeaseState,
-        r#"SELECT l.status AS "status: LeaseStatus", l.expires_at, l.stage_id, l.attempt,
-                  l.worker_id, s.chain_id, s.status AS "stage_status: StageStatus",
-                  c.status AS "chain_status: ChainStatus", s.teacher, s.student,
-                  s.current_lease
-           FROM leases l JOIN stages s ON s.id = l.stage_id JOIN chains c ON c.id = s.chain_id
-           WHERE l.id = ?1"#,
-        lease_id
+    let row = sqlx::query_as::<_, LeaseState>(
+        "SELECT l.status, l.expires_at, l.stage_id, l.attempt, l.worker_id, s.chain_id,
+                s.status AS stage_status, c.status AS chain_status, s.teacher, s.student,
+                s.current_lease
+         FROM leases l JOIN stages s ON s.id = l.stage_id JOIN chains c ON c.id = s.chain_id
+         WHERE l.id = $1",
     )
+    .bind(lease_id)
     .fetch_optional(&mut *conn)
     .await?;
     let row = row.ok_or_else(|| StoreError::not_found("lease", lease_id))?;
@@ -100,7 +98,7 @@ pub(crate) async fn standing(
 /// Checks that `lease_id` is current and held by `worker_id` (see [`standing`]); a canceled
 /// stage's lease is not current.
 pub(crate) async fn fence(
-    conn: &mut SqliteConnection,
+    conn: &mut AnyConnection,
     lease_id: &str,
     worker_id: &str,
     now: i64,
@@ -148,43 +146,58 @@ impl CurrentLease {
     /// iteration: a resent batch) is not stored again. Returns how many were new.
     pub async fn record_points(
         &self,
-        conn: &mut SqliteConnection,
+        conn: &mut AnyConnection,
         points: &[Point],
         now: i64,
     ) -> StoreResult<usize> {
+        let engine = Engine::of(conn);
         let mut stored = 0;
         // N.B. many rows per statement (issue 19): one INSERT per point spent most of a batch
-        // on statement overhead. Three parameters a row keep a chunk far below SQLite's limit
-        // of 32766; the constants are bound once.
+        // on statement overhead. Three parameters a row keep a chunk far below either engine's
+        // limit (SQLite 32766, PostgreSQL 65535); the constants are bound once, first.
         for chunk in points.chunks(POINTS_PER_STATEMENT) {
-            let mut q = sqlx::QueryBuilder::<sqlx::Sqlite>::new(
-                "INSERT INTO metrics (stage_id, lease_id, attempt, iteration, key, value,
-                                      received_at) SELECT ",
-            );
-            q.push_bind(&self.stage_id)
-                .push(", ")
-                .push_bind(&self.lease_id)
-                .push(", ")
-                .push_bind(self.attempt)
-                .push(", column1, column2, column3, ")
-                .push_bind(now)
-                .push(" FROM (");
-            q.push_values(chunk, |mut row, p| {
-                row.push_bind(p.iteration)
-                    .push_bind(&p.key)
-                    .push_bind(p.value);
-            });
+            let mut next = 0;
+            let mut mark = || {
+                next += 1;
+                engine.positional(next)
+            };
+            let constants = format!("{}, {}, {}", mark(), mark(), mark());
+            let received = mark();
+            let rows: Vec<String> = (0..chunk.len())
+                .map(|_| format!("({}, {}, {})", mark(), mark(), mark()))
+                .collect();
             // `WHERE true` tells SQLite's parser the ON CONFLICT is the upsert's, not a join's.
-            q.push(") WHERE true ON CONFLICT (lease_id, key, iteration) DO NOTHING");
-            stored += q.build().execute(&mut *conn).await?.rows_affected() as usize;
+            let sql = format!(
+                "INSERT INTO metrics (stage_id, lease_id, attempt, iteration, key, value,
+                                      received_at)
+                 SELECT {constants}, v.column1, v.column2, v.column3, {received}
+                 FROM (VALUES {}) AS v WHERE true
+                 ON CONFLICT (lease_id, key, iteration) DO NOTHING",
+                rows.join(", ")
+            );
+            let mut q = sqlx::query(&sql)
+                .bind(&self.stage_id)
+                .bind(&self.lease_id)
+                .bind(self.attempt)
+                .bind(now);
+            for p in chunk {
+                q = q.bind(p.iteration).bind(&p.key).bind(p.value);
+            }
+            stored += q.execute(&mut *conn).await?.rows_affected() as usize;
         }
+        // The count of points ever stored (`GET /metrics`), exact on both engines: PostgreSQL's
+        // sequences use up values on conflicts too.
+        sqlx::query("UPDATE counters SET value = value + $1 WHERE name = 'metric_points'")
+            .bind(stored as i64)
+            .execute(&mut *conn)
+            .await?;
         Ok(stored)
     }
 
     /// Writes the row of a checkpoint this attempt produced (its blob is the caller's).
     pub async fn record_checkpoint(
         &self,
-        conn: &mut SqliteConnection,
+        conn: &mut AnyConnection,
         checkpoint: NewRow<'_>,
         now: i64,
     ) -> StoreResult<Checkpoint> {
@@ -202,50 +215,46 @@ impl CurrentLease {
             iteration: checkpoint.iteration,
         };
         let kind = row.kind.as_str();
-        sqlx::query!(
+        sqlx::query(
             "INSERT INTO checkpoints (id, stage_id, lease_id, attempt, kind, model, sha256, size,
                                       created_at, iteration)
-             VALUES (?1, ?2, ?3, ?4, ?5, ?6, ?7, ?8, ?9, ?10)",
-            row.id,
-            row.stage_id,
-            row.lease_id,
-            row.attempt,
-            kind,
-            row.model,
-            row.sha256,
-            row.size,
-            row.created_at,
-            row.iteration
+             VALUES ($1, $2, $3, $4, $5, $6, $7, $8, $9, $10)",
         )
+        .bind(&row.id)
+        .bind(&row.stage_id)
+        .bind(&row.lease_id)
+        .bind(row.attempt)
+        .bind(kind)
+        .bind(&row.model)
+        .bind(&row.sha256)
+        .bind(row.size)
+        .bind(row.created_at)
+        .bind(row.iteration)
         .execute(&mut *conn)
         .await?;
         Ok(row)
     }
 
     /// Moves the lease's expiry to `expires_at` (a heartbeat).
-    pub async fn extend(&self, conn: &mut SqliteConnection, expires_at: i64) -> StoreResult<()> {
-        sqlx::query!(
-            "UPDATE leases SET expires_at = ?2 WHERE id = ?1",
-            self.lease_id,
-            expires_at
-        )
-        .execute(&mut *conn)
-        .await?;
+    pub async fn extend(&self, conn: &mut AnyConnection, expires_at: i64) -> StoreResult<()> {
+        sqlx::query("UPDATE leases SET expires_at = $2 WHERE id = $1")
+            .bind(&self.lease_id)
+            .bind(expires_at)
+            .execute(&mut *conn)
+            .await?;
         Ok(())
     }
 
     /// Ends the lease as completed and its stage as succeeded; returns the stage's change.
-    pub async fn complete(self, conn: &mut SqliteConnection, now: i64) -> StoreResult<Changed> {
-        sqlx::query!(
-            "UPDATE leases SET status = 'completed', ended_at = ?2 WHERE id = ?1",
-            self.lease_id,
-            now
-        )
-        .execute(&mut *conn)
-        .await?;
+    pub async fn complete(self, conn: &mut AnyConnection, now: i64) -> StoreResult<Changed> {
+        sqlx::query("UPDATE leases SET status = 'completed', ended_at = $2 WHERE id = $1")
+            .bind(&self.lease_id)
+            .bind(now)
+            .execute(&mut *conn)
+            .await?;
         Ok(sqlx::query_as::<_, Changed>(&format!(
-            "UPDATE stages SET status = 'succeeded', finished_at = ?2, current_lease = NULL
-             WHERE id = ?1 {CHANGED}"
+            "UPDATE stages SET status = 'succeeded', finished_at = $2, current_lease = NULL
+             WHERE id = $1 {CHANGED}"
         ))
         .bind(&self.stage_id)
         .bind(now)
@@ -257,21 +266,21 @@ impl CurrentLease {
     /// which is left without a lease for the retry policy to queue again or fail.
     pub async fn fail(
         &self,
-        conn: &mut SqliteConnection,
+        conn: &mut AnyConnection,
         message: &str,
         now: i64,
     ) -> StoreResult<Failure> {
-        sqlx::query!(
-            "UPDATE leases SET status = 'failed', ended_at = ?2, reason = ?3 WHERE id = ?1",
-            self.lease_id,
-            now,
-            message
+        sqlx::query(
+            "UPDATE leases SET status = 'failed', ended_at = $2, reason = $3 WHERE id = $1",
         )
+        .bind(&self.lease_id)
+        .bind(now)
+        .bind(message)
         .execute(&mut *conn)
         .await?;
         Ok(sqlx::query_as::<_, Failure>(
-            "UPDATE stages SET failures = failures + 1, current_lease = NULL, last_error = ?2
-             WHERE id = ?1 RETURNING failures, max_attempts, backoff_ms",
+            "UPDATE stages SET failures = failures + 1, current_lease = NULL, last_error = $2
+             WHERE id = $1 RETURNING failures, max_attempts, backoff_ms",
         )
         .bind(&self.stage_id)
         .bind(format!("attempt {}: {message}", self.attempt))
@@ -282,13 +291,13 @@ impl CurrentLease {
 
 impl CanceledLease {
     /// Ends the lease: its worker was told to stop.
-    pub async fn end(self, conn: &mut SqliteConnection, now: i64) -> StoreResult<()> {
-        sqlx::query!(
-            "UPDATE leases SET status = 'canceled', ended_at = ?2, reason = 'chain canceled'
-             WHERE id = ?1",
-            self.lease_id,
-            now
+    pub async fn end(self, conn: &mut AnyConnection, now: i64) -> StoreResult<()> {
+        sqlx::query(
+            "UPDATE leases SET status = 'canceled', ended_at = $2, reason = 'chain canceled'
+             WHERE id = $1",
         )
+        .bind(&self.lease_id)
+        .bind(now)
         .execute(&mut *conn)
         .await?;
         Ok(())
@@ -305,6 +314,7 @@ pub(crate) struct NewRow<'a> {
     pub iteration: Option<i64>,
 }
 
+#[derive(sqlx::FromRow)]
 struct LeaseState {
     status: LeaseStatus,
     expires_at: i64,

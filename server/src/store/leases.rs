@@ -13,7 +13,7 @@ use icod_api::placement::{unmet, Need, WorkerFacts};
 use icod_api::spec::StageKind;
 use icod_api::status::{LeaseStatus, StageStatus};
 use serde::{Deserialize, Serialize};
-use sqlx::SqliteConnection;
+use sqlx::AnyConnection;
 
 use super::cache::{cache_key, settle, Scope};
 use super::chain_state::{refresh_chain, Changed, CHANGED};
@@ -21,7 +21,7 @@ use super::checkpoints::{stage_inputs, Checkpoint, CHECKPOINT_COLUMNS};
 use super::fence::{fence, standing, Failure, Standing};
 use super::weights::stage_init;
 use super::workers::{mark_seen, worker_facts};
-use super::{ms, new_id, now_ms, Store, StoreError, StoreResult};
+use super::{ms, new_id, now_ms, Engine, Store, StoreError, StoreResult};
 use crate::events::EventBody;
 
 /// One attempt at a stage, for people and tests following a stage's history.
@@ -59,18 +59,19 @@ struct Claimed {
 /// to that iteration, which is the best the resume checkpoint's own record names. `None` when
 /// no iteration has a resume checkpoint of every learner: the attempt starts afresh.
 pub(crate) async fn resume_set(
-    conn: &mut SqliteConnection,
+    conn: &mut AnyConnection,
     stage_id: &str,
     learners: &[String],
 ) -> StoreResult<Option<(i64, Vec<Checkpoint>)>> {
     let models = serde_json::to_string(learners).expect("strings serialize");
-    let iteration: Option<(i64,)> = sqlx::query_as(
+    let iteration: Option<(i64,)> = sqlx::query_as(&format!(
         "SELECT iteration FROM checkpoints
-         WHERE stage_id = ?1 AND kind = 'resume' AND iteration IS NOT NULL
-           AND model IN (SELECT value FROM json_each(?2))
-         GROUP BY iteration HAVING COUNT(DISTINCT model) = ?3
+         WHERE stage_id = $1 AND kind = 'resume' AND iteration IS NOT NULL
+           AND model IN ({})
+         GROUP BY iteration HAVING COUNT(DISTINCT model) = $3
          ORDER BY iteration DESC LIMIT 1",
-    )
+        Engine::of(conn).json_strings("$2")
+    ))
     .bind(stage_id)
     .bind(&models)
     .bind(learners.len() as i64)
@@ -82,13 +83,13 @@ pub(crate) async fn resume_set(
     let mut set = Vec::with_capacity(2 * learners.len());
     for model in learners {
         let picks = [
-            "kind = 'resume' AND iteration = ?3 ORDER BY created_at DESC, id DESC",
-            "kind = 'best' AND iteration <= ?3 ORDER BY iteration DESC, created_at DESC, id DESC",
+            "kind = 'resume' AND iteration = $3 ORDER BY created_at DESC, id DESC",
+            "kind = 'best' AND iteration <= $3 ORDER BY iteration DESC, created_at DESC, id DESC",
         ];
         for pick in picks {
             let found = sqlx::query_as::<_, Checkpoint>(&format!(
                 "SELECT {CHECKPOINT_COLUMNS} FROM checkpoints
-                 WHERE stage_id = ?1 AND model = ?2 AND {pick} LIMIT 1"
+                 WHERE stage_id = $1 AND model = $2 AND {pick} LIMIT 1"
             ))
             .bind(stage_id)
             .bind(model)
@@ -106,32 +107,30 @@ pub(crate) async fn resume_set(
 /// being redone by `lease_id`, and its series must hold each iteration once. Returns how many
 /// points moved.
 async fn discard_redone(
-    conn: &mut SqliteConnection,
+    conn: &mut AnyConnection,
     stage_id: &str,
     lease_id: &str,
     from: Option<i64>,
 ) -> StoreResult<u64> {
     let past = from.unwrap_or(-1);
-    let moved = sqlx::query!(
+    let moved = sqlx::query(
         "INSERT INTO discarded_metrics (stage_id, lease_id, attempt, iteration, key, value,
                                         received_at, discarded_by)
-         SELECT stage_id, lease_id, attempt, iteration, key, value, received_at, ?3
-         FROM metrics WHERE stage_id = ?1 AND iteration > ?2 AND lease_id != ?3",
-        stage_id,
-        past,
-        lease_id
+         SELECT stage_id, lease_id, attempt, iteration, key, value, received_at, $3
+         FROM metrics WHERE stage_id = $1 AND iteration > $2 AND lease_id != $3",
     )
+    .bind(stage_id)
+    .bind(past)
+    .bind(lease_id)
     .execute(&mut *conn)
     .await?
     .rows_affected();
-    sqlx::query!(
-        "DELETE FROM metrics WHERE stage_id = ?1 AND iteration > ?2 AND lease_id != ?3",
-        stage_id,
-        past,
-        lease_id
-    )
-    .execute(&mut *conn)
-    .await?;
+    sqlx::query("DELETE FROM metrics WHERE stage_id = $1 AND iteration > $2 AND lease_id != $3")
+        .bind(stage_id)
+        .bind(past)
+        .bind(lease_id)
+        .execute(&mut *conn)
+        .await?;
     Ok(moved)
 }
 
@@ -145,7 +144,7 @@ fn ready(now: &str) -> String {
          AND NOT EXISTS (
              SELECT 1 FROM stage_deps d JOIN stages p ON p.id = d.depends_on
              WHERE d.stage_id = s.id AND p.status != 'succeeded')
-         AND NOT (c.cache AND s.cache_key IS NOT NULL AND EXISTS (
+         AND NOT (c.cache = 1 AND s.cache_key IS NOT NULL AND EXISTS (
              SELECT 1 FROM stages t
              WHERE t.cache_key = s.cache_key AND t.status = 'running'))"
     )
@@ -155,7 +154,7 @@ fn ready(now: &str) -> String {
 /// when no ready stage with requirements is one it may run. Stages with requirements are few
 /// and kept in their own index (`stages_placed`), so this reads only them.
 async fn first_placed_stage(
-    conn: &mut SqliteConnection,
+    conn: &mut AnyConnection,
     now: i64,
     worker: &WorkerFacts,
 ) -> StoreResult<Option<String>> {
@@ -163,7 +162,7 @@ async fn first_placed_stage(
         "SELECT s.id, s.requires FROM stages s JOIN chains c ON c.id = s.chain_id
          WHERE s.requires IS NOT NULL AND {}
          ORDER BY c.id, s.position",
-        ready("?1")
+        ready("$1")
     ))
     .bind(now)
     .fetch_all(conn)
@@ -184,7 +183,10 @@ impl Store {
     /// A stage is ready when it is queued, past its backoff, in a chain neither paused nor
     /// canceled, and every stage it depends on has succeeded. The claim is one
     /// `UPDATE … WHERE id = (SELECT …) AND status = 'queued' RETURNING` under the write lock,
-    /// so two workers can never be granted the same stage; the partial unique index
+    /// so two workers can never be granted the same stage; on PostgreSQL its `SELECT` also
+    /// locks the row it picks (`FOR UPDATE … SKIP LOCKED`), so the claim stays single even
+    /// for a writer outside the lock, and the `status = 'queued'` of the `UPDATE` is checked
+    /// again on the row as it is after any concurrent change. The partial unique index
     /// `one_active_lease_per_stage` backs that up in the schema.
     ///
     /// A stage with placement requirements (`[placement]`) goes only to a worker that meets
@@ -198,24 +200,38 @@ impl Store {
         worker_id: &str,
         lease_duration: Duration,
     ) -> StoreResult<Option<Grant>> {
+        // N.B. a look without the write lock, twice: most polls find nothing (every waiter
+        // wakes at each change), and then they need not queue behind the writers; and when one
+        // stage became ready, all waiters but the first find it gone once their turn comes, and
+        // then they need not open a write transaction for nothing. A stage readied after a
+        // look wakes the caller, who asks again (the lease route registers for the wake-up
+        // before it calls).
+        if !self.any_stage_ready().await? {
+            return Ok(None);
+        }
+        let turn = self.turn().await;
+        if !self.any_stage_ready().await? {
+            return Ok(None);
+        }
         let now = now_ms();
         let lease_id = new_id();
-        let mut tx = self.write().await?;
+        let mut tx = self.write_in(turn).await?;
         // N.B. a worker never registered (impossible behind the API) has no facts: it meets
         // only stages without requirements.
         let facts = worker_facts(&mut tx, worker_id).await?.unwrap_or_default();
         let placed = first_placed_stage(&mut tx, now, &facts).await?;
         let claimed = sqlx::query_as::<_, Claimed>(&format!(
             "UPDATE stages
-                 SET status = 'running', attempt = attempt + 1, current_lease = ?1,
-                     started_at = COALESCE(started_at, ?2), last_error = NULL
+                 SET status = 'running', attempt = attempt + 1, current_lease = $1,
+                     started_at = COALESCE(started_at, $2), last_error = NULL
                  WHERE status = 'queued' AND id = (
                      SELECT s.id FROM stages s JOIN chains c ON c.id = s.chain_id
-                     WHERE {} AND (s.requires IS NULL OR s.id = ?3)
+                     WHERE {} AND (s.requires IS NULL OR s.id = $3)
                      ORDER BY c.id, s.position
-                     LIMIT 1)
+                     LIMIT 1{})
                  RETURNING id, chain_id, attempt, name, kind, teacher, student, config",
-            ready("?2")
+            ready("$2"),
+            self.engine.skip_locked("s")
         ))
         .bind(&lease_id)
         .bind(now)
@@ -236,29 +252,27 @@ impl Store {
             return Ok(None);
         };
         let expires_at = now + ms(lease_duration);
-        sqlx::query!(
+        sqlx::query(
             "INSERT INTO leases (id, stage_id, worker_id, attempt, status, granted_at, expires_at)
-             VALUES (?1, ?2, ?3, ?4, 'active', ?5, ?6)",
-            lease_id,
-            stage_id,
-            worker_id,
-            attempt,
-            now,
-            expires_at
+             VALUES ($1, $2, $3, $4, 'active', $5, $6)",
         )
+        .bind(&lease_id)
+        .bind(&stage_id)
+        .bind(worker_id)
+        .bind(attempt)
+        .bind(now)
+        .bind(expires_at)
         .execute(&mut *tx)
         .await?;
         let inputs = stage_inputs(&mut tx, &stage_id).await?;
         // N.B. normally `settle` stored it already when the stage became ready; computing it
         // here too makes sure every stage a worker runs can serve the cache once it succeeds.
         let key = cache_key(kind, &teacher, student.as_deref(), &config, &inputs)?;
-        sqlx::query!(
-            "UPDATE stages SET cache_key = ?2 WHERE id = ?1",
-            stage_id,
-            key
-        )
-        .execute(&mut *tx)
-        .await?;
+        sqlx::query("UPDATE stages SET cache_key = $2 WHERE id = $1")
+            .bind(&stage_id)
+            .bind(&key)
+            .execute(&mut *tx)
+            .await?;
         let learning: Vec<String> = kind
             .learners(&teacher, student.as_deref())
             .into_iter()
@@ -268,13 +282,11 @@ impl Store {
             Some((iteration, set)) => (Some(iteration), set),
             None => (None, Vec::new()),
         };
-        sqlx::query!(
-            "UPDATE leases SET resumed_from = ?2 WHERE id = ?1",
-            lease_id,
-            resume_iteration
-        )
-        .execute(&mut *tx)
-        .await?;
+        sqlx::query("UPDATE leases SET resumed_from = $2 WHERE id = $1")
+            .bind(&lease_id)
+            .bind(resume_iteration)
+            .execute(&mut *tx)
+            .await?;
         let discarded = discard_redone(&mut tx, &stage_id, &lease_id, resume_iteration).await?;
         if discarded > 0 {
             tracing::info!(stage = %stage_id, discarded, from = ?resume_iteration,
@@ -296,13 +308,13 @@ impl Store {
             .chain(init_checkpoints)
             .collect();
         for c in consumed {
-            sqlx::query!(
+            sqlx::query(
                 "INSERT INTO checkpoint_consumers (checkpoint_id, stage_id, lease_id)
-                 VALUES (?1, ?2, ?3)",
-                c,
-                stage_id,
-                lease_id
+                 VALUES ($1, $2, $3)",
             )
+            .bind(c)
+            .bind(&stage_id)
+            .bind(&lease_id)
             .execute(&mut *tx)
             .await?;
         }
@@ -336,6 +348,18 @@ impl Store {
             resume,
             init,
         }))
+    }
+
+    /// Whether some stage may be granted now (to some worker), read outside any transaction.
+    async fn any_stage_ready(&self) -> StoreResult<bool> {
+        let found: Option<(i64,)> = sqlx::query_as(&format!(
+            "SELECT 1 FROM stages s JOIN chains c ON c.id = s.chain_id WHERE {} LIMIT 1",
+            ready("$1")
+        ))
+        .bind(now_ms())
+        .fetch_optional(&self.pool)
+        .await?;
+        Ok(found.is_some())
     }
 
     /// Extends a current lease, or ends it and answers `cancel` when its stage was canceled.
@@ -374,7 +398,7 @@ impl Store {
         let now = now_ms();
         let mut tx = self.write().await?;
         let row: Option<(LeaseStatus, String, String)> =
-            sqlx::query_as("SELECT status, stage_id, worker_id FROM leases WHERE id = ?1")
+            sqlx::query_as("SELECT status, stage_id, worker_id FROM leases WHERE id = $1")
                 .bind(lease_id)
                 .fetch_optional(&mut *tx)
                 .await?;
@@ -396,7 +420,7 @@ impl Store {
         // Dependents may now be ready, and stages waiting on this one as their running twin
         // can take its outputs.
         let cache_key: Option<String> =
-            sqlx::query_scalar("SELECT cache_key FROM stages WHERE id = ?1")
+            sqlx::query_scalar("SELECT cache_key FROM stages WHERE id = $1")
                 .bind(&stage_id)
                 .fetch_one(&mut *tx)
                 .await?;
@@ -439,7 +463,7 @@ impl Store {
             let delay = base.saturating_mul(factor).min(cap.max(base));
             let not_before = now + ms(delay);
             let changed = sqlx::query_as::<_, Changed>(&format!(
-                "UPDATE stages SET status = 'queued', not_before = ?2 WHERE id = ?1 {CHANGED}"
+                "UPDATE stages SET status = 'queued', not_before = $2 WHERE id = $1 {CHANGED}"
             ))
             .bind(lease.stage_id())
             .bind(not_before)
@@ -453,7 +477,7 @@ impl Store {
             }
         } else {
             let changed = sqlx::query_as::<_, Changed>(&format!(
-                "UPDATE stages SET status = 'failed', finished_at = ?2 WHERE id = ?1 {CHANGED}"
+                "UPDATE stages SET status = 'failed', finished_at = $2 WHERE id = $1 {CHANGED}"
             ))
             .bind(lease.stage_id())
             .bind(now)
@@ -477,9 +501,9 @@ impl Store {
         let now = now_ms();
         let mut tx = self.write().await?;
         let expired: Vec<(String, String)> = sqlx::query_as(
-            "UPDATE leases SET status = 'expired', ended_at = ?1,
+            "UPDATE leases SET status = 'expired', ended_at = $1,
                                reason = 'no heartbeat before expiry (worker lost)'
-             WHERE status = 'active' AND expires_at <= ?1
+             WHERE status = 'active' AND expires_at <= $1
              RETURNING id, stage_id",
         )
         .bind(now)
@@ -490,8 +514,8 @@ impl Store {
         for (lease_id, stage_id) in &expired {
             let changed = sqlx::query_as::<_, Changed>(&format!(
                 "UPDATE stages SET status = 'queued', current_lease = NULL,
-                                   last_error = 'lease ' || ?2 || ' expired; requeued'
-                 WHERE id = ?1 AND status = 'running' AND current_lease = ?2 {CHANGED}"
+                                   last_error = 'lease ' || $2 || ' expired; requeued'
+                 WHERE id = $1 AND status = 'running' AND current_lease = $2 {CHANGED}"
             ))
             .bind(stage_id)
             .bind(lease_id)
@@ -516,13 +540,12 @@ impl Store {
         if !self.stage_exists(stage_id).await? {
             return Err(StoreError::not_found("stage", stage_id));
         }
-        Ok(sqlx::query_as!(
-            LeaseRecord,
-            r#"SELECT id, attempt, worker_id, status AS "status: LeaseStatus", granted_at,
-                      expires_at, ended_at, reason, resumed_from
-               FROM leases WHERE stage_id = ?1 ORDER BY attempt"#,
-            stage_id
+        Ok(sqlx::query_as::<_, LeaseRecord>(
+            "SELECT id, attempt, worker_id, status, granted_at, expires_at, ended_at, reason,
+                    resumed_from
+             FROM leases WHERE stage_id = $1 ORDER BY attempt",
         )
+        .bind(stage_id)
         .fetch_all(&self.pool)
         .await?)
     }
@@ -531,13 +554,11 @@ impl Store {
     /// training while the server was down can reconnect before their stage is requeued.
     pub async fn grant_grace(&self, lease_duration: Duration) -> StoreResult<u64> {
         let expires_at = now_ms() + ms(lease_duration);
-        let done = sqlx::query!(
-            "UPDATE leases SET expires_at = ?1 WHERE status = 'active'",
-            expires_at
-        )
-        .execute(&self.pool)
-        .await?
-        .rows_affected();
+        let done = sqlx::query("UPDATE leases SET expires_at = $1 WHERE status = 'active'")
+            .bind(expires_at)
+            .execute(&self.pool)
+            .await?
+            .rows_affected();
         Ok(done)
     }
 }

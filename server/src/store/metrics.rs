@@ -14,7 +14,7 @@ pub use icod_api::views::Series;
 
 impl Store {
     pub async fn stage_exists(&self, id: &str) -> StoreResult<bool> {
-        let row: Option<(i64,)> = sqlx::query_as("SELECT 1 FROM stages WHERE id = ?1")
+        let row: Option<(i64,)> = sqlx::query_as("SELECT 1 FROM stages WHERE id = $1")
             .bind(id)
             .fetch_optional(&self.pool)
             .await?;
@@ -63,15 +63,15 @@ impl Store {
         if !self.stage_exists(stage_id).await? {
             return Err(StoreError::not_found("stage", stage_id));
         }
-        // N.B. `?3` is the lease or NULL; `?3 IS NULL` selects the surviving series.
+        // N.B. `$3` is the lease or NULL; `$3 IS NULL` selects the surviving series.
         let source = "(SELECT id, iteration, key, value FROM metrics
-                        WHERE stage_id = ?1 AND (?3 IS NULL OR lease_id = ?3)
+                        WHERE stage_id = $1 AND ($3 IS NULL OR lease_id = $3)
                        UNION ALL
                        SELECT id, iteration, key, value FROM discarded_metrics
-                        WHERE stage_id = ?1 AND ?3 IS NOT NULL AND lease_id = ?3)";
+                        WHERE stage_id = $1 AND $3 IS NOT NULL AND lease_id = $3) AS points";
         if let Some(lease) = lease {
             let found: Option<(i64,)> =
-                sqlx::query_as("SELECT 1 FROM leases WHERE id = ?1 AND stage_id = ?2")
+                sqlx::query_as("SELECT 1 FROM leases WHERE id = $1 AND stage_id = $2")
                     .bind(lease)
                     .bind(stage_id)
                     .fetch_optional(&self.pool)
@@ -98,7 +98,7 @@ impl Store {
         let mut out = BTreeMap::new();
         for key in keys {
             let rows: Vec<(i64, f64)> = sqlx::query_as(&format!(
-                "SELECT iteration, value FROM {source} WHERE key = ?2 ORDER BY iteration, id"
+                "SELECT iteration, value FROM {source} WHERE key = $2 ORDER BY iteration, id"
             ))
             .bind(stage_id)
             .bind(&key)

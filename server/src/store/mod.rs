@@ -1,15 +1,29 @@
 //! Every SQL statement of the server lives under this module; handlers call typed functions.
 //!
+//! # Two engines, one set of statements
+//!
+//! The store runs on SQLite (the embedded default) or PostgreSQL (a lab's shared database),
+//! picked by the URL's scheme ([`Engine::of_url`]). Both go through sqlx's `Any` driver, so
+//! every statement is written once: parameters as `$1`, `$2`… (which sqlx's SQLite driver
+//! reads too), portable SQL, and the few places the dialects differ spelled by [`Engine`]
+//! (`json_each` against `jsonb_array_elements_text`, positional parameters, the write lock).
+//! Each engine has its own migrations (`migrations/sqlite`, `migrations/postgres`) building
+//! the same tables, with integers as 64-bit, flags as 0/1 integers and JSON as text on both.
+//!
 //! # Transactions, locks, and timeouts
 //!
-//! SQLite has one writer at a time. Every transaction that writes starts with `BEGIN IMMEDIATE`
-//! ([`Store::write`]), which takes the write lock up front: a deferred transaction that reads
-//! first and writes later can fail with `SQLITE_BUSY` when another writer committed in between,
-//! and the busy timeout does not help there. With the lock taken at `BEGIN`, concurrent writers
-//! queue on the busy timeout instead, and a check made at the start of a transaction (is this
-//! lease still current? is this stage still queued?) still holds when it commits.
+//! Every transaction that writes holds the database's one write lock from its first statement
+//! ([`Store::write`]): on SQLite `BEGIN IMMEDIATE`, on PostgreSQL a transaction-scoped advisory
+//! lock ([`WRITE_LOCK`]) that every server process on the database takes. So writers are
+//! serial on both engines, across server processes too, and a check made at the start of a
+//! transaction (is this lease still current? is this stage still queued?) still holds when it
+//! commits: the store's reasoning is the same whichever engine it runs on. On SQLite, a
+//! deferred transaction that reads first and writes later could fail with `SQLITE_BUSY` when
+//! another writer committed in between, and the busy timeout does not help there; with the
+//! lock taken at `BEGIN`, concurrent writers queue on it instead.
 //!
-//! Reads use the same pool outside transactions; WAL lets them run beside the writer.
+//! Reads use the same pool outside transactions; WAL (SQLite) and MVCC (PostgreSQL) let them
+//! run beside the writer.
 //!
 //! # Fencing
 //!
@@ -46,34 +60,128 @@ use std::sync::Arc;
 use std::time::Duration;
 
 use axum::http::StatusCode;
-use sqlx::sqlite::{SqliteConnectOptions, SqliteJournalMode, SqlitePoolOptions, SqliteSynchronous};
-use sqlx::{Sqlite, SqlitePool, Transaction};
+use sqlx::any::{AnyConnectOptions, AnyPoolOptions};
+use sqlx::sqlite::SqliteConnectOptions;
+use sqlx::{Any, AnyPool, Executor, Transaction};
 use tokio::sync::Notify;
 
 use crate::events::{EventBody, EventBus};
 
-/// The migrations in the workspace's `migrations/`, embedded in the binary.
-pub static MIGRATOR: sqlx::migrate::Migrator = sqlx::migrate!("../migrations");
+/// SQLite's migrations (`migrations/sqlite`), embedded in the binary.
+pub static SQLITE_MIGRATOR: sqlx::migrate::Migrator = sqlx::migrate!("../migrations/sqlite");
+/// PostgreSQL's migrations (`migrations/postgres`): the same tables in its dialect.
+pub static POSTGRES_MIGRATOR: sqlx::migrate::Migrator = sqlx::migrate!("../migrations/postgres");
 
-/// Whether the store can use the database at `url`: SQLite only (`sqlite://PATH`,
-/// `sqlite::memory:`). sqlx's SQLite driver would take any other URL for a file name, so a
-/// `postgres://…` URL used to become a new SQLite file named after it; this refuses it instead,
-/// with a message naming the engines there are.
-pub fn check_database_url(url: &str) -> Result<(), String> {
-    if url
-        .get(..7)
-        .is_some_and(|s| s.eq_ignore_ascii_case("sqlite:"))
-    {
-        return Ok(());
+/// The key of the PostgreSQL advisory lock every write transaction holds (see the module docs):
+/// "icod" in ASCII, so that another application's locks on a shared database do not collide.
+pub const WRITE_LOCK: i64 = 0x6963_6f64;
+
+/// The database engines the store runs on.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Engine {
+    Sqlite,
+    Postgres,
+}
+
+impl Engine {
+    /// The engine of a database URL: `sqlite://PATH` or `sqlite::memory:` for SQLite,
+    /// `postgres://…` or `postgresql://…` for PostgreSQL. sqlx's SQLite driver would take any
+    /// other URL for a file name, so a URL of another engine used to become a new SQLite file
+    /// named after it; this refuses it instead, with a message naming the engines there are.
+    pub fn of_url(url: &str) -> Result<Engine, String> {
+        let scheme = |prefix: &str| {
+            url.get(..prefix.len())
+                .is_some_and(|s| s.eq_ignore_ascii_case(prefix))
+        };
+        if scheme("sqlite:") {
+            return Ok(Engine::Sqlite);
+        }
+        if scheme("postgres://") || scheme("postgresql://") {
+            return Ok(Engine::Postgres);
+        }
+        let engine = match url.split_once("://") {
+            Some((scheme, _)) => format!("`{scheme}://`"),
+            None => format!("`{url}`"),
+        };
+        Err(format!(
+            "{engine} is not a database this server can use: it supports SQLite \
+             (sqlite://PATH, e.g. sqlite:///var/lib/icod/icod.sqlite) and PostgreSQL \
+             (postgres://USER:PASSWORD@HOST:PORT/DATABASE)"
+        ))
     }
-    let engine = match url.split_once("://") {
-        Some((scheme, _)) => format!("`{scheme}://`"),
-        None => format!("`{url}`"),
+
+    /// The engine behind a connection of the store's pool.
+    pub(crate) fn of(conn: &sqlx::AnyConnection) -> Engine {
+        if conn.backend_name().eq_ignore_ascii_case("postgresql") {
+            Engine::Postgres
+        } else {
+            Engine::Sqlite
+        }
+    }
+
+    /// SQL: the values of the JSON array of strings bound as `param`, as a one-column
+    /// subquery (`x IN ({})`).
+    pub(crate) fn json_strings(self, param: &str) -> String {
+        match self {
+            Engine::Sqlite => format!("SELECT value FROM json_each({param})"),
+            Engine::Postgres => format!("SELECT jsonb_array_elements_text(CAST({param} AS jsonb))"),
+        }
+    }
+
+    /// SQL, after a `SELECT`'s `LIMIT`: on PostgreSQL, lock the row of `table` it picks and
+    /// skip rows another transaction holds (a claim); nothing on SQLite, whose writers are
+    /// serial.
+    pub(crate) fn skip_locked(self, table: &str) -> String {
+        match self {
+            Engine::Sqlite => String::new(),
+            Engine::Postgres => format!(" FOR UPDATE OF {table} SKIP LOCKED"),
+        }
+    }
+
+    /// SQL: the `n`-th (from 1) parameter of a statement whose parameters are bound in the
+    /// order they appear. `?` on SQLite: sqlx's SQLite driver looks each numbered parameter
+    /// up by name, a scan of the statement's names, so 1,500 of them in one statement spent a
+    /// third of ingestion there (issue 19, perf); `$n` on PostgreSQL.
+    pub(crate) fn positional(self, n: usize) -> String {
+        match self {
+            Engine::Sqlite => "?".to_string(),
+            Engine::Postgres => format!("${n}"),
+        }
+    }
+
+    /// SQL: whether the JSON array at `field` of the JSON text `column` holds the string bound
+    /// as `param`.
+    pub(crate) fn json_array_has(self, column: &str, field: &str, param: &str) -> String {
+        match self {
+            Engine::Sqlite => format!(
+                "EXISTS (SELECT 1 FROM json_each({column}, '$.{field}') t WHERE t.value = {param})"
+            ),
+            Engine::Postgres => format!(
+                "EXISTS (SELECT 1 FROM jsonb_array_elements_text(
+                     CAST({column} AS jsonb) -> '{field}') t(value) WHERE t.value = {param})"
+            ),
+        }
+    }
+}
+
+/// `url` without its password, to show people (`postgres://icod:SECRET@db/icod` →
+/// `postgres://icod@db/icod`).
+pub fn redacted_url(url: &str) -> String {
+    let Some((scheme, rest)) = url.split_once("://") else {
+        return url.to_string();
     };
-    Err(format!(
-        "{engine} is not a database this server can use: it supports SQLite \
-         (sqlite://PATH, e.g. sqlite:///var/lib/icod/icod.sqlite)"
-    ))
+    match rest.split_once('@') {
+        Some((user, host)) if !user.contains('/') => {
+            let user = user.split_once(':').map_or(user, |(name, _)| name);
+            format!("{scheme}://{user}@{host}")
+        }
+        _ => url.to_string(),
+    }
+}
+
+/// Whether the store can use the database at `url` (see [`Engine::of_url`]).
+pub fn check_database_url(url: &str) -> Result<(), String> {
+    Engine::of_url(url).map(|_| ())
 }
 
 #[derive(Debug, thiserror::Error)]
@@ -151,76 +259,106 @@ pub(crate) fn new_id() -> String {
 /// The pool, the bus its writes announce themselves on, and the lease waiters' wake-up.
 #[derive(Debug, Clone)]
 pub struct Store {
-    pub pool: SqlitePool,
+    pub pool: AnyPool,
+    pub engine: Engine,
     pub events: Arc<EventBus>,
-    /// Woken after every commit that may have made a stage ready (see [`Store::commit`]):
-    /// long-polling workers look again at once.
+    /// Woken after every commit that may have made a stage ready (see [`Store::commit`]), and
+    /// on PostgreSQL after such a commit of another server on the database
+    /// ([`crate::wakeups`]): long-polling workers look again at once.
     pub ready: Arc<Notify>,
+    /// This process's writers' turns (see [`WriteTx`]).
+    writers: Arc<tokio::sync::Mutex<()>>,
 }
 
 impl Store {
-    /// Opens (creating if missing) the database at `url` with WAL, a busy timeout and foreign
-    /// keys on, and applies the migrations.
+    /// Opens the database at `url` and applies its engine's migrations. SQLite: creates the
+    /// file if missing, with WAL, a busy timeout and foreign keys on. PostgreSQL: the database
+    /// must exist; the tables are created in it.
     pub async fn open(url: &str) -> StoreResult<Store> {
-        check_database_url(url).map_err(|message| StoreError::Invalid {
+        let engine = Engine::of_url(url).map_err(|message| StoreError::Invalid {
             field: "database_url".into(),
             message,
         })?;
-        let options = SqliteConnectOptions::from_str(url)?
-            .create_if_missing(true)
-            .journal_mode(SqliteJournalMode::Wal)
-            // N.B. NORMAL is durable across process crashes in WAL mode; only a power loss can
-            // drop the last transactions.
-            .synchronous(SqliteSynchronous::Normal)
-            .busy_timeout(Duration::from_secs(10))
-            .foreign_keys(true)
-            // N.B. the sweeper checkpoints the WAL every second ([`Store::checkpoint_wal`]), off
-            // the request path; left to SQLite, every ~1000 pages the commit that crossed the
-            // line copied them back and synced the file itself (issue 19: 17 ms for 1-2 % of
-            // submissions). This bound only matters if the sweeper falls behind.
-            .pragma("wal_autocheckpoint", "16384");
-        if let Some(parent) = options.get_filename().parent() {
-            if !parent.as_os_str().is_empty() && !Path::new(parent).exists() {
-                std::fs::create_dir_all(parent).map_err(|e| StoreError::Db(sqlx::Error::Io(e)))?;
+        sqlx::any::install_default_drivers();
+        let pool = match engine {
+            Engine::Sqlite => open_sqlite(url).await?,
+            Engine::Postgres => {
+                AnyPoolOptions::new()
+                    .max_connections(16)
+                    .acquire_timeout(Duration::from_secs(30))
+                    .connect(url)
+                    .await?
             }
+        };
+        match engine {
+            Engine::Sqlite => SQLITE_MIGRATOR.run(&pool).await?,
+            Engine::Postgres => POSTGRES_MIGRATOR.run(&pool).await?,
         }
-        let pool = SqlitePoolOptions::new()
-            .max_connections(8)
-            .acquire_timeout(Duration::from_secs(30))
-            .connect_with(options)
-            .await?;
-        MIGRATOR.run(&pool).await?;
         Ok(Store {
             pool,
+            engine,
             events: Arc::new(EventBus::default()),
             ready: Arc::new(Notify::new()),
+            writers: Arc::new(tokio::sync::Mutex::new(())),
         })
     }
 
-    /// A write transaction holding SQLite's write lock from its first statement.
-    /// Copies the write-ahead log back into the database without blocking readers or writers
-    /// (`PRAGMA wal_checkpoint(PASSIVE)`): the sweeper's job every tick.
+    /// Copies SQLite's write-ahead log back into the database without blocking readers or
+    /// writers (`PRAGMA wal_checkpoint(PASSIVE)`): the sweeper's job every tick. PostgreSQL
+    /// checkpoints by itself.
     pub async fn checkpoint_wal(&self) -> StoreResult<()> {
-        sqlx::query("PRAGMA wal_checkpoint(PASSIVE)")
-            .execute(&self.pool)
-            .await?;
+        if self.engine == Engine::Sqlite {
+            sqlx::query("PRAGMA wal_checkpoint(PASSIVE)")
+                .execute(&self.pool)
+                .await?;
+        }
         Ok(())
     }
 
-    pub async fn write(&self) -> StoreResult<Transaction<'static, Sqlite>> {
-        Ok(self.pool.begin_with("BEGIN IMMEDIATE").await?)
+    /// A write transaction holding the database's write lock from its first statement (see
+    /// the module docs), after this process's earlier writers ([`WriteTx`]).
+    pub async fn write(&self) -> StoreResult<WriteTx> {
+        let turn = self.turn().await;
+        self.write_in(turn).await
+    }
+
+    /// This process's turn to write ([`WriteTx`]), before the transaction: what is read while
+    /// holding it cannot be changed by this process's other writers meanwhile.
+    pub(crate) async fn turn(&self) -> WriteTurn {
+        WriteTurn(self.writers.clone().lock_owned().await)
+    }
+
+    /// [`Store::write`] in a turn already taken.
+    pub(crate) async fn write_in(&self, turn: WriteTurn) -> StoreResult<WriteTx> {
+        let tx = match self.engine {
+            Engine::Sqlite => self.pool.begin_with("BEGIN IMMEDIATE").await?,
+            Engine::Postgres => {
+                let mut tx = self.pool.begin().await?;
+                sqlx::query("SELECT pg_advisory_xact_lock($1)")
+                    .bind(WRITE_LOCK)
+                    .execute(&mut *tx)
+                    .await?;
+                tx
+            }
+        };
+        Ok(WriteTx { tx, _turn: turn.0 })
     }
 
     /// Commits a write transaction and then announces what it changed (see [`crate::events`]);
     /// when that may have made a stage ready, wakes the lease waiters. The one place they are
     /// woken: every write that queues, requeues or finishes a stage, or lifts a pause, commits
     /// here.
-    pub(crate) async fn commit(
-        &self,
-        tx: Transaction<'static, Sqlite>,
-        events: Vec<EventBody>,
-    ) -> StoreResult<()> {
+    pub(crate) async fn commit(&self, tx: WriteTx, events: Vec<EventBody>) -> StoreResult<()> {
         let wake = events.iter().any(EventBody::may_ready_a_stage);
+        let mut tx = tx;
+        if wake && self.engine == Engine::Postgres {
+            // N.B. delivered when the transaction commits, to every server on the database
+            // (`crate::wakeups`): their waiters look again too.
+            sqlx::query("SELECT pg_notify($1, '')")
+                .bind(crate::wakeups::READY_CHANNEL)
+                .execute(&mut *tx)
+                .await?;
+        }
         self.events.commit(tx, events).await?;
         if wake {
             self.ready.notify_waiters();
@@ -229,32 +367,133 @@ impl Store {
     }
 }
 
+/// A write transaction of [`Store::write`], and this process's turn to write, which it keeps
+/// until it commits or is dropped (rolled back). Derefs to its connection.
+///
+/// N.B. writers of one process take turns in the order they asked (a FIFO mutex) before they
+/// ask the database: SQLite's busy handler is no queue, but a sleep of 1 to 100 ms between
+/// retries, so under contention (50 workers woken by one ready stage, a seeding loop) a writer
+/// could sleep through many others' commits, or starve until its busy timeout ran out
+/// ("database is locked" from the sweeper, issue 19), and grants waited for the sleep, not for
+/// the lock. Only other processes (another server on a shared PostgreSQL, `icod token create`
+/// on the file) meet at the database's lock.
+/// A writer's place at the head of this process's queue of writers (see [`WriteTx`]).
+pub(crate) struct WriteTurn(tokio::sync::OwnedMutexGuard<()>);
+
+pub struct WriteTx {
+    tx: Transaction<'static, Any>,
+    _turn: tokio::sync::OwnedMutexGuard<()>,
+}
+
+impl WriteTx {
+    pub async fn commit(self) -> Result<(), sqlx::Error> {
+        self.tx.commit().await
+    }
+}
+
+impl std::ops::Deref for WriteTx {
+    type Target = sqlx::AnyConnection;
+
+    fn deref(&self) -> &Self::Target {
+        &self.tx
+    }
+}
+
+impl std::ops::DerefMut for WriteTx {
+    fn deref_mut(&mut self) -> &mut Self::Target {
+        &mut self.tx
+    }
+}
+
+/// The SQLite pool: WAL, a busy timeout and foreign keys on every connection (set by
+/// statement, as the `Any` driver takes options from the URL only).
+async fn open_sqlite(url: &str) -> StoreResult<AnyPool> {
+    // N.B. parsed as SQLite's own options only to find the file, whose folder is created.
+    let options = SqliteConnectOptions::from_str(url)?;
+    if let Some(parent) = options.get_filename().parent() {
+        if !parent.as_os_str().is_empty() && !Path::new(parent).exists() {
+            std::fs::create_dir_all(parent).map_err(|e| StoreError::Db(sqlx::Error::Io(e)))?;
+        }
+    }
+    // `mode=rwc`: create the file if missing.
+    let url = if url.contains(":memory:") || url.contains("mode=") {
+        url.to_string()
+    } else if url.contains('?') {
+        format!("{url}&mode=rwc")
+    } else {
+        format!("{url}?mode=rwc")
+    };
+    let options = AnyConnectOptions::from_str(&url)?;
+    Ok(AnyPoolOptions::new()
+        .max_connections(8)
+        .acquire_timeout(Duration::from_secs(30))
+        .after_connect(|conn, _| {
+            Box::pin(async move {
+                // N.B. NORMAL is durable across process crashes in WAL mode; only a power loss
+                // can drop the last transactions. The sweeper checkpoints the WAL every second
+                // ([`Store::checkpoint_wal`]), off the request path; left to SQLite, every
+                // ~1000 pages the commit that crossed the line copied them back and synced the
+                // file itself (issue 19: 17 ms for 1-2 % of submissions). The autocheckpoint
+                // bound only matters if the sweeper falls behind.
+                conn.execute(
+                    "PRAGMA journal_mode = WAL; PRAGMA synchronous = NORMAL;
+                     PRAGMA busy_timeout = 10000; PRAGMA foreign_keys = ON;
+                     PRAGMA wal_autocheckpoint = 16384;",
+                )
+                .await?;
+                Ok(())
+            })
+        })
+        .connect_with(options)
+        .await?)
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
 
     #[test]
-    fn only_sqlite_urls_are_databases_the_store_can_use() {
+    fn sqlite_and_postgres_urls_are_databases_the_store_can_use() {
         for ok in [
             "sqlite:///var/lib/icod.sqlite",
             "SQLITE://x.db",
             "sqlite::memory:",
         ] {
-            assert_eq!(check_database_url(ok), Ok(()), "{ok}");
+            assert_eq!(Engine::of_url(ok), Ok(Engine::Sqlite), "{ok}");
         }
-        let e = check_database_url("postgres://postgres@127.0.0.1:5432/postgres").unwrap_err();
+        for ok in [
+            "postgres://postgres@127.0.0.1:5432/postgres",
+            "postgresql://u:p@db/icod",
+        ] {
+            assert_eq!(Engine::of_url(ok), Ok(Engine::Postgres), "{ok}");
+        }
+        let e = check_database_url("mysql://root@127.0.0.1/icod").unwrap_err();
         assert!(
-            e.starts_with("`postgres://` is not") && e.contains("SQLite"),
+            e.starts_with("`mysql://` is not") && e.contains("SQLite") && e.contains("PostgreSQL"),
             "{e}"
         );
         let e = check_database_url("icod.sqlite").unwrap_err();
         assert!(e.contains("sqlite://PATH"), "{e}");
     }
 
+    #[test]
+    fn urls_are_shown_without_their_password() {
+        assert_eq!(
+            redacted_url("postgres://icod:s3cr:et@db.lab:5432/icod"),
+            "postgres://icod@db.lab:5432/icod"
+        );
+        assert_eq!(
+            redacted_url("postgres://icod@db/icod"),
+            "postgres://icod@db/icod"
+        );
+        assert_eq!(redacted_url("sqlite:///var/x@y.db"), "sqlite:///var/x@y.db");
+        assert_eq!(redacted_url("sqlite::memory:"), "sqlite::memory:");
+    }
+
     #[tokio::test]
     async fn open_refuses_another_engine_before_touching_the_disk() {
         let dir = tempfile::tempdir().unwrap();
-        let url = format!("postgres://{}/db", dir.path().display());
+        let url = format!("mysql://{}/db", dir.path().display());
         let Err(e) = Store::open(&url).await else {
             panic!("{url} was opened");
         };

@@ -184,9 +184,10 @@ impl Store {
                 .iter()
                 .filter_map(|c| MetricKey::cost(model, c).map(|k| k.to_string())),
         );
-        let marks = vec!["?"; keys.len()].join(", ");
+        let marks: Vec<String> = (2..keys.len() + 2).map(|i| format!("${i}")).collect();
+        let marks = marks.join(", ");
         let sql = format!(
-            "SELECT key, iteration, value FROM metrics WHERE stage_id = ? AND key IN ({marks})
+            "SELECT key, iteration, value FROM metrics WHERE stage_id = $1 AND key IN ({marks})
              ORDER BY key, iteration, id"
         );
         let mut q = sqlx::query_as::<_, (String, i64, f64)>(&sql).bind(source(stage));

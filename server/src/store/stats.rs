@@ -18,7 +18,7 @@ pub struct Stats {
     pub stage_durations_count: i64,
     pub stage_durations_sum_seconds: f64,
     pub cached_stages: i64,
-    /// Metric points ever stored (SQLite's AUTOINCREMENT sequence: O(1), not a table scan).
+    /// Metric points ever stored (the store's `counters` row: O(1), not a table scan).
     pub metric_points: i64,
 }
 
@@ -29,7 +29,7 @@ impl Store {
                 "SELECT
                     (SELECT COUNT(*) FROM stages WHERE status = 'queued'),
                     (SELECT COUNT(*) FROM stages s JOIN chains c ON c.id = s.chain_id
-                     WHERE s.status = 'queued' AND s.not_before <= ?1
+                     WHERE s.status = 'queued' AND s.not_before <= $1
                        AND c.status IN ('queued', 'running')
                        AND NOT EXISTS (
                            SELECT 1 FROM stage_deps d JOIN stages p ON p.id = d.depends_on
@@ -43,14 +43,15 @@ impl Store {
         let (stage_durations_count, duration_ms, cached_stages): (i64, i64, i64) = sqlx::query_as(
             "SELECT
                     COUNT(*) FILTER (WHERE cached_from IS NULL),
-                    COALESCE(SUM(finished_at - started_at) FILTER (WHERE cached_from IS NULL), 0),
+                    CAST(COALESCE(SUM(finished_at - started_at)
+                                  FILTER (WHERE cached_from IS NULL), 0) AS BIGINT),
                     COUNT(*) FILTER (WHERE cached_from IS NOT NULL)
                  FROM stages WHERE status = 'succeeded'",
         )
         .fetch_one(&self.pool)
         .await?;
         let metric_points: Option<(i64,)> =
-            sqlx::query_as("SELECT seq FROM sqlite_sequence WHERE name = 'metrics'")
+            sqlx::query_as("SELECT value FROM counters WHERE name = 'metric_points'")
                 .fetch_optional(&self.pool)
                 .await?;
         Ok(Stats {

@@ -104,14 +104,14 @@ impl Store {
             revoked_at: None,
         };
         let hash = hash_secret(secret);
-        sqlx::query!(
-            "INSERT INTO tokens (id, name, role, hash, created_at) VALUES (?1, ?2, ?3, ?4, ?5)",
-            info.id,
-            info.name,
-            info.role,
-            hash,
-            info.created_at
+        sqlx::query(
+            "INSERT INTO tokens (id, name, role, hash, created_at) VALUES ($1, $2, $3, $4, $5)",
         )
+        .bind(&info.id)
+        .bind(&info.name)
+        .bind(&info.role)
+        .bind(&hash)
+        .bind(info.created_at)
         .execute(&self.pool)
         .await?;
         Ok(info)
@@ -128,7 +128,7 @@ impl Store {
     /// Revokes a token; revoking twice is not an error (the first revocation time stays).
     pub async fn revoke_token(&self, id: &str) -> StoreResult<TokenInfo> {
         let row = sqlx::query_as::<_, TokenInfo>(
-            "UPDATE tokens SET revoked_at = COALESCE(revoked_at, ?2) WHERE id = ?1
+            "UPDATE tokens SET revoked_at = COALESCE(revoked_at, $2) WHERE id = $1
              RETURNING id, name, role, created_at, revoked_at",
         )
         .bind(id)
@@ -141,7 +141,7 @@ impl Store {
     /// The caller a secret belongs to, if it is a live token.
     pub async fn authenticate(&self, secret: &str) -> StoreResult<Option<Caller>> {
         let row: Option<(String, String)> =
-            sqlx::query_as("SELECT id, role FROM tokens WHERE hash = ?1 AND revoked_at IS NULL")
+            sqlx::query_as("SELECT id, role FROM tokens WHERE hash = $1 AND revoked_at IS NULL")
                 .bind(hash_secret(secret))
                 .fetch_optional(&self.pool)
                 .await?;
@@ -161,7 +161,7 @@ impl Store {
     /// created and its secret returned, for the caller to print once.
     pub async fn bootstrap_admin(&self, secret: Option<&str>) -> StoreResult<Option<String>> {
         if let Some(secret) = secret {
-            let known: Option<(String,)> = sqlx::query_as("SELECT id FROM tokens WHERE hash = ?1")
+            let known: Option<(String,)> = sqlx::query_as("SELECT id FROM tokens WHERE hash = $1")
                 .bind(hash_secret(secret))
                 .fetch_optional(&self.pool)
                 .await?;

@@ -4,7 +4,7 @@
 
 use icod_api::lease::{InitWeights, Weights};
 use icod_api::spec::{ChainSpec, StageKind};
-use sqlx::SqliteConnection;
+use sqlx::AnyConnection;
 
 use super::{new_id, now_ms, Store, StoreError, StoreResult};
 
@@ -15,29 +15,27 @@ struct Resolved {
     blob: String,
 }
 
-async fn resolve(conn: &mut SqliteConnection, id: &str) -> StoreResult<Option<Resolved>> {
-    let checkpoint = sqlx::query!(
-        r#"SELECT sha256, size AS "size!: i64" FROM checkpoints WHERE id = ?1"#,
-        id
-    )
-    .fetch_optional(&mut *conn)
-    .await?;
-    if let Some(c) = checkpoint {
+async fn resolve(conn: &mut AnyConnection, id: &str) -> StoreResult<Option<Resolved>> {
+    let checkpoint: Option<(String, i64)> =
+        sqlx::query_as("SELECT sha256, size FROM checkpoints WHERE id = $1")
+            .bind(id)
+            .fetch_optional(&mut *conn)
+            .await?;
+    if let Some((sha256, size)) = checkpoint {
         return Ok(Some(Resolved {
-            sha256: c.sha256,
-            size: c.size,
+            sha256,
+            size,
             blob: format!("/api/v1/checkpoints/{id}/blob"),
         }));
     }
-    let upload = sqlx::query!(
-        r#"SELECT sha256, size AS "size!: i64" FROM weights WHERE id = ?1"#,
-        id
-    )
-    .fetch_optional(&mut *conn)
-    .await?;
-    Ok(upload.map(|w| Resolved {
-        sha256: w.sha256,
-        size: w.size,
+    let upload: Option<(String, i64)> =
+        sqlx::query_as("SELECT sha256, size FROM weights WHERE id = $1")
+            .bind(id)
+            .fetch_optional(&mut *conn)
+            .await?;
+    Ok(upload.map(|(sha256, size)| Resolved {
+        sha256,
+        size,
         blob: format!("/api/v1/weights/{id}/blob"),
     }))
 }
@@ -45,7 +43,7 @@ async fn resolve(conn: &mut SqliteConnection, id: &str) -> StoreResult<Option<Re
 /// The weights the models new in a stage start from: S1's model, S2/S4's student, when the
 /// stage's config gives them an `init`.
 pub(crate) async fn stage_init(
-    conn: &mut SqliteConnection,
+    conn: &mut AnyConnection,
     kind: StageKind,
     teacher: &str,
     student: Option<&str>,
@@ -94,14 +92,14 @@ impl Store {
             .await
             .map_err(super::checkpoints::RecordError::Publish)?;
         let mut tx = self.write().await?;
-        sqlx::query!(
-            "INSERT INTO weights (id, name, sha256, size, created_at) VALUES (?1, ?2, ?3, ?4, ?5)",
-            id,
-            name,
-            sha256,
-            size,
-            now
+        sqlx::query(
+            "INSERT INTO weights (id, name, sha256, size, created_at) VALUES ($1, $2, $3, $4, $5)",
         )
+        .bind(&id)
+        .bind(name)
+        .bind(sha256)
+        .bind(size)
+        .bind(now)
         .execute(&mut *tx)
         .await
         .map_err(StoreError::from)?;
@@ -116,12 +114,10 @@ impl Store {
     }
 
     pub async fn weights(&self, id: &str) -> StoreResult<Weights> {
-        sqlx::query_as!(
-            Weights,
-            r#"SELECT id AS "id!", name, sha256, size AS "size!: i64", created_at AS "created_at!: i64"
-               FROM weights WHERE id = ?1"#,
-            id
+        sqlx::query_as::<_, Weights>(
+            "SELECT id, name, sha256, size, created_at FROM weights WHERE id = $1",
         )
+        .bind(id)
         .fetch_optional(&self.pool)
         .await?
         .ok_or_else(|| StoreError::not_found("weights", id))

@@ -3,7 +3,7 @@
 use std::collections::BTreeMap;
 
 use serde::Deserialize;
-use sqlx::SqliteConnection;
+use sqlx::AnyConnection;
 
 use super::tokens::{generate_key, hash_secret};
 use super::{new_id, now_ms, Store, StoreError, StoreResult};
@@ -40,14 +40,12 @@ pub struct WorkerInfo {
 const MAX_LABELS: usize = 64;
 
 /// Records that worker `id` was heard from at `now` (a grant, a heartbeat).
-pub(crate) async fn mark_seen(conn: &mut SqliteConnection, id: &str, now: i64) -> StoreResult<()> {
-    sqlx::query!(
-        "UPDATE workers SET last_seen_at = ?2 WHERE id = ?1",
-        id,
-        now
-    )
-    .execute(conn)
-    .await?;
+pub(crate) async fn mark_seen(conn: &mut AnyConnection, id: &str, now: i64) -> StoreResult<()> {
+    sqlx::query("UPDATE workers SET last_seen_at = $2 WHERE id = $1")
+        .bind(id)
+        .bind(now)
+        .execute(conn)
+        .await?;
     Ok(())
 }
 
@@ -57,11 +55,11 @@ const WORKER_COLUMNS: &str =
 
 /// What worker `id` registered that placement compares with; `None` for no such worker.
 pub(crate) async fn worker_facts(
-    conn: &mut SqliteConnection,
+    conn: &mut AnyConnection,
     id: &str,
 ) -> StoreResult<Option<WorkerFacts>> {
     let worker = sqlx::query_as::<_, Worker>(&format!(
-        "SELECT {WORKER_COLUMNS} FROM workers WHERE id = ?1"
+        "SELECT {WORKER_COLUMNS} FROM workers WHERE id = $1"
     ))
     .bind(id)
     .fetch_optional(conn)
@@ -74,7 +72,7 @@ impl Store {
     /// worker holds (a new database: the worker must register again).
     pub async fn worker_by_key(&self, key: &str) -> StoreResult<Option<(String, String)>> {
         Ok(
-            sqlx::query_as("SELECT id, token_id FROM workers WHERE key_hash = ?1")
+            sqlx::query_as("SELECT id, token_id FROM workers WHERE key_hash = $1")
                 .bind(hash_secret(key))
                 .fetch_optional(&self.pool)
                 .await?,
@@ -144,21 +142,21 @@ impl Store {
         };
         let key = generate_key("icodw_");
         let key_hash = hash_secret(&key);
-        sqlx::query!(
+        sqlx::query(
             "INSERT INTO workers (id, name, token_id, registered_at, last_seen_at, host, cores,
                                   memory_mib, version, key_hash, labels)
-             VALUES (?1, ?2, ?3, ?4, ?4, ?5, ?6, ?7, ?8, ?9, ?10)",
-            worker.id,
-            worker.name,
-            token_id,
-            now,
-            worker.host,
-            worker.cores,
-            worker.memory_mib,
-            worker.version,
-            key_hash,
-            labels
+             VALUES ($1, $2, $3, $4, $4, $5, $6, $7, $8, $9, $10)",
         )
+        .bind(&worker.id)
+        .bind(&worker.name)
+        .bind(token_id)
+        .bind(now)
+        .bind(&worker.host)
+        .bind(worker.cores)
+        .bind(worker.memory_mib)
+        .bind(&worker.version)
+        .bind(&key_hash)
+        .bind(&labels)
         .execute(&self.pool)
         .await?;
         Ok(Registered { worker, key })
@@ -173,8 +171,18 @@ impl Store {
         .await?)
     }
 
+    /// Records that worker `id` was heard from now, outside any other write: a lease poll that
+    /// found nothing (a grant records it itself), so that a worker waiting for work shows as
+    /// idle rather than offline.
+    pub async fn worker_seen(&self, id: &str) -> StoreResult<()> {
+        let mut tx = self.write().await?;
+        mark_seen(&mut tx, id, now_ms()).await?;
+        tx.commit().await?;
+        Ok(())
+    }
+
     pub async fn worker_exists(&self, id: &str) -> StoreResult<bool> {
-        let row: Option<(i64,)> = sqlx::query_as("SELECT 1 FROM workers WHERE id = ?1")
+        let row: Option<(i64,)> = sqlx::query_as("SELECT 1 FROM workers WHERE id = $1")
             .bind(id)
             .fetch_optional(&self.pool)
             .await?;

@@ -304,7 +304,8 @@ async fn malformed_and_revoked_tokens_are_refused() {
 async fn the_first_start_creates_one_admin_token_and_later_starts_do_not() {
     let dir = Arc::new(tempfile::tempdir().unwrap());
     // A worker token made before the first start (as `icod token create` does) does not count.
-    let url = format!("sqlite://{}", dir.path().join("test.sqlite").display());
+    let url = test_database_url(dir.path());
+    create_test_database(&url).await;
     let store = icod_server::store::Store::open(&url).await.unwrap();
     store
         .create_token("early worker", icod_server::store::tokens::Role::Worker)

@@ -259,9 +259,7 @@ async fn iterations_per_second_and_eta_come_from_when_points_arrived() {
     assert_eq!(r.status, StatusCode::OK);
     // As if iteration i had arrived (21 − i) × 2 s ago: 20 iterations in 40 s, 0.5 it/s, and
     // 79 iterations left: 158 s.
-    let pool = sqlx::SqlitePool::connect(&format!("sqlite://{}", app.db_path().display()))
-        .await
-        .unwrap();
+    let pool = app.database().await;
     sqlx::query("UPDATE metrics SET received_at = received_at - (21 - iteration) * 2000")
         .execute(&pool)
         .await

@@ -1,6 +1,12 @@
-//! `spawn_app`: a real server on 127.0.0.1:0 with a temporary SQLite file and data dir, in its
+//! `spawn_app`: a real server on 127.0.0.1:0 with a temporary database and data dir, in its
 //! own tokio runtime so a test can kill it abruptly (`kill`) and start another on the same
 //! directory. Logs stay quiet unless `TEST_LOG` is set.
+//!
+//! The database is a SQLite file in the test's directory, or, with `ICOD_TEST_ENGINE=postgres`
+//! and `ICOD_TEST_POSTGRES` set to a PostgreSQL server's URL (`scripts/test-postgres.sh` starts
+//! one), a database of its own on that server, named after the directory so that a restarted
+//! app finds its data again. Tests that need PostgreSQL whatever the engine (two servers on one
+//! database) run whenever `ICOD_TEST_POSTGRES` is set.
 
 use std::collections::{BTreeMap, HashMap};
 use std::path::PathBuf;
@@ -30,6 +36,8 @@ pub struct TestApp {
     pub base: String,
     pub client: reqwest::Client,
     pub dir: Arc<tempfile::TempDir>,
+    /// The database the app keeps its state in.
+    pub database_url: String,
     pub bootstrap_token: Option<String>,
     /// Worker keys by worker id and by the lease ids granted to those workers, so that each
     /// request of the lease protocol is sent as the worker that holds the lease.
@@ -41,15 +49,90 @@ pub struct TestApp {
     served: Option<tokio::task::JoinHandle<Result<(), icod_server::StartError>>>,
 }
 
+/// The PostgreSQL server the suite runs against, if any (`ICOD_TEST_POSTGRES`).
+pub fn test_postgres() -> Option<String> {
+    std::env::var("ICOD_TEST_POSTGRES")
+        .ok()
+        .filter(|u| !u.is_empty())
+}
+
+/// Whether a test that needs PostgreSQL can run (`ICOD_TEST_POSTGRES` set); says it was
+/// skipped when not.
+pub fn postgres_or_skip() -> bool {
+    let there = test_postgres().is_some();
+    if !there {
+        eprintln!("skipped: set ICOD_TEST_POSTGRES (scripts/test-postgres.sh) to run it");
+    }
+    there
+}
+
+/// Whether the suite runs on PostgreSQL (`ICOD_TEST_ENGINE=postgres`).
+fn on_postgres() -> bool {
+    match std::env::var("ICOD_TEST_ENGINE").as_deref() {
+        Ok("postgres") => {
+            assert!(
+                test_postgres().is_some(),
+                "ICOD_TEST_ENGINE=postgres needs ICOD_TEST_POSTGRES"
+            );
+            true
+        }
+        Ok("sqlite") | Err(_) => false,
+        Ok(other) => panic!("ICOD_TEST_ENGINE is sqlite or postgres, not {other:?}"),
+    }
+}
+
+/// A database of its own on the suite's PostgreSQL server for the test whose directory is
+/// `dir` (created by [`create_test_database`]).
+pub fn postgres_database_url(dir: &std::path::Path) -> String {
+    let server = test_postgres().expect("ICOD_TEST_POSTGRES is set");
+    let name = &sha256_hex(dir.to_string_lossy().as_bytes())[..20];
+    let (base, _) = server
+        .rsplit_once('/')
+        .expect("ICOD_TEST_POSTGRES is postgres://USER@HOST:PORT/DATABASE");
+    format!("{base}/icod_{name}")
+}
+
+/// The database of the test whose directory is `dir`: see the module docs.
+pub fn test_database_url(dir: &std::path::Path) -> String {
+    if on_postgres() {
+        postgres_database_url(dir)
+    } else {
+        format!("sqlite://{}", dir.join("test.sqlite").display())
+    }
+}
+
+/// Creates the PostgreSQL database `url` names, unless it exists; a SQLite store creates its
+/// file itself.
+pub async fn create_test_database(url: &str) {
+    if !url.starts_with("postgres") {
+        return;
+    }
+    let server = test_postgres().expect("a PostgreSQL database needs ICOD_TEST_POSTGRES");
+    let name = url.rsplit_once('/').expect("a database name").1;
+    sqlx::any::install_default_drivers();
+    let pool = sqlx::AnyPool::connect(&server)
+        .await
+        .expect("ICOD_TEST_POSTGRES answers");
+    let exists: Option<(i64,)> = sqlx::query_as("SELECT 1 FROM pg_database WHERE datname = $1")
+        .bind(name)
+        .fetch_optional(&pool)
+        .await
+        .unwrap();
+    if exists.is_none() {
+        sqlx::query(&format!("CREATE DATABASE {name}"))
+            .execute(&pool)
+            .await
+            .unwrap();
+    }
+    pool.close().await;
+}
+
 /// Short leases and a fast sweeper, so expiry tests take a second or two.
 pub fn test_config(dir: &tempfile::TempDir) -> Config {
     Config {
         bind: "127.0.0.1:0".parse().unwrap(),
         data_dir: dir.path().to_path_buf(),
-        database_url: Some(format!(
-            "sqlite://{}",
-            dir.path().join("test.sqlite").display()
-        )),
+        database_url: Some(test_database_url(dir.path())),
         lease_duration: Duration::from_secs(30),
         sweep_interval: Duration::from_millis(100),
         retry_backoff: Duration::from_millis(200),
@@ -70,6 +153,8 @@ pub async fn spawn_app_with(
     init_tracing();
     let mut config = test_config(&dir);
     edit(&mut config);
+    let database_url = config.database_url();
+    create_test_database(&database_url).await;
     let runtime = tokio::runtime::Builder::new_multi_thread()
         .worker_threads(2)
         .enable_all()
@@ -90,6 +175,7 @@ pub async fn spawn_app_with(
         base,
         client: reqwest::Client::new(),
         dir,
+        database_url,
         bootstrap_token,
         keys: Mutex::default(),
         last_key: Mutex::default(),
@@ -123,8 +209,10 @@ impl TestApp {
         format!("{}{path}", self.base)
     }
 
-    pub fn db_path(&self) -> PathBuf {
-        self.dir.path().join("test.sqlite")
+    /// A pool on the app's database, for reading or editing what the API does not show.
+    pub async fn database(&self) -> sqlx::AnyPool {
+        sqlx::any::install_default_drivers();
+        sqlx::AnyPool::connect(&self.database_url).await.unwrap()
     }
 
     /// Stops the server like SIGKILL would: every task dropped mid-flight, nothing flushed.
@@ -335,9 +423,7 @@ impl TestApp {
 
     /// Rows per table, read straight from the database file.
     pub async fn counts(&self) -> BTreeMap<String, i64> {
-        let pool = sqlx::SqlitePool::connect(&format!("sqlite://{}", self.db_path().display()))
-            .await
-            .unwrap();
+        let pool = self.database().await;
         let mut out = BTreeMap::new();
         for table in [
             "tokens",
@@ -364,9 +450,7 @@ impl TestApp {
 
     /// One value from the database, for assertions on columns the API does not show.
     pub async fn scalar(&self, sql: &str) -> Value {
-        let pool = sqlx::SqlitePool::connect(&format!("sqlite://{}", self.db_path().display()))
-            .await
-            .unwrap();
+        let pool = self.database().await;
         let row: (Option<String>,) = sqlx::query_as(sql).fetch_one(&pool).await.unwrap();
         pool.close().await;
         row.0.map(Value::String).unwrap_or(Value::Null)

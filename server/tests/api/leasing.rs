@@ -251,3 +251,31 @@ async fn registration_records_the_machine_and_workers_are_listed() {
         2
     );
 }
+
+/// A worker whose polls find nothing is still heard from: its `last_seen_at` moves at every
+/// empty poll, so the dashboard shows it idle, not offline (only grants used to record it).
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn an_empty_poll_records_that_the_worker_was_seen() {
+    let app = spawn_app().await;
+    let wt = app.token("worker").await;
+    let w = app.register(&wt, "waiting").await;
+    let seen = |workers: serde_json::Value| {
+        workers
+            .as_array()
+            .unwrap()
+            .iter()
+            .find(|x| x["id"] == w.as_str())
+            .map(|x| {
+                (
+                    x["registered_at"].as_i64().unwrap(),
+                    x["last_seen_at"].as_i64().unwrap(),
+                )
+            })
+            .unwrap()
+    };
+    let (registered, before) = seen(app.get("/api/v1/workers", ADMIN).await.body);
+    assert_eq!(before, registered);
+    assert!(app.lease(&wt, &w, 1).await.is_none());
+    let (_, after) = seen(app.get("/api/v1/workers", ADMIN).await.body);
+    assert!(after >= registered + 1000, "{registered} → {after}");
+}

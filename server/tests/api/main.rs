@@ -7,6 +7,8 @@ mod chains;
 mod checkpoints;
 mod contract;
 mod dashboard;
+mod engines;
+mod fleet;
 mod helpers;
 mod holders;
 mod leasing;
