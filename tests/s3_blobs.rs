@@ -76,26 +76,25 @@ fn open_uploads(endpoint: &str) -> usize {
     xml.matches("<Upload>").count()
 }
 
-fn s3_env(c: &mut Command, endpoint: &str) {
-    c.env("AWS_ENDPOINT_URL", endpoint)
-        .env("AWS_ACCESS_KEY_ID", "test")
-        .env("AWS_SECRET_ACCESS_KEY", "test")
-        .env("AWS_REGION", "us-east-1");
+/// The environment that points a server at the S3 server `endpoint`, as AWS tools read it.
+fn s3_vars(endpoint: &str) -> [(&'static str, &str); 4] {
+    [
+        ("AWS_ENDPOINT_URL", endpoint),
+        ("AWS_ACCESS_KEY_ID", "test"),
+        ("AWS_SECRET_ACCESS_KEY", "test"),
+        ("AWS_REGION", "us-east-1"),
+    ]
 }
 
 /// `icod server --blobs s3://BUCKET/PREFIX` on a free port, its URL once it listens.
 fn start_server(data: &Path, endpoint: &str) -> (Proc, String) {
-    // N.B. the server inherits this process's environment: the endpoint and credentials.
-    std::env::set_var("AWS_ENDPOINT_URL", endpoint);
-    std::env::set_var("AWS_ACCESS_KEY_ID", "test");
-    std::env::set_var("AWS_SECRET_ACCESS_KEY", "test");
-    std::env::set_var("AWS_REGION", "us-east-1");
     let blobs = format!("s3://{BUCKET}/{PREFIX}/");
-    start_server_on(
+    start_server_with_env(
         "127.0.0.1:0",
         data,
         ADMIN,
         &["--lease-seconds", "6", "--blobs", &blobs],
+        &s3_vars(endpoint),
     )
 }
 
@@ -173,8 +172,6 @@ fn a_chain_runs_with_its_blobs_in_the_bucket_and_a_cut_off_upload_publishes_noth
 /// a chain submitted to one runs to the end through both, and either serves every checkpoint
 /// (issue 19). Runs when `ICOD_TEST_POSTGRES` names a PostgreSQL server (.ci/run starts one).
 #[test]
-#[ignore = "known bug (issue 19 note): a checkpoint uploaded through one server fails to \
-            download through the other (500) when the second server's worker takes a stage"]
 fn a_chain_runs_across_two_servers_on_one_postgres_database_with_blobs_in_the_bucket() {
     let Some(pg) = std::env::var("ICOD_TEST_POSTGRES")
         .ok()
@@ -199,17 +196,9 @@ fn a_chain_runs_across_two_servers_on_one_postgres_database_with_blobs_in_the_bu
 
     let (_moto, endpoint) = start_moto();
     let tmp = tempfile::tempdir().unwrap();
-    for var in [
-        ("AWS_ENDPOINT_URL", endpoint.as_str()),
-        ("AWS_ACCESS_KEY_ID", "test"),
-        ("AWS_SECRET_ACCESS_KEY", "test"),
-        ("AWS_REGION", "us-east-1"),
-    ] {
-        std::env::set_var(var.0, var.1);
-    }
     let blobs = format!("s3://{BUCKET}/two-servers/");
     let server = |data: &str| {
-        start_server_on(
+        start_server_with_env(
             "127.0.0.1:0",
             &tmp.path().join(data),
             ADMIN,
@@ -221,6 +210,7 @@ fn a_chain_runs_across_two_servers_on_one_postgres_database_with_blobs_in_the_bu
                 "--database-url",
                 &database,
             ],
+            &s3_vars(&endpoint),
         )
     };
     let (_a, url_a) = server("a");
@@ -248,7 +238,12 @@ fn a_chain_runs_across_two_servers_on_one_postgres_database_with_blobs_in_the_bu
         &id,
         3,
         Duration::from_secs(240),
-        &[&log1, &log2],
+        &[
+            &log1,
+            &log2,
+            &server_log(&tmp.path().join("a")),
+            &server_log(&tmp.path().join("b")),
+        ],
     );
 
     // Both servers tell the same chain, and serve each checkpoint from the one bucket.
@@ -394,7 +389,7 @@ fn bad_or_unreachable_blob_stores_are_refused_at_startup() {
     .arg("--data-dir")
     .arg(tmp.path())
     .env("AWS_EC2_METADATA_DISABLED", "true");
-    s3_env(&mut c, &format!("http://127.0.0.1:{port}"));
+    c.envs(s3_vars(&format!("http://127.0.0.1:{port}")));
     let o = c.output().unwrap();
     assert!(!o.status.success());
     let err = String::from_utf8_lossy(&o.stderr);

@@ -2,7 +2,7 @@
 //! command with a clean environment, a server on a free loopback port, workers, and waiting.
 #![allow(dead_code)] // N.B. each test binary uses a different part of this module.
 
-use std::io::{BufRead, BufReader};
+use std::io::{BufRead, BufReader, Write};
 use std::path::{Path, PathBuf};
 use std::process::{Child, Command, Output, Stdio};
 use std::time::{Duration, Instant};
@@ -99,29 +99,60 @@ pub fn ok(o: Output, what: &str) -> String {
 /// `icod server --bind BIND --data-dir DATA ARGS…` with `admin` as its admin token; returns it
 /// once it listens, and its URL.
 pub fn start_server_on(bind: &str, data: &Path, admin: &str, args: &[&str]) -> (Proc, String) {
+    start_server_with_env(bind, data, admin, args, &[])
+}
+
+/// [`start_server_on`] with environment variables of the server's own (e.g. an S3 endpoint).
+///
+/// N.B. set here, never with `std::env::set_var`: the tests of one file run in parallel, and a
+/// server spawned by one test would inherit what another had just set.
+pub fn start_server_with_env(
+    bind: &str,
+    data: &Path,
+    admin: &str,
+    args: &[&str],
+    env: &[(&str, &str)],
+) -> (Proc, String) {
     let mut child = icod()
         .args(["server", "--bind", bind])
         .arg("--data-dir")
         .arg(data)
         .args(args)
+        .envs(env.iter().copied())
         .env("ICOD_ADMIN_TOKEN", admin)
         .stdout(Stdio::null())
         .stderr(Stdio::piped())
         .spawn()
         .expect("icod server starts");
     let mut lines = BufReader::new(child.stderr.take().unwrap()).lines();
+    let log_path = server_log(data);
+    if let Some(parent) = log_path.parent() {
+        std::fs::create_dir_all(parent).unwrap();
+    }
+    let mut log = std::fs::File::create(log_path).unwrap();
     let addr = loop {
         let line = lines
             .next()
             .expect("the server says where it listens")
             .unwrap();
+        let _ = writeln!(log, "{line}");
         if let Some(rest) = line.split("listening on http://").nth(1) {
             break rest.split_whitespace().next().unwrap().to_string();
         }
     };
     // N.B. keep draining stderr, or the server blocks once the pipe is full.
-    std::thread::spawn(move || for _ in lines {});
+    std::thread::spawn(move || {
+        for line in lines.map_while(Result::ok) {
+            let _ = writeln!(log, "{line}");
+        }
+    });
     (Proc(child), format!("http://{addr}"))
+}
+
+/// Where [`start_server_on`] keeps the server's log: next to its data dir, for a failing
+/// test to show (see [`logs`]).
+pub fn server_log(data: &Path) -> PathBuf {
+    data.with_extension("server.log")
 }
 
 /// A worker token made with `icod token create` on the server's data dir.
