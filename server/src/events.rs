@@ -1,13 +1,15 @@
 //! Live updates for `GET /api/v1/events`: chain and stage status changes and training progress.
 //!
 //! The store emits events after the transaction that made the change commits, so a subscriber
-//! never sees a change that was rolled back. Ids increase by one per event within one server
-//! process, in commit order (see [`EventBus::commit`]); they start again at 1 after a restart,
-//! so they order events but are no resume cursor (`Last-Event-ID` is not honoured: a client that
-//! reconnects reads the current state from the API).
+//! never sees a change that was rolled back. Every server on a PostgreSQL database sends every
+//! event, whichever server's commit made it ([`crate::relay`]). Ids increase by one per event
+//! within one server process, in commit order (see [`EventBus::commit`]); they start again at 1
+//! after a restart and differ between servers, so they order events but are no resume cursor
+//! (`Last-Event-ID` is not honoured: a client that reconnects reads the current state from the
+//! API).
 
 use icod_api::status::{ChainStatus, StageStatus};
-use serde::Serialize;
+use serde::{Deserialize, Serialize};
 use tokio::sync::{broadcast, Mutex};
 
 use crate::clock::now_ms;
@@ -25,7 +27,7 @@ pub struct Event {
     pub body: EventBody,
 }
 
-#[derive(Debug, Clone, PartialEq, Serialize, utoipa::ToSchema)]
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize, utoipa::ToSchema)]
 #[serde(tag = "type", rename_all = "snake_case")]
 pub enum EventBody {
     Chain {
@@ -81,7 +83,8 @@ impl EventBody {
 
 #[derive(Debug)]
 pub struct EventBus {
-    sender: broadcast::Sender<Event>,
+    /// Replaced by [`EventBus::end_streams`]; dropping the old one ends its subscriptions.
+    sender: std::sync::Mutex<broadcast::Sender<Event>>,
     /// The last id handed out. Held across the commit so ids follow commit order.
     last_id: Mutex<u64>,
 }
@@ -89,7 +92,7 @@ pub struct EventBus {
 impl Default for EventBus {
     fn default() -> Self {
         EventBus {
-            sender: broadcast::channel(CAPACITY).0,
+            sender: std::sync::Mutex::new(broadcast::channel(CAPACITY).0),
             last_id: Mutex::new(0),
         }
     }
@@ -97,7 +100,7 @@ impl Default for EventBus {
 
 impl EventBus {
     pub fn subscribe(&self) -> broadcast::Receiver<Event> {
-        self.sender.subscribe()
+        self.sender.lock().expect("event sender").subscribe()
     }
 
     /// Commits `tx`, then publishes `events` with the next ids.
@@ -105,7 +108,8 @@ impl EventBus {
     /// N.B. the id lock is taken *before* the commit: while this transaction holds the
     /// database's write lock no other writer can commit, and once it has committed the next
     /// writer of this server waits here until these events are out, so event order is commit
-    /// order (of this server's commits: events are per server).
+    /// order (of this server's commits: on SQLite there is one server; on PostgreSQL events
+    /// reach every server through the database instead, see [`crate::relay`]).
     pub async fn commit(
         &self,
         tx: crate::store::WriteTx,
@@ -116,16 +120,34 @@ impl EventBus {
         }
         let mut last = self.last_id.lock().await;
         tx.commit().await?;
+        self.send(&mut last, events);
+        Ok(())
+    }
+
+    /// Publishes events committed elsewhere (relayed by [`crate::relay`]) with the next ids.
+    pub async fn publish(&self, events: Vec<EventBody>) {
+        let mut last = self.last_id.lock().await;
+        self.send(&mut last, events);
+    }
+
+    fn send(&self, last: &mut u64, events: Vec<EventBody>) {
         let at = now_ms();
+        let sender = self.sender.lock().expect("event sender");
         for body in events {
             *last += 1;
             // N.B. an error only means nobody is subscribed.
-            let _ = self.sender.send(Event {
+            let _ = sender.send(Event {
                 id: *last,
                 at,
                 body,
             });
         }
-        Ok(())
+    }
+
+    /// Ends every current subscription (their streams close; new ones start afresh): for when
+    /// events may have been missed, so clients reconnect and read the current state rather
+    /// than go on from a stream with a hole in it.
+    pub fn end_streams(&self) {
+        *self.sender.lock().expect("event sender") = broadcast::channel(CAPACITY).0;
     }
 }

@@ -4,9 +4,8 @@
 //!
 //! Layout: [`routes`] (thin handlers) → [`store`] (every SQL statement) and [`blobs`]
 //! (checkpoint bytes on disk or in a bucket); [`error`] renders every failure as one JSON shape; [`auth`]
-//! checks bearer tokens; [`sweeper`] expires leases; [`wakeups`] relays
-//! other servers' "a stage may be ready" on a shared PostgreSQL; [`events`] carries status changes to SSE
-//! subscribers; [`dashboard`] is the web UI at `/`; [`startup`] wires it together. The stage
+//! checks bearer tokens; [`sweeper`] expires leases; [`events`] carries status changes to SSE
+//! subscribers, and [`relay`] carries them between servers on a shared PostgreSQL; [`dashboard`] is the web UI at `/`; [`startup`] wires it together. The stage
 //! cache lives in [`store::cache`].
 
 pub mod auth;
@@ -16,12 +15,12 @@ pub mod config;
 pub mod dashboard;
 pub mod error;
 pub mod events;
+pub mod relay;
 pub mod routes;
 pub mod startup;
 pub mod state;
 pub mod store;
 pub mod sweeper;
-pub mod wakeups;
 
 pub use config::Config;
 pub use routes::{app, openapi_document};

@@ -10,6 +10,7 @@ use tokio_util::sync::CancellationToken;
 
 use crate::blobs::Blobs;
 use crate::config::Config;
+use crate::relay::Relay;
 use crate::routes::app;
 use crate::state::AppState;
 use crate::store::{Store, StoreError};
@@ -75,11 +76,20 @@ impl Application {
                 addr: config.bind,
                 source,
             })?;
+        let shutdown = CancellationToken::new();
+        if store.engine == crate::store::Engine::Postgres {
+            // Listening before serving: every event committed from here on reaches this
+            // server's subscribers, whichever server commits it.
+            let relay = Relay::connect(&config.database_url())
+                .await
+                .map_err(StoreError::from)?;
+            tokio::spawn(relay.run(store.clone(), shutdown.clone()));
+        }
         let state = AppState {
             store,
             config: Arc::new(config),
             blobs: Arc::new(blobs),
-            shutdown: CancellationToken::new(),
+            shutdown,
         };
         Ok(Application {
             listener,
@@ -129,13 +139,6 @@ impl Application {
         let state = self.state;
         tracing::info!(addr = %self.listener.local_addr().map_err(StartError::Serve)?, "serving");
         let sweeper = tokio::spawn(crate::sweeper::run(state.clone()));
-        if state.store.engine == crate::store::Engine::Postgres {
-            tokio::spawn(crate::wakeups::relay(
-                state.store.clone(),
-                state.config.database_url(),
-                state.shutdown.clone(),
-            ));
-        }
         let token = state.shutdown.clone();
         let served = axum::serve(self.listener, app(state.clone()))
             .with_graceful_shutdown(async move {

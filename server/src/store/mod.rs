@@ -264,7 +264,7 @@ pub struct Store {
     pub events: Arc<EventBus>,
     /// Woken after every commit that may have made a stage ready (see [`Store::commit`]), and
     /// on PostgreSQL after such a commit of another server on the database
-    /// ([`crate::wakeups`]): long-polling workers look again at once.
+    /// ([`crate::relay`]): long-polling workers look again at once.
     pub ready: Arc<Notify>,
     /// This process's writers' turns (see [`WriteTx`]).
     writers: Arc<tokio::sync::Mutex<()>>,
@@ -350,16 +350,23 @@ impl Store {
     /// here.
     pub(crate) async fn commit(&self, tx: WriteTx, events: Vec<EventBody>) -> StoreResult<()> {
         let wake = events.iter().any(EventBody::may_ready_a_stage);
-        let mut tx = tx;
-        if wake && self.engine == Engine::Postgres {
-            // N.B. delivered when the transaction commits, to every server on the database
-            // (`crate::wakeups`): their waiters look again too.
-            sqlx::query("SELECT pg_notify($1, '')")
-                .bind(crate::wakeups::READY_CHANNEL)
-                .execute(&mut *tx)
-                .await?;
+        if self.engine == Engine::Postgres && !events.is_empty() {
+            // N.B. delivered when the transaction commits, in commit order, to every server on
+            // the database, this one too (`crate::relay`): each publishes them to its own
+            // subscribers and wakes its own waiters.
+            let mut tx = tx;
+            for payload in crate::relay::payloads(&events) {
+                sqlx::query("SELECT pg_notify($1, $2)")
+                    .bind(crate::relay::EVENTS_CHANNEL)
+                    .bind(payload)
+                    .execute(&mut *tx)
+                    .await?;
+            }
+            tx.commit().await?;
+        } else {
+            self.events.commit(tx, events).await?;
         }
-        self.events.commit(tx, events).await?;
+        // The waiters of this server look at once, without waiting for the relay.
         if wake {
             self.ready.notify_waiters();
         }

@@ -143,10 +143,11 @@ async fn two_servers_on_one_database_grant_every_stage_once_and_sweep_each_expir
     pool.close().await;
 }
 
-/// A commit on one server that may ready a stage wakes the lease waiters of every other server
-/// on the database (`icod_server::wakeups`), not only its own.
+/// A commit on one server reaches every server on the database (`icod_server::relay`): the
+/// other's lease waiters are woken, and each server's event subscribers get its events once,
+/// the committing server's own included.
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
-async fn a_submission_through_one_server_wakes_the_waiters_of_another() {
+async fn a_submission_through_one_server_is_an_event_on_every_server_and_wakes_their_waiters() {
     if !postgres_or_skip() {
         return;
     }
@@ -156,30 +157,48 @@ async fn a_submission_through_one_server_wakes_the_waiters_of_another() {
     let here = icod_server::store::Store::open(&url).await.unwrap();
     let there = icod_server::store::Store::open(&url).await.unwrap();
     let stop = tokio_util::sync::CancellationToken::new();
-    tokio::spawn(icod_server::wakeups::relay(
-        there.clone(),
-        url.clone(),
-        stop.clone(),
-    ));
-    let spec: icod_api::spec::ChainSpec = serde_json::from_value(spec("woken", &["L"])).unwrap();
-    // Submit until the relay listens (it connects in the background); each submission is a
-    // wake-up `there` did not make itself.
-    let woken = async {
-        loop {
-            let notified = there.ready.notified();
-            tokio::pin!(notified);
-            notified.as_mut().enable();
-            here.create_chain(&spec, 3).await.unwrap();
-            if tokio::time::timeout(Duration::from_millis(500), notified)
-                .await
-                .is_ok()
-            {
-                return;
-            }
-        }
-    };
-    tokio::time::timeout(Duration::from_secs(30), woken)
+    for store in [&here, &there] {
+        let relay = icod_server::relay::Relay::connect(&url).await.unwrap();
+        tokio::spawn(relay.run(store.clone(), stop.clone()));
+    }
+    let mut heard_here = here.events.subscribe();
+    let mut heard_there = there.events.subscribe();
+    let notified = there.ready.notified();
+    tokio::pin!(notified);
+    notified.as_mut().enable();
+
+    let spec: icod_api::spec::ChainSpec = serde_json::from_value(spec("heard", &["L"])).unwrap();
+    let chain_id = here.create_chain(&spec, 3).await.unwrap();
+    tokio::time::timeout(Duration::from_secs(10), notified)
         .await
         .expect("the other store's waiters were woken");
+    // A second commit, through the other server.
+    there.pause_chain(&chain_id).await.unwrap();
+    let chain = |status| icod_server::events::EventBody::Chain {
+        chain_id: chain_id.clone(),
+        status,
+    };
+    use icod_api::status::ChainStatus;
+    for (name, heard) in [("here", &mut heard_here), ("there", &mut heard_there)] {
+        let first = next_event(heard, name).await;
+        let second = next_event(heard, name).await;
+        assert_eq!(first.body, chain(ChainStatus::Queued), "{name}");
+        assert_eq!(second.body, chain(ChainStatus::Paused), "{name}");
+        assert_eq!(second.id, first.id + 1, "{name}: ids follow commit order");
+    }
+    tokio::time::sleep(Duration::from_millis(300)).await;
+    for (name, heard) in [("here", &mut heard_here), ("there", &mut heard_there)] {
+        assert!(heard.try_recv().is_err(), "{name} heard an event twice");
+    }
     stop.cancel();
+}
+
+async fn next_event(
+    heard: &mut tokio::sync::broadcast::Receiver<icod_server::events::Event>,
+    name: &str,
+) -> icod_server::events::Event {
+    tokio::time::timeout(Duration::from_secs(10), heard.recv())
+        .await
+        .unwrap_or_else(|_| panic!("{name} heard too few events"))
+        .unwrap()
 }
