@@ -1,7 +1,7 @@
 //! What the dashboard shows beyond the API's records: a page of chains with their progress and
 //! best scores, each running stage's progress (iteration, rate, ETA, worker), and the workers
 //! with what they run. Every number is read from the database; rates come from the time the
-//! server stored each metric point (`metrics.received_at`).
+//! server stored each batch of metric points (`metric_batches`, a row a batch).
 //!
 //! Built for thousands of chains and hundreds of thousands of points: a page reads its chains
 //! by the `(status, id)` index, then their stages and scores with one query each, by the
@@ -233,8 +233,8 @@ impl Store {
                 (StageStatus::Succeeded, _) => p.iteration = total,
                 (StageStatus::Running, Some(lease)) => {
                     let newest: Option<(i64,)> = sqlx::query_as(
-                        "SELECT iteration FROM metrics WHERE lease_id = $1
-                         ORDER BY received_at DESC, iteration DESC LIMIT 1",
+                        "SELECT max_iteration FROM metric_batches WHERE lease_id = $1
+                         ORDER BY received_at DESC, max_iteration DESC LIMIT 1",
                     )
                     .bind(lease)
                     .fetch_optional(&self.pool)
@@ -329,8 +329,8 @@ impl Store {
     /// the last point stored in that window.
     async fn lease_rate(&self, lease: &str, now: i64) -> StoreResult<Option<f64>> {
         let r: (Option<i64>, Option<i64>, Option<i64>, Option<i64>) = sqlx::query_as(
-            "SELECT MIN(iteration), MAX(iteration), MIN(received_at), MAX(received_at)
-             FROM metrics WHERE lease_id = $1 AND received_at >= $2",
+            "SELECT MIN(min_iteration), MAX(max_iteration), MIN(received_at), MAX(received_at)
+             FROM metric_batches WHERE lease_id = $1 AND received_at >= $2",
         )
         .bind(lease)
         .bind(now - RATE_WINDOW_MS)

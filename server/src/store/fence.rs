@@ -185,6 +185,25 @@ impl CurrentLease {
             }
             stored += q.execute(&mut *conn).await?.rows_affected() as usize;
         }
+        // The batch, for the dashboard's progress and rate of the lease (one row a batch, so
+        // points pay for no index by time). One that stored nothing new (a resent batch) adds
+        // no row.
+        if let (true, Some(first), Some(last)) = (
+            stored > 0,
+            points.iter().map(|p| p.iteration).min(),
+            points.iter().map(|p| p.iteration).max(),
+        ) {
+            sqlx::query(
+                "INSERT INTO metric_batches (lease_id, received_at, min_iteration, max_iteration)
+                 VALUES ($1, $2, $3, $4)",
+            )
+            .bind(&self.lease_id)
+            .bind(now)
+            .bind(first)
+            .bind(last)
+            .execute(&mut *conn)
+            .await?;
+        }
         // The count of points ever stored (`GET /metrics`), exact on both engines: PostgreSQL's
         // sequences use up values on conflicts too.
         sqlx::query("UPDATE counters SET value = value + $1 WHERE name = 'metric_points'")

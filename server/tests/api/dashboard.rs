@@ -246,24 +246,26 @@ async fn iterations_per_second_and_eta_come_from_when_points_arrived() {
     let id = chain["id"].as_str().unwrap();
     let g = app.lease(&wt, &w, 1).await.unwrap();
     let lease = g["lease_id"].as_str().unwrap();
-    let points: Vec<_> = (1..=21)
-        .map(|it| json!({"iteration": it, "key": "loss", "value": 1.0}))
-        .collect();
-    let r = app
-        .post(
-            &format!("/api/v1/leases/{lease}/metrics"),
-            &wt,
-            json!({ "points": points }),
-        )
-        .await;
-    assert_eq!(r.status, StatusCode::OK);
-    // As if iteration i had arrived (21 − i) × 2 s ago: 20 iterations in 40 s, 0.5 it/s, and
-    // 79 iterations left: 158 s.
+    for it in 1..=21 {
+        let point = json!({"iteration": it, "key": "loss", "value": 1.0});
+        let r = app
+            .post(
+                &format!("/api/v1/leases/{lease}/metrics"),
+                &wt,
+                json!({ "points": [point] }),
+            )
+            .await;
+        assert_eq!(r.status, StatusCode::OK);
+    }
+    // As if the batch of iteration i had arrived (21 − i) × 2 s ago: 20 iterations in 40 s,
+    // 0.5 it/s, and 79 iterations left: 158 s.
     let pool = app.database().await;
-    sqlx::query("UPDATE metrics SET received_at = received_at - (21 - iteration) * 2000")
-        .execute(&pool)
-        .await
-        .unwrap();
+    sqlx::query(
+        "UPDATE metric_batches SET received_at = received_at - (21 - max_iteration) * 2000",
+    )
+    .execute(&pool)
+    .await
+    .unwrap();
     pool.close().await;
     let (_, boxes) = html(&app, &format!("/chains/{id}?fragment=boxes"), Some(ADMIN)).await;
     assert!(boxes.contains(r#"data-iteration="21">21 / 100"#), "{boxes}");
