@@ -206,9 +206,17 @@ impl Store {
         // then they need not open a write transaction for nothing. A stage readied after a
         // look wakes the caller, who asks again (the lease route registers for the wake-up
         // before it calls).
+        //
+        // The first looks take turns too (FIFO): a change wakes every waiter at once, and 50
+        // concurrent looks made the one that would win wait for the other 49 on two cores
+        // (issue 19: ready -> grant p50 4.4 ms, p99 9-10 ms with 50 workers; one at a time,
+        // 2.5 and 7-7.5 ms). The first looks alone and goes on to be granted; the rest find
+        // the stage gone, one short read each.
+        let look = self.lookers.lock().await;
         if !self.any_stage_ready().await? {
             return Ok(None);
         }
+        drop(look);
         let turn = self.turn().await;
         if !self.any_stage_ready().await? {
             return Ok(None);

@@ -268,6 +268,8 @@ pub struct Store {
     pub ready: Arc<Notify>,
     /// This process's writers' turns (see [`WriteTx`]).
     writers: Arc<tokio::sync::Mutex<()>>,
+    /// Lease polls looking for a ready stage take turns (see [`Store::grant`]).
+    pub(crate) lookers: Arc<tokio::sync::Mutex<()>>,
 }
 
 impl Store {
@@ -300,6 +302,7 @@ impl Store {
             events: Arc::new(EventBus::default()),
             ready: Arc::new(Notify::new()),
             writers: Arc::new(tokio::sync::Mutex::new(())),
+            lookers: Arc::new(tokio::sync::Mutex::new(())),
         })
     }
 
