@@ -151,6 +151,7 @@ async fn bench(args: &DashboardArgs) -> anyhow::Result<Results> {
     let (url, store) = (server.url.clone(), &server.store);
     let started = Instant::now();
     let (chain, stage) = seed(store, args).await?;
+    store.refresh_statistics().await?;
     let seed_seconds = started.elapsed().as_secs_f64();
 
     let client = reqwest::Client::new();

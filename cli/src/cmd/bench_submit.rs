@@ -13,7 +13,8 @@ use super::bench_orchestrator::{percentile, InProcessServer};
 
 #[derive(Debug, Args)]
 pub struct SubmitArgs {
-    /// Chains stored before each measurement, ascending (seeded straight into the store).
+    /// Chains stored before each measurement, ascending (seeded straight into the store, then
+    /// on PostgreSQL its statistics refreshed as autovacuum would).
     #[arg(long, value_delimiter = ',', default_values_t = [0, 10_000])]
     stored: Vec<usize>,
     /// Submissions timed at each level.
@@ -61,6 +62,7 @@ async fn bench(args: &SubmitArgs) -> anyhow::Result<Vec<Level>> {
             server.store.create_chain(&spec(stored)?, 3).await?;
             stored += 1;
         }
+        server.store.refresh_statistics().await?;
         let seed_seconds = started.elapsed().as_secs_f64();
         let mut ms = Vec::with_capacity(args.samples);
         for _ in 0..args.samples {

@@ -318,6 +318,17 @@ impl Store {
         Ok(())
     }
 
+    /// Refreshes PostgreSQL's planner statistics (`ANALYZE`), as its autovacuum does a little
+    /// while after many rows arrive; a no-op on SQLite, whose plans do not depend on them. For
+    /// the benches, which store in a minute what a lab stores in months: measured before
+    /// autovacuum came round, a submit at 10,000 chains took 16.5 ms (p50) instead of 4.3.
+    pub async fn refresh_statistics(&self) -> StoreResult<()> {
+        if self.engine == Engine::Postgres {
+            sqlx::query("ANALYZE").execute(&self.pool).await?;
+        }
+        Ok(())
+    }
+
     /// A write transaction holding the database's write lock from its first statement (see
     /// the module docs), after this process's earlier writers ([`WriteTx`]).
     pub async fn write(&self) -> StoreResult<WriteTx> {
