@@ -362,13 +362,12 @@ impl Store {
     /// when that may have made a stage ready, wakes the lease waiters. The one place they are
     /// woken: every write that queues, requeues or finishes a stage, or lifts a pause, commits
     /// here.
-    pub(crate) async fn commit(&self, tx: WriteTx, events: Vec<EventBody>) -> StoreResult<()> {
+    pub(crate) async fn commit(&self, mut tx: WriteTx, events: Vec<EventBody>) -> StoreResult<()> {
         let wake = events.iter().any(EventBody::may_ready_a_stage);
         if self.engine == Engine::Postgres && !events.is_empty() {
             // N.B. delivered when the transaction commits, in commit order, to every server on
             // the database, this one too (`crate::relay`): each publishes them to its own
             // subscribers and wakes its own waiters.
-            let mut tx = tx;
             for payload in crate::relay::payloads(&events) {
                 sqlx::query("SELECT pg_notify($1, $2)")
                     .bind(crate::relay::EVENTS_CHANNEL)
@@ -398,13 +397,13 @@ impl Store {
 /// ("database is locked" from the sweeper, issue 19), and grants waited for the sleep, not for
 /// the lock. Only other processes (another server on a shared PostgreSQL, `icod token create`
 /// on the file) meet at the database's lock.
-/// A writer's place at the head of this process's queue of writers (see [`WriteTx`]).
-pub(crate) struct WriteTurn(tokio::sync::OwnedMutexGuard<()>);
-
 pub struct WriteTx {
     tx: Transaction<'static, Any>,
     _turn: tokio::sync::OwnedMutexGuard<()>,
 }
+
+/// A writer's place at the head of this process's queue of writers (see [`WriteTx`]).
+pub(crate) struct WriteTurn(tokio::sync::OwnedMutexGuard<()>);
 
 impl WriteTx {
     pub async fn commit(self) -> Result<(), sqlx::Error> {
