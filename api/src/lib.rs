@@ -3,6 +3,7 @@
 
 pub mod agent;
 pub mod checkpoint;
+pub mod evaluation;
 pub mod compare;
 pub mod flops;
 pub mod kd;

@@ -52,6 +52,7 @@ text_enum!(
     crate::status::ChainStatus,
     crate::status::StageStatus,
     crate::status::LeaseStatus,
+    crate::status::EvaluationStatus,
 );
 
 /// A JSON document stored as text: what `#[sqlx(try_from = "JsonText")]` fields decode from.

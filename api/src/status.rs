@@ -100,6 +100,19 @@ status_enum!(
     }
 );
 
+status_enum!(
+    /// An evaluation's status: `queued` until an idle worker takes it, `running` while one
+    /// scores the candidate, `done` with its scores stored; `failed` after repeated errors,
+    /// `discarded` when a new attempt redid the training it belonged to.
+    EvaluationStatus, "evaluation status" {
+        Queued => "queued",
+        Running => "running",
+        Done => "done",
+        Failed => "failed",
+        Discarded => "discarded",
+    }
+);
+
 impl ChainStatus {
     /// Whether the chain has ended: nothing of it runs again.
     pub fn is_final(self) -> bool {

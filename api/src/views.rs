@@ -142,6 +142,32 @@ pub struct Stage {
     #[serde(default, skip_serializing_if = "Option::is_none")]
     #[cfg_attr(feature = "sqlx", sqlx(skip))]
     pub waiting: Option<String>,
+    /// The evaluation jobs of the stage's validation points (`crate::evaluation`), in the
+    /// order they were queued; a stage whose training has ended is not finished until they are.
+    #[serde(default, skip_serializing_if = "Vec::is_empty")]
+    #[cfg_attr(feature = "sqlx", sqlx(skip))]
+    pub evaluations: Vec<StageEvaluation>,
+}
+
+/// One evaluation job of a stage: a candidate checkpoint scored on one split.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[cfg_attr(feature = "openapi", derive(utoipa::ToSchema))]
+pub struct StageEvaluation {
+    pub id: String,
+    pub model: String,
+    pub iteration: i64,
+    pub split: String,
+    pub status: crate::status::EvaluationStatus,
+    /// The worker running it, or that ran it.
+    pub worker_id: Option<String>,
+    /// That worker's name.
+    pub worker: Option<String>,
+    /// The training attempt whose candidate it scores.
+    pub attempt: i64,
+    /// Its SR and SPL, once done.
+    pub sr: Option<f64>,
+    pub spl: Option<f64>,
+    pub last_error: Option<String>,
 }
 
 impl ChainDetail {

@@ -45,6 +45,14 @@ pub enum EventBody {
         #[serde(skip_serializing_if = "Option::is_none")]
         cached_from: Option<String>,
     },
+    /// An evaluation job of a stage was queued, leased, finished or given up
+    /// (`store::evaluations`).
+    Evaluation {
+        chain_id: String,
+        stage_id: String,
+        evaluation_id: String,
+        status: icod_api::status::EvaluationStatus,
+    },
     /// A batch of metric points was stored; `iteration` is the highest in the batch.
     Progress {
         chain_id: String,
@@ -67,6 +75,10 @@ impl EventBody {
             EventBody::Chain { status, .. } => {
                 matches!(status, ChainStatus::Queued | ChainStatus::Running)
             }
+            // N.B. a queued evaluation is work for an idle worker, as a ready stage is.
+            EventBody::Evaluation { status, .. } => {
+                matches!(status, icod_api::status::EvaluationStatus::Queued)
+            }
             EventBody::Progress { .. } => false,
         }
     }
@@ -76,6 +88,7 @@ impl EventBody {
         match self {
             EventBody::Chain { .. } => "chain",
             EventBody::Stage { .. } => "stage",
+            EventBody::Evaluation { .. } => "evaluation",
             EventBody::Progress { .. } => "progress",
         }
     }

@@ -1,4 +1,4 @@
-//! The background task that expires leases whose workers stopped heartbeating, and moves the
+//! The background task that expires leases (and evaluations) whose workers stopped heartbeating, and moves the
 //! database's write-ahead log back into it off the request path.
 
 use crate::state::AppState;
@@ -16,6 +16,9 @@ pub async fn run(state: AppState) {
         // N.B. the store wakes the lease waiters when the sweep requeues a stage.
         if let Err(e) = state.store.expire_leases().await {
             tracing::error!(error = %e, "lease sweep failed");
+        }
+        if let Err(e) = state.store.expire_evaluations().await {
+            tracing::error!(error = %e, "evaluation sweep failed");
         }
         if let Err(e) = state.store.checkpoint_wal().await {
             tracing::warn!(error = %e, "WAL checkpoint failed; SQLite's own will run");

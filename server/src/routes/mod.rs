@@ -3,6 +3,7 @@
 
 mod chains;
 mod checkpoints;
+mod evaluations;
 mod events;
 mod health;
 mod leases;
@@ -40,6 +41,7 @@ fn api() -> OpenApiRouter<AppState> {
         .merge(chains::router())
         .merge(workers::router())
         .merge(leases::router())
+        .merge(evaluations::router())
         .merge(checkpoints::router())
         .merge(weights::router())
         .merge(stages::router())

@@ -11,7 +11,7 @@ use uuid::Uuid;
 use crate::auth::{AnyRole, WorkerCaller, WorkerRole};
 use crate::error::{ApiError, ApiResult, AppJson, AppPath, AppQuery};
 use crate::state::AppState;
-use crate::store::leases::Grant;
+use icod_api::evaluation::Assignment;
 use crate::store::workers::{Registered, Worker, WorkerInfo};
 
 pub fn router() -> OpenApiRouter<AppState> {
@@ -46,6 +46,9 @@ struct LeaseQuery {
     /// Seconds to wait for a ready stage (default 20; clamped to the server's maximum).
     #[param(minimum = 0)]
     wait: Option<u64>,
+    /// Whether this worker also scores candidate checkpoints: an evaluation, when one is
+    /// queued, is then handed out before any stage (it finishes a stage others wait on).
+    evaluations: Option<bool>,
 }
 
 /// The registered workers, most recently seen first (any token).
@@ -64,13 +67,15 @@ const DEFAULT_WAIT: Duration = Duration::from_secs(20);
 /// How often a long poll looks again without being woken: a backoff ending wakes nobody.
 const RECHECK: Duration = Duration::from_secs(1);
 
-/// Long-polls for a stage: 200 with the grant, or 204 when none became ready within `wait`.
+/// Long-polls for work: 200 with a stage's grant (or, for a worker asking with
+/// `evaluations=true`, an evaluation's, under `evaluation`), or 204 when none became ready
+/// within `wait`.
 #[utoipa::path(
     post,
     path = "/api/v1/workers/{id}/lease",
     tag = "workers",
     params(("id" = uuid::Uuid, Path, description = "The worker's id"), ("Icod-Worker-Key" = String, Header, description = "The key this worker's registration returned"), LeaseQuery),
-    responses((status = 200, description = "A stage was granted", body = Grant), (status = 204, description = "No stage became ready within `wait` seconds"), (status = "4XX", description = "Refused: see the error's code, message and field", body = crate::error::ErrorBody))
+    responses((status = 200, description = "A stage or an evaluation was granted", body = Assignment), (status = 204, description = "No stage became ready within `wait` seconds"), (status = "4XX", description = "Refused: see the error's code, message and field", body = crate::error::ErrorBody))
 )]
 async fn lease(
     State(state): State<AppState>,
@@ -97,6 +102,19 @@ async fn lease(
         let notified = state.store.ready.notified();
         tokio::pin!(notified);
         notified.as_mut().enable();
+        if q.evaluations == Some(true) {
+            if let Some(evaluation) = state
+                .store
+                .grant_evaluation(&worker_id, state.config.lease_duration)
+                .await?
+            {
+                tracing::info!(evaluation = %evaluation.id, stage = %evaluation.stage,
+                               model = %evaluation.model, iteration = evaluation.iteration,
+                               split = %evaluation.split, worker = %worker_id,
+                               "evaluation leased");
+                return Ok(AppJson(Assignment::Evaluation { evaluation }).into_response());
+            }
+        }
         if let Some(grant) = state
             .store
             .grant(&worker_id, state.config.lease_duration)

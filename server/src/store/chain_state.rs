@@ -53,12 +53,6 @@ pub(crate) struct Changed {
 /// `RETURNING` columns for stage updates that announce themselves.
 pub(crate) const CHANGED: &str = "RETURNING id, chain_id, name, status, attempt";
 
-impl Changed {
-    pub(crate) fn stage_id(&self) -> &str {
-        &self.id
-    }
-}
-
 impl From<Changed> for EventBody {
     fn from(c: Changed) -> Self {
         EventBody::Stage {

@@ -197,6 +197,11 @@ impl Store {
                 .collect();
         }
         drop(conn);
+        for (stage_id, evaluation) in self.chain_evaluations(&id).await? {
+            if let Some(stage) = stages.iter_mut().find(|s| s.id == stage_id) {
+                stage.evaluations.push(evaluation);
+            }
+        }
         self.explain_waiting(status, &mut stages).await?;
         Ok(ChainDetail {
             chain: Chain {

@@ -4,14 +4,13 @@
 //! [`standing`] and [`fence`] are the only constructors of [`CurrentLease`], and its methods are
 //! the only statements that record on, extend, complete or fail a lease: a verb cannot write for
 //! a lease it has not fenced inside the same transaction. A leaf of the store (it builds on
-//! `chain_state` only): the lease verbs, checkpoints and metrics all build on it.
+//! nothing else of the store): the lease verbs, checkpoints, metrics and evaluations build on it.
 
 use icod_api::checkpoint::CheckpointKind;
 use icod_api::lease::{Checkpoint, Point};
 use icod_api::status::{ChainStatus, LeaseStatus, StageStatus};
 use sqlx::AnyConnection;
 
-use super::chain_state::{Changed, CHANGED};
 use super::{new_id, Engine, StoreError, StoreResult};
 
 /// Metric points written by one INSERT (3 bound parameters each).
@@ -128,6 +127,14 @@ impl CurrentLease {
         &self.chain_id
     }
 
+    pub fn lease_id(&self) -> &str {
+        &self.lease_id
+    }
+
+    pub fn attempt(&self) -> i64 {
+        self.attempt
+    }
+
     /// Refuses a model the stage does not train (checkpoints are per model).
     pub fn check_model(&self, model: &str) -> StoreResult<()> {
         if self.teacher == model || self.student.as_deref() == Some(model) {
@@ -150,41 +157,17 @@ impl CurrentLease {
         points: &[Point],
         now: i64,
     ) -> StoreResult<usize> {
-        let engine = Engine::of(conn);
-        let mut stored = 0;
-        // N.B. many rows per statement (issue 19): one INSERT per point spent most of a batch
-        // on statement overhead. Three parameters a row keep a chunk far below either engine's
-        // limit (SQLite 32766, PostgreSQL 65535); the constants are bound once, first.
-        for chunk in points.chunks(POINTS_PER_STATEMENT) {
-            let mut next = 0;
-            let mut mark = || {
-                next += 1;
-                engine.positional(next)
-            };
-            let constants = format!("{}, {}, {}", mark(), mark(), mark());
-            let received = mark();
-            let rows: Vec<String> = (0..chunk.len())
-                .map(|_| format!("({}, {}, {})", mark(), mark(), mark()))
-                .collect();
-            // `WHERE true` tells SQLite's parser the ON CONFLICT is the upsert's, not a join's.
-            let sql = format!(
-                "INSERT INTO metrics (stage_id, lease_id, attempt, iteration, key, value,
-                                      received_at)
-                 SELECT {constants}, v.column1, v.column2, v.column3, {received}
-                 FROM (VALUES {}) AS v WHERE true
-                 ON CONFLICT (lease_id, key, iteration) DO NOTHING",
-                rows.join(", ")
-            );
-            let mut q = sqlx::query(&sql)
-                .bind(&self.stage_id)
-                .bind(&self.lease_id)
-                .bind(self.attempt)
-                .bind(now);
-            for p in chunk {
-                q = q.bind(p.iteration).bind(&p.key).bind(p.value);
-            }
-            stored += q.execute(&mut *conn).await?.rows_affected() as usize;
-        }
+        let stored = insert_points(
+            conn,
+            PointsOf {
+                stage_id: &self.stage_id,
+                lease_id: &self.lease_id,
+                attempt: self.attempt,
+            },
+            points,
+            now,
+        )
+        .await?;
         // The batch, for the dashboard's progress and rate of the lease (one row a batch, so
         // points pay for no index by time). One that stored nothing new (a resent batch) adds
         // no row.
@@ -204,12 +187,6 @@ impl CurrentLease {
             .execute(&mut *conn)
             .await?;
         }
-        // The count of points ever stored (`GET /metrics`), exact on both engines: PostgreSQL's
-        // sequences use up values on conflicts too.
-        sqlx::query("UPDATE counters SET value = value + $1 WHERE name = 'metric_points'")
-            .bind(stored as i64)
-            .execute(&mut *conn)
-            .await?;
         Ok(stored)
     }
 
@@ -264,21 +241,19 @@ impl CurrentLease {
         Ok(())
     }
 
-    /// Ends the lease as completed and its stage as succeeded; returns the stage's change.
-    pub async fn complete(self, conn: &mut AnyConnection, now: i64) -> StoreResult<Changed> {
+    /// Ends the lease as completed: its training is over. The stage stays `running` without a
+    /// current lease until its evaluations are in (`evaluations::finish_if_evaluated`).
+    pub async fn complete(self, conn: &mut AnyConnection, now: i64) -> StoreResult<()> {
         sqlx::query("UPDATE leases SET status = 'completed', ended_at = $2 WHERE id = $1")
             .bind(&self.lease_id)
             .bind(now)
             .execute(&mut *conn)
             .await?;
-        Ok(sqlx::query_as::<_, Changed>(&format!(
-            "UPDATE stages SET status = 'succeeded', finished_at = $2, current_lease = NULL
-             WHERE id = $1 {CHANGED}"
-        ))
-        .bind(&self.stage_id)
-        .bind(now)
-        .fetch_one(&mut *conn)
-        .await?)
+        sqlx::query("UPDATE stages SET current_lease = NULL WHERE id = $1")
+            .bind(&self.stage_id)
+            .execute(&mut *conn)
+            .await?;
+        Ok(())
     }
 
     /// Ends the lease as failed with `message` and counts the attempt as used up on its stage,
@@ -321,6 +296,68 @@ impl CanceledLease {
         .await?;
         Ok(())
     }
+}
+
+/// Whose points a batch is: the stage, and the lease and attempt that produced them (a
+/// training lease, or the one whose candidate an evaluation scored).
+#[derive(Debug, Clone, Copy)]
+pub(crate) struct PointsOf<'a> {
+    pub stage_id: &'a str,
+    pub lease_id: &'a str,
+    pub attempt: i64,
+}
+
+/// Stores `points` of `of`, each (lease, key, iteration) once: a point already stored (a
+/// resent batch) is not stored again. Returns how many were new. The caller has fenced the
+/// writer (a current lease, or the worker holding an evaluation).
+pub(crate) async fn insert_points(
+    conn: &mut AnyConnection,
+    of: PointsOf<'_>,
+    points: &[Point],
+    now: i64,
+) -> StoreResult<usize> {
+    let engine = Engine::of(conn);
+    let mut stored = 0;
+    // N.B. many rows per statement (issue 19): one INSERT per point spent most of a batch on
+    // statement overhead. Three parameters a row keep a chunk far below either engine's limit
+    // (SQLite 32766, PostgreSQL 65535); the constants are bound once, first.
+    for chunk in points.chunks(POINTS_PER_STATEMENT) {
+        let mut next = 0;
+        let mut mark = || {
+            next += 1;
+            engine.positional(next)
+        };
+        let constants = format!("{}, {}, {}", mark(), mark(), mark());
+        let received = mark();
+        let rows: Vec<String> = (0..chunk.len())
+            .map(|_| format!("({}, {}, {})", mark(), mark(), mark()))
+            .collect();
+        // `WHERE true` tells SQLite's parser the ON CONFLICT is the upsert's, not a join's.
+        let sql = format!(
+            "INSERT INTO metrics (stage_id, lease_id, attempt, iteration, key, value,
+                                  received_at)
+             SELECT {constants}, v.column1, v.column2, v.column3, {received}
+             FROM (VALUES {}) AS v WHERE true
+             ON CONFLICT (lease_id, key, iteration) DO NOTHING",
+            rows.join(", ")
+        );
+        let mut q = sqlx::query(&sql)
+            .bind(of.stage_id)
+            .bind(of.lease_id)
+            .bind(of.attempt)
+            .bind(now);
+        for p in chunk {
+            q = q.bind(p.iteration).bind(&p.key).bind(p.value);
+        }
+        stored += q.execute(&mut *conn).await?.rows_affected() as usize;
+    }
+    // The count of points ever stored (`GET /metrics`), exact on both engines: PostgreSQL's
+    // sequences use up values on conflicts too.
+    sqlx::query("UPDATE counters SET value = value + $1 WHERE name = 'metric_points'")
+        .bind(stored as i64)
+        .execute(&mut *conn)
+        .await?;
+    Ok(stored)
 }
 
 /// The columns of a checkpoint row that its producer chooses.

@@ -15,8 +15,9 @@ use icod_api::status::{LeaseStatus, StageStatus};
 use serde::{Deserialize, Serialize};
 use sqlx::AnyConnection;
 
-use super::cache::{cache_key, settle, Scope};
+use super::cache::cache_key;
 use super::chain_state::{refresh_chain, Changed, CHANGED};
+use super::evaluations::{discard_redone_evaluations, finish_if_evaluated};
 use super::checkpoints::{stage_inputs, Checkpoint, CHECKPOINT_COLUMNS};
 use super::fence::{fence, standing, Failure, Standing};
 use super::weights::stage_init;
@@ -296,6 +297,7 @@ impl Store {
             .execute(&mut *tx)
             .await?;
         let discarded = discard_redone(&mut tx, &stage_id, &lease_id, resume_iteration).await?;
+        discard_redone_evaluations(&mut tx, &stage_id, &lease_id, resume_iteration).await?;
         if discarded > 0 {
             tracing::info!(stage = %stage_id, discarded, from = ?resume_iteration,
                            "points of redone work left the stage's series");
@@ -401,46 +403,41 @@ impl Store {
         })
     }
 
-    /// Marks the stage succeeded. Completing again with the same lease answers the same.
+    /// Ends the stage's training: the stage succeeds now, or once its queued evaluations are
+    /// in (`evaluations::finish_if_evaluated`; until then it stays `running`, and the outcome
+    /// says so). Completing again with the same lease answers with the stage's status then.
     pub async fn complete(&self, lease_id: &str, worker_id: &str) -> StoreResult<StageOutcome> {
         let now = now_ms();
         let mut tx = self.write().await?;
-        let row: Option<(LeaseStatus, String, String)> =
-            sqlx::query_as("SELECT status, stage_id, worker_id FROM leases WHERE id = $1")
-                .bind(lease_id)
-                .fetch_optional(&mut *tx)
-                .await?;
-        if let Some((status, stage_id, holder)) = &row {
+        let row: Option<(LeaseStatus, String, String, StageStatus)> = sqlx::query_as(
+            "SELECT l.status, l.stage_id, l.worker_id, s.status
+             FROM leases l JOIN stages s ON s.id = l.stage_id WHERE l.id = $1",
+        )
+        .bind(lease_id)
+        .fetch_optional(&mut *tx)
+        .await?;
+        if let Some((status, stage_id, holder, stage_status)) = &row {
             if holder == worker_id && *status == LeaseStatus::Completed {
                 return Ok(StageOutcome {
                     stage_id: stage_id.clone(),
-                    status: StageStatus::Succeeded,
+                    status: *stage_status,
                     not_before: None,
                 });
             }
         }
         let lease = fence(&mut tx, lease_id, worker_id, now).await?;
-        let chain_id = lease.chain_id().to_string();
-        let changed = lease.complete(&mut tx, now).await?;
-        let stage_id = changed.stage_id().to_string();
-        let mut events = vec![EventBody::from(changed)];
-        events.extend(refresh_chain(&mut tx, &chain_id).await?);
-        // Dependents may now be ready, and stages waiting on this one as their running twin
-        // can take its outputs.
-        let cache_key: Option<String> =
-            sqlx::query_scalar("SELECT cache_key FROM stages WHERE id = $1")
-                .bind(&stage_id)
-                .fetch_one(&mut *tx)
-                .await?;
-        let scope = Scope {
-            chains: vec![chain_id.clone()],
-            cache_key,
-        };
-        settle(&mut tx, &mut events, scope).await?;
+        let stage_id = lease.stage_id().to_string();
+        lease.complete(&mut tx, now).await?;
+        let mut events = Vec::new();
+        let finished = finish_if_evaluated(&mut tx, &stage_id, now, &mut events).await?;
         self.commit(tx, events).await?;
         Ok(StageOutcome {
             stage_id,
-            status: StageStatus::Succeeded,
+            status: if finished {
+                StageStatus::Succeeded
+            } else {
+                StageStatus::Running
+            },
             not_before: None,
         })
     }

@@ -45,6 +45,7 @@ pub mod chain_state;
 pub mod chains;
 pub mod checkpoints;
 pub mod dashboard;
+pub mod evaluations;
 pub mod fence;
 pub mod leases;
 pub mod metrics;
