@@ -15,8 +15,8 @@ use crate::spec::SelectionMetric;
 #[cfg_attr(feature = "openapi", derive(utoipa::ToSchema))]
 #[serde(deny_unknown_fields)]
 pub struct Scores {
-    /// Episodes scored.
-    #[cfg_attr(feature = "openapi", schema(minimum = 0))]
+    /// Episodes scored (at least one).
+    #[cfg_attr(feature = "openapi", schema(minimum = 1))]
     pub episodes: i64,
     pub sr: f64,
     pub spl: f64,
@@ -88,7 +88,10 @@ pub fn selection_split<T>(eval: &[(String, T)]) -> Option<&T> {
 /// the best: the highest score by `metric` on [`selection_split`], the earliest of equal
 /// scores (a tie keeps the checkpoint that got there first, as a trainer validating in order
 /// does); `None` when no candidate has a selection split.
-pub fn best_iteration(candidates: &[(i64, Vec<(String, Scores)>)], metric: SelectionMetric) -> Option<i64> {
+pub fn best_iteration(
+    candidates: &[(i64, Vec<(String, Scores)>)],
+    metric: SelectionMetric,
+) -> Option<i64> {
     let mut best: Option<(f64, i64)> = None;
     for (iteration, eval) in candidates {
         let Some(s) = selection_split(eval) else {
@@ -172,8 +175,16 @@ mod tests {
         };
         // Out of order, as evaluations finish: 20 and 40 tie on val_unseen (1.0), 30 is best
         // on val_seen only, which does not count.
-        let candidates = vec![at(40, 0.1, 0.5), at(30, 0.9, 0.25), at(20, 0.2, 0.5), at(0, 0.0, 0.0)];
-        assert_eq!(best_iteration(&candidates, SelectionMetric::SrSpl), Some(20));
+        let candidates = vec![
+            at(40, 0.1, 0.5),
+            at(30, 0.9, 0.25),
+            at(20, 0.2, 0.5),
+            at(0, 0.0, 0.0),
+        ];
+        assert_eq!(
+            best_iteration(&candidates, SelectionMetric::SrSpl),
+            Some(20)
+        );
         // Without val_unseen anywhere, val_seen decides.
         let seen_only: Vec<_> = candidates
             .iter()
@@ -182,7 +193,10 @@ mod tests {
         assert_eq!(best_iteration(&seen_only, SelectionMetric::SrSpl), Some(30));
         assert_eq!(best_iteration(&[], SelectionMetric::SrSpl), None);
         // RxR's rule reads sDTW (here spl / 2): 0.5 + 0.25 at 20 and 40, a tie again.
-        assert_eq!(best_iteration(&candidates, SelectionMetric::SrSdtw), Some(20));
+        assert_eq!(
+            best_iteration(&candidates, SelectionMetric::SrSdtw),
+            Some(20)
+        );
     }
 
     #[test]
@@ -216,6 +230,8 @@ mod tests {
         let json = serde_json::to_value(Assignment::Evaluation { evaluation: e }).unwrap();
         assert_eq!(json["evaluation"]["split"], "val_unseen");
         let back: Assignment = serde_json::from_value(json).unwrap();
-        assert!(matches!(back, Assignment::Evaluation { evaluation } if evaluation.iteration == 20));
+        assert!(
+            matches!(back, Assignment::Evaluation { evaluation } if evaluation.iteration == 20)
+        );
     }
 }

@@ -3,8 +3,8 @@
 
 pub mod agent;
 pub mod checkpoint;
-pub mod evaluation;
 pub mod compare;
+pub mod evaluation;
 pub mod flops;
 pub mod kd;
 pub mod lease;

@@ -318,6 +318,19 @@ mod tests {
             cached_from: None,
             requires: vec![],
             waiting: None,
+            evaluations: vec![StageEvaluation {
+                id: "ev".into(),
+                model: "B".into(),
+                iteration: 50,
+                split: "val_unseen".into(),
+                status: crate::status::EvaluationStatus::Done,
+                worker_id: Some("w".into()),
+                worker: Some("lab-2".into()),
+                attempt: 1,
+                sr: Some(0.5),
+                spl: Some(0.25),
+                last_error: None,
+            }],
         };
         let detail = ChainDetail {
             chain: Chain {

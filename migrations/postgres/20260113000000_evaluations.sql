@@ -1,11 +1,8 @@
--- Validation as its own jobs (issue 19): each candidate checkpoint a trainer uploads at a
--- validation point is scored on each validation split by whichever worker leases the job.
--- The row keeps the candidate's blob (sha256, size) until the stage picks its best, the job's
--- lease (worker, expiry), and the scores (`scores`, JSON of icod_api::evaluation::Scores).
+-- Validation as its own jobs (issue 19); the columns are explained in the SQLite migration of
+-- the same name.
 CREATE TABLE evaluations (
     id           TEXT COLLATE "C" PRIMARY KEY,
     stage_id     TEXT COLLATE "C" NOT NULL REFERENCES stages (id),
-    -- The training lease (and attempt) that wrote the candidate: its points are stored under it.
     lease_id     TEXT COLLATE "C" NOT NULL REFERENCES leases (id),
     attempt      BIGINT NOT NULL,
     model        TEXT NOT NULL,
@@ -26,5 +23,4 @@ CREATE TABLE evaluations (
 );
 CREATE UNIQUE INDEX evaluations_once ON evaluations (lease_id, model, iteration, split);
 CREATE INDEX evaluations_by_stage ON evaluations (stage_id, status);
--- The grant reads the oldest queued job; the sweeper the running ones.
 CREATE INDEX evaluations_open ON evaluations (status, created_at) WHERE status IN ('queued', 'running');

@@ -32,13 +32,13 @@ const icod = (() => {
     });
   }
 
-  // The SSE stream: handlers.any for every event, handlers.chain/stage/progress by type.
+  // The SSE stream: handlers.any for every event, handlers.chain/stage/evaluation/progress by type.
   function live(handlers) {
     const dot = document.getElementById("live");
     const es = new EventSource("/api/v1/events");
     es.onopen = () => { if (dot) dot.classList.add("on"); };
     es.onerror = () => { if (dot) dot.classList.remove("on"); };
-    for (const type of ["chain", "stage", "progress", "lagged"]) {
+    for (const type of ["chain", "stage", "evaluation", "progress", "lagged"]) {
       es.addEventListener(type, (e) => {
         let data = {};
         try { data = JSON.parse(e.data); } catch (_) { /* lagged carries a count only */ }
@@ -147,6 +147,11 @@ const icod = (() => {
         refresh("boxes");
         refresh("tables");
         refresh("header");
+      },
+      evaluation: (ev) => {
+        if (ev.chain_id !== chainId) return;
+        refresh("boxes");
+        if (ev.stage_id === curves.dataset.stageId) throttled("curves", () => loadCurves(ev.stage_id));
       },
       chain: (ev) => {
         if (ev.chain_id !== chainId) return;

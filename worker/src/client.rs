@@ -16,9 +16,11 @@ use tokio::io::AsyncWriteExt;
 
 use icod_api::checkpoint::CheckpointKind;
 
+use icod_api::evaluation::{Assignment, Scores};
 use icod_api::lease::{Checkpoint, Grant, HeartbeatReply, Point, StageOutcome, Weights};
 use icod_api::views::{
-    Chain, ChainDetail, ChainPage, ChainWithReport, MetricsReply, Registered, Worker,
+    Chain, ChainDetail, ChainPage, ChainWithReport, MetricsReply, Registered, StageEvaluation,
+    Worker,
 };
 
 #[derive(Debug, thiserror::Error)]
@@ -232,11 +234,101 @@ impl Client {
         Ok(Some(resp.json().await?))
     }
 
+    /// Long-polls for up to `wait` as a worker that also scores candidates: a stage or an
+    /// evaluation; `None` when nothing became ready.
+    pub async fn assignment(
+        &self,
+        worker_id: &str,
+        wait: Duration,
+    ) -> ClientResult<Option<Assignment>> {
+        let req = self
+            .request(
+                Method::POST,
+                &format!(
+                    "/api/v1/workers/{worker_id}/lease?wait={}&evaluations=true",
+                    wait.as_secs()
+                ),
+            )
+            .timeout(wait + Duration::from_secs(30));
+        let resp = self.send(req).await?;
+        if resp.status() == StatusCode::NO_CONTENT {
+            return Ok(None);
+        }
+        Ok(Some(resp.json().await?))
+    }
+
+    /// Renews what the heartbeat path `path` names (a lease's or an evaluation's).
+    pub async fn heartbeat_at(&self, path: &str) -> ClientResult<HeartbeatReply> {
+        self.json(self.request(Method::POST, path)).await
+    }
+
     pub async fn heartbeat(&self, lease_id: &str) -> ClientResult<HeartbeatReply> {
-        self.json(self.request(
-            Method::POST,
-            &format!("/api/v1/leases/{lease_id}/heartbeat"),
-        ))
+        self.heartbeat_at(&format!("/api/v1/leases/{lease_id}/heartbeat"))
+            .await
+    }
+
+    /// Streams a candidate checkpoint of a lease (`sha256` is its hash), to be scored on
+    /// `splits` by whichever worker is idle; returns the evaluations queued for it.
+    pub async fn upload_candidate(
+        &self,
+        lease_id: &str,
+        model: &str,
+        iteration: usize,
+        splits: &[String],
+        sha256: &str,
+        file: &Path,
+    ) -> ClientResult<Vec<String>> {
+        #[derive(Deserialize)]
+        struct Queued {
+            evaluations: Vec<String>,
+        }
+        let f = tokio::fs::File::open(file).await.map_err(io_err(file))?;
+        let len = f.metadata().await.map_err(io_err(file))?.len();
+        let body = reqwest::Body::wrap_stream(tokio_util::io::ReaderStream::new(f));
+        let req = self
+            .request(
+                Method::PUT,
+                &format!("/api/v1/leases/{lease_id}/candidates"),
+            )
+            .query(&[
+                ("model", model),
+                ("sha256", sha256),
+                ("iteration", &iteration.to_string()),
+                ("splits", &splits.join(",")),
+            ])
+            .header(reqwest::header::CONTENT_LENGTH, len)
+            .header(reqwest::header::CONTENT_TYPE, "application/octet-stream")
+            .body(body);
+        let queued: Queued = self.send(req).await?.json().await?;
+        Ok(queued.evaluations)
+    }
+
+    /// Reports an evaluation's scores.
+    pub async fn evaluation_result(
+        &self,
+        id: &str,
+        scores: &Scores,
+    ) -> ClientResult<StageEvaluation> {
+        self.json(
+            self.request(Method::POST, &format!("/api/v1/evaluations/{id}/result"))
+                .json(scores),
+        )
+        .await
+    }
+
+    /// Reports that an evaluation failed here (the server queues it again or gives it up).
+    pub async fn evaluation_fail(&self, id: &str, message: &str) -> ClientResult<StageEvaluation> {
+        #[derive(Serialize)]
+        struct Fail<'a> {
+            message: &'a str,
+        }
+        let end = message.floor_char_boundary(4096);
+        self.json(
+            self.request(Method::POST, &format!("/api/v1/evaluations/{id}/fail"))
+                .json(&Fail {
+                    message: &message[..end],
+                }),
+        )
         .await
     }
 

@@ -1,5 +1,5 @@
-//! The lease's heartbeat, and the flags through which it (and the reporter) tell the runner
-//! to stop.
+//! The heartbeat of a lease (or an evaluation), and the flags through which it (and the
+//! reporter) tell the runner to stop.
 
 use std::sync::atomic::{AtomicBool, Ordering};
 use std::sync::Arc;
@@ -31,11 +31,12 @@ impl Flags {
     }
 }
 
-/// Renews the lease every `every` until `done`; sets `flags` when the server cancels the
-/// stage, when the lease is gone, or when no heartbeat got through for a whole lease period.
+/// Renews what the heartbeat path `path` names (a lease, or an evaluation) every `every`
+/// until `done`; sets `flags` when the server cancels the stage, when the lease is gone, or
+/// when no heartbeat got through for a whole lease period.
 pub(crate) async fn heartbeat(
     client: Client,
-    lease: String,
+    path: String,
     every: Duration,
     lease_period: Duration,
     flags: Arc<Flags>,
@@ -48,29 +49,29 @@ pub(crate) async fn heartbeat(
             _ = done.cancelled() => return,
         }
         let beat = tokio::select! {
-            r = client.heartbeat(&lease) => r,
+            r = client.heartbeat_at(&path) => r,
             _ = done.cancelled() => return,
         };
         match beat {
             Ok(reply) if reply.cancel => {
-                tracing::warn!(lease = %lease, "the server canceled the stage");
+                tracing::warn!(held = %path, "the server canceled the stage");
                 flags.set_canceled();
                 return;
             }
             Ok(_) => last_ok = Instant::now(),
             Err(e) if e.is_stale_lease() => {
-                tracing::warn!(lease = %lease, error = %e, "lease lost");
+                tracing::warn!(held = %path, error = %e, "lease lost");
                 flags.set_lost();
                 return;
             }
             Err(e) => {
                 if last_ok.elapsed() >= lease_period {
-                    tracing::error!(lease = %lease, error = %e,
+                    tracing::error!(held = %path, error = %e,
                                     "no heartbeat got through for a whole lease period; stopping");
                     flags.set_lost();
                     return;
                 }
-                tracing::warn!(lease = %lease, error = %e, "heartbeat failed");
+                tracing::warn!(held = %path, error = %e, "heartbeat failed");
             }
         }
     }

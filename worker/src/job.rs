@@ -212,13 +212,16 @@ fn run_job(job: &Job, reporter: &mut WorkerReporter) -> Result<Vec<Output>, Stag
     let mut outputs = Vec::new();
     for m in out.models {
         // N.B. a frozen teacher too: the server hands a stage only its direct dependencies'
-        // outputs, and the S3 after an S2 needs the S2's teacher.
-        outputs.push(Output {
-            model: m.name.clone(),
-            kind: CheckpointKind::Best,
-            iteration: m.best_step.unwrap_or(settings.iterations),
-            file: m.output,
-        });
+        // outputs, and the S3 after an S2 needs the S2's teacher. A trained model kept no best
+        // here: its candidates are scored elsewhere, and the server picks its best from them.
+        if let Some(step) = m.best_step {
+            outputs.push(Output {
+                model: m.name.clone(),
+                kind: CheckpointKind::Best,
+                iteration: step,
+                file: m.output,
+            });
+        }
         if let Some(last) = m.last {
             outputs.push(Output {
                 model: m.name,

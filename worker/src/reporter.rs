@@ -1,6 +1,7 @@
 //! The runner's side of a lease: a [`Reporter`] that forwards metrics and checkpoints to the
 //! server, blocking on the async client. Metrics are batched (every second or 500 points);
-//! resume and best checkpoints are uploaded before the runner goes on.
+//! resume and best checkpoints, and candidates for validation elsewhere, are uploaded before
+//! the runner goes on.
 
 use std::collections::HashMap;
 use std::path::Path;
@@ -11,7 +12,7 @@ use icod_distill::train::{CheckpointKind, MetricPoint, Reporter};
 use tokio::runtime::Handle;
 use tokio_util::sync::CancellationToken;
 
-use crate::client::{sha256_file, Client};
+use crate::client::{sha256_file, Client, ClientError};
 use crate::heartbeat::Flags;
 use crate::retry::retry;
 use crate::transfer::{upload, Output};
@@ -188,6 +189,54 @@ impl Reporter for WorkerReporter {
                 tracing::warn!(error = %e, model, iteration, kind = kind.as_str(),
                                "checkpoint not uploaded")
             }
+        }
+        Ok(())
+    }
+
+    /// Idle workers score the candidates (issue 19): this one goes on training.
+    fn validates_elsewhere(&self) -> bool {
+        true
+    }
+
+    /// Uploads the candidate right away (the runner overwrites the file at the next
+    /// validation point). Metrics go first, so the series is whole up to its iteration. An
+    /// upload that does not get through costs that validation point, not the stage.
+    fn candidate(
+        &mut self,
+        model: &str,
+        iteration: usize,
+        file: &Path,
+        splits: &[String],
+    ) -> anyhow::Result<()> {
+        if self.lease_ended() {
+            return Ok(());
+        }
+        self.flush();
+        let deadline = Some(Instant::now() + self.lease_period);
+        let (client, lease) = (&self.client, &self.lease);
+        let r = self.rt.block_on(async {
+            let sha256 = sha256_file(file).map_err(|source| ClientError::Io {
+                path: file.to_path_buf(),
+                source,
+            })?;
+            retry("uploading a candidate", deadline, None, || {
+                client.upload_candidate(lease, model, iteration, splits, &sha256, file)
+            })
+            .await
+        });
+        match r {
+            Ok(queued) => tracing::info!(
+                model,
+                iteration,
+                evaluations = queued.len(),
+                "candidate uploaded; its evaluations are queued"
+            ),
+            Err(e) if e.is_stale_lease() => {
+                tracing::warn!(error = %e, "lease lost while uploading a candidate");
+                self.flags.set_lost();
+            }
+            Err(e) => tracing::warn!(error = %e, model, iteration,
+                                     "candidate not uploaded: this validation point is lost"),
         }
         Ok(())
     }

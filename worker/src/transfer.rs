@@ -42,7 +42,7 @@ pub(crate) async fn fetch_init(
 }
 
 /// The blob at the server's `blob` path, cached by its sha256.
-async fn fetch_into_cache(
+pub(crate) async fn fetch_into_cache(
     client: &Client,
     cache: &Path,
     blob: &str,

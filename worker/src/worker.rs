@@ -1,4 +1,6 @@
-//! The worker loop: register, long-poll for a lease, run its stage, report, repeat.
+//! The worker loop: register, long-poll for work, run it, report, repeat. The work is a stage
+//! to train, or (issue 19) an evaluation: another stage's candidate checkpoint to score, which
+//! the server hands out first, since the stage it belongs to waits for it (`evaluate`).
 //!
 //! One stage at a time. The runner (CPU-bound, blocking) runs on a blocking thread and talks
 //! to the server through [`WorkerReporter`], which blocks on the async client: metrics are
@@ -25,10 +27,12 @@ use std::time::{Duration, Instant};
 use tokio_util::sync::CancellationToken;
 
 use crate::client::{Client, ClientError};
+use crate::evaluate::{run_evaluation, DatasetCache};
 use crate::heartbeat::{heartbeat, Flags};
 use crate::job::{prepare_and_run, StageError};
 use crate::retry::{retry, MAX_BACKOFF};
 use crate::transfer::{upload, Output};
+use icod_api::evaluation::Assignment;
 use icod_api::lease::Grant;
 
 /// How a worker finds its server and where it keeps its files.
@@ -89,18 +93,26 @@ pub async fn run_worker(
     let mut client = anonymous.as_worker(&me.key);
     tracing::info!(id = %me.worker.id, server = %client.base(), "worker registered");
     let mut backoff = Duration::from_millis(250);
+    let mut datasets = DatasetCache::default();
     while !shutdown.is_cancelled() {
         let polled = tokio::select! {
-            r = client.lease(&me.worker.id, opts.poll_wait) => r,
+            r = client.assignment(&me.worker.id, opts.poll_wait) => r,
             _ = shutdown.cancelled() => break,
         };
         match polled {
-            Ok(Some(grant)) => {
+            Ok(Some(Assignment::Stage(grant))) => {
                 backoff = Duration::from_millis(250);
+                // N.B. a training stage opens its own dataset: the evaluations' one would
+                // only hold memory meanwhile.
+                datasets = DatasetCache::default();
                 run_lease(&client, &opts, grant, &shutdown).await;
                 if opts.once {
                     break;
                 }
+            }
+            Ok(Some(Assignment::Evaluation { evaluation })) => {
+                backoff = Duration::from_millis(250);
+                run_evaluation(&client, &opts, evaluation, &mut datasets, &shutdown).await;
             }
             Ok(None) => backoff = Duration::from_millis(250),
             Err(e) if e.status() == Some(reqwest::StatusCode::NOT_FOUND) => {
@@ -147,7 +159,7 @@ async fn run_lease(
     let done = CancellationToken::new();
     let beat = tokio::spawn(heartbeat(
         client.clone(),
-        lease.clone(),
+        format!("/api/v1/leases/{lease}/heartbeat"),
         Duration::from_millis(u64::try_from(grant.heartbeat_ms).unwrap_or(1000).max(100)),
         lease_period,
         flags.clone(),

@@ -279,6 +279,35 @@ fn print_chain(c: &ChainDetail) {
             println!("{} needs a worker with {}", s.name, needs.join(", "));
         }
     }
+    // Validation as its own jobs (issue 19): each candidate × split, where and how it went.
+    let evaluated: Vec<&Stage> = c
+        .stages
+        .iter()
+        .filter(|s| !s.evaluations.is_empty())
+        .collect();
+    if !evaluated.is_empty() {
+        println!();
+        println!(
+            "{:<12}  {:<6}  {:>9}  {:<10}  {:<9}  {:<12}  {:>6}  {:>6}",
+            "EVALUATES", "MODEL", "ITERATION", "SPLIT", "STATUS", "WORKER", "SR", "SPL"
+        );
+        for s in evaluated {
+            for e in &s.evaluations {
+                let score = |v: Option<f64>| v.map_or("-".into(), |v| format!("{v:.3}"));
+                println!(
+                    "{:<12}  {:<6}  {:>9}  {:<10}  {:<9}  {:<12}  {:>6}  {:>6}",
+                    s.name,
+                    e.model,
+                    e.iteration,
+                    e.split,
+                    e.status.as_str(),
+                    e.worker.as_deref().unwrap_or("-"),
+                    score(e.sr),
+                    score(e.spl)
+                );
+            }
+        }
+    }
 }
 
 pub fn chain(args: ChainArgs) -> anyhow::Result<()> {

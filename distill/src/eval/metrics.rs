@@ -88,6 +88,20 @@ pub struct Summary {
 }
 
 impl Summary {
+    /// The same numbers as an evaluation reports them to the server.
+    pub fn scores(&self) -> icod_api::evaluation::Scores {
+        icod_api::evaluation::Scores {
+            episodes: self.episodes as i64,
+            sr: self.sr,
+            spl: self.spl,
+            ne: self.ne,
+            osr: self.osr,
+            tl: self.tl,
+            ndtw: self.ndtw,
+            sdtw: self.sdtw,
+        }
+    }
+
     /// Means of the scores, in their order; `None` when there are none.
     pub fn of<'a>(scores: impl IntoIterator<Item = &'a PathScore>) -> Option<Summary> {
         let mut s = Summary {

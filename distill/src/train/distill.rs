@@ -39,7 +39,7 @@ use super::shards::{parallel_map, shard_seeds, split, sum_grads};
 use super::trainer::{
     named_vars, train, validation_points, Learner, LearnerInit, ModelOutcome, StageRun, StageStep,
 };
-use super::validation::validate_splits;
+use super::validation::{validate_splits, Validation};
 use crate::env::{Dataset, Episode};
 use crate::kd::{
     combine, equal_weights, grad_adjust_weights, grad_norm, mkrw_decision_weights, mkrw_weights,
@@ -533,22 +533,30 @@ pub(crate) fn run(
         student_cfg.feat_dim
     );
     // Validation of the input models (recomputed on resume: greedy and deterministic, so the
-    // same numbers; reported only once).
-    let validate = |agent: &Agent| {
+    // same numbers; reported only once). When validation runs elsewhere, the trainer sends
+    // the learners as candidates at iteration 0 instead, and a frozen teacher is not scored.
+    let defer = reporter.validates_elsewhere();
+    let validate = |agent: &Agent| -> anyhow::Result<Option<Validation>> {
+        if defer {
+            return Ok(None);
+        }
         validate_splits(
             agent,
             dataset,
             settings.eval_batch_size,
             settings.eval_episodes,
         )
+        .map(Some)
     };
     let teacher_before = validate(&teacher.agent)?;
     let student_before = validate(&student_agent)?;
-    if !resume {
-        let mut points = validation_points(Some(&inputs.teacher_name), &teacher_before, 0);
+    if let (false, Some(teacher_before), Some(student_before)) =
+        (resume, &teacher_before, &student_before)
+    {
+        let mut points = validation_points(Some(&inputs.teacher_name), teacher_before, 0);
         points.extend(validation_points(
             Some(&inputs.student_name),
-            &student_before,
+            student_before,
             0,
         ));
         reporter.metrics(&points)?;
@@ -617,7 +625,8 @@ pub(crate) fn run(
                 varmap: teacher.varmap.clone(),
                 aux: None,
                 from_scratch: false,
-                before: Some(teacher_before.clone()),
+                before: teacher_before.clone(),
+                enters_trained: true,
             },
             student_cfg.hidden,
         )?;
@@ -632,7 +641,8 @@ pub(crate) fn run(
             varmap: student_varmap,
             aux: None,
             from_scratch: !matches!(inputs.student, StudentInit::Checkpoint(_)),
-            before: Some(student_before),
+            before: student_before,
+            enters_trained: true,
         },
         teacher.config.hidden,
     )?;
@@ -657,8 +667,8 @@ pub(crate) fn run(
             output: inputs.teacher.clone(),
             last: None,
             best_step: Some(0),
-            before: teacher_before.clone(),
-            after: teacher_before,
+            before: teacher_before.clone().unwrap_or_default(),
+            after: teacher_before.unwrap_or_default(),
             final_eval: Vec::new(),
         });
     }

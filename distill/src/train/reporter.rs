@@ -43,6 +43,24 @@ pub trait Reporter {
         iteration: usize,
         file: &Path,
     ) -> anyhow::Result<()>;
+    /// Whether validation runs elsewhere (issue 19): the trainer then validates nothing itself
+    /// and hands each model it would have validated to [`Reporter::candidate`] instead; the
+    /// best checkpoint is chosen where the scores arrive (the server), and the stage's own
+    /// outcome hands on its last checkpoint.
+    fn validates_elsewhere(&self) -> bool {
+        false
+    }
+    /// A candidate checkpoint of `model` at `iteration`, to be scored on `splits` elsewhere.
+    /// Only called when [`Reporter::validates_elsewhere`].
+    fn candidate(
+        &mut self,
+        model: &str,
+        _iteration: usize,
+        _file: &Path,
+        _splits: &[String],
+    ) -> anyhow::Result<()> {
+        anyhow::bail!("{model}: this reporter does not take candidates (not implemented)")
+    }
     /// Iterations done of total, for progress bars.
     fn progress(&mut self, _done: usize, _total: usize) {}
     /// Whether to stop now (cancelled, lease lost). Checked every iteration.

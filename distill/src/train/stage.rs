@@ -146,7 +146,14 @@ pub fn run_stage(
             let (agent, varmap, report) = new_model(config, settings.seed, init.as_ref(), dataset)?;
             // A model given trained weights enters validated, as S2–S4's models do: the
             // report shows what it starts from, and the stage never hands on a worse one.
+            let defer = reporter.validates_elsewhere();
             let before = match &report {
+                Some(report) if defer => {
+                    if !resume {
+                        reporter.metrics(&init_points(None, report))?;
+                    }
+                    None
+                }
                 Some(report) => {
                     let before = validate_splits(
                         &agent,
@@ -173,6 +180,7 @@ pub fn run_stage(
                     varmap,
                     aux: None,
                     from_scratch: true,
+                    enters_trained: report.is_some(),
                     before,
                 },
                 settings,

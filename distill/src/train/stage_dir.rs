@@ -6,7 +6,8 @@ use std::path::{Path, PathBuf};
 use super::reporter::CheckpointKind;
 
 /// The directory a stage runs in. Per model it holds `{model}.best.safetensors`,
-/// `{model}.last.safetensors` and `{model}.resume.safetensors` ([`CheckpointKind::file_name`]).
+/// `{model}.last.safetensors` and `{model}.resume.safetensors` ([`CheckpointKind::file_name`]),
+/// and, when validation runs elsewhere, `{model}.candidate.safetensors`.
 #[derive(Debug, Clone, PartialEq, Eq)]
 pub struct StageDir {
     root: PathBuf,
@@ -24,6 +25,12 @@ impl StageDir {
     /// Where the `kind` checkpoint of `model` is written.
     pub fn checkpoint(&self, model: &str, kind: CheckpointKind) -> PathBuf {
         self.root.join(kind.file_name(model))
+    }
+
+    /// Where a candidate of `model` to be validated elsewhere is written (each overwrites the
+    /// one before: the reporter has sent that one by then).
+    pub fn candidate(&self, model: &str) -> PathBuf {
+        self.root.join(format!("{model}.candidate.safetensors"))
     }
 
     /// `model`'s resume checkpoint, when there is one to continue from.
@@ -56,5 +63,9 @@ mod tests {
             Some(tmp.path().join("B.resume.safetensors"))
         );
         assert_eq!(dir.existing_resume("M"), None);
+        assert_eq!(
+            dir.candidate("S"),
+            tmp.path().join("S.candidate.safetensors")
+        );
     }
 }

@@ -24,7 +24,9 @@ use super::grounding::grounding_grads;
 use super::optim::{AdamW, AdamWConfig};
 use super::reporter::{CheckpointKind, MetricPoint, Reporter};
 use super::stage_dir::StageDir;
-use super::validation::{selection_score, summary_points, validate_splits, Validation};
+use super::validation::{
+    selection_score, summary_points, validate_splits, Validation, VALIDATION_SPLITS,
+};
 use crate::env::{Dataset, Episode};
 use crate::model::{Agent, AgentConfig};
 use icod_api::metric::MetricKey;
@@ -176,6 +178,9 @@ pub(crate) struct Learner {
     pub from_scratch: bool,
     /// Validation before training, for models that enter the stage validated (S2–S4).
     pub before: Option<Validation>,
+    /// Whether the model enters trained and is scored as it entered: validated then (`before`),
+    /// or, when validation runs elsewhere, a candidate at iteration 0.
+    pub enters_trained: bool,
     pub best: Best,
     /// The latest validation.
     pub last_eval: Validation,
@@ -194,7 +199,11 @@ pub(crate) struct LearnerInit {
     pub varmap: VarMap,
     pub aux: Option<VarMap>,
     pub from_scratch: bool,
+    /// Its validation as it entered; `None` for a new model, or when validation runs
+    /// elsewhere (`Reporter::validates_elsewhere`).
     pub before: Option<Validation>,
+    /// See [`Learner::enters_trained`].
+    pub enters_trained: bool,
 }
 
 impl Learner {
@@ -234,6 +243,7 @@ impl Learner {
             optimizer,
             from_scratch: init.from_scratch,
             before: init.before,
+            enters_trained: init.enters_trained,
             best,
             last_eval: Vec::new(),
         })
@@ -304,6 +314,27 @@ impl Learner {
             self.best = Best::unscored(self.best.metric);
         }
         Ok(r.state)
+    }
+
+    /// Writes the model as it is now and hands it to the reporter as a candidate at
+    /// `iteration`, to be scored on `splits` elsewhere.
+    fn send_candidate(
+        &self,
+        dir: &StageDir,
+        iteration: usize,
+        splits: &[String],
+        vocab_json: Option<&str>,
+        reporter: &mut dyn Reporter,
+    ) -> anyhow::Result<()> {
+        let path = dir.candidate(&self.name);
+        save_model_carrying(
+            &path,
+            &self.varmap,
+            self.aux.as_ref(),
+            &self.cfg,
+            vocab_json,
+        )?;
+        reporter.candidate(&self.name, iteration, &path, splits)
     }
 
     fn save_best(&self, vocab_json: Option<&str>) -> anyhow::Result<()> {
@@ -395,6 +426,15 @@ pub(crate) fn train(
     );
     let vocab_json = dataset.tokenizer_record();
     let vocab_json = vocab_json.as_deref();
+    // Validation elsewhere (issue 19): the splits a candidate is to be scored on, those the
+    // dataset has, as `validate_splits` would have validated.
+    let candidate_splits: Option<Vec<String>> = reporter.validates_elsewhere().then(|| {
+        VALIDATION_SPLITS
+            .iter()
+            .filter(|s| dataset.split(s).is_ok())
+            .map(|s| s.to_string())
+            .collect()
+    });
     let mut rng = ChaCha8Rng::seed_from_u64(settings.seed);
     let mut cursor = DataCursor::new(settings.seed, train.len(), 0, 0);
     let mut start = 0;
@@ -416,6 +456,10 @@ pub(crate) fn train(
         rng.set_word_pos(s.rng_word_pos);
         cursor = DataCursor::new(settings.seed, train.len(), s.epoch, s.cursor);
         start = s.step;
+    } else if let Some(splits) = candidate_splits.as_deref().filter(|s| !s.is_empty()) {
+        for l in learners.iter().filter(|l| l.enters_trained) {
+            l.send_candidate(dir, 0, splits, vocab_json, reporter)?;
+        }
     } else {
         for l in learners.iter().filter(|l| l.best.step.is_some()) {
             l.save_best(vocab_json)?;
@@ -488,7 +532,15 @@ pub(crate) fn train(
             points.push((l.key("lr"), info.lr));
         }
         let mut points = MetricPoint::at(step_no, points);
-        if step_no % settings.eval_every.max(1) == 0 || step_no == settings.iterations {
+        let validation_point =
+            step_no % settings.eval_every.max(1) == 0 || step_no == settings.iterations;
+        if let (true, Some(splits)) = (validation_point, candidate_splits.as_deref()) {
+            if !splits.is_empty() {
+                for l in &learners {
+                    l.send_candidate(dir, step_no, splits, vocab_json, reporter)?;
+                }
+            }
+        } else if validation_point {
             for l in &mut learners {
                 let eval = validate_splits(
                     &l.agent,

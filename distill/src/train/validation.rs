@@ -1,7 +1,7 @@
 //! Validation during training, and the one rule every stage picks its best checkpoint by
 //! (issue 16: S1 had looked at val_unseen only while S2–S4 fell back to val_seen).
 
-use icod_api::metric::MetricKey;
+use icod_api::evaluation::selection_split;
 use icod_api::spec::SelectionMetric;
 use rand::SeedableRng;
 use rand_chacha::ChaCha8Rng;
@@ -61,28 +61,19 @@ pub fn evaluate_split(
 }
 
 /// Validation metrics of `model` (`None` for S1's one model) on `split` as points, keyed
-/// [`MetricKey::validation`]: `[{model}/]{split}/{metric}`.
+/// `MetricKey::validation`: `[{model}/]{split}/{metric}` (`Scores::points` of
+/// `icod_api::evaluation`, as the server stores an evaluation's).
 pub fn summary_points(
     model: Option<&str>,
     split: &str,
     s: &Summary,
     iteration: usize,
 ) -> Vec<MetricPoint> {
-    let pairs = [
-        ("sr", s.sr),
-        ("spl", s.spl),
-        ("ne", s.ne),
-        ("osr", s.osr),
-        ("tl", s.tl),
-        ("ndtw", s.ndtw),
-        ("sdtw", s.sdtw),
-    ];
-    let key = |metric: &str| {
-        MetricKey::validation(model, split, metric)
-            .expect("a stage validates on R2R's splits only (VALIDATION_SPLITS)")
-            .to_string()
-    };
-    MetricPoint::at(iteration, pairs.map(|(k, v)| (key(k), v)))
+    let pairs = s
+        .scores()
+        .points(model, split)
+        .expect("a stage validates on R2R's splits only (VALIDATION_SPLITS)");
+    MetricPoint::at(iteration, pairs)
 }
 
 /// Greedy validation of `agent` on each of [`VALIDATION_SPLITS`] the dataset has (up to
@@ -105,16 +96,11 @@ pub fn validate_splits(
 }
 
 /// What a stage ranks its checkpoints by: `metric` (SR + SPL for R2R, SR + sDTW for RxR) on
-/// val_unseen, the split results are reported on (the paper's Sec. 5), or on val_seen when the
-/// dataset has no val_unseen; `None` when neither was validated. The same for S1 and S2–S4.
+/// the selection split (`icod_api::evaluation::selection_split`: val_unseen, else val_seen);
+/// `None` when neither was validated. The same for S1 and S2–S4, and for the server's
+/// evaluations.
 pub fn selection_score(eval: &[(String, Summary)], metric: SelectionMetric) -> Option<f64> {
-    let pick = |name: &str| eval.iter().find(|(s, _)| s == name).map(|(_, s)| s);
-    pick("val_unseen")
-        .or_else(|| pick("val_seen"))
-        .map(|s| match metric {
-            SelectionMetric::SrSpl => s.sr + s.spl,
-            SelectionMetric::SrSdtw => s.sr + s.sdtw,
-        })
+    selection_split(eval).map(|s| metric.score(&s.scores()))
 }
 
 #[cfg(test)]

@@ -24,8 +24,9 @@ use crate::store::report::chain_models;
 use crate::store::{ms, StoreError};
 use icod_api::compare::{tables, StudentResult, Table};
 use icod_api::spec::StageKind;
-use icod_api::status::{ChainStatus, StageStatus};
+use icod_api::status::{ChainStatus, EvaluationStatus, StageStatus};
 use icod_api::views::ChainWithReport;
+use icod_api::views::StageEvaluation;
 
 /// Chains per page of the list.
 const PER_PAGE: u32 = 50;
@@ -127,6 +128,8 @@ struct StageView<'a> {
     /// Why it waits for a worker that meets `requires`.
     waiting: Option<&'a str>,
     cached: bool,
+    /// Its evaluations (issue 19) in a line: how many are scored, which workers run them.
+    evaluations: Option<String>,
     progress: &'a StageProgress,
     /// Percent done, 0–100.
     percent: f64,
@@ -272,6 +275,7 @@ fn stage_views<'a>(
                 requires: s.requires.iter().map(ToString::to_string).collect(),
                 waiting: s.waiting.as_deref(),
                 cached: s.cached_from.is_some(),
+                evaluations: evaluations_line(&s.evaluations),
                 progress: p,
                 percent: if p.total > 0 {
                     (p.iteration as f64 / p.total as f64 * 100.0).clamp(0.0, 100.0)
@@ -282,6 +286,41 @@ fn stage_views<'a>(
             }
         })
         .collect()
+}
+
+/// "3 of 4 evaluations scored, running on w2" (and how many failed or were discarded);
+/// `None` for a stage without evaluations.
+fn evaluations_line(evaluations: &[StageEvaluation]) -> Option<String> {
+    if evaluations.is_empty() {
+        return None;
+    }
+    let count =
+        |status: EvaluationStatus| evaluations.iter().filter(|e| e.status == status).count();
+    let counted = evaluations.len() - count(EvaluationStatus::Discarded);
+    let mut line = format!(
+        "{} of {counted} evaluations scored",
+        count(EvaluationStatus::Done)
+    );
+    let mut running: Vec<&str> = evaluations
+        .iter()
+        .filter(|e| e.status == EvaluationStatus::Running)
+        .filter_map(|e| e.worker.as_deref())
+        .collect();
+    running.sort_unstable();
+    running.dedup();
+    if !running.is_empty() {
+        line.push_str(&format!(", running on {}", running.join(", ")));
+    }
+    for (status, word) in [
+        (EvaluationStatus::Failed, "given up"),
+        (EvaluationStatus::Discarded, "discarded (redone)"),
+    ] {
+        let n = count(status);
+        if n > 0 {
+            line.push_str(&format!(", {n} {word}"));
+        }
+    }
+    Some(line)
 }
 
 #[derive(Deserialize)]

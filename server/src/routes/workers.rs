@@ -11,8 +11,8 @@ use uuid::Uuid;
 use crate::auth::{AnyRole, WorkerCaller, WorkerRole};
 use crate::error::{ApiError, ApiResult, AppJson, AppPath, AppQuery};
 use crate::state::AppState;
-use icod_api::evaluation::Assignment;
 use crate::store::workers::{Registered, Worker, WorkerInfo};
+use icod_api::evaluation::Assignment;
 
 pub fn router() -> OpenApiRouter<AppState> {
     OpenApiRouter::new()

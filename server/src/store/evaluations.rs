@@ -133,9 +133,11 @@ pub(crate) async fn finish_if_evaluated(
     .bind(stage_id)
     .fetch_all(&mut *conn)
     .await?;
-    for model in stage.kind.learners(&stage.teacher, stage.student.as_deref()) {
-        let mut by_iteration: BTreeMap<i64, (Vec<(String, Scores)>, String, i64)> =
-            BTreeMap::new();
+    for model in stage
+        .kind
+        .learners(&stage.teacher, stage.student.as_deref())
+    {
+        let mut by_iteration: BTreeMap<i64, (Vec<(String, Scores)>, String, i64)> = BTreeMap::new();
         for e in scored.iter().filter(|e| e.model == model) {
             let Some(scores) = e.scores.as_deref() else {
                 continue;
@@ -217,12 +219,7 @@ struct Held {
 
 /// The evaluation `id` if `worker_id` holds it now (running, unexpired, its stage running):
 /// 404 for none, 403 for another worker's, 409 for one it no longer holds.
-async fn held(
-    conn: &mut AnyConnection,
-    id: &str,
-    worker_id: &str,
-    now: i64,
-) -> StoreResult<Held> {
+async fn held(conn: &mut AnyConnection, id: &str, worker_id: &str, now: i64) -> StoreResult<Held> {
     let row = sqlx::query_as::<_, Held>(
         "SELECT e.stage_id, e.lease_id, e.attempt, e.model, e.iteration, e.split, e.status,
                 e.worker_id, e.expires_at, e.failures, s.kind, s.chain_id,
@@ -248,7 +245,12 @@ async fn held(
     Ok(row)
 }
 
-fn evaluation_event(chain_id: &str, stage_id: &str, id: &str, status: EvaluationStatus) -> EventBody {
+fn evaluation_event(
+    chain_id: &str,
+    stage_id: &str,
+    id: &str,
+    status: EvaluationStatus,
+) -> EventBody {
     EventBody::Evaluation {
         chain_id: chain_id.to_string(),
         stage_id: stage_id.to_string(),
@@ -466,10 +468,12 @@ impl Store {
         let e = held(&mut tx, id, worker_id, now).await?;
         // S1 names its one model's points without the model (`MetricKey`).
         let named = (e.kind != StageKind::S1).then_some(e.model.as_str());
-        let pairs = scores.points(named, &e.split).ok_or_else(|| StoreError::Invalid {
-            field: "split".into(),
-            message: format!("{:?} is not a validation split", e.split),
-        })?;
+        let pairs = scores
+            .points(named, &e.split)
+            .ok_or_else(|| StoreError::Invalid {
+                field: "split".into(),
+                message: format!("{:?} is not a validation split", e.split),
+            })?;
         let points: Vec<Point> = pairs
             .into_iter()
             .map(|(key, value)| Point {
@@ -584,7 +588,12 @@ impl Store {
                     .bind(stage_id)
                     .fetch_one(&mut *tx)
                     .await?;
-            events.push(evaluation_event(&chain_id, stage_id, id, EvaluationStatus::Queued));
+            events.push(evaluation_event(
+                &chain_id,
+                stage_id,
+                id,
+                EvaluationStatus::Queued,
+            ));
         }
         self.commit(tx, events).await?;
         if !expired.is_empty() {

@@ -17,8 +17,8 @@ use sqlx::AnyConnection;
 
 use super::cache::cache_key;
 use super::chain_state::{refresh_chain, Changed, CHANGED};
-use super::evaluations::{discard_redone_evaluations, finish_if_evaluated};
 use super::checkpoints::{stage_inputs, Checkpoint, CHECKPOINT_COLUMNS};
+use super::evaluations::{discard_redone_evaluations, finish_if_evaluated};
 use super::fence::{fence, standing, Failure, Standing};
 use super::weights::stage_init;
 use super::workers::{mark_seen, worker_facts};

@@ -8,6 +8,7 @@ mod checkpoints;
 mod contract;
 mod dashboard;
 mod engines;
+mod evaluations;
 mod fleet;
 mod helpers;
 mod holders;

@@ -1,0 +1,373 @@
+//! Validation as its own jobs (issue 19): candidates of a training lease become evaluations
+//! that other workers lease, score and report; the stage finishes, with the best candidate as
+//! its best checkpoint, once the last of them is in.
+
+use std::sync::Arc;
+use std::time::Duration;
+
+use reqwest::{Method, StatusCode};
+use serde_json::{json, Value};
+
+use crate::helpers::*;
+
+/// Uploads `bytes` as a candidate of `model` at `iteration`, to be scored on `splits`.
+async fn put_candidate(
+    app: &TestApp,
+    worker_token: &str,
+    key: &str,
+    lease: &str,
+    iteration: i64,
+    splits: &str,
+    bytes: Vec<u8>,
+) -> Reply {
+    let sha = sha256_hex(&bytes);
+    let path = format!(
+        "/api/v1/leases/{lease}/candidates?model=L&sha256={sha}&iteration={iteration}&splits={splits}"
+    );
+    let r = app
+        .client
+        .put(app.url(&path))
+        .bearer_auth(worker_token)
+        .header("Icod-Worker-Key", key)
+        .body(bytes)
+        .send()
+        .await
+        .expect("request sent");
+    reply(r).await
+}
+
+/// Polls as a worker that evaluates: the evaluation granted, if the answer is one.
+async fn poll_evaluation(app: &TestApp, wt: &str, worker: &str) -> Option<Value> {
+    let r = app
+        .send_as(
+            Method::POST,
+            &format!("/api/v1/workers/{worker}/lease?wait=0&evaluations=true"),
+            Some(wt),
+            Some(&app.worker_key(worker)),
+            None,
+        )
+        .await;
+    match r.status {
+        StatusCode::OK => Some(r.body["evaluation"].clone()).filter(|e| !e.is_null()),
+        StatusCode::NO_CONTENT => None,
+        s => panic!("lease answered {s}: {:?}", r.body),
+    }
+}
+
+fn scores(sr: f64, spl: f64) -> Value {
+    json!({ "episodes": 4, "sr": sr, "spl": spl, "ne": 1.5, "osr": sr, "tl": 9.0,
+            "ndtw": 0.5, "sdtw": 0.25 })
+}
+
+async fn report(app: &TestApp, wt: &str, worker: &str, id: &str, body: Value) -> Reply {
+    app.send_as(
+        Method::POST,
+        &format!("/api/v1/evaluations/{id}/result"),
+        Some(wt),
+        Some(&app.worker_key(worker)),
+        Some(body),
+    )
+    .await
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_stage_finishes_once_its_evaluations_are_in_with_the_best_candidate_as_its_best() {
+    let app = spawn_app().await;
+    let wt = app.token("worker").await;
+    let reader = app.token("reader").await;
+    let trainer = app.register(&wt, "trainer").await;
+    let scorer = app.register(&wt, "scorer").await;
+    let chain = app.submit(spec("ev", &["L"])).await;
+    let chain_id = chain["id"].as_str().unwrap();
+    let g = app.lease(&wt, &trainer, 1).await.unwrap();
+    let lease = g["lease_id"].as_str().unwrap().to_string();
+    let stage_id = g["stage_id"].as_str().unwrap().to_string();
+    let key = app.worker_key(&trainer);
+
+    let early: Vec<u8> = (0..5000u32).map(|i| (i % 251) as u8).collect();
+    let late: Vec<u8> = (0..5000u32).map(|i| (i % 241) as u8).collect();
+    let both = "val_seen,val_unseen";
+    let r = put_candidate(&app, &wt, &key, &lease, 5, both, early.clone()).await;
+    assert_eq!(r.status, StatusCode::CREATED, "{:?}", r.body);
+    assert_eq!(r.body["evaluations"].as_array().unwrap().len(), 2);
+    let again = put_candidate(&app, &wt, &key, &lease, 5, both, early.clone()).await;
+    assert_eq!(again.status, StatusCode::CREATED);
+    assert_eq!(
+        again.body["evaluations"],
+        json!([]),
+        "a resent candidate queues nothing twice"
+    );
+    let r = put_candidate(&app, &wt, &key, &lease, 10, both, late.clone()).await;
+    assert_eq!(r.status, StatusCode::CREATED, "{:?}", r.body);
+
+    // Bad input is refused, naming the field; another worker may not upload to this lease.
+    let bad = put_candidate(&app, &wt, &key, &lease, 15, "val_seen,test", late.clone()).await;
+    assert_eq!(
+        bad.status,
+        StatusCode::UNPROCESSABLE_ENTITY,
+        "{:?}",
+        bad.body
+    );
+    assert_eq!(bad.body["error"]["field"], "splits");
+    let other = app.worker_key(&scorer);
+    let theirs = put_candidate(&app, &wt, &other, &lease, 15, both, late.clone()).await;
+    assert_eq!(theirs.status, StatusCode::FORBIDDEN, "{:?}", theirs.body);
+
+    // The trainer ends its training while evaluations are open: the stage keeps running.
+    let done = app
+        .post_empty(&format!("/api/v1/leases/{lease}/complete"), &wt)
+        .await;
+    assert_eq!(done.status, StatusCode::OK, "{:?}", done.body);
+    assert_eq!(done.body["status"], "running");
+    let detail = app
+        .get(&format!("/api/v1/chains/{chain_id}"), &reader)
+        .await
+        .body;
+    let stage = stage_named(&detail, "s1:L");
+    assert_eq!(stage["status"], "running");
+    assert_eq!(stage["evaluations"].as_array().unwrap().len(), 4);
+    assert!(stage["evaluations"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .all(|e| e["status"] == "queued"));
+
+    // The scorer takes them oldest first and reports; iteration 5 scores higher on
+    // val_unseen (0.5 + 0.375 against 0.25 + 0.25), though lower on val_seen.
+    let want = [
+        (5, "val_seen", 0.0, 0.0),
+        (5, "val_unseen", 0.5, 0.375),
+        (10, "val_seen", 1.0, 1.0),
+        (10, "val_unseen", 0.25, 0.25),
+    ];
+    for (n, (iteration, split, sr, spl)) in want.into_iter().enumerate() {
+        let e = poll_evaluation(&app, &wt, &scorer)
+            .await
+            .expect("an evaluation");
+        assert_eq!(
+            (e["iteration"].as_i64(), e["split"].as_str()),
+            (Some(iteration), Some(split))
+        );
+        assert_eq!(e["model"], "L");
+        assert_eq!(e["stage_id"], stage_id.as_str());
+        let id = e["id"].as_str().unwrap().to_string();
+        if n == 0 {
+            // Its candidate's bytes, verified by hash.
+            let blob = app
+                .client
+                .get(app.url(&format!("/api/v1/evaluations/{id}/checkpoint")))
+                .bearer_auth(&wt)
+                .header("Icod-Worker-Key", app.worker_key(&scorer))
+                .send()
+                .await
+                .unwrap();
+            assert_eq!(blob.status(), StatusCode::OK);
+            assert_eq!(blob.bytes().await.unwrap().to_vec(), early);
+            // Not the trainer's to report; no scores without episodes.
+            let r = report(&app, &wt, &trainer, &id, scores(sr, spl)).await;
+            assert_eq!(r.status, StatusCode::FORBIDDEN, "{:?}", r.body);
+            let mut empty = scores(sr, spl);
+            empty["episodes"] = json!(0);
+            let r = report(&app, &wt, &scorer, &id, empty).await;
+            assert_eq!(r.status, StatusCode::UNPROCESSABLE_ENTITY, "{:?}", r.body);
+            assert_eq!(r.body["error"]["field"], "episodes");
+            let beat = app
+                .send_as(
+                    Method::POST,
+                    &format!("/api/v1/evaluations/{id}/heartbeat"),
+                    Some(&wt),
+                    Some(&app.worker_key(&scorer)),
+                    None,
+                )
+                .await;
+            assert_eq!(beat.status, StatusCode::OK, "{:?}", beat.body);
+            assert_eq!(beat.body["cancel"], false);
+        }
+        let r = report(&app, &wt, &scorer, &id, scores(sr, spl)).await;
+        assert_eq!(r.status, StatusCode::OK, "{:?}", r.body);
+        assert_eq!(r.body["status"], "done");
+        assert_eq!(r.body["sr"], sr);
+        let twice = report(&app, &wt, &scorer, &id, scores(sr, spl)).await;
+        assert_eq!(
+            twice.status,
+            StatusCode::OK,
+            "reporting again answers the same"
+        );
+        let status = app
+            .get(&format!("/api/v1/chains/{chain_id}"), &reader)
+            .await
+            .body;
+        let want_status = if n == 3 { "succeeded" } else { "running" };
+        assert_eq!(
+            stage_named(&status, "s1:L")["status"],
+            want_status,
+            "after {n}"
+        );
+    }
+    assert!(poll_evaluation(&app, &wt, &scorer).await.is_none());
+
+    // The best checkpoint is the early candidate, at its iteration, on the completed lease.
+    let listed = app
+        .get(&format!("/api/v1/stages/{stage_id}/checkpoints"), &reader)
+        .await
+        .body;
+    let best: Vec<&Value> = listed
+        .as_array()
+        .unwrap()
+        .iter()
+        .filter(|c| c["kind"] == "best")
+        .collect();
+    assert_eq!(best.len(), 1, "{listed:?}");
+    assert_eq!(best[0]["iteration"], 5);
+    assert_eq!(best[0]["sha256"], sha256_hex(&early).as_str());
+    assert_eq!(best[0]["lease_id"], lease.as_str());
+    // The scores are the stage's validation points at the candidates' iterations.
+    let metrics = app
+        .get(
+            &format!("/api/v1/stages/{stage_id}/metrics?keys=val_unseen/sr"),
+            &reader,
+        )
+        .await;
+    assert_eq!(metrics.status, StatusCode::OK, "{:?}", metrics.body);
+    let text = metrics.body.to_string();
+    assert!(text.contains("0.5") && text.contains("0.25"), "{text}");
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn an_evaluation_that_keeps_failing_is_given_up_and_the_stage_finishes_without_it() {
+    let app = spawn_app().await;
+    let wt = app.token("worker").await;
+    let reader = app.token("reader").await;
+    let trainer = app.register(&wt, "trainer").await;
+    let scorer = app.register(&wt, "scorer").await;
+    let chain = app.submit(spec("ev-fail", &["L"])).await;
+    let chain_id = chain["id"].as_str().unwrap();
+    let g = app.lease(&wt, &trainer, 1).await.unwrap();
+    let lease = g["lease_id"].as_str().unwrap().to_string();
+    let key = app.worker_key(&trainer);
+    let r = put_candidate(&app, &wt, &key, &lease, 3, "val_unseen", vec![7u8; 300]).await;
+    assert_eq!(r.status, StatusCode::CREATED, "{:?}", r.body);
+    let done = app
+        .post_empty(&format!("/api/v1/leases/{lease}/complete"), &wt)
+        .await;
+    assert_eq!(done.body["status"], "running");
+    for attempt in 1..=3 {
+        let e = poll_evaluation(&app, &wt, &scorer)
+            .await
+            .expect("queued again");
+        let id = e["id"].as_str().unwrap();
+        let r = app
+            .send_as(
+                Method::POST,
+                &format!("/api/v1/evaluations/{id}/fail"),
+                Some(&wt),
+                Some(&app.worker_key(&scorer)),
+                Some(json!({ "message": "out of memory" })),
+            )
+            .await;
+        assert_eq!(r.status, StatusCode::OK, "{:?}", r.body);
+        let want = if attempt < 3 { "queued" } else { "failed" };
+        assert_eq!(r.body["status"], want, "after failure {attempt}");
+        // A failure reported again is stale: the evaluation is no longer held.
+        let again = app
+            .send_as(
+                Method::POST,
+                &format!("/api/v1/evaluations/{id}/fail"),
+                Some(&wt),
+                Some(&app.worker_key(&scorer)),
+                Some(json!({ "message": "again" })),
+            )
+            .await;
+        assert_eq!(again.status, StatusCode::CONFLICT, "{:?}", again.body);
+    }
+    let detail = app
+        .get(&format!("/api/v1/chains/{chain_id}"), &reader)
+        .await
+        .body;
+    let stage = stage_named(&detail, "s1:L");
+    assert_eq!(stage["status"], "succeeded");
+    assert!(
+        stage["last_error"]
+            .as_str()
+            .unwrap()
+            .contains("out of memory"),
+        "{stage:?}"
+    );
+    assert_eq!(detail["status"], "succeeded");
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn an_evaluation_whose_worker_stops_heartbeating_is_queued_again_for_another() {
+    let dir = Arc::new(tempfile::tempdir().unwrap());
+    let app = spawn_app_with(dir, |c| c.lease_duration = Duration::from_secs(1)).await;
+    let wt = app.token("worker").await;
+    let trainer = app.register(&wt, "trainer").await;
+    let lost = app.register(&wt, "lost").await;
+    let other = app.register(&wt, "other").await;
+    app.submit(spec("ev-expire", &["L"])).await;
+    let g = app.lease(&wt, &trainer, 1).await.unwrap();
+    let lease = g["lease_id"].as_str().unwrap().to_string();
+    let key = app.worker_key(&trainer);
+    let r = put_candidate(&app, &wt, &key, &lease, 2, "val_seen", vec![1u8; 100]).await;
+    assert_eq!(r.status, StatusCode::CREATED, "{:?}", r.body);
+    let e = poll_evaluation(&app, &wt, &lost).await.expect("granted");
+    let id = e["id"].as_str().unwrap().to_string();
+    assert!(
+        poll_evaluation(&app, &wt, &other).await.is_none(),
+        "held by `lost`"
+    );
+    // Training heartbeats on; the evaluation's worker does not.
+    let mut regranted = None;
+    for _ in 0..40 {
+        tokio::time::sleep(Duration::from_millis(200)).await;
+        let beat = app
+            .post_empty(&format!("/api/v1/leases/{lease}/heartbeat"), &wt)
+            .await;
+        assert_eq!(beat.status, StatusCode::OK);
+        if let Some(e) = poll_evaluation(&app, &wt, &other).await {
+            regranted = Some(e);
+            break;
+        }
+    }
+    let e = regranted.expect("the expired evaluation is granted to another worker");
+    assert_eq!(e["id"], id.as_str());
+    let late = report(&app, &wt, &lost, &id, scores(0.5, 0.5)).await;
+    assert_eq!(late.status, StatusCode::FORBIDDEN, "{:?}", late.body);
+    let r = report(&app, &wt, &other, &id, scores(0.5, 0.5)).await;
+    assert_eq!(r.status, StatusCode::OK, "{:?}", r.body);
+    assert_eq!(r.body["worker"], "other");
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_new_attempt_discards_the_evaluations_of_the_work_it_redoes() {
+    let dir = Arc::new(tempfile::tempdir().unwrap());
+    let app = spawn_app_with(dir, |c| c.lease_duration = Duration::from_secs(1)).await;
+    let wt = app.token("worker").await;
+    let reader = app.token("reader").await;
+    let first = app.register(&wt, "first").await;
+    let second = app.register(&wt, "second").await;
+    let chain = app.submit(spec("ev-redo", &["L"])).await;
+    let chain_id = chain["id"].as_str().unwrap();
+    let g = app.lease(&wt, &first, 1).await.unwrap();
+    let lease = g["lease_id"].as_str().unwrap().to_string();
+    let key = app.worker_key(&first);
+    let r = put_candidate(&app, &wt, &key, &lease, 4, "val_seen", vec![4u8; 100]).await;
+    assert_eq!(r.status, StatusCode::CREATED, "{:?}", r.body);
+    // The first worker dies with no resume checkpoint: attempt 2 starts afresh.
+    let mut g2 = None;
+    for _ in 0..40 {
+        if let Some(g) = app.lease(&wt, &second, 1).await {
+            g2 = Some(g);
+            break;
+        }
+    }
+    let g2 = g2.expect("the stage is leased again once the first lease expires");
+    assert_eq!(g2["attempt"], 2);
+    let detail = app
+        .get(&format!("/api/v1/chains/{chain_id}"), &reader)
+        .await
+        .body;
+    let evaluations = stage_named(&detail, "s1:L")["evaluations"].clone();
+    assert_eq!(evaluations[0]["status"], "discarded", "{evaluations:?}");
+    assert!(poll_evaluation(&app, &wt, &second).await.is_none());
+}
