@@ -43,8 +43,8 @@ fn measured_fps(cfg: &AgentConfig) -> anyhow::Result<f64> {
     Ok(fps)
 }
 
-/// After a stage has finished, for every model it outputs (those whose best checkpoints are
-/// uploaded): sends `{model}/fps` (decision steps per second at batch 1, measured on this worker)
+/// After a stage has finished, for every model it outputs (its best checkpoint, else its
+/// last): sends `{model}/fps` (decision steps per second at batch 1, measured on this worker)
 /// and `{model}/params_m` (parameters in millions) at the stage's last iteration, through the
 /// reporter like any other metric, so they are flushed before the lease is completed.
 ///
@@ -60,7 +60,17 @@ pub(crate) fn report_model_costs(
         return;
     }
     let mut points = Vec::new();
-    for o in outputs.iter().filter(|o| o.kind == CheckpointKind::Best) {
+    // N.B. per model its best checkpoint, else its last (a trained model whose best the
+    // server picks from its evaluations): the architecture, which is all that is timed, is
+    // the same in both.
+    let handed_on = outputs.iter().filter(|o| {
+        o.kind == CheckpointKind::Best
+            || (o.kind == CheckpointKind::Last
+                && !outputs
+                    .iter()
+                    .any(|b| b.model == o.model && b.kind == CheckpointKind::Best))
+    });
+    for o in handed_on {
         let measured = read_config(&o.file)
             .map_err(anyhow::Error::new)
             .and_then(|cfg| {

@@ -11,7 +11,6 @@
 //! the stage succeeded. An evaluation's lease is its row (worker, expiry): a worker that stops
 //! heartbeating loses it to the sweeper, which queues it again without counting a failure.
 
-use std::collections::BTreeMap;
 use std::time::Duration;
 
 use icod_api::evaluation::{best_iteration, EvaluationGrant, Scores};
@@ -137,7 +136,8 @@ pub(crate) async fn finish_if_evaluated(
         .kind
         .learners(&stage.teacher, stage.student.as_deref())
     {
-        let mut by_iteration: BTreeMap<i64, (Vec<(String, Scores)>, String, i64)> = BTreeMap::new();
+        // Per iteration its splits' scores (the rows come ordered by model and iteration).
+        let mut candidates: Vec<(i64, Vec<(String, Scores)>)> = Vec::new();
         for e in scored.iter().filter(|e| e.model == model) {
             let Some(scores) = e.scores.as_deref() else {
                 continue;
@@ -145,20 +145,21 @@ pub(crate) async fn finish_if_evaluated(
             let scores: Scores = serde_json::from_str(scores).map_err(|err| {
                 StoreError::Corrupt(format!("evaluation scores of stage {stage_id}: {err}"))
             })?;
-            by_iteration
-                .entry(e.iteration)
-                .or_insert_with(|| (Vec::new(), e.sha256.clone(), e.size))
-                .0
-                .push((e.split.clone(), scores));
+            match candidates.last_mut() {
+                Some((iteration, splits)) if *iteration == e.iteration => {
+                    splits.push((e.split.clone(), scores))
+                }
+                _ => candidates.push((e.iteration, vec![(e.split.clone(), scores)])),
+            }
         }
-        let candidates: Vec<(i64, Vec<(String, Scores)>)> = by_iteration
-            .iter()
-            .map(|(it, (eval, _, _))| (*it, eval.clone()))
-            .collect();
         let Some(best) = best_iteration(&candidates, metric) else {
             continue;
         };
-        let (_, sha256, size) = &by_iteration[&best];
+        let chosen = scored
+            .iter()
+            .find(|e| e.model == model && e.iteration == best)
+            .expect("the best iteration is one of the model's scored candidates");
+        let (sha256, size) = (&chosen.sha256, chosen.size);
         sqlx::query(
             "INSERT INTO checkpoints (id, stage_id, lease_id, attempt, kind, model, sha256, size,
                                       created_at, iteration)
