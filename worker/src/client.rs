@@ -80,6 +80,21 @@ impl ClientError {
 
 pub type ClientResult<T> = Result<T, ClientError>;
 
+/// The head of a failure message (which names the error) within the server's 4 KiB cap.
+fn fitting(message: &str) -> &str {
+    &message[..message.floor_char_boundary(4000)]
+}
+
+/// `file` as a streamed request body, with its length for `Content-Length`.
+async fn streamed(file: &Path) -> ClientResult<(u64, reqwest::Body)> {
+    let f = tokio::fs::File::open(file).await.map_err(io_err(file))?;
+    let len = f.metadata().await.map_err(io_err(file))?.len();
+    Ok((
+        len,
+        reqwest::Body::wrap_stream(tokio_util::io::ReaderStream::new(f)),
+    ))
+}
+
 fn io_err(path: &Path) -> impl FnOnce(std::io::Error) -> ClientError + '_ {
     move |source| ClientError::Io {
         path: path.to_path_buf(),
@@ -282,9 +297,7 @@ impl Client {
         struct Queued {
             evaluations: Vec<String>,
         }
-        let f = tokio::fs::File::open(file).await.map_err(io_err(file))?;
-        let len = f.metadata().await.map_err(io_err(file))?.len();
-        let body = reqwest::Body::wrap_stream(tokio_util::io::ReaderStream::new(f));
+        let (len, body) = streamed(file).await?;
         let req = self
             .request(
                 Method::PUT,
@@ -322,11 +335,10 @@ impl Client {
         struct Fail<'a> {
             message: &'a str,
         }
-        let end = message.floor_char_boundary(4096);
         self.json(
             self.request(Method::POST, &format!("/api/v1/evaluations/{id}/fail"))
                 .json(&Fail {
-                    message: &message[..end],
+                    message: fitting(message),
                 }),
         )
         .await
@@ -356,9 +368,7 @@ impl Client {
         sha256: &str,
         file: &Path,
     ) -> ClientResult<Checkpoint> {
-        let f = tokio::fs::File::open(file).await.map_err(io_err(file))?;
-        let len = f.metadata().await.map_err(io_err(file))?.len();
-        let body = reqwest::Body::wrap_stream(tokio_util::io::ReaderStream::new(f));
+        let (len, body) = streamed(file).await?;
         let req = self
             .request(
                 Method::PUT,
@@ -379,13 +389,11 @@ impl Client {
     /// Uploads a weights file for a model to start from (`models.X.init`), streaming it; the
     /// server keeps it only if it hashes to `sha256`. Returns the id to put in the spec.
     pub async fn upload_weights(&self, file: &Path, sha256: &str) -> ClientResult<Weights> {
-        let f = tokio::fs::File::open(file).await.map_err(io_err(file))?;
-        let len = f.metadata().await.map_err(io_err(file))?.len();
+        let (len, body) = streamed(file).await?;
         let name = file
             .file_name()
             .map(|n| n.to_string_lossy().into_owned())
             .unwrap_or_else(|| "weights".into());
-        let body = reqwest::Body::wrap_stream(tokio_util::io::ReaderStream::new(f));
         let req = self
             .request(Method::POST, "/api/v1/weights")
             .query(&[("name", name.as_str()), ("sha256", sha256)])
@@ -411,16 +419,11 @@ impl Client {
             retryable: bool,
             message: &'a str,
         }
-        // The server caps messages at 4 KiB; keep the head, which names the error.
-        let mut end = message.len().min(4000);
-        while !message.is_char_boundary(end) {
-            end -= 1;
-        }
         self.json(
             self.request(Method::POST, &format!("/api/v1/leases/{lease_id}/fail"))
                 .json(&Failure {
                     retryable,
-                    message: &message[..end],
+                    message: fitting(message),
                 }),
         )
         .await

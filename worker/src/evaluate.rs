@@ -16,7 +16,7 @@ use icod_distill::train::validation::evaluate_split;
 use tokio_util::sync::CancellationToken;
 
 use crate::client::Client;
-use crate::heartbeat::{heartbeat, Flags};
+use crate::heartbeat::{heartbeat, periods, Flags};
 use crate::retry::retry;
 use crate::transfer::fetch_into_cache;
 use crate::worker::WorkerOptions;
@@ -40,16 +40,12 @@ pub(crate) async fn run_evaluation(
     tracing::info!(evaluation = %grant.id, stage = %grant.stage, model = %grant.model,
                    iteration = grant.iteration, split = %grant.split, "evaluation leased");
     let flags = Arc::new(Flags::default());
-    let period = Duration::from_millis(
-        u64::try_from(grant.heartbeat_ms.saturating_mul(3))
-            .unwrap_or(0)
-            .max(1000),
-    );
+    let (every, period) = periods(grant.heartbeat_ms);
     let done = CancellationToken::new();
     let beat = tokio::spawn(heartbeat(
         client.clone(),
         format!("/api/v1/evaluations/{}/heartbeat", grant.id),
-        Duration::from_millis(u64::try_from(grant.heartbeat_ms).unwrap_or(1000).max(100)),
+        every,
         period,
         flags.clone(),
         done.clone(),

@@ -31,6 +31,19 @@ impl Flags {
     }
 }
 
+/// From a grant's `heartbeat_ms`: how often to beat, and the lease period (three beats) after
+/// which a worker whose beats do not get through stops. N.B. from the interval, not the
+/// grant's `expires_at`: the server's clock need not agree with ours.
+pub(crate) fn periods(heartbeat_ms: i64) -> (Duration, Duration) {
+    let every = Duration::from_millis(u64::try_from(heartbeat_ms).unwrap_or(1000).max(100));
+    let period = Duration::from_millis(
+        u64::try_from(heartbeat_ms.saturating_mul(3))
+            .unwrap_or(0)
+            .max(1000),
+    );
+    (every, period)
+}
+
 /// Renews what the heartbeat path `path` names (a lease, or an evaluation) every `every`
 /// until `done`; sets `flags` when the server cancels the stage, when the lease is gone, or
 /// when no heartbeat got through for a whole lease period.

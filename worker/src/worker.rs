@@ -28,7 +28,7 @@ use tokio_util::sync::CancellationToken;
 
 use crate::client::{Client, ClientError};
 use crate::evaluate::{run_evaluation, DatasetCache};
-use crate::heartbeat::{heartbeat, Flags};
+use crate::heartbeat::{heartbeat, periods, Flags};
 use crate::job::{prepare_and_run, StageError};
 use crate::retry::{retry, MAX_BACKOFF};
 use crate::transfer::{upload, Output};
@@ -149,18 +149,12 @@ async fn run_lease(
     let lease = grant.lease_id.clone();
     tracing::info!(lease = %lease, stage = %grant.stage, attempt = grant.attempt, "stage leased");
     let flags = Arc::new(Flags::default());
-    // N.B. from the heartbeat interval (a third of the lease), not `expires_at`: the server's
-    // clock need not agree with ours.
-    let lease_period = Duration::from_millis(
-        u64::try_from(grant.heartbeat_ms.saturating_mul(3))
-            .unwrap_or(0)
-            .max(1000),
-    );
+    let (every, lease_period) = periods(grant.heartbeat_ms);
     let done = CancellationToken::new();
     let beat = tokio::spawn(heartbeat(
         client.clone(),
         format!("/api/v1/leases/{lease}/heartbeat"),
-        Duration::from_millis(u64::try_from(grant.heartbeat_ms).unwrap_or(1000).max(100)),
+        every,
         lease_period,
         flags.clone(),
         done.clone(),

@@ -21,6 +21,7 @@ use crate::error::{ApiError, ApiResult, AppJson, AppPath, AppQuery};
 use crate::routes::checkpoints::{
     blob_response, check_announced_sha256, receive_verified, refuse_announced_too_large,
 };
+use crate::routes::leases::check_message;
 use crate::state::AppState;
 use crate::store::checkpoints::RecordError;
 use crate::store::evaluations::NewCandidate;
@@ -205,8 +206,6 @@ struct EvaluationFailure {
     message: String,
 }
 
-const MAX_MESSAGE: usize = 4096;
-
 /// The evaluation failed on this worker: it is queued again, or given up after repeated
 /// failures (its stage then finishes without it).
 #[utoipa::path(
@@ -223,12 +222,7 @@ async fn fail(
     AppPath(id): AppPath<Uuid>,
     AppJson(f): AppJson<EvaluationFailure>,
 ) -> ApiResult<AppJson<StageEvaluation>> {
-    if f.message.len() > MAX_MESSAGE {
-        return Err(ApiError::invalid(
-            "message",
-            format!("at most {MAX_MESSAGE} bytes"),
-        ));
-    }
+    check_message(&f.message)?;
     let evaluation = state
         .store
         .fail_evaluation(&id.to_string(), &worker.worker_id, &f.message)

@@ -157,6 +157,17 @@ struct Failure {
 
 const MAX_MESSAGE: usize = 4096;
 
+/// Refuses a failure message longer than [`MAX_MESSAGE`] bytes (a lease's or an evaluation's).
+pub(super) fn check_message(message: &str) -> ApiResult<()> {
+    if message.len() > MAX_MESSAGE {
+        return Err(ApiError::invalid(
+            "message",
+            format!("at most {MAX_MESSAGE} bytes"),
+        ));
+    }
+    Ok(())
+}
+
 #[utoipa::path(
     post,
     path = "/api/v1/leases/{id}/fail",
@@ -171,12 +182,7 @@ async fn fail(
     AppPath(id): AppPath<Uuid>,
     AppJson(f): AppJson<Failure>,
 ) -> ApiResult<AppJson<StageOutcome>> {
-    if f.message.len() > MAX_MESSAGE {
-        return Err(ApiError::invalid(
-            "message",
-            format!("at most {MAX_MESSAGE} bytes"),
-        ));
-    }
+    check_message(&f.message)?;
     let c = &state.config;
     let outcome = state
         .store
