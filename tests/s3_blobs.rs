@@ -117,11 +117,13 @@ fn a_chain_runs_with_its_blobs_in_the_bucket_and_a_cut_off_upload_publishes_noth
     let client = icod_worker::Client::new(&url, ADMIN).unwrap();
     let rt = runtime();
     let chain = rt.block_on(client.chain(&id)).unwrap();
+    // The checkpoints' blobs, and the candidates' that were scored and not chosen.
     let mut shas = std::collections::BTreeSet::new();
     for stage in &chain.stages {
         for c in rt.block_on(client.stage_checkpoints(&stage.id)).unwrap() {
             shas.insert(c.sha256);
         }
+        shas.extend(stage.evaluations.iter().map(|e| e.sha256.clone()));
     }
     assert!(shas.len() >= 3, "{shas:?}");
     let stored = keys(&endpoint, &format!("{PREFIX}/"));
@@ -131,7 +133,7 @@ fn a_chain_runs_with_its_blobs_in_the_bucket_and_a_cut_off_upload_publishes_noth
         .collect();
     assert_eq!(
         stored, expected,
-        "the bucket holds exactly the checkpoints' blobs"
+        "the bucket holds exactly the checkpoints' and candidates' blobs"
     );
     assert_eq!(open_uploads(&endpoint), 0);
     assert!(!data.join("blobs").exists() || walk(&data.join("blobs")) == 0);
@@ -260,6 +262,7 @@ fn a_chain_runs_across_two_servers_on_one_postgres_database_with_blobs_in_the_bu
         for c in rt.block_on(a.stage_checkpoints(&stage.id)).unwrap() {
             shas.insert(c.sha256);
         }
+        shas.extend(stage.evaluations.iter().map(|e| e.sha256.clone()));
     }
     let stored = keys(&endpoint, "two-servers/");
     let expected: Vec<String> = shas

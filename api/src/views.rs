@@ -157,6 +157,8 @@ pub struct StageEvaluation {
     pub model: String,
     pub iteration: i64,
     pub split: String,
+    /// The candidate checkpoint's sha256 (its blob; the stage's best checkpoint, if chosen).
+    pub sha256: String,
     pub status: crate::status::EvaluationStatus,
     /// The worker running it, or that ran it.
     pub worker_id: Option<String>,
@@ -323,6 +325,7 @@ mod tests {
                 model: "B".into(),
                 iteration: 50,
                 split: "val_unseen".into(),
+                sha256: "ab".repeat(32),
                 status: crate::status::EvaluationStatus::Done,
                 worker_id: Some("w".into()),
                 worker: Some("lab-2".into()),

@@ -189,13 +189,18 @@ fn s2_sends_its_student_as_it_entered_and_at_each_validation_point() {
         &mut away,
     )
     .unwrap();
-    // The frozen teacher is not a learner: no candidate; the student at 0, 2 and 4.
+    // The frozen teacher as it entered (its scores are reported, as S2 always did), the
+    // student at 0, 2 and 4.
     let at: Vec<(&str, usize)> = away
         .candidates
         .iter()
         .map(|c| (c.0.as_str(), c.1))
         .collect();
-    assert_eq!(at, [("S", 0), ("S", 2), ("S", 4)]);
+    assert_eq!(at, [("L", 0), ("S", 0), ("S", 2), ("S", 4)]);
+    assert!(same_weights(
+        &away.candidates[0].3,
+        s1.last.as_ref().unwrap()
+    ));
     assert!(validation_keys(&away.memory).is_empty());
     let student = out.models.iter().find(|m| m.name == "S").unwrap();
     assert_eq!(student.best_step, None);

@@ -39,7 +39,7 @@ use super::shards::{parallel_map, shard_seeds, split, sum_grads};
 use super::trainer::{
     named_vars, train, validation_points, Learner, LearnerInit, ModelOutcome, StageRun, StageStep,
 };
-use super::validation::{validate_splits, Validation};
+use super::validation::{candidate_splits, validate_splits, Validation};
 use crate::env::{Dataset, Episode};
 use crate::kd::{
     combine, equal_weights, grad_adjust_weights, grad_norm, mkrw_decision_weights, mkrw_weights,
@@ -533,8 +533,8 @@ pub(crate) fn run(
         student_cfg.feat_dim
     );
     // Validation of the input models (recomputed on resume: greedy and deterministic, so the
-    // same numbers; reported only once). When validation runs elsewhere, the trainer sends
-    // the learners as candidates at iteration 0 instead, and a frozen teacher is not scored.
+    // same numbers; reported only once). When validation runs elsewhere, they are sent as
+    // candidates at iteration 0 instead.
     let defer = reporter.validates_elsewhere();
     let validate = |agent: &Agent| -> anyhow::Result<Option<Validation>> {
         if defer {
@@ -550,6 +550,13 @@ pub(crate) fn run(
     };
     let teacher_before = validate(&teacher.agent)?;
     let student_before = validate(&student_agent)?;
+    let frozen_teacher = inputs.mode == Mode::Distill;
+    let splits = candidate_splits(dataset);
+    if defer && frozen_teacher && !resume && !splits.is_empty() {
+        // N.B. the frozen teacher is scored as it entered, as S2/S4 always reported it; the
+        // trainer sends the learners.
+        reporter.candidate(&inputs.teacher_name, 0, &inputs.teacher, &splits)?;
+    }
     if let (false, Some(teacher_before), Some(student_before)) =
         (resume, &teacher_before, &student_before)
     {
@@ -563,7 +570,6 @@ pub(crate) fn run(
     }
 
     let abilities = kd.enabled_abilities();
-    let frozen_teacher = inputs.mode == Mode::Distill;
     let mut learners = Vec::with_capacity(2);
     let (mut proj, mut learned) = (Vec::with_capacity(2), Vec::with_capacity(2));
     // S3's teacher compares its features with the student's projected ones (the public code)

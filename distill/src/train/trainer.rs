@@ -25,7 +25,7 @@ use super::optim::{AdamW, AdamWConfig};
 use super::reporter::{CheckpointKind, MetricPoint, Reporter};
 use super::stage_dir::StageDir;
 use super::validation::{
-    selection_score, summary_points, validate_splits, Validation, VALIDATION_SPLITS,
+    candidate_splits, selection_score, summary_points, validate_splits, Validation,
 };
 use crate::env::{Dataset, Episode};
 use crate::model::{Agent, AgentConfig};
@@ -426,15 +426,10 @@ pub(crate) fn train(
     );
     let vocab_json = dataset.tokenizer_record();
     let vocab_json = vocab_json.as_deref();
-    // Validation elsewhere (issue 19): the splits a candidate is to be scored on, those the
-    // dataset has, as `validate_splits` would have validated.
-    let candidate_splits: Option<Vec<String>> = reporter.validates_elsewhere().then(|| {
-        VALIDATION_SPLITS
-            .iter()
-            .filter(|s| dataset.split(s).is_ok())
-            .map(|s| s.to_string())
-            .collect()
-    });
+    // Validation elsewhere (issue 19): the splits a candidate is to be scored on.
+    let candidate_splits = reporter
+        .validates_elsewhere()
+        .then(|| candidate_splits(dataset));
     let mut rng = ChaCha8Rng::seed_from_u64(settings.seed);
     let mut cursor = DataCursor::new(settings.seed, train.len(), 0, 0);
     let mut start = 0;

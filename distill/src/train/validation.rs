@@ -76,6 +76,16 @@ pub fn summary_points(
     MetricPoint::at(iteration, pairs)
 }
 
+/// The splits a candidate is to be scored on when validation runs elsewhere: those of
+/// [`VALIDATION_SPLITS`] the dataset has, as [`validate_splits`] would have validated.
+pub fn candidate_splits(dataset: &Dataset) -> Vec<String> {
+    VALIDATION_SPLITS
+        .iter()
+        .filter(|s| dataset.split(s).is_ok())
+        .map(|s| s.to_string())
+        .collect()
+}
+
 /// Greedy validation of `agent` on each of [`VALIDATION_SPLITS`] the dataset has (up to
 /// `limit` episodes each).
 pub fn validate_splits(

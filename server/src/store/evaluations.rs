@@ -637,6 +637,7 @@ impl Store {
             model: String,
             iteration: i64,
             split: String,
+            sha256: String,
             status: EvaluationStatus,
             worker_id: Option<String>,
             worker: Option<String>,
@@ -645,7 +646,8 @@ impl Store {
             scores: Option<String>,
         }
         let rows = sqlx::query_as::<_, Row>(&format!(
-            "SELECT e.id, e.stage_id, e.model, e.iteration, e.split, e.status, e.worker_id, w.name AS worker,
+            "SELECT e.id, e.stage_id, e.model, e.iteration, e.split, e.sha256, e.status, e.worker_id,
+                    w.name AS worker,
                     e.attempt, e.last_error, e.scores
              FROM evaluations e LEFT JOIN workers w ON w.id = e.worker_id
              WHERE {filter} ORDER BY e.created_at, e.id"
@@ -665,6 +667,7 @@ impl Store {
                     model: r.model,
                     iteration: r.iteration,
                     split: r.split,
+                    sha256: r.sha256,
                     status: r.status,
                     worker_id: r.worker_id,
                     worker: r.worker,
