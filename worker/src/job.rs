@@ -20,6 +20,7 @@ use crate::costs::{report_model_costs, report_peak_rss};
 use crate::heartbeat::Flags;
 use crate::reporter::WorkerReporter;
 use crate::transfer::{fetch_blob, fetch_init, Output};
+use crate::worker::WorkerOptions;
 use icod_api::lease::Grant;
 
 /// Why a stage did not produce its outputs; decides what the server is told.
@@ -52,17 +53,16 @@ pub(crate) struct Job {
 
 /// Fetches the grant's inputs and resume checkpoints into `dir`, then runs its stage on a
 /// blocking thread; returns the outputs still to upload.
-#[allow(clippy::too_many_arguments)]
 pub(crate) async fn prepare_and_run(
     client: &Client,
-    cache: &Path,
-    data_root: &Path,
+    opts: &WorkerOptions,
     grant: &Grant,
     dir: &Path,
     flags: &Arc<Flags>,
     lease_period: Duration,
     shutdown: &CancellationToken,
 ) -> Result<Vec<Output>, StageError> {
+    let (cache, data_root) = (opts.cache.as_path(), opts.data_root.as_path());
     let config: StageConfig = serde_json::from_value(grant.config.clone())
         .map_err(|e| StageError::Config(format!("the stage's config does not parse: {e}")))?;
     let kind = grant.kind;
@@ -120,13 +120,16 @@ pub(crate) async fn prepare_and_run(
             "shut down before the stage started"
         )));
     }
+    // N.B. a worker that runs one stage and exits (`once`) validates in place: nobody may
+    // be left to score its candidates.
     let mut reporter = WorkerReporter::new(
         client.clone(),
         grant.lease_id.clone(),
         flags.clone(),
         shutdown.clone(),
         lease_period,
-    );
+    )
+    .validating_elsewhere(!opts.once);
     let (outputs, mut reporter) = tokio::task::spawn_blocking(move || {
         reset_peak_rss();
         let r = run_job(&job, &mut reporter);

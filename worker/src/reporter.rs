@@ -39,6 +39,8 @@ pub(crate) struct WorkerReporter {
     reported: bool,
     /// The sha256 of the newest best checkpoint this lease uploaded, per model.
     uploaded: HashMap<String, String>,
+    /// Whether idle workers score this stage's candidates (issue 19) rather than the runner.
+    elsewhere: bool,
 }
 
 impl WorkerReporter {
@@ -60,7 +62,15 @@ impl WorkerReporter {
             lease_period,
             reported: false,
             uploaded: HashMap::new(),
+            elsewhere: true,
         }
+    }
+
+    /// Whether the runner leaves validation to idle workers (the default) or validates in
+    /// place.
+    pub(crate) fn validating_elsewhere(mut self, elsewhere: bool) -> Self {
+        self.elsewhere = elsewhere;
+        self
     }
 
     /// Whether the lease has ended (canceled or lost): nothing more is worth sending.
@@ -195,7 +205,7 @@ impl Reporter for WorkerReporter {
 
     /// Idle workers score the candidates (issue 19): this one goes on training.
     fn validates_elsewhere(&self) -> bool {
-        true
+        self.elsewhere
     }
 
     /// Uploads the candidate right away (the runner overwrites the file at the next

@@ -160,17 +160,7 @@ async fn run_lease(
         done.clone(),
     ));
     let dir = opts.cache.join("stages").join(&lease);
-    let result = prepare_and_run(
-        client,
-        &opts.cache,
-        &opts.data_root,
-        &grant,
-        &dir,
-        &flags,
-        lease_period,
-        shutdown,
-    )
-    .await;
+    let result = prepare_and_run(client, opts, &grant, &dir, &flags, lease_period, shutdown).await;
     if flags.canceled() || flags.lost() {
         tracing::warn!(stage = %grant.stage, canceled = flags.canceled(), lost = flags.lost(),
                        "stage stopped: the lease has ended");
