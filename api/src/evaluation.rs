@@ -28,28 +28,8 @@ pub struct Scores {
 }
 
 impl Scores {
-    /// The validation points of `model` (`None` for S1's one model) on `split`, keyed
-    /// [`MetricKey::validation`]; `None` when `split` is not one of [`SPLITS`].
-    pub fn points(&self, model: Option<&str>, split: &str) -> Option<Vec<(String, f64)>> {
-        let pairs = [
-            ("sr", self.sr),
-            ("spl", self.spl),
-            ("ne", self.ne),
-            ("osr", self.osr),
-            ("tl", self.tl),
-            ("ndtw", self.ndtw),
-            ("sdtw", self.sdtw),
-        ];
-        pairs
-            .into_iter()
-            .map(|(metric, value)| {
-                MetricKey::validation(model, split, metric).map(|k| (k.to_string(), value))
-            })
-            .collect()
-    }
-
-    /// The name of the first field that is not a finite number, if any.
-    pub fn not_finite(&self) -> Option<&'static str> {
+    /// The metrics by their names in metric keys (`VALIDATION_METRICS`).
+    fn metrics(&self) -> [(&'static str, f64); 7] {
         [
             ("sr", self.sr),
             ("spl", self.spl),
@@ -59,9 +39,25 @@ impl Scores {
             ("ndtw", self.ndtw),
             ("sdtw", self.sdtw),
         ]
-        .into_iter()
-        .find(|(_, v)| !v.is_finite())
-        .map(|(name, _)| name)
+    }
+
+    /// The validation points of `model` (`None` for S1's one model) on `split`, keyed
+    /// [`MetricKey::validation`]; `None` when `split` is not one of [`SPLITS`].
+    pub fn points(&self, model: Option<&str>, split: &str) -> Option<Vec<(String, f64)>> {
+        self.metrics()
+            .into_iter()
+            .map(|(metric, value)| {
+                MetricKey::validation(model, split, metric).map(|k| (k.to_string(), value))
+            })
+            .collect()
+    }
+
+    /// The name of the first field that is not a finite number, if any.
+    pub fn not_finite(&self) -> Option<&'static str> {
+        self.metrics()
+            .into_iter()
+            .find(|(_, v)| !v.is_finite())
+            .map(|(name, _)| name)
     }
 }
 

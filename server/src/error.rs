@@ -148,6 +148,16 @@ impl IntoResponse for ApiError {
     }
 }
 
+impl From<crate::store::checkpoints::RecordError> for ApiError {
+    fn from(e: crate::store::checkpoints::RecordError) -> Self {
+        use crate::store::checkpoints::RecordError;
+        match e {
+            RecordError::Store(e) => ApiError::Store(e),
+            RecordError::Publish(e) => ApiError::Io(e),
+        }
+    }
+}
+
 impl From<JsonRejection> for ApiError {
     fn from(rejection: JsonRejection) -> Self {
         let message = rejection.body_text();

@@ -106,6 +106,33 @@ pub(super) fn refuse_announced_too_large(
     Ok(())
 }
 
+/// Who uploads what to a lease: a checkpoint or a candidate of one of the stage's models.
+pub(super) struct LeaseUpload<'a> {
+    pub lease_id: &'a str,
+    pub worker_id: &'a str,
+    pub model: &'a str,
+    pub sha256: &'a str,
+    /// What the bytes are, for the errors: "checkpoint", "candidate".
+    pub what: &'a str,
+}
+
+/// Receives a lease's upload once its announced size is within the limit and the lease is
+/// current and trains `model` (checked before the body is read), verified against its hash.
+/// The route publishes it through the store, which checks the lease again.
+pub(super) async fn receive_for_lease(
+    state: &AppState,
+    headers: &HeaderMap,
+    body: Body,
+    up: LeaseUpload<'_>,
+) -> ApiResult<Received> {
+    refuse_announced_too_large(state, headers, up.what)?;
+    state
+        .store
+        .check_upload(up.lease_id, up.worker_id, up.model)
+        .await?;
+    receive_verified(state, body, up.sha256, up.what).await
+}
+
 /// Streams an upload's body into the blob store's temp directory while hashing it, and keeps
 /// it (unpublished) only when it hashes to the announced `sha256`.
 pub(super) async fn receive_verified(

@@ -19,11 +19,10 @@ use uuid::Uuid;
 use crate::auth::WorkerCaller;
 use crate::error::{ApiError, ApiResult, AppJson, AppPath, AppQuery};
 use crate::routes::checkpoints::{
-    blob_response, check_announced_sha256, receive_verified, refuse_announced_too_large,
+    blob_response, check_announced_sha256, receive_for_lease, LeaseUpload,
 };
 use crate::routes::leases::check_message;
 use crate::state::AppState;
-use crate::store::checkpoints::RecordError;
 use crate::store::evaluations::NewCandidate;
 
 pub fn router() -> OpenApiRouter<AppState> {
@@ -95,12 +94,14 @@ async fn candidate(
             splits.push(split.to_string());
         }
     }
-    refuse_announced_too_large(&state, &headers, "candidate")?;
-    state
-        .store
-        .check_upload(&lease_id, &worker.worker_id, &q.model)
-        .await?;
-    let mut received = receive_verified(&state, body, &q.sha256, "candidate").await?;
+    let up = LeaseUpload {
+        lease_id: &lease_id,
+        worker_id: &worker.worker_id,
+        model: &q.model,
+        sha256: &q.sha256,
+        what: "candidate",
+    };
+    let mut received = receive_for_lease(&state, &headers, body, up).await?;
     let sha256 = received.sha256.clone();
     let new = NewCandidate {
         lease_id: &lease_id,
@@ -115,11 +116,7 @@ async fn candidate(
     let evaluations = state
         .store
         .record_candidate(new, blobs.publish(&mut received))
-        .await
-        .map_err(|e| match e {
-            RecordError::Store(e) => ApiError::Store(e),
-            RecordError::Publish(e) => ApiError::Io(e),
-        })?;
+        .await?;
     tracing::info!(lease = %lease_id, model = %q.model, iteration = q.iteration,
                    queued = evaluations.len(), "candidate stored; evaluations queued");
     Ok((StatusCode::CREATED, AppJson(Queued { evaluations })))

@@ -13,11 +13,9 @@ use uuid::Uuid;
 
 use crate::auth::WorkerCaller;
 use crate::error::{ApiError, ApiResult, AppJson, AppPath, AppQuery};
-use crate::routes::checkpoints::{
-    check_announced_sha256, receive_verified, refuse_announced_too_large,
-};
+use crate::routes::checkpoints::{check_announced_sha256, receive_for_lease, LeaseUpload};
 use crate::state::AppState;
-use crate::store::checkpoints::{Checkpoint, NewCheckpoint, RecordError};
+use crate::store::checkpoints::{Checkpoint, NewCheckpoint};
 use crate::store::leases::{HeartbeatReply, StageOutcome};
 use crate::store::metrics::Point;
 
@@ -248,12 +246,14 @@ async fn checkpoint(
             "a resume checkpoint needs the iteration it was written at",
         ));
     }
-    refuse_announced_too_large(&state, &headers, "checkpoint")?;
-    state
-        .store
-        .check_upload(&lease_id, &worker.worker_id, &q.model)
-        .await?;
-    let mut received = receive_verified(&state, body, &q.sha256, "checkpoint").await?;
+    let up = LeaseUpload {
+        lease_id: &lease_id,
+        worker_id: &worker.worker_id,
+        model: &q.model,
+        sha256: &q.sha256,
+        what: "checkpoint",
+    };
+    let mut received = receive_for_lease(&state, &headers, body, up).await?;
     let sha256 = received.sha256.clone();
     let new = NewCheckpoint {
         lease_id: &lease_id,
@@ -268,11 +268,7 @@ async fn checkpoint(
     let checkpoint = state
         .store
         .record_checkpoint(new, blobs.publish(&mut received))
-        .await
-        .map_err(|e| match e {
-            RecordError::Store(e) => ApiError::Store(e),
-            RecordError::Publish(e) => ApiError::Io(e),
-        })?;
+        .await?;
     tracing::info!(id = %checkpoint.id, sha256 = %checkpoint.sha256, kind = %checkpoint.kind,
                    size = checkpoint.size, "checkpoint stored");
     Ok((StatusCode::CREATED, AppJson(checkpoint)))

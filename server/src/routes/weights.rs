@@ -18,7 +18,6 @@ use crate::routes::checkpoints::{
     blob_response, check_announced_sha256, receive_verified, refuse_announced_too_large,
 };
 use crate::state::AppState;
-use crate::store::checkpoints::RecordError;
 
 pub fn router() -> OpenApiRouter<AppState> {
     OpenApiRouter::new()
@@ -71,11 +70,7 @@ async fn upload(
     let weights = state
         .store
         .record_weights(&q.name, &sha256, size, blobs.publish(&mut received))
-        .await
-        .map_err(|e| match e {
-            RecordError::Store(e) => ApiError::Store(e),
-            RecordError::Publish(e) => ApiError::Io(e),
-        })?;
+        .await?;
     tracing::info!(id = %weights.id, name = %weights.name, sha256 = %weights.sha256, size, "weights stored");
     Ok((StatusCode::CREATED, AppJson(weights)))
 }
