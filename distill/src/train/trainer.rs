@@ -426,10 +426,12 @@ pub(crate) fn train(
     );
     let vocab_json = dataset.tokenizer_record();
     let vocab_json = vocab_json.as_deref();
-    // Validation elsewhere (issue 19): the splits a candidate is to be scored on.
+    // Validation elsewhere (issue 19): the splits a candidate is to be scored on (none: a
+    // dataset without validation splits validates nothing either way).
     let candidate_splits = reporter
         .validates_elsewhere()
-        .then(|| candidate_splits(dataset));
+        .then(|| candidate_splits(dataset))
+        .filter(|s| !s.is_empty());
     let mut rng = ChaCha8Rng::seed_from_u64(settings.seed);
     let mut cursor = DataCursor::new(settings.seed, train.len(), 0, 0);
     let mut start = 0;
@@ -451,7 +453,7 @@ pub(crate) fn train(
         rng.set_word_pos(s.rng_word_pos);
         cursor = DataCursor::new(settings.seed, train.len(), s.epoch, s.cursor);
         start = s.step;
-    } else if let Some(splits) = candidate_splits.as_deref().filter(|s| !s.is_empty()) {
+    } else if let Some(splits) = candidate_splits.as_deref() {
         for l in learners.iter().filter(|l| l.enters_trained) {
             l.send_candidate(dir, 0, splits, vocab_json, reporter)?;
         }
@@ -530,10 +532,8 @@ pub(crate) fn train(
         let validation_point =
             step_no % settings.eval_every.max(1) == 0 || step_no == settings.iterations;
         if let (true, Some(splits)) = (validation_point, candidate_splits.as_deref()) {
-            if !splits.is_empty() {
-                for l in &learners {
-                    l.send_candidate(dir, step_no, splits, vocab_json, reporter)?;
-                }
+            for l in &learners {
+                l.send_candidate(dir, step_no, splits, vocab_json, reporter)?;
             }
         } else if validation_point {
             for l in &mut learners {
