@@ -148,7 +148,8 @@ impl Store {
             .to_string();
         let scores: Vec<(String, String, String, Option<f64>)> = sqlx::query_as(&format!(
             "SELECT s.chain_id, s.teacher, m.key, MAX(m.value) FROM stages s
-             JOIN metrics m ON m.stage_id = COALESCE(s.cached_from, s.id)
+             JOIN leases l ON l.stage_id = COALESCE(s.cached_from, s.id)
+             JOIN metrics m ON m.lease_id = l.id
                  AND m.key IN ($2, s.teacher || '/' || $2, s.student || '/' || $2)
              WHERE s.chain_id IN ({page_ids})
              GROUP BY s.id, s.chain_id, s.teacher, m.key"

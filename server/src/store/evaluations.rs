@@ -23,7 +23,7 @@ use sqlx::AnyConnection;
 
 use super::cache::{settle, Scope};
 use super::chain_state::{refresh_chain, Changed, CHANGED};
-use super::fence::{fence, insert_points, PointsOf};
+use super::fence::{fence, insert_points};
 use super::{ms, new_id, now_ms, Store, StoreError, StoreResult};
 use crate::events::EventBody;
 
@@ -205,7 +205,6 @@ pub(crate) async fn finish_if_evaluated(
 struct Held {
     stage_id: String,
     lease_id: String,
-    attempt: i64,
     model: String,
     iteration: i64,
     split: String,
@@ -222,7 +221,7 @@ struct Held {
 /// 404 for none, 403 for another worker's, 409 for one it no longer holds.
 async fn held(conn: &mut AnyConnection, id: &str, worker_id: &str, now: i64) -> StoreResult<Held> {
     let row = sqlx::query_as::<_, Held>(
-        "SELECT e.stage_id, e.lease_id, e.attempt, e.model, e.iteration, e.split, e.status,
+        "SELECT e.stage_id, e.lease_id, e.model, e.iteration, e.split, e.status,
                 e.worker_id, e.expires_at, e.failures, s.kind, s.chain_id,
                 s.status AS stage_status
          FROM evaluations e JOIN stages s ON s.id = e.stage_id WHERE e.id = $1",
@@ -483,12 +482,7 @@ impl Store {
                 value,
             })
             .collect();
-        let of = PointsOf {
-            stage_id: &e.stage_id,
-            lease_id: &e.lease_id,
-            attempt: e.attempt,
-        };
-        insert_points(&mut tx, of, &points, now).await?;
+        insert_points(&mut tx, &e.lease_id, &points).await?;
         let scores_json = serde_json::to_string(scores).expect("scores serialize");
         sqlx::query(
             "UPDATE evaluations SET status = 'done', finished_at = $2, scores = $3,

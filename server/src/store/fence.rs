@@ -53,13 +53,14 @@ pub(crate) async fn standing(
     worker_id: &str,
     now: i64,
 ) -> StoreResult<Standing> {
-    let row = sqlx::query_as::<_, LeaseState>(
+    let row = sqlx::query_as::<_, LeaseState>(&format!(
         "SELECT l.status, l.expires_at, l.stage_id, l.attempt, l.worker_id, s.chain_id,
                 s.status AS stage_status, c.status AS chain_status, s.teacher, s.student,
                 s.current_lease
          FROM leases l JOIN stages s ON s.id = l.stage_id JOIN chains c ON c.id = s.chain_id
-         WHERE l.id = $1",
-    )
+         WHERE l.id = $1{}",
+        Engine::of(conn).fence_locks()
+    ))
     .bind(lease_id)
     .fetch_optional(&mut *conn)
     .await?;
@@ -157,17 +158,7 @@ impl CurrentLease {
         points: &[Point],
         now: i64,
     ) -> StoreResult<usize> {
-        let stored = insert_points(
-            conn,
-            PointsOf {
-                stage_id: &self.stage_id,
-                lease_id: &self.lease_id,
-                attempt: self.attempt,
-            },
-            points,
-            now,
-        )
-        .await?;
+        let stored = insert_points(conn, &self.lease_id, points).await?;
         // The batch, for the dashboard's progress and rate of the lease (one row a batch, so
         // points pay for no index by time). One that stored nothing new (a resent batch) adds
         // no row.
@@ -298,62 +289,50 @@ impl CanceledLease {
     }
 }
 
-/// Whose points a batch is: the stage, and the lease and attempt that produced them (a
-/// training lease, or the one whose candidate an evaluation scored).
-#[derive(Debug, Clone, Copy)]
-pub(crate) struct PointsOf<'a> {
-    pub stage_id: &'a str,
-    pub lease_id: &'a str,
-    pub attempt: i64,
-}
-
-/// Stores `points` of `of`, each (lease, key, iteration) once: a point already stored (a
-/// resent batch) is not stored again. Returns how many were new. The caller has fenced the
-/// writer (a current lease, or the worker holding an evaluation).
+/// Stores `points` under `lease_id`, each (lease, key, iteration) once: a point already stored
+/// (a resent batch) is not stored again. Returns how many were new. The caller has fenced the
+/// writer (a current lease, or the worker holding an evaluation, whose points are stored under
+/// the training lease that wrote its candidate). A point's stage and attempt are its lease's.
 pub(crate) async fn insert_points(
     conn: &mut AnyConnection,
-    of: PointsOf<'_>,
+    lease_id: &str,
     points: &[Point],
-    now: i64,
 ) -> StoreResult<usize> {
     let engine = Engine::of(conn);
     let mut stored = 0;
     // N.B. many rows per statement (issue 19): one INSERT per point spent most of a batch on
     // statement overhead. Three parameters a row keep a chunk far below either engine's limit
-    // (SQLite 32766, PostgreSQL 65535); the constants are bound once, first.
+    // (SQLite 32766, PostgreSQL 65535); the lease is bound once, first.
     for chunk in points.chunks(POINTS_PER_STATEMENT) {
         let mut next = 0;
         let mut mark = || {
             next += 1;
             engine.positional(next)
         };
-        let constants = format!("{}, {}, {}", mark(), mark(), mark());
-        let received = mark();
+        let lease = mark();
         let rows: Vec<String> = (0..chunk.len())
             .map(|_| format!("({}, {}, {})", mark(), mark(), mark()))
             .collect();
         // `WHERE true` tells SQLite's parser the ON CONFLICT is the upsert's, not a join's.
         let sql = format!(
-            "INSERT INTO metrics (stage_id, lease_id, attempt, iteration, key, value,
-                                  received_at)
-             SELECT {constants}, v.column1, v.column2, v.column3, {received}
+            "INSERT INTO metrics (lease_id, iteration, key, value)
+             SELECT {lease}, v.column1, v.column2, v.column3
              FROM (VALUES {}) AS v WHERE true
              ON CONFLICT (lease_id, key, iteration) DO NOTHING",
             rows.join(", ")
         );
-        let mut q = sqlx::query(&sql)
-            .bind(of.stage_id)
-            .bind(of.lease_id)
-            .bind(of.attempt)
-            .bind(now);
+        let mut q = sqlx::query(&sql).bind(lease_id);
         for p in chunk {
             q = q.bind(p.iteration).bind(&p.key).bind(p.value);
         }
         stored += q.execute(&mut *conn).await?.rows_affected() as usize;
     }
-    // The count of points ever stored (`GET /metrics`), exact on both engines: PostgreSQL's
-    // sequences use up values on conflicts too.
-    sqlx::query("UPDATE counters SET value = value + $1 WHERE name = 'metric_points'")
+    // The count of points ever stored (`GET /metrics` sums it), exact on both engines:
+    // PostgreSQL's sequences use up values on conflicts too. Per lease, not one row for all:
+    // batches of different leases are stored at once on PostgreSQL, and one counter row would
+    // make them queue for its lock.
+    sqlx::query("UPDATE leases SET points_stored = points_stored + $2 WHERE id = $1")
+        .bind(lease_id)
         .bind(stored as i64)
         .execute(&mut *conn)
         .await?;

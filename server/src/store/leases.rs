@@ -114,11 +114,15 @@ async fn discard_redone(
     from: Option<i64>,
 ) -> StoreResult<u64> {
     let past = from.unwrap_or(-1);
+    // N.B. through the stage's leases: points are keyed by lease (see the migration
+    // `metrics_per_lease`); their stage and attempt are the lease's. When they arrived is their
+    // batch's, and discarded points keep no time of their own.
     let moved = sqlx::query(
         "INSERT INTO discarded_metrics (stage_id, lease_id, attempt, iteration, key, value,
-                                        received_at, discarded_by)
-         SELECT stage_id, lease_id, attempt, iteration, key, value, received_at, $3
-         FROM metrics WHERE stage_id = $1 AND iteration > $2 AND lease_id != $3",
+                                        discarded_by)
+         SELECT l.stage_id, m.lease_id, l.attempt, m.iteration, m.key, m.value, $3
+         FROM metrics m JOIN leases l ON l.id = m.lease_id
+         WHERE l.stage_id = $1 AND m.iteration > $2 AND m.lease_id != $3",
     )
     .bind(stage_id)
     .bind(past)
@@ -126,12 +130,15 @@ async fn discard_redone(
     .execute(&mut *conn)
     .await?
     .rows_affected();
-    sqlx::query("DELETE FROM metrics WHERE stage_id = $1 AND iteration > $2 AND lease_id != $3")
-        .bind(stage_id)
-        .bind(past)
-        .bind(lease_id)
-        .execute(&mut *conn)
-        .await?;
+    sqlx::query(
+        "DELETE FROM metrics WHERE iteration > $2
+         AND lease_id IN (SELECT id FROM leases WHERE stage_id = $1 AND id != $3)",
+    )
+    .bind(stage_id)
+    .bind(past)
+    .bind(lease_id)
+    .execute(&mut *conn)
+    .await?;
     Ok(moved)
 }
 
@@ -201,27 +208,21 @@ impl Store {
         worker_id: &str,
         lease_duration: Duration,
     ) -> StoreResult<Option<Grant>> {
-        // N.B. a look without the write lock, twice: most polls find nothing (every waiter
-        // wakes at each change), and then they need not queue behind the writers; and when one
-        // stage became ready, all waiters but the first find it gone once their turn comes, and
-        // then they need not open a write transaction for nothing. A stage readied after a
-        // look wakes the caller, who asks again (the lease route registers for the wake-up
-        // before it calls).
+        // N.B. a look without the write lock first: most polls find nothing (every waiter
+        // wakes at each change), and then they need not queue behind the writers. A stage
+        // readied after a look wakes the caller, who asks again (the lease route registers for
+        // the wake-up before it calls).
         //
-        // The first looks take turns too (FIFO): a change wakes every waiter at once, and 50
-        // concurrent looks made the one that would win wait for the other 49 on two cores
-        // (issue 19: ready -> grant p50 4.4 ms, p99 9-10 ms with 50 workers; one at a time,
-        // 2.5 and 7-7.5 ms). The first looks alone and goes on to be granted; the rest find
-        // the stage gone, one short read each.
-        let look = self.lookers.lock().await;
+        // The looks take turns (FIFO), and the one that finds a stage keeps its turn until its
+        // grant is committed: a change wakes every waiter at once, and 50 concurrent looks made
+        // the one that would win wait for the other 49 on two cores (issue 19: ready -> grant
+        // p50 4.4 ms, p99 9-10 ms with 50 workers). Now the rest look after the grant, find the
+        // stage gone, one short read each, and keep the winner's cores meanwhile free.
+        let _look = self.lookers.lock().await;
         if !self.any_stage_ready().await? {
             return Ok(None);
         }
-        drop(look);
         let turn = self.turn().await;
-        if !self.any_stage_ready().await? {
-            return Ok(None);
-        }
         let now = now_ms();
         let lease_id = new_id();
         let mut tx = self.write_in(turn).await?;

@@ -30,7 +30,7 @@ impl Store {
         worker_id: &str,
         points: &[Point],
     ) -> StoreResult<usize> {
-        let mut tx = self.write().await?;
+        let mut tx = self.write_lease_records().await?;
         let now = now_ms();
         let lease = fence(&mut tx, lease_id, worker_id, now).await?;
         let stored = lease.record_points(&mut tx, points, now).await?;
@@ -64,10 +64,13 @@ impl Store {
             return Err(StoreError::not_found("stage", stage_id));
         }
         // N.B. `$3` is the lease or NULL; `$3 IS NULL` selects the surviving series.
-        let source = "(SELECT id, iteration, key, value FROM metrics
-                        WHERE stage_id = $1 AND ($3 IS NULL OR lease_id = $3)
+        // Points are keyed by lease, and ordered within an iteration by attempt: only
+        // different leases (attempts) can share one.
+        let source = "(SELECT l.attempt, m.iteration, m.key, m.value
+                        FROM metrics m JOIN leases l ON l.id = m.lease_id
+                        WHERE l.stage_id = $1 AND ($3 IS NULL OR m.lease_id = $3)
                        UNION ALL
-                       SELECT id, iteration, key, value FROM discarded_metrics
+                       SELECT attempt, iteration, key, value FROM discarded_metrics
                         WHERE stage_id = $1 AND $3 IS NOT NULL AND lease_id = $3) AS points";
         if let Some(lease) = lease {
             let found: Option<(i64,)> =
@@ -98,7 +101,7 @@ impl Store {
         let mut out = BTreeMap::new();
         for key in keys {
             let rows: Vec<(i64, f64)> = sqlx::query_as(&format!(
-                "SELECT iteration, value FROM {source} WHERE key = $2 ORDER BY iteration, id"
+                "SELECT iteration, value FROM {source} WHERE key = $2 ORDER BY iteration, attempt"
             ))
             .bind(stage_id)
             .bind(&key)

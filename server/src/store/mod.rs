@@ -22,6 +22,11 @@
 //! another writer committed in between, and the busy timeout does not help there; with the
 //! lock taken at `BEGIN`, concurrent writers queue on it instead.
 //!
+//! One exception, on PostgreSQL only: a lease's metric batches
+//! ([`Store::write_lease_records`]) take no write lock, only row locks on their lease, stage
+//! and chain; no other writer reads points to decide anything, and every writer that changes
+//! whether the lease is current updates one of those rows, so the fence still holds.
+//!
 //! Reads use the same pool outside transactions; WAL (SQLite) and MVCC (PostgreSQL) let them
 //! run beside the writer.
 //!
@@ -132,6 +137,17 @@ impl Engine {
     /// SQL, after a `SELECT`'s `LIMIT`: on PostgreSQL, lock the row of `table` it picks and
     /// skip rows another transaction holds (a claim); nothing on SQLite, whose writers are
     /// serial.
+    /// SQL: the row locks of the lease fence ([`fence::standing`], over leases `l`, stages `s`
+    /// and chains `c`), which let a lease's records be written beside the other writers on
+    /// PostgreSQL ([`Store::write_lease_records`]); nothing on SQLite, whose writers are all
+    /// serial.
+    pub(crate) fn fence_locks(self) -> &'static str {
+        match self {
+            Engine::Sqlite => "",
+            Engine::Postgres => " FOR NO KEY UPDATE OF l FOR SHARE OF s, c",
+        }
+    }
+
     pub(crate) fn skip_locked(self, table: &str) -> String {
         match self {
             Engine::Sqlite => String::new(),
@@ -356,7 +372,28 @@ impl Store {
                 tx
             }
         };
-        Ok(WriteTx { tx, _turn: turn.0 })
+        Ok(WriteTx {
+            tx,
+            _turn: Some(turn.0),
+        })
+    }
+
+    /// A write transaction for what a lease's holder records on it alone (its metric
+    /// batches), which no other writer reads to decide anything: on SQLite a [`Store::write`];
+    /// on PostgreSQL without the write lock, so the batches of different leases are stored at
+    /// once (issue 19: one backend stored every batch while the other core idled). The fence
+    /// holds there by row locks instead: [`fence::standing`] locks the lease (exclusive), its
+    /// stage and its chain (shared), and whatever ends, expires, replaces or cancels a lease
+    /// updates one of those rows, so it waits for the batch to commit, or the batch waits for
+    /// it and then reads the change.
+    pub(crate) async fn write_lease_records(&self) -> StoreResult<WriteTx> {
+        match self.engine {
+            Engine::Sqlite => self.write().await,
+            Engine::Postgres => Ok(WriteTx {
+                tx: self.pool.begin().await?,
+                _turn: None,
+            }),
+        }
     }
 
     /// Commits a write transaction and then announces what it changed (see [`crate::events`]);
@@ -400,7 +437,8 @@ impl Store {
 /// on the file) meet at the database's lock.
 pub struct WriteTx {
     tx: Transaction<'static, Any>,
-    _turn: tokio::sync::OwnedMutexGuard<()>,
+    /// None only for [`Store::write_lease_records`] on PostgreSQL.
+    _turn: Option<tokio::sync::OwnedMutexGuard<()>>,
 }
 
 /// A writer's place at the head of this process's queue of writers (see [`WriteTx`]).

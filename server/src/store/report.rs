@@ -187,8 +187,9 @@ impl Store {
         let marks: Vec<String> = (2..keys.len() + 2).map(|i| format!("${i}")).collect();
         let marks = marks.join(", ");
         let sql = format!(
-            "SELECT key, iteration, value FROM metrics WHERE stage_id = $1 AND key IN ({marks})
-             ORDER BY key, iteration, id"
+            "SELECT m.key, m.iteration, m.value FROM metrics m JOIN leases l ON l.id = m.lease_id
+             WHERE l.stage_id = $1 AND m.key IN ({marks})
+             ORDER BY m.key, m.iteration, l.attempt"
         );
         let mut q = sqlx::query_as::<_, (String, i64, f64)>(&sql).bind(source(stage));
         for k in &keys {

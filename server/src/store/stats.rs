@@ -18,7 +18,7 @@ pub struct Stats {
     pub stage_durations_count: i64,
     pub stage_durations_sum_seconds: f64,
     pub cached_stages: i64,
-    /// Metric points ever stored (the store's `counters` row: O(1), not a table scan).
+    /// Metric points ever stored: the sum of each lease's count, not a scan of the points.
     pub metric_points: i64,
 }
 
@@ -50,9 +50,9 @@ impl Store {
         )
         .fetch_one(&self.pool)
         .await?;
-        let metric_points: Option<(i64,)> =
-            sqlx::query_as("SELECT value FROM counters WHERE name = 'metric_points'")
-                .fetch_optional(&self.pool)
+        let (metric_points,): (i64,) =
+            sqlx::query_as("SELECT CAST(COALESCE(SUM(points_stored), 0) AS BIGINT) FROM leases")
+                .fetch_one(&self.pool)
                 .await?;
         Ok(Stats {
             queued_stages,
@@ -62,7 +62,7 @@ impl Store {
             stage_durations_count,
             stage_durations_sum_seconds: duration_ms as f64 / 1000.0,
             cached_stages,
-            metric_points: metric_points.map_or(0, |r| r.0),
+            metric_points,
         })
     }
 }
