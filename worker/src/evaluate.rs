@@ -1,6 +1,6 @@
 //! One leased evaluation on this worker (issue 19): the candidate checkpoint fetched into the
 //! blob cache, scored on its split with the stage's dataset and evaluation settings on a
-//! blocking thread, the scores (or the failure) reported. A heartbeat holds the evaluation
+//! thread of its own at the lowest CPU priority, the scores (or the failure) reported. A heartbeat holds the evaluation
 //! meanwhile; the opened dataset is kept for the next evaluation of the same spec, which is
 //! the common case (a stage's candidates come one after another).
 
@@ -114,7 +114,7 @@ async fn score(
     let split = grant.split.clone();
     let settings = config.settings.clone();
     let dataset_spec = config.dataset.clone();
-    let (scores, dataset) = tokio::task::spawn_blocking(move || -> anyhow::Result<_> {
+    let (scores, dataset) = in_background(move || -> anyhow::Result<_> {
         let dataset = match cached {
             Some(d) => d,
             None => Arc::new(
@@ -133,9 +133,75 @@ async fn score(
         )?;
         Ok((summary.scores(), dataset))
     })
-    .await
-    .map_err(|e| anyhow::anyhow!("the evaluation panicked: {e}"))??;
+    .await??;
     datasets.spec = spec;
     datasets.dataset = Some(dataset);
     Ok(scores)
+}
+
+/// Runs `work` on a thread of its own at the lowest CPU priority (nice 19; the threads it
+/// starts inherit it), so that on a machine shared with a trainer, an evaluation takes only
+/// the cycles the trainer leaves (issue 19: on the demo's two cores, two workers at equal
+/// priority made the chain slower than one, the evaluations' cycles taken from S1's training).
+/// Alone on the machine it runs at full speed. A thread of its own, not tokio's blocking pool:
+/// a priority only ever lowers without privileges, and pool threads run stages later.
+async fn in_background<T: Send + 'static>(
+    work: impl FnOnce() -> T + Send + 'static,
+) -> anyhow::Result<T> {
+    let (tx, rx) = tokio::sync::oneshot::channel();
+    std::thread::Builder::new()
+        .name("icod-evaluation".into())
+        .spawn(move || {
+            lower_priority();
+            let _ = tx.send(work());
+        })
+        .map_err(|e| anyhow::anyhow!("starting the evaluation's thread: {e}"))?;
+    rx.await
+        .map_err(|_| anyhow::anyhow!("the evaluation panicked"))
+}
+
+/// Lowers the calling thread's CPU priority to nice 19 (Linux's nice is per thread, and
+/// `setpriority(PRIO_PROCESS, 0, …)` sets the caller's); elsewhere a no-op.
+fn lower_priority() {
+    #[cfg(target_os = "linux")]
+    {
+        // SAFETY: setpriority reads only its arguments.
+        let rc = unsafe { libc::setpriority(libc::PRIO_PROCESS, 0, 19) };
+        if rc != 0 {
+            tracing::debug!(error = %std::io::Error::last_os_error(),
+                            "could not lower the evaluation's priority");
+        }
+    }
+}
+
+#[cfg(all(test, target_os = "linux"))]
+mod tests {
+    use super::in_background;
+
+    fn my_nice() -> i32 {
+        // SAFETY: getpriority reads only its arguments.
+        unsafe { libc::getpriority(libc::PRIO_PROCESS, 0) }
+    }
+
+    #[tokio::test]
+    async fn an_evaluation_runs_at_the_lowest_priority_and_its_caller_keeps_its_own() {
+        let before = my_nice();
+        let (inside, started) = in_background(|| {
+            let started = std::thread::spawn(my_nice).join().expect("a thread");
+            (my_nice(), started)
+        })
+        .await
+        .expect("the work ran");
+        assert_eq!(inside, 19);
+        assert_eq!(started, 19, "threads the work starts inherit the priority");
+        assert_eq!(my_nice(), before);
+    }
+
+    #[tokio::test]
+    async fn a_panicking_evaluation_is_an_error() {
+        let err = in_background(|| -> u8 { panic!("boom") })
+            .await
+            .expect_err("a panic");
+        assert!(err.to_string().contains("panicked"), "{err}");
+    }
 }
