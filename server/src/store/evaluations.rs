@@ -15,6 +15,7 @@ use std::time::Duration;
 
 use icod_api::evaluation::{best_iteration, EvaluationGrant, Scores};
 use icod_api::lease::{HeartbeatReply, Point};
+use icod_api::placement::WorkerFacts;
 use icod_api::spec::{SelectionMetric, StageKind};
 use icod_api::stage::StageConfig;
 use icod_api::status::{EvaluationStatus, StageStatus};
@@ -24,6 +25,8 @@ use sqlx::AnyConnection;
 use super::cache::{settle, Scope};
 use super::chain_state::{refresh_chain, Changed, CHANGED};
 use super::fence::{fence, insert_points};
+use super::leases::fits;
+use super::workers::worker_facts;
 use super::{ms, new_id, now_ms, Store, StoreError, StoreResult};
 use crate::events::EventBody;
 
@@ -200,6 +203,33 @@ pub(crate) async fn finish_if_evaluated(
     Ok(true)
 }
 
+/// SQL: evaluation `e` of stage `s` in chain `c` may be leased: queued, its stage running, its
+/// chain queued or running.
+const GRANTABLE: &str =
+    "e.status = 'queued' AND s.status = 'running' AND c.status IN ('queued', 'running')";
+
+/// The first grantable evaluation, in grant order, of a stage with placement requirements
+/// that `worker` meets.
+async fn first_placed_evaluation(
+    conn: &mut AnyConnection,
+    worker: &WorkerFacts,
+) -> StoreResult<Option<String>> {
+    let rows: Vec<(String, String, String)> = sqlx::query_as(&format!(
+        "SELECT e.id, s.id, s.requires FROM evaluations e
+         JOIN stages s ON s.id = e.stage_id JOIN chains c ON c.id = s.chain_id
+         WHERE {GRANTABLE} AND s.requires IS NOT NULL
+         ORDER BY e.created_at, e.id"
+    ))
+    .fetch_all(conn)
+    .await?;
+    for (evaluation, stage, requires) in rows {
+        if fits(&stage, &requires, worker)? {
+            return Ok(Some(evaluation));
+        }
+    }
+    Ok(None)
+}
+
 /// An evaluation as its worker's verbs find it.
 #[derive(sqlx::FromRow)]
 struct Held {
@@ -324,7 +354,10 @@ impl Store {
     }
 
     /// Leases the oldest queued evaluation of a running stage of a queued or running chain to
-    /// `worker_id`, if there is one.
+    /// `worker_id`, if there is one. An evaluation goes only where its stage could run: a
+    /// stage's `[placement]` requirements apply to scoring its candidates too (a model that
+    /// needs a big machine to train needs one to load), and the one such evaluation this
+    /// worker may take, if any, competes in the same order.
     pub async fn grant_evaluation(
         &self,
         worker_id: &str,
@@ -341,6 +374,10 @@ impl Store {
         let now = now_ms();
         let expires_at = now + ms(lease_duration);
         let mut tx = self.write().await?;
+        // N.B. a worker never registered (impossible behind the API) has no facts: it meets
+        // only evaluations of stages without requirements.
+        let facts = worker_facts(&mut tx, worker_id).await?.unwrap_or_default();
+        let placed = first_placed_evaluation(&mut tx, &facts).await?;
         let claimed = sqlx::query_as::<_, Claimed>(&format!(
             "UPDATE evaluations
                  SET status = 'running', worker_id = $1, expires_at = $2,
@@ -348,8 +385,7 @@ impl Store {
                  WHERE status = 'queued' AND id = (
                      SELECT e.id FROM evaluations e
                      JOIN stages s ON s.id = e.stage_id JOIN chains c ON c.id = s.chain_id
-                     WHERE e.status = 'queued' AND s.status = 'running'
-                       AND c.status IN ('queued', 'running')
+                     WHERE {GRANTABLE} AND (s.requires IS NULL OR e.id = $4)
                      ORDER BY e.created_at, e.id LIMIT 1{})
                  RETURNING id, stage_id, model, iteration, split, sha256, size",
             self.engine.skip_locked("e")
@@ -357,6 +393,7 @@ impl Store {
         .bind(worker_id)
         .bind(expires_at)
         .bind(now)
+        .bind(placed)
         .fetch_optional(&mut *tx)
         .await?;
         let Some(c) = claimed else {

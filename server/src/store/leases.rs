@@ -176,13 +176,18 @@ async fn first_placed_stage(
     .fetch_all(conn)
     .await?;
     for (id, requires) in rows {
-        let needs: Vec<Need> = serde_json::from_str(&requires)
-            .map_err(|e| StoreError::Corrupt(format!("stage {id} requires: {e}")))?;
-        if unmet(&needs, worker).is_empty() {
+        if fits(&id, &requires, worker)? {
             return Ok(Some(id));
         }
     }
     Ok(None)
+}
+
+/// Whether `worker` meets stage `stage_id`'s `requires` (its stored JSON list of needs).
+pub(crate) fn fits(stage_id: &str, requires: &str, worker: &WorkerFacts) -> StoreResult<bool> {
+    let needs: Vec<Need> = serde_json::from_str(requires)
+        .map_err(|e| StoreError::Corrupt(format!("stage {stage_id} requires: {e}")))?;
+    Ok(unmet(&needs, worker).is_empty())
 }
 
 impl Store {

@@ -371,3 +371,60 @@ async fn a_new_attempt_discards_the_evaluations_of_the_work_it_redoes() {
     assert_eq!(evaluations[0]["status"], "discarded", "{evaluations:?}");
     assert!(poll_evaluation(&app, &wt, &second).await.is_none());
 }
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn an_evaluation_goes_only_where_its_stage_could_run_and_waits_for_nobody_else() {
+    let app = spawn_app().await;
+    let wt = app.token("worker").await;
+    let mut placed = spec("placed", &["L"]);
+    placed["placement"] = json!({ "models": { "L": { "label": "big" } } });
+    let placed = app.submit(placed).await;
+    // N.B. not cached: placement is not in the cache key, and a twin of the placed stage
+    // would wait for it instead of training.
+    let mut free = spec("free", &["L"]);
+    free["cache"] = json!(false);
+    let free = app.submit(free).await;
+    let mut ids = Vec::new();
+    for (name, labels) in [
+        ("big-trainer", json!({ "big": "" })),
+        ("trainer", json!({})),
+        ("small-scorer", json!({})),
+        ("big-scorer", json!({ "big": "" })),
+    ] {
+        let r = app
+            .register_as(&wt, json!({ "name": name, "labels": labels }))
+            .await;
+        assert_eq!(r.status, StatusCode::CREATED, "{:?}", r.body);
+        ids.push(r.body["id"].as_str().unwrap().to_string());
+    }
+    let [big_trainer, trainer, small, big] = [&ids[0], &ids[1], &ids[2], &ids[3]];
+    let g = app.lease(&wt, big_trainer, 1).await.expect("a grant");
+    assert_eq!(g["chain_id"], placed["id"]);
+    let placed_lease = g["lease_id"].as_str().unwrap().to_string();
+    let g = app.lease(&wt, trainer, 1).await.expect("a grant");
+    assert_eq!(g["chain_id"], free["id"]);
+    let free_lease = g["lease_id"].as_str().unwrap().to_string();
+
+    // The placed stage's candidate is queued first, the free one's second.
+    let bytes: Vec<u8> = (0..3000u32).map(|i| (i % 239) as u8).collect();
+    for (who, lease) in [(big_trainer, &placed_lease), (trainer, &free_lease)] {
+        let key = app.worker_key(who);
+        let r = put_candidate(&app, &wt, &key, lease, 5, "val_seen", bytes.clone()).await;
+        assert_eq!(r.status, StatusCode::CREATED, "{:?}", r.body);
+    }
+
+    // A worker without the label skips the older, placed one and takes the free one.
+    let e = poll_evaluation(&app, &wt, small)
+        .await
+        .expect("the free stage's evaluation");
+    assert_eq!(e["chain_id"], free["id"]);
+    assert!(
+        poll_evaluation(&app, &wt, small).await.is_none(),
+        "the placed one is not for a worker without the label"
+    );
+    let e = poll_evaluation(&app, &wt, big)
+        .await
+        .expect("the placed stage's evaluation");
+    assert_eq!(e["chain_id"], placed["id"]);
+    assert_eq!(e["stage"], "s1:L");
+}
