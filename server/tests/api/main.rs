@@ -18,4 +18,5 @@ mod observability;
 mod openapi;
 mod placement;
 mod restart;
+mod upgrade;
 mod weights;

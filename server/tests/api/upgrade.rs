@@ -1,0 +1,137 @@
+//! Upgrading a database keeps what it stored: the points of a SQLite database migrated up to
+//! just before `metrics_per_lease` (issue 19) are all there after it, under the same lease,
+//! key and iteration, and each lease's count of stored points is what it stored.
+
+use std::borrow::Cow;
+
+use icod_server::store::SQLITE_MIGRATOR;
+use sqlx::any::AnyPoolOptions;
+use sqlx::migrate::Migrator;
+
+/// The first migration after the one-row-per-point-with-an-id schema.
+const METRICS_PER_LEASE: i64 = 20260114000000;
+
+#[tokio::test]
+async fn points_stored_before_metrics_per_lease_are_all_kept_and_counted_per_lease() {
+    sqlx::any::install_default_drivers();
+    let dir = tempfile::tempdir().unwrap();
+    let url = format!(
+        "sqlite://{}?mode=rwc",
+        dir.path().join("old.sqlite").display()
+    );
+    // N.B. one connection, so that turning foreign keys off holds for every statement: the
+    // leases below belong to stages and workers this test does not make.
+    let pool = AnyPoolOptions::new()
+        .max_connections(1)
+        .connect(&url)
+        .await
+        .unwrap();
+    let before = Migrator {
+        migrations: Cow::Owned(
+            SQLITE_MIGRATOR
+                .iter()
+                .filter(|m| m.version < METRICS_PER_LEASE)
+                .cloned()
+                .collect(),
+        ),
+        ignore_missing: false,
+        locking: true,
+        no_tx: false,
+    };
+    before.run(&pool).await.unwrap();
+    sqlx::query("PRAGMA foreign_keys = OFF")
+        .execute(&pool)
+        .await
+        .unwrap();
+    for (lease, attempt) in [("lease-a", 1), ("lease-b", 2), ("lease-c", 3)] {
+        sqlx::query(
+            "INSERT INTO leases (id, stage_id, worker_id, attempt, status, granted_at,
+                                 expires_at)
+             VALUES ($1, 'stage-1', 'worker-1', $2, 'expired', 0, 0)",
+        )
+        .bind(lease)
+        .bind(attempt)
+        .execute(&pool)
+        .await
+        .unwrap();
+    }
+    // lease-a stored 0..=5 of two keys and had 4 and 5 discarded by lease-b; lease-b stored
+    // 4..=6 of `loss`; lease-c stored nothing.
+    let mut kept = Vec::new();
+    for it in 0..=5i64 {
+        for key in ["loss", "val_unseen/sr"] {
+            let value = it as f64 * 0.5 + key.len() as f64;
+            let table = if it >= 4 {
+                "discarded_metrics"
+            } else {
+                "metrics"
+            };
+            let extra = if it >= 4 { ", 'lease-b'" } else { "" };
+            let column = if it >= 4 { ", discarded_by" } else { "" };
+            sqlx::query(&format!(
+                "INSERT INTO {table} (stage_id, lease_id, attempt, iteration, key, value,
+                                      received_at{column})
+                 VALUES ('stage-1', 'lease-a', 1, $1, $2, $3, 7{extra})"
+            ))
+            .bind(it)
+            .bind(key)
+            .bind(value)
+            .execute(&pool)
+            .await
+            .unwrap();
+            if it < 4 {
+                kept.push(("lease-a".to_string(), key.to_string(), it, value));
+            }
+        }
+    }
+    for it in 4..=6i64 {
+        let value = 100.0 + it as f64;
+        sqlx::query(
+            "INSERT INTO metrics (stage_id, lease_id, attempt, iteration, key, value,
+                                  received_at)
+             VALUES ('stage-1', 'lease-b', 2, $1, 'loss', $2, 8)",
+        )
+        .bind(it)
+        .bind(value)
+        .execute(&pool)
+        .await
+        .unwrap();
+        kept.push(("lease-b".to_string(), "loss".to_string(), it, value));
+    }
+
+    SQLITE_MIGRATOR.run(&pool).await.unwrap();
+
+    let mut after: Vec<(String, String, i64, f64)> =
+        sqlx::query_as("SELECT lease_id, key, iteration, value FROM metrics")
+            .fetch_all(&pool)
+            .await
+            .unwrap();
+    after.sort_by(|a, b| (&a.0, &a.1, a.2).cmp(&(&b.0, &b.1, b.2)));
+    kept.sort_by(|a, b| (&a.0, &a.1, a.2).cmp(&(&b.0, &b.1, b.2)));
+    assert_eq!(after, kept);
+    let (discarded,): (i64,) = sqlx::query_as("SELECT COUNT(*) FROM discarded_metrics")
+        .fetch_one(&pool)
+        .await
+        .unwrap();
+    assert_eq!(discarded, 4);
+    let counts: Vec<(String, i64)> =
+        sqlx::query_as("SELECT id, points_stored FROM leases ORDER BY id")
+            .fetch_all(&pool)
+            .await
+            .unwrap();
+    assert_eq!(
+        counts,
+        vec![
+            ("lease-a".to_string(), 12),
+            ("lease-b".to_string(), 3),
+            ("lease-c".to_string(), 0),
+        ]
+    );
+    // The same point again is refused by the new key, as a resent batch's would be.
+    let again = sqlx::query(
+        "INSERT INTO metrics (lease_id, key, iteration, value) VALUES ('lease-b', 'loss', 6, 1.0)",
+    )
+    .execute(&pool)
+    .await;
+    assert!(again.is_err(), "{again:?}");
+}
