@@ -134,9 +134,6 @@ impl Engine {
         }
     }
 
-    /// SQL, after a `SELECT`'s `LIMIT`: on PostgreSQL, lock the row of `table` it picks and
-    /// skip rows another transaction holds (a claim); nothing on SQLite, whose writers are
-    /// serial.
     /// SQL: the row locks of the lease fence ([`fence::standing`], over leases `l`, stages `s`
     /// and chains `c`), which let a lease's records be written beside the other writers on
     /// PostgreSQL ([`Store::write_lease_records`]); nothing on SQLite, whose writers are all
@@ -148,6 +145,9 @@ impl Engine {
         }
     }
 
+    /// SQL, after a `SELECT`'s `LIMIT`: on PostgreSQL, lock the row of `table` it picks and
+    /// skip rows another transaction holds (a claim); nothing on SQLite, whose writers are
+    /// serial.
     pub(crate) fn skip_locked(self, table: &str) -> String {
         match self {
             Engine::Sqlite => String::new(),

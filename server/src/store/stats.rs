@@ -24,9 +24,14 @@ pub struct Stats {
 
 impl Store {
     pub async fn stats(&self) -> StoreResult<Stats> {
-        let (queued_stages, ready_stages, live_leases, lease_expiries): (i64, i64, i64, i64) =
-            sqlx::query_as(
-                "SELECT
+        let (queued_stages, ready_stages, live_leases, lease_expiries, metric_points): (
+            i64,
+            i64,
+            i64,
+            i64,
+            i64,
+        ) = sqlx::query_as(
+            "SELECT
                     (SELECT COUNT(*) FROM stages WHERE status = 'queued'),
                     (SELECT COUNT(*) FROM stages s JOIN chains c ON c.id = s.chain_id
                      WHERE s.status = 'queued' AND s.not_before <= $1
@@ -35,11 +40,12 @@ impl Store {
                            SELECT 1 FROM stage_deps d JOIN stages p ON p.id = d.depends_on
                            WHERE d.stage_id = s.id AND p.status != 'succeeded')),
                     (SELECT COUNT(*) FROM leases WHERE status = 'active'),
-                    (SELECT COUNT(*) FROM leases WHERE status = 'expired')",
-            )
-            .bind(super::now_ms())
-            .fetch_one(&self.pool)
-            .await?;
+                    (SELECT COUNT(*) FROM leases WHERE status = 'expired'),
+                    (SELECT CAST(COALESCE(SUM(points_stored), 0) AS BIGINT) FROM leases)",
+        )
+        .bind(super::now_ms())
+        .fetch_one(&self.pool)
+        .await?;
         let (stage_durations_count, duration_ms, cached_stages): (i64, i64, i64) = sqlx::query_as(
             "SELECT
                     COUNT(*) FILTER (WHERE cached_from IS NULL),
@@ -50,10 +56,6 @@ impl Store {
         )
         .fetch_one(&self.pool)
         .await?;
-        let (metric_points,): (i64,) =
-            sqlx::query_as("SELECT CAST(COALESCE(SUM(points_stored), 0) AS BIGINT) FROM leases")
-                .fetch_one(&self.pool)
-                .await?;
         Ok(Stats {
             queued_stages,
             ready_stages,
