@@ -6,7 +6,7 @@
 //! without touching `failures`; a failure reported by the worker increments it, and the stage is
 //! retried after a backoff only while `failures < max_attempts` and the failure is retryable.
 
-use std::time::Duration;
+use std::time::{Duration, Instant};
 
 pub use icod_api::lease::{Grant, HeartbeatReply, StageOutcome};
 use icod_api::placement::{unmet, Need, WorkerFacts};
@@ -51,6 +51,7 @@ struct Claimed {
     teacher: String,
     student: Option<String>,
     config: String,
+    cache_key: Option<String>,
 }
 
 /// The checkpoints a new attempt of `stage_id` continues from, and their iteration: for every
@@ -223,8 +224,21 @@ impl Store {
         // the one that would win wait for the other 49 on two cores (issue 19: ready -> grant
         // p50 4.4 ms, p99 9-10 ms with 50 workers). Now the rest look after the grant, find the
         // stage gone, one short read each, and keep the winner's cores meanwhile free.
-        let _look = self.lookers.lock().await;
+        //
+        // A poll that arrives before a look that found nothing began needs no look of its own:
+        // that look saw every commit before the poll arrived, and the clock as late. A wake-up
+        // woke all 50 at once, and each read the same nothing in turn; those 50 reads a change
+        // (a submit, a grant, a completion: three per stage) took the cores from the next
+        // submit and grant (issue 19). A commit after that look wakes the poll again: it
+        // registers for wake-ups before it calls.
+        let arrived = Instant::now();
+        let mut look = self.lookers.lock().await;
+        if look.is_some_and(|empty_look| empty_look >= arrived) {
+            return Ok(None);
+        }
+        let began = Instant::now();
         if !self.any_stage_ready().await? {
+            *look = Some(began);
             return Ok(None);
         }
         let turn = self.turn().await;
@@ -244,7 +258,8 @@ impl Store {
                      WHERE {} AND (s.requires IS NULL OR s.id = $3)
                      ORDER BY c.id, s.position
                      LIMIT 1{})
-                 RETURNING id, chain_id, attempt, name, kind, teacher, student, config",
+                 RETURNING id, chain_id, attempt, name, kind, teacher, student, config,
+                           cache_key",
             ready("$2"),
             self.engine.skip_locked("s")
         ))
@@ -262,14 +277,44 @@ impl Store {
             teacher,
             student,
             config,
+            cache_key: stored_key,
         }) = claimed
         else {
             return Ok(None);
         };
+        let inputs = stage_inputs(&mut tx, &stage_id).await?;
+        // N.B. normally `settle` stored it already when the stage became ready; computing it
+        // here too makes sure every stage a worker runs can serve the cache once it succeeds.
+        let key = cache_key(kind, &teacher, student.as_deref(), &config, &inputs)?;
+        if stored_key != key {
+            sqlx::query("UPDATE stages SET cache_key = $2 WHERE id = $1")
+                .bind(&stage_id)
+                .bind(&key)
+                .execute(&mut *tx)
+                .await?;
+        }
+        // N.B. attempts only count up (the claim above), so the first attempt has no earlier
+        // lease: nothing to resume from, no points or evaluations of redone work. It skips
+        // their five statements, each a round trip on PostgreSQL (issue 19: grant latency).
+        let earlier_leases = attempt > 1;
+        let (resume_iteration, resume) = if earlier_leases {
+            let learning: Vec<String> = kind
+                .learners(&teacher, student.as_deref())
+                .into_iter()
+                .map(String::from)
+                .collect();
+            match resume_set(&mut tx, &stage_id, &learning).await? {
+                Some((iteration, set)) => (Some(iteration), set),
+                None => (None, Vec::new()),
+            }
+        } else {
+            (None, Vec::new())
+        };
         let expires_at = now + ms(lease_duration);
         sqlx::query(
-            "INSERT INTO leases (id, stage_id, worker_id, attempt, status, granted_at, expires_at)
-             VALUES ($1, $2, $3, $4, 'active', $5, $6)",
+            "INSERT INTO leases (id, stage_id, worker_id, attempt, status, granted_at, expires_at,
+                                 resumed_from)
+             VALUES ($1, $2, $3, $4, 'active', $5, $6, $7)",
         )
         .bind(&lease_id)
         .bind(&stage_id)
@@ -277,36 +322,16 @@ impl Store {
         .bind(attempt)
         .bind(now)
         .bind(expires_at)
+        .bind(resume_iteration)
         .execute(&mut *tx)
         .await?;
-        let inputs = stage_inputs(&mut tx, &stage_id).await?;
-        // N.B. normally `settle` stored it already when the stage became ready; computing it
-        // here too makes sure every stage a worker runs can serve the cache once it succeeds.
-        let key = cache_key(kind, &teacher, student.as_deref(), &config, &inputs)?;
-        sqlx::query("UPDATE stages SET cache_key = $2 WHERE id = $1")
-            .bind(&stage_id)
-            .bind(&key)
-            .execute(&mut *tx)
-            .await?;
-        let learning: Vec<String> = kind
-            .learners(&teacher, student.as_deref())
-            .into_iter()
-            .map(String::from)
-            .collect();
-        let (resume_iteration, resume) = match resume_set(&mut tx, &stage_id, &learning).await? {
-            Some((iteration, set)) => (Some(iteration), set),
-            None => (None, Vec::new()),
-        };
-        sqlx::query("UPDATE leases SET resumed_from = $2 WHERE id = $1")
-            .bind(&lease_id)
-            .bind(resume_iteration)
-            .execute(&mut *tx)
-            .await?;
-        let discarded = discard_redone(&mut tx, &stage_id, &lease_id, resume_iteration).await?;
-        discard_redone_evaluations(&mut tx, &stage_id, &lease_id, resume_iteration).await?;
-        if discarded > 0 {
-            tracing::info!(stage = %stage_id, discarded, from = ?resume_iteration,
-                           "points of redone work left the stage's series");
+        if earlier_leases {
+            let discarded = discard_redone(&mut tx, &stage_id, &lease_id, resume_iteration).await?;
+            discard_redone_evaluations(&mut tx, &stage_id, &lease_id, resume_iteration).await?;
+            if discarded > 0 {
+                tracing::info!(stage = %stage_id, discarded, from = ?resume_iteration,
+                               "points of redone work left the stage's series");
+            }
         }
         let stage_config: icod_api::stage::StageConfig = serde_json::from_str(&config)
             .map_err(|e| StoreError::Corrupt(format!("stage {stage_id} config: {e}")))?;

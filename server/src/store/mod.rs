@@ -285,8 +285,9 @@ pub struct Store {
     pub ready: Arc<Notify>,
     /// This process's writers' turns (see [`WriteTx`]).
     writers: Arc<tokio::sync::Mutex<()>>,
-    /// Lease polls looking for a ready stage take turns (see [`Store::grant`]).
-    pub(crate) lookers: Arc<tokio::sync::Mutex<()>>,
+    /// Lease polls looking for a ready stage take turns (see [`Store::grant`]); the turn holds
+    /// when the last look that found no stage began.
+    pub(crate) lookers: Arc<tokio::sync::Mutex<Option<std::time::Instant>>>,
 }
 
 impl Store {
@@ -319,7 +320,7 @@ impl Store {
             events: Arc::new(EventBus::default()),
             ready: Arc::new(Notify::new()),
             writers: Arc::new(tokio::sync::Mutex::new(())),
-            lookers: Arc::new(tokio::sync::Mutex::new(())),
+            lookers: Arc::new(tokio::sync::Mutex::new(None)),
         })
     }
 

@@ -279,3 +279,21 @@ async fn an_empty_poll_records_that_the_worker_was_seen() {
     let (_, after) = seen(app.get("/api/v1/workers", ADMIN).await.body);
     assert!(after >= registered + 1000, "{registered} → {after}");
 }
+
+/// A poll may skip its own look for a ready stage when another look that began after it
+/// arrived found none (`Store::grant`); a poll that arrives after that look, as here, must
+/// look again and see what was submitted since. `wait=0`: one look, no periodic second one.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_poll_after_an_empty_look_sees_the_stage_submitted_since() {
+    let app = spawn_app().await;
+    let wt = app.token("worker").await;
+    let (a, b) = (app.register(&wt, "a").await, app.register(&wt, "b").await);
+    assert!(
+        app.lease(&wt, &a, 0).await.is_none(),
+        "nothing is queued yet"
+    );
+    let chain = app.submit(spec("after the look", &["L"])).await;
+    let grant = app.lease(&wt, &b, 0).await.expect("the new stage");
+    assert_eq!(grant["chain_id"], chain["id"]);
+    assert!(app.lease(&wt, &a, 0).await.is_none(), "granted once");
+}
