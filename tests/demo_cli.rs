@@ -195,6 +195,11 @@ fn bench_orchestrator_measures_grants_and_ingestion() {
     let p50 = r["grant_p50_ms"].as_f64().unwrap();
     let p99 = r["grant_p99_ms"].as_f64().unwrap();
     assert!(p50 > 0.0 && p50 <= p99, "{r}");
+    let submit = r["submit_p50_ms"].as_f64().unwrap();
+    assert!(
+        submit > 0.0 && submit <= r["submit_p99_ms"].as_f64().unwrap(),
+        "{r}"
+    );
     assert!(r["ingest_points_per_second"].as_f64().unwrap() > 0.0, "{r}");
 }
 

@@ -7,7 +7,8 @@
 //! Latency: M one-stage chains are submitted one after another, each once the previous one is
 //! done, so exactly one stage is ready at a time and every worker is idle in a long poll. A
 //! stage's latency runs from sending its submit request to a worker holding its grant: an
-//! upper bound on ready → grant, since it includes the submit's own round trip.
+//! upper bound on ready → grant, since it includes the submit's own round trip, which is
+//! reported beside it (send → answer) to tell the two apart.
 //!
 //! Ingestion: N more chains are submitted at once; each worker posts its batches of 500
 //! points concurrently with the others; points/s = all points / (last batch answered − first
@@ -63,6 +64,8 @@ struct Results {
     grant_p50_ms: f64,
     grant_p99_ms: f64,
     grant_max_ms: f64,
+    submit_p50_ms: f64,
+    submit_p99_ms: f64,
     ingest_points: usize,
     ingest_seconds: f64,
     ingest_points_per_second: f64,
@@ -208,6 +211,10 @@ pub fn run(args: OrchestratorArgs) -> anyhow::Result<()> {
         println!("ready → grant p99       {:.2} ms", results.grant_p99_ms);
         println!("ready → grant max       {:.2} ms", results.grant_max_ms);
         println!(
+            "submit round trip       p50 {:.2} ms, p99 {:.2} ms",
+            results.submit_p50_ms, results.submit_p99_ms
+        );
+        println!(
             "metric ingestion        {:.0} points/s ({} points in {:.2} s)",
             results.ingest_points_per_second, results.ingest_points, results.ingest_seconds
         );
@@ -243,9 +250,11 @@ async fn bench(args: &OrchestratorArgs) -> anyhow::Result<Results> {
     tokio::time::sleep(Duration::from_millis(300)).await;
 
     let mut latencies = Vec::with_capacity(args.stages);
+    let mut submits = Vec::with_capacity(args.stages);
     for i in 0..args.stages {
         let sent = Instant::now();
         let chain = admin_client.submit(&spec(i)?).await?;
+        submits.push(sent.elapsed().as_secs_f64() * 1000.0);
         let mut granted = None;
         loop {
             match rx.recv().await.context("the simulated workers stopped")? {
@@ -288,6 +297,7 @@ async fn bench(args: &OrchestratorArgs) -> anyhow::Result<Results> {
     server.stop().await?;
 
     latencies.sort_by(f64::total_cmp);
+    submits.sort_by(f64::total_cmp);
     let seconds = match (first, last) {
         (Some(f), Some(l)) => (l - f).as_secs_f64(),
         _ => 0.0,
@@ -298,6 +308,8 @@ async fn bench(args: &OrchestratorArgs) -> anyhow::Result<Results> {
         grant_p50_ms: percentile(&latencies, 0.5),
         grant_p99_ms: percentile(&latencies, 0.99),
         grant_max_ms: *latencies.last().expect("at least one stage"),
+        submit_p50_ms: percentile(&submits, 0.5),
+        submit_p99_ms: percentile(&submits, 0.99),
         ingest_points: points,
         ingest_seconds: seconds,
         ingest_points_per_second: if seconds > 0.0 {
