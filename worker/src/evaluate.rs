@@ -1,13 +1,15 @@
 //! One leased evaluation on this worker (issue 19): the candidate checkpoint fetched into the
 //! blob cache, scored on its split with the stage's dataset and evaluation settings on a
 //! thread of its own at the lowest CPU priority, the scores (or the failure) reported. A heartbeat holds the evaluation
-//! meanwhile; the opened dataset is kept for the next evaluation of the same spec, which is
-//! the common case (a stage's candidates come one after another).
+//! meanwhile. The opened dataset is the worker's [`DatasetCache`]: the stage it trained last
+//! and the evaluations that follow, usually of that stage's candidates, share one.
 
+use std::path::Path;
 use std::sync::Arc;
 use std::time::{Duration, Instant};
 
 use icod_api::evaluation::{EvaluationGrant, Scores};
+use icod_api::spec::DatasetSpec;
 use icod_api::stage::StageConfig;
 use icod_distill::env::Dataset;
 use icod_distill::train::checkpoint::load_model;
@@ -21,11 +23,49 @@ use crate::retry::retry;
 use crate::transfer::fetch_into_cache;
 use crate::worker::WorkerOptions;
 
-/// The dataset the last evaluation opened, by its spec (as JSON).
+/// The dataset the worker's last stage or evaluation opened, by its spec (as JSON), for the
+/// next of the same spec: a lone worker scores its stage's candidates right after training it,
+/// and the next stage of the chain reads the same dataset. Opening it again cost each stage's
+/// first evaluation 0.2 s on the demo's synthetic houses (issue 19), and costs far more on
+/// R2R's features.
 #[derive(Default)]
 pub(crate) struct DatasetCache {
     spec: String,
     dataset: Option<Arc<Dataset>>,
+}
+
+impl DatasetCache {
+    /// The kept dataset if it is `spec`'s. Another spec's is dropped here, before the caller
+    /// opens its own: two datasets are never held at once.
+    pub(crate) fn get(&mut self, spec: &DatasetSpec) -> Option<Arc<Dataset>> {
+        if self.spec != spec_key(spec) {
+            self.dataset = None;
+        }
+        self.dataset.clone()
+    }
+
+    /// Keeps `dataset`, opened for `spec`, for the next job.
+    pub(crate) fn keep(&mut self, spec: &DatasetSpec, dataset: Arc<Dataset>) {
+        self.spec = spec_key(spec);
+        self.dataset = Some(dataset);
+    }
+}
+
+fn spec_key(spec: &DatasetSpec) -> String {
+    serde_json::to_string(spec).expect("a dataset spec serializes")
+}
+
+/// `cached` if there is one, else the dataset of `spec` opened (blocking).
+pub(crate) fn open_shared(
+    cached: Option<Arc<Dataset>>,
+    spec: &DatasetSpec,
+    cache: &Path,
+    data_root: &Path,
+) -> anyhow::Result<Arc<Dataset>> {
+    match cached {
+        Some(dataset) => Ok(dataset),
+        None => Ok(Arc::new(open_dataset(spec, cache, data_root)?)),
+    }
 }
 
 /// Runs `grant` and reports how it went. Errors are reported to the server, which queues the
@@ -108,20 +148,14 @@ async fn score(
         Instant::now() + period,
     )
     .await?;
-    let spec = serde_json::to_string(&config.dataset)?;
-    let cached = datasets.dataset.clone().filter(|_| datasets.spec == spec);
+    let cached = datasets.get(&config.dataset);
     let (cache, data_root) = (opts.cache.join("data"), opts.data_root.clone());
     let split = grant.split.clone();
     let settings = config.settings.clone();
     let dataset_spec = config.dataset.clone();
     let (scores, dataset) = in_background(move || -> anyhow::Result<_> {
-        let dataset = match cached {
-            Some(d) => d,
-            None => Arc::new(
-                open_dataset(&dataset_spec, &cache, &data_root)
-                    .map_err(|e| anyhow::anyhow!("the stage's dataset: {e:#}"))?,
-            ),
-        };
+        let dataset = open_shared(cached, &dataset_spec, &cache, &data_root)
+            .map_err(|e| anyhow::anyhow!("the stage's dataset: {e:#}"))?;
         let model = load_model(&candidate)?;
         let (summary, _) = evaluate_split(
             &model.agent,
@@ -134,8 +168,7 @@ async fn score(
         Ok((summary.scores(), dataset))
     })
     .await??;
-    datasets.spec = spec;
-    datasets.dataset = Some(dataset);
+    datasets.keep(&config.dataset, dataset);
     Ok(scores)
 }
 
@@ -171,6 +204,44 @@ fn lower_priority() {
             tracing::debug!(error = %std::io::Error::last_os_error(),
                             "could not lower the evaluation's priority");
         }
+    }
+}
+
+#[cfg(test)]
+mod dataset_cache_tests {
+    use std::sync::Arc;
+
+    use icod_api::spec::{DatasetSpec, SyntheticSpec};
+
+    use super::{open_shared, DatasetCache};
+
+    fn synthetic(seed: u64) -> DatasetSpec {
+        DatasetSpec::Synthetic(SyntheticSpec {
+            seed,
+            houses: Some(2),
+            unseen_houses: Some(1),
+            paths_per_house: Some(2),
+            feature_dim: Some(8),
+            noise: None,
+        })
+    }
+
+    #[test]
+    fn a_kept_dataset_serves_its_spec_and_is_dropped_before_another_opens() {
+        let tmp = tempfile::tempdir().unwrap();
+        let (a, b) = (synthetic(1), synthetic(2));
+        let mut cache = DatasetCache::default();
+        assert!(cache.get(&a).is_none(), "nothing kept yet");
+        let opened = open_shared(None, &a, tmp.path(), tmp.path()).unwrap();
+        cache.keep(&a, opened.clone());
+        let again = cache.get(&a).expect("the same spec is served");
+        assert!(Arc::ptr_eq(&again, &opened), "not opened a second time");
+        let served = open_shared(Some(again.clone()), &a, tmp.path(), tmp.path()).unwrap();
+        assert!(Arc::ptr_eq(&served, &opened));
+        let weak = Arc::downgrade(&opened);
+        drop((opened, again, served));
+        assert!(cache.get(&b).is_none(), "another spec is not served");
+        assert!(weak.upgrade().is_none(), "and the kept dataset is gone");
     }
 }
 

@@ -4,12 +4,12 @@
 use std::collections::HashMap;
 use std::path::{Path, PathBuf};
 use std::sync::Arc;
-use std::time::{Duration, Instant};
+use std::time::Instant;
 
 use icod_api::agent::resolve_model_config;
 use icod_api::spec::StageKind;
 use icod_api::stage::StageConfig;
-use icod_distill::train::data::open_dataset;
+use icod_distill::env::Dataset;
 use icod_distill::train::init_weights::WeightsFile;
 use icod_distill::train::memory::reset_peak_rss;
 use icod_distill::train::{run_stage, CheckpointKind, StageInputs};
@@ -17,7 +17,8 @@ use tokio_util::sync::CancellationToken;
 
 use crate::client::{Client, ClientError};
 use crate::costs::{report_model_costs, report_peak_rss};
-use crate::heartbeat::Flags;
+use crate::evaluate::{open_shared, DatasetCache};
+use crate::heartbeat::{periods, Flags};
 use crate::reporter::WorkerReporter;
 use crate::transfer::{fetch_blob, fetch_init, Output};
 use crate::worker::WorkerOptions;
@@ -59,9 +60,10 @@ pub(crate) async fn prepare_and_run(
     grant: &Grant,
     dir: &Path,
     flags: &Arc<Flags>,
-    lease_period: Duration,
+    datasets: &mut DatasetCache,
     shutdown: &CancellationToken,
 ) -> Result<Vec<Output>, StageError> {
+    let (_, lease_period) = periods(grant.heartbeat_ms);
     let (cache, data_root) = (opts.cache.as_path(), opts.data_root.as_path());
     let config: StageConfig = serde_json::from_value(grant.config.clone())
         .map_err(|e| StageError::Config(format!("the stage's config does not parse: {e}")))?;
@@ -103,6 +105,8 @@ pub(crate) async fn prepare_and_run(
         .resume
         .iter()
         .any(|c| c.kind == CheckpointKind::Resume);
+    let dataset_spec = config.dataset.clone();
+    let cached = datasets.get(&dataset_spec);
     let job = Job {
         kind,
         config,
@@ -130,18 +134,30 @@ pub(crate) async fn prepare_and_run(
         lease_period,
     )
     .validating_elsewhere(!opts.once);
-    let (outputs, mut reporter) = tokio::task::spawn_blocking(move || {
+    let (outputs, mut reporter, dataset) = tokio::task::spawn_blocking(move || {
         reset_peak_rss();
-        let r = run_job(&job, &mut reporter);
+        let dataset = open_shared(
+            cached,
+            &job.config.dataset,
+            &job.cache.join("data"),
+            &job.data_root,
+        );
+        let r = match &dataset {
+            Ok(dataset) => run_job(&job, dataset, &mut reporter),
+            Err(e) => Err(StageError::Config(format!("the stage's dataset: {e:#}"))),
+        };
         if let Ok(outputs) = &r {
             report_model_costs(outputs, job.config.settings.iterations, &mut reporter);
             report_peak_rss(job.config.settings.iterations, &mut reporter);
         }
         reporter.flush();
-        (r, reporter)
+        (r, reporter, dataset.ok())
     })
     .await
     .map_err(|e| StageError::Runtime(anyhow::anyhow!("the stage runner panicked: {e}")))?;
+    if let Some(dataset) = dataset {
+        datasets.keep(&dataset_spec, dataset);
+    }
     // N.B. flushed again outside the runner thread in case its last flush failed; and the
     // outputs this lease uploaded already (a best checkpoint, when it improved) are not sent
     // twice.
@@ -157,11 +173,13 @@ pub(crate) async fn prepare_and_run(
     .map_err(|e| StageError::Runtime(anyhow::anyhow!("{e}")))?
 }
 
-/// Runs the stage's runner; blocking.
-fn run_job(job: &Job, reporter: &mut WorkerReporter) -> Result<Vec<Output>, StageError> {
+/// Runs the stage's runner on `dataset`, the stage's; blocking.
+fn run_job(
+    job: &Job,
+    dataset: &Dataset,
+    reporter: &mut WorkerReporter,
+) -> Result<Vec<Output>, StageError> {
     let settings = &job.config.settings;
-    let dataset = open_dataset(&job.config.dataset, &job.cache.join("data"), &job.data_root)
-        .map_err(|e| StageError::Config(format!("the stage's dataset: {e:#}")))?;
     let vocab = Some(dataset.vocab_size());
     let feat_dim = dataset.features().map(|f| f.dim());
     if feat_dim.is_none() {
@@ -210,7 +228,7 @@ fn run_job(job: &Job, reporter: &mut WorkerReporter) -> Result<Vec<Output>, Stag
     )
     .map_err(|e| StageError::Config(format!("{e:#}")))?;
     let resume = job.resumed && inputs.can_resume(&job.dir);
-    let out = run_stage(&inputs, settings, &dataset, &job.dir, resume, reporter)
+    let out = run_stage(&inputs, settings, dataset, &job.dir, resume, reporter)
         .map_err(StageError::Runtime)?;
     let mut outputs = Vec::new();
     for m in out.models {

@@ -102,10 +102,7 @@ pub async fn run_worker(
         match polled {
             Ok(Some(Assignment::Stage(grant))) => {
                 backoff = Duration::from_millis(250);
-                // N.B. a training stage opens its own dataset: the evaluations' one would
-                // only hold memory meanwhile.
-                datasets = DatasetCache::default();
-                run_lease(&client, &opts, grant, &shutdown).await;
+                run_lease(&client, &opts, grant, &mut datasets, &shutdown).await;
                 if opts.once {
                     break;
                 }
@@ -144,6 +141,7 @@ async fn run_lease(
     client: &Client,
     opts: &WorkerOptions,
     grant: Grant,
+    datasets: &mut DatasetCache,
     shutdown: &CancellationToken,
 ) {
     let lease = grant.lease_id.clone();
@@ -160,7 +158,7 @@ async fn run_lease(
         done.clone(),
     ));
     let dir = opts.cache.join("stages").join(&lease);
-    let result = prepare_and_run(client, opts, &grant, &dir, &flags, lease_period, shutdown).await;
+    let result = prepare_and_run(client, opts, &grant, &dir, &flags, datasets, shutdown).await;
     if flags.canceled() || flags.lost() {
         tracing::warn!(stage = %grant.stage, canceled = flags.canceled(), lost = flags.lost(),
                        "stage stopped: the lease has ended");
