@@ -17,7 +17,7 @@ use tokio_util::sync::CancellationToken;
 
 use crate::client::{Client, ClientError};
 use crate::costs::{report_model_costs, report_peak_rss};
-use crate::evaluate::{open_shared, DatasetCache};
+use crate::datasets::{open_shared, DatasetCache};
 use crate::heartbeat::{periods, Flags};
 use crate::reporter::WorkerReporter;
 use crate::transfer::{fetch_blob, fetch_init, Output};

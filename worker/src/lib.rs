@@ -4,6 +4,7 @@
 
 pub mod client;
 mod costs;
+mod datasets;
 mod evaluate;
 mod heartbeat;
 mod job;

@@ -16,8 +16,9 @@
 //!
 //! The parts, each in its module: this poll loop and the lease's end (`worker`), preparing and
 //! running one stage (`job`), the runner's reporter (`reporter`), the heartbeat and the stop
-//! flags (`heartbeat`), checkpoint downloads and uploads (`transfer`), retrying (`retry`), and
-//! the finished models' measured costs (`costs`).
+//! flags (`heartbeat`), checkpoint downloads and uploads (`transfer`), retrying (`retry`), the
+//! finished models' measured costs (`costs`), and the dataset kept open between jobs
+//! (`datasets`).
 
 use std::collections::BTreeMap;
 use std::path::PathBuf;
@@ -27,7 +28,8 @@ use std::time::{Duration, Instant};
 use tokio_util::sync::CancellationToken;
 
 use crate::client::{Client, ClientError};
-use crate::evaluate::{run_evaluation, DatasetCache};
+use crate::datasets::DatasetCache;
+use crate::evaluate::run_evaluation;
 use crate::heartbeat::{heartbeat, periods, Flags};
 use crate::job::{prepare_and_run, StageError};
 use crate::retry::{retry, MAX_BACKOFF};

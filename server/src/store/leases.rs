@@ -222,15 +222,12 @@ impl Store {
         // The looks take turns (FIFO), and the one that finds a stage keeps its turn until its
         // grant is committed: a change wakes every waiter at once, and 50 concurrent looks made
         // the one that would win wait for the other 49 on two cores (issue 19: ready -> grant
-        // p50 4.4 ms, p99 9-10 ms with 50 workers). Now the rest look after the grant, find the
-        // stage gone, one short read each, and keep the winner's cores meanwhile free.
+        // p50 4.4 ms, p99 9-10 ms with 50 workers).
         //
-        // A poll that arrives before a look that found nothing began needs no look of its own:
-        // that look saw every commit before the poll arrived, and the clock as late. A wake-up
-        // woke all 50 at once, and each read the same nothing in turn; those 50 reads a change
-        // (a submit, a grant, a completion: three per stage) took the cores from the next
-        // submit and grant (issue 19). A commit after that look wakes the poll again: it
-        // registers for wake-ups before it calls.
+        // A poll that arrived before a look that found nothing began takes that look's answer:
+        // it saw every commit before the poll arrived, and a later commit wakes the poll again.
+        // Otherwise the 50 woken by each change (a submit, a grant, a completion) read the same
+        // nothing in turn, and took the cores from the next submit and grant.
         let arrived = Instant::now();
         let mut look = self.lookers.lock().await;
         if look.is_some_and(|empty_look| empty_look >= arrived) {
