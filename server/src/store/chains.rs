@@ -21,6 +21,19 @@ pub(crate) const STAGE_COLUMNS: &str = "id, chain_id, name, position, kind, teac
      config, status, attempt, failures, max_attempts, not_before, current_lease, last_error, \
      started_at, finished_at, cache_key, cached_from, COALESCE(requires, '[]') AS requires";
 
+/// Stages (or dependencies) a submission writes per INSERT: far more than any chain has, and
+/// far below either engine's limit on parameters (13 a row).
+const ROWS_PER_STATEMENT: usize = 500;
+
+/// A stage of a submission, as its row is written.
+struct NewStage<'a> {
+    id: String,
+    stage: &'a icod_api::spec::StagePlan,
+    position: i64,
+    config: String,
+    requires: Option<String>,
+}
+
 /// SQL: the chain row's spec carries the tag bound as `$param` (`icod submit --tag`).
 fn carries_tag(engine: Engine, param: u8) -> String {
     engine.json_array_has("spec", "tags", &format!("${param}"))
@@ -43,6 +56,7 @@ impl Store {
         let spec_json = serde_json::to_string(spec)
             .map_err(|e| StoreError::Corrupt(format!("spec does not serialize: {e}")))?;
         let mut tx = self.write().await?;
+        let engine = Engine::of(&tx);
         sqlx::query(
             "INSERT INTO chains (id, name, spec, status, created_at, updated_at, cache)
              VALUES ($1, $2, $3, 'queued', $4, $4, $5)",
@@ -54,8 +68,13 @@ impl Store {
         .bind(i64::from(spec.cache))
         .execute(&mut *tx)
         .await?;
+        // N.B. all stages in one INSERT and all their dependencies in another: a statement a
+        // row made a submit of the demo's seven stages 15 round trips on PostgreSQL, and each
+        // dependency row there also pays two foreign-key checks (issue 19: submit latency).
         let plan = spec.stages();
         let mut ids = std::collections::HashMap::new();
+        let mut rows = Vec::with_capacity(plan.len());
+        let mut deps: Vec<(String, String)> = Vec::new();
         for (position, stage) in plan.iter().enumerate() {
             let id = new_id();
             // What a worker needs to run the stage, stored with it so that nothing edited
@@ -74,38 +93,58 @@ impl Store {
                 .map_err(|e| StoreError::Corrupt(format!("placement of {}: {e}", stage.id)))?;
             let requires = (!needs.is_empty())
                 .then(|| serde_json::to_string(&needs).expect("requirements serialize"));
-            let (position, kind) = (position as i64, stage.kind.as_str());
-            let max_attempts = i64::from(max_attempts);
-            sqlx::query(
-                "INSERT INTO stages (id, chain_id, name, position, kind, teacher, student, config,
-                                     status, max_attempts, created_at, backoff_ms, requires)
-                 VALUES ($1, $2, $3, $4, $5, $6, $7, $8, 'queued', $9, $10, $11, $12)",
-            )
-            .bind(&id)
-            .bind(&chain_id)
-            .bind(&stage.id)
-            .bind(position)
-            .bind(kind)
-            .bind(&stage.teacher)
-            .bind(&stage.student)
-            .bind(&config)
-            .bind(max_attempts)
-            .bind(now)
-            .bind(backoff_ms)
-            .bind(&requires)
-            .execute(&mut *tx)
-            .await?;
             for dep in &stage.depends_on {
                 let dep_id: &String = ids.get(dep).ok_or_else(|| {
                     StoreError::Corrupt(format!("plan: {} depends on unknown {dep}", stage.id))
                 })?;
-                sqlx::query("INSERT INTO stage_deps (stage_id, depends_on) VALUES ($1, $2)")
-                    .bind(&id)
-                    .bind(dep_id)
-                    .execute(&mut *tx)
-                    .await?;
+                deps.push((id.clone(), dep_id.clone()));
             }
-            ids.insert(stage.id.clone(), id);
+            ids.insert(stage.id.clone(), id.clone());
+            rows.push(NewStage {
+                id,
+                stage,
+                position: position as i64,
+                config,
+                requires,
+            });
+        }
+        let max_attempts = i64::from(max_attempts);
+        for chunk in rows.chunks(ROWS_PER_STATEMENT) {
+            let sql = format!(
+                "INSERT INTO stages (id, chain_id, name, position, kind, teacher, student, config,
+                                     status, max_attempts, created_at, backoff_ms, requires)
+                 VALUES {}",
+                engine.value_rows(1, chunk.len(), 13)
+            );
+            let mut q = sqlx::query(&sql);
+            for row in chunk {
+                q = q
+                    .bind(&row.id)
+                    .bind(&chain_id)
+                    .bind(&row.stage.id)
+                    .bind(row.position)
+                    .bind(row.stage.kind.as_str())
+                    .bind(&row.stage.teacher)
+                    .bind(&row.stage.student)
+                    .bind(&row.config)
+                    .bind(StageStatus::Queued.as_str())
+                    .bind(max_attempts)
+                    .bind(now)
+                    .bind(backoff_ms)
+                    .bind(&row.requires);
+            }
+            q.execute(&mut *tx).await?;
+        }
+        for chunk in deps.chunks(ROWS_PER_STATEMENT) {
+            let sql = format!(
+                "INSERT INTO stage_deps (stage_id, depends_on) VALUES {}",
+                engine.value_rows(1, chunk.len(), 2)
+            );
+            let mut q = sqlx::query(&sql);
+            for (stage, dep) in chunk {
+                q = q.bind(stage).bind(dep);
+            }
+            q.execute(&mut *tx).await?;
         }
         let mut events = vec![chain_event(&chain_id, ChainStatus::Queued)];
         settle(&mut tx, &mut events, Scope::chain(&chain_id)).await?;

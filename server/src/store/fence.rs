@@ -304,22 +304,14 @@ pub(crate) async fn insert_points(
     // statement overhead. Three parameters a row keep a chunk far below either engine's limit
     // (SQLite 32766, PostgreSQL 65535); the lease is bound once, first.
     for chunk in points.chunks(POINTS_PER_STATEMENT) {
-        let mut next = 0;
-        let mut mark = || {
-            next += 1;
-            engine.positional(next)
-        };
-        let lease = mark();
-        let rows: Vec<String> = (0..chunk.len())
-            .map(|_| format!("({}, {}, {})", mark(), mark(), mark()))
-            .collect();
+        let lease = engine.positional(1);
+        let rows = engine.value_rows(2, chunk.len(), 3);
         // `WHERE true` tells SQLite's parser the ON CONFLICT is the upsert's, not a join's.
         let sql = format!(
             "INSERT INTO metrics (lease_id, iteration, key, value)
              SELECT {lease}, v.column1, v.column2, v.column3
-             FROM (VALUES {}) AS v WHERE true
-             ON CONFLICT (lease_id, key, iteration) DO NOTHING",
-            rows.join(", ")
+             FROM (VALUES {rows}) AS v WHERE true
+             ON CONFLICT (lease_id, key, iteration) DO NOTHING"
         );
         let mut q = sqlx::query(&sql).bind(lease_id);
         for p in chunk {
