@@ -170,6 +170,10 @@ pub struct StageEvaluation {
     pub sr: Option<f64>,
     pub spl: Option<f64>,
     pub last_error: Option<String>,
+    /// The evaluation whose scores it took, when its candidate's blob had already been scored
+    /// on this split with the same data and settings (no worker ran it).
+    #[serde(default)]
+    pub reused_from: Option<String>,
 }
 
 impl ChainDetail {
@@ -333,6 +337,7 @@ mod tests {
                 sr: Some(0.5),
                 spl: Some(0.25),
                 last_error: None,
+                reused_from: None,
             }],
         };
         let detail = ChainDetail {

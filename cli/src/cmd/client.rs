@@ -301,7 +301,11 @@ fn print_chain(c: &ChainDetail) {
                     e.iteration,
                     e.split,
                     e.status.as_str(),
-                    e.worker.as_deref().unwrap_or("-"),
+                    // N.B. a reused evaluation ran nowhere: its scores are an earlier one's.
+                    match (&e.reused_from, &e.worker) {
+                        (Some(_), _) => "(reused)",
+                        (None, worker) => worker.as_deref().unwrap_or("-"),
+                    },
                     score(e.sr),
                     score(e.spl)
                 );

@@ -311,6 +311,13 @@ fn evaluations_line(evaluations: &[StageEvaluation]) -> Option<String> {
     if !running.is_empty() {
         line.push_str(&format!(", running on {}", running.join(", ")));
     }
+    let reused = evaluations
+        .iter()
+        .filter(|e| e.reused_from.is_some())
+        .count();
+    if reused > 0 {
+        line.push_str(&format!(", {reused} reused from earlier scores"));
+    }
     for (status, word) in [
         (EvaluationStatus::Failed, "given up"),
         (EvaluationStatus::Discarded, "discarded (redone)"),

@@ -34,7 +34,7 @@ pub const CODE_VERSION: &str = env!("CARGO_PKG_VERSION");
 /// What identifies the data a stage trains on, or `None` when nothing does: an R2R directory
 /// without a declared `fingerprint` may change on disk under the same path, so its stages are
 /// never cached. A synthetic dataset is fully described by its spec (its canonical JSON).
-fn dataset_fingerprint(config: &str) -> StoreResult<Option<String>> {
+pub(crate) fn dataset_fingerprint(config: &str) -> StoreResult<Option<String>> {
     let parsed: StageConfig = serde_json::from_str(config)
         .map_err(|e| StoreError::Corrupt(format!("stage config does not read: {e}")))?;
     Ok(match parsed.dataset {

@@ -20,9 +20,10 @@ use icod_api::spec::{SelectionMetric, StageKind};
 use icod_api::stage::StageConfig;
 use icod_api::status::{EvaluationStatus, StageStatus};
 use icod_api::views::StageEvaluation;
+use sha2::{Digest, Sha256};
 use sqlx::AnyConnection;
 
-use super::cache::{settle, Scope};
+use super::cache::{dataset_fingerprint, settle, Scope, CODE_VERSION};
 use super::chain_state::{refresh_chain, Changed, CHANGED};
 use super::fence::{fence, insert_points};
 use super::leases::fits;
@@ -66,6 +67,66 @@ pub(crate) async fn discard_redone_evaluations(
     .execute(&mut *conn)
     .await?
     .rows_affected())
+}
+
+/// What an evaluation's scores are a function of, or `None` when they are never reused (data
+/// without a fingerprint, as for the stage cache): the candidate's bytes (its sha256; the
+/// model's architecture is in them), the split, the stage's data and the evaluation settings
+/// (`eval_episodes`, `eval_batch_size`), and the code version. A candidate with the key of a
+/// done evaluation takes its scores instead of being scored again.
+pub(crate) fn score_key(config: &str, sha256: &str, split: &str) -> StoreResult<Option<String>> {
+    let Some(dataset) = dataset_fingerprint(config)? else {
+        return Ok(None);
+    };
+    let settings = serde_json::from_str::<StageConfig>(config)
+        .map_err(|e| StoreError::Corrupt(format!("stage config does not read: {e}")))?
+        .settings;
+    // A JSON array is an unambiguous encoding of the parts, as for the stage cache's key.
+    let canonical = serde_json::json!([
+        "icod-scores/1",
+        CODE_VERSION,
+        sha256,
+        split,
+        dataset,
+        settings.eval_episodes,
+        settings.eval_batch_size,
+    ]);
+    Ok(Some(hex::encode(Sha256::digest(canonical.to_string()))))
+}
+
+/// Where an evaluation's scores go: the stage's validation points at the candidate's
+/// iteration, under the training lease that wrote the candidate.
+struct CandidatePoints<'a> {
+    kind: StageKind,
+    model: &'a str,
+    split: &'a str,
+    iteration: i64,
+    lease_id: &'a str,
+}
+
+impl CandidatePoints<'_> {
+    /// Stores `scores` as the validation points; a split that is not a validation split is
+    /// refused, naming the field.
+    async fn store(&self, conn: &mut AnyConnection, scores: &Scores) -> StoreResult<()> {
+        // S1 names its one model's points without the model (`MetricKey`).
+        let named = (self.kind != StageKind::S1).then_some(self.model);
+        let pairs = scores
+            .points(named, self.split)
+            .ok_or_else(|| StoreError::Invalid {
+                field: "split".into(),
+                message: format!("{:?} is not a validation split", self.split),
+            })?;
+        let points: Vec<Point> = pairs
+            .into_iter()
+            .map(|(key, value)| Point {
+                iteration: self.iteration,
+                key,
+                value,
+            })
+            .collect();
+        insert_points(conn, self.lease_id, &points).await?;
+        Ok(())
+    }
 }
 
 #[derive(sqlx::FromRow)]
@@ -315,14 +376,40 @@ impl Store {
         let mut tx = self.write().await?;
         let lease = fence(&mut tx, new.lease_id, new.worker_id, now).await?;
         lease.check_model(new.model)?;
+        let (kind, config): (StageKind, String) =
+            sqlx::query_as("SELECT kind, config FROM stages WHERE id = $1")
+                .bind(lease.stage_id())
+                .fetch_one(&mut *tx)
+                .await
+                .map_err(StoreError::from)?;
         let mut ids = Vec::with_capacity(new.splits.len());
         let mut events = Vec::new();
         for split in new.splits {
             let id = new_id();
+            // N.B. a blob already scored on this split with the same data and settings takes
+            // those scores: S2 and S4 score their frozen teacher at iteration 0, an earlier
+            // stage's best, and scoring a large model on R2R's val_unseen takes minutes.
+            let key = score_key(&config, new.sha256, split)?;
+            let earlier: Option<(String, String)> = match &key {
+                Some(key) => sqlx::query_as(
+                    "SELECT id, scores FROM evaluations WHERE score_key = $1 AND status = 'done'
+                     ORDER BY finished_at, id LIMIT 1",
+                )
+                .bind(key)
+                .fetch_optional(&mut *tx)
+                .await
+                .map_err(StoreError::from)?,
+                None => None,
+            };
+            let (status, done_at) = match earlier {
+                Some(_) => (EvaluationStatus::Done, Some(now)),
+                None => (EvaluationStatus::Queued, None),
+            };
             let inserted = sqlx::query(
                 "INSERT INTO evaluations (id, stage_id, lease_id, attempt, model, iteration, split,
-                                          sha256, size, status, created_at)
-                 VALUES ($1, $2, $3, $4, $5, $6, $7, $8, $9, 'queued', $10)
+                                          sha256, size, status, created_at, started_at,
+                                          finished_at, scores, score_key, reused_from)
+                 VALUES ($1, $2, $3, $4, $5, $6, $7, $8, $9, $10, $11, $12, $12, $13, $14, $15)
                  ON CONFLICT (lease_id, model, iteration, split) DO NOTHING",
             )
             .bind(&id)
@@ -334,20 +421,42 @@ impl Store {
             .bind(split)
             .bind(new.sha256)
             .bind(new.size as i64)
+            .bind(status)
             .bind(now)
+            .bind(done_at)
+            .bind(earlier.as_ref().map(|(_, scores)| scores))
+            .bind(&key)
+            .bind(earlier.as_ref().map(|(from, _)| from))
             .execute(&mut *tx)
             .await
             .map_err(StoreError::from)?
             .rows_affected();
-            if inserted > 0 {
-                events.push(evaluation_event(
-                    lease.chain_id(),
-                    lease.stage_id(),
-                    &id,
-                    EvaluationStatus::Queued,
-                ));
-                ids.push(id);
+            if inserted == 0 {
+                continue;
             }
+            if let Some((from, scores)) = &earlier {
+                let scores: Scores = serde_json::from_str(scores)
+                    .map_err(|e| StoreError::Corrupt(format!("evaluation {from}'s scores: {e}")))?;
+                CandidatePoints {
+                    kind,
+                    model: new.model,
+                    split,
+                    iteration: new.iteration,
+                    lease_id: lease.lease_id(),
+                }
+                .store(&mut tx, &scores)
+                .await?;
+                tracing::info!(stage = %lease.stage_id(), model = new.model,
+                               iteration = new.iteration, split = %split, from = %from,
+                               "candidate already scored: its scores are reused");
+            }
+            events.push(evaluation_event(
+                lease.chain_id(),
+                lease.stage_id(),
+                &id,
+                status,
+            ));
+            ids.push(id);
         }
         self.commit(tx, events).await?;
         Ok(ids)
@@ -503,23 +612,15 @@ impl Store {
             return self.evaluation(id).await;
         }
         let e = held(&mut tx, id, worker_id, now).await?;
-        // S1 names its one model's points without the model (`MetricKey`).
-        let named = (e.kind != StageKind::S1).then_some(e.model.as_str());
-        let pairs = scores
-            .points(named, &e.split)
-            .ok_or_else(|| StoreError::Invalid {
-                field: "split".into(),
-                message: format!("{:?} is not a validation split", e.split),
-            })?;
-        let points: Vec<Point> = pairs
-            .into_iter()
-            .map(|(key, value)| Point {
-                iteration: e.iteration,
-                key,
-                value,
-            })
-            .collect();
-        insert_points(&mut tx, &e.lease_id, &points).await?;
+        CandidatePoints {
+            kind: e.kind,
+            model: &e.model,
+            split: &e.split,
+            iteration: e.iteration,
+            lease_id: &e.lease_id,
+        }
+        .store(&mut tx, scores)
+        .await?;
         let scores_json = serde_json::to_string(scores).expect("scores serialize");
         sqlx::query(
             "UPDATE evaluations SET status = 'done', finished_at = $2, scores = $3,
@@ -675,11 +776,12 @@ impl Store {
             attempt: i64,
             last_error: Option<String>,
             scores: Option<String>,
+            reused_from: Option<String>,
         }
         let rows = sqlx::query_as::<_, Row>(&format!(
             "SELECT e.id, e.stage_id, e.model, e.iteration, e.split, e.sha256, e.status, e.worker_id,
                     w.name AS worker,
-                    e.attempt, e.last_error, e.scores
+                    e.attempt, e.last_error, e.scores, e.reused_from
              FROM evaluations e LEFT JOIN workers w ON w.id = e.worker_id
              WHERE {filter} ORDER BY e.created_at, e.id"
         ))
@@ -706,6 +808,7 @@ impl Store {
                     sr: scores.map(|s| s.sr),
                     spl: scores.map(|s| s.spl),
                     last_error: r.last_error,
+                    reused_from: r.reused_from,
                 };
                 (r.stage_id, evaluation)
             })

@@ -428,3 +428,116 @@ async fn an_evaluation_goes_only_where_its_stage_could_run_and_waits_for_nobody_
     assert_eq!(e["chain_id"], placed["id"]);
     assert_eq!(e["stage"], "s1:L");
 }
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_blob_already_scored_on_a_split_takes_those_scores_instead_of_a_worker() {
+    let app = spawn_app().await;
+    let wt = app.token("worker").await;
+    let reader = app.token("reader").await;
+    let trainer = app.register(&wt, "trainer").await;
+    let scorer = app.register(&wt, "scorer").await;
+    let chain = app.submit(spec("reuse", &["L"])).await;
+    let chain_id = chain["id"].as_str().unwrap().to_string();
+    let g = app.lease(&wt, &trainer, 1).await.unwrap();
+    let lease = g["lease_id"].as_str().unwrap().to_string();
+    let stage_id = g["stage_id"].as_str().unwrap().to_string();
+    let key = app.worker_key(&trainer);
+    let bytes: Vec<u8> = (0..5000u32).map(|i| (i % 239) as u8).collect();
+
+    // Scored once, on val_seen.
+    let r = put_candidate(&app, &wt, &key, &lease, 5, "val_seen", bytes.clone()).await;
+    assert_eq!(r.status, StatusCode::CREATED, "{:?}", r.body);
+    let e = poll_evaluation(&app, &wt, &scorer)
+        .await
+        .expect("an evaluation");
+    let first = e["id"].as_str().unwrap().to_string();
+    let r = report(&app, &wt, &scorer, &first, scores(0.75, 0.5)).await;
+    assert_eq!(r.status, StatusCode::OK, "{:?}", r.body);
+
+    // The same bytes again at iteration 10, on both splits: val_seen takes the scores at
+    // once, val_unseen (never scored) is queued for a worker.
+    let r = put_candidate(
+        &app,
+        &wt,
+        &key,
+        &lease,
+        10,
+        "val_seen,val_unseen",
+        bytes.clone(),
+    )
+    .await;
+    assert_eq!(r.status, StatusCode::CREATED, "{:?}", r.body);
+    assert_eq!(r.body["evaluations"].as_array().unwrap().len(), 2);
+    let detail = app
+        .get(&format!("/api/v1/chains/{chain_id}"), &reader)
+        .await
+        .body;
+    let evaluations = stage_named(&detail, "s1:L")["evaluations"].clone();
+    let at = |split: &str| -> Value {
+        evaluations
+            .as_array()
+            .unwrap()
+            .iter()
+            .find(|e| e["iteration"] == 10 && e["split"] == split)
+            .cloned()
+            .unwrap_or_else(|| panic!("no evaluation on {split}: {evaluations:?}"))
+    };
+    let seen = at("val_seen");
+    assert_eq!(seen["status"], "done", "{seen:?}");
+    assert_eq!(seen["reused_from"], first.as_str());
+    assert_eq!(
+        (seen["sr"].as_f64(), seen["spl"].as_f64()),
+        (Some(0.75), Some(0.5))
+    );
+    assert!(seen["worker_id"].is_null(), "no worker ran it: {seen:?}");
+    let unseen = at("val_unseen");
+    assert_eq!(unseen["status"], "queued", "{unseen:?}");
+    assert!(unseen["reused_from"].is_null());
+    // The reused scores are the stage's validation point at iteration 10, as if scored there.
+    let m = app
+        .get(
+            &format!("/api/v1/stages/{stage_id}/metrics?keys=val_seen/sr"),
+            &reader,
+        )
+        .await;
+    assert_eq!(m.status, StatusCode::OK, "{:?}", m.body);
+    assert_eq!(
+        m.body["series"]["val_seen/sr"]["iterations"],
+        json!([5, 10])
+    );
+    assert_eq!(
+        m.body["series"]["val_seen/sr"]["values"],
+        json!([0.75, 0.75])
+    );
+    // A worker is given only what was not scored before.
+    let e = poll_evaluation(&app, &wt, &scorer)
+        .await
+        .expect("val_unseen's evaluation");
+    assert_eq!(
+        (e["iteration"].as_i64(), e["split"].as_str()),
+        (Some(10), Some("val_unseen"))
+    );
+    assert!(poll_evaluation(&app, &wt, &scorer).await.is_none());
+
+    // Other evaluation settings make other scores: the same bytes are scored again.
+    let mut other = spec("reuse-other-settings", &["L"]);
+    other["s1"]["eval_episodes"] = json!(3);
+    let other_chain = app.submit(other).await;
+    let trainer2 = app.register(&wt, "trainer-2").await;
+    let g2 = app.lease(&wt, &trainer2, 1).await.unwrap();
+    assert_eq!(g2["chain_id"], other_chain["id"]);
+    let lease2 = g2["lease_id"].as_str().unwrap().to_string();
+    let key2 = app.worker_key(&trainer2);
+    let r = put_candidate(&app, &wt, &key2, &lease2, 5, "val_seen", bytes).await;
+    assert_eq!(r.status, StatusCode::CREATED, "{:?}", r.body);
+    let detail = app
+        .get(
+            &format!("/api/v1/chains/{}", other_chain["id"].as_str().unwrap()),
+            &reader,
+        )
+        .await
+        .body;
+    let e = &stage_named(&detail, "s1:L")["evaluations"][0];
+    assert_eq!(e["status"], "queued", "{e:?}");
+    assert!(e["reused_from"].is_null());
+}
