@@ -117,7 +117,43 @@ pub fn write_tensors(
     let tmp = path.with_extension("safetensors.partial");
     safetensors::serialize_to_file(views, Some(metadata), &tmp)
         .map_err(|e| invalid(path, e.to_string()))?;
+    sort_header(&tmp).map_err(|e| invalid(path, format!("sorting the header: {e}")))?;
     std::fs::rename(&tmp, path).map_err(|e| invalid(path, e.to_string()))
+}
+
+/// Rewrites a safetensors file's JSON header in place with its keys in sorted order, so the
+/// same tensors and metadata always make the same bytes. N.B. the crate writes `__metadata__`
+/// in `HashMap` order, which is random per process: one model's weights saved by two
+/// processes had two sha256, so the server scored them twice and the stage cache saw two
+/// checkpoints. The same entries make a header of the same length in any order.
+fn sort_header(path: &Path) -> std::io::Result<()> {
+    use std::io::{Read, Seek, SeekFrom, Write};
+    let bad = |e: String| std::io::Error::new(std::io::ErrorKind::InvalidData, e);
+    let mut file = std::fs::OpenOptions::new()
+        .read(true)
+        .write(true)
+        .open(path)?;
+    let mut len = [0u8; 8];
+    file.read_exact(&mut len)?;
+    let len = usize::try_from(u64::from_le_bytes(len)).map_err(|e| bad(e.to_string()))?;
+    let mut header = vec![0u8; len];
+    file.read_exact(&mut header)?;
+    // BTreeMaps, not `serde_json::Value`, whose maps keep insertion order when some
+    // dependency enables serde_json's `preserve_order`.
+    let entries: BTreeMap<String, BTreeMap<String, serde_json::Value>> =
+        serde_json::from_slice(&header).map_err(|e| bad(e.to_string()))?;
+    let sorted = serde_json::to_vec(&entries).map_err(|e| bad(e.to_string()))?;
+    if sorted.len() > len {
+        return Err(bad(format!(
+            "the sorted header is {} bytes, the written one {len}",
+            sorted.len()
+        )));
+    }
+    // The crate pads its header with spaces to 8 bytes; so does this.
+    header[..sorted.len()].copy_from_slice(&sorted);
+    header[sorted.len()..].fill(b' ');
+    file.seek(SeekFrom::Start(8))?;
+    file.write_all(&header)
 }
 
 /// Tensors by name and the string metadata of a safetensors file.
@@ -425,6 +461,48 @@ mod tests {
         assert!(e.contains(META_CONFIG), "{e}");
         std::fs::write(&bare, b"nope").unwrap();
         assert!(read_config(&bare).is_err());
+    }
+
+    /// The same tensors and metadata make the same bytes, whatever order the metadata's
+    /// `HashMap` iterates in: its keys (and the tensors') are written sorted.
+    #[test]
+    fn the_same_tensors_and_metadata_make_the_same_bytes() {
+        let dir = tempfile::tempdir().unwrap();
+        let tensors = vec![
+            (
+                "b".to_string(),
+                Tensor::new(&[1f32, 2.0], &Device::Cpu).unwrap(),
+            ),
+            ("a".to_string(), Tensor::new(&[3f32], &Device::Cpu).unwrap()),
+        ];
+        let keys: Vec<String> = (0..12).map(|i| format!("key-{i:02}")).collect();
+        let mut written = Vec::new();
+        for (n, order) in [keys.clone(), keys.iter().rev().cloned().collect()]
+            .into_iter()
+            .enumerate()
+        {
+            // A new map each time: its own random iteration order.
+            let metadata: HashMap<String, String> = order
+                .iter()
+                .map(|k| (k.clone(), format!("value of {k}")))
+                .collect();
+            let path = dir.path().join(format!("{n}.safetensors"));
+            write_tensors(&path, &tensors, metadata.clone()).unwrap();
+            let (read, meta) = read_tensors(&path).unwrap();
+            assert_eq!(meta, metadata, "the metadata reads back");
+            assert_eq!(read["b"].to_vec1::<f32>().unwrap(), vec![1.0, 2.0]);
+            written.push(std::fs::read(&path).unwrap());
+        }
+        assert_eq!(written[0], written[1]);
+        let header = String::from_utf8_lossy(&written[0][8..]).to_string();
+        let at: Vec<usize> = keys
+            .iter()
+            .map(|k| header.find(&format!("\"{k}\"")).expect("key in the header"))
+            .collect();
+        assert!(
+            at.windows(2).all(|w| w[0] < w[1]),
+            "metadata keys sorted: {at:?}"
+        );
     }
 
     /// A student's KD projections ride along in its model checkpoint and are adopted into a
