@@ -34,16 +34,17 @@ pub const CODE_VERSION: &str = env!("CARGO_PKG_VERSION");
 /// What identifies the data a stage trains on, or `None` when nothing does: an R2R directory
 /// without a declared `fingerprint` may change on disk under the same path, so its stages are
 /// never cached. A synthetic dataset is fully described by its spec (its canonical JSON).
-pub(crate) fn dataset_fingerprint(config: &str) -> StoreResult<Option<String>> {
-    let parsed: StageConfig = serde_json::from_str(config)
-        .map_err(|e| StoreError::Corrupt(format!("stage config does not read: {e}")))?;
-    Ok(match parsed.dataset {
+pub(crate) fn dataset_fingerprint(dataset: &DatasetSpec) -> StoreResult<Option<String>> {
+    Ok(match dataset {
         DatasetSpec::Synthetic(s) => Some(format!(
             "synthetic:{}",
-            serde_json::to_string(&s)
+            serde_json::to_string(s)
                 .map_err(|e| StoreError::Corrupt(format!("dataset spec: {e}")))?
         )),
-        DatasetSpec::R2r(r) => r.fingerprint.map(|f| format!("r2r:{}", f.to_lowercase())),
+        DatasetSpec::R2r(r) => r
+            .fingerprint
+            .as_ref()
+            .map(|f| format!("r2r:{}", f.to_lowercase())),
     })
 }
 
@@ -55,7 +56,9 @@ pub(crate) fn cache_key(
     config: &str,
     inputs: &[Checkpoint],
 ) -> StoreResult<Option<String>> {
-    let Some(dataset) = dataset_fingerprint(config)? else {
+    let parsed: StageConfig = serde_json::from_str(config)
+        .map_err(|e| StoreError::Corrupt(format!("stage config does not read: {e}")))?;
+    let Some(dataset) = dataset_fingerprint(&parsed.dataset)? else {
         return Ok(None);
     };
     // N.B. the model names are part of the key: checkpoints carry them, and a dependent stage

@@ -74,13 +74,15 @@ pub(crate) async fn discard_redone_evaluations(
 /// model's architecture is in them), the split, the stage's data and the evaluation settings
 /// (`eval_episodes`, `eval_batch_size`), and the code version. A candidate with the key of a
 /// done evaluation takes its scores instead of being scored again.
-pub(crate) fn score_key(config: &str, sha256: &str, split: &str) -> StoreResult<Option<String>> {
-    let Some(dataset) = dataset_fingerprint(config)? else {
+pub(crate) fn score_key(
+    config: &StageConfig,
+    sha256: &str,
+    split: &str,
+) -> StoreResult<Option<String>> {
+    let Some(dataset) = dataset_fingerprint(&config.dataset)? else {
         return Ok(None);
     };
-    let settings = serde_json::from_str::<StageConfig>(config)
-        .map_err(|e| StoreError::Corrupt(format!("stage config does not read: {e}")))?
-        .settings;
+    let settings = &config.settings;
     // A JSON array is an unambiguous encoding of the parts, as for the stage cache's key.
     let canonical = serde_json::json!([
         "icod-scores/1",
@@ -382,6 +384,8 @@ impl Store {
                 .fetch_one(&mut *tx)
                 .await
                 .map_err(StoreError::from)?;
+        let config: StageConfig = serde_json::from_str(&config)
+            .map_err(|e| StoreError::Corrupt(format!("stage {} config: {e}", lease.stage_id())))?;
         let mut ids = Vec::with_capacity(new.splits.len());
         let mut events = Vec::new();
         for split in new.splits {

@@ -169,18 +169,15 @@ impl Engine {
     /// SQL: the rows of a multi-row `VALUES`, `rows` of `columns` parameters each, numbered
     /// from `first` in the order they are bound.
     pub(crate) fn value_rows(self, first: usize, rows: usize, columns: usize) -> String {
-        let mut next = first;
-        let mut rows_sql = Vec::with_capacity(rows);
-        for _ in 0..rows {
-            let row: Vec<String> = (0..columns)
-                .map(|_| {
-                    next += 1;
-                    self.positional(next - 1)
-                })
-                .collect();
-            rows_sql.push(format!("({})", row.join(", ")));
-        }
-        rows_sql.join(", ")
+        (0..rows)
+            .map(|r| {
+                let row: Vec<String> = (0..columns)
+                    .map(|c| self.positional(first + r * columns + c))
+                    .collect();
+                format!("({})", row.join(", "))
+            })
+            .collect::<Vec<_>>()
+            .join(", ")
     }
 
     /// SQL: whether the JSON array at `field` of the JSON text `column` holds the string bound
