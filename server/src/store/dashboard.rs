@@ -15,6 +15,7 @@ use icod_api::status::StageStatus;
 use serde::Serialize;
 
 use super::chains::{ChainDetail, Stage};
+use super::packs::unpack;
 use super::{now_ms, Store, StoreError, StoreResult};
 
 /// How far back the iteration rate looks.
@@ -146,27 +147,27 @@ impl Store {
         let sr = MetricKey::validation(None, "val_unseen", "sr")
             .expect("R2R's split and metric")
             .to_string();
-        let scores: Vec<(String, String, String, Option<f64>)> = sqlx::query_as(&format!(
-            "SELECT s.chain_id, s.teacher, m.key, MAX(m.value) FROM stages s
+        let packs: Vec<(String, String, String, String)> = sqlx::query_as(&format!(
+            "SELECT s.chain_id, s.teacher, p.key, p.points FROM stages s
              JOIN leases l ON l.stage_id = COALESCE(s.cached_from, s.id)
-             JOIN metrics m ON m.lease_id = l.id
-                 AND m.key IN ($2, s.teacher || '/' || $2, s.student || '/' || $2)
-             WHERE s.chain_id IN ({page_ids})
-             GROUP BY s.id, s.chain_id, s.teacher, m.key"
+             JOIN metric_packs p ON p.lease_id = l.id
+                 AND p.key IN ($2, s.teacher || '/' || $2, s.student || '/' || $2)
+             WHERE s.chain_id IN ({page_ids})"
         ))
         .bind(&ids)
         .bind(&sr)
         .fetch_all(&self.pool)
         .await?;
         let mut best: HashMap<(&str, String), f64> = HashMap::new();
-        for (chain, teacher, key, value) in &scores {
+        for (chain, teacher, key, text) in &packs {
             let model = match key.parse::<MetricKey>() {
                 Ok(MetricKey { model: Some(m), .. }) => m,
                 _ => teacher.clone(),
             };
-            if let Some(v) = value {
-                let e = best.entry((chain.as_str(), model)).or_insert(*v);
-                *e = e.max(*v);
+            let pack_best = unpack(text)?.into_iter().map(|(_, v)| v).reduce(f64::max);
+            if let Some(v) = pack_best {
+                let e = best.entry((chain.as_str(), model)).or_insert(v);
+                *e = e.max(v);
             }
         }
         let rows = chains

@@ -25,8 +25,9 @@ use sqlx::AnyConnection;
 
 use super::cache::{dataset_fingerprint, settle, Scope, CODE_VERSION};
 use super::chain_state::{refresh_chain, Changed, CHANGED};
-use super::fence::{fence, insert_points};
+use super::fence::fence;
 use super::leases::fits;
+use super::packs::insert_points;
 use super::workers::worker_facts;
 use super::{ms, new_id, now_ms, Store, StoreError, StoreResult};
 use crate::events::EventBody;

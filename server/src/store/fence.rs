@@ -3,18 +3,17 @@
 //!
 //! [`standing`] and [`fence`] are the only constructors of [`CurrentLease`], and its methods are
 //! the only statements that record on, extend, complete or fail a lease: a verb cannot write for
-//! a lease it has not fenced inside the same transaction. A leaf of the store (it builds on
-//! nothing else of the store): the lease verbs, checkpoints, metrics and evaluations build on it.
+//! a lease it has not fenced inside the same transaction. It builds on nothing else of the store
+//! but [`super::packs`], how points are stored: the lease verbs, checkpoints, metrics and
+//! evaluations build on it.
 
 use icod_api::checkpoint::CheckpointKind;
 use icod_api::lease::{Checkpoint, Point};
 use icod_api::status::{ChainStatus, LeaseStatus, StageStatus};
 use sqlx::AnyConnection;
 
+use super::packs::insert_points;
 use super::{new_id, Engine, StoreError, StoreResult};
-
-/// Metric points written by one INSERT (3 bound parameters each).
-const POINTS_PER_STATEMENT: usize = 1000;
 
 /// A lease found current under the write lock: the stage it runs, which attempt, and the verbs
 /// that may write for it.
@@ -287,48 +286,6 @@ impl CanceledLease {
         .await?;
         Ok(())
     }
-}
-
-/// Stores `points` under `lease_id`, each (lease, key, iteration) once: a point already stored
-/// (a resent batch) is not stored again. Returns how many were new. The caller has fenced the
-/// writer (a current lease, or the worker holding an evaluation, whose points are stored under
-/// the training lease that wrote its candidate). A point's stage and attempt are its lease's.
-pub(crate) async fn insert_points(
-    conn: &mut AnyConnection,
-    lease_id: &str,
-    points: &[Point],
-) -> StoreResult<usize> {
-    let engine = Engine::of(conn);
-    let mut stored = 0;
-    // N.B. many rows per statement (issue 19): one INSERT per point spent most of a batch on
-    // statement overhead. Three parameters a row keep a chunk far below either engine's limit
-    // (SQLite 32766, PostgreSQL 65535); the lease is bound once, first.
-    for chunk in points.chunks(POINTS_PER_STATEMENT) {
-        let lease = engine.positional(1);
-        let rows = engine.value_rows(2, chunk.len(), 3);
-        // `WHERE true` tells SQLite's parser the ON CONFLICT is the upsert's, not a join's.
-        let sql = format!(
-            "INSERT INTO metrics (lease_id, iteration, key, value)
-             SELECT {lease}, v.column1, v.column2, v.column3
-             FROM (VALUES {rows}) AS v WHERE true
-             ON CONFLICT (lease_id, key, iteration) DO NOTHING"
-        );
-        let mut q = sqlx::query(&sql).bind(lease_id);
-        for p in chunk {
-            q = q.bind(p.iteration).bind(&p.key).bind(p.value);
-        }
-        stored += q.execute(&mut *conn).await?.rows_affected() as usize;
-    }
-    // The count of points ever stored (`GET /metrics` sums it), exact on both engines:
-    // PostgreSQL's sequences use up values on conflicts too. Per lease, not one row for all:
-    // batches of different leases are stored at once on PostgreSQL, and one counter row would
-    // make them queue for its lock.
-    sqlx::query("UPDATE leases SET points_stored = points_stored + $2 WHERE id = $1")
-        .bind(lease_id)
-        .bind(stored as i64)
-        .execute(&mut *conn)
-        .await?;
-    Ok(stored)
 }
 
 /// The columns of a checkpoint row that its producer chooses.

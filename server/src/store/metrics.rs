@@ -1,10 +1,11 @@
-//! Metric points: stored raw, one row per (iteration, key, value), served downsampled.
+//! Metric points: stored packed per batch ([`super::packs`]), served as series, downsampled.
 
 use std::collections::BTreeMap;
 
 use icod_api::metric::chart_of;
 
 use super::fence::fence;
+use super::packs::{series_by_key, StagePoint};
 use super::{now_ms, Store, StoreError, StoreResult};
 use crate::events::EventBody;
 
@@ -63,15 +64,6 @@ impl Store {
         if !self.stage_exists(stage_id).await? {
             return Err(StoreError::not_found("stage", stage_id));
         }
-        // N.B. `$3` is the lease or NULL; `$3 IS NULL` selects the surviving series.
-        // Points are keyed by lease, and ordered within an iteration by attempt: only
-        // different leases (attempts) can share one.
-        let source = "(SELECT l.attempt, m.iteration, m.key, m.value
-                        FROM metrics m JOIN leases l ON l.id = m.lease_id
-                        WHERE l.stage_id = $1 AND ($3 IS NULL OR m.lease_id = $3)
-                       UNION ALL
-                       SELECT attempt, iteration, key, value FROM discarded_metrics
-                        WHERE stage_id = $1 AND $3 IS NOT NULL AND lease_id = $3) AS points";
         if let Some(lease) = lease {
             let found: Option<(i64,)> =
                 sqlx::query_as("SELECT 1 FROM leases WHERE id = $1 AND stage_id = $2")
@@ -83,41 +75,46 @@ impl Store {
                 return Err(StoreError::not_found("lease of this stage", lease));
             }
         }
-        let keys: Vec<String> = if keys.is_empty() {
-            sqlx::query_as::<_, (String,)>(&format!(
-                "SELECT DISTINCT key FROM {source} ORDER BY key"
-            ))
+        let mut points = self.stage_points(stage_id, keys, lease).await?;
+        if let Some(lease) = lease {
+            // A lease's own view includes the points a later attempt discarded.
+            let discarded: Vec<(i64, String, i64, f64)> = sqlx::query_as(
+                "SELECT attempt, key, iteration, value FROM discarded_metrics
+                 WHERE stage_id = $1 AND lease_id = $2",
+            )
             .bind(stage_id)
-            .bind(0)
-            .bind(lease)
-            .fetch_all(&self.pool)
-            .await?
-            .into_iter()
-            .map(|r| r.0)
-            .collect()
-        } else {
-            keys.to_vec()
-        };
-        let mut out = BTreeMap::new();
-        for key in keys {
-            let rows: Vec<(i64, f64)> = sqlx::query_as(&format!(
-                "SELECT iteration, value FROM {source} WHERE key = $2 ORDER BY iteration, attempt"
-            ))
-            .bind(stage_id)
-            .bind(&key)
             .bind(lease)
             .fetch_all(&self.pool)
             .await?;
-            let picked = downsample(rows.len(), max_points);
-            let series = Series {
-                iterations: picked.iter().map(|&i| rows[i].0).collect(),
-                values: picked.iter().map(|&i| rows[i].1).collect(),
-                total: rows.len(),
-                chart: chart_of(&key),
-            };
-            out.insert(key, series);
+            points.extend(
+                discarded
+                    .into_iter()
+                    .filter(|(_, key, _, _)| keys.is_empty() || keys.contains(key))
+                    .map(|(attempt, key, iteration, value)| StagePoint {
+                        attempt,
+                        key,
+                        iteration,
+                        value,
+                    }),
+            );
         }
-        Ok(out)
+        let mut by_key = series_by_key(points);
+        for key in keys {
+            by_key.entry(key.clone()).or_default();
+        }
+        Ok(by_key
+            .into_iter()
+            .map(|(key, rows)| {
+                let picked = downsample(rows.len(), max_points);
+                let series = Series {
+                    iterations: picked.iter().map(|&i| rows[i].0).collect(),
+                    values: picked.iter().map(|&i| rows[i].1).collect(),
+                    total: rows.len(),
+                    chart: chart_of(&key),
+                };
+                (key, series)
+            })
+            .collect())
     }
 }
 

@@ -54,6 +54,7 @@ pub mod evaluations;
 pub mod fence;
 pub mod leases;
 pub mod metrics;
+pub mod packs;
 pub mod report;
 pub mod stats;
 pub mod tokens;

@@ -25,6 +25,7 @@ use icod_api::status::StageStatus;
 pub use icod_api::views::{BeforeAfter, ChainReport, ModelRow, S3Row, Scores};
 
 use super::chains::{ChainDetail, Stage};
+use super::packs::series_by_key;
 use super::{Store, StoreResult};
 
 /// One model's points in one stage: `series[key] = [(iteration, value)]`, ascending.
@@ -167,7 +168,7 @@ impl Store {
         Ok(None)
     }
 
-    /// `model`'s validation and cost points in `stage`, read by exact key (the series index).
+    /// `model`'s validation and cost points in `stage`, read by exact key.
     async fn points(&self, stage: &Stage, model: &str) -> StoreResult<Points> {
         // S1 trains one model and names its points without the model.
         let named = (stage.kind != StageKind::S1).then(|| model.to_string());
@@ -184,21 +185,7 @@ impl Store {
                 .iter()
                 .filter_map(|c| MetricKey::cost(model, c).map(|k| k.to_string())),
         );
-        let marks: Vec<String> = (2..keys.len() + 2).map(|i| format!("${i}")).collect();
-        let marks = marks.join(", ");
-        let sql = format!(
-            "SELECT m.key, m.iteration, m.value FROM metrics m JOIN leases l ON l.id = m.lease_id
-             WHERE l.stage_id = $1 AND m.key IN ({marks})
-             ORDER BY m.key, m.iteration, l.attempt"
-        );
-        let mut q = sqlx::query_as::<_, (String, i64, f64)>(&sql).bind(source(stage));
-        for k in &keys {
-            q = q.bind(k);
-        }
-        let mut series: BTreeMap<String, Vec<(i64, f64)>> = BTreeMap::new();
-        for (key, it, v) in q.fetch_all(&self.pool).await? {
-            series.entry(key).or_default().push((it, v));
-        }
+        let series = series_by_key(self.stage_points(source(stage), &keys, None).await?);
         Ok(Points {
             model: named,
             series,

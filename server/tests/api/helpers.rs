@@ -421,7 +421,8 @@ impl TestApp {
         reply(req.body(bytes).send().await.expect("request sent")).await
     }
 
-    /// Rows per table, read straight from the database file.
+    /// Rows per table, read straight from the database file; `metrics` is the points stored,
+    /// unpacked from `metric_packs`' rows.
     pub async fn counts(&self) -> BTreeMap<String, i64> {
         let pool = self.database().await;
         let mut out = BTreeMap::new();
@@ -434,7 +435,7 @@ impl TestApp {
             "leases",
             "checkpoints",
             "checkpoint_consumers",
-            "metrics",
+            "metric_packs",
             "discarded_metrics",
             "weights",
         ] {
@@ -444,6 +445,15 @@ impl TestApp {
                 .unwrap();
             out.insert(table.to_string(), n);
         }
+        let packs: Vec<(String,)> = sqlx::query_as("SELECT points FROM metric_packs")
+            .fetch_all(&pool)
+            .await
+            .unwrap();
+        let points = packs
+            .iter()
+            .map(|(text,)| icod_server::store::packs::unpack(text).unwrap().len() as i64)
+            .sum();
+        out.insert("metrics".to_string(), points);
         pool.close().await;
         out
     }

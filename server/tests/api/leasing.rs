@@ -128,7 +128,7 @@ async fn an_expired_lease_is_fenced_out_and_the_stage_runs_again_as_attempt_2() 
     assert!(app.files_under("blobs").is_empty(), "no blob stored");
     assert!(app.files_under("tmp").is_empty(), "no temp file left");
     let stored = app
-        .scalar("SELECT CAST(COUNT(*) AS TEXT) FROM metrics WHERE iteration = 1")
+        .scalar("SELECT CAST(COUNT(*) AS TEXT) FROM metric_packs WHERE last_iteration >= 1")
         .await;
     assert_eq!(stored, "0");
 

@@ -1,4 +1,5 @@
-//! Metrics: raw storage, downsampled reads that keep the first and last point.
+//! Metrics: points stored once per lease, key and iteration (packed a row per batch and key),
+//! downsampled reads that keep the first and last point.
 
 use reqwest::StatusCode;
 use serde_json::json;
@@ -160,4 +161,49 @@ async fn a_batch_larger_than_one_statement_is_stored_whole_and_once() {
         let it = it.as_i64().unwrap();
         assert_eq!(v.as_f64().unwrap(), 0.5 + it as f64 / 3.0, "iteration {it}");
     }
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_point_inside_a_stored_batch_s_range_is_stored_and_keys_are_kept_apart() {
+    // Points are stored a row per batch and key (`metric_packs`): a later batch may fall
+    // between the iterations of an earlier one, or repeat one of them under another key.
+    let app = spawn_app().await;
+    let wt = app.token("worker").await;
+    let w = app.register(&wt, "w").await;
+    app.submit(spec("gaps", &["L"])).await;
+    let g = app.lease(&wt, &w, 1).await.unwrap();
+    let l = g["lease_id"].as_str().unwrap();
+    let sid = g["stage_id"].as_str().unwrap();
+    let path = format!("/api/v1/leases/{l}/metrics");
+    let point =
+        |it: i64, key: &str, value: f64| json!({"iteration": it, "key": key, "value": value});
+    let r = app
+        .post(
+            &path,
+            &wt,
+            json!({ "points": [point(1, "loss", 1.0), point(5, "loss", 5.0)] }),
+        )
+        .await;
+    assert_eq!(r.body["stored"], 2);
+    let r = app
+        .post(
+            &path,
+            &wt,
+            json!({ "points": [point(3, "loss", 3.0), point(5, "loss", 50.0),
+                               point(5, "val_unseen/sr", 0.25)] }),
+        )
+        .await;
+    assert_eq!(
+        r.body["stored"], 2,
+        "3 and the new key's 5; loss at 5 was stored"
+    );
+    let series = app
+        .get(&format!("/api/v1/stages/{sid}/metrics"), ADMIN)
+        .await
+        .body;
+    assert_eq!(series["series"]["loss"]["iterations"], json!([1, 3, 5]));
+    assert_eq!(series["series"]["loss"]["values"], json!([1.0, 3.0, 5.0]));
+    assert_eq!(series["series"]["val_unseen/sr"]["iterations"], json!([5]));
+    assert_eq!(series["series"]["val_unseen/sr"]["values"], json!([0.25]));
+    assert_eq!(app.counts().await["metrics"], 4);
 }

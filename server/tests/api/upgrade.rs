@@ -1,9 +1,11 @@
 //! Upgrading a database keeps what it stored: the points of a SQLite database migrated up to
-//! just before `metrics_per_lease` (issue 19) are all there after it, under the same lease,
-//! key and iteration, and each lease's count of stored points is what it stored.
+//! just before `metrics_per_lease` (issue 19) are all there after it and after `packed_metrics`,
+//! under the same lease, key and iteration with the same bits, and each lease's count of stored
+//! points is what it stored.
 
 use std::borrow::Cow;
 
+use icod_server::store::packs::unpack;
 use icod_server::store::SQLITE_MIGRATOR;
 use sqlx::any::AnyPoolOptions;
 use sqlx::migrate::Migrator;
@@ -12,7 +14,7 @@ use sqlx::migrate::Migrator;
 const METRICS_PER_LEASE: i64 = 20260114000000;
 
 #[tokio::test]
-async fn points_stored_before_metrics_per_lease_are_all_kept_and_counted_per_lease() {
+async fn points_stored_before_metrics_per_lease_are_all_kept_packed_and_counted_per_lease() {
     sqlx::any::install_default_drivers();
     let dir = tempfile::tempdir().unwrap();
     let url = format!(
@@ -60,7 +62,8 @@ async fn points_stored_before_metrics_per_lease_are_all_kept_and_counted_per_lea
     let mut kept = Vec::new();
     for it in 0..=5i64 {
         for key in ["loss", "val_unseen/sr"] {
-            let value = it as f64 * 0.5 + key.len() as f64;
+            // Values whose shortest decimal text has 16 or 17 digits: a lossy packing shows.
+            let value = it as f64 * 0.1 + key.len() as f64 / 3.0;
             let table = if it >= 4 {
                 "discarded_metrics"
             } else {
@@ -85,7 +88,7 @@ async fn points_stored_before_metrics_per_lease_are_all_kept_and_counted_per_lea
         }
     }
     for it in 4..=6i64 {
-        let value = 100.0 + it as f64;
+        let value = 100.0 + it as f64 / 7.0;
         sqlx::query(
             "INSERT INTO metrics (stage_id, lease_id, attempt, iteration, key, value,
                                   received_at)
@@ -101,11 +104,22 @@ async fn points_stored_before_metrics_per_lease_are_all_kept_and_counted_per_lea
 
     SQLITE_MIGRATOR.run(&pool).await.unwrap();
 
-    let mut after: Vec<(String, String, i64, f64)> =
-        sqlx::query_as("SELECT lease_id, key, iteration, value FROM metrics")
-            .fetch_all(&pool)
-            .await
-            .unwrap();
+    let packs: Vec<(String, String, i64, i64, String)> = sqlx::query_as(
+        "SELECT lease_id, key, first_iteration, last_iteration, points FROM metric_packs",
+    )
+    .fetch_all(&pool)
+    .await
+    .unwrap();
+    let mut after = Vec::new();
+    for (lease, key, first, last, text) in packs {
+        let samples = unpack(&text).unwrap();
+        assert_eq!(samples.first().map(|s| s.0), Some(first), "{text}");
+        assert_eq!(samples.last().map(|s| s.0), Some(last), "{text}");
+        assert!(samples.windows(2).all(|w| w[0].0 < w[1].0), "{text}");
+        for (iteration, value) in samples {
+            after.push((lease.clone(), key.clone(), iteration, value));
+        }
+    }
     after.sort_by(|a, b| (&a.0, &a.1, a.2).cmp(&(&b.0, &b.1, b.2)));
     kept.sort_by(|a, b| (&a.0, &a.1, a.2).cmp(&(&b.0, &b.1, b.2)));
     assert_eq!(after, kept);
@@ -127,9 +141,11 @@ async fn points_stored_before_metrics_per_lease_are_all_kept_and_counted_per_lea
             ("lease-c".to_string(), 0),
         ]
     );
-    // The same point again is refused by the new key, as a resent batch's would be.
+    // A pack of the same lease, key and first iteration again is refused by the new key, as a
+    // resent batch's would be.
     let again = sqlx::query(
-        "INSERT INTO metrics (lease_id, key, iteration, value) VALUES ('lease-b', 'loss', 6, 1.0)",
+        "INSERT INTO metric_packs (lease_id, key, first_iteration, last_iteration, points)
+         VALUES ('lease-b', 'loss', 4, 4, '4 1e0')",
     )
     .execute(&pool)
     .await;
