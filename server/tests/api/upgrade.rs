@@ -1,12 +1,13 @@
 //! Upgrading a database keeps what it stored: the points of a SQLite database migrated up to
 //! just before `metrics_per_lease` (issue 19) are all there after it and after `packed_metrics`,
 //! under the same lease, key and iteration with the same bits, and each lease's count of stored
-//! points is what it stored.
+//! points is what it stored. `packed_metrics` keeps every value's bits on both engines (on
+//! PostgreSQL when `ICOD_TEST_POSTGRES` is set).
 
 use std::borrow::Cow;
 
 use icod_server::store::packs::unpack;
-use icod_server::store::SQLITE_MIGRATOR;
+use icod_server::store::{POSTGRES_MIGRATOR, SQLITE_MIGRATOR};
 use sqlx::any::AnyPoolOptions;
 use sqlx::migrate::Migrator;
 
@@ -150,4 +151,109 @@ async fn points_stored_before_metrics_per_lease_are_all_kept_packed_and_counted_
     .execute(&pool)
     .await;
     assert!(again.is_err(), "{again:?}");
+}
+
+/// The first migration that keeps points packed, a row per lease, key and batch.
+const PACKED_METRICS: i64 = 20260117000000;
+
+/// Migrates `pool` to just before `packed_metrics`, stores one-row points whose values need
+/// every digit of their text, migrates to the end and checks every point is in a pack with the
+/// same bits.
+async fn points_come_through_packing_bit_for_bit(pool: &sqlx::AnyPool, migrator: &Migrator) {
+    let before = Migrator {
+        migrations: Cow::Owned(
+            migrator
+                .iter()
+                .filter(|m| m.version < PACKED_METRICS)
+                .cloned()
+                .collect(),
+        ),
+        ignore_missing: false,
+        locking: true,
+        no_tx: false,
+    };
+    before.run(pool).await.unwrap();
+    let values: [f64; 8] = [
+        0.1 + 0.2,
+        1.0 / 3.0,
+        -1e-300,
+        5e-324,
+        1.7976931348623157e308,
+        0.0,
+        12345.0,
+        -2.5e-7,
+    ];
+    let mut kept = Vec::new();
+    // Stored out of order: a pack lists its points by iteration.
+    for (i, value) in values.iter().enumerate().rev() {
+        for (lease, key) in [
+            ("lease-a", "loss"),
+            ("lease-a", "B/val_unseen/sr"),
+            ("lease-b", "loss"),
+        ] {
+            let iteration = (i as i64) * 1000 + key.len() as i64;
+            sqlx::query(
+                "INSERT INTO metrics (lease_id, key, iteration, value) VALUES ($1, $2, $3, $4)",
+            )
+            .bind(lease)
+            .bind(key)
+            .bind(iteration)
+            .bind(*value)
+            .execute(pool)
+            .await
+            .unwrap();
+            kept.push((
+                lease.to_string(),
+                key.to_string(),
+                iteration,
+                value.to_bits(),
+            ));
+        }
+    }
+    migrator.run(pool).await.unwrap();
+    let packs: Vec<(String, String, i64, i64, String)> = sqlx::query_as(
+        "SELECT lease_id, key, first_iteration, last_iteration, points FROM metric_packs",
+    )
+    .fetch_all(pool)
+    .await
+    .unwrap();
+    assert_eq!(packs.len(), 3, "a pack per lease and key: {packs:?}");
+    let mut after = Vec::new();
+    for (lease, key, first, last, text) in packs {
+        let samples = unpack(&text).unwrap();
+        assert_eq!(samples.first().map(|s| s.0), Some(first), "{text}");
+        assert_eq!(samples.last().map(|s| s.0), Some(last), "{text}");
+        assert!(samples.windows(2).all(|w| w[0].0 < w[1].0), "{text}");
+        for (iteration, value) in samples {
+            after.push((lease.clone(), key.clone(), iteration, value.to_bits()));
+        }
+    }
+    after.sort();
+    kept.sort();
+    assert_eq!(after, kept);
+}
+
+#[tokio::test]
+async fn sqlite_packs_the_points_it_stored_bit_for_bit() {
+    sqlx::any::install_default_drivers();
+    let dir = tempfile::tempdir().unwrap();
+    let url = format!(
+        "sqlite://{}?mode=rwc",
+        dir.path().join("old.sqlite").display()
+    );
+    let pool = AnyPoolOptions::new().connect(&url).await.unwrap();
+    points_come_through_packing_bit_for_bit(&pool, &SQLITE_MIGRATOR).await;
+}
+
+#[tokio::test]
+async fn postgresql_packs_the_points_it_stored_bit_for_bit() {
+    if !crate::helpers::postgres_or_skip() {
+        return;
+    }
+    sqlx::any::install_default_drivers();
+    let dir = tempfile::tempdir().unwrap();
+    let url = crate::helpers::postgres_database_url(dir.path());
+    crate::helpers::create_test_database(&url).await;
+    let pool = AnyPoolOptions::new().connect(&url).await.unwrap();
+    points_come_through_packing_bit_for_bit(&pool, &POSTGRES_MIGRATOR).await;
 }
