@@ -163,6 +163,7 @@ pub(crate) async fn prepare_and_run(
     // twice.
     tokio::task::spawn_blocking(move || {
         reporter.flush();
+        reporter.send_pending_candidates();
         let outputs = outputs?;
         Ok(outputs
             .into_iter()

@@ -4,7 +4,7 @@
 //! the runner goes on.
 
 use std::collections::HashMap;
-use std::path::Path;
+use std::path::{Path, PathBuf};
 use std::sync::Arc;
 use std::time::{Duration, Instant};
 
@@ -41,6 +41,21 @@ pub(crate) struct WorkerReporter {
     uploaded: HashMap<String, String>,
     /// Whether idle workers score this stage's candidates (issue 19) rather than the runner.
     elsewhere: bool,
+    /// Candidates the server could not take yet (it answered with server errors until the
+    /// retries' deadline), oldest first, each a copy of its file: the runner overwrites the
+    /// original at the next validation point. Sent before the next candidate and before the
+    /// lease completes.
+    pending: Vec<Candidate>,
+}
+
+/// A candidate checkpoint to upload: its model, iteration, file and the splits to score it on.
+#[derive(Debug)]
+struct Candidate {
+    model: String,
+    iteration: usize,
+    file: PathBuf,
+    sha256: String,
+    splits: Vec<String>,
 }
 
 impl WorkerReporter {
@@ -63,6 +78,7 @@ impl WorkerReporter {
             reported: false,
             uploaded: HashMap::new(),
             elsewhere: true,
+            pending: Vec::new(),
         }
     }
 
@@ -76,6 +92,128 @@ impl WorkerReporter {
     /// Whether the lease has ended (canceled or lost): nothing more is worth sending.
     pub(crate) fn lease_ended(&self) -> bool {
         self.flags.lost() || self.flags.canceled()
+    }
+
+    /// Uploads `candidate`, retrying the server's transient failures until `deadline`; a stale
+    /// lease ends the lease here.
+    fn upload_candidate(
+        &self,
+        candidate: &Candidate,
+        deadline: Instant,
+    ) -> Result<(), ClientError> {
+        let (client, lease) = (&self.client, &self.lease);
+        let r = self
+            .rt
+            .block_on(retry("uploading a candidate", Some(deadline), None, || {
+                client.upload_candidate(
+                    lease,
+                    &candidate.model,
+                    candidate.iteration,
+                    &candidate.splits,
+                    &candidate.sha256,
+                    &candidate.file,
+                )
+            }));
+        match r {
+            Ok(queued) => {
+                tracing::info!(
+                    model = candidate.model,
+                    iteration = candidate.iteration,
+                    evaluations = queued.len(),
+                    "candidate uploaded; its evaluations are queued"
+                );
+                Ok(())
+            }
+            Err(e) => {
+                if e.is_stale_lease() {
+                    tracing::warn!(error = %e, "lease lost while uploading a candidate");
+                    self.flags.set_lost();
+                }
+                Err(e)
+            }
+        }
+    }
+
+    /// Copies the candidate's file aside (`pending-candidates/` beside it) and queues it for
+    /// [`WorkerReporter::send_pending_candidates`].
+    fn keep_for_later(
+        &mut self,
+        model: &str,
+        iteration: usize,
+        file: &Path,
+        splits: &[String],
+    ) -> anyhow::Result<()> {
+        let kept = (|| -> std::io::Result<Candidate> {
+            let dir = file
+                .parent()
+                .unwrap_or(Path::new("."))
+                .join("pending-candidates");
+            std::fs::create_dir_all(&dir)?;
+            let copy = dir.join(format!("{model}.{iteration}.safetensors"));
+            std::fs::copy(file, &copy)?;
+            Ok(Candidate {
+                model: model.to_string(),
+                iteration,
+                sha256: sha256_file(&copy).map_err(|e| std::io::Error::other(e.to_string()))?,
+                file: copy,
+                splits: splits.to_vec(),
+            })
+        })();
+        match kept {
+            Ok(candidate) => self.pending.push(candidate),
+            Err(e) => tracing::warn!(error = %e, model, iteration,
+                                     "candidate not kept: this validation point is lost"),
+        }
+        Ok(())
+    }
+
+    /// Sends the candidates kept for later, oldest first, until `deadline`; true when none is
+    /// left. Stops at the first the server still cannot take; drops one it refuses, and all of
+    /// them when the lease is gone.
+    fn send_pending_until(&mut self, deadline: Instant) -> bool {
+        while let Some(candidate) = self.pending.first() {
+            if self.lease_ended() {
+                self.drop_pending("the lease ended");
+                return true;
+            }
+            match self.upload_candidate(candidate, deadline) {
+                Ok(()) => {}
+                Err(e) if e.is_stale_lease() => {
+                    self.drop_pending("the lease ended");
+                    return true;
+                }
+                Err(e) if e.is_transient() => return false,
+                Err(e) => tracing::warn!(error = %e, model = candidate.model,
+                                         iteration = candidate.iteration,
+                                         "the server refused a candidate: this validation point is lost"),
+            }
+            let sent = self.pending.remove(0);
+            let _ = std::fs::remove_file(&sent.file);
+        }
+        true
+    }
+
+    /// Sends the candidates the server could not take yet, before the lease completes (a
+    /// completed lease takes no candidate). Those it still cannot take within a lease period
+    /// are lost, and said so.
+    pub(crate) fn send_pending_candidates(&mut self) {
+        if self.pending.is_empty() {
+            return;
+        }
+        if !self.send_pending_until(Instant::now() + self.lease_period) {
+            self.drop_pending("the server could not take them before the stage ended");
+        }
+    }
+
+    fn drop_pending(&mut self, why: &str) {
+        for candidate in self.pending.drain(..) {
+            tracing::warn!(
+                model = candidate.model,
+                iteration = candidate.iteration,
+                "candidate not uploaded ({why}): this validation point is lost"
+            );
+            let _ = std::fs::remove_file(&candidate.file);
+        }
     }
 
     /// Sends the buffered points. Keeps them when the server cannot be reached (the next flush
@@ -209,8 +347,10 @@ impl Reporter for WorkerReporter {
     }
 
     /// Uploads the candidate right away (the runner overwrites the file at the next
-    /// validation point). Metrics go first, so the series is whole up to its iteration. An
-    /// upload that does not get through costs that validation point, not the stage.
+    /// validation point). Metrics go first, so the series is whole up to its iteration, and
+    /// so do candidates the server could not take before. One the server still cannot take
+    /// is kept for later (see [`WorkerReporter::send_pending_candidates`]); one it refuses
+    /// costs that validation point, not the stage.
     fn candidate(
         &mut self,
         model: &str,
@@ -222,31 +362,34 @@ impl Reporter for WorkerReporter {
             return Ok(());
         }
         self.flush();
-        let deadline = Some(Instant::now() + self.lease_period);
-        let (client, lease) = (&self.client, &self.lease);
-        let r = self.rt.block_on(async {
-            let sha256 = sha256_file(file).map_err(|source| ClientError::Io {
-                path: file.to_path_buf(),
-                source,
-            })?;
-            retry("uploading a candidate", deadline, None, || {
-                client.upload_candidate(lease, model, iteration, splits, &sha256, file)
-            })
-            .await
-        });
-        match r {
-            Ok(queued) => tracing::info!(
-                model,
+        let deadline = Instant::now() + self.lease_period;
+        if !self.send_pending_until(deadline) {
+            // The server still fails: this one waits behind the others, without retries.
+            return self.keep_for_later(model, iteration, file, splits);
+        }
+        let candidate = match sha256_file(file) {
+            Ok(sha256) => Candidate {
+                model: model.to_string(),
                 iteration,
-                evaluations = queued.len(),
-                "candidate uploaded; its evaluations are queued"
-            ),
-            Err(e) if e.is_stale_lease() => {
-                tracing::warn!(error = %e, "lease lost while uploading a candidate");
-                self.flags.set_lost();
+                file: file.to_path_buf(),
+                sha256,
+                splits: splits.to_vec(),
+            },
+            Err(e) => {
+                tracing::warn!(error = %e, model, iteration,
+                               "candidate not readable: this validation point is lost");
+                return Ok(());
+            }
+        };
+        match self.upload_candidate(&candidate, deadline) {
+            Ok(()) => {}
+            Err(e) if e.is_transient() => {
+                tracing::warn!(error = %e, model, iteration,
+                               "candidate not uploaded yet; kept to send later");
+                self.keep_for_later(model, iteration, file, splits)?;
             }
             Err(e) => tracing::warn!(error = %e, model, iteration,
-                                     "candidate not uploaded: this validation point is lost"),
+                                     "the server refused a candidate: this validation point is lost"),
         }
         Ok(())
     }
@@ -257,5 +400,155 @@ impl Reporter for WorkerReporter {
 
     fn should_stop(&mut self) -> bool {
         self.flags.lost() || self.flags.canceled() || self.shutdown.is_cancelled()
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use std::sync::atomic::{AtomicUsize, Ordering};
+    use std::sync::Mutex;
+
+    use axum::body::Bytes;
+    use axum::extract::{Query, State};
+    use axum::http::StatusCode;
+    use axum::routing::put;
+    use axum::{Json, Router};
+    use sha2::{Digest, Sha256};
+
+    use super::*;
+
+    /// A server whose candidate endpoint fails with 503 for its first `failures` uploads, and
+    /// records what it took: (iteration, the sha256 it was told, the sha256 of the bytes).
+    #[derive(Default)]
+    struct Flaky {
+        failures: AtomicUsize,
+        took: Mutex<Vec<(usize, String, String)>>,
+    }
+
+    async fn candidates(
+        State(flaky): State<Arc<Flaky>>,
+        Query(q): Query<HashMap<String, String>>,
+        body: Bytes,
+    ) -> Result<Json<serde_json::Value>, StatusCode> {
+        if flaky
+            .failures
+            .fetch_update(Ordering::SeqCst, Ordering::SeqCst, |n| n.checked_sub(1))
+            .is_ok()
+        {
+            return Err(StatusCode::SERVICE_UNAVAILABLE);
+        }
+        flaky.took.lock().unwrap().push((
+            q["iteration"].parse().unwrap(),
+            q["sha256"].clone(),
+            hex::encode(Sha256::digest(&body)),
+        ));
+        Ok(Json(serde_json::json!({ "evaluations": ["e"] })))
+    }
+
+    async fn serve(flaky: Arc<Flaky>) -> String {
+        let app = Router::new()
+            .route("/api/v1/leases/{id}/candidates", put(candidates))
+            .with_state(flaky);
+        let listener = tokio::net::TcpListener::bind("127.0.0.1:0").await.unwrap();
+        let url = format!("http://{}", listener.local_addr().unwrap());
+        tokio::spawn(async move { axum::serve(listener, app).await });
+        url
+    }
+
+    fn sha(bytes: &[u8]) -> String {
+        hex::encode(Sha256::digest(bytes))
+    }
+
+    #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+    async fn a_candidate_the_server_cannot_take_yet_is_sent_later_with_its_own_bytes() {
+        let flaky = Arc::new(Flaky::default());
+        let url = serve(flaky.clone()).await;
+        let dir = tempfile::tempdir().unwrap();
+        let file = dir.path().join("L.candidate.safetensors");
+        let client = Client::new(&url, "token").unwrap();
+        let flags = Arc::new(Flags::default());
+        let mut reporter = WorkerReporter::new(
+            client,
+            "lease-1".into(),
+            flags.clone(),
+            CancellationToken::new(),
+            Duration::from_millis(300),
+        );
+        let splits = vec!["val_unseen".to_string()];
+        // Iteration 10's upload fails until its deadline; the runner then overwrites the file
+        // with iteration 20's candidate, which the server takes, and 10's goes first.
+        flaky.failures.store(1000, Ordering::SeqCst);
+        let mut reporter = tokio::task::spawn_blocking(move || {
+            std::fs::write(&file, b"weights at 10").unwrap();
+            reporter.candidate("L", 10, &file, &splits).unwrap();
+            assert_eq!(reporter.pending.len(), 1, "kept for later");
+            std::fs::write(&file, b"weights at 20").unwrap();
+            reporter
+        })
+        .await
+        .unwrap();
+        flaky.failures.store(0, Ordering::SeqCst);
+        let splits = vec!["val_unseen".to_string()];
+        let file = dir.path().join("L.candidate.safetensors");
+        let reporter = tokio::task::spawn_blocking(move || {
+            reporter.candidate("L", 20, &file, &splits).unwrap();
+            reporter
+        })
+        .await
+        .unwrap();
+        assert!(reporter.pending.is_empty());
+        assert!(!flags.lost());
+        let took = flaky.took.lock().unwrap().clone();
+        assert_eq!(
+            took,
+            vec![
+                (10, sha(b"weights at 10"), sha(b"weights at 10")),
+                (20, sha(b"weights at 20"), sha(b"weights at 20")),
+            ]
+        );
+        let left: Vec<_> = std::fs::read_dir(dir.path().join("pending-candidates"))
+            .unwrap()
+            .collect();
+        assert!(left.is_empty(), "the copy is removed once sent: {left:?}");
+    }
+
+    #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+    async fn candidates_still_pending_are_sent_before_the_lease_completes() {
+        let flaky = Arc::new(Flaky::default());
+        let url = serve(flaky.clone()).await;
+        let dir = tempfile::tempdir().unwrap();
+        let file = dir.path().join("B.candidate.safetensors");
+        let client = Client::new(&url, "token").unwrap();
+        let mut reporter = WorkerReporter::new(
+            client,
+            "lease-1".into(),
+            Arc::new(Flags::default()),
+            CancellationToken::new(),
+            Duration::from_millis(300),
+        );
+        flaky.failures.store(1000, Ordering::SeqCst);
+        let flaky2 = flaky.clone();
+        tokio::task::spawn_blocking(move || {
+            let splits = vec!["val_seen".to_string(), "val_unseen".to_string()];
+            std::fs::write(&file, b"B at 5").unwrap();
+            reporter.candidate("B", 5, &file, &splits).unwrap();
+            std::fs::write(&file, b"B at 6").unwrap();
+            // The server still fails: 6 waits behind 5 without retrying on its own.
+            reporter.candidate("B", 6, &file, &splits).unwrap();
+            assert_eq!(reporter.pending.len(), 2);
+            flaky2.failures.store(0, Ordering::SeqCst);
+            reporter.send_pending_candidates();
+            assert!(reporter.pending.is_empty());
+        })
+        .await
+        .unwrap();
+        let took: Vec<_> = flaky
+            .took
+            .lock()
+            .unwrap()
+            .iter()
+            .map(|t| (t.0, t.2.clone()))
+            .collect();
+        assert_eq!(took, vec![(5, sha(b"B at 5")), (6, sha(b"B at 6"))]);
     }
 }
