@@ -455,6 +455,17 @@ mod tests {
         url
     }
 
+    /// A reporter for lease `lease-1` on `url` whose retries give up after 300 ms.
+    fn reporter(url: &str, flags: Arc<Flags>) -> WorkerReporter {
+        WorkerReporter::new(
+            Client::new(url, "token").unwrap(),
+            "lease-1".into(),
+            flags,
+            CancellationToken::new(),
+            Duration::from_millis(300),
+        )
+    }
+
     fn sha(bytes: &[u8]) -> String {
         hex::encode(Sha256::digest(bytes))
     }
@@ -465,15 +476,8 @@ mod tests {
         let url = serve(flaky.clone()).await;
         let dir = tempfile::tempdir().unwrap();
         let file = dir.path().join("L.candidate.safetensors");
-        let client = Client::new(&url, "token").unwrap();
         let flags = Arc::new(Flags::default());
-        let mut reporter = WorkerReporter::new(
-            client,
-            "lease-1".into(),
-            flags.clone(),
-            CancellationToken::new(),
-            Duration::from_millis(300),
-        );
+        let mut reporter = reporter(&url, flags.clone());
         let splits = vec!["val_unseen".to_string()];
         // Iteration 10's upload fails until its deadline; the runner then overwrites the file
         // with iteration 20's candidate, which the server takes, and 10's goes first.
@@ -518,14 +522,7 @@ mod tests {
         let url = serve(flaky.clone()).await;
         let dir = tempfile::tempdir().unwrap();
         let file = dir.path().join("B.candidate.safetensors");
-        let client = Client::new(&url, "token").unwrap();
-        let mut reporter = WorkerReporter::new(
-            client,
-            "lease-1".into(),
-            Arc::new(Flags::default()),
-            CancellationToken::new(),
-            Duration::from_millis(300),
-        );
+        let mut reporter = reporter(&url, Arc::new(Flags::default()));
         flaky.failures.store(1000, Ordering::SeqCst);
         let flaky2 = flaky.clone();
         tokio::task::spawn_blocking(move || {

@@ -105,22 +105,7 @@ async fn points_stored_before_metrics_per_lease_are_all_kept_packed_and_counted_
 
     SQLITE_MIGRATOR.run(&pool).await.unwrap();
 
-    let packs: Vec<(String, String, i64, i64, String)> = sqlx::query_as(
-        "SELECT lease_id, key, first_iteration, last_iteration, points FROM metric_packs",
-    )
-    .fetch_all(&pool)
-    .await
-    .unwrap();
-    let mut after = Vec::new();
-    for (lease, key, first, last, text) in packs {
-        let samples = unpack(&text).unwrap();
-        assert_eq!(samples.first().map(|s| s.0), Some(first), "{text}");
-        assert_eq!(samples.last().map(|s| s.0), Some(last), "{text}");
-        assert!(samples.windows(2).all(|w| w[0].0 < w[1].0), "{text}");
-        for (iteration, value) in samples {
-            after.push((lease.clone(), key.clone(), iteration, value));
-        }
-    }
+    let (_, mut after) = stored_points(&pool).await;
     after.sort_by(|a, b| (&a.0, &a.1, a.2).cmp(&(&b.0, &b.1, b.2)));
     kept.sort_by(|a, b| (&a.0, &a.1, a.2).cmp(&(&b.0, &b.1, b.2)));
     assert_eq!(after, kept);
@@ -151,6 +136,28 @@ async fn points_stored_before_metrics_per_lease_are_all_kept_packed_and_counted_
     .execute(&pool)
     .await;
     assert!(again.is_err(), "{again:?}");
+}
+
+/// The packs stored in `pool` and their points as (lease, key, iteration, value), each pack
+/// checked to list its points by iteration from its first to its last.
+async fn stored_points(pool: &sqlx::AnyPool) -> (usize, Vec<(String, String, i64, f64)>) {
+    let packs: Vec<(String, String, i64, i64, String)> = sqlx::query_as(
+        "SELECT lease_id, key, first_iteration, last_iteration, points FROM metric_packs",
+    )
+    .fetch_all(pool)
+    .await
+    .unwrap();
+    let mut points = Vec::new();
+    for (lease, key, first, last, text) in &packs {
+        let samples = unpack(text).unwrap();
+        assert_eq!(samples.first().map(|s| s.0), Some(*first), "{text}");
+        assert_eq!(samples.last().map(|s| s.0), Some(*last), "{text}");
+        assert!(samples.windows(2).all(|w| w[0].0 < w[1].0), "{text}");
+        for (iteration, value) in samples {
+            points.push((lease.clone(), key.clone(), iteration, value));
+        }
+    }
+    (packs.len(), points)
 }
 
 /// The first migration that keeps points packed, a row per lease, key and batch.
@@ -211,23 +218,12 @@ async fn points_come_through_packing_bit_for_bit(pool: &sqlx::AnyPool, migrator:
         }
     }
     migrator.run(pool).await.unwrap();
-    let packs: Vec<(String, String, i64, i64, String)> = sqlx::query_as(
-        "SELECT lease_id, key, first_iteration, last_iteration, points FROM metric_packs",
-    )
-    .fetch_all(pool)
-    .await
-    .unwrap();
-    assert_eq!(packs.len(), 3, "a pack per lease and key: {packs:?}");
-    let mut after = Vec::new();
-    for (lease, key, first, last, text) in packs {
-        let samples = unpack(&text).unwrap();
-        assert_eq!(samples.first().map(|s| s.0), Some(first), "{text}");
-        assert_eq!(samples.last().map(|s| s.0), Some(last), "{text}");
-        assert!(samples.windows(2).all(|w| w[0].0 < w[1].0), "{text}");
-        for (iteration, value) in samples {
-            after.push((lease.clone(), key.clone(), iteration, value.to_bits()));
-        }
-    }
+    let (packs, points) = stored_points(pool).await;
+    assert_eq!(packs, 3, "a pack per lease and key");
+    let mut after: Vec<_> = points
+        .into_iter()
+        .map(|(lease, key, iteration, value)| (lease, key, iteration, value.to_bits()))
+        .collect();
     after.sort();
     kept.sort();
     assert_eq!(after, kept);
