@@ -136,13 +136,7 @@ impl WorkerReporter {
 
     /// Copies the candidate's file aside (`pending-candidates/` beside it) and queues it for
     /// [`WorkerReporter::send_pending_candidates`].
-    fn keep_for_later(
-        &mut self,
-        model: &str,
-        iteration: usize,
-        file: &Path,
-        splits: &[String],
-    ) -> anyhow::Result<()> {
+    fn keep_for_later(&mut self, model: &str, iteration: usize, file: &Path, splits: &[String]) {
         let kept = (|| -> std::io::Result<Candidate> {
             let dir = file
                 .parent()
@@ -164,7 +158,6 @@ impl WorkerReporter {
             Err(e) => tracing::warn!(error = %e, model, iteration,
                                      "candidate not kept: this validation point is lost"),
         }
-        Ok(())
     }
 
     /// Sends the candidates kept for later, oldest first, until `deadline`; true when none is
@@ -365,7 +358,8 @@ impl Reporter for WorkerReporter {
         let deadline = Instant::now() + self.lease_period;
         if !self.send_pending_until(deadline) {
             // The server still fails: this one waits behind the others, without retries.
-            return self.keep_for_later(model, iteration, file, splits);
+            self.keep_for_later(model, iteration, file, splits);
+            return Ok(());
         }
         let candidate = match sha256_file(file) {
             Ok(sha256) => Candidate {
@@ -386,7 +380,7 @@ impl Reporter for WorkerReporter {
             Err(e) if e.is_transient() => {
                 tracing::warn!(error = %e, model, iteration,
                                "candidate not uploaded yet; kept to send later");
-                self.keep_for_later(model, iteration, file, splits)?;
+                self.keep_for_later(model, iteration, file, splits);
             }
             Err(e) => tracing::warn!(error = %e, model, iteration,
                                      "the server refused a candidate: this validation point is lost"),
