@@ -257,11 +257,14 @@ async fn iterations_per_second_and_eta_come_from_when_points_arrived() {
             .await;
         assert_eq!(r.status, StatusCode::OK);
     }
-    // As if the batch of iteration i had arrived (21 − i) × 2 s ago: 20 iterations in 40 s,
-    // 0.5 it/s, and 79 iterations left: 158 s.
+    // As if the batch of iteration i had arrived (21 − i) × 2 s before the last: 20 iterations
+    // in 40 s, 0.5 it/s, and 79 iterations left: 158 s. From the last one's time, not each
+    // batch's own, so the time the 21 requests took does not count (on a loaded machine it
+    // made 0.49 it/s).
     let pool = app.database().await;
     sqlx::query(
-        "UPDATE metric_batches SET received_at = received_at - (21 - max_iteration) * 2000",
+        "UPDATE metric_batches SET received_at =
+             (SELECT MAX(received_at) FROM metric_batches) - (21 - max_iteration) * 2000",
     )
     .execute(&pool)
     .await
