@@ -405,6 +405,48 @@ pub fn waiting_reason(needs: &[Need], workers: &[(String, WorkerFacts)]) -> Opti
     ))
 }
 
+/// Why a queued evaluation of a stage needing `needs` waits, given the workers there are, each
+/// with what it is running (`None`: idle): no registered worker meets the needs (as for a stage,
+/// [`waiting_reason`]), or each one that does is busy. `None` when one that does is idle, or
+/// the stage needs nothing.
+pub fn evaluation_waiting_reason(
+    needs: &[Need],
+    workers: &[(String, WorkerFacts, Option<String>)],
+) -> Option<String> {
+    if needs.is_empty() {
+        return None;
+    }
+    let able: Vec<_> = workers
+        .iter()
+        .filter(|(_, w, _)| unmet(needs, w).is_empty())
+        .collect();
+    if able.is_empty() {
+        let registered: Vec<(String, WorkerFacts)> = workers
+            .iter()
+            .map(|(name, w, _)| (name.clone(), w.clone()))
+            .collect();
+        return waiting_reason(needs, &registered);
+    }
+    if able.iter().any(|(_, _, running)| running.is_none()) {
+        return None;
+    }
+    let wanted = needs
+        .iter()
+        .map(ToString::to_string)
+        .collect::<Vec<_>>()
+        .join(", ");
+    let busy: Vec<String> = able
+        .iter()
+        .take(5)
+        .map(|(name, _, running)| format!("{name} is running {}", running.as_deref().unwrap_or("")))
+        .collect();
+    Some(format!(
+        "waiting for an idle worker with {wanted}: {}{}",
+        busy.join("; "),
+        if able.len() > 5 { "; …" } else { "" }
+    ))
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -526,5 +568,32 @@ mod tests {
         more.push(("w2".to_string(), worker(2, &["big"])));
         assert_eq!(waiting_reason(&needs, &more), None);
         assert_eq!(waiting_reason(&[], &workers), None);
+    }
+
+    #[test]
+    fn an_evaluation_waits_while_every_worker_able_to_take_it_is_busy() {
+        let needs = table("s1 = { label = \"big\" }")
+            .for_stage(StageKind::S1, &[])
+            .unwrap();
+        let small = ("small".to_string(), worker(2, &[]), None);
+        let busy = (
+            "big-1".to_string(),
+            worker(8, &["big"]),
+            Some("s1:L".to_string()),
+        );
+        assert_eq!(
+            evaluation_waiting_reason(&needs, std::slice::from_ref(&small)).unwrap(),
+            "waiting for a worker with label big: no registered worker matches (small lacks label big)"
+        );
+        assert_eq!(
+            evaluation_waiting_reason(&needs, &[small.clone(), busy.clone()]).unwrap(),
+            "waiting for an idle worker with label big: big-1 is running s1:L"
+        );
+        let idle = ("big-2".to_string(), worker(8, &["big"]), None);
+        assert_eq!(
+            evaluation_waiting_reason(&needs, &[small, busy.clone(), idle]),
+            None
+        );
+        assert_eq!(evaluation_waiting_reason(&[], &[busy]), None);
     }
 }

@@ -174,6 +174,10 @@ pub struct StageEvaluation {
     /// on this split with the same data and settings (no worker ran it).
     #[serde(default)]
     pub reused_from: Option<String>,
+    /// Why it is still queued when its stage needs workers with particular capabilities
+    /// (`[placement]`) and none of them is free to take it; absent otherwise.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub waiting: Option<String>,
 }
 
 impl ChainDetail {
@@ -338,6 +342,7 @@ mod tests {
                 spl: Some(0.25),
                 last_error: None,
                 reused_from: None,
+                waiting: None,
             }],
         };
         let detail = ChainDetail {

@@ -310,6 +310,9 @@ fn print_chain(c: &ChainDetail) {
                     score(e.spl)
                 );
             }
+            if let Some(why) = s.evaluations.iter().find_map(|e| e.waiting.as_deref()) {
+                println!("{:<12}  {why}", s.name);
+            }
         }
     }
 }

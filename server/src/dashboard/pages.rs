@@ -318,6 +318,13 @@ fn evaluations_line(evaluations: &[StageEvaluation]) -> Option<String> {
     if reused > 0 {
         line.push_str(&format!(", {reused} reused from earlier scores"));
     }
+    let waiting: Vec<&str> = evaluations
+        .iter()
+        .filter_map(|e| e.waiting.as_deref())
+        .collect();
+    if let Some(why) = waiting.first() {
+        line.push_str(&format!(", {} queued, {why}", waiting.len()));
+    }
     for (status, word) in [
         (EvaluationStatus::Failed, "given up"),
         (EvaluationStatus::Discarded, "discarded (redone)"),

@@ -4,10 +4,12 @@
 //! A chain's status follows its stages ([`refresh_chain`]) except for the two an operator sets:
 //! `paused` (no new leases; running stages go on) and `canceled` (terminal).
 
-use icod_api::placement::{waiting_reason, WorkerFacts};
+use std::collections::HashMap;
+
+use icod_api::placement::{evaluation_waiting_reason, waiting_reason, WorkerFacts};
 use icod_api::spec::ChainSpec;
 use icod_api::stage::StageConfig;
-use icod_api::status::{ChainStatus, StageStatus};
+use icod_api::status::{ChainStatus, EvaluationStatus, StageStatus};
 
 use super::cache::{settle, Scope};
 use super::chain_state::{chain_event, chain_status, refresh_chain, Changed, CHANGED};
@@ -256,7 +258,8 @@ impl Store {
     }
 
     /// Sets [`Stage::waiting`] on the stages of a chain in `status` that could run now but
-    /// need what no registered worker has.
+    /// need what no registered worker has, and `waiting` on the queued evaluations of placed
+    /// stages that no worker able to take them is free for.
     async fn explain_waiting(&self, status: ChainStatus, stages: &mut [Stage]) -> StoreResult<()> {
         if !matches!(status, ChainStatus::Queued | ChainStatus::Running) {
             return Ok(());
@@ -274,19 +277,57 @@ impl Store {
                     && s.depends_on.iter().all(succeeded)
             })
             .collect();
-        if blocked.is_empty() {
+        // Evaluations of a placed stage go only to workers that meet its requirements too.
+        let placed_evaluations = |s: &Stage| {
+            !s.requires.is_empty()
+                && s.evaluations
+                    .iter()
+                    .any(|e| e.status == EvaluationStatus::Queued)
+        };
+        let evaluating = stages.iter().any(placed_evaluations);
+        if blocked.is_empty() && !evaluating {
             return Ok(());
         }
-        let workers: Vec<(String, WorkerFacts)> = self
-            .workers()
-            .await?
-            .into_iter()
+        let registered = self.workers().await?;
+        let workers: Vec<(String, WorkerFacts)> = registered
+            .iter()
             .map(|w| (w.name.clone(), w.facts()))
             .collect();
         for i in blocked {
             stages[i].waiting = waiting_reason(&stages[i].requires, &workers);
         }
+        if evaluating {
+            let running = self.what_workers_run().await?;
+            let workers: Vec<(String, WorkerFacts, Option<String>)> = registered
+                .iter()
+                .map(|w| (w.name.clone(), w.facts(), running.get(&w.id).cloned()))
+                .collect();
+            for stage in stages.iter_mut().filter(|s| placed_evaluations(s)) {
+                let why = evaluation_waiting_reason(&stage.requires, &workers);
+                for e in &mut stage.evaluations {
+                    if e.status == EvaluationStatus::Queued {
+                        e.waiting = why.clone();
+                    }
+                }
+            }
+        }
         Ok(())
+    }
+
+    /// What each busy worker runs, by worker id: the stage of its active lease, or the stage
+    /// whose evaluation it is scoring.
+    async fn what_workers_run(&self) -> StoreResult<HashMap<String, String>> {
+        let rows: Vec<(String, String)> = sqlx::query_as(
+            "SELECT l.worker_id, s.name FROM leases l JOIN stages s ON s.id = l.stage_id
+             WHERE l.status = 'active'
+             UNION ALL
+             SELECT e.worker_id, 'an evaluation of ' || s.name
+             FROM evaluations e JOIN stages s ON s.id = e.stage_id
+             WHERE e.status = 'running' AND e.worker_id IS NOT NULL",
+        )
+        .fetch_all(&self.pool)
+        .await?;
+        Ok(rows.into_iter().collect())
     }
 
     /// Cancels a chain: stages not yet finished become `canceled`. A worker running one is

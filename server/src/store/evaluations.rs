@@ -814,6 +814,7 @@ impl Store {
                     spl: scores.map(|s| s.spl),
                     last_error: r.last_error,
                     reused_from: r.reused_from,
+                    waiting: None,
                 };
                 (r.stage_id, evaluation)
             })

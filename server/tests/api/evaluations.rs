@@ -541,3 +541,62 @@ async fn a_blob_already_scored_on_a_split_takes_those_scores_instead_of_a_worker
     assert_eq!(e["status"], "queued", "{e:?}");
     assert!(e["reused_from"].is_null());
 }
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_placed_stage_s_evaluations_say_they_wait_while_every_able_worker_is_busy() {
+    let app = spawn_app().await;
+    let wt = app.token("worker").await;
+    let mut s = spec("placed evaluations", &["L"]);
+    s["placement"] = json!({ "models": { "L": { "label": "big" } } });
+    let chain = app.submit(s).await;
+    let id = chain["id"].as_str().unwrap();
+    let small = app
+        .register_as(&wt, json!({ "name": "small", "labels": {} }))
+        .await
+        .body["id"]
+        .as_str()
+        .unwrap()
+        .to_string();
+    let big = app
+        .register_as(&wt, json!({ "name": "big-1", "labels": { "big": "" } }))
+        .await
+        .body["id"]
+        .as_str()
+        .unwrap()
+        .to_string();
+    let g = app.lease(&wt, &big, 1).await.expect("big-1 trains s1:L");
+    let lease = g["lease_id"].as_str().unwrap().to_string();
+    let r = put_candidate(
+        &app,
+        &wt,
+        &app.worker_key(&big),
+        &lease,
+        5,
+        "val_unseen",
+        b"L at 5".to_vec(),
+    )
+    .await;
+    assert_eq!(r.status, StatusCode::CREATED, "{:?}", r.body);
+
+    // small may not take it, and big-1 trains: the evaluation says so.
+    assert!(poll_evaluation(&app, &wt, &small).await.is_none());
+    let evaluation = |detail: &Value| stage_named(detail, "s1:L")["evaluations"][0].clone();
+    let detail = app.get(&format!("/api/v1/chains/{id}"), ADMIN).await.body;
+    assert_eq!(evaluation(&detail)["status"], "queued");
+    let why = "waiting for an idle worker with label big: big-1 is running s1:L";
+    assert_eq!(evaluation(&detail)["waiting"], why);
+    let (_, page) = html(&app, &format!("/chains/{id}"), Some(ADMIN)).await;
+    assert!(page.contains(&format!("1 queued, {why}")), "{page}");
+
+    // Another worker with the label is idle: nothing to explain, and it takes the job.
+    let spare = app
+        .register_as(&wt, json!({ "name": "big-2", "labels": { "big": "" } }))
+        .await
+        .body["id"]
+        .as_str()
+        .unwrap()
+        .to_string();
+    let detail = app.get(&format!("/api/v1/chains/{id}"), ADMIN).await.body;
+    assert!(evaluation(&detail).get("waiting").is_none(), "{detail}");
+    assert!(poll_evaluation(&app, &wt, &spare).await.is_some());
+}
