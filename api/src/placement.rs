@@ -370,17 +370,22 @@ pub fn unmet<'a>(needs: &'a [Need], worker: &WorkerFacts) -> Vec<&'a Need> {
     needs.iter().filter(|n| !n.met_by(worker)).collect()
 }
 
+/// `needs` as the reasons write them: "cores >= 4, label big".
+fn listed(needs: &[Need]) -> String {
+    needs
+        .iter()
+        .map(ToString::to_string)
+        .collect::<Vec<_>>()
+        .join(", ")
+}
+
 /// Why a stage needing `needs` waits, given the workers there are; `None` when one of them
 /// meets every requirement.
 pub fn waiting_reason(needs: &[Need], workers: &[(String, WorkerFacts)]) -> Option<String> {
     if needs.is_empty() || workers.iter().any(|(_, w)| unmet(needs, w).is_empty()) {
         return None;
     }
-    let wanted = needs
-        .iter()
-        .map(ToString::to_string)
-        .collect::<Vec<_>>()
-        .join(", ");
+    let wanted = listed(needs);
     if workers.is_empty() {
         return Some(format!(
             "waiting for a worker with {wanted}: no worker is registered"
@@ -430,11 +435,7 @@ pub fn evaluation_waiting_reason(
     if able.iter().any(|(_, _, running)| running.is_none()) {
         return None;
     }
-    let wanted = needs
-        .iter()
-        .map(ToString::to_string)
-        .collect::<Vec<_>>()
-        .join(", ");
+    let wanted = listed(needs);
     let busy: Vec<String> = able
         .iter()
         .take(5)
