@@ -20,7 +20,7 @@ use super::chain_state::{refresh_chain, Changed, CHANGED};
 use super::checkpoints::{stage_inputs, Checkpoint, CHECKPOINT_COLUMNS};
 use super::evaluations::{discard_redone_evaluations, finish_if_evaluated};
 use super::fence::{fence, standing, Failure, Standing};
-use super::packs::{pack, unpack, Sample};
+use super::packs::discard_redone;
 use super::weights::stage_init;
 use super::workers::{mark_seen, worker_facts};
 use super::{ms, new_id, now_ms, Engine, Store, StoreError, StoreResult};
@@ -104,90 +104,6 @@ pub(crate) async fn resume_set(
     }
     Ok(Some((iteration, set)))
 }
-
-/// Moves the points earlier attempts of `stage_id` stored past `from` (all of them when the new
-/// attempt starts afresh) out of the stage's series into `discarded_metrics`: that work is
-/// being redone by `lease_id`, and its series must hold each iteration once. Returns how many
-/// points moved.
-async fn discard_redone(
-    conn: &mut AnyConnection,
-    stage_id: &str,
-    lease_id: &str,
-    from: Option<i64>,
-) -> StoreResult<u64> {
-    let past = from.unwrap_or(-1);
-    // N.B. through the stage's leases: points are keyed by lease (see the migration
-    // `metrics_per_lease`); their stage and attempt are the lease's. A pack reaching past
-    // `from` keeps its points up to `from` and gives up the rest; discarded points are rare,
-    // one row each, and keep no time of their own.
-    let reaching: Vec<(String, i64, String, i64, String)> = sqlx::query_as(
-        "SELECT p.lease_id, l.attempt, p.key, p.first_iteration, p.points
-         FROM metric_packs p JOIN leases l ON l.id = p.lease_id
-         WHERE l.stage_id = $1 AND p.last_iteration > $2 AND p.lease_id != $3",
-    )
-    .bind(stage_id)
-    .bind(past)
-    .bind(lease_id)
-    .fetch_all(&mut *conn)
-    .await?;
-    let engine = Engine::of(conn);
-    let mut moved = 0;
-    for (lease, attempt, key, first, text) in reaching {
-        let (kept, redone): (Vec<Sample>, Vec<Sample>) =
-            unpack(&text)?.into_iter().partition(|(it, _)| *it <= past);
-        match kept.last() {
-            None => {
-                sqlx::query(
-                    "DELETE FROM metric_packs
-                     WHERE lease_id = $1 AND key = $2 AND first_iteration = $3",
-                )
-                .bind(&lease)
-                .bind(&key)
-                .bind(first)
-                .execute(&mut *conn)
-                .await?;
-            }
-            Some(&(last, _)) => {
-                sqlx::query(
-                    "UPDATE metric_packs SET last_iteration = $4, points = $5
-                     WHERE lease_id = $1 AND key = $2 AND first_iteration = $3",
-                )
-                .bind(&lease)
-                .bind(&key)
-                .bind(first)
-                .bind(last)
-                .bind(pack(&kept))
-                .execute(&mut *conn)
-                .await?;
-            }
-        }
-        for chunk in redone.chunks(DISCARDED_PER_STATEMENT) {
-            let sql = format!(
-                "INSERT INTO discarded_metrics (stage_id, lease_id, attempt, iteration, key,
-                                                value, discarded_by)
-                 VALUES {}",
-                engine.value_rows(1, chunk.len(), 7)
-            );
-            let mut q = sqlx::query(&sql);
-            for (iteration, value) in chunk {
-                q = q
-                    .bind(stage_id)
-                    .bind(&lease)
-                    .bind(attempt)
-                    .bind(*iteration)
-                    .bind(&key)
-                    .bind(*value)
-                    .bind(lease_id);
-            }
-            q.execute(&mut *conn).await?;
-        }
-        moved += redone.len() as u64;
-    }
-    Ok(moved)
-}
-
-/// Discarded points written by one INSERT (7 bound parameters each).
-const DISCARDED_PER_STATEMENT: usize = 1000;
 
 /// SQL: stage `s` of chain `c` may be granted at the time bound as `now`: queued, past its
 /// backoff, in a chain neither paused nor canceled, every stage it depends on succeeded, and no

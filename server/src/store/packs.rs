@@ -6,10 +6,11 @@
 //! A pack holds its points in ascending iteration order as text, `"iteration value;…"`, each
 //! value written so that it parses back to the same `f64` (Rust's shortest round-trip `{:e}`;
 //! the migration's SQL writes exact text too). Every reader unpacks through [`unpack`]; the
-//! writer is [`insert_points`]. A leaf of the store: the fence, evaluations and the readers of
-//! series build on it.
+//! writers are [`insert_points`] and [`discard_redone`], which moves redone points out of their
+//! packs into `discarded_metrics`. A leaf of the store: the fence, leases, evaluations and the
+//! readers of series build on it.
 
-use std::collections::BTreeMap;
+use std::collections::{BTreeMap, HashSet};
 use std::fmt::Write;
 
 use sqlx::AnyConnection;
@@ -104,8 +105,7 @@ pub(crate) async fn insert_points(
     .await?;
     for (key, text) in reached {
         if let Some(samples) = batch.get_mut(key.as_str()) {
-            let stored: std::collections::HashSet<i64> =
-                unpack(&text)?.into_iter().map(|(it, _)| it).collect();
+            let stored: HashSet<i64> = unpack(&text)?.into_iter().map(|(it, _)| it).collect();
             samples.retain(|(it, _)| !stored.contains(it));
         }
     }
@@ -133,7 +133,7 @@ pub(crate) async fn insert_points(
                 .bind(samples[samples.len() - 1].0)
                 .bind(pack(samples));
         }
-        let inserted: std::collections::HashSet<String> = q
+        let inserted: HashSet<String> = q
             .fetch_all(&mut *conn)
             .await?
             .into_iter()
@@ -155,6 +155,90 @@ pub(crate) async fn insert_points(
         .await?;
     Ok(stored)
 }
+
+/// Moves the points earlier attempts of `stage_id` stored past `from` (all of them when the new
+/// attempt starts afresh) out of the stage's series into `discarded_metrics`: that work is
+/// being redone by `lease_id`, and its series must hold each iteration once. Returns how many
+/// points moved.
+pub(crate) async fn discard_redone(
+    conn: &mut AnyConnection,
+    stage_id: &str,
+    lease_id: &str,
+    from: Option<i64>,
+) -> StoreResult<u64> {
+    let past = from.unwrap_or(-1);
+    // N.B. through the stage's leases: points are keyed by lease (see the migration
+    // `metrics_per_lease`); their stage and attempt are the lease's. A pack reaching past
+    // `from` keeps its points up to `from` and gives up the rest; discarded points are rare,
+    // one row each, and keep no time of their own.
+    let reaching: Vec<(String, i64, String, i64, String)> = sqlx::query_as(
+        "SELECT p.lease_id, l.attempt, p.key, p.first_iteration, p.points
+         FROM metric_packs p JOIN leases l ON l.id = p.lease_id
+         WHERE l.stage_id = $1 AND p.last_iteration > $2 AND p.lease_id != $3",
+    )
+    .bind(stage_id)
+    .bind(past)
+    .bind(lease_id)
+    .fetch_all(&mut *conn)
+    .await?;
+    let engine = Engine::of(conn);
+    let mut moved = 0;
+    for (lease, attempt, key, first, text) in reaching {
+        let (kept, redone): (Vec<Sample>, Vec<Sample>) =
+            unpack(&text)?.into_iter().partition(|(it, _)| *it <= past);
+        match kept.last() {
+            None => {
+                sqlx::query(
+                    "DELETE FROM metric_packs
+                     WHERE lease_id = $1 AND key = $2 AND first_iteration = $3",
+                )
+                .bind(&lease)
+                .bind(&key)
+                .bind(first)
+                .execute(&mut *conn)
+                .await?;
+            }
+            Some(&(last, _)) => {
+                sqlx::query(
+                    "UPDATE metric_packs SET last_iteration = $4, points = $5
+                     WHERE lease_id = $1 AND key = $2 AND first_iteration = $3",
+                )
+                .bind(&lease)
+                .bind(&key)
+                .bind(first)
+                .bind(last)
+                .bind(pack(&kept))
+                .execute(&mut *conn)
+                .await?;
+            }
+        }
+        for chunk in redone.chunks(DISCARDED_PER_STATEMENT) {
+            let sql = format!(
+                "INSERT INTO discarded_metrics (stage_id, lease_id, attempt, iteration, key,
+                                                value, discarded_by)
+                 VALUES {}",
+                engine.value_rows(1, chunk.len(), 7)
+            );
+            let mut q = sqlx::query(&sql);
+            for (iteration, value) in chunk {
+                q = q
+                    .bind(stage_id)
+                    .bind(&lease)
+                    .bind(attempt)
+                    .bind(*iteration)
+                    .bind(&key)
+                    .bind(*value)
+                    .bind(lease_id);
+            }
+            q.execute(&mut *conn).await?;
+        }
+        moved += redone.len() as u64;
+    }
+    Ok(moved)
+}
+
+/// Discarded points written by one INSERT (7 bound parameters each).
+const DISCARDED_PER_STATEMENT: usize = 1000;
 
 /// A stored point with the attempt of the lease that stored it.
 #[derive(Debug, Clone, PartialEq)]
