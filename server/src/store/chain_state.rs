@@ -14,6 +14,16 @@ pub(crate) async fn refresh_chain(
     chain_id: &str,
 ) -> StoreResult<Option<EventBody>> {
     let before = chain_status(conn, chain_id).await?;
+    refresh_chain_from(conn, chain_id, before).await
+}
+
+/// [`refresh_chain`] for a caller that read the chain's status `before` in its transaction
+/// already, in a statement it needed anyway (the grant's claim): one round trip fewer.
+pub(crate) async fn refresh_chain_from(
+    conn: &mut AnyConnection,
+    chain_id: &str,
+    before: ChainStatus,
+) -> StoreResult<Option<EventBody>> {
     let (after,): (ChainStatus,) = sqlx::query_as(
         "UPDATE chains SET updated_at = $2, status = CASE
             WHEN status IN ('paused', 'canceled') THEN status

@@ -11,7 +11,7 @@ use icod_api::spec::ChainSpec;
 use icod_api::stage::StageConfig;
 use icod_api::status::{ChainStatus, EvaluationStatus, StageStatus};
 
-use super::cache::{settle, Scope};
+use super::cache::{cache_key, settle, Scope};
 use super::chain_state::{chain_event, chain_status, refresh_chain, Changed, CHANGED};
 use super::{new_id, now_ms, Engine, Store, StoreError, StoreResult};
 use crate::events::EventBody;
@@ -34,6 +34,9 @@ struct NewStage<'a> {
     position: i64,
     config: String,
     requires: Option<String>,
+    /// Known at submission for a stage without dependencies (it has no inputs), so that
+    /// `settle` need not look up its inputs and store the key in statements of their own.
+    cache_key: Option<String>,
 }
 
 /// SQL: the chain row's spec carries the tag bound as `$param` (`icod submit --tag`).
@@ -102,21 +105,29 @@ impl Store {
                 deps.push((id.clone(), dep_id.clone()));
             }
             ids.insert(stage.id.clone(), id.clone());
+            let cache_key = if stage.depends_on.is_empty() {
+                let student = stage.student.as_deref();
+                cache_key(stage.kind, &stage.teacher, student, &config, &[])?
+            } else {
+                None
+            };
             rows.push(NewStage {
                 id,
                 stage,
                 position: position as i64,
                 config,
                 requires,
+                cache_key,
             });
         }
         let max_attempts = i64::from(max_attempts);
         for chunk in rows.chunks(ROWS_PER_STATEMENT) {
             let sql = format!(
                 "INSERT INTO stages (id, chain_id, name, position, kind, teacher, student, config,
-                                     status, max_attempts, created_at, backoff_ms, requires)
+                                     status, max_attempts, created_at, backoff_ms, requires,
+                                     cache_key)
                  VALUES {}",
-                engine.value_rows(1, chunk.len(), 13)
+                engine.value_rows(1, chunk.len(), 14)
             );
             let mut q = sqlx::query(&sql);
             for row in chunk {
@@ -133,7 +144,8 @@ impl Store {
                     .bind(max_attempts)
                     .bind(now)
                     .bind(backoff_ms)
-                    .bind(&row.requires);
+                    .bind(&row.requires)
+                    .bind(&row.cache_key);
             }
             q.execute(&mut *tx).await?;
         }

@@ -28,7 +28,7 @@ use super::chain_state::{refresh_chain, Changed, CHANGED};
 use super::fence::fence;
 use super::leases::fits;
 use super::packs::insert_points;
-use super::workers::worker_facts;
+use super::workers::seen_facts;
 use super::{ms, new_id, now_ms, Store, StoreError, StoreResult};
 use crate::events::EventBody;
 
@@ -490,7 +490,9 @@ impl Store {
         let mut tx = self.write().await?;
         // N.B. a worker never registered (impossible behind the API) has no facts: it meets
         // only evaluations of stages without requirements.
-        let facts = worker_facts(&mut tx, worker_id).await?.unwrap_or_default();
+        let facts = seen_facts(&mut tx, worker_id, now)
+            .await?
+            .unwrap_or_default();
         let placed = first_placed_evaluation(&mut tx, &facts).await?;
         let claimed = sqlx::query_as::<_, Claimed>(&format!(
             "UPDATE evaluations
@@ -518,7 +520,6 @@ impl Store {
                 .bind(&c.stage_id)
                 .fetch_one(&mut *tx)
                 .await?;
-        super::workers::mark_seen(&mut tx, worker_id, now).await?;
         let events = vec![evaluation_event(
             &chain_id,
             &c.stage_id,

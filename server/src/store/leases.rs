@@ -11,18 +11,18 @@ use std::time::{Duration, Instant};
 pub use icod_api::lease::{Grant, HeartbeatReply, StageOutcome};
 use icod_api::placement::{unmet, Need, WorkerFacts};
 use icod_api::spec::StageKind;
-use icod_api::status::{LeaseStatus, StageStatus};
+use icod_api::status::{ChainStatus, LeaseStatus, StageStatus};
 use serde::{Deserialize, Serialize};
 use sqlx::AnyConnection;
 
 use super::cache::cache_key;
-use super::chain_state::{refresh_chain, Changed, CHANGED};
+use super::chain_state::{refresh_chain, refresh_chain_from, Changed, CHANGED};
 use super::checkpoints::{stage_inputs, Checkpoint, CHECKPOINT_COLUMNS};
 use super::evaluations::{discard_redone_evaluations, finish_if_evaluated};
 use super::fence::{fence, standing, Failure, Standing};
 use super::packs::discard_redone;
 use super::weights::stage_init;
-use super::workers::{mark_seen, worker_facts};
+use super::workers::{mark_seen, seen_facts};
 use super::{ms, new_id, now_ms, Engine, Store, StoreError, StoreResult};
 use crate::events::EventBody;
 
@@ -53,6 +53,10 @@ struct Claimed {
     student: Option<String>,
     config: String,
     cache_key: Option<String>,
+    /// How many stages it depends on: with none, it has no inputs to look up.
+    dependencies: i64,
+    /// Its chain's status before the grant, for [`refresh_chain_from`].
+    chain_status: ChainStatus,
 }
 
 /// The checkpoints a new attempt of `stage_id` continues from, and their iteration: for every
@@ -206,7 +210,9 @@ impl Store {
         let mut tx = self.write_in(turn).await?;
         // N.B. a worker never registered (impossible behind the API) has no facts: it meets
         // only stages without requirements.
-        let facts = worker_facts(&mut tx, worker_id).await?.unwrap_or_default();
+        let facts = seen_facts(&mut tx, worker_id, now)
+            .await?
+            .unwrap_or_default();
         let placed = first_placed_stage(&mut tx, now, &facts).await?;
         let claimed = sqlx::query_as::<_, Claimed>(&format!(
             "UPDATE stages
@@ -218,7 +224,11 @@ impl Store {
                      ORDER BY c.id, s.position
                      LIMIT 1{})
                  RETURNING id, chain_id, attempt, name, kind, teacher, student, config,
-                           cache_key",
+                           cache_key,
+                           (SELECT COUNT(*) FROM stage_deps d WHERE d.stage_id = stages.id)
+                               AS dependencies,
+                           (SELECT c.status FROM chains c WHERE c.id = stages.chain_id)
+                               AS chain_status",
             ready("$2"),
             self.engine.skip_locked("s")
         ))
@@ -237,11 +247,20 @@ impl Store {
             student,
             config,
             cache_key: stored_key,
+            dependencies,
+            chain_status,
         }) = claimed
         else {
             return Ok(None);
         };
-        let inputs = stage_inputs(&mut tx, &stage_id).await?;
+        // N.B. the claim said what the stage depends on and its chain's status, so that a
+        // first stage needs no statement for its inputs and none reads the chain again: each
+        // is a round trip on PostgreSQL (issue 19: grant latency).
+        let inputs = if dependencies > 0 {
+            stage_inputs(&mut tx, &stage_id).await?
+        } else {
+            Vec::new()
+        };
         // N.B. normally `settle` stored it already when the stage became ready; computing it
         // here too makes sure every stage a worker runs can serve the cache once it succeeds.
         let key = cache_key(kind, &teacher, student.as_deref(), &config, &inputs)?;
@@ -318,7 +337,6 @@ impl Store {
             .execute(&mut *tx)
             .await?;
         }
-        mark_seen(&mut tx, worker_id, now).await?;
         let mut events = vec![EventBody::Stage {
             chain_id: chain_id.clone(),
             stage_id: stage_id.clone(),
@@ -327,7 +345,7 @@ impl Store {
             attempt,
             cached_from: None,
         }];
-        events.extend(refresh_chain(&mut tx, &chain_id).await?);
+        events.extend(refresh_chain_from(&mut tx, &chain_id, chain_status).await?);
         self.commit(tx, events).await?;
         let config = serde_json::from_str(&config)
             .map_err(|e| StoreError::Corrupt(format!("stage {stage_id} config: {e}")))?;

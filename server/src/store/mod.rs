@@ -69,7 +69,7 @@ use std::time::Duration;
 use axum::http::StatusCode;
 use sqlx::any::{AnyConnectOptions, AnyPoolOptions};
 use sqlx::sqlite::SqliteConnectOptions;
-use sqlx::{Any, AnyPool, Executor, Transaction};
+use sqlx::{Any, AnyPool, Connection, Executor, Transaction};
 use tokio::sync::Notify;
 
 use crate::events::{EventBody, EventBus};
@@ -317,13 +317,7 @@ impl Store {
         sqlx::any::install_default_drivers();
         let pool = match engine {
             Engine::Sqlite => open_sqlite(url).await?,
-            Engine::Postgres => {
-                AnyPoolOptions::new()
-                    .max_connections(16)
-                    .acquire_timeout(Duration::from_secs(30))
-                    .connect(url)
-                    .await?
-            }
+            Engine::Postgres => pool_options().max_connections(16).connect(url).await?,
         };
         match engine {
             Engine::Sqlite => SQLITE_MIGRATOR.run(&pool).await?,
@@ -379,13 +373,12 @@ impl Store {
     pub(crate) async fn write_in(&self, turn: WriteTurn) -> StoreResult<WriteTx> {
         let tx = match self.engine {
             Engine::Sqlite => self.pool.begin_with("BEGIN IMMEDIATE").await?,
+            // N.B. `BEGIN` and the lock in one simple query: one round trip instead of two,
+            // on every write (issue 19: grant latency is bound by round trips on PostgreSQL).
             Engine::Postgres => {
-                let mut tx = self.pool.begin().await?;
-                sqlx::query("SELECT pg_advisory_xact_lock($1)")
-                    .bind(WRITE_LOCK)
-                    .execute(&mut *tx)
-                    .await?;
-                tx
+                self.pool
+                    .begin_with(format!("BEGIN; SELECT pg_advisory_xact_lock({WRITE_LOCK})"))
+                    .await?
             }
         };
         Ok(WriteTx {
@@ -480,6 +473,27 @@ impl std::ops::DerefMut for WriteTx {
     }
 }
 
+/// A connection idle at least this long is checked before it is handed out.
+pub const IDLE_BEFORE_PING: Duration = Duration::from_secs(1);
+
+/// What both engines' pools share. A connection is pinged before use only after it sat idle
+/// for [`IDLE_BEFORE_PING`] (a database restarted meanwhile is found then, and the connection
+/// replaced): sqlx pings on every acquire by default, and on PostgreSQL each ping is a round
+/// trip, four on the way from a submit to its grant (issue 19: grant latency).
+fn pool_options() -> AnyPoolOptions {
+    AnyPoolOptions::new()
+        .acquire_timeout(Duration::from_secs(30))
+        .test_before_acquire(false)
+        .before_acquire(|conn, meta| {
+            Box::pin(async move {
+                if meta.idle_for >= IDLE_BEFORE_PING {
+                    conn.ping().await?;
+                }
+                Ok(true)
+            })
+        })
+}
+
 /// The SQLite pool: WAL, a busy timeout and foreign keys on every connection (set by
 /// statement, as the `Any` driver takes options from the URL only).
 async fn open_sqlite(url: &str) -> StoreResult<AnyPool> {
@@ -499,9 +513,8 @@ async fn open_sqlite(url: &str) -> StoreResult<AnyPool> {
         format!("{url}?mode=rwc")
     };
     let options = AnyConnectOptions::from_str(&url)?;
-    Ok(AnyPoolOptions::new()
+    Ok(pool_options()
         .max_connections(8)
-        .acquire_timeout(Duration::from_secs(30))
         .after_connect(|conn, _| {
             Box::pin(async move {
                 // N.B. NORMAL is durable across process crashes in WAL mode; only a power loss

@@ -53,15 +53,19 @@ pub(crate) async fn mark_seen(conn: &mut AnyConnection, id: &str, now: i64) -> S
 const WORKER_COLUMNS: &str =
     "id, name, host, cores, memory_mib, version, labels, registered_at, last_seen_at";
 
-/// What worker `id` registered that placement compares with; `None` for no such worker.
-pub(crate) async fn worker_facts(
+/// Records that worker `id` was heard from at `now`, as [`mark_seen`] does, and returns what
+/// it registered that placement compares with; `None` for no such worker. One statement for
+/// both, as a grant needs both (issue 19: grant latency is bound by round trips on PostgreSQL).
+pub(crate) async fn seen_facts(
     conn: &mut AnyConnection,
     id: &str,
+    now: i64,
 ) -> StoreResult<Option<WorkerFacts>> {
     let worker = sqlx::query_as::<_, Worker>(&format!(
-        "SELECT {WORKER_COLUMNS} FROM workers WHERE id = $1"
+        "UPDATE workers SET last_seen_at = $2 WHERE id = $1 RETURNING {WORKER_COLUMNS}"
     ))
     .bind(id)
+    .bind(now)
     .fetch_optional(conn)
     .await?;
     Ok(worker.map(|w| w.facts()))

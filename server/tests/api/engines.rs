@@ -75,3 +75,38 @@ async fn both_engines_migrate_to_the_same_tables_columns_and_indexes() {
     );
     assert_eq!(on_sqlite, on_postgres);
 }
+
+/// A pooled connection that the database closed while it sat idle (a restart, an
+/// administrator, an idle timeout) is found out and replaced before a request uses it: the
+/// pool checks connections idle for `IDLE_BEFORE_PING` or longer, not each one on every use.
+#[tokio::test]
+async fn a_connection_the_database_closed_while_idle_is_replaced_before_use() {
+    if !postgres_or_skip() {
+        return;
+    }
+    let dir = tempfile::tempdir().unwrap();
+    let url = postgres_database_url(dir.path());
+    create_test_database(&url).await;
+    let store = icod_server::store::Store::open(&url).await.unwrap();
+    store.workers().await.unwrap();
+    let admin = sqlx::AnyPool::connect(&test_postgres().unwrap())
+        .await
+        .unwrap();
+    let name = url.rsplit_once('/').unwrap().1;
+    let (closed,): (i64,) = sqlx::query_as(
+        "SELECT COUNT(*) FROM (SELECT pg_terminate_backend(pid) FROM pg_stat_activity
+                               WHERE datname = $1) t",
+    )
+    .bind(name)
+    .fetch_one(&admin)
+    .await
+    .unwrap();
+    assert!(closed >= 1, "the store's pool had no connection open");
+    tokio::time::sleep(
+        icod_server::store::IDLE_BEFORE_PING + std::time::Duration::from_millis(200),
+    )
+    .await;
+    for _ in 0..3 {
+        store.workers().await.expect("a closed connection was used");
+    }
+}
