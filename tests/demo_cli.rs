@@ -185,12 +185,13 @@ fn demo_runs_a_tiny_chain_to_its_report_and_a_rerun_reports_without_training() {
 fn bench_orchestrator_measures_grants_and_ingestion() {
     let out = icod()
         .args(["bench", "orchestrator", "--workers", "2", "--stages", "5"])
-        .args(["--batches", "2", "--json"])
+        .args(["--warmup", "3", "--batches", "2", "--json"])
         .output()
         .unwrap();
     assert!(out.status.success(), "{out:?}");
     let r: serde_json::Value = serde_json::from_slice(&out.stdout).unwrap();
     assert_eq!(r["stages"], 5);
+    assert_eq!(r["warmup"], 3);
     assert_eq!(r["ingest_points"], 2 * 2 * 500);
     let p50 = r["grant_p50_ms"].as_f64().unwrap();
     let p99 = r["grant_p99_ms"].as_f64().unwrap();

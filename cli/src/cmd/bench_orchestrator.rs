@@ -8,7 +8,8 @@
 //! done, so exactly one stage is ready at a time and every worker is idle in a long poll. A
 //! stage's latency runs from sending its submit request to a worker holding its grant: an
 //! upper bound on ready → grant, since it includes the submit's own round trip, which is
-//! reported beside it (send → answer) to tell the two apart.
+//! reported beside it (send → answer) to tell the two apart. The first `--warmup` stages run
+//! the same way untimed (a new server's first statements are planned afresh).
 //!
 //! Ingestion: N more chains are submitted at once; each worker posts its batches of 500
 //! points concurrently with the others; points/s = all points / (last batch answered − first
@@ -34,8 +35,13 @@ pub struct OrchestratorArgs {
     #[arg(long, default_value_t = 4)]
     workers: usize,
     /// Stages timed for the ready → grant latency.
-    #[arg(long, default_value_t = 50)]
+    #[arg(long, default_value_t = 300)]
     stages: usize,
+    /// Stages run the same way first, untimed: a new server's pooled connections plan each
+    /// statement afresh for its first few runs (PostgreSQL's custom plans, 0.3–0.6 ms each),
+    /// which a server that has run for a while no longer pays.
+    #[arg(long, default_value_t = 100)]
+    warmup: usize,
     /// Metric batches (of 500 points) each worker posts in the ingestion phase.
     #[arg(long, default_value_t = 20)]
     batches: usize,
@@ -61,6 +67,7 @@ const BATCH: usize = 500;
 struct Results {
     workers: usize,
     stages: usize,
+    warmup: usize,
     grant_p50_ms: f64,
     grant_p99_ms: f64,
     grant_max_ms: f64,
@@ -206,7 +213,10 @@ pub fn run(args: OrchestratorArgs) -> anyhow::Result<()> {
         println!("{}", serde_json::to_string_pretty(&results)?);
     } else {
         println!("workers                 {}", results.workers);
-        println!("stages timed            {}", results.stages);
+        println!(
+            "stages timed            {} (after {} untimed)",
+            results.stages, results.warmup
+        );
         println!("ready → grant p50       {:.2} ms", results.grant_p50_ms);
         println!("ready → grant p99       {:.2} ms", results.grant_p99_ms);
         println!("ready → grant max       {:.2} ms", results.grant_max_ms);
@@ -251,7 +261,7 @@ async fn bench(args: &OrchestratorArgs) -> anyhow::Result<Results> {
 
     let mut latencies = Vec::with_capacity(args.stages);
     let mut submits = Vec::with_capacity(args.stages);
-    for i in 0..args.stages {
+    for i in 0..args.warmup + args.stages {
         let sent = Instant::now();
         let chain = admin_client.submit(&spec(i)?).await?;
         submits.push(sent.elapsed().as_secs_f64() * 1000.0);
@@ -266,12 +276,18 @@ async fn bench(args: &OrchestratorArgs) -> anyhow::Result<Results> {
             }
         }
         let at = granted.context("a completion without a grant")?;
+        if i < args.warmup {
+            submits.pop();
+            continue;
+        }
         latencies.push((at - sent).as_secs_f64() * 1000.0);
     }
 
     ingest_tx.send_replace(true);
     for i in 0..args.workers {
-        admin_client.submit(&spec(args.stages + i)?).await?;
+        admin_client
+            .submit(&spec(args.warmup + args.stages + i)?)
+            .await?;
     }
     let (mut points, mut first, mut last) = (0, None::<Instant>, None::<Instant>);
     let mut done = 0;
@@ -305,6 +321,7 @@ async fn bench(args: &OrchestratorArgs) -> anyhow::Result<Results> {
     Ok(Results {
         workers: args.workers,
         stages: args.stages,
+        warmup: args.warmup,
         grant_p50_ms: percentile(&latencies, 0.5),
         grant_p99_ms: percentile(&latencies, 0.99),
         grant_max_ms: *latencies.last().expect("at least one stage"),
