@@ -3,8 +3,9 @@
 //! ([`crate::store::Store::commit`]); PostgreSQL delivers them when, and only if, it commits,
 //! to every listening server in commit order. Each server relays what it hears: to its own
 //! `GET /api/v1/events` subscribers (so a dashboard behind a load balancer sees every server's
-//! changes, each once) and, when an event may make a stage ready, to its long-polling workers
-//! (who would otherwise learn of it at their next periodic look, a second later).
+//! changes, each once) and, when an event of another server's commit may make a stage ready,
+//! to its long-polling workers (who would otherwise learn of it at their next periodic look, a
+//! second later).
 //!
 //! SQLite has one server, whose commits publish their events and wake its waiters directly.
 
@@ -62,8 +63,8 @@ impl Relay {
         })
     }
 
-    /// Publishes what it hears to `store`'s event subscribers and wakes its lease waiters,
-    /// until `shutdown`. A lost connection is opened again; as events committed meanwhile
+    /// Publishes what it hears to `store`'s event subscribers and wakes its lease waiters for
+    /// other servers' commits, until `shutdown`. A lost connection is opened again; as events committed meanwhile
     /// were not heard, the subscribers' streams are ended then
     /// ([`crate::events::EventBus::end_streams`]): their clients reconnect and read the current
     /// state, as after a restart. A wake-up missed costs a waiter at most its periodic look.
@@ -110,7 +111,11 @@ async fn relay(store: &Store, listener: &mut PgListener) -> Result<Infallible, s
                 continue;
             }
         };
-        let wake = events.iter().any(EventBody::may_ready_a_stage);
+        // N.B. this server's own commits woke its waiters when they committed
+        // ([`Store::commit`]); a second wake-up would set every poll looking again while the
+        // first to look is granting (issue 19: grant latency).
+        let wake = events.iter().any(EventBody::may_ready_a_stage)
+            && !store.is_own_backend(notification.process_id());
         store.events.publish(events).await;
         if wake {
             store.ready.notify_waiters();

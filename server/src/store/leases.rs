@@ -125,6 +125,12 @@ fn ready(now: &str) -> String {
     )
 }
 
+/// What [`Store::grant`]'s look outside the write lock found: some stage is ready, and
+/// whether one with placement requirements is.
+struct Ready {
+    placed: bool,
+}
+
 /// The first ready stage, in grant order, whose placement requirements `worker` meets; `None`
 /// when no ready stage with requirements is one it may run. Stages with requirements are few
 /// and kept in their own index (`stages_placed`), so this reads only them.
@@ -200,10 +206,13 @@ impl Store {
             return Ok(None);
         }
         let began = Instant::now();
-        if !self.any_stage_ready().await? {
+        let Some(Ready {
+            placed: placed_ready,
+        }) = self.any_stage_ready().await?
+        else {
             *look = Some(began);
             return Ok(None);
-        }
+        };
         let turn = self.turn().await;
         let now = now_ms();
         let lease_id = new_id();
@@ -213,7 +222,14 @@ impl Store {
         let facts = seen_facts(&mut tx, worker_id, now)
             .await?
             .unwrap_or_default();
-        let placed = first_placed_stage(&mut tx, now, &facts).await?;
+        // N.B. when the look saw no ready stage with requirements, none is looked for: that
+        // statement is a round trip on PostgreSQL (issue 19: grant latency). One readied since
+        // the look woke this poll (it registered before it called), so it looks again.
+        let placed = if placed_ready {
+            first_placed_stage(&mut tx, now, &facts).await?
+        } else {
+            None
+        };
         let claimed = sqlx::query_as::<_, Claimed>(&format!(
             "UPDATE stages
                  SET status = 'running', attempt = attempt + 1, current_lease = $1,
@@ -346,7 +362,7 @@ impl Store {
             cached_from: None,
         }];
         events.extend(refresh_chain_from(&mut tx, &chain_id, chain_status).await?);
-        self.commit(tx, events).await?;
+        self.commit_grant(tx, events).await?;
         let config = serde_json::from_str(&config)
             .map_err(|e| StoreError::Corrupt(format!("stage {stage_id} config: {e}")))?;
         Ok(Some(Grant {
@@ -368,16 +384,23 @@ impl Store {
         }))
     }
 
-    /// Whether some stage may be granted now (to some worker), read outside any transaction.
-    async fn any_stage_ready(&self) -> StoreResult<bool> {
-        let found: Option<(i64,)> = sqlx::query_as(&format!(
-            "SELECT 1 FROM stages s JOIN chains c ON c.id = s.chain_id WHERE {} LIMIT 1",
-            ready("$1")
+    /// Whether some stage may be granted now (to some worker), read outside any transaction,
+    /// and whether one with placement requirements is among them.
+    async fn any_stage_ready(&self) -> StoreResult<Option<Ready>> {
+        let (any, placed): (i64, i64) = sqlx::query_as(&format!(
+            "SELECT
+                 CASE WHEN EXISTS (SELECT 1 FROM stages s JOIN chains c ON c.id = s.chain_id
+                                   WHERE {ready}) THEN 1 ELSE 0 END,
+                 CASE WHEN EXISTS (SELECT 1 FROM stages s JOIN chains c ON c.id = s.chain_id
+                                   WHERE s.requires IS NOT NULL AND {ready}) THEN 1 ELSE 0 END",
+            ready = ready("$1")
         ))
         .bind(now_ms())
-        .fetch_optional(&self.pool)
+        .fetch_one(&self.pool)
         .await?;
-        Ok(found.is_some())
+        Ok((any == 1).then_some(Ready {
+            placed: placed == 1,
+        }))
     }
 
     /// Extends a current lease, or ends it and answers `cancel` when its stage was canceled.

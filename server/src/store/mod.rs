@@ -303,7 +303,42 @@ pub struct Store {
     /// Lease polls looking for a ready stage take turns (see [`Store::grant`]); the turn holds
     /// when the last look that found no stage began.
     pub(crate) lookers: Arc<tokio::sync::Mutex<Option<std::time::Instant>>>,
+    /// PostgreSQL: the server processes of this pool's connections (see [`OwnBackends`]).
+    own_backends: Arc<OwnBackends>,
 }
+
+/// The PostgreSQL backend process ids of a pool's connections, newest last, as each
+/// connection reported its own (`pg_backend_pid()`) when it opened. A notification names the
+/// backend that sent it, so [`crate::relay`] can tell this server's own commits, whose waiters
+/// [`Store::commit`] woke already, and not wake them a second time while they grant.
+///
+/// N.B. ids of closed connections are not forgotten at once (sqlx says nothing when it closes
+/// one); only the newest [`OwnBackends::KEPT`] are kept. Should another server's backend
+/// reuse one of those ids, its wake-ups reach this server's waiters at their next periodic
+/// look instead (a second); should a live connection's id fall out, its commits wake the
+/// waiters twice, as before. Neither loses a stage.
+#[derive(Debug, Default)]
+pub(crate) struct OwnBackends(std::sync::Mutex<std::collections::VecDeque<u32>>);
+
+impl OwnBackends {
+    /// Four times the pool's size.
+    const KEPT: usize = 4 * POSTGRES_CONNECTIONS as usize;
+
+    fn record(&self, pid: u32) {
+        let mut pids = self.0.lock().expect("backend ids");
+        if pids.len() == Self::KEPT {
+            pids.pop_front();
+        }
+        pids.push_back(pid);
+    }
+
+    fn contains(&self, pid: u32) -> bool {
+        self.0.lock().expect("backend ids").contains(&pid)
+    }
+}
+
+/// The PostgreSQL pool's size.
+const POSTGRES_CONNECTIONS: u32 = 16;
 
 impl Store {
     /// Opens the database at `url` and applies its engine's migrations. SQLite: creates the
@@ -315,9 +350,10 @@ impl Store {
             message,
         })?;
         sqlx::any::install_default_drivers();
+        let own_backends = Arc::new(OwnBackends::default());
         let pool = match engine {
             Engine::Sqlite => open_sqlite(url).await?,
-            Engine::Postgres => pool_options().max_connections(16).connect(url).await?,
+            Engine::Postgres => open_postgres(url, own_backends.clone()).await?,
         };
         match engine {
             Engine::Sqlite => SQLITE_MIGRATOR.run(&pool).await?,
@@ -330,7 +366,14 @@ impl Store {
             ready: Arc::new(Notify::new()),
             writers: Arc::new(tokio::sync::Mutex::new(())),
             lookers: Arc::new(tokio::sync::Mutex::new(None)),
+            own_backends,
         })
+    }
+
+    /// Whether PostgreSQL backend `pid` is one of this store's connections (see
+    /// [`OwnBackends`]).
+    pub(crate) fn is_own_backend(&self, pid: u32) -> bool {
+        self.own_backends.contains(pid)
     }
 
     /// Copies SQLite's write-ahead log back into the database without blocking readers or
@@ -409,12 +452,35 @@ impl Store {
     /// when that may have made a stage ready, wakes the lease waiters. The one place they are
     /// woken: every write that queues, requeues or finishes a stage, or lifts a pause, commits
     /// here.
-    pub(crate) async fn commit(&self, mut tx: WriteTx, events: Vec<EventBody>) -> StoreResult<()> {
+    pub(crate) async fn commit(&self, tx: WriteTx, events: Vec<EventBody>) -> StoreResult<()> {
         let wake = events.iter().any(EventBody::may_ready_a_stage);
+        self.commit_then(tx, events, wake).await
+    }
+
+    /// [`Store::commit`] for a grant, which readies no stage though its events say a chain
+    /// runs (a grant takes a stage, and its chain was queued or running already): it wakes no
+    /// waiter. Each wake-up sets every long poll looking once more, and on two cores the 50
+    /// polls of a fleet took the cores from the next submit and grant (issue 19: grant
+    /// latency). Other servers on a PostgreSQL database still wake for it ([`crate::relay`]
+    /// cannot tell), which costs each of them one look.
+    pub(crate) async fn commit_grant(
+        &self,
+        tx: WriteTx,
+        events: Vec<EventBody>,
+    ) -> StoreResult<()> {
+        self.commit_then(tx, events, false).await
+    }
+
+    async fn commit_then(
+        &self,
+        mut tx: WriteTx,
+        events: Vec<EventBody>,
+        wake: bool,
+    ) -> StoreResult<()> {
         if self.engine == Engine::Postgres && !events.is_empty() {
             // N.B. delivered when the transaction commits, in commit order, to every server on
             // the database, this one too (`crate::relay`): each publishes them to its own
-            // subscribers and wakes its own waiters.
+            // subscribers and wakes its own waiters, except for its own commits (below).
             for payload in crate::relay::payloads(&events) {
                 sqlx::query("SELECT pg_notify($1, $2)")
                     .bind(crate::relay::EVENTS_CHANNEL)
@@ -492,6 +558,24 @@ fn pool_options() -> AnyPoolOptions {
                 Ok(true)
             })
         })
+}
+
+/// The PostgreSQL pool; each connection records its backend's id in `own` as it opens.
+async fn open_postgres(url: &str, own: Arc<OwnBackends>) -> StoreResult<AnyPool> {
+    Ok(pool_options()
+        .max_connections(POSTGRES_CONNECTIONS)
+        .after_connect(move |conn, _| {
+            let own = own.clone();
+            Box::pin(async move {
+                let (pid,): (i32,) = sqlx::query_as("SELECT pg_backend_pid()")
+                    .fetch_one(&mut *conn)
+                    .await?;
+                own.record(pid as u32);
+                Ok(())
+            })
+        })
+        .connect(url)
+        .await?)
 }
 
 /// The SQLite pool: WAL, a busy timeout and foreign keys on every connection (set by

@@ -297,3 +297,85 @@ async fn a_poll_after_an_empty_look_sees_the_stage_submitted_since() {
     assert_eq!(grant["chain_id"], chain["id"]);
     assert!(app.lease(&wt, &a, 0).await.is_none(), "granted once");
 }
+
+/// Whether `notified` fires within `within`.
+async fn woken(
+    notified: std::pin::Pin<&mut tokio::sync::futures::Notified<'_>>,
+    within: Duration,
+) -> bool {
+    tokio::time::timeout(within, notified).await.is_ok()
+}
+
+/// A grant readies no stage, so it wakes no long poll (`Store::commit_grant`), nor does its
+/// notification coming back through this server's own relay on PostgreSQL
+/// (`icod_server::relay`); a submission wakes them, once. Each wake-up sets every waiting
+/// poll looking again, which on two cores delayed the next grant (issue 19).
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_grant_wakes_no_waiter_and_a_submission_wakes_them_once() {
+    use icod_server::store::tokens::Role;
+    use icod_server::store::Store;
+    let dir = tempfile::tempdir().unwrap();
+    let url = test_database_url(dir.path());
+    create_test_database(&url).await;
+    let store = Store::open(&url).await.unwrap();
+    let stop = tokio_util::sync::CancellationToken::new();
+    let mut heard = store.events.subscribe();
+    if url.starts_with("postgres") {
+        let relay = icod_server::relay::Relay::connect(&url).await.unwrap();
+        tokio::spawn(relay.run(store.clone(), stop.clone()));
+    }
+    let token = store.create_token("w", Role::Worker).await.unwrap();
+    let worker = store
+        .register_worker(
+            &icod_server::store::workers::WorkerInfo {
+                name: "w".into(),
+                ..Default::default()
+            },
+            &token.info.id,
+        )
+        .await
+        .unwrap()
+        .worker;
+    let spec: icod_api::spec::ChainSpec = serde_json::from_value(spec("wakes", &["L"])).unwrap();
+
+    let submitted = store.ready.notified();
+    tokio::pin!(submitted);
+    submitted.as_mut().enable();
+    store.create_chain(&spec, 3).await.unwrap();
+    // N.B. at once: on PostgreSQL the relay hears the commit a moment later.
+    let echoed = store.ready.notified();
+    tokio::pin!(echoed);
+    echoed.as_mut().enable();
+    assert!(
+        woken(submitted, Duration::from_secs(5)).await,
+        "a submission wakes the waiters"
+    );
+    // Its events are out (on PostgreSQL: back through the relay) before the next look.
+    let first = tokio::time::timeout(Duration::from_secs(10), heard.recv()).await;
+    assert!(matches!(first, Ok(Ok(_))), "the submission's event");
+    assert!(
+        !woken(echoed, Duration::from_millis(300)).await,
+        "the relay woke this server's waiters for its own commit a second time"
+    );
+
+    let granting = store.ready.notified();
+    tokio::pin!(granting);
+    granting.as_mut().enable();
+    store
+        .grant(&worker.id, Duration::from_secs(60))
+        .await
+        .unwrap()
+        .expect("the stage");
+    for _ in 0..2 {
+        let event = tokio::time::timeout(Duration::from_secs(10), heard.recv()).await;
+        assert!(
+            matches!(event, Ok(Ok(_))),
+            "the grant's events: stage and chain running"
+        );
+    }
+    assert!(
+        !woken(granting, Duration::from_millis(300)).await,
+        "a grant woke the waiters"
+    );
+    stop.cancel();
+}
