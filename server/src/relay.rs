@@ -64,8 +64,8 @@ impl Relay {
     }
 
     /// Publishes what it hears to `store`'s event subscribers and wakes its lease waiters for
-    /// other servers' commits, until `shutdown`. A lost connection is opened again; as events committed meanwhile
-    /// were not heard, the subscribers' streams are ended then
+    /// other servers' commits, until `shutdown`. A lost connection is opened again; as events
+    /// committed meanwhile were not heard, the subscribers' streams are ended then
     /// ([`crate::events::EventBus::end_streams`]): their clients reconnect and read the current
     /// state, as after a restart. A wake-up missed costs a waiter at most its periodic look.
     pub async fn run(self, store: Store, shutdown: CancellationToken) {
