@@ -131,6 +131,28 @@ struct Ready {
     placed: bool,
 }
 
+/// Whether some stage may be granted now (to some worker), and whether one with placement
+/// requirements is among them; read by `executor`: the pool, or a write transaction that
+/// asks what its own changes made ready.
+async fn ready_now<'e>(
+    executor: impl sqlx::Executor<'e, Database = sqlx::Any>,
+) -> StoreResult<Option<Ready>> {
+    let (any, placed): (i64, i64) = sqlx::query_as(&format!(
+        "SELECT
+             CASE WHEN EXISTS (SELECT 1 FROM stages s JOIN chains c ON c.id = s.chain_id
+                               WHERE {ready}) THEN 1 ELSE 0 END,
+             CASE WHEN EXISTS (SELECT 1 FROM stages s JOIN chains c ON c.id = s.chain_id
+                               WHERE s.requires IS NOT NULL AND {ready}) THEN 1 ELSE 0 END",
+        ready = ready("$1")
+    ))
+    .bind(now_ms())
+    .fetch_one(executor)
+    .await?;
+    Ok((any == 1).then_some(Ready {
+        placed: placed == 1,
+    }))
+}
+
 /// The first ready stage, in grant order, whose placement requirements `worker` meets; `None`
 /// when no ready stage with requirements is one it may run. Stages with requirements are few
 /// and kept in their own index (`stages_placed`), so this reads only them.
@@ -387,20 +409,7 @@ impl Store {
     /// Whether some stage may be granted now (to some worker), read outside any transaction,
     /// and whether one with placement requirements is among them.
     async fn any_stage_ready(&self) -> StoreResult<Option<Ready>> {
-        let (any, placed): (i64, i64) = sqlx::query_as(&format!(
-            "SELECT
-                 CASE WHEN EXISTS (SELECT 1 FROM stages s JOIN chains c ON c.id = s.chain_id
-                                   WHERE {ready}) THEN 1 ELSE 0 END,
-                 CASE WHEN EXISTS (SELECT 1 FROM stages s JOIN chains c ON c.id = s.chain_id
-                                   WHERE s.requires IS NOT NULL AND {ready}) THEN 1 ELSE 0 END",
-            ready = ready("$1")
-        ))
-        .bind(now_ms())
-        .fetch_one(&self.pool)
-        .await?;
-        Ok((any == 1).then_some(Ready {
-            placed: placed == 1,
-        }))
+        ready_now(&self.pool).await
     }
 
     /// Extends a current lease, or ends it and answers `cancel` when its stage was canceled.
@@ -461,7 +470,13 @@ impl Store {
         lease.complete(&mut tx, now).await?;
         let mut events = Vec::new();
         let finished = finish_if_evaluated(&mut tx, &stage_id, now, &mut events).await?;
-        self.commit(tx, events).await?;
+        // N.B. a stage's success readies its dependents, if any, and its finished twins'
+        // chains' (`settle`); most stages (every last stage, every bench stage) ready none.
+        // A wake-up then set every long poll looking while the next submit was granted
+        // (issue 19: grant latency), so the transaction asks first. Other servers on a
+        // PostgreSQL database still wake for the success ([`crate::relay`] cannot tell).
+        let wake = finished && ready_now(&mut *tx).await?.is_some();
+        self.commit_then(tx, events, wake).await?;
         Ok(StageOutcome {
             stage_id,
             status: if finished {

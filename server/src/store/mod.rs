@@ -451,7 +451,8 @@ impl Store {
     /// Commits a write transaction and then announces what it changed (see [`crate::events`]);
     /// when that may have made a stage ready, wakes the lease waiters. The one place they are
     /// woken: every write that queues, requeues or finishes a stage, or lifts a pause, commits
-    /// here.
+    /// here, or through [`Store::commit_then`] when it knows better than its events whether it
+    /// readied a stage (a grant, a completion).
     pub(crate) async fn commit(&self, tx: WriteTx, events: Vec<EventBody>) -> StoreResult<()> {
         let wake = events.iter().any(EventBody::may_ready_a_stage);
         self.commit_then(tx, events, wake).await
@@ -471,6 +472,7 @@ impl Store {
         self.commit_then(tx, events, false).await
     }
 
+    /// Commits, announces `events`, and wakes the lease waiters when `wake`.
     async fn commit_then(
         &self,
         mut tx: WriteTx,

@@ -306,20 +306,21 @@ async fn woken(
     tokio::time::timeout(within, notified).await.is_ok()
 }
 
-/// A grant readies no stage, so it wakes no long poll (`Store::commit_grant`), nor does its
-/// notification coming back through this server's own relay on PostgreSQL
-/// (`icod_server::relay`); a submission wakes them, once. Each wake-up sets every waiting
-/// poll looking again, which on two cores delayed the next grant (issue 19).
-#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
-async fn a_grant_wakes_no_waiter_and_a_submission_wakes_them_once() {
+/// A store on a new test database with one registered worker, and on PostgreSQL its relay
+/// running (until the token is canceled), as a server's would: for the tests of who is woken.
+async fn store_with_a_worker(
+    dir: &std::path::Path,
+) -> (
+    icod_server::store::Store,
+    String,
+    tokio_util::sync::CancellationToken,
+) {
     use icod_server::store::tokens::Role;
     use icod_server::store::Store;
-    let dir = tempfile::tempdir().unwrap();
-    let url = test_database_url(dir.path());
+    let url = test_database_url(dir);
     create_test_database(&url).await;
     let store = Store::open(&url).await.unwrap();
     let stop = tokio_util::sync::CancellationToken::new();
-    let mut heard = store.events.subscribe();
     if url.starts_with("postgres") {
         let relay = icod_server::relay::Relay::connect(&url).await.unwrap();
         tokio::spawn(relay.run(store.clone(), stop.clone()));
@@ -336,6 +337,18 @@ async fn a_grant_wakes_no_waiter_and_a_submission_wakes_them_once() {
         .await
         .unwrap()
         .worker;
+    (store, worker.id, stop)
+}
+
+/// A grant readies no stage, so it wakes no long poll (`Store::commit_grant`), nor does its
+/// notification coming back through this server's own relay on PostgreSQL
+/// (`icod_server::relay`); a submission wakes them, once. Each wake-up sets every waiting
+/// poll looking again, which on two cores delayed the next grant (issue 19).
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_grant_wakes_no_waiter_and_a_submission_wakes_them_once() {
+    let dir = tempfile::tempdir().unwrap();
+    let (store, worker, stop) = store_with_a_worker(dir.path()).await;
+    let mut heard = store.events.subscribe();
     let spec: icod_api::spec::ChainSpec = serde_json::from_value(spec("wakes", &["L"])).unwrap();
 
     let submitted = store.ready.notified();
@@ -362,7 +375,7 @@ async fn a_grant_wakes_no_waiter_and_a_submission_wakes_them_once() {
     tokio::pin!(granting);
     granting.as_mut().enable();
     store
-        .grant(&worker.id, Duration::from_secs(60))
+        .grant(&worker, Duration::from_secs(60))
         .await
         .unwrap()
         .expect("the stage");
@@ -376,6 +389,44 @@ async fn a_grant_wakes_no_waiter_and_a_submission_wakes_them_once() {
     assert!(
         !woken(granting, Duration::from_millis(300)).await,
         "a grant woke the waiters"
+    );
+    stop.cancel();
+}
+
+/// A stage's success wakes the long polls only when some stage is ready after it (here its
+/// dependent); the last stage of a chain readies none, and its wake-up set every poll looking
+/// while the next submission was being granted (issue 19).
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_completion_wakes_the_waiters_only_when_a_stage_is_ready_after_it() {
+    let dir = tempfile::tempdir().unwrap();
+    let (store, worker, stop) = store_with_a_worker(dir.path()).await;
+    let spec: icod_api::spec::ChainSpec =
+        serde_json::from_value(spec("wakes", &["L", "B"])).unwrap();
+    store.create_chain(&spec, 3).await.unwrap();
+    let mut woke = Vec::new();
+    while let Some(grant) = store.grant(&worker, Duration::from_secs(60)).await.unwrap() {
+        let completing = store.ready.notified();
+        tokio::pin!(completing);
+        completing.as_mut().enable();
+        let outcome = store.complete(&grant.lease_id, &worker).await.unwrap();
+        assert_eq!(outcome.status, icod_api::status::StageStatus::Succeeded);
+        woke.push((
+            grant.stage,
+            woken(completing, Duration::from_millis(300)).await,
+        ));
+    }
+    assert!(
+        woke.len() >= 2,
+        "a chain of L and B has several stages: {woke:?}"
+    );
+    let (last, readying) = woke.split_last().unwrap();
+    assert!(
+        readying.iter().all(|(_, woke)| *woke),
+        "a completion that readied the next stage woke no waiter: {woke:?}"
+    );
+    assert!(
+        !last.1,
+        "the chain's last completion woke the waiters: {woke:?}"
     );
     stop.cancel();
 }
