@@ -121,15 +121,23 @@ impl Store {
             });
         }
         let max_attempts = i64::from(max_attempts);
+        // Whether a stage stored now has a succeeded twin: the only stage `settle` can
+        // complete at a submission (the others wait for their dependencies, or have no
+        // finished twin).
+        let mut twins_finished = false;
         for chunk in rows.chunks(ROWS_PER_STATEMENT) {
             let sql = format!(
                 "INSERT INTO stages (id, chain_id, name, position, kind, teacher, student, config,
                                      status, max_attempts, created_at, backoff_ms, requires,
                                      cache_key)
-                 VALUES {}",
+                 VALUES {}
+                 RETURNING CASE WHEN EXISTS (
+                     SELECT 1 FROM stages t
+                     WHERE t.cache_key = stages.cache_key AND t.status = 'succeeded')
+                 THEN 1 ELSE 0 END",
                 engine.value_rows(1, chunk.len(), 14)
             );
-            let mut q = sqlx::query(&sql);
+            let mut q = sqlx::query_as::<_, (i64,)>(&sql);
             for row in chunk {
                 q = q
                     .bind(&row.id)
@@ -147,7 +155,8 @@ impl Store {
                     .bind(&row.requires)
                     .bind(&row.cache_key);
             }
-            q.execute(&mut *tx).await?;
+            let twins: Vec<(i64,)> = q.fetch_all(&mut *tx).await?;
+            twins_finished |= twins.iter().any(|&(finished,)| finished == 1);
         }
         for chunk in deps.chunks(ROWS_PER_STATEMENT) {
             let sql = format!(
@@ -161,7 +170,11 @@ impl Store {
             q.execute(&mut *tx).await?;
         }
         let mut events = vec![chain_event(&chain_id, ChainStatus::Queued)];
-        settle(&mut tx, &mut events, Scope::chain(&chain_id)).await?;
+        // N.B. without a finished twin `settle` would find nothing to complete: its statement
+        // is a round trip on PostgreSQL before the grant (issue 19: grant latency).
+        if spec.cache && twins_finished {
+            settle(&mut tx, &mut events, Scope::chain(&chain_id)).await?;
+        }
         self.commit(tx, events).await?;
         Ok(chain_id)
     }
