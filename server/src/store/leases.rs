@@ -125,8 +125,8 @@ fn ready(now: &str) -> String {
     )
 }
 
-/// What [`Store::grant`]'s look outside the write lock found: some stage is ready, and
-/// whether one with placement requirements is.
+/// What [`ready_now`] found: some stage is ready, and whether one with placement
+/// requirements is.
 struct Ready {
     placed: bool,
 }
@@ -230,7 +230,7 @@ impl Store {
         let began = Instant::now();
         let Some(Ready {
             placed: placed_ready,
-        }) = self.any_stage_ready().await?
+        }) = ready_now(&self.pool).await?
         else {
             *look = Some(began);
             return Ok(None);
@@ -384,7 +384,12 @@ impl Store {
             cached_from: None,
         }];
         events.extend(refresh_chain_from(&mut tx, &chain_id, chain_status).await?);
-        self.commit_grant(tx, events).await?;
+        // N.B. wakes no waiter: a grant takes a stage and readies none, though its events say
+        // a chain runs (its chain was queued or running already). Each wake-up sets every long
+        // poll looking once more, and on two cores the 50 polls of a fleet took the cores from
+        // the next submit and grant (issue 19: grant latency). Other servers on a PostgreSQL
+        // database still wake for it ([`crate::relay`] cannot tell), one look each.
+        self.commit_then(tx, events, false).await?;
         let config = serde_json::from_str(&config)
             .map_err(|e| StoreError::Corrupt(format!("stage {stage_id} config: {e}")))?;
         Ok(Some(Grant {
@@ -404,12 +409,6 @@ impl Store {
             resume,
             init,
         }))
-    }
-
-    /// Whether some stage may be granted now (to some worker), read outside any transaction,
-    /// and whether one with placement requirements is among them.
-    async fn any_stage_ready(&self) -> StoreResult<Option<Ready>> {
-        ready_now(&self.pool).await
     }
 
     /// Extends a current lease, or ends it and answers `cancel` when its stage was canceled.

@@ -452,24 +452,10 @@ impl Store {
     /// when that may have made a stage ready, wakes the lease waiters. The one place they are
     /// woken: every write that queues, requeues or finishes a stage, or lifts a pause, commits
     /// here, or through [`Store::commit_then`] when it knows better than its events whether it
-    /// readied a stage (a grant, a completion).
+    /// readied a stage (a grant readies none; a completion asks).
     pub(crate) async fn commit(&self, tx: WriteTx, events: Vec<EventBody>) -> StoreResult<()> {
         let wake = events.iter().any(EventBody::may_ready_a_stage);
         self.commit_then(tx, events, wake).await
-    }
-
-    /// [`Store::commit`] for a grant, which readies no stage though its events say a chain
-    /// runs (a grant takes a stage, and its chain was queued or running already): it wakes no
-    /// waiter. Each wake-up sets every long poll looking once more, and on two cores the 50
-    /// polls of a fleet took the cores from the next submit and grant (issue 19: grant
-    /// latency). Other servers on a PostgreSQL database still wake for it ([`crate::relay`]
-    /// cannot tell), which costs each of them one look.
-    pub(crate) async fn commit_grant(
-        &self,
-        tx: WriteTx,
-        events: Vec<EventBody>,
-    ) -> StoreResult<()> {
-        self.commit_then(tx, events, false).await
     }
 
     /// Commits, announces `events`, and wakes the lease waiters when `wake`.

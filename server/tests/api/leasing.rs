@@ -340,9 +340,9 @@ async fn store_with_a_worker(
     (store, worker.id, stop)
 }
 
-/// A grant readies no stage, so it wakes no long poll (`Store::commit_grant`), nor does its
-/// notification coming back through this server's own relay on PostgreSQL
-/// (`icod_server::relay`); a submission wakes them, once. Each wake-up sets every waiting
+/// A grant readies no stage, so it wakes no long poll (`Store::grant` commits without
+/// waking), nor does its notification coming back through this server's own relay on
+/// PostgreSQL (`icod_server::relay`); a submission wakes them, once. Each wake-up sets every waiting
 /// poll looking again, which on two cores delayed the next grant (issue 19).
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn a_grant_wakes_no_waiter_and_a_submission_wakes_them_once() {
