@@ -14,7 +14,9 @@ use std::cell::Cell;
 
 use candle::{CpuStorage, CustomOp1, CustomOp2, CustomOp3, DType, Layout, Result, Shape, Tensor};
 
-use super::vector_math::{erf, exp, with_avx2};
+use super::vector_math::{
+    dot, erf_lanes, exp_lanes, max, padded, store, sum, sum_by, with_avx2, BLOCK,
+};
 
 with_avx2!(pub(super) fn softmax_rows_fast(x: &[f32], out: &mut [f32], h: usize) = softmax_rows);
 with_avx2!(fn gelu_fast(x: &[f32], out: &mut [f32]) = gelu);
@@ -125,17 +127,20 @@ impl CustomOp1 for SoftmaxLastDim {
     }
 }
 
-/// Softmax of each row of `h` values of `x` into `out`. The exponentials are one loop (SIMD),
-/// the sum another (in order, as before).
+/// Softmax of each row of `h` values of `x` into `out`: the maximum, the exponentials (in
+/// blocks) and their sum (in lanes) each one vectorised pass.
 #[inline(always)]
 fn softmax_rows(x: &[f32], out: &mut [f32], h: usize) {
     for (row, y) in x.chunks_exact(h).zip(out.chunks_exact_mut(h)) {
-        let max = row.iter().copied().fold(f32::NEG_INFINITY, f32::max);
-        for (y, v) in y.iter_mut().zip(row) {
-            *y = exp(v - max);
+        let max = max(row);
+        for (v, e) in row.chunks(BLOCK).zip(y.chunks_mut(BLOCK)) {
+            let mut shifted = padded(v);
+            for s in shifted.iter_mut() {
+                *s -= max;
+            }
+            store(&exp_lanes(shifted), e);
         }
-        let sum: f32 = y.iter().sum();
-        let inv = 1.0 / sum;
+        let inv = 1.0 / sum(y);
         for y in y.iter_mut() {
             *y *= inv;
         }
@@ -169,7 +174,7 @@ impl CustomOp2 for SoftmaxBackward {
             .zip(dy.chunks_exact(h))
             .zip(out.chunks_exact_mut(h))
         {
-            let dot: f32 = y.iter().zip(dy).map(|(y, d)| y * d).sum();
+            let dot = dot(y, dy);
             for ((dx, y), d) in dx.iter_mut().zip(y).zip(dy) {
                 *dx = y * (d - dot);
             }
@@ -191,25 +196,47 @@ const FRAC_1_SQRT_2: f32 = std::f32::consts::FRAC_1_SQRT_2;
 /// 1/√(2π).
 const FRAC_1_SQRT_2PI: f32 = 0.398_942_3;
 
-/// GELU of every element of `x` into `out`.
+/// GELU of every element of `x` into `out`, in blocks (see [`BLOCK`]).
 #[inline(always)]
 fn gelu(x: &[f32], out: &mut [f32]) {
-    for (y, &v) in out.iter_mut().zip(x) {
-        *y = 0.5 * v * (1.0 + erf(v * FRAC_1_SQRT_2));
+    for (v, out) in x.chunks(BLOCK).zip(out.chunks_mut(BLOCK)) {
+        let v = padded(v);
+        let mut scaled = [0f32; BLOCK];
+        for (s, v) in scaled.iter_mut().zip(&v) {
+            *s = v * FRAC_1_SQRT_2;
+        }
+        let erf = erf_lanes(scaled);
+        let mut y = [0f32; BLOCK];
+        for ((y, v), e) in y.iter_mut().zip(&v).zip(&erf) {
+            *y = 0.5 * v * (1.0 + e);
+        }
+        store(&y, out);
     }
 }
 
 /// dGELU/dx · dy into `out`, Φ read back from the output (see [`GeluErfBackward`]).
 #[inline(always)]
 fn gelu_backward(x: &[f32], y: &[f32], dy: &[f32], out: &mut [f32]) {
-    for (((dx, &v), &y), &d) in out.iter_mut().zip(x).zip(y).zip(dy) {
-        let cdf = if v.abs() > 1e-3 {
-            y / v
-        } else {
-            0.5 + v * FRAC_1_SQRT_2PI
-        };
-        let pdf = FRAC_1_SQRT_2PI * exp(-0.5 * v * v);
-        *dx = d * (cdf + v * pdf);
+    let blocks = x.chunks(BLOCK).zip(y.chunks(BLOCK)).zip(dy.chunks(BLOCK));
+    for (((v, y), d), out) in blocks.zip(out.chunks_mut(BLOCK)) {
+        let (v, y, d) = (padded(v), padded(y), padded(d));
+        let mut arg = [0f32; BLOCK];
+        for (a, v) in arg.iter_mut().zip(&v) {
+            *a = -0.5 * v * v;
+        }
+        let e = exp_lanes(arg);
+        let mut dx = [0f32; BLOCK];
+        for i in 0..BLOCK {
+            let v = v[i];
+            let cdf = if v.abs() > 1e-3 {
+                y[i] / v
+            } else {
+                0.5 + v * FRAC_1_SQRT_2PI
+            };
+            let pdf = FRAC_1_SQRT_2PI * e[i];
+            dx[i] = d[i] * (cdf + v * pdf);
+        }
+        store(&dx, out);
     }
 }
 
@@ -288,9 +315,12 @@ impl CustomOp2 for BiasAdd {
         if b.len() != h {
             candle::bail!("{}: bias of {} for rows of {h}", self.name(), b.len());
         }
-        let mut out = Vec::with_capacity(x.len());
-        for row in x.chunks_exact(h) {
-            out.extend(row.iter().zip(b).map(|(x, b)| x + b));
+        // A copy, then in place: `extend` from a zip of iterators stayed a scalar loop.
+        let mut out = x.to_vec();
+        for row in out.chunks_exact_mut(h) {
+            for (y, b) in row.iter_mut().zip(b) {
+                *y += b;
+            }
         }
         Ok((CpuStorage::F32(out), l1.shape().clone()))
     }
@@ -333,12 +363,29 @@ struct LayerNormOp {
     eps: f32,
 }
 
-/// Mean and 1/sqrt(var + eps) of one row (two passes, as the composed version).
+/// Mean and 1/sqrt(var + eps) of one row (two passes, as the composed version; each sum in
+/// lanes, see [`sum_by`]).
+#[inline(always)]
 fn moments(row: &[f32], eps: f32) -> (f32, f32) {
     let n = row.len() as f32;
-    let mean = row.iter().sum::<f32>() / n;
-    let var = row.iter().map(|v| (v - mean) * (v - mean)).sum::<f32>() / n;
+    let mean = sum(row) / n;
+    let var = sum_by(row, row, |v, _| (v - mean) * (v - mean)) / n;
     (mean, 1.0 / (var + eps).sqrt())
+}
+
+with_avx2!(fn layer_norm_rows_fast(x: &[f32], w: &[f32], b: &[f32], eps: f32, out: &mut [f32]) = layer_norm_rows);
+with_avx2!(fn layer_norm_backward_rows_fast(x: &[f32], w: &[f32], dy: &[f32], eps: f32, out: &mut [f32]) = layer_norm_backward_rows);
+
+/// LayerNorm of each row of `x` (as long as `w` and `b`) into `out`.
+#[inline(always)]
+fn layer_norm_rows(x: &[f32], w: &[f32], b: &[f32], eps: f32, out: &mut [f32]) {
+    let h = w.len();
+    for (row, y) in x.chunks_exact(h).zip(out.chunks_exact_mut(h)) {
+        let (mean, rstd) = moments(row, eps);
+        for (((y, v), w), b) in y.iter_mut().zip(row).zip(w).zip(b) {
+            *y = (v - mean) * rstd * w + b;
+        }
+    }
 }
 
 impl CustomOp3 for LayerNormOp {
@@ -362,15 +409,8 @@ impl CustomOp3 for LayerNormOp {
         if w.len() != h || b.len() != h {
             candle::bail!("{}: weight and bias must have {h} entries", self.name());
         }
-        let mut out = Vec::with_capacity(x.len());
-        for row in x.chunks_exact(h) {
-            let (mean, rstd) = moments(row, self.eps);
-            out.extend(
-                row.iter()
-                    .zip(w.iter().zip(b))
-                    .map(|(v, (w, b))| (v - mean) * rstd * w + b),
-            );
-        }
+        let mut out = vec![0f32; x.len()];
+        layer_norm_rows_fast(x, w, b, self.eps, &mut out);
         Ok((CpuStorage::F32(out), l1.shape().clone()))
     }
 
@@ -402,6 +442,41 @@ struct LayerNormBackward {
     eps: f32,
 }
 
+/// [`LayerNormBackward`]'s pass: `out` is `dx` (as long as `x`), then `dw`, then `db` (zeros
+/// on entry). The two row sums are lane sums ([`sum_by`]), so every loop here is SIMD.
+#[inline(always)]
+fn layer_norm_backward_rows(x: &[f32], w: &[f32], dy: &[f32], eps: f32, out: &mut [f32]) {
+    let h = w.len();
+    let (dx, params) = out.split_at_mut(x.len());
+    let (dw, db) = params.split_at_mut(h);
+    let mut xhat = vec![0f32; h];
+    let mut g = vec![0f32; h];
+    for ((row, dyr), dxr) in x
+        .chunks_exact(h)
+        .zip(dy.chunks_exact(h))
+        .zip(dx.chunks_exact_mut(h))
+    {
+        let (mean, rstd) = moments(row, eps);
+        for (((((xh, g), v), d), w), (dw, db)) in xhat
+            .iter_mut()
+            .zip(g.iter_mut())
+            .zip(row)
+            .zip(dyr)
+            .zip(w)
+            .zip(dw.iter_mut().zip(db.iter_mut()))
+        {
+            *xh = (v - mean) * rstd;
+            *g = d * w;
+            *dw += d * *xh;
+            *db += d;
+        }
+        let (mean_g, mean_gx) = (sum(&g) / h as f32, dot(&g, &xhat) / h as f32);
+        for ((dx, g), xh) in dxr.iter_mut().zip(&g).zip(&xhat) {
+            *dx = rstd * (g - mean_g - xh * mean_gx);
+        }
+    }
+}
+
 impl CustomOp3 for LayerNormBackward {
     fn name(&self) -> &'static str {
         "icod-layer-norm-backward"
@@ -420,32 +495,12 @@ impl CustomOp3 for LayerNormBackward {
         let w = slice(s2, l2, self.name())?;
         let dy = slice(s3, l3, self.name())?;
         let (_, h) = rows_of(l1.shape())?;
+        if w.len() != h || dy.len() != x.len() {
+            candle::bail!("{}: weight or gradient of the wrong size", self.name());
+        }
         let n = x.len();
         let mut out = vec![0f32; n + 2 * h];
-        let (dx, params) = out.split_at_mut(n);
-        let (dw, db) = params.split_at_mut(h);
-        let mut xhat = vec![0f32; h];
-        let mut g = vec![0f32; h];
-        for ((row, dyr), dxr) in x
-            .chunks_exact(h)
-            .zip(dy.chunks_exact(h))
-            .zip(dx.chunks_exact_mut(h))
-        {
-            let (mean, rstd) = moments(row, self.eps);
-            let (mut sum_g, mut sum_gx) = (0f32, 0f32);
-            for j in 0..h {
-                xhat[j] = (row[j] - mean) * rstd;
-                g[j] = dyr[j] * w[j];
-                sum_g += g[j];
-                sum_gx += g[j] * xhat[j];
-                dw[j] += dyr[j] * xhat[j];
-                db[j] += dyr[j];
-            }
-            let (mean_g, mean_gx) = (sum_g / h as f32, sum_gx / h as f32);
-            for j in 0..h {
-                dxr[j] = rstd * (g[j] - mean_g - xhat[j] * mean_gx);
-            }
-        }
+        layer_norm_backward_rows_fast(x, w, dy, self.eps, &mut out);
         Ok((CpuStorage::F32(out), Shape::from(n + 2 * h)))
     }
 }

@@ -177,6 +177,21 @@ unsafe fn transpose_tile_avx(
     }
 }
 
+/// A vector of `len` floats that `product` writes in full through the pointer, without
+/// zero-filling it first: the zero-fill of every layer's output was 4 % of a paper-s decision
+/// step at batch 8 (perf), and gemm with `read_dst = false` never reads the destination.
+///
+/// # Safety
+/// `product` must write every one of the `len` floats (gemm with `read_dst = false` and an
+/// inner dimension of at least 1 does), and nothing else.
+unsafe fn written_by_gemm(len: usize, product: impl FnOnce(*mut f32)) -> Vec<f32> {
+    let mut v = Vec::<f32>::with_capacity(len);
+    product(v.as_mut_ptr());
+    // SAFETY: the capacity is `len` and, by the caller's promise, all of it is written.
+    unsafe { v.set_len(len) };
+    v
+}
+
 impl LinearOp {
     /// `x [rows, inp] · w [out, inp]ᵀ (+ b [out])` as a `[rows, out]` row-major vector.
     fn product(
@@ -202,8 +217,11 @@ impl LinearOp {
             }
             None => None,
         };
-        let mut dst = vec![0f32; rows * out];
-        if rows == 0 || out == 0 {
+        if rows == 0 || out == 0 || inp == 0 {
+            let dst = match bias {
+                Some(b) => b.repeat(rows),
+                None => vec![0f32; rows * out],
+            };
             return Ok((CpuStorage::F32(dst), Shape::from((rows, out))));
         }
         let threads = candle::utils::get_num_threads();
@@ -215,45 +233,52 @@ impl LinearOp {
         let (inp_i, out_i) = (inp as isize, out as isize);
         // dst = lhs · rhs (gemm's `read_dst = true`, starting from the bias, measured ~10 %
         // slower for paper-l's few-row products at batch 1), then + bias row by row.
-        // SAFETY: every pointer covers its matrix: x is rows × inp, w is out × inp, dst is
-        // rows × out, each contiguous row-major, and the strides below stay inside them.
-        unsafe {
-            if rows < SMALL_PRODUCT_ROWS && out >= TRANSPOSED_MIN_OUTPUTS {
-                // [out, rows] = w · xᵀ into a row-major scratch, then transposed into dst.
-                // Not straight into dst through strides: gemm picks its kernel by the
-                // destination's layout, and written that way it ran as the slow few-row
-                // product again (paper-l at batch 1: 8.4 against 9.3 decision steps/s).
-                let mut scratch = vec![0f32; out * rows];
+        if rows < SMALL_PRODUCT_ROWS && out >= TRANSPOSED_MIN_OUTPUTS {
+            // [out, rows] = w · xᵀ into a row-major scratch, then transposed into dst.
+            // Not straight into dst through strides: gemm picks its kernel by the
+            // destination's layout, and written that way it ran as the slow few-row
+            // product again (paper-l at batch 1: 8.4 against 9.3 decision steps/s).
+            // SAFETY: w is out × inp and x rows × inp, contiguous row-major; the scratch is
+            // out × rows, row-major, and the strides below stay inside all three.
+            let scratch = unsafe {
+                written_by_gemm(out * rows, |scratch| {
+                    gemm::gemm(
+                        out,
+                        rows,
+                        inp,
+                        scratch,
+                        1,
+                        rows as isize,
+                        false,
+                        w.as_ptr(),
+                        1,
+                        inp_i,
+                        x.as_ptr(),
+                        inp_i,
+                        1,
+                        1.0,
+                        1.0,
+                        false,
+                        false,
+                        false,
+                        parallelism,
+                    )
+                })
+            };
+            let mut dst = vec![0f32; rows * out];
+            transpose_adding_bias(&scratch, rows, out, bias, &mut dst);
+            return Ok((CpuStorage::F32(dst), Shape::from((rows, out))));
+        }
+        // dst [rows, out] = x · wᵀ: element (k, o) of wᵀ is w[o·inp + k].
+        // SAFETY: x is rows × inp, w out × inp and dst rows × out, each contiguous row-major,
+        // and the strides below stay inside them.
+        let mut dst = unsafe {
+            written_by_gemm(rows * out, |dst| {
                 gemm::gemm(
-                    out,
-                    rows,
-                    inp,
-                    scratch.as_mut_ptr(),
-                    1,
-                    rows as isize,
-                    false,
-                    w.as_ptr(),
-                    1,
-                    inp_i,
-                    x.as_ptr(),
-                    inp_i,
-                    1,
-                    1.0,
-                    1.0,
-                    false,
-                    false,
-                    false,
-                    parallelism,
-                );
-                transpose_adding_bias(&scratch, rows, out, bias, &mut dst);
-                return Ok((CpuStorage::F32(dst), Shape::from((rows, out))));
-            } else {
-                // dst [rows, out] = x · wᵀ: element (k, o) of wᵀ is w[o·inp + k].
-                gemm::gemm(
                     rows,
                     out,
                     inp,
-                    dst.as_mut_ptr(),
+                    dst,
                     1,
                     out_i,
                     false,
@@ -270,8 +295,8 @@ impl LinearOp {
                     false,
                     parallelism,
                 )
-            }
-        }
+            })
+        };
         if let Some(b) = bias {
             for row in dst.chunks_exact_mut(out) {
                 for (y, b) in row.iter_mut().zip(b) {
