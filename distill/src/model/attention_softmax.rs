@@ -73,7 +73,7 @@ impl CustomOp2 for ScaledBiasedSoftmax {
             }
             off
         };
-        let mut out = vec![0f32; x.len()];
+        let mut out = Vec::with_capacity(x.len());
         let per_chunk = (SCRATCH_ELEMS / h).max(1);
         let mut scratch = vec![0f32; per_chunk * h];
         for first in (0..rows).step_by(per_chunk) {
@@ -92,7 +92,7 @@ impl CustomOp2 for ScaledBiasedSoftmax {
                     }
                 }
             }
-            softmax_rows_fast(&scratch[..n * h], &mut out[first * h..(first + n) * h], h);
+            softmax_rows_fast(&scratch[..n * h], &mut out, h);
         }
         Ok((CpuStorage::F32(out), l1.shape().clone()))
     }

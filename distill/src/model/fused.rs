@@ -15,12 +15,12 @@ use std::cell::Cell;
 use candle::{CpuStorage, CustomOp1, CustomOp2, CustomOp3, DType, Layout, Result, Shape, Tensor};
 
 use super::vector_math::{
-    dot, erf_lanes, exp_lanes, max, padded, store, sum, sum_by, with_avx2, BLOCK,
+    dot, erf_lanes, exp_lanes, max, padded, push, sum, sum_by, with_avx2, BLOCK,
 };
 
-with_avx2!(pub(super) fn softmax_rows_fast(x: &[f32], out: &mut [f32], h: usize) = softmax_rows);
-with_avx2!(fn gelu_fast(x: &[f32], out: &mut [f32]) = gelu);
-with_avx2!(fn gelu_backward_fast(x: &[f32], y: &[f32], dy: &[f32], out: &mut [f32]) = gelu_backward);
+with_avx2!(pub(super) fn softmax_rows_fast(x: &[f32], out: &mut Vec<f32>, h: usize) = softmax_rows);
+with_avx2!(fn gelu_fast(x: &[f32], out: &mut Vec<f32>) = gelu);
+with_avx2!(fn gelu_backward_fast(x: &[f32], y: &[f32], dy: &[f32], out: &mut Vec<f32>) = gelu_backward);
 
 /// Which implementation the layers use for the ops that have a fused kernel here.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Default, serde::Serialize)]
@@ -116,7 +116,7 @@ impl CustomOp1 for SoftmaxLastDim {
     fn cpu_fwd(&self, s: &CpuStorage, l: &Layout) -> Result<(CpuStorage, Shape)> {
         let x = slice(s, l, self.name())?;
         let (_, h) = rows_of(l.shape())?;
-        let mut out = vec![0f32; x.len()];
+        let mut out = Vec::with_capacity(x.len());
         softmax_rows_fast(x, &mut out, h);
         Ok((CpuStorage::F32(out), l.shape().clone()))
     }
@@ -127,22 +127,43 @@ impl CustomOp1 for SoftmaxLastDim {
     }
 }
 
-/// Softmax of each row of `h` values of `x` into `out`: the maximum, the exponentials (in
-/// blocks) and their sum (in lanes) each one vectorised pass.
+/// Softmax of each row of `h` values of `x`, appended to `out`: the maximum, the
+/// exponentials (in blocks) and their sum (in lanes) each one vectorised pass.
 #[inline(always)]
-fn softmax_rows(x: &[f32], out: &mut [f32], h: usize) {
-    for (row, y) in x.chunks_exact(h).zip(out.chunks_exact_mut(h)) {
+fn softmax_rows(x: &[f32], out: &mut Vec<f32>, h: usize) {
+    for row in x.chunks_exact(h) {
         let max = max(row);
-        for (v, e) in row.chunks(BLOCK).zip(y.chunks_mut(BLOCK)) {
+        let start = out.len();
+        for v in row.chunks(BLOCK) {
             let mut shifted = padded(v);
             for s in shifted.iter_mut() {
                 *s -= max;
             }
-            store(&exp_lanes(shifted), e);
+            push(&exp_lanes(shifted), v.len(), out);
         }
+        let y = &mut out[start..];
         let inv = 1.0 / sum(y);
         for y in y.iter_mut() {
             *y *= inv;
+        }
+    }
+}
+
+with_avx2!(fn softmax_backward_rows_fast(y: &[f32], dy: &[f32], h: usize, out: &mut Vec<f32>) = softmax_backward_rows);
+
+/// dx = y·(dy − Σ dy·y) of each row of `h`, appended to `out`.
+#[inline(always)]
+fn softmax_backward_rows(y: &[f32], dy: &[f32], h: usize, out: &mut Vec<f32>) {
+    for (y, dy) in y.chunks_exact(h).zip(dy.chunks_exact(h)) {
+        let dot = dot(y, dy);
+        for (y, d) in y.chunks(BLOCK).zip(dy.chunks(BLOCK)) {
+            let n = y.len();
+            let (y, d) = (padded(y), padded(d));
+            let mut dx = [0f32; BLOCK];
+            for i in 0..BLOCK {
+                dx[i] = y[i] * (d[i] - dot);
+            }
+            push(&dx, n, out);
         }
     }
 }
@@ -168,17 +189,8 @@ impl CustomOp2 for SoftmaxBackward {
         if y.len() != dy.len() {
             candle::bail!("{}: output and gradient differ in size", self.name());
         }
-        let mut out = vec![0f32; y.len()];
-        for ((y, dy), dx) in y
-            .chunks_exact(h)
-            .zip(dy.chunks_exact(h))
-            .zip(out.chunks_exact_mut(h))
-        {
-            let dot = dot(y, dy);
-            for ((dx, y), d) in dx.iter_mut().zip(y).zip(dy) {
-                *dx = y * (d - dot);
-            }
-        }
+        let mut out = Vec::with_capacity(y.len());
+        softmax_backward_rows_fast(y, dy, h, &mut out);
         Ok((CpuStorage::F32(out), l1.shape().clone()))
     }
 }
@@ -196,10 +208,11 @@ const FRAC_1_SQRT_2: f32 = std::f32::consts::FRAC_1_SQRT_2;
 /// 1/√(2π).
 const FRAC_1_SQRT_2PI: f32 = 0.398_942_3;
 
-/// GELU of every element of `x` into `out`, in blocks (see [`BLOCK`]).
+/// GELU of every element of `x`, in blocks (see [`BLOCK`]), appended to `out`.
 #[inline(always)]
-fn gelu(x: &[f32], out: &mut [f32]) {
-    for (v, out) in x.chunks(BLOCK).zip(out.chunks_mut(BLOCK)) {
+fn gelu(x: &[f32], out: &mut Vec<f32>) {
+    for v in x.chunks(BLOCK) {
+        let n = v.len();
         let v = padded(v);
         let mut scaled = [0f32; BLOCK];
         for (s, v) in scaled.iter_mut().zip(&v) {
@@ -210,15 +223,15 @@ fn gelu(x: &[f32], out: &mut [f32]) {
         for ((y, v), e) in y.iter_mut().zip(&v).zip(&erf) {
             *y = 0.5 * v * (1.0 + e);
         }
-        store(&y, out);
+        push(&y, n, out);
     }
 }
 
-/// dGELU/dx · dy into `out`, Φ read back from the output (see [`GeluErfBackward`]).
+/// dGELU/dx · dy appended to `out`, Φ read back from the output (see [`GeluErfBackward`]).
 #[inline(always)]
-fn gelu_backward(x: &[f32], y: &[f32], dy: &[f32], out: &mut [f32]) {
-    let blocks = x.chunks(BLOCK).zip(y.chunks(BLOCK)).zip(dy.chunks(BLOCK));
-    for (((v, y), d), out) in blocks.zip(out.chunks_mut(BLOCK)) {
+fn gelu_backward(x: &[f32], y: &[f32], dy: &[f32], out: &mut Vec<f32>) {
+    for ((v, y), d) in x.chunks(BLOCK).zip(y.chunks(BLOCK)).zip(dy.chunks(BLOCK)) {
+        let n = v.len();
         let (v, y, d) = (padded(v), padded(y), padded(d));
         let mut arg = [0f32; BLOCK];
         for (a, v) in arg.iter_mut().zip(&v) {
@@ -236,7 +249,7 @@ fn gelu_backward(x: &[f32], y: &[f32], dy: &[f32], out: &mut [f32]) {
             let pdf = FRAC_1_SQRT_2PI * e[i];
             dx[i] = d[i] * (cdf + v * pdf);
         }
-        store(&dx, out);
+        push(&dx, n, out);
     }
 }
 
@@ -249,7 +262,7 @@ impl CustomOp1 for GeluErf {
 
     fn cpu_fwd(&self, s: &CpuStorage, l: &Layout) -> Result<(CpuStorage, Shape)> {
         let x = slice(s, l, self.name())?;
-        let mut out = vec![0f32; x.len()];
+        let mut out = Vec::with_capacity(x.len());
         gelu_fast(x, &mut out);
         Ok((CpuStorage::F32(out), l.shape().clone()))
     }
@@ -289,7 +302,7 @@ impl CustomOp3 for GeluErfBackward {
         if x.len() != dy.len() || x.len() != y.len() {
             candle::bail!("{}: input, output and gradient differ in size", self.name());
         }
-        let mut out = vec![0f32; x.len()];
+        let mut out = Vec::with_capacity(x.len());
         gelu_backward_fast(x, y, dy, &mut out);
         Ok((CpuStorage::F32(out), l1.shape().clone()))
     }
@@ -373,17 +386,23 @@ fn moments(row: &[f32], eps: f32) -> (f32, f32) {
     (mean, 1.0 / (var + eps).sqrt())
 }
 
-with_avx2!(fn layer_norm_rows_fast(x: &[f32], w: &[f32], b: &[f32], eps: f32, out: &mut [f32]) = layer_norm_rows);
-with_avx2!(fn layer_norm_backward_rows_fast(x: &[f32], w: &[f32], dy: &[f32], eps: f32, out: &mut [f32]) = layer_norm_backward_rows);
+with_avx2!(fn layer_norm_rows_fast(x: &[f32], w: &[f32], b: &[f32], eps: f32, out: &mut Vec<f32>) = layer_norm_rows);
+with_avx2!(fn layer_norm_backward_rows_fast(x: &[f32], w: &[f32], dy: &[f32], eps: f32, out: &mut Vec<f32>) = layer_norm_backward_rows);
 
-/// LayerNorm of each row of `x` (as long as `w` and `b`) into `out`.
+/// LayerNorm of each row of `x` (as long as `w` and `b`), appended to `out`.
 #[inline(always)]
-fn layer_norm_rows(x: &[f32], w: &[f32], b: &[f32], eps: f32, out: &mut [f32]) {
+fn layer_norm_rows(x: &[f32], w: &[f32], b: &[f32], eps: f32, out: &mut Vec<f32>) {
     let h = w.len();
-    for (row, y) in x.chunks_exact(h).zip(out.chunks_exact_mut(h)) {
+    for row in x.chunks_exact(h) {
         let (mean, rstd) = moments(row, eps);
-        for (((y, v), w), b) in y.iter_mut().zip(row).zip(w).zip(b) {
-            *y = (v - mean) * rstd * w + b;
+        for ((v, w), b) in row.chunks(BLOCK).zip(w.chunks(BLOCK)).zip(b.chunks(BLOCK)) {
+            let n = v.len();
+            let (v, w, b) = (padded(v), padded(w), padded(b));
+            let mut y = [0f32; BLOCK];
+            for i in 0..BLOCK {
+                y[i] = (v[i] - mean) * rstd * w[i] + b[i];
+            }
+            push(&y, n, out);
         }
     }
 }
@@ -409,7 +428,7 @@ impl CustomOp3 for LayerNormOp {
         if w.len() != h || b.len() != h {
             candle::bail!("{}: weight and bias must have {h} entries", self.name());
         }
-        let mut out = vec![0f32; x.len()];
+        let mut out = Vec::with_capacity(x.len());
         layer_norm_rows_fast(x, w, b, self.eps, &mut out);
         Ok((CpuStorage::F32(out), l1.shape().clone()))
     }
@@ -442,20 +461,15 @@ struct LayerNormBackward {
     eps: f32,
 }
 
-/// [`LayerNormBackward`]'s pass: `out` is `dx` (as long as `x`), then `dw`, then `db` (zeros
-/// on entry). The two row sums are lane sums ([`sum_by`]), so every loop here is SIMD.
+/// [`LayerNormBackward`]'s pass, appending `dx` (as long as `x`), then `dw`, then `db` to
+/// `out`. The two row sums are lane sums ([`sum_by`]), so every loop here is SIMD.
 #[inline(always)]
-fn layer_norm_backward_rows(x: &[f32], w: &[f32], dy: &[f32], eps: f32, out: &mut [f32]) {
+fn layer_norm_backward_rows(x: &[f32], w: &[f32], dy: &[f32], eps: f32, out: &mut Vec<f32>) {
     let h = w.len();
-    let (dx, params) = out.split_at_mut(x.len());
-    let (dw, db) = params.split_at_mut(h);
+    let (mut dw, mut db) = (vec![0f32; h], vec![0f32; h]);
     let mut xhat = vec![0f32; h];
     let mut g = vec![0f32; h];
-    for ((row, dyr), dxr) in x
-        .chunks_exact(h)
-        .zip(dy.chunks_exact(h))
-        .zip(dx.chunks_exact_mut(h))
-    {
+    for (row, dyr) in x.chunks_exact(h).zip(dy.chunks_exact(h)) {
         let (mean, rstd) = moments(row, eps);
         for (((((xh, g), v), d), w), (dw, db)) in xhat
             .iter_mut()
@@ -471,10 +485,14 @@ fn layer_norm_backward_rows(x: &[f32], w: &[f32], dy: &[f32], eps: f32, out: &mu
             *db += d;
         }
         let (mean_g, mean_gx) = (sum(&g) / h as f32, dot(&g, &xhat) / h as f32);
-        for ((dx, g), xh) in dxr.iter_mut().zip(&g).zip(&xhat) {
-            *dx = rstd * (g - mean_g - xh * mean_gx);
+        // dx in place of g, which is not needed after it.
+        for (g, xh) in g.iter_mut().zip(&xhat) {
+            *g = rstd * (*g - mean_g - xh * mean_gx);
         }
+        out.extend_from_slice(&g);
     }
+    out.extend_from_slice(&dw);
+    out.extend_from_slice(&db);
 }
 
 impl CustomOp3 for LayerNormBackward {
@@ -499,7 +517,7 @@ impl CustomOp3 for LayerNormBackward {
             candle::bail!("{}: weight or gradient of the wrong size", self.name());
         }
         let n = x.len();
-        let mut out = vec![0f32; n + 2 * h];
+        let mut out = Vec::with_capacity(n + 2 * h);
         layer_norm_backward_rows_fast(x, w, dy, self.eps, &mut out);
         Ok((CpuStorage::F32(out), Shape::from(n + 2 * h)))
     }

@@ -138,7 +138,7 @@ fn horner_lanes<const N: usize>(p: &mut [f32; N], x: &[f32; N], coefficients: &[
 }
 
 /// The first [`BLOCK`] elements of `x` (at most that many), padded with zeros: a block
-/// kernel's last, partial block. (The kernels loop over blocks themselves instead of taking a
+/// kernel's last, partial block (and [`push`] its inverse). (The kernels loop over blocks themselves instead of taking a
 /// closure: a closure is compiled outside [`with_avx2`]'s AVX2 context and, as large as a
 /// block of GELU, not inlined into it.)
 #[inline(always)]
@@ -152,12 +152,15 @@ pub(crate) fn padded(x: &[f32]) -> [f32; BLOCK] {
     lanes
 }
 
-/// `out = block[..out.len()]`, `out` at most [`BLOCK`] long: the store of [`padded`]'s block.
+/// Appends the first `n` lanes of `block` (at most [`BLOCK`]) to `out`: the kernels build
+/// their outputs in vectors reserved for them, never zero-filled first (a fresh tensor's
+/// zero-fill was 3–4 % of a decision step).
 #[inline(always)]
-pub(crate) fn store(block: &[f32; BLOCK], out: &mut [f32]) {
-    match <&mut [f32; BLOCK]>::try_from(&mut *out) {
-        Ok(full) => *full = *block,
-        Err(_) => out.copy_from_slice(&block[..out.len()]),
+pub(crate) fn push(block: &[f32; BLOCK], n: usize, out: &mut Vec<f32>) {
+    if n == BLOCK {
+        out.extend_from_slice(block); // a copy of known length: no call to `memcpy`
+    } else {
+        out.extend_from_slice(&block[..n]);
     }
 }
 
@@ -323,7 +326,7 @@ mod tests {
     }
 
     /// A block evaluates each lane exactly as one element alone (so where a tensor's blocks
-    /// start cannot change its values), and `padded` / `store` carry partial blocks.
+    /// start cannot change its values), and `padded` / `push` carry partial blocks.
     #[test]
     fn blocks_compute_each_lane_as_one_element_alone() {
         let xs: Vec<f32> = (0..BLOCK).map(|i| (i as f32 - 15.0) * 0.61).collect();
@@ -336,12 +339,12 @@ mod tests {
         let short = padded(&xs[..5]);
         assert_eq!(&short[..5], &xs[..5]);
         assert!(short[5..].iter().all(|&v| v == 0.0));
-        let mut out = [7f32; 5];
-        store(&block, &mut out);
-        assert_eq!(out, xs[..5]);
-        let mut full = [0f32; BLOCK];
-        store(&block, &mut full);
-        assert_eq!(full, block);
+        let mut out = vec![7f32];
+        push(&block, 5, &mut out);
+        push(&block, BLOCK, &mut out);
+        assert_eq!(out[0], 7.0);
+        assert_eq!(out[1..6], xs[..5]);
+        assert_eq!(out[6..], block);
     }
 
     /// The lane sums against f64 sums of the same numbers (an independent definition), at
