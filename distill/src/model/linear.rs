@@ -177,19 +177,57 @@ unsafe fn transpose_tile_avx(
     }
 }
 
-/// A vector of `len` floats that `product` writes in full through the pointer, without
-/// zero-filling it first: the zero-fill of every layer's output was 4 % of a paper-s decision
-/// step at batch 8 (perf), and gemm with `read_dst = false` never reads the destination.
+/// A row-major `[m, n]` matrix, read by gemm through its column and row strides.
+#[derive(Clone, Copy)]
+struct Strided {
+    ptr: *const f32,
+    col_stride: isize,
+    row_stride: isize,
+}
+
+/// `lhs [m, k] · rhs [k, n]` as a new row-major `[m, n]` vector, written by gemm into memory
+/// it is not zero-filled first: the zero-fill of every layer's output was 4 % of a paper-s
+/// decision step at batch 8 (perf), and gemm with `read_dst = false` writes every element
+/// without reading it.
 ///
 /// # Safety
-/// `product` must write every one of the `len` floats (gemm with `read_dst = false` and an
-/// inner dimension of at least 1 does), and nothing else.
-unsafe fn written_by_gemm(len: usize, product: impl FnOnce(*mut f32)) -> Vec<f32> {
-    let mut v = Vec::<f32>::with_capacity(len);
-    product(v.as_mut_ptr());
-    // SAFETY: the capacity is `len` and, by the caller's promise, all of it is written.
-    unsafe { v.set_len(len) };
-    v
+/// `lhs` covers an `[m, k]` and `rhs` a `[k, n]` matrix through their strides, and `k ≥ 1`.
+unsafe fn product_into_new(
+    (m, n, k): (usize, usize, usize),
+    lhs: Strided,
+    rhs: Strided,
+    parallelism: gemm::Parallelism,
+) -> Vec<f32> {
+    let len = m * n;
+    let mut dst = Vec::<f32>::with_capacity(len);
+    // SAFETY: the destination has room for m × n floats, row-major; the caller vouches for
+    // the operands.
+    unsafe {
+        gemm::gemm(
+            m,
+            n,
+            k,
+            dst.as_mut_ptr(),
+            1,
+            n as isize,
+            false,
+            lhs.ptr,
+            lhs.col_stride,
+            lhs.row_stride,
+            rhs.ptr,
+            rhs.col_stride,
+            rhs.row_stride,
+            1.0,
+            1.0,
+            false,
+            false,
+            false,
+            parallelism,
+        );
+        // SAFETY: with read_dst = false and k ≥ 1, gemm wrote all m × n floats.
+        dst.set_len(len);
+    }
+    dst
 }
 
 impl LinearOp {
@@ -230,7 +268,7 @@ impl LinearOp {
         } else {
             gemm::Parallelism::None
         };
-        let (inp_i, out_i) = (inp as isize, out as isize);
+        let inp_i = inp as isize;
         // dst = lhs · rhs (gemm's `read_dst = true`, starting from the bias, measured ~10 %
         // slower for paper-l's few-row products at batch 1), then + bias row by row.
         if rows < SMALL_PRODUCT_ROWS && out >= TRANSPOSED_MIN_OUTPUTS {
@@ -238,64 +276,46 @@ impl LinearOp {
             // Not straight into dst through strides: gemm picks its kernel by the
             // destination's layout, and written that way it ran as the slow few-row
             // product again (paper-l at batch 1: 8.4 against 9.3 decision steps/s).
-            // SAFETY: w is out × inp and x rows × inp, contiguous row-major; the scratch is
-            // out × rows, row-major, and the strides below stay inside all three.
+            // SAFETY: w is out × inp and x rows × inp, contiguous row-major: w as a row-major
+            // [out, inp], x read as xᵀ [inp, rows] (column stride inp, row stride 1); inp ≥ 1.
             let scratch = unsafe {
-                written_by_gemm(out * rows, |scratch| {
-                    gemm::gemm(
-                        out,
-                        rows,
-                        inp,
-                        scratch,
-                        1,
-                        rows as isize,
-                        false,
-                        w.as_ptr(),
-                        1,
-                        inp_i,
-                        x.as_ptr(),
-                        inp_i,
-                        1,
-                        1.0,
-                        1.0,
-                        false,
-                        false,
-                        false,
-                        parallelism,
-                    )
-                })
+                product_into_new(
+                    (out, rows, inp),
+                    Strided {
+                        ptr: w.as_ptr(),
+                        col_stride: 1,
+                        row_stride: inp_i,
+                    },
+                    Strided {
+                        ptr: x.as_ptr(),
+                        col_stride: inp_i,
+                        row_stride: 1,
+                    },
+                    parallelism,
+                )
             };
             let mut dst = vec![0f32; rows * out];
             transpose_adding_bias(&scratch, rows, out, bias, &mut dst);
             return Ok((CpuStorage::F32(dst), Shape::from((rows, out))));
         }
         // dst [rows, out] = x · wᵀ: element (k, o) of wᵀ is w[o·inp + k].
-        // SAFETY: x is rows × inp, w out × inp and dst rows × out, each contiguous row-major,
-        // and the strides below stay inside them.
+        // SAFETY: x is a row-major [rows, inp] and w [out, inp], read as wᵀ [inp, out];
+        // inp ≥ 1.
         let mut dst = unsafe {
-            written_by_gemm(rows * out, |dst| {
-                gemm::gemm(
-                    rows,
-                    out,
-                    inp,
-                    dst,
-                    1,
-                    out_i,
-                    false,
-                    x.as_ptr(),
-                    1,
-                    inp_i,
-                    w.as_ptr(),
-                    inp_i,
-                    1,
-                    1.0,
-                    1.0,
-                    false,
-                    false,
-                    false,
-                    parallelism,
-                )
-            })
+            product_into_new(
+                (rows, out, inp),
+                Strided {
+                    ptr: x.as_ptr(),
+                    col_stride: 1,
+                    row_stride: inp_i,
+                },
+                Strided {
+                    ptr: w.as_ptr(),
+                    col_stride: inp_i,
+                    row_stride: 1,
+                },
+                parallelism,
+            )
         };
         if let Some(b) = bias {
             for row in dst.chunks_exact_mut(out) {
