@@ -138,9 +138,9 @@ fn horner_lanes<const N: usize>(p: &mut [f32; N], x: &[f32; N], coefficients: &[
 }
 
 /// The first [`BLOCK`] elements of `x` (at most that many), padded with zeros: a block
-/// kernel's last, partial block (and [`push`] its inverse). (The kernels loop over blocks themselves instead of taking a
-/// closure: a closure is compiled outside [`with_avx2`]'s AVX2 context and, as large as a
-/// block of GELU, not inlined into it.)
+/// kernel's last, partial block ([`push`] is the way back). The kernels loop over blocks
+/// themselves instead of taking a closure: a closure is compiled outside [`with_avx2`]'s AVX2
+/// context and, as large as a block of GELU, not inlined into it.
 #[inline(always)]
 pub(crate) fn padded(x: &[f32]) -> [f32; BLOCK] {
     if let Ok(full) = <[f32; BLOCK]>::try_from(x) {
