@@ -250,43 +250,68 @@ fn bench_train_times_every_phase_of_every_stage_with_its_peak_memory() {
     }
 }
 
-/// `icod bench step` on two shards: the batch split in two, each half on its own thread with
-/// one thread for its tensor operations; a split the batch or the threads cannot take is
-/// refused naming the flag.
+/// `icod bench step` and `icod bench infer` on two shards: the batch split in two, each half on
+/// its own thread with one thread for its tensor operations; a split the batch or the threads
+/// cannot take is refused naming the flag.
 #[test]
-fn bench_step_splits_the_batch_into_shards_and_refuses_impossible_splits() {
-    let bench_step = |args: &[&str]| {
-        icod()
-            .args(["bench", "step", "--preset", "tiny-s", "--batch", "3"])
-            .args(["--decisions", "2", "--seconds", "0"])
-            .args(args)
-            .output()
-            .unwrap()
-    };
-    let out = bench_step(&["--threads", "2", "--shards", "2", "--json"]);
-    assert!(out.status.success(), "{out:?}");
-    let r: serde_json::Value = serde_json::from_slice(&out.stdout).unwrap();
-    assert_eq!(
-        (r["shards"].clone(), r["threads"].clone()),
-        (2.into(), 2.into()),
-        "{r}"
-    );
-    assert!(r["iterations"].as_u64().unwrap() >= 3, "{r}");
-    assert!(r["sgemm_gflops_per_s"].as_f64().unwrap() > 0.0, "{r}");
-    for (args, says) in [
-        (
-            ["--threads", "3", "--shards", "2"],
-            "--threads (3) must be a multiple of --shards (2)",
-        ),
-        (
-            ["--threads", "2", "--shards", "4"],
-            "--shards: 4 is more than the batch (3)",
-        ),
-    ] {
-        let out = bench_step(&args);
-        assert_eq!(out.status.code(), Some(2), "{out:?}");
-        let stderr = String::from_utf8_lossy(&out.stderr);
-        assert!(stderr.contains(says), "{stderr}");
+fn benches_split_the_batch_into_shards_and_refuse_impossible_splits() {
+    let tmp = tempfile::tempdir().unwrap();
+    let spec = tmp.path().join("tiny.toml");
+    std::fs::write(&spec, TINY).unwrap();
+    let spec = spec.to_str().unwrap();
+    let step: &[&str] = &["step", "--preset", "tiny-s", "--decisions", "2"];
+    let infer: &[&str] = &["infer", spec];
+    for bench in [step, infer] {
+        let run = |args: &[&str]| {
+            icod()
+                .arg("bench")
+                .args(bench)
+                .args(["--batch", "3", "--seconds", "0"])
+                .args(args)
+                .output()
+                .unwrap()
+        };
+        let out = run(&["--threads", "2", "--shards", "2", "--json"]);
+        assert!(out.status.success(), "{bench:?}: {out:?}");
+        let r: serde_json::Value = serde_json::from_slice(&out.stdout).unwrap();
+        // `bench infer` gives a row per model of the chain, `bench step` one object.
+        let rows = r.as_array().cloned().unwrap_or_else(|| vec![r.clone()]);
+        assert!(!rows.is_empty(), "{bench:?}: {r}");
+        for r in &rows {
+            assert_eq!(
+                (r["shards"].clone(), r["threads"].clone()),
+                (2.into(), 2.into()),
+                "{bench:?}: {r}"
+            );
+        }
+        if bench == step {
+            assert!(r["iterations"].as_u64().unwrap() >= 3, "{r}");
+            assert!(r["sgemm_gflops_per_s"].as_f64().unwrap() > 0.0, "{r}");
+        } else {
+            for r in &rows {
+                assert!(r["steps"].as_u64().unwrap() >= 5, "{r}");
+                assert!(r["fps"].as_f64().unwrap() > 0.0, "{r}");
+            }
+        }
+        for (args, says) in [
+            (
+                ["--threads", "3", "--shards", "2"],
+                "--threads (3) must be a multiple of --shards (2)",
+            ),
+            (
+                ["--threads", "2", "--shards", "4"],
+                "--shards: 4 is more than the batch (3)",
+            ),
+            (
+                ["--threads", "2", "--shards", "0"],
+                "--threads and --shards must be at least 1",
+            ),
+        ] {
+            let out = run(&args);
+            assert_eq!(out.status.code(), Some(2), "{bench:?} {args:?}: {out:?}");
+            let stderr = String::from_utf8_lossy(&out.stderr);
+            assert!(stderr.contains(says), "{bench:?} {args:?}: {stderr}");
+        }
     }
 }
 

@@ -38,6 +38,14 @@ pub struct InferArgs {
     /// Seconds to measure each model for (after warm-up).
     #[arg(long, default_value_t = 3.0)]
     seconds: f64,
+    /// Threads in all (default: RAYON_NUM_THREADS if set, else every core). Each shard's tensor
+    /// operations get `threads / shards` of them (RAYON_NUM_THREADS).
+    #[arg(long)]
+    threads: Option<usize>,
+    /// Parts of the batch decided on their own threads at every step, as validation decides
+    /// its batches (default: one per thread, as far as the batch allows).
+    #[arg(long)]
+    shards: Option<usize>,
     /// Print JSON instead of a table.
     #[arg(long)]
     json: bool,
@@ -97,6 +105,8 @@ impl From<KernelsArg> for icod_distill::model::fused::Kernels {
 pub struct InferResult {
     pub model: String,
     pub batch: usize,
+    pub threads: usize,
+    pub shards: usize,
     pub steps: usize,
     /// Decision steps per second (each decides `batch` episodes).
     pub fps: f64,
@@ -115,18 +125,44 @@ pub fn run(cmd: BenchCommand) -> anyhow::Result<()> {
     }
 }
 
+/// `--threads` and `--shards` of `bench infer` and `bench step`, checked against the batch,
+/// with each shard's share of the threads set for candle (RAYON_NUM_THREADS). Call it before
+/// the first tensor operation: candle's thread pool is sized once.
+fn threads_and_shards(
+    threads: Option<usize>,
+    shards: Option<usize>,
+    batch: usize,
+) -> anyhow::Result<(usize, usize)> {
+    if threads == Some(0) || shards == Some(0) {
+        anyhow::bail!("--threads and --shards must be at least 1");
+    }
+    let threads = threads.unwrap_or_else(candle::utils::get_num_threads);
+    let shards = shards.unwrap_or(threads.min(batch));
+    if shards > batch {
+        anyhow::bail!("--shards: {shards} is more than the batch ({batch})");
+    }
+    if !threads.is_multiple_of(shards) {
+        anyhow::bail!("--threads ({threads}) must be a multiple of --shards ({shards})");
+    }
+    std::env::set_var("RAYON_NUM_THREADS", (threads / shards).to_string());
+    Ok((threads, shards))
+}
+
 fn infer(args: InferArgs) -> anyhow::Result<()> {
     anyhow::ensure!(args.batch >= 1, "--batch must be at least 1");
     let spec = read_spec(&args.spec)?;
+    let (threads, shards) = threads_and_shards(args.threads, args.shards, args.batch)?;
     let mut results: Vec<InferResult> = Vec::new();
     for (name, cfg) in chain_configs(&spec)? {
         let (agent, _vars) = Agent::build(&cfg, 0, &Device::Cpu)?;
-        let (steps, elapsed) = time_steps(&agent, args.batch, args.seconds)?;
+        let (steps, elapsed) = time_steps(&agent, args.batch, shards, args.seconds)?;
         let fps = steps as f64 / elapsed.as_secs_f64();
         let first = results.first().map_or(fps, |r| r.fps);
         results.push(InferResult {
             model: name,
             batch: args.batch,
+            threads,
+            shards,
             steps,
             fps,
             ms_per_step: 1e3 / fps,
@@ -137,9 +173,8 @@ fn infer(args: InferArgs) -> anyhow::Result<()> {
         println!("{}", serde_json::to_string_pretty(&results)?);
         return Ok(());
     }
-    let threads = std::env::var("RAYON_NUM_THREADS").unwrap_or_else(|_| "all".into());
     println!(
-        "decision steps per second at batch {} (threads: {threads})",
+        "decision steps per second at batch {} (threads: {threads}, shards: {shards})",
         args.batch
     );
     println!(
@@ -164,8 +199,8 @@ fn step(args: StepArgs) -> anyhow::Result<()> {
             icod_distill::model::PRESETS.join(", ")
         );
     };
-    if args.batch == 0 || args.decisions == 0 || args.threads == Some(0) || args.shards == Some(0) {
-        anyhow::bail!("--batch, --decisions, --threads and --shards must be at least 1");
+    if args.batch == 0 || args.decisions == 0 {
+        anyhow::bail!("--batch and --decisions must be at least 1");
     }
     if let Some(dir) = &args.write_twin {
         let r = icod_distill::train::step_twin::write_twin_reference(
@@ -186,16 +221,7 @@ fn step(args: StepArgs) -> anyhow::Result<()> {
         );
         return Ok(());
     }
-    let threads = args.threads.unwrap_or_else(candle::utils::get_num_threads);
-    let shards = args.shards.unwrap_or(threads.min(args.batch));
-    if shards > args.batch {
-        anyhow::bail!("--shards: {shards} is more than the batch ({})", args.batch);
-    }
-    if !threads.is_multiple_of(shards) {
-        anyhow::bail!("--threads ({threads}) must be a multiple of --shards ({shards})");
-    }
-    // N.B. before the first tensor operation: candle's thread pool is sized once.
-    std::env::set_var("RAYON_NUM_THREADS", (threads / shards).to_string());
+    let (threads, shards) = threads_and_shards(args.threads, args.shards, args.batch)?;
     let r = icod_distill::train::bench_step::bench_step(
         &cfg,
         args.batch,

@@ -170,7 +170,7 @@ pub fn model_row(
 ) -> anyhow::Result<ModelRow> {
     let loaded = load_model(path)?;
     let cfg = &loaded.config;
-    let (steps, elapsed) = time_steps(&loaded.agent, 1, FPS_SECONDS)?;
+    let (steps, elapsed) = time_steps(&loaded.agent, 1, 1, FPS_SECONDS)?;
     Ok(ModelRow {
         model: model.to_string(),
         stage: stage.to_string(),

@@ -12,6 +12,8 @@ use candle::{DType, Device, Tensor};
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 
+use crate::train::shards::{parallel_map, split};
+
 use super::{Agent, AgentConfig, GraphInput, PanoEncoding, PanoInput, PANO_VIEWS, PAPER_SETTING};
 
 /// One decision step's inputs at the paper's measuring shape (instruction length 44, 3
@@ -102,26 +104,56 @@ fn inputs(agent: &Agent, batch: usize) -> candle::Result<StepInputs> {
 /// is encoded once per episode and not counted), repeated for `seconds` after 3 warm-up steps
 /// and at least 5 times. Returns the steps taken and their wall time; each step decides `batch`
 /// episodes, so FPS is `steps / elapsed`.
-pub fn time_steps(agent: &Agent, batch: usize, seconds: f64) -> candle::Result<(usize, Duration)> {
-    let x = inputs(agent, batch)?;
+///
+/// With `shards > 1` the batch is cut into that many parts ([`split`]) and every step decides
+/// each part on its own thread, as validation decides its batches ([`parallel_map`]): below
+/// paper-l's widths candle's multi-threaded matmul gains nothing from a second core at batch 8
+/// (issue 15: paper-b, -m and -s ran no faster or slower on two threads than on one), while
+/// two halves of the batch keep both cores busy.
+pub fn time_steps(
+    agent: &Agent,
+    batch: usize,
+    shards: usize,
+    seconds: f64,
+) -> candle::Result<(usize, Duration)> {
+    if batch == 0 || !(1..=batch).contains(&shards) {
+        candle::bail!("time_steps: {shards} shards of a batch of {batch}");
+    }
+    let episodes: Vec<usize> = (0..batch).collect();
+    let parts: Vec<StepInputs> = split(&episodes, shards)
+        .iter()
+        .map(|part| inputs(agent, part.len()))
+        .collect::<candle::Result<_>>()?;
+    // Without dropout (`train = false`) a step draws nothing from its RNG.
     let mut rng = ChaCha8Rng::seed_from_u64(0);
-    let text = agent.encode_text(&x.tokens, &x.text_mask, false, &mut rng)?;
-    let mut mem = agent.initial_mem(batch, &Device::Cpu)?;
-    let mut one = |mem: &Tensor| -> candle::Result<Tensor> {
-        let pano = agent.encode_panorama(&x.pano, false, &mut rng)?;
-        let graph = x.graph(&pano, mem)?;
-        let out = agent.step(&text, &pano, &graph, false, &mut rng)?;
-        // Reading the logits forces the whole step to be computed.
-        out.logits.sum_all()?.to_scalar::<f32>()?;
-        Ok(out.new_mem.detach())
+    let texts = parts
+        .iter()
+        .map(|x| agent.encode_text(&x.tokens, &x.text_mask, false, &mut rng))
+        .collect::<candle::Result<Vec<_>>>()?;
+    let mut mems = parts
+        .iter()
+        .map(|x| agent.initial_mem(x.tokens.dim(0)?, &Device::Cpu))
+        .collect::<candle::Result<Vec<_>>>()?;
+    let step = |mems: &[Tensor]| -> candle::Result<Vec<Tensor>> {
+        parallel_map(&parts, |i, x| {
+            let mut rng = ChaCha8Rng::seed_from_u64(0);
+            let pano = agent.encode_panorama(&x.pano, false, &mut rng)?;
+            let graph = x.graph(&pano, &mems[i])?;
+            let out = agent.step(&texts[i], &pano, &graph, false, &mut rng)?;
+            // Reading the logits forces the whole step to be computed.
+            out.logits.sum_all()?.to_scalar::<f32>()?;
+            Ok(out.new_mem.detach())
+        })
+        .into_iter()
+        .collect()
     };
     for _ in 0..3 {
-        mem = one(&mem)?;
+        mems = step(&mems)?;
     }
     let start = Instant::now();
     let mut steps = 0;
     while start.elapsed().as_secs_f64() < seconds || steps < 5 {
-        mem = one(&mem)?;
+        mems = step(&mems)?;
         steps += 1;
     }
     Ok((steps, start.elapsed()))
@@ -132,7 +164,7 @@ pub fn time_steps(agent: &Agent, batch: usize, seconds: f64) -> candle::Result<(
 /// because the weights do not change the work done.
 pub fn steps_per_second(cfg: &AgentConfig, batch: usize, seconds: f64) -> candle::Result<f64> {
     let (agent, _vars) = Agent::build(cfg, 0, &Device::Cpu)?;
-    let (steps, elapsed) = time_steps(&agent, batch, seconds)?;
+    let (steps, elapsed) = time_steps(&agent, batch, 1, seconds)?;
     Ok(steps as f64 / elapsed.as_secs_f64())
 }
 
@@ -144,12 +176,26 @@ mod tests {
     fn time_steps_runs_at_least_five_steps() {
         let cfg = AgentConfig::preset("tiny-s").unwrap();
         let (agent, _vars) = Agent::build(&cfg, 0, &Device::Cpu).unwrap();
-        for batch in [1, 2] {
-            let (steps, elapsed) = time_steps(&agent, batch, 0.0).unwrap();
-            assert!(steps >= 5, "batch {batch}: {steps} steps");
+        for (batch, shards) in [(1, 1), (2, 1), (3, 2)] {
+            let (steps, elapsed) = time_steps(&agent, batch, shards, 0.0).unwrap();
+            assert!(steps >= 5, "batch {batch}, {shards} shards: {steps} steps");
             assert!(elapsed > Duration::ZERO);
         }
         let fps = steps_per_second(&cfg, 1, 0.0).unwrap();
         assert!(fps.is_finite() && fps > 0.0, "{fps}");
+    }
+
+    #[test]
+    fn time_steps_refuses_more_shards_than_episodes() {
+        let cfg = AgentConfig::preset("tiny-s").unwrap();
+        let (agent, _vars) = Agent::build(&cfg, 0, &Device::Cpu).unwrap();
+        for (batch, shards) in [(2, 3), (2, 0), (0, 1)] {
+            let err = time_steps(&agent, batch, shards, 0.0).unwrap_err();
+            assert!(
+                err.to_string()
+                    .contains(&format!("{shards} shards of a batch of {batch}")),
+                "{err}"
+            );
+        }
     }
 }
