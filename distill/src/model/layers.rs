@@ -13,6 +13,7 @@ use rand::RngCore;
 use icod_api::agent::{Activation, AgentConfig};
 
 pub(crate) use super::dropout::dropout;
+pub(crate) use super::embedding::Embedding;
 pub use super::linear::Linear;
 
 /// Additive attention bias of a masked key. Finite, so a row whose keys are all masked (an
@@ -22,7 +23,7 @@ pub(crate) const MASK_BIAS: f64 = -1e9;
 
 // Variables are created as zeros (cheap, deterministic); `init::init_varmap` then overwrites
 // every one of them from a seeded RNG. Loading a checkpoint ignores the hint.
-const ZERO: Init = Init::Const(0.0);
+pub(super) const ZERO: Init = Init::Const(0.0);
 
 /// Normalises a mask of any dtype (u8, u32, i64, f32…) to u8: nonzero = 1.
 pub(crate) fn as_mask(m: &Tensor) -> Result<Tensor> {
@@ -79,38 +80,6 @@ impl LayerNorm {
 impl Module for LayerNorm {
     fn forward(&self, x: &Tensor) -> Result<Tensor> {
         super::fused::layer_norm(x, &self.weight, &self.bias, self.eps)
-    }
-}
-
-/// A lookup table `[n, dim]` (variable `weight`).
-#[derive(Debug, Clone)]
-pub(crate) struct Embedding {
-    weight: Tensor,
-}
-
-impl Embedding {
-    pub(crate) fn new(n: usize, dim: usize, vb: VarBuilder) -> Result<Self> {
-        Ok(Self {
-            weight: vb.get_with_hints((n, dim), "weight", ZERO)?,
-        })
-    }
-
-    /// Rows for integer ids of any shape `[..]` → `[.., dim]`.
-    pub(crate) fn forward(&self, ids: &Tensor) -> Result<Tensor> {
-        let mut dims = ids.dims().to_vec();
-        dims.push(self.weight.dim(1)?);
-        self.weight
-            .index_select(&ids.flatten_all()?.contiguous()?, 0)?
-            .reshape(dims)
-    }
-
-    /// One row as `[1, 1, dim]`, for special tokens.
-    pub(crate) fn row(&self, id: usize) -> Result<Tensor> {
-        self.weight.narrow(0, id, 1)?.unsqueeze(0)
-    }
-
-    pub(crate) fn rows(&self) -> usize {
-        self.weight.dim(0).unwrap_or(0)
     }
 }
 

@@ -25,6 +25,7 @@
 mod agent;
 mod attention_softmax;
 mod dropout;
+mod embedding;
 pub mod fused;
 
 mod init;
