@@ -35,6 +35,16 @@ impl StepInputs {
         inputs(agent, batch)
     }
 
+    /// One fixed walk per shard, of the shard's share of `batch` episodes ([`split`]): what
+    /// [`time_steps`] and `icod bench step` give each shard's thread.
+    pub fn per_shard(agent: &Agent, batch: usize, shards: usize) -> candle::Result<Vec<Self>> {
+        let episodes: Vec<usize> = (0..batch).collect();
+        split(&episodes, shards)
+            .iter()
+            .map(|part| inputs(agent, part.len()))
+            .collect()
+    }
+
     /// The graph of one decision: every node embedded as this step's pooled panorama (a
     /// fixed walk: the work, not the values, is what is timed), [MEM] as given.
     pub fn graph(&self, pano: &PanoEncoding, mem: &Tensor) -> candle::Result<GraphInput> {
@@ -119,11 +129,7 @@ pub fn time_steps(
     if batch == 0 || !(1..=batch).contains(&shards) {
         candle::bail!("time_steps: {shards} shards of a batch of {batch}");
     }
-    let episodes: Vec<usize> = (0..batch).collect();
-    let parts: Vec<StepInputs> = split(&episodes, shards)
-        .iter()
-        .map(|part| inputs(agent, part.len()))
-        .collect::<candle::Result<_>>()?;
+    let parts = StepInputs::per_shard(agent, batch, shards)?;
     // Without dropout (`train = false`) a step draws nothing from its RNG.
     let mut rng = ChaCha8Rng::seed_from_u64(0);
     let texts = parts

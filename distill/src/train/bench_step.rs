@@ -28,7 +28,7 @@ use serde::Serialize;
 use super::loss::cross_entropy_sum;
 use super::memory::peak_rss_mib;
 use super::optim::{AdamW, AdamWConfig};
-use super::shards::{parallel_map, shard_seeds, split, sum_grads};
+use super::shards::{parallel_map, shard_seeds, sum_grads};
 use super::trainer::named_vars;
 use crate::model::fused::{with_kernels, Kernels};
 use crate::model::{flops_per_step, Agent, AgentConfig, StepInputs, StepShape};
@@ -88,12 +88,7 @@ fn timed(
 ) -> anyhow::Result<StepBench> {
     let dev = Device::Cpu;
     let (agent, varmap) = Agent::build(cfg, 0, &dev)?;
-    // One fixed walk per shard, of the shard's share of the batch.
-    let episodes: Vec<usize> = (0..batch).collect();
-    let parts: Vec<StepInputs> = split(&episodes, shards)
-        .iter()
-        .map(|part| StepInputs::new(&agent, part.len()))
-        .collect::<candle::Result<_>>()?;
+    let parts = StepInputs::per_shard(&agent, batch, shards)?;
     let vars: Vec<candle::Var> = varmap.all_vars();
     let mut optimizer =
         AdamW::new(named_vars(&varmap), optimizer_config())?.with_threads(parts.len());
