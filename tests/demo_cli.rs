@@ -290,7 +290,19 @@ fn benches_split_the_batch_into_shards_and_refuse_impossible_splits() {
         } else {
             for r in &rows {
                 assert!(r["steps"].as_u64().unwrap() >= 5, "{r}");
-                assert!(r["fps"].as_f64().unwrap() > 0.0, "{r}");
+                let fps = r["fps"].as_f64().unwrap();
+                assert!(fps > 0.0, "{r}");
+                let (gflops, achieved) = (
+                    r["gflops_per_step"].as_f64().unwrap(),
+                    r["achieved_gflops_per_s"].as_f64().unwrap(),
+                );
+                assert!(gflops > 0.0, "{r}");
+                assert!((achieved - gflops * fps).abs() <= 1e-9 * achieved, "{r}");
+                let share = achieved / r["sgemm_gflops_per_s"].as_f64().unwrap();
+                assert!(
+                    (r["share_of_sgemm"].as_f64().unwrap() - share).abs() < 1e-12,
+                    "{r}"
+                );
             }
         }
         for (args, says) in [

@@ -7,6 +7,11 @@
 //! and 6 visited nodes ([`PAPER_SETTING`]); its "FLOPs" include the text encoder, which a real
 //! rollout runs once per episode, so [`ModuleCounts::text`] is reported separately.
 //!
+//! The paper's count of a step also includes the cross-modal layers' key and value projections
+//! of the instruction, which DUET computes at every decision and icod once per episode (the
+//! text encoding keeps them). What icod's benches divide by their time is the work icod does:
+//! [`episode_flops`] once per episode and [`decision_flops`] per decision.
+//!
 //! Pure arithmetic on an [`AgentConfig`], so it lives in the wire crate: the server (which has no
 //! candle) computes GFLOPs of a chain's models from their configs, and `icod_distill::model`
 //! re-exports it for `icod profile` and `icod report`.
@@ -75,6 +80,27 @@ pub fn flops_per_step(cfg: &AgentConfig, shape: StepShape) -> ModuleCounts {
     }
 }
 
+/// FLOPs of the cross-modal layers' key and value projections of the instruction at `shape`, in
+/// both the local and the global encoder: part of [`ModuleCounts::local`] and
+/// [`ModuleCounts::global`], as the paper counts a step.
+pub fn text_keys_flops(cfg: &AgentConfig, shape: StepShape) -> u64 {
+    let h = cfg.hidden as u64;
+    let projections = 2 * 2 * cfg.cross_layers as u64; // K and V, in two encoders
+    shape.batch as u64 * projections * 2 * shape.text_len as u64 * h * h
+}
+
+/// FLOPs icod spends once per episode at `shape`: the text encoder, and the cross-modal layers'
+/// projections of its output, which the text encoding keeps for every decision.
+pub fn episode_flops(cfg: &AgentConfig, shape: StepShape) -> u64 {
+    flops_per_step(cfg, shape).text + text_keys_flops(cfg, shape)
+}
+
+/// FLOPs icod spends on each decision at `shape`: the paper's step without what
+/// [`episode_flops`] counts.
+pub fn decision_flops(cfg: &AgentConfig, shape: StepShape) -> u64 {
+    flops_per_step(cfg, shape).total() - episode_flops(cfg, shape)
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -132,6 +158,36 @@ mod tests {
             })
             .global
                 > base.global
+        );
+    }
+
+    #[test]
+    fn text_keys_are_counted_once_per_episode() {
+        // tiny-l: hidden 64, one cross-modal layer per encoder; batch 8, 44 tokens:
+        // 8 episodes × 4 projections (K, V; local, global) × 2 × 44 × 64 × 64.
+        let cfg = AgentConfig::preset("tiny-l").unwrap();
+        assert_eq!(
+            text_keys_flops(&cfg, PAPER_SETTING),
+            8 * 4 * 2 * 44 * 64 * 64
+        );
+        let step = flops_per_step(&cfg, PAPER_SETTING);
+        assert_eq!(
+            episode_flops(&cfg, PAPER_SETTING),
+            step.text + 8 * 4 * 2 * 44 * 64 * 64
+        );
+        assert_eq!(
+            episode_flops(&cfg, PAPER_SETTING) + decision_flops(&cfg, PAPER_SETTING),
+            step.total()
+        );
+        // A longer instruction costs a decision only its attention products (QKᵀ and PV of
+        // 38 local and 11 global queries over 36 more keys, in one layer each, of width 64).
+        let longer = StepShape {
+            text_len: 80,
+            ..PAPER_SETTING
+        };
+        assert_eq!(
+            decision_flops(&cfg, longer) - decision_flops(&cfg, PAPER_SETTING),
+            8 * 2 * 2 * (38 + 11) * 36 * 64
         );
     }
 }

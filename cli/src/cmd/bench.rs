@@ -5,7 +5,7 @@ use std::path::PathBuf;
 
 use candle::Device;
 use clap::{Args, Subcommand};
-use icod_distill::model::{time_steps, Agent};
+use icod_distill::model::{decision_flops, measured_shape, sgemm_gflops_per_s, time_steps, Agent};
 use serde::Serialize;
 
 use super::common::read_spec;
@@ -112,6 +112,16 @@ pub struct InferResult {
     pub fps: f64,
     pub ms_per_step: f64,
     pub fps_vs_first: f64,
+    /// Analytic GFLOPs of one decision step as icod runs it (the instruction's encoding, done
+    /// once per episode, not counted).
+    pub gflops_per_step: f64,
+    /// `gflops_per_step × fps`.
+    pub achieved_gflops_per_s: f64,
+    /// This machine's sgemm rate through candle (n = 2048), measured once in the same run
+    /// (as many products at once as there are shards).
+    pub sgemm_gflops_per_s: f64,
+    /// `achieved / sgemm`.
+    pub share_of_sgemm: f64,
 }
 
 pub fn run(cmd: BenchCommand) -> anyhow::Result<()> {
@@ -152,12 +162,14 @@ fn infer(args: InferArgs) -> anyhow::Result<()> {
     anyhow::ensure!(args.batch >= 1, "--batch must be at least 1");
     let spec = read_spec(&args.spec)?;
     let (threads, shards) = threads_and_shards(args.threads, args.shards, args.batch)?;
+    let sgemm = sgemm_gflops_per_s(2048, shards)?;
     let mut results: Vec<InferResult> = Vec::new();
     for (name, cfg) in chain_configs(&spec)? {
         let (agent, _vars) = Agent::build(&cfg, 0, &Device::Cpu)?;
         let (steps, elapsed) = time_steps(&agent, args.batch, shards, args.seconds)?;
         let fps = steps as f64 / elapsed.as_secs_f64();
         let first = results.first().map_or(fps, |r| r.fps);
+        let gflops = decision_flops(&cfg, measured_shape(&cfg, args.batch)) as f64 / 1e9;
         results.push(InferResult {
             model: name,
             batch: args.batch,
@@ -167,6 +179,10 @@ fn infer(args: InferArgs) -> anyhow::Result<()> {
             fps,
             ms_per_step: 1e3 / fps,
             fps_vs_first: fps / first,
+            gflops_per_step: gflops,
+            achieved_gflops_per_s: gflops * fps,
+            sgemm_gflops_per_s: sgemm,
+            share_of_sgemm: gflops * fps / sgemm,
         });
     }
     if args.json {
@@ -174,17 +190,24 @@ fn infer(args: InferArgs) -> anyhow::Result<()> {
         return Ok(());
     }
     println!(
-        "decision steps per second at batch {} (threads: {threads}, shards: {shards})",
+        "decision steps per second at batch {} (threads: {threads}, shards: {shards}; this \
+         CPU's sgemm: {sgemm:.1} GFLOP/s at n = 2048)",
         args.batch
     );
     println!(
-        "{:<8} {:>8} {:>10} {:>10} {:>8}",
-        "model", "steps", "FPS", "ms/step", "vs first"
+        "{:<8} {:>8} {:>10} {:>10} {:>8} {:>9} {:>8}",
+        "model", "steps", "FPS", "ms/step", "vs first", "GFLOP/s", "% sgemm"
     );
     for r in &results {
         println!(
-            "{:<8} {:>8} {:>10.1} {:>10.2} {:>8.2}",
-            r.model, r.steps, r.fps, r.ms_per_step, r.fps_vs_first
+            "{:<8} {:>8} {:>10.1} {:>10.2} {:>8.2} {:>9.1} {:>8.1}",
+            r.model,
+            r.steps,
+            r.fps,
+            r.ms_per_step,
+            r.fps_vs_first,
+            r.achieved_gflops_per_s,
+            100.0 * r.share_of_sgemm
         );
     }
     Ok(())

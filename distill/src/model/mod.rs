@@ -44,11 +44,13 @@ pub use icod_api::agent::{
     Activation, AgentConfig, AgentSpec, ConfigError, ModuleCounts, PANO_VIEWS, PRESETS,
 };
 // The analytic FLOPs estimate lives in `icod_api`: the server needs it without candle.
-pub use icod_api::flops::{flops_per_step, StepShape, PAPER_SETTING};
+pub use icod_api::flops::{
+    decision_flops, episode_flops, flops_per_step, text_keys_flops, StepShape, PAPER_SETTING,
+};
 pub use init::{init_kind, init_varmap, param_count, param_count_under, InitKind};
 pub use knowledge::{Ability, AbilityKnowledge, CrossAttention, DecisionKnowledge, MetaKnowledge};
 pub use text::TextEncoding;
-pub use timing::{steps_per_second, time_steps, StepInputs};
+pub use timing::{measured_shape, sgemm_gflops_per_s, steps_per_second, time_steps, StepInputs};
 pub use visual::{PanoEncoding, PanoInput};
 
 /// The logit of an invalid candidate. Finite on purpose: `exp` underflows to exactly 0 in f32,

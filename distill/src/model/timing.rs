@@ -14,7 +14,9 @@ use rand_chacha::ChaCha8Rng;
 
 use crate::train::shards::{parallel_map, split};
 
-use super::{Agent, AgentConfig, GraphInput, PanoEncoding, PanoInput, PANO_VIEWS, PAPER_SETTING};
+use super::{
+    Agent, AgentConfig, GraphInput, PanoEncoding, PanoInput, StepShape, PANO_VIEWS, PAPER_SETTING,
+};
 
 /// One decision step's inputs at the paper's measuring shape (instruction length 44, 3
 /// candidates reachable from 3 of the 36 views, 6 visited nodes), random but seeded: what
@@ -66,12 +68,22 @@ impl StepInputs {
     }
 }
 
+/// The shape of [`StepInputs`] for `cfg` at `batch`: the paper's measuring point, the
+/// instruction cut to what the model reads. What the benches count FLOPs at.
+pub fn measured_shape(cfg: &AgentConfig, batch: usize) -> StepShape {
+    StepShape {
+        batch,
+        text_len: PAPER_SETTING.text_len.min(cfg.max_text_len),
+        ..PAPER_SETTING
+    }
+}
+
 fn inputs(agent: &Agent, batch: usize) -> candle::Result<StepInputs> {
     let cfg = agent.config();
     let dev = Device::Cpu;
     let v = PANO_VIEWS;
     let mut rng = ChaCha8Rng::seed_from_u64(7);
-    let len = PAPER_SETTING.text_len.min(cfg.max_text_len);
+    let len = measured_shape(cfg, batch).text_len;
     let ids: Vec<u32> = (0..batch * len)
         .map(|_| rng.gen_range(0..cfg.vocab_size as u32))
         .collect();
@@ -172,6 +184,30 @@ pub fn steps_per_second(cfg: &AgentConfig, batch: usize, seconds: f64) -> candle
     let (agent, _vars) = Agent::build(cfg, 0, &Device::Cpu)?;
     let (steps, elapsed) = time_steps(&agent, batch, 1, seconds)?;
     Ok(steps as f64 / elapsed.as_secs_f64())
+}
+
+/// GFLOP/s of candle f32 matmuls of two `n × n` matrices on this CPU (best of 3, after a
+/// warm-up), `copies` of them at once on as many threads: with shards, the machine's rate is
+/// that of every shard's thread multiplying at the same time.
+pub fn sgemm_gflops_per_s(n: usize, copies: usize) -> candle::Result<f64> {
+    let dev = Device::Cpu;
+    let a = Tensor::randn(0f32, 1., (n, n), &dev)?;
+    let b = Tensor::randn(0f32, 1., (n, n), &dev)?;
+    let copies: Vec<usize> = (0..copies.max(1)).collect();
+    let multiply = || -> candle::Result<f64> {
+        let start = Instant::now();
+        parallel_map(&copies, |_, _| a.matmul(&b).map(drop))
+            .into_iter()
+            .collect::<candle::Result<Vec<()>>>()?;
+        // N.B. candle's CPU ops are eager: the products are done when `matmul` returns.
+        Ok(start.elapsed().as_secs_f64())
+    };
+    multiply()?;
+    let mut best = f64::INFINITY;
+    for _ in 0..3 {
+        best = best.min(multiply()?);
+    }
+    Ok(copies.len() as f64 * 2.0 * (n as f64).powi(3) / best / 1e9)
 }
 
 #[cfg(test)]

@@ -8,11 +8,12 @@
 //! visited nodes), the same every decision, so the work is fixed and comparable across builds
 //! and machines. Dropout is on, as in training.
 //!
-//! The FLOPs are the analytic ones of [`icod_api::flops`] (matrix products only): forward =
-//! the text encoder once plus `decisions` steps, and a training iteration counts 3× forward
-//! (the backward pass of a matrix product is two products of the same size). Beside it the
-//! machine's own sgemm rate is measured in the same run, with a candle matmul of 2048 × 2048,
-//! so "GFLOP/s achieved" reads against what this CPU can do.
+//! The FLOPs are the analytic ones of [`icod_api::flops`] (matrix products only), of the work
+//! icod does: forward = the text encoder and the cross-modal layers' projections of its output
+//! once ([`episode_flops`]) plus `decisions` decisions ([`decision_flops`]), and a training
+//! iteration counts 3× forward (the backward pass of a matrix product is two products of the
+//! same size). Beside it the machine's own sgemm rate is measured in the same run, with a
+//! candle matmul of 2048 × 2048, so "GFLOP/s achieved" reads against what this CPU can do.
 //!
 //! With `shards > 1` the iteration is S1's data parallelism ([`super::shards`]): the batch in
 //! that many parts, each rolled out and back-propagated on its own thread, the gradients
@@ -31,7 +32,10 @@ use super::optim::{AdamW, AdamWConfig};
 use super::shards::{parallel_map, shard_seeds, sum_grads};
 use super::trainer::named_vars;
 use crate::model::fused::{with_kernels, Kernels};
-use crate::model::{flops_per_step, Agent, AgentConfig, StepInputs, StepShape};
+use crate::model::{
+    decision_flops, episode_flops, measured_shape, sgemm_gflops_per_s, Agent, AgentConfig,
+    StepInputs,
+};
 
 /// What [`bench_step`] measured.
 #[derive(Debug, Clone, Serialize)]
@@ -119,12 +123,8 @@ fn timed(
         iterations += 1;
     }
     let per_iteration = start.elapsed().as_secs_f64() / iterations as f64;
-    let shape = StepShape {
-        batch,
-        ..crate::model::PAPER_SETTING
-    };
-    let counts = flops_per_step(cfg, shape);
-    let forward = counts.text + decisions as u64 * (counts.total() - counts.text);
+    let shape = measured_shape(cfg, batch);
+    let forward = episode_flops(cfg, shape) + decisions as u64 * decision_flops(cfg, shape);
     let gflops = 3.0 * forward as f64 / 1e9;
     let achieved = gflops / per_iteration;
     let sgemm = sgemm_gflops_per_s(2048, parts.len())?;
@@ -185,33 +185,10 @@ pub(super) fn iteration_loss(
     Ok((loss.expect("decisions ≥ 1") / (batch * decisions) as f64)?)
 }
 
-/// GFLOP/s of candle f32 matmuls of two `n × n` matrices on this CPU (best of 3, after a
-/// warm-up), `copies` of them at once on as many threads: with shards, the machine's rate is
-/// that of every shard's thread multiplying at the same time.
-pub fn sgemm_gflops_per_s(n: usize, copies: usize) -> candle::Result<f64> {
-    let dev = Device::Cpu;
-    let a = Tensor::randn(0f32, 1., (n, n), &dev)?;
-    let b = Tensor::randn(0f32, 1., (n, n), &dev)?;
-    let copies: Vec<usize> = (0..copies.max(1)).collect();
-    let multiply = || -> candle::Result<f64> {
-        let start = Instant::now();
-        parallel_map(&copies, |_, _| a.matmul(&b).map(drop))
-            .into_iter()
-            .collect::<candle::Result<Vec<()>>>()?;
-        // N.B. candle's CPU ops are eager: the products are done when `matmul` returns.
-        Ok(start.elapsed().as_secs_f64())
-    };
-    multiply()?;
-    let mut best = f64::INFINITY;
-    for _ in 0..3 {
-        best = best.min(multiply()?);
-    }
-    Ok(copies.len() as f64 * 2.0 * (n as f64).powi(3) / best / 1e9)
-}
-
 #[cfg(test)]
 mod tests {
     use super::*;
+    use crate::model::{flops_per_step, text_keys_flops, StepShape};
 
     #[test]
     fn a_training_iteration_runs_and_counts_three_times_forward() {
@@ -219,14 +196,14 @@ mod tests {
         let r = bench_step(&cfg, 2, 2, 1, 0.0, Kernels::Fused).unwrap();
         assert!(r.iterations >= 3);
         assert!(r.ms_per_iteration > 0.0);
-        let c = flops_per_step(
-            &cfg,
-            StepShape {
-                batch: 2,
-                ..crate::model::PAPER_SETTING
-            },
-        );
-        let forward = c.text + 2 * (c.total() - c.text);
+        let shape = StepShape {
+            batch: 2,
+            ..crate::model::PAPER_SETTING
+        };
+        // Two decisions: the paper's step twice, less one text encoder and one projection of
+        // its output for the cross-modal layers (done once per episode).
+        let c = flops_per_step(&cfg, shape);
+        let forward = 2 * c.total() - c.text - text_keys_flops(&cfg, shape);
         assert!((r.gflops_per_iteration - 3.0 * forward as f64 / 1e9).abs() < 1e-12);
         assert!(r.peak_rss_mib.is_some_and(|m| m > 0.0));
         let dt = std::time::Duration::from_secs_f64(r.ms_per_iteration / 1e3);
