@@ -5,6 +5,10 @@
 //! and both must time the same work on the same inputs for their numbers to be comparable. The
 //! inputs are random but seeded, at the paper's measuring shape ([`PAPER_SETTING`]); the weights
 //! do not matter, only the architecture, so a freshly initialised agent times like a trained one.
+//!
+//! Beside it, what `icod bench infer` and `icod bench step` read their GFLOP/s against: this
+//! CPU's own sgemm rate ([`sgemm_gflops_per_s`]), and the shape their FLOPs are counted at
+//! ([`measured_shape`]).
 
 use std::time::{Duration, Instant};
 
