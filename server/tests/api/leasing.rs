@@ -252,6 +252,21 @@ async fn registration_records_the_machine_and_workers_are_listed() {
     );
 }
 
+/// `registered_at` and `last_seen_at` of worker `id`, as `GET /api/v1/workers` gives them.
+async fn seen_times(app: &TestApp, id: &str) -> (i64, i64) {
+    let workers = app.get("/api/v1/workers", ADMIN).await.body;
+    let w = workers
+        .as_array()
+        .unwrap()
+        .iter()
+        .find(|x| x["id"] == id)
+        .unwrap_or_else(|| panic!("no worker {id} in {workers}"));
+    (
+        w["registered_at"].as_i64().unwrap(),
+        w["last_seen_at"].as_i64().unwrap(),
+    )
+}
+
 /// A worker whose polls find nothing is still heard from: its `last_seen_at` moves at every
 /// empty poll, so the dashboard shows it idle, not offline (only grants used to record it).
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
@@ -259,25 +274,40 @@ async fn an_empty_poll_records_that_the_worker_was_seen() {
     let app = spawn_app().await;
     let wt = app.token("worker").await;
     let w = app.register(&wt, "waiting").await;
-    let seen = |workers: serde_json::Value| {
-        workers
-            .as_array()
-            .unwrap()
-            .iter()
-            .find(|x| x["id"] == w.as_str())
-            .map(|x| {
-                (
-                    x["registered_at"].as_i64().unwrap(),
-                    x["last_seen_at"].as_i64().unwrap(),
-                )
-            })
-            .unwrap()
-    };
-    let (registered, before) = seen(app.get("/api/v1/workers", ADMIN).await.body);
+    let (registered, before) = seen_times(&app, &w).await;
     assert_eq!(before, registered);
     assert!(app.lease(&wt, &w, 1).await.is_none());
-    let (_, after) = seen(app.get("/api/v1/workers", ADMIN).await.body);
+    let (_, after) = seen_times(&app, &w).await;
     assert!(after >= registered + 1000, "{registered} → {after}");
+}
+
+/// A grant records that its worker was seen, for a stage with placement requirements (whose
+/// grant reads the worker's facts) and for one without.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_grant_records_that_the_worker_was_seen() {
+    let app = spawn_app().await;
+    let wt = app.token("worker").await;
+    let w = app
+        .register_as(&wt, json!({ "name": "granted", "cores": 2 }))
+        .await;
+    assert_eq!(w.status, StatusCode::CREATED, "{:?}", w.body);
+    let w = w.body["id"].as_str().unwrap().to_string();
+    let (_, mut before) = seen_times(&app, &w).await;
+    for placed in [false, true] {
+        let mut chain = spec(&format!("placed {placed}"), &["L"]);
+        if placed {
+            chain["placement"] = json!({ "s1": { "cores": ">=1" } });
+            // Not the first chain's twin, which would wait for the first one's stage to end.
+            chain["s1"]["iterations"] = json!(11);
+        }
+        let chain = app.submit(chain).await;
+        tokio::time::sleep(Duration::from_millis(20)).await;
+        let grant = app.lease(&wt, &w, 0).await.expect("the stage");
+        assert_eq!(grant["chain_id"], chain["id"], "placed {placed}");
+        let (_, after) = seen_times(&app, &w).await;
+        assert!(after >= before + 20, "placed {placed}: {before} → {after}");
+        before = after;
+    }
 }
 
 /// A poll may skip its own look for a ready stage when another look that began after it
