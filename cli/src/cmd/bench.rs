@@ -170,6 +170,7 @@ fn infer(args: InferArgs) -> anyhow::Result<()> {
         let fps = steps as f64 / elapsed.as_secs_f64();
         let first = results.first().map_or(fps, |r| r.fps);
         let gflops = decision_flops(&cfg, measured_shape(&cfg, args.batch)) as f64 / 1e9;
+        let achieved = gflops * fps;
         results.push(InferResult {
             model: name,
             batch: args.batch,
@@ -180,9 +181,9 @@ fn infer(args: InferArgs) -> anyhow::Result<()> {
             ms_per_step: 1e3 / fps,
             fps_vs_first: fps / first,
             gflops_per_step: gflops,
-            achieved_gflops_per_s: gflops * fps,
+            achieved_gflops_per_s: achieved,
             sgemm_gflops_per_s: sgemm,
-            share_of_sgemm: gflops * fps / sgemm,
+            share_of_sgemm: achieved / sgemm,
         });
     }
     if args.json {

@@ -3,8 +3,8 @@
 //!
 //! Why not `weight.index_select(ids, 0)`: candle's backward of that starts from a tensor of
 //! zeros the table's shape and `index_add`s into a copy of it, two full passes over the table
-//! for the few hundred rows a batch looks up. The paper presets' word table has 30,522 rows (at
-//! paper-l's width, 94 MB): in a paper-l training iteration on two threads those passes were
+//! for the few hundred rows a batch looks up. The paper presets' word table has 50,265 rows (at
+//! paper-l's width, 154 MB): in a paper-l training iteration on two threads those passes were
 //! ~5 % of the time (perf), most of it the kernel faulting in the copy's fresh pages. Here the
 //! gradient is one zeroed allocation (pages the OS maps only when written) with the looked-up
 //! rows added in id order, as `index_add` adds them: the same bits for a lookup's gradient
