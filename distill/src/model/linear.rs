@@ -328,8 +328,77 @@ impl LinearOp {
     }
 
     /// `(dx, dw)` of `y = x · wᵀ (+ b)`: `dx = dy · w`, `dw = dyᵀ · x` (in `w`'s layout).
+    ///
+    /// Each is the gemm call candle's `matmul` makes for it (same sizes, strides and
+    /// threads, so the same bits), written into memory not zero-filled first
+    /// ([`product_into_new`]): candle's zero-fill of the two gradients was 1.5 % of a paper-l
+    /// training iteration on one thread (perf).
     fn input_and_weight_grads(x: &Tensor, w: &Tensor, dy: &Tensor) -> Result<(Tensor, Tensor)> {
-        Ok((dy.matmul(w)?, dy.t()?.matmul(x)?))
+        let (rows, out) = dy.dims2()?;
+        let (x_rows, inp) = x.dims2()?;
+        if w.dims2()? != (out, inp) || x_rows != rows {
+            candle::bail!(
+                "icod-linear backward: dy {:?}, x {:?}, w {:?}",
+                dy.dims(),
+                x.dims(),
+                w.dims()
+            );
+        }
+        if rows == 0 || out == 0 || inp == 0 || dy.dtype() != DType::F32 {
+            return Ok((dy.matmul(w)?, dy.t()?.matmul(x)?));
+        }
+        let (dy_s, dy_l) = dy.storage_and_layout();
+        let (x_s, x_l) = x.storage_and_layout();
+        let (w_s, w_l) = w.storage_and_layout();
+        let (candle::Storage::Cpu(dy_s), candle::Storage::Cpu(x_s), candle::Storage::Cpu(w_s)) =
+            (&*dy_s, &*x_s, &*w_s)
+        else {
+            candle::bail!("icod-linear backward: CPU tensors only");
+        };
+        let name = "icod-linear backward";
+        let (dy_v, x_v, w_v) = (
+            slice(dy_s, dy_l, name)?,
+            slice(x_s, x_l, name)?,
+            slice(w_s, w_l, name)?,
+        );
+        let threads = candle::utils::get_num_threads();
+        let parallelism = if threads > 1 {
+            gemm::Parallelism::Rayon(threads)
+        } else {
+            gemm::Parallelism::None
+        };
+        let row_major = |v: &[f32], width: usize| Strided {
+            ptr: v.as_ptr(),
+            col_stride: 1,
+            row_stride: width as isize,
+        };
+        // SAFETY: dy is a contiguous row-major [rows, out], w [out, inp] and x [rows, inp]
+        // (checked above); dyᵀ [out, rows] reads dy with column stride `out` and row stride 1,
+        // as candle's strided `dy.t()` does. out ≥ 1 and rows ≥ 1.
+        let (dx, dw) = unsafe {
+            (
+                product_into_new(
+                    (rows, inp, out),
+                    row_major(dy_v, out),
+                    row_major(w_v, inp),
+                    parallelism,
+                ),
+                product_into_new(
+                    (out, inp, rows),
+                    Strided {
+                        ptr: dy_v.as_ptr(),
+                        col_stride: out as isize,
+                        row_stride: 1,
+                    },
+                    row_major(x_v, inp),
+                    parallelism,
+                ),
+            )
+        };
+        Ok((
+            Tensor::from_vec(dx, (rows, inp), x.device())?,
+            Tensor::from_vec(dw, (out, inp), w.device())?,
+        ))
     }
 }
 
@@ -397,6 +466,40 @@ mod tests {
     use super::*;
     use crate::model::test_support::worst_and_scale;
     use candle::{Device, Var};
+
+    /// The backward's two products are candle's `matmul` of them, to the bit (the gemm call is
+    /// the same), for few rows and many.
+    #[test]
+    fn backward_products_are_candles_matmul_bit_for_bit() {
+        let dev = Device::Cpu;
+        for (rows, out, inp) in [(1, 5, 3), (7, 40, 24), (SMALL_PRODUCT_ROWS + 5, 130, 96)] {
+            let x = Tensor::randn(0f32, 1.0, (rows, inp), &dev).unwrap();
+            let w = Tensor::randn(0f32, 1.0, (out, inp), &dev).unwrap();
+            let dy = Tensor::randn(0f32, 1.0, (rows, out), &dev).unwrap();
+            let (dx, dw) = LinearOp::input_and_weight_grads(&x, &w, &dy).unwrap();
+            let want_dx = dy.matmul(&w).unwrap();
+            let want_dw = dy.t().unwrap().matmul(&x).unwrap();
+            assert_eq!(dx.dims(), want_dx.dims());
+            assert_eq!(dw.dims(), want_dw.dims());
+            let bits = |t: &Tensor| -> Vec<u32> {
+                t.flatten_all()
+                    .unwrap()
+                    .to_vec1::<f32>()
+                    .unwrap()
+                    .iter()
+                    .map(|v| v.to_bits())
+                    .collect()
+            };
+            assert_eq!(bits(&dx), bits(&want_dx), "dx at {rows}×{out}×{inp}");
+            assert_eq!(bits(&dw), bits(&want_dw), "dw at {rows}×{out}×{inp}");
+        }
+        // Mismatched operands are refused, not read out of bounds.
+        let x = Tensor::zeros((4, 3), DType::F32, &dev).unwrap();
+        let w = Tensor::zeros((5, 2), DType::F32, &dev).unwrap();
+        let dy = Tensor::zeros((4, 5), DType::F32, &dev).unwrap();
+        let err = LinearOp::input_and_weight_grads(&x, &w, &dy).unwrap_err();
+        assert!(err.to_string().contains("icod-linear backward"), "{err}");
+    }
 
     /// Both ways of computing a product — rows × weightᵀ, and (weight × rowsᵀ)ᵀ for a few rows
     /// of a wide layer — with and without a bias give candle_nn's values and gradients for

@@ -36,7 +36,7 @@ mod linear;
 mod test_support;
 mod text;
 mod timing;
-mod vector_math;
+pub(crate) mod vector_math;
 mod visual;
 
 pub use agent::{Agent, GraphInput, GroundingScores, StepOutput};

@@ -230,6 +230,33 @@ pub(crate) fn max(x: &[f32]) -> f32 {
         .fold(f32::NEG_INFINITY, f32::max)
 }
 
+/// Σ x² in f64 (each square taken in f32, as `f64::from(x * x)`), summed in [`SUM_LANES`]
+/// interleaved f64 partial sums, then pairwise, and the tail last.
+///
+/// Why: the gradient norm of clipping reads every gradient once per iteration (paper-l:
+/// 158 M elements), and an in-order f64 sum is one dependent addition per element, ~4 cycles
+/// each: 1.75 % of a paper-l training iteration on one thread (perf). In lanes it runs at the
+/// speed memory delivers the gradients. The order is fixed by the code, as in [`sum_by`].
+pub(crate) fn sum_of_squares_f64(x: &[f32]) -> f64 {
+    let mut acc = [0f64; SUM_LANES];
+    let chunks = x.chunks_exact(SUM_LANES);
+    let tail = chunks.remainder();
+    for c in chunks {
+        for l in 0..SUM_LANES {
+            acc[l] += f64::from(c[l] * c[l]);
+        }
+    }
+    let mut width = SUM_LANES / 2;
+    while width > 0 {
+        for l in 0..width {
+            acc[l] += acc[l + width];
+        }
+        width /= 2;
+    }
+    tail.iter()
+        .fold(acc[0], |total, &v| total + f64::from(v * v))
+}
+
 /// `fn $name(args) -> R`: runs the `#[inline(always)]` function `$kernel` on `args`, compiled
 /// for AVX2 and FMA when this CPU has them, else as built. The kernel is inlined into each of
 /// the two bodies, so its loops are vectorised for each. (A closure would not do: it is
@@ -257,6 +284,20 @@ pub(crate) use with_avx2;
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn sum_of_squares_f64_matches_an_exact_sum() {
+        // Squares of small integers are exact in f32 and their sums exact in f64, so any
+        // order gives the same total: Σ_{i<n} (i mod 7 − 3)² by hand, over a tail too.
+        for n in [0usize, 1, 15, 16, 17, 1000, 4099] {
+            let xs: Vec<f32> = (0..n).map(|i| (i % 7) as f32 - 3.0).collect();
+            let want: i64 = (0..n).map(|i| ((i % 7) as i64 - 3).pow(2)).sum();
+            assert_eq!(sum_of_squares_f64(&xs), want as f64, "n = {n}");
+        }
+        // Each square is taken in f32 first, as the in-order sum took it.
+        let x = 1.0f32 + f32::EPSILON;
+        assert_eq!(sum_of_squares_f64(&[x]), f64::from(x * x));
+    }
 
     #[test]
     fn exp_is_within_two_ulp_of_f64s_over_the_whole_range() {

@@ -255,7 +255,8 @@ impl AdamW {
     }
 }
 
-/// Σ g² of a contiguous f32 tensor, accumulated in f64.
+/// Σ g² of a contiguous f32 tensor, accumulated in f64 (in lanes: see
+/// [`crate::model::vector_math::sum_of_squares_f64`]).
 fn sum_of_squares(g: &Tensor) -> Result<f64> {
     let (storage, layout) = g.storage_and_layout();
     let candle::Storage::Cpu(CpuStorage::F32(data)) = &*storage else {
@@ -264,7 +265,9 @@ fn sum_of_squares(g: &Tensor) -> Result<f64> {
     let Some((start, end)) = layout.contiguous_offsets() else {
         candle::bail!("AdamW: a gradient is not contiguous");
     };
-    Ok(data[start..end].iter().map(|&x| f64::from(x * x)).sum())
+    Ok(crate::model::vector_math::sum_of_squares_f64(
+        &data[start..end],
+    ))
 }
 
 /// One AdamW step of one variable, in place: the variable is the destination, the gradient
