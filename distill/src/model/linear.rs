@@ -7,6 +7,8 @@
 //! the cross-modal encoders). Here the forward is one gemm call and a pass adding the bias, and
 //! the backward computes `dw = gradᵀ · x` directly in `w`'s own `[out, in]` layout.
 
+use std::mem::MaybeUninit;
+
 use candle::{CpuStorage, CustomOp2, CustomOp3, DType, Layout, Module, Result, Shape, Tensor};
 
 use super::fused::{kernels, slice, ColumnSum, Kernels};
@@ -72,12 +74,16 @@ struct LinearOp;
 /// product itself for paper-s at batch 1 (9 % of a decision step); a full tile is transposed
 /// in registers when the CPU has AVX. Either way each value is one addition, so both paths
 /// compute the same bits.
+///
+/// It writes every element of `dst[..rows · out]` (the tiles cover both dimensions), so `dst`
+/// need not be initialised: zero-filling it first was ~0.7 % of a paper-s decision step at
+/// batch 1 (perf).
 fn transpose_adding_bias(
     scratch: &[f32],
     rows: usize,
     out: usize,
     bias: Option<&[f32]>,
-    dst: &mut [f32],
+    dst: &mut [MaybeUninit<f32>],
 ) {
     const T: usize = 8;
     assert!(scratch.len() >= rows * out && dst.len() >= rows * out);
@@ -104,7 +110,7 @@ fn transpose_adding_bias(
                     transpose_tile_avx(
                         scratch.as_ptr().add(o0 * rows + r0),
                         rows,
-                        dst.as_mut_ptr().add(r0 * out + o0),
+                        dst.as_mut_ptr().add(r0 * out + o0).cast::<f32>(),
                         out,
                         bias.map(|b| b.as_ptr().add(o0)),
                     )
@@ -115,10 +121,10 @@ fn transpose_adding_bias(
                 let start = (r0 + i) * out + o0;
                 for (j, y) in dst[start..start + ow].iter_mut().enumerate() {
                     let v = scratch[(o0 + j) * rows + r0 + i];
-                    *y = match bias {
+                    y.write(match bias {
                         Some(b) => v + b[o0 + j],
                         None => v,
-                    };
+                    });
                 }
             }
         }
@@ -294,8 +300,17 @@ impl LinearOp {
                     parallelism,
                 )
             };
-            let mut dst = vec![0f32; rows * out];
-            transpose_adding_bias(&scratch, rows, out, bias, &mut dst);
+            let len = rows * out;
+            let mut dst = Vec::with_capacity(len);
+            transpose_adding_bias(
+                &scratch,
+                rows,
+                out,
+                bias,
+                &mut dst.spare_capacity_mut()[..len],
+            );
+            // SAFETY: `transpose_adding_bias` wrote all `len` elements.
+            unsafe { dst.set_len(len) };
             return Ok((CpuStorage::F32(dst), Shape::from((rows, out))));
         }
         // dst [rows, out] = x · wᵀ: element (k, o) of wᵀ is w[o·inp + k].
@@ -564,8 +579,10 @@ mod tests {
                 let bias: Vec<f32> = (0..out).map(|o| 0.01 * o as f32 - 0.05).collect();
                 for with_bias in [false, true] {
                     let b = with_bias.then_some(bias.as_slice());
-                    let mut dst = vec![f32::NAN; rows * out];
+                    let mut dst = vec![MaybeUninit::new(f32::NAN); rows * out];
                     transpose_adding_bias(&scratch, rows, out, b, &mut dst);
+                    // SAFETY: every element was initialised (to NaN) before the call.
+                    let dst: Vec<f32> = dst.iter().map(|v| unsafe { v.assume_init() }).collect();
                     for r in 0..rows {
                         for o in 0..out {
                             let v = scratch[o * rows + r];
