@@ -24,7 +24,7 @@ pub const HEADINGS: usize = 12;
 #[derive(Debug, Clone, PartialEq)]
 pub struct Viewpoint {
     pub id: String,
-    /// Camera position (x, y, z) in metres: pose[3], pose[7], pose[11].
+    /// Camera position (x, y, z) in metres: `pose[3]`, `pose[7]`, `pose[11]`.
     pub position: [f64; 3],
 }
 

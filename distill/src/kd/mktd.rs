@@ -2,7 +2,7 @@
 
 use candle::{Result, Tensor, D};
 
-/// γ_n = exp(−β·U_n) with U_n = −log softmax(teacher_logits_n)[target_n], the teacher's
+/// γ_n = exp(−β·U_n) with U_n = −log softmax(teacher_logits_n)\[target_n\], the teacher's
 /// cross-entropy against the expert action. `teacher_logits` `[B, C]` (masked entries at
 /// `MASKED_LOGIT` get probability 0), `targets` `[B]` u32. Returns `[B]`, detached; β = 0 gives
 /// exactly 1.

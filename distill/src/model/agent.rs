@@ -20,15 +20,15 @@ use icod_api::agent::AgentConfig;
 const TYPE_STOP: usize = 2;
 const TYPE_MEM: usize = 3;
 const TOKEN_TYPES: usize = 4;
-/// [STOP] and [MEM] precede the views/nodes in both cross-modal encoders.
+/// \[STOP\] and \[MEM\] precede the views/nodes in both cross-modal encoders.
 const SPECIAL: usize = 2;
 
 fn ones_mask(b: usize, n: usize, dev: &Device) -> Result<Tensor> {
     Tensor::ones((b, n), DType::U8, dev)
 }
 
-/// Head scores `[B, 2+K]` over [STOP], [MEM] and K tokens → logits `[B, 1+K]`: [STOP] then the
-/// tokens ([MEM] is never an action).
+/// Head scores `[B, 2+K]` over \[STOP\], \[MEM\] and K tokens → logits `[B, 1+K]`: \[STOP\] then the
+/// tokens (\[MEM\] is never an action).
 fn drop_mem_score(scores: &Tensor, k: usize) -> Result<Tensor> {
     Tensor::cat(
         &[&scores.narrow(1, 0, 1)?, &scores.narrow(1, SPECIAL, k)?],
@@ -58,7 +58,7 @@ pub struct GraphInput {
     pub node_steps: Tensor,
     /// Shortest-path distance (metres) from the current node to each node `[B, N]` f32.
     pub node_dist: Tensor,
-    /// [MEM]: the previous step's [`StepOutput::new_mem`] `[B, hidden]`;
+    /// \[MEM\]: the previous step's [`StepOutput::new_mem`] `[B, hidden]`;
     /// [`Agent::initial_mem`] at the first step.
     pub mem: Tensor,
 }
@@ -71,7 +71,7 @@ pub struct StepOutput {
     pub logits: Tensor,
     /// Valid candidates `[B, N+1]` u8: stop, and real unvisited nodes.
     pub mask: Tensor,
-    /// [MEM] for the next step `[B, hidden]`.
+    /// \[MEM\] for the next step `[B, hidden]`.
     pub new_mem: Tensor,
     pub knowledge: MetaKnowledge,
 }
@@ -125,9 +125,9 @@ impl CrossResult {
     }
 }
 
-/// Local panoramic cross-modal matching (Sec. 3.2, Eqs. 5–6): tokens [STOP], [MEM] and the
+/// Local panoramic cross-modal matching (Sec. 3.2, Eqs. 5–6): tokens \[STOP\], \[MEM\] and the
 /// views, LC_v = φ_l(F_v) + φ_lp(γ) + a navigable-view type embedding, then `cross_layers`
-/// layers of cross-attention to F_I, self-attention and FFN; H_l scores [STOP] and every view.
+/// layers of cross-attention to F_I, self-attention and FFN; H_l scores \[STOP\] and every view.
 /// Variables under `local.`.
 #[derive(Debug, Clone)]
 struct LocalEncoder {
@@ -158,7 +158,7 @@ impl LocalEncoder {
         })
     }
 
-    /// Returns the encoder result and the raw logits `[B, 1+V]` ([STOP], views).
+    /// Returns the encoder result and the raw logits `[B, 1+V]` (\[STOP\], views).
     fn forward(
         &self,
         text: &TextEncoding,
@@ -184,10 +184,10 @@ impl LocalEncoder {
     }
 }
 
-/// Global topological cross-modal location (Sec. 3.2, Eqs. 7–10): tokens [STOP], [MEM] and the
+/// Global topological cross-modal location (Sec. 3.2, Eqs. 7–10): tokens \[STOP\], \[MEM\] and the
 /// map's nodes, GC_v = φ_g(node) + step embedding + visited-type embedding; self-attention
 /// logits get a learned per-head slope × the key node's graph distance from the agent (DUET's
-/// `sprel_linear`, shared by all layers). H_g scores [STOP] and every node.
+/// `sprel_linear`, shared by all layers). H_g scores \[STOP\] and every node.
 /// Variables under `global.`.
 #[derive(Debug, Clone)]
 struct GlobalEncoder {
@@ -222,7 +222,7 @@ impl GlobalEncoder {
         })
     }
 
-    /// Returns the encoder result and the raw logits `[B, 1+N]` ([STOP], nodes).
+    /// Returns the encoder result and the raw logits `[B, 1+N]` (\[STOP\], nodes).
     fn forward(
         &self,
         text: &TextEncoding,
@@ -270,7 +270,7 @@ impl GlobalEncoder {
 }
 
 /// Behavioural decision (Sec. 3.2, Eqs. 11–13), as DUET fuses: w = σ(MLP([global₀ ‖ local₀]))
-/// from the two [STOP] states; fused = w·global + (1 − w)·local, with the local view logits
+/// from the two \[STOP\] states; fused = w·global + (1 − w)·local, with the local view logits
 /// moved onto the nodes they lead to. Variables under `decision.`.
 #[derive(Debug, Clone)]
 struct Decision {
@@ -358,7 +358,7 @@ impl Agent {
         self.cfg.param_count()
     }
 
-    /// [MEM] before the first step: zeros `[batch, hidden]`.
+    /// \[MEM\] before the first step: zeros `[batch, hidden]`.
     pub fn initial_mem(&self, batch: usize, device: &Device) -> Result<Tensor> {
         Tensor::zeros((batch, self.cfg.hidden), DType::F32, device)
     }

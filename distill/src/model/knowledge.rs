@@ -86,9 +86,9 @@ pub struct MetaKnowledge {
     pub text: AbilityKnowledge,
     /// Panorama encoder: `T = V` views.
     pub visual: AbilityKnowledge,
-    /// Local cross-modal encoder: `T = 2 + V` tokens ([STOP], [MEM], views).
+    /// Local cross-modal encoder: `T = 2 + V` tokens (\[STOP\], \[MEM\], views).
     pub local: AbilityKnowledge,
-    /// Global cross-modal encoder: `T = 2 + N` tokens ([STOP], [MEM], nodes).
+    /// Global cross-modal encoder: `T = 2 + N` tokens (\[STOP\], \[MEM\], nodes).
     pub global: AbilityKnowledge,
     pub decision: DecisionKnowledge,
 }

@@ -9,7 +9,7 @@
 //!    unvisited neighbours ← running mean of the views that see them) and builds a
 //!    [`GraphInput`]; the map lives outside the model because rollouts own the graph;
 //! 3. [`Agent::step`] — local cross-modal (views), global cross-modal (map nodes) and decision
-//!    (fused logits). It returns the logits, the candidate mask, the next [MEM] and one
+//!    (fused logits). It returns the logits, the candidate mask, the next \[MEM\] and one
 //!    [`MetaKnowledge`] with every module's last-layer states and attention.
 //!
 //! Logit convention: index 0 = stop, index k = node k − 1 of [`GraphInput::node_embeds`].

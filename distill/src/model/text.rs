@@ -14,7 +14,7 @@ use super::layers::{
 };
 use icod_api::agent::AgentConfig;
 
-/// The instruction's encoding, computed once per episode by [`Agent::encode_text`].
+/// The instruction's encoding, computed once per episode by [`crate::model::Agent::encode_text`].
 #[derive(Debug, Clone)]
 pub struct TextEncoding {
     /// F_I, `[B, L, hidden]`.

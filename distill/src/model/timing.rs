@@ -52,7 +52,7 @@ impl StepInputs {
     }
 
     /// The graph of one decision: every node embedded as this step's pooled panorama (a
-    /// fixed walk: the work, not the values, is what is timed), [MEM] as given.
+    /// fixed walk: the work, not the values, is what is timed), \[MEM\] as given.
     pub fn graph(&self, pano: &PanoEncoding, mem: &Tensor) -> candle::Result<GraphInput> {
         let n = self.node_mask.dim(1)?;
         Ok(GraphInput {

@@ -2,7 +2,7 @@
 //!
 //! - S2 / S4 ([`Mode::Distill`]): the teacher is frozen (evaluation mode, no optimizer) and runs
 //!   on the student's own trajectory — same observations, same graph — with its own node
-//!   embeddings and [MEM]; the student learns from L_S2 = α·Σ_i λ_i·γ_n·L_i + (1−α)·CE.
+//!   embeddings and \[MEM\]; the student learns from L_S2 = α·Σ_i λ_i·γ_n·L_i + (1−α)·CE.
 //! - S3 ([`Mode::CoTrain`]): both learn with two optimizers, each distilled from the other with
 //!   the other's γ (L_S3^T and L_S3^S, with α_t and α_s), both stepping every iteration. The
 //!   student leads the sampling rollout (the public code); `kd.s3_sampling_leader =

@@ -6,7 +6,7 @@
 //! gains — as BERT-style training does.
 //!
 //! A step is one pass per variable over its gradient, moments and values, in place
-//! ([`AdamWUpdate`]): composed of candle's ops it made ten temporary tensors per variable and
+//! (`AdamWUpdate`): composed of candle's ops it made ten temporary tensors per variable and
 //! was 7 % of a paper-s training iteration (issue 15). It computes exactly what those ops did,
 //! in the same order, so the test can hold it to them bit for bit.
 
@@ -88,7 +88,7 @@ pub struct AdamW {
     threads: usize,
 }
 
-/// What one [`AdamW::step`] did, for logging.
+/// What one [`AdamW::step_with`] did, for logging.
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct StepInfo {
     /// Global L2 norm of the gradients before clipping.

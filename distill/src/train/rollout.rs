@@ -9,7 +9,7 @@
 //! trajectory, as DUET does.
 //!
 //! Several agents can walk *the same* trajectory: the `leader` chooses the actions, the others
-//! observe the same panoramas and the same map, but keep their own node embeddings and [MEM].
+//! observe the same panoramas and the same map, but keep their own node embeddings and \[MEM\].
 //! This is how a frozen teacher runs "on the student's own trajectory" in S2/S4 (Sec. 4.4).
 //!
 //! Episodes end on stop, after `max_action_len` decisions, or when no unvisited node is left.
@@ -74,12 +74,12 @@ pub struct StepRecord<'a> {
 }
 
 /// One agent's memory: every view and pooled embedding it produced this rollout, stacked
-/// step by step into a *bank*, and its [MEM] per episode. Node embeddings are gathered from the
+/// step by step into a *bank*, and its \[MEM\] per episode. Node embeddings are gathered from the
 /// bank with one `index_select` and one `index_add` per step, instead of hundreds of tiny tensor
 /// ops per episode: on CPU, candle's per-op overhead dominates at these sizes.
 struct AgentMemory {
     bank: Vec<Tensor>,
-    /// [MEM] of every episode `[B, H]`.
+    /// \[MEM\] of every episode `[B, H]`.
     mem: Tensor,
 }
 

@@ -6,7 +6,7 @@
 //! BertLayers (`lang_encoder.layer.*`), the panorama encoder's `nn.TransformerEncoderLayer`s
 //! (one fused `in_proj` for query, key and value), the cross-modal GraphLXRTXLayers
 //! (`visual_attention`, `visn_self_att`, `visn_inter`, `visn_output`) and the `ClsPrediction`
-//! heads (`net.0`, `net.2`, `net.3`). icod's own additions — the [STOP]/[MEM] token types,
+//! heads (`net.0`, `net.2`, `net.3`). icod's own additions — the \[STOP\]/\[MEM\] token types,
 //! the view and node projections, the per-head distance slope, the panorama's attention pooling
 //! — sit in the same modules under names of their own (`local_encoder.view_linear`, …), so a
 //! real DUET checkpoint maps its shared modules and leaves those to the seed

@@ -1,6 +1,6 @@
 //! The one training loop of every stage (issue 16): stop → resume, grounding pre-training, the
 //! stage's own step, validation, best tracking and the final save, written once. A stage kind
-//! plugs in as a [`StageStep`]: S1's imitation learning (`train::s1`), S2–S4's distillation
+//! plugs in as a `StageStep`: S1's imitation learning (`train::s1`), S2–S4's distillation
 //! (`train::distill`) — the paper's own split of ICoD into stages with one shape (Sec. 4.4).
 //!
 //! Every `resume_every` iterations, and when stopped, each learner writes a resume checkpoint
