@@ -191,6 +191,35 @@ struct Strided {
     row_stride: isize,
 }
 
+impl Strided {
+    /// `v` as the row-major matrix it is, rows `width` floats long.
+    fn row_major(v: &[f32], width: usize) -> Self {
+        Self {
+            ptr: v.as_ptr(),
+            col_stride: 1,
+            row_stride: width as isize,
+        }
+    }
+
+    /// The transpose of the row-major matrix `v` with rows `width` floats long, read in place:
+    /// its element (i, j) is `v[j · width + i]`.
+    fn transposed(v: &[f32], width: usize) -> Self {
+        Self {
+            ptr: v.as_ptr(),
+            col_stride: width as isize,
+            row_stride: 1,
+        }
+    }
+}
+
+/// gemm's threads: candle's count, through rayon only when it is more than one.
+fn gemm_parallelism() -> gemm::Parallelism {
+    match candle::utils::get_num_threads() {
+        threads if threads > 1 => gemm::Parallelism::Rayon(threads),
+        _ => gemm::Parallelism::None,
+    }
+}
+
 /// `lhs [m, k] · rhs [k, n]` as a new row-major `[m, n]` vector, written by gemm into memory
 /// it is not zero-filled first: the zero-fill of every layer's output was 4 % of a paper-s
 /// decision step at batch 8 (perf), and gemm with `read_dst = false` writes every element
@@ -268,13 +297,7 @@ impl LinearOp {
             };
             return Ok((CpuStorage::F32(dst), Shape::from((rows, out))));
         }
-        let threads = candle::utils::get_num_threads();
-        let parallelism = if threads > 1 {
-            gemm::Parallelism::Rayon(threads)
-        } else {
-            gemm::Parallelism::None
-        };
-        let inp_i = inp as isize;
+        let parallelism = gemm_parallelism();
         // dst = lhs · rhs (gemm's `read_dst = true`, starting from the bias, measured ~10 %
         // slower for paper-l's few-row products at batch 1), then + bias row by row.
         if rows < SMALL_PRODUCT_ROWS && out >= TRANSPOSED_MIN_OUTPUTS {
@@ -287,16 +310,8 @@ impl LinearOp {
             let scratch = unsafe {
                 product_into_new(
                     (out, rows, inp),
-                    Strided {
-                        ptr: w.as_ptr(),
-                        col_stride: 1,
-                        row_stride: inp_i,
-                    },
-                    Strided {
-                        ptr: x.as_ptr(),
-                        col_stride: inp_i,
-                        row_stride: 1,
-                    },
+                    Strided::row_major(w, inp),
+                    Strided::transposed(x, inp),
                     parallelism,
                 )
             };
@@ -319,16 +334,8 @@ impl LinearOp {
         let mut dst = unsafe {
             product_into_new(
                 (rows, out, inp),
-                Strided {
-                    ptr: x.as_ptr(),
-                    col_stride: 1,
-                    row_stride: inp_i,
-                },
-                Strided {
-                    ptr: w.as_ptr(),
-                    col_stride: inp_i,
-                    row_stride: 1,
-                },
+                Strided::row_major(x, inp),
+                Strided::transposed(w, inp),
                 parallelism,
             )
         };
@@ -376,17 +383,7 @@ impl LinearOp {
             slice(x_s, x_l, name)?,
             slice(w_s, w_l, name)?,
         );
-        let threads = candle::utils::get_num_threads();
-        let parallelism = if threads > 1 {
-            gemm::Parallelism::Rayon(threads)
-        } else {
-            gemm::Parallelism::None
-        };
-        let row_major = |v: &[f32], width: usize| Strided {
-            ptr: v.as_ptr(),
-            col_stride: 1,
-            row_stride: width as isize,
-        };
+        let parallelism = gemm_parallelism();
         // SAFETY: dy is a contiguous row-major [rows, out], w [out, inp] and x [rows, inp]
         // (checked above); dyᵀ [out, rows] reads dy with column stride `out` and row stride 1,
         // as candle's strided `dy.t()` does. out ≥ 1 and rows ≥ 1.
@@ -394,18 +391,14 @@ impl LinearOp {
             (
                 product_into_new(
                     (rows, inp, out),
-                    row_major(dy_v, out),
-                    row_major(w_v, inp),
+                    Strided::row_major(dy_v, out),
+                    Strided::row_major(w_v, inp),
                     parallelism,
                 ),
                 product_into_new(
                     (out, inp, rows),
-                    Strided {
-                        ptr: dy_v.as_ptr(),
-                        col_stride: out as isize,
-                        row_stride: 1,
-                    },
-                    row_major(x_v, inp),
+                    Strided::transposed(dy_v, out),
+                    Strided::row_major(x_v, inp),
                     parallelism,
                 ),
             )

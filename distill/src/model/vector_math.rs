@@ -186,14 +186,7 @@ pub(crate) fn sum_by(x: &[f32], y: &[f32], f: impl Fn(f32, f32) -> f32) -> f32 {
             acc[l] += f(a[l], b[l]);
         }
     }
-    let mut width = SUM_LANES / 2;
-    while width > 0 {
-        for l in 0..width {
-            acc[l] += acc[l + width];
-        }
-        width /= 2;
-    }
-    let mut total = acc[0];
+    let mut total = add_pairwise(acc);
     for (a, b) in x_tail.iter().zip(y_tail) {
         total += f(*a, *b);
     }
@@ -246,15 +239,23 @@ pub(crate) fn sum_of_squares_f64(x: &[f32]) -> f64 {
             acc[l] += f64::from(c[l] * c[l]);
         }
     }
+    tail.iter()
+        .fold(add_pairwise(acc), |total, &v| total + f64::from(v * v))
+}
+
+/// The partial sums of [`sum_by`] and [`sum_of_squares_f64`] added pairwise: each lane of the
+/// lower half gets its partner in the upper half, halving until one is left.
+#[inline(always)]
+fn add_pairwise<T: Copy + std::ops::AddAssign>(mut acc: [T; SUM_LANES]) -> T {
     let mut width = SUM_LANES / 2;
     while width > 0 {
         for l in 0..width {
-            acc[l] += acc[l + width];
+            let upper = acc[l + width];
+            acc[l] += upper;
         }
         width /= 2;
     }
-    tail.iter()
-        .fold(acc[0], |total, &v| total + f64::from(v * v))
+    acc[0]
 }
 
 /// `fn $name(args) -> R`: runs the `#[inline(always)]` function `$kernel` on `args`, compiled
