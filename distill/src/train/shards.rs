@@ -118,6 +118,12 @@ pub fn parallel_map<T: Sync, R: Send>(items: &[T], f: impl Fn(usize, &T) -> R + 
 
 /// The sum of the shards' gradients for `vars`, in shard order. Each variable's sum is its
 /// own, so large models sum on as many threads as there are shards, with the same result.
+///
+/// The first shard's gradient is the accumulator: the others are added into its memory when
+/// nothing else holds that tensor (`GradStore::accumulate`, the vendored candle's in-place
+/// add), so summing paper-l's 158 M gradients allocates nothing, where a new sum per variable
+/// cost 632 MB of fresh pages the kernel zero-filled (3 % of an iteration on two threads,
+/// perf). A gradient another entry shares is summed out of place: same bits either way.
 pub fn sum_grads(mut stores: Vec<GradStore>, vars: &[Var]) -> Result<GradStore> {
     let Some(mut total) = (!stores.is_empty()).then(|| stores.remove(0)) else {
         candle::bail!("no gradients to sum");
@@ -131,25 +137,26 @@ pub fn sum_grads(mut stores: Vec<GradStore>, vars: &[Var]) -> Result<GradStore> 
     } else {
         1
     };
+    // N.B. removed, not cloned: a second handle would make every first gradient look shared.
     let mut work: Vec<(&Var, Option<Tensor>)> = vars
         .iter()
-        .map(|v| (v, total.get(v.as_tensor()).cloned()))
+        .map(|v| (v, total.remove(v.as_tensor())))
         .collect();
     let sums = map_balanced(
         &mut work,
         threads,
         |(v, _)| v.elem_count(),
         |(var, first)| -> Result<Option<Tensor>> {
-            let mut acc = first.take();
+            let mut sum = GradStore::default();
+            if let Some(first) = first.take() {
+                sum.insert(var.as_tensor(), first);
+            }
             for store in &stores {
                 if let Some(g) = store.get(var.as_tensor()) {
-                    acc = Some(match acc {
-                        Some(t) => (t + g)?,
-                        None => g.clone(),
-                    });
+                    sum.accumulate(var.as_tensor(), g)?;
                 }
             }
-            Ok(acc)
+            Ok(sum.remove(var.as_tensor()))
         },
     );
     for (var, sum) in vars.iter().zip(sums) {
@@ -229,5 +236,32 @@ mod tests {
         for (a, b) in a.iter().zip(&b) {
             assert!((a - b).abs() < 1e-4, "{a} vs {b}");
         }
+    }
+
+    /// The first shard's gradients are summed into in place; one tensor that is the gradient
+    /// of two variables must still give each variable its own sum, and a first store whose
+    /// variable has no gradient takes the next shard's.
+    #[test]
+    fn shard_sums_stay_apart_when_variables_share_a_gradient_tensor() {
+        let dev = Device::Cpu;
+        let a = Var::new(&[0f32, 0.0], &dev).unwrap();
+        let b = Var::new(&[0f32, 0.0], &dev).unwrap();
+        let c = Var::new(&[0f32], &dev).unwrap();
+        let shared = Tensor::new(&[1f32, 2.0], &dev).unwrap();
+        let mut first = GradStore::default();
+        first.insert(a.as_tensor(), shared.clone());
+        first.insert(b.as_tensor(), shared);
+        let mut second = GradStore::default();
+        second.insert(a.as_tensor(), Tensor::new(&[10f32, 20.0], &dev).unwrap());
+        second.insert(b.as_tensor(), Tensor::new(&[100f32, 200.0], &dev).unwrap());
+        second.insert(c.as_tensor(), Tensor::new(&[7f32], &dev).unwrap());
+        let mut third = GradStore::default();
+        third.insert(a.as_tensor(), Tensor::new(&[0.5f32, 0.25], &dev).unwrap());
+        let vars = [a.clone(), b.clone(), c.clone()];
+        let summed = sum_grads(vec![first, second, third], &vars).unwrap();
+        let of = |v: &Var| summed.get(v.as_tensor()).unwrap().to_vec1::<f32>().unwrap();
+        assert_eq!(of(&a), vec![11.5, 22.25]);
+        assert_eq!(of(&b), vec![101.0, 202.0]);
+        assert_eq!(of(&c), vec![7.0]);
     }
 }
