@@ -121,9 +121,10 @@ pub fn parallel_map<T: Sync, R: Send>(items: &[T], f: impl Fn(usize, &T) -> R + 
 ///
 /// The first shard's gradient is the accumulator: the others are added into its memory when
 /// nothing else holds that tensor (`GradStore::accumulate`, the vendored candle's in-place
-/// add), so summing paper-l's 158 M gradients allocates nothing, where a new sum per variable
-/// cost 632 MB of fresh pages the kernel zero-filled (3 % of an iteration on two threads,
-/// perf). A gradient another entry shares is summed out of place: same bits either way.
+/// add), so the sum needs no second copy of the model's gradients (632 MB for paper-l). It
+/// was not measurably faster on its own: the word table's gradient, written only at the
+/// looked-up rows, still has its untouched pages faulted in when the others are added to it.
+/// A gradient another entry shares is summed out of place: same bits either way.
 pub fn sum_grads(mut stores: Vec<GradStore>, vars: &[Var]) -> Result<GradStore> {
     let Some(mut total) = (!stores.is_empty()).then(|| stores.remove(0)) else {
         candle::bail!("no gradients to sum");
